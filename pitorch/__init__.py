@@ -1,0 +1,31 @@
+"""pitorch: robot controllers that learn by gradient ascent on the predictive information of their sensors.
+
+The mathematics of Ay, Bernigau, Der and Prokopenko (2012), "Information-driven self-organization: the
+dynamical system approach to autonomous robot behavior". This package knows nothing of worlds, loops or
+logging: see ``models`` and ``train`` for those.
+"""
+
+from ._checks import UnstableDynamicsError, spectral_radius
+from .info import (
+    conditional_covariance,
+    isotropic_pi,
+    pi_objective,
+    predictive_information,
+    whitened_operator,
+)
+from .lyapunov import lyapunov
+from .oscillator import rotation
+
+__all__ = [
+    "UnstableDynamicsError",
+    "conditional_covariance",
+    "isotropic_pi",
+    "lyapunov",
+    "pi_objective",
+    "predictive_information",
+    "rotation",
+    "spectral_radius",
+    "whitened_operator",
+]
+
+__version__ = "0.1.0"

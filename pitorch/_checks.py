@@ -1,0 +1,102 @@
+"""Input validation shared by the public functions: clear ValueErrors that name the argument and the value."""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["UnstableDynamicsError", "as_matrix", "check_finite", "check_spd", "common_dtype", "spectral_radius"]
+
+
+class UnstableDynamicsError(ValueError):
+    """The closed-loop operator R has spectral radius ≥ 1: no stationary distribution, so no PI.
+
+    Attributes:
+        spectral_radius: the largest spectral radius found (a float).
+        index: the batch index (a tuple) of the first offending element, ``()`` when unbatched.
+    """
+
+    def __init__(self, spectral_radius: float, index: tuple = (), name: str = "R",
+                 doubling_steps: int | None = None):
+        self.spectral_radius = float(spectral_radius)
+        self.index = tuple(index)
+        where = f" at batch index {self.index}" if self.index else ""
+        if self.spectral_radius >= 1 or doubling_steps is None:
+            bound = ">= 1"
+        else:
+            bound = (f"(within rounding of 1: the series Eq. 13 did not converge in {doubling_steps} "
+                     f"doubling steps, i.e. 2^{doubling_steps} terms)")
+        super().__init__(
+            f"{name} has spectral radius {self.spectral_radius:.10g} {bound}{where}: the linear loop "
+            f"s_t+1 = R s_t + xi has no stationary distribution (Eq. 13, 14), so its covariance and "
+            f"predictive information do not exist"
+        )
+
+
+def as_matrix(x, name: str, *, square: bool = True, min_dim: int = 2) -> torch.Tensor:
+    """Return ``x`` as a floating tensor of shape (..., n, n) (or (..., n, m) when ``square=False``)."""
+    if not isinstance(x, torch.Tensor):
+        try:
+            x = torch.as_tensor(x, dtype=torch.float64)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"{name} must be a tensor or array of floats, got {type(x).__name__}") from exc
+    if not x.is_floating_point():
+        raise ValueError(f"{name} must have a floating dtype (float32 or float64), got {x.dtype}")
+    if x.ndim < min_dim:
+        raise ValueError(f"{name} must have shape (..., n, n) with at least {min_dim} dimensions, got shape "
+                         f"{tuple(x.shape)}")
+    if square and x.shape[-1] != x.shape[-2]:
+        raise ValueError(f"{name} must be square in its last two dimensions, got shape {tuple(x.shape)}")
+    if x.shape[-1] == 0 or x.shape[-2] == 0:
+        raise ValueError(f"{name} must have n >= 1, got shape {tuple(x.shape)}")
+    return x
+
+
+def check_finite(x: torch.Tensor, name: str) -> None:
+    """Raise ValueError if ``x`` holds NaN or inf, naming the first offending index."""
+    bad = ~torch.isfinite(x)
+    if bool(bad.any()):
+        idx = tuple(int(i) for i in bad.nonzero()[0])
+        raise ValueError(f"{name} must be finite, found {x[idx].item()} at index {idx}")
+
+
+def common_dtype(*tensors: torch.Tensor) -> torch.dtype:
+    dtype = tensors[0].dtype
+    for t in tensors[1:]:
+        dtype = torch.promote_types(dtype, t.dtype)
+    return dtype
+
+
+def check_spd(D: torch.Tensor, name: str = "D") -> None:
+    """Raise ValueError unless every matrix in ``D`` is symmetric positive definite."""
+    tol = 1e-10 if D.dtype == torch.float64 else 1e-5
+    scale = D.detach().abs().amax(dim=(-2, -1), keepdim=True).clamp_min(torch.finfo(D.dtype).tiny)
+    asym = ((D.detach() - D.detach().mT).abs() / scale).amax()
+    if bool(asym > tol):
+        raise ValueError(f"{name} must be symmetric, but max |{name} - {name}^T| / max |{name}| = "
+                         f"{asym.item():.3g} > {tol:g}")
+    info = torch.linalg.cholesky_ex(D.detach()).info
+    if bool((info != 0).any()):
+        idx = tuple(int(i) for i in (info != 0).nonzero()[0])
+        bad = D.detach()[idx] if idx else D.detach()
+        lam = torch.linalg.eigvalsh(bad).min().item()
+        where = f" at batch index {idx}" if idx else ""
+        raise ValueError(f"{name} must be positive definite, but its smallest eigenvalue is {lam:.6g}{where}")
+
+
+def spectral_radius(R: torch.Tensor) -> torch.Tensor:
+    """Spectral radius max |λ_i(R)| of each matrix in a batch (..., n, n) → (...). Not differentiable."""
+    R = as_matrix(R, "R")
+    R = R.detach()
+    if R.shape[-1] == 1:
+        return R[..., 0, 0].abs()
+    if R.shape[-1] == 2:
+        # closed form for 2x2: λ = tr/2 ± sqrt(tr²/4 − det), exact and far cheaper than LAPACK per matrix
+        tr = R[..., 0, 0] + R[..., 1, 1]
+        det = R[..., 0, 0] * R[..., 1, 1] - R[..., 0, 1] * R[..., 1, 0]
+        disc = tr * tr / 4 - det
+        real = disc >= 0
+        sq = disc.abs().sqrt()
+        rho_real = torch.maximum((tr / 2 + sq).abs(), (tr / 2 - sq).abs())
+        rho_cplx = det.clamp_min(0).sqrt()  # complex pair: |λ|² = det
+        return torch.where(real, rho_real, rho_cplx)
+    return torch.linalg.eigvals(R).abs().amax(dim=-1)

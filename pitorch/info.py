@@ -1,0 +1,156 @@
+r"""Predictive information of linear Gaussian loops, in closed form (nats).
+
+For the loop s_{t+1} = R s_t + ξ, ξ ~ N(0, D), with stationary covariance Σ (Eq. 14) and the τ-step
+conditional covariance Σ_{τ|0} = Σ_{k<τ} R^k D R^kᵀ = Σ − R^τ Σ R^τᵀ (Eq. 12, appendix):
+
+.. math::
+    I(S_{t+\tau}; S_t) = \tfrac12 \ln|\Sigma| - \tfrac12 \ln|\Sigma_{\tau|0}|
+                      = -\tfrac12 \ln|\mathbb 1 - W_\tau W_\tau^\top|, \qquad
+    W_\tau = \Sigma^{-1/2} R^\tau \Sigma^{1/2}
+
+(Eq. 18 for τ = 1, Eq. 55-57 in general, Eq. 26 for the whitened form). For normal R and isotropic noise
+this reduces to −½ ln|1 − R Rᵀ| (Eq. 25, :func:`isotropic_pi`).
+
+Numerics: Σ_{τ|0} is accumulated as the finite sum (P ← R P Rᵀ + D, τ − 1 times) rather than as the
+difference Σ − R^τ Σ R^τᵀ, which cancels catastrophically near the stability boundary (for τ = 1 it is D
+itself). Log-determinants come from Cholesky factors.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ._checks import as_matrix
+from .lyapunov import lyapunov
+
+__all__ = ["predictive_information", "whitened_operator", "pi_objective", "isotropic_pi",
+           "conditional_covariance"]
+
+
+def _check_tau(tau) -> int:
+    if isinstance(tau, bool) or not isinstance(tau, int) or tau < 1:
+        raise ValueError(f"tau must be an integer >= 1, got {tau!r}")
+    return tau
+
+
+def _logdet_spd(X: torch.Tensor, name: str) -> torch.Tensor:
+    L, info = torch.linalg.cholesky_ex(X)
+    if bool((info != 0).any()):
+        raise ValueError(f"{name} is not positive definite (numerically singular); the PI is not finite")
+    return 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+
+
+def conditional_covariance(R, D, tau: int = 1) -> torch.Tensor:
+    r"""Σ_{t+τ|t} = Σ_{k=0}^{τ−1} R^k D R^kᵀ, the covariance of s_{t+τ} given s_t (Eq. 12)."""
+    tau = _check_tau(tau)
+    R = as_matrix(R, "R")
+    D = as_matrix(D, "D")
+    P = D
+    for _ in range(tau - 1):
+        P = R @ P @ R.mT + D
+    return P
+
+
+def _pi_and_sigma(R, D, tau: int, method: str):
+    tau = _check_tau(tau)
+    Sigma = lyapunov(R, D, method=method)
+    R = as_matrix(R, "R").to(Sigma.dtype)
+    D = as_matrix(D, "D").to(Sigma.dtype)
+    cond = conditional_covariance(R, D, tau)
+    pi = 0.5 * (_logdet_spd(Sigma, "Sigma") - _logdet_spd(cond.expand_as(Sigma), "Sigma_t+tau|t"))
+    return pi, Sigma
+
+
+def predictive_information(R, D, tau: int = 1, *, method: str = "auto") -> torch.Tensor:
+    r"""I(S_{t+τ}; S_t) of the stationary loop s_{t+1} = R s_t + ξ, ξ ~ N(0, D), in nats (Eq. 18, 55).
+
+    .. math:: I = \tfrac12 \ln|\Sigma| - \tfrac12 \ln|\Sigma - R^\tau \Sigma R^{\tau\top}|
+
+    Args:
+        R: closed-loop operator (..., n, n), spectral radius < 1.
+        D: noise covariance (..., n, n), symmetric positive definite, broadcastable against R.
+        tau: time lag τ ≥ 1 (default 1, the PI of the Markov sensor process, Eq. 7).
+        method: Lyapunov solver, see :func:`pitorch.lyapunov`.
+
+    Returns:
+        Tensor of the broadcast batch shape; differentiable in R and D.
+
+    Raises:
+        UnstableDynamicsError: spectral radius of R ≥ 1.
+        ValueError: bad shapes or values of R, D or tau.
+
+    Example:
+        >>> import torch, pitorch
+        >>> R = 0.9 * pitorch.rotation(torch.tensor(torch.pi / 2, dtype=torch.float64))
+        >>> D = torch.diag(torch.tensor([0.2, 1.8], dtype=torch.float64))
+        >>> round(pitorch.predictive_information(R, D).item(), 6)  # Eq. 29 at c = 0.9, m = 0.8, φ = π/2
+        2.168018
+    """
+    return _pi_and_sigma(R, D, tau, method)[0]
+
+
+def pi_objective(R, D, damping: float = 0.0, tau: int = 1, *, method: str = "auto") -> torch.Tensor:
+    r"""The damped objective K = I(S_{t+τ}; S_t) − damping · tr Σ (Eq. 37).
+
+    With isotropic noise D = σ² 1 and normal R, ascent on K has its fixed point at R Rᵀ = γ 1 with
+    γ = 1 − 2 · damping · σ² (Eq. 39, 45; the paper writes γ = 1 − λ/ε with the factor 2 σ² absorbed in λ).
+
+    Args:
+        R, D, tau, method: as in :func:`predictive_information`.
+        damping: λ ≥ 0, the weight of the variance penalty.
+    """
+    if isinstance(damping, bool) or not isinstance(damping, (int, float)) or not damping >= 0 \
+            or damping != damping or damping == float("inf"):
+        raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
+    pi, Sigma = _pi_and_sigma(R, D, tau, method)
+    if damping == 0:
+        return pi
+    return pi - damping * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1)
+
+
+def _sym_sqrt_and_invsqrt(S: torch.Tensor):
+    lam, Q = torch.linalg.eigh(S)
+    r = lam.sqrt()
+    return (Q * r.unsqueeze(-2)) @ Q.mT, (Q / r.unsqueeze(-2)) @ Q.mT
+
+
+def whitened_operator(R, D, tau: int = 1, *, method: str = "auto") -> torch.Tensor:
+    r"""The pre-whitened operator W_τ = Σ^{−½} R^τ Σ^{½} (Eq. 26, 57), with symmetric square roots.
+
+    I(S_{t+τ}; S_t) = −½ ln|1 − W_τ W_τᵀ| (Eq. 56). Σ^{±½} come from a symmetric eigendecomposition, whose
+    derivative is undefined at repeated eigenvalues (isotropic Σ): differentiate
+    :func:`predictive_information` rather than this function.
+    """
+    tau = _check_tau(tau)
+    Sigma = lyapunov(R, D, method=method)
+    R = as_matrix(R, "R").to(Sigma.dtype).expand_as(Sigma)
+    half, inv_half = _sym_sqrt_and_invsqrt(Sigma)
+    return inv_half @ torch.linalg.matrix_power(R, tau) @ half
+
+
+def isotropic_pi(R) -> torch.Tensor:
+    r"""−½ ln|1 − R Rᵀ| (Eq. 25): the PI for normal R and isotropic noise (for which it is exact).
+
+    For non-normal R or anisotropic noise use :func:`predictive_information`; Eq. 25 is then only the
+    naive formula. Requires every singular value of R below 1 (for normal R: spectral radius < 1).
+
+    Raises:
+        UnstableDynamicsError: spectral radius ≥ 1.
+        ValueError: 1 − R Rᵀ not positive definite although ρ(R) < 1 (R non-normal with ‖R‖₂ ≥ 1).
+    """
+    from ._checks import UnstableDynamicsError, check_finite, spectral_radius
+
+    R = as_matrix(R, "R")
+    check_finite(R, "R")
+    n = R.shape[-1]
+    M = torch.eye(n, dtype=R.dtype, device=R.device) - R @ R.mT
+    L, info = torch.linalg.cholesky_ex(M)
+    if bool((info != 0).any()):
+        rho = spectral_radius(R)
+        if bool((rho >= 1).any()):
+            idx = tuple(int(i) for i in (rho >= 1).nonzero()[0]) if rho.ndim else ()
+            raise UnstableDynamicsError(rho[idx].item() if idx else rho.max().item(), idx)
+        smax = torch.linalg.matrix_norm(R.detach(), ord=2).max().item()
+        raise ValueError(f"1 - R R^T must be positive definite for Eq. 25, but the largest singular value "
+                         f"of R is {smax:.6g} >= 1 (R is not normal; use predictive_information)")
+    return -torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)

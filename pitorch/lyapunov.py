@@ -1,0 +1,176 @@
+r"""The discrete Lyapunov equation Σ = R Σ Rᵀ + D (Eq. 14), batched and differentiable.
+
+Σ is the stationary covariance of the linear loop s_{t+1} = R s_t + ξ, ξ ~ N(0, D) (Eq. 9, 13):
+
+.. math::
+    \Sigma = \sum_{k=0}^\infty R^k D R^{k\top}.
+
+Two solvers, both batched over leading dimensions and on any device:
+
+* ``"doubling"`` (Smith's iteration): A₀ = R, S₀ = D; S_{j+1} = S_j + A_j S_j A_jᵀ, A_{j+1} = A_j². After j steps
+  S holds the first 2ʲ terms of Eq. 13. It stops when every ‖A_j‖ is below machine epsilon (the remainder is
+  then of order ε² relative); an element whose A_j does not vanish within :func:`max_doubling_steps` has
+  spectral radius ≥ 1 and raises :class:`UnstableDynamicsError`. O(n³) per step, about 16 steps at ρ = 0.999.
+* ``"kronecker"``: vec Σ = (1 − R ⊗ R)⁻¹ vec D, a direct solve of an n² × n² system, O(n⁶): only for small n.
+
+The backward pass is the adjoint equation, not an unrolled graph: with Ḡ = ∂L/∂Σ solve Λ = Rᵀ Λ R + Ḡ with
+the same solver; then ∂L/∂D = Λ and ∂L/∂R = Λ R Σᵀ + Λᵀ R Σ (= (Λ + Λᵀ) R Σ for symmetric Σ). The backward is
+itself built from differentiable operations, so second derivatives work too.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ._checks import UnstableDynamicsError, as_matrix, check_finite, check_spd, common_dtype, spectral_radius
+
+__all__ = ["lyapunov", "max_doubling_steps", "KRONECKER_MAX_N"]
+
+def max_doubling_steps(dtype: torch.dtype) -> int:
+    """Doubling steps before an element is declared unstable: ⌈log2(0.4/eps)⌉ (51 in float64, 22 in float32).
+
+    2^N series terms reach machine precision for any ρ < 1 − 40/2^N, i.e. ρ up to 1 − 2e-14 in float64 and
+    1 − 1e-5 in float32; closer to 1 the covariance is not representable in that precision anyway.
+    """
+    return math.ceil(math.log2(0.4 / torch.finfo(dtype).eps))
+
+KRONECKER_MAX_N = 8
+"""Largest n accepted by the O(n⁶) Kronecker solver."""
+
+_DIVERGED = 1e100
+
+
+def _doubling(R: torch.Tensor, D: torch.Tensor, steps: int | None = None) -> tuple[torch.Tensor, int, torch.Tensor]:
+    """Smith doubling. Returns (Σ, steps taken, converged mask over the batch)."""
+    A, S = R, D
+    eps = torch.finfo(R.dtype).eps
+    converged = torch.ones(R.shape[:-2], dtype=torch.bool, device=R.device)
+    taken = 0
+    limit = max_doubling_steps(R.dtype) if steps is None else steps
+    for _ in range(limit):
+        S = S + A @ S @ A.mT
+        A = A @ A
+        taken += 1
+        if steps is None:
+            size = A.abs().amax(dim=(-2, -1))
+            converged = size < eps
+            diverged = ~torch.isfinite(size) | (size > _DIVERGED)
+            if bool((converged | diverged).all()):
+                break
+    return S, taken, converged
+
+
+def _kronecker(R: torch.Tensor, D: torch.Tensor) -> torch.Tensor:
+    n = R.shape[-1]
+    K = torch.einsum("...ik,...jl->...ijkl", R, R).reshape(*R.shape[:-2], n * n, n * n)
+    eye = torch.eye(n * n, dtype=R.dtype, device=R.device)
+    vec = torch.linalg.solve(eye - K, D.reshape(*D.shape[:-2], n * n, 1))
+    return vec.reshape(D.shape)
+
+
+class _Lyapunov(torch.autograd.Function):
+    """Σ = R Σ Rᵀ + D with the adjoint backward. Inputs are already validated and broadcast.
+
+    Returns (Σ, converged): ``converged`` marks the batch elements whose doubling iteration reached machine
+    precision (all True for the Kronecker solve; the caller checks the spectral radius there).
+    """
+
+    @staticmethod
+    def forward(ctx, R, D, method, steps):
+        if method == "kronecker":
+            S = _kronecker(R, D)
+            converged = torch.ones(R.shape[:-2], dtype=torch.bool, device=R.device)
+            taken = None
+        else:
+            S, taken, converged = _doubling(R, D, steps)
+        ctx.method, ctx.steps = method, taken
+        ctx.save_for_backward(R, S)
+        ctx.mark_non_differentiable(converged)
+        return S, converged
+
+    @staticmethod
+    def backward(ctx, grad_sigma, _grad_converged):
+        R, S = ctx.saved_tensors
+        # adjoint equation Λ = Rᵀ Λ R + Ḡ, solved by the same (differentiable) function, same step count
+        Lam, _ = _Lyapunov.apply(R.mT, grad_sigma, ctx.method, ctx.steps)
+        grad_R = grad_D = None
+        if ctx.needs_input_grad[0]:
+            grad_R = Lam @ R @ S.mT + Lam.mT @ R @ S
+        if ctx.needs_input_grad[1]:
+            grad_D = Lam
+        return grad_R, grad_D, None, None
+
+
+def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
+    r"""Stationary covariance Σ solving Σ = R Σ Rᵀ + D (Eq. 14; the series Eq. 13).
+
+    Args:
+        R: closed-loop operator, shape (..., n, n), spectral radius < 1 (Eq. 10: R = T + V C).
+        D: noise covariance, symmetric positive definite, shape (..., n, n) broadcastable against R
+            (Eq. 9: D = D1 + V D2 Vᵀ).
+        method: ``"doubling"``, ``"kronecker"`` (n ≤ 8 only) or ``"auto"`` (doubling; the Kronecker solve is
+            kept as an alternative and for cross-checks).
+        check: validate D (symmetric positive definite) and R (finite). The spectral radius is always
+            checked: the doubling iteration detects it for free, the Kronecker path computes it.
+
+    Returns:
+        Σ with the broadcast batch shape of R and D, differentiable in both (adjoint backward).
+
+    Raises:
+        UnstableDynamicsError: some batch element of R has spectral radius ≥ 1.
+        ValueError: wrong shapes, non-floating or non-finite input, D not symmetric positive definite.
+
+    Example:
+        >>> import torch, pitorch
+        >>> R = 0.9 * pitorch.rotation(torch.tensor(1.0, dtype=torch.float64))
+        >>> S = pitorch.lyapunov(R, torch.eye(2, dtype=torch.float64))
+        >>> torch.allclose(S, torch.eye(2, dtype=torch.float64) / (1 - 0.81))
+        True
+    """
+    R = as_matrix(R, "R")
+    D = as_matrix(D, "D")
+    if method not in ("auto", "doubling", "kronecker"):
+        raise ValueError(f"method must be 'auto', 'doubling' or 'kronecker', got {method!r}")
+    n = R.shape[-1]
+    if D.shape[-1] != n:
+        raise ValueError(f"D must have shape (..., {n}, {n}) to match R of shape {tuple(R.shape)}, "
+                         f"got {tuple(D.shape)}")
+    if R.device != D.device:
+        raise ValueError(f"R and D must be on the same device, got {R.device} and {D.device}")
+    try:
+        batch = torch.broadcast_shapes(R.shape[:-2], D.shape[:-2])
+    except RuntimeError as exc:
+        raise ValueError(f"the batch shapes of R {tuple(R.shape[:-2])} and D {tuple(D.shape[:-2])} "
+                         f"do not broadcast") from exc
+    dtype = common_dtype(R, D)
+    R = R.to(dtype).expand(*batch, n, n)
+    D = D.to(dtype).expand(*batch, n, n)
+    if check:
+        check_finite(R, "R")
+        check_finite(D, "D")
+        check_spd(D, "D")
+    if method == "kronecker":
+        if n > KRONECKER_MAX_N:
+            raise ValueError(f"method='kronecker' solves an n^2 x n^2 system and is limited to n <= "
+                             f"{KRONECKER_MAX_N}, got n = {n}; use method='doubling'")
+        rho = spectral_radius(R)
+        _raise_if_unstable(rho, rho < 1)
+    else:
+        method = "doubling"
+    S, converged = _Lyapunov.apply(R, D, method, None)
+    if not bool(converged.all()):
+        _raise_if_unstable(spectral_radius(R), converged, max_doubling_steps(R.dtype))
+    if not bool(torch.isfinite(S).all()):
+        raise UnstableDynamicsError(spectral_radius(R).max().item())
+    return S
+
+
+def _raise_if_unstable(rho: torch.Tensor, ok: torch.Tensor, steps: int | None = None) -> None:
+    if bool(ok.all()):
+        return
+    bad = (~ok).nonzero()
+    idx = tuple(int(i) for i in bad[0]) if bad.numel() else ()
+    value = rho[idx].item() if rho.ndim else rho.item()
+    raise UnstableDynamicsError(value, idx, doubling_steps=steps)

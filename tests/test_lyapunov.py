@@ -1,0 +1,180 @@
+"""pitorch.lyapunov against scipy.linalg.solve_discrete_lyapunov, by residual, in a table of named cases."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg as sl
+import torch
+from conftest import random_spd, random_stable
+
+import pitorch
+from pitorch.oscillator import anisotropic_noise, rotation
+
+
+def _rot(c, phi):
+    return (c * rotation(torch.tensor(phi, dtype=torch.float64))).numpy()
+
+
+CASES = {
+    # name: (R, D)
+    "scalar": (np.array([[0.5]]), np.array([[2.0]])),
+    "paper_random_world_c0.9_m0.8_phi_pi/2": (_rot(0.9, math.pi / 2), anisotropic_noise(0.8).numpy()),
+    "paper_random_world_c0.5_m0.3_phi0.7": (_rot(0.5, 0.7), anisotropic_noise(0.3).numpy()),
+    "paper_resonance_c0.4_w0.5": (_rot(0.4, 1.0) + _rot(0.5, 1.2), np.eye(2)),
+    "non_normal_upper": (np.array([[0.5, 3.0], [0.0, 0.4]]), np.eye(2)),
+    "jordan_block": (np.array([[0.9, 1.0], [0.0, 0.9]]), np.diag([1.0, 0.1])),
+    "nilpotent": (np.array([[0.0, 1.0], [0.0, 0.0]]), np.eye(2)),
+    "near_boundary_rotation_rho0.999": (_rot(0.999, 0.3), anisotropic_noise(0.5).numpy()),
+    "near_boundary_n4_rho0.999": (random_stable(4, 0.999, 1), random_spd(4, 2)),
+    "near_boundary_real_rho0.999": (np.diag([0.999, -0.5]), np.eye(2)),
+    "random_n3": (random_stable(3, 0.8, 3), random_spd(3, 4)),
+    "random_n8": (random_stable(8, 0.95, 5), random_spd(8, 6)),
+    "random_n16": (random_stable(16, 0.9, 7), random_spd(16, 8)),
+    "random_n32": (random_stable(32, 0.9, 9), random_spd(32, 10)),
+    "random_n64": (random_stable(64, 0.95, 11), random_spd(64, 12)),
+    "random_n64_rho0.999": (random_stable(64, 0.999, 13), random_spd(64, 14)),
+}
+
+
+def _rel(a, b):
+    return np.max(np.abs(a - b)) / np.max(np.abs(b))
+
+
+@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("method", ["doubling", "kronecker"])
+def test_matches_scipy_and_residual(name, method):
+    R, D = CASES[name]
+    if method == "kronecker" and R.shape[0] > pitorch.lyapunov.__globals__["KRONECKER_MAX_N"]:
+        pytest.skip("Kronecker solve limited to small n")
+    S = pitorch.lyapunov(torch.tensor(R), torch.tensor(D), method=method).numpy()
+    ref = sl.solve_discrete_lyapunov(R, D)
+    residual = S - R @ S @ R.T - D
+    assert np.max(np.abs(residual)) / np.max(np.abs(S)) < 1e-12
+    assert _rel(S, ref) < 1e-10
+    assert np.allclose(S, S.T, rtol=0, atol=1e-12 * np.abs(S).max())
+
+
+@pytest.mark.parametrize("name", ["paper_random_world_c0.9_m0.8_phi_pi/2", "random_n8", "random_n32",
+                                  "non_normal_upper"])
+def test_float32(name):
+    R, D = CASES[name]
+    S = pitorch.lyapunov(torch.tensor(R, dtype=torch.float32), torch.tensor(D, dtype=torch.float32))
+    assert S.dtype == torch.float32
+    assert _rel(S.numpy().astype(np.float64), sl.solve_discrete_lyapunov(R, D)) < 1e-4
+
+
+def test_series_definition():
+    """Σ equals the truncated series Σ_k R^k D R^kᵀ (Eq. 13)."""
+    R, D = CASES["random_n3"]
+    series, P = np.zeros_like(D), D.copy()
+    for _ in range(400):
+        series += P
+        P = R @ P @ R.T
+    S = pitorch.lyapunov(torch.tensor(R), torch.tensor(D)).numpy()
+    assert _rel(S, series) < 1e-12
+
+
+def test_batched_equals_looped():
+    Rs = np.stack([random_stable(5, r, s) for s, r in enumerate([0.1, 0.5, 0.9, 0.99, 0.999, 0.3])])
+    Ds = np.stack([random_spd(5, 100 + s) for s in range(6)])
+    Rb = torch.tensor(Rs).reshape(2, 3, 5, 5)
+    Db = torch.tensor(Ds).reshape(2, 3, 5, 5)
+    Sb = pitorch.lyapunov(Rb, Db)
+    assert Sb.shape == (2, 3, 5, 5)
+    for i in range(6):
+        Si = pitorch.lyapunov(torch.tensor(Rs[i]), torch.tensor(Ds[i]))
+        torch.testing.assert_close(Sb.reshape(6, 5, 5)[i], Si, rtol=1e-12, atol=0)
+
+
+def test_broadcast_D():
+    Rs = torch.tensor(np.stack([random_stable(3, 0.7, s) for s in range(4)]))
+    D = torch.tensor(random_spd(3, 0))
+    S = pitorch.lyapunov(Rs, D)
+    assert S.shape == (4, 3, 3)
+    torch.testing.assert_close(S[2], pitorch.lyapunov(Rs[2], D))
+    # and the other way round: one R, a batch of D
+    Ds = torch.stack([D, 2 * D])
+    S2 = pitorch.lyapunov(Rs[0], Ds)
+    torch.testing.assert_close(S2[1], 2 * S2[0])
+
+
+def _sym(X):
+    return X @ X.mT + 0.5 * torch.eye(X.shape[-1], dtype=X.dtype)
+
+
+@pytest.mark.parametrize("method", ["doubling", "kronecker"])
+def test_gradcheck(method):
+    g = torch.Generator().manual_seed(1)
+    R = (0.3 * torch.randn(2, 3, 3, dtype=torch.float64, generator=g)).requires_grad_()
+    X = torch.randn(2, 3, 3, dtype=torch.float64, generator=g).requires_grad_()
+    f = lambda R, X: pitorch.lyapunov(R, _sym(X), method=method)  # noqa: E731
+    assert torch.autograd.gradcheck(f, (R, X))
+    assert torch.autograd.gradgradcheck(f, (R, X))
+
+
+def test_gradcheck_near_boundary():
+    R = torch.tensor(random_stable(3, 0.99, 21)).requires_grad_()
+    D = torch.tensor(random_spd(3, 22))
+    assert torch.autograd.gradcheck(lambda R: pitorch.lyapunov(R, D), (R,), rtol=1e-5)
+
+
+def test_backward_is_adjoint_not_unrolled():
+    """The graph holds one node for the solve: no unrolled doubling steps."""
+    R = torch.tensor(random_stable(3, 0.9, 0)).requires_grad_()
+    S = pitorch.lyapunov(R, torch.eye(3, dtype=torch.float64))
+    assert type(S.grad_fn).__name__ == "_LyapunovBackward"
+
+
+@pytest.mark.parametrize("rho", [1.0, 1.0001, 1.5, 10.0])
+def test_unstable_raises_with_value(rho):
+    R = torch.tensor(random_stable(3, rho, 4))
+    with pytest.raises(pitorch.UnstableDynamicsError, match="spectral radius") as info:
+        pitorch.lyapunov(R, torch.eye(3, dtype=torch.float64))
+    assert info.value.spectral_radius == pytest.approx(rho, rel=1e-6)
+    assert f"{info.value.spectral_radius:.10g}" in str(info.value)
+    assert isinstance(info.value, ValueError)
+
+
+def test_unstable_names_batch_element():
+    Rs = torch.stack([0.5 * torch.eye(2), 0.9 * torch.eye(2), 1.2 * torch.eye(2)]).double()
+    with pytest.raises(pitorch.UnstableDynamicsError, match=r"batch index \(2,\)") as info:
+        pitorch.lyapunov(Rs, torch.eye(2, dtype=torch.float64))
+    assert info.value.spectral_radius == pytest.approx(1.2)
+    with pytest.raises(pitorch.UnstableDynamicsError):
+        pitorch.lyapunov(Rs, torch.eye(2, dtype=torch.float64), method="kronecker")
+
+
+BAD = {
+    "D not symmetric": (0.5 * np.eye(2), np.array([[1.0, 0.5], [0.0, 1.0]]), "symmetric"),
+    "D indefinite": (0.5 * np.eye(2), np.diag([1.0, -0.1]), "positive definite"),
+    "D singular": (0.5 * np.eye(2), np.diag([1.0, 0.0]), "positive definite"),
+    "D shape": (0.5 * np.eye(2), np.eye(3), r"D must have shape \(\.\.\., 2, 2\)"),
+    "R not square": (np.ones((2, 3)), np.eye(2), "square"),
+    "R vector": (np.ones(3), np.eye(3), "at least 2 dimensions"),
+    "R nan": (np.array([[0.5, np.nan], [0.0, 0.5]]), np.eye(2), "finite"),
+    "D inf": (0.5 * np.eye(2), np.array([[np.inf, 0.0], [0.0, 1.0]]), "finite"),
+    "batch mismatch": (np.stack([0.5 * np.eye(2)] * 3), np.stack([np.eye(2)] * 2), "broadcast"),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD))
+def test_bad_input(name):
+    R, D, match = BAD[name]
+    with pytest.raises(ValueError, match=match):
+        pitorch.lyapunov(torch.tensor(R), torch.tensor(D))
+
+
+def test_bad_dtype_and_method():
+    with pytest.raises(ValueError, match="floating dtype"):
+        pitorch.lyapunov(torch.eye(2, dtype=torch.int64), torch.eye(2))
+    with pytest.raises(ValueError, match="method"):
+        pitorch.lyapunov(0.5 * torch.eye(2), torch.eye(2), method="bartels")
+    with pytest.raises(ValueError, match="n <= 8"):
+        pitorch.lyapunov(0.5 * torch.eye(9), torch.eye(9), method="kronecker")
+
+
+def test_accepts_numpy_and_promotes():
+    S = pitorch.lyapunov(0.5 * np.eye(2), torch.eye(2, dtype=torch.float32))
+    assert S.dtype == torch.float64
+    torch.testing.assert_close(S, torch.eye(2, dtype=torch.float64) / 0.75)
