@@ -5,14 +5,9 @@ dynamical system approach to autonomous robot behavior". This package knows noth
 logging: see ``models`` and ``train`` for those.
 """
 
+from . import metrics, optim, oscillator, rules
 from ._checks import UnstableDynamicsError, spectral_radius
-from .info import (
-    conditional_covariance,
-    isotropic_pi,
-    pi_objective,
-    predictive_information,
-    whitened_operator,
-)
+from .info import conditional_covariance, isotropic_pi, pi_objective, predictive_information, whitened_operator
 from .lyapunov import lyapunov
 from .oscillator import rotation
 
@@ -21,9 +16,13 @@ __all__ = [
     "conditional_covariance",
     "isotropic_pi",
     "lyapunov",
+    "metrics",
+    "optim",
+    "oscillator",
     "pi_objective",
     "predictive_information",
     "rotation",
+    "rules",
     "spectral_radius",
     "whitened_operator",
 ]

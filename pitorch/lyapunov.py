@@ -78,23 +78,28 @@ class _Lyapunov(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, R, D, method, steps):
+    def forward(R, D, method, steps):
         if method == "kronecker":
             S = _kronecker(R, D)
             converged = torch.ones(R.shape[:-2], dtype=torch.bool, device=R.device)
-            taken = None
+            taken = 0
         else:
             S, taken, converged = _doubling(R, D, steps)
+        return S, converged, taken
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        R, _, method, _ = inputs
+        S, converged, taken = output
         ctx.method, ctx.steps = method, taken
         ctx.save_for_backward(R, S)
         ctx.mark_non_differentiable(converged)
-        return S, converged
 
     @staticmethod
-    def backward(ctx, grad_sigma, _grad_converged):
+    def backward(ctx, grad_sigma, _grad_converged, _grad_taken):
         R, S = ctx.saved_tensors
         # adjoint equation Λ = Rᵀ Λ R + Ḡ, solved by the same (differentiable) function, same step count
-        Lam, _ = _Lyapunov.apply(R.mT, grad_sigma, ctx.method, ctx.steps)
+        Lam, _, _ = _Lyapunov.apply(R.mT, grad_sigma, ctx.method, ctx.steps)
         grad_R = grad_D = None
         if ctx.needs_input_grad[0]:
             grad_R = Lam @ R @ S.mT + Lam.mT @ R @ S
@@ -159,7 +164,7 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
         _raise_if_unstable(rho, rho < 1)
     else:
         method = "doubling"
-    S, converged = _Lyapunov.apply(R, D, method, None)
+    S, converged, _ = _Lyapunov.apply(R, D, method, None)
     if not bool(converged.all()):
         _raise_if_unstable(spectral_radius(R), converged, max_doubling_steps(R.dtype))
     if not bool(torch.isfinite(S).all()):

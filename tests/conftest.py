@@ -23,3 +23,7 @@ def random_spd(n: int, seed: int, cond: float = 10.0) -> np.ndarray:
 @pytest.fixture
 def gen():
     return torch.Generator().manual_seed(0)
+
+
+# Small matrices are fastest single-threaded, and OpenMP spin-waits badly on a loaded 2-core machine.
+torch.set_num_threads(1)

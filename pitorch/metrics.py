@@ -1,0 +1,167 @@
+r"""Metrics on matrix space, each with one job: turn the Euclidean gradient into the gradient under the metric.
+
+The class of the paper's appendix (Eq. 72, 73): for strictly positive H(p) and G(p),
+
+.. math::
+    g_p(X, Y) = \operatorname{Tr}(G X^\top H Y), \qquad \operatorname{grad}_g f = H^{-1} (\nabla f) G^{-1}.
+
+Members:
+
+* :class:`Euclidean` — H = G = 1: the naive rule (Eq. 36, 38).
+* :class:`Pullback` — the pull-back of the Euclidean metric on R-space under C ↦ R = V C + T (Eq. 65-71):
+  H = VᵀV, G = 1, so grad = (VᵀV)⁻¹ ∇ = V⁻¹ ∂K/∂R for square V: the consistent rule (Eq. 43, 44).
+* :class:`RightInvariant` — Amari's right-invariant metric on GL(n): H = 1, G = W⁻¹W⁻ᵀ, grad = ∇ WᵀW.
+* :class:`TwoSided` — any fixed or point-dependent H, G.
+
+Vector parameters (shape (m,)) are treated as columns, so a Pullback metric also preconditions a bias h.
+All inverses are linear solves.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ._checks import check_finite
+
+__all__ = ["Metric", "Euclidean", "TwoSided", "Pullback", "RightInvariant", "SingularMetricError"]
+
+
+class SingularMetricError(ValueError):
+    """The metric is degenerate at this point (e.g. the response V of a Pullback metric is singular)."""
+
+
+def _resolve(x, name: str) -> torch.Tensor:
+    value = x() if callable(x) else x
+    if not isinstance(value, torch.Tensor):
+        raise ValueError(f"{name} must be a tensor or a zero-argument callable returning one, got "
+                         f"{type(value).__name__}")
+    if not value.is_floating_point():
+        raise ValueError(f"{name} must have a floating dtype, got {value.dtype}")
+    if value.ndim != 2:
+        raise ValueError(f"{name} must be a matrix, got shape {tuple(value.shape)}")
+    check_finite(value, name)
+    return value.detach()
+
+
+def _as_columns(grad: torch.Tensor) -> tuple[torch.Tensor, bool]:
+    if grad.ndim == 1:
+        return grad.unsqueeze(-1), True
+    if grad.ndim != 2:
+        raise ValueError(f"matrix metrics act on matrix or vector parameters, got shape {tuple(grad.shape)}")
+    return grad, False
+
+
+class Metric:
+    """A metric on parameter space; :meth:`gradient` maps ∇f (Euclidean) to grad_g f."""
+
+    def gradient(self, egrad: torch.Tensor, param: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+class Euclidean(Metric):
+    """⟨X, Y⟩ = Tr XᵀY: the gradient is the Euclidean one (the paper's naive rule, Eq. 36, 38)."""
+
+    def gradient(self, egrad, param):
+        return egrad
+
+
+class TwoSided(Metric):
+    r"""g(X, Y) = Tr(G Xᵀ H Y) with H, G symmetric positive definite (Eq. 72); grad = H⁻¹ ∇ G⁻¹ (Eq. 73).
+
+    Args:
+        H: left factor (rows of the parameter), a tensor or a callable ``H(param)``; None means 1.
+        G: right factor (columns of the parameter), a tensor or a callable ``G(param)``; None means 1.
+    """
+
+    def __init__(self, H=None, G=None):
+        self.H, self.G = H, G
+
+    def _factor(self, F, param, name):
+        if F is None:
+            return None
+        value = F(param) if callable(F) else F
+        return _resolve(value, name)
+
+    def left(self, param):
+        return self._factor(self.H, param, "H")
+
+    def right(self, param):
+        return self._factor(self.G, param, "G")
+
+    def gradient(self, egrad, param):
+        X, vector = _as_columns(egrad)
+        H, G = self.left(param), self.right(param)
+        if H is not None:
+            if H.shape != (X.shape[0], X.shape[0]):
+                raise ValueError(f"H must have shape {(X.shape[0], X.shape[0])} for a parameter of shape "
+                                 f"{tuple(param.shape)}, got {tuple(H.shape)}")
+            X = torch.linalg.solve(H.to(X.dtype), X)
+        if G is not None:
+            if vector:
+                raise ValueError("a right factor G needs a matrix parameter, got a vector")
+            if G.shape != (X.shape[1], X.shape[1]):
+                raise ValueError(f"G must have shape {(X.shape[1], X.shape[1])} for a parameter of shape "
+                                 f"{tuple(param.shape)}, got {tuple(G.shape)}")
+            X = torch.linalg.solve(G.to(X.dtype), X.mT).mT  # X G⁻¹ with G symmetric
+        return X.squeeze(-1) if vector else X
+
+
+class Pullback(TwoSided):
+    r"""Pull-back of the Euclidean metric of R-space under C ↦ R = V C + T (Eq. 65-71): g(X, Y) = Tr(Xᵀ VᵀV Y).
+
+    grad_g = (VᵀV)⁻¹ ∇ (least-squares form for V with more sensors than motors); for square V this is
+    V⁻¹ ∂K/∂R, so that ΔR = V ΔC equals the R-space gradient (Eq. 42-44, 69).
+
+    Args:
+        response: V, shape (n_sensors, n_motors), or a zero-argument callable returning the current V
+            (e.g. ``lambda: model.V`` for a learned forward model).
+        regularization: δ ≥ 0; use (VᵀV + δ 1)⁻¹. With δ = 0 a singular V raises SingularMetricError.
+        rcond: V counts as singular when σ_min(V) ≤ rcond · σ_max(V) (only checked when δ = 0).
+    """
+
+    def __init__(self, response, regularization: float = 0.0, rcond: float = 1e-10):
+        if not (isinstance(regularization, (int, float)) and regularization >= 0):
+            raise ValueError(f"Invalid regularization: {regularization}")
+        if not (isinstance(rcond, (int, float)) and 0 <= rcond < 1):
+            raise ValueError(f"Invalid rcond: {rcond}")
+        super().__init__(H=None, G=None)
+        self.response, self.regularization, self.rcond = response, float(regularization), float(rcond)
+
+    def left(self, param):
+        V = _resolve(self.response, "response V")
+        m = param.shape[0]
+        if V.shape[1] != m:
+            raise ValueError(f"response V of shape {tuple(V.shape)} does not fit a parameter of shape "
+                             f"{tuple(param.shape)}: V must have {m} columns (one per motor)")
+        if V.shape[0] < V.shape[1] and self.regularization == 0:
+            raise SingularMetricError(f"response V of shape {tuple(V.shape)} has fewer sensors than motors: "
+                                      f"V^T V is singular; set regularization > 0")
+        if self.regularization == 0:
+            sv = torch.linalg.svdvals(V)
+            if bool(sv[-1] <= self.rcond * sv[0]):
+                raise SingularMetricError(f"response V is singular: smallest singular value {sv[-1].item():.3g} "
+                                          f"<= rcond * largest ({self.rcond:g} * {sv[0].item():.3g}); set "
+                                          f"regularization > 0 to use (V^T V + delta 1)^-1")
+        H = V.mT @ V
+        if self.regularization:
+            H = H + self.regularization * torch.eye(m, dtype=H.dtype, device=H.device)
+        return H
+
+    def __repr__(self):
+        return f"Pullback(regularization={self.regularization:g})"
+
+
+class RightInvariant(TwoSided):
+    r"""Amari's right-invariant metric on GL(n): h(X, Y)_W = Tr(W⁻ᵀ Xᵀ Y W⁻¹); grad = ∇ WᵀW (Eq. 72, 73).
+
+    H = 1, G(W) = W⁻¹W⁻ᵀ evaluated at the parameter W itself, so G⁻¹ = WᵀW and no solve is needed.
+    """
+
+    def gradient(self, egrad, param):
+        if egrad.ndim != 2 or param.shape[0] != param.shape[1]:
+            raise ValueError(f"RightInvariant needs a square matrix parameter, got shape {tuple(param.shape)}")
+        W = param.detach()
+        return egrad @ W.mT @ W

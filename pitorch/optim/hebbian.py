@@ -1,0 +1,121 @@
+r"""The paper's local Hebbian rule (Eq. 52, 53) as a torch optimizer: learning from sensor values only."""
+
+from __future__ import annotations
+
+import torch
+from torch.optim import Optimizer
+
+from ..metrics import _resolve
+from ..rules import backproject
+from .metric_gradient import _check_lr
+
+__all__ = ["HebbianPI"]
+
+
+class HebbianPI(Optimizer):
+    r"""The stochastic local rule of PI maximization (Eq. 52, 53): ΔC = ε ⟨ã s̃ᵀ⟩ from observed sensors.
+
+    .. math::
+        \Delta C = \frac{\varepsilon}{N} \sum_{b=1}^{N} \tilde a_b \tilde s_b^\top, \qquad
+        \tilde s = R^\top s, \quad
+        \tilde a = V^{-1} s \;(\text{backprojection}) \;\text{ or }\; V^\top s \;(\text{backpropagation}),
+
+    with R = T + V C the closed loop under the model (V, T). No inverse of (1 − R Rᵀ) appears anywhere; the
+    only solve is with V itself (the backprojection; least squares for non-square V).
+
+    **What it converges to.** The mean step over stationary samples is ε V⁻¹ Σ R (Eq. 51 with Σ its sample
+    estimate). For isotropic noise D = σ² 1 and normal R, Σ = σ² (1 − RRᵀ)⁻¹ (Eq. 22, 24), so the mean step
+    is ε σ² times the consistent rule (Eq. 43), and with ``backprojection=False`` ε σ² times the naive rule
+    (Eq. 36, when [VVᵀ, R] = 0). A batch of N samples (the B parallel worlds, or N time steps) is the paper's
+    window N: the step's mean does not depend on N and its standard deviation falls as ε/√N, so lr and batch
+    size trade as in any stochastic gradient: N steps of lr/N on single samples ≈ one step of lr on N.
+
+    Without damping the rule only grows R (Σ ⪰ D), as the undamped PI gradient does: its fate is the
+    stability boundary. ``damping`` λ > 0 adds the sample form of the variance penalty of Eq. 44:
+
+    .. math::
+        \Delta C = \varepsilon\, V^{-1}\Big\langle s s^\top - \lambda\, s_b s_b^\top s_{b'} s_{b'}^\top \Big\rangle R,
+
+    where b' ≠ b is another sample of the batch (so that the product estimates Σ² without bias). The mean is
+    ε V⁻¹ Σ (1 − λΣ) R, stationary at Σ = 1/λ, i.e. RRᵀ = (1 − λσ²) 1 for isotropic noise: the fixed point
+    γ = 1 − λσ² of Eq. 39 and 45 (with σ² absorbed in the rates, as the paper does for Eq. 51).
+
+    Args:
+        params: the controller matrix C, shape (m, n).
+        lr: learning rate ε (default 1e-3).
+        response: V (n × m), a tensor or a zero-argument callable (e.g. ``lambda: model.V``).
+        world: T (n × n), a tensor or zero-argument callable; default zero (the random world).
+        backprojection: ã = V⁻¹ s (default; consistent) or ã = Vᵀ s (the backpropagation form).
+        damping: λ ≥ 0 (default 0); needs batches of at least 2 samples.
+        maximize: kept for torch.optim symmetry; the rule is an ascent rule, so the default True ascends
+            and False descends (negates the step).
+
+    ``step(s)`` takes the sensor batch s of shape (..., n); the update uses the mean over all leading
+    dimensions. There is no closure: the rule needs no loss.
+
+    Example:
+        >>> import torch
+        >>> C = torch.nn.Parameter(0.2 * torch.eye(2, dtype=torch.float64))
+        >>> opt = HebbianPI([C], lr=1e-2, response=torch.eye(2, dtype=torch.float64), damping=0.5)
+        >>> s = torch.randn(256, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+        >>> opt.step(s)
+    """
+
+    def __init__(self, params, lr: float = 1e-3, response=None, world=None, *, backprojection: bool = True,
+                 damping: float = 0.0, maximize: bool = True):
+        lr = _check_lr(lr)
+        if response is None:
+            raise ValueError("Invalid response: HebbianPI needs response=V (a tensor or a callable)")
+        if isinstance(damping, bool) or not isinstance(damping, (int, float)) or not 0 <= damping < float("inf"):
+            raise ValueError(f"Invalid damping: {damping}")
+        if not isinstance(backprojection, bool):
+            raise ValueError(f"Invalid backprojection flag: {backprojection!r}")
+        super().__init__(params, dict(lr=lr, damping=float(damping), backprojection=backprojection,
+                                      maximize=maximize))
+        self.response, self.world = response, world
+
+    def direction(self, C: torch.Tensor, s: torch.Tensor, backprojection: bool, damping: float) -> torch.Tensor:
+        """The mean of ã s̃ᵀ (minus the damping term) for the sensor batch s, per unit learning rate."""
+        V = _resolve(self.response, "response V").to(C.dtype)
+        m, n = C.shape
+        if V.shape != (n, m):
+            raise ValueError(f"response V must have shape {(n, m)} for C of shape {(m, n)}, got {tuple(V.shape)}")
+        R = V @ C
+        if self.world is not None:
+            T = _resolve(self.world, "world T").to(C.dtype)
+            if T.shape != (n, n):
+                raise ValueError(f"world T must have shape {(n, n)}, got {tuple(T.shape)}")
+            R = R + T
+        if not isinstance(s, torch.Tensor) or s.ndim < 1 or s.shape[-1] != n:
+            got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
+            raise ValueError(f"s must be a tensor of shape (..., {n}), got {got}")
+        if not bool(torch.isfinite(s).all()):
+            raise ValueError("s must be finite, found NaN or inf in the sensor batch")
+        s = s.detach().reshape(-1, n).to(C.dtype)
+        N = s.shape[0]
+        M = s.mT @ s / N                                       # ⟨s sᵀ⟩, the sample Σ
+        if damping:
+            if N < 2:
+                raise ValueError(f"damping > 0 needs at least 2 samples per step, got {N}")
+            partner = s.roll(1, dims=0)                        # b' ≠ b: an independent sample
+            inner = (s * partner).sum(-1, keepdim=True)        # s_bᵀ s_b'
+            M = M - damping * (s * inner).mT @ partner / N     # ⟨s_b (s_bᵀ s_b') s_b'ᵀ⟩ ≈ Σ²
+        X = M @ R                                              # ⟨s s̃ᵀ⟩ with s̃ = Rᵀ s
+        return backproject(V, X) if backprojection else V.mT @ X
+
+    @torch.no_grad()
+    def step(self, s, closure=None):
+        """One Hebbian step from the sensor batch ``s`` (..., n)."""
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        for group in self.param_groups:
+            lr = _check_lr(group["lr"])
+            for C in group["params"]:
+                if C.ndim != 2:
+                    raise ValueError(f"HebbianPI updates a controller matrix C of shape (m, n), got "
+                                     f"{tuple(C.shape)}")
+                d = self.direction(C, s, group["backprojection"], group["damping"])
+                C.add_(d, alpha=lr if group["maximize"] else -lr)
+        return loss

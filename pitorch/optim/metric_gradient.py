@@ -1,0 +1,134 @@
+r"""Gradient descent under a metric on parameter space (Eq. 66, 72, 73); the pull-back rule (Eq. 65-71)."""
+
+from __future__ import annotations
+
+import torch
+from torch.optim import Optimizer
+
+from ..metrics import Euclidean, Metric, Pullback
+
+__all__ = ["MetricGradient", "PullbackGradient", "metric_gradient_step"]
+
+
+def _check_lr(lr) -> float:
+    if isinstance(lr, torch.Tensor):
+        if lr.numel() != 1:
+            raise ValueError(f"Invalid learning rate: {lr}")
+        lr = lr.item()
+    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0.0 <= lr < float("inf"):
+        raise ValueError(f"Invalid learning rate: {lr}")
+    return lr
+
+
+def metric_gradient_step(params: list[torch.Tensor], grads: list[torch.Tensor], metric: Metric, lr: float,
+                         maximize: bool) -> None:
+    r"""p ← p ∓ lr · grad_g f(p) for each parameter, grad_g = metric.gradient(∇f, p) (Eq. 66)."""
+    for p, g in zip(params, grads, strict=True):
+        if not bool(torch.isfinite(g).all()):
+            raise ValueError(f"the gradient of a parameter of shape {tuple(p.shape)} is not finite "
+                             f"(NaN or inf): refusing to step")
+        d = metric.gradient(g, p).to(p.dtype)
+        p.add_(d, alpha=lr if maximize else -lr)
+
+
+class MetricGradient(Optimizer):
+    r"""Gradient descent under a Riemannian metric g on parameter space.
+
+    .. math::
+        p_{k+1} = p_k - \varepsilon\, \operatorname{grad}_g f(p_k), \qquad
+        g_p(\operatorname{grad}_g f, w) = D_p f[w] \;\; \forall w \quad (\text{Eq. 66})
+
+    With :class:`pitorch.metrics.Euclidean` this is plain SGD (the paper's naive rule, Eq. 36, 38); with
+    :class:`pitorch.metrics.Pullback` it is the consistent rule (Eq. 43, 44; see :class:`PullbackGradient`);
+    with a :class:`pitorch.metrics.TwoSided` metric, grad_g = H⁻¹ ∇ G⁻¹ (Eq. 73). The metric leaves the
+    stationary points unchanged and changes only the path.
+
+    Like ``torch.optim.SGD`` it minimizes the loss it is given; to ascend the PI pass
+    ``-pitorch.pi_objective(...)`` or set ``maximize=True``.
+
+    Args:
+        params: iterable of parameters or parameter groups (matrices; vectors are treated as columns).
+        lr: learning rate ε ≥ 0 (default 1e-2).
+        metric: a :class:`pitorch.metrics.Metric` (default Euclidean). One metric per optimizer; it is
+            not part of the state dict (it may hold a callable such as ``lambda: model.V``).
+        maximize: ascend instead of descend (default False).
+
+    Example:
+        >>> import torch, pitorch
+        >>> from pitorch.metrics import Pullback
+        >>> V = torch.tensor([[1.0, 0.5], [0.0, 1.2]], dtype=torch.float64)
+        >>> C = torch.nn.Parameter(0.3 * torch.eye(2, dtype=torch.float64))
+        >>> opt = MetricGradient([C], lr=0.05, metric=Pullback(V))
+        >>> for _ in range(3):
+        ...     opt.zero_grad()
+        ...     loss = -pitorch.pi_objective(V @ C, torch.eye(2, dtype=torch.float64), damping=0.1)
+        ...     loss.backward()
+        ...     _ = opt.step()
+    """
+
+    def __init__(self, params, lr: float = 1e-2, metric: Metric | None = None, *, maximize: bool = False):
+        lr = _check_lr(lr)
+        metric = Euclidean() if metric is None else metric
+        if not isinstance(metric, Metric):
+            raise ValueError(f"Invalid metric: {metric!r} (expected a pitorch.metrics.Metric)")
+        if not isinstance(maximize, bool):
+            raise ValueError(f"Invalid maximize flag: {maximize!r}")
+        super().__init__(params, dict(lr=lr, maximize=maximize))
+        self.metric = metric
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        """Take one step; ``closure`` re-evaluates the model and returns the loss (optional)."""
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        for group in self.param_groups:
+            params = [p for p in group["params"] if p.grad is not None]
+            grads = [p.grad for p in params]
+            metric_gradient_step(params, grads, self.metric, _check_lr(group["lr"]), group["maximize"])
+        return loss
+
+
+class PullbackGradient(MetricGradient):
+    r"""The consistent rule: gradient under the pull-back metric of C ↦ R = V C + T (Eq. 65-71, 43, 44).
+
+    .. math::
+        \Delta C = -\varepsilon\, (V^\top V)^{-1} \nabla_C f = -\varepsilon\, V^{-1} \frac{\partial f}{\partial R}
+        \quad (V \text{ square})
+
+    so that ΔR = V ΔC is the Euclidean R-space gradient: for normal R and isotropic noise it keeps R normal
+    (section "Consistency"), which the naive rule (plain SGD, Eq. 36, 38) does not. A V with more sensors
+    than motors uses the least-squares form (VᵀV)⁻¹.
+
+    Args:
+        params: the controller matrix C (shape (m, n)) — or C and h of a tanh controller.
+        lr: learning rate ε.
+        response: V (n × m) or a zero-argument callable returning the current V, e.g. ``lambda: model.V``
+            for a learned forward model (evaluated at every step).
+        regularization: δ ≥ 0 to use (VᵀV + δ 1)⁻¹; with δ = 0 a singular V raises
+            :class:`pitorch.metrics.SingularMetricError` (a ValueError).
+        rcond: relative singular-value threshold for "singular" (default 1e-10).
+        maximize: ascend instead of descend.
+
+    Example (the paper's consistent rule, ascent on K = I − λ tr Σ):
+        >>> import torch, pitorch
+        >>> V = torch.tensor([[1.0, 0.5], [0.0, 1.2]], dtype=torch.float64)
+        >>> C = torch.nn.Parameter(torch.linalg.solve(V, 0.3 * torch.eye(2, dtype=torch.float64)))
+        >>> opt = PullbackGradient([C], lr=0.05, response=V)
+        >>> for _ in range(300):
+        ...     opt.zero_grad()
+        ...     (-pitorch.pi_objective(V @ C, torch.eye(2, dtype=torch.float64), damping=0.25)).backward()
+        ...     _ = opt.step()
+        >>> R = V @ C.detach()
+        >>> bool(torch.linalg.matrix_norm(R @ R.T - R.T @ R) < 1e-12)  # R stays normal
+        True
+        >>> torch.allclose(R @ R.T, 0.5 * torch.eye(2, dtype=torch.float64))  # R Rᵀ = γ 1, γ = 1 − 2·0.25
+        True
+    """
+
+    def __init__(self, params, lr: float = 1e-2, response=None, *, regularization: float = 0.0,
+                 rcond: float = 1e-10, maximize: bool = False):
+        if response is None:
+            raise ValueError("Invalid response: PullbackGradient needs response=V (a tensor or a callable)")
+        super().__init__(params, lr, Pullback(response, regularization, rcond), maximize=maximize)
