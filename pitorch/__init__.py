@@ -7,14 +7,18 @@ logging: see ``models`` and ``train`` for those.
 
 from . import metrics, optim, oscillator, rules
 from ._checks import UnstableDynamicsError, spectral_radius
+from .estimators import OnlineGaussianPI, gaussian_pi, ksg_pi
 from .info import conditional_covariance, isotropic_pi, pi_objective, predictive_information, whitened_operator
 from .lyapunov import lyapunov
 from .oscillator import rotation
 
 __all__ = [
+    "OnlineGaussianPI",
     "UnstableDynamicsError",
     "conditional_covariance",
+    "gaussian_pi",
     "isotropic_pi",
+    "ksg_pi",
     "lyapunov",
     "metrics",
     "optim",

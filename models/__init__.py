@@ -1,0 +1,17 @@
+"""Torch modules of the sensorimotor loop: controllers (Eq. 5, 8, 27), worlds (Eq. 8, 32), the forward model.
+
+Imports point one way: ``models`` uses ``pitorch`` and never ``train``.
+"""
+
+from .controllers import LinearController, RotationController, TanhController
+from .forward import LinearForwardModel
+from .worlds import ChainWorld, LinearWorld
+
+__all__ = [
+    "ChainWorld",
+    "LinearController",
+    "LinearForwardModel",
+    "LinearWorld",
+    "RotationController",
+    "TanhController",
+]

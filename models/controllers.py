@@ -1,0 +1,195 @@
+r"""Controllers a = K(s) + θ (Eq. 5): linear a = C s (Eq. 8), rotation C = c U(φ) (Eq. 27, 28), tanh.
+
+All are batch-first modules: ``forward(s)`` maps sensors of shape (B, n) (or (..., n)) to motors (B, m).
+Actuator noise θ ~ N(0, D2) is added when ``D2`` is given; it enters the loop as V θ, so the effective noise
+is D = D1 + V D2 Vᵀ (Eq. 9). Every draw goes through ``generator``: pass a seeded ``torch.Generator`` to
+reproduce a run bit for bit (``None`` uses torch's global generator, reproducible by ``torch.manual_seed``).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from pitorch._checks import as_matrix, check_finite, check_spd
+from pitorch.oscillator import rotation
+
+__all__ = ["LinearController", "RotationController", "TanhController"]
+
+
+def _matrix(x, name: str, shape: tuple[int, int] | None = None, square: bool = False) -> torch.Tensor:
+    """``x`` as a finite floating 2-D tensor (float64 from python numbers), optionally of a given shape."""
+    x = as_matrix(x, name, square=square)
+    if x.ndim != 2:
+        raise ValueError(f"{name} must be a matrix (2 dimensions), got shape {tuple(x.shape)}")
+    if shape is not None and tuple(x.shape) != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(x.shape)}")
+    check_finite(x, name)
+    return x
+
+
+def _scalar(x, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        t = x.detach().clone()
+        if not t.is_floating_point():
+            t = t.to(torch.float64 if like is None else like.dtype)
+    else:
+        try:
+            t = torch.as_tensor(x, dtype=torch.float64 if like is None else like.dtype)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"{name} must be a number or a scalar tensor, got {x!r}") from exc
+    if t.ndim != 0:
+        raise ValueError(f"{name} must be a scalar, got shape {tuple(t.shape)}")
+    check_finite(t, name)
+    return t
+
+
+def _gaussian(shape: tuple[int, ...], factor: torch.Tensor,
+              generator: torch.Generator | None) -> torch.Tensor:
+    """Draws of N(0, L Lᵀ) of shape (*shape, n) for a Cholesky factor L = ``factor`` (n, n).
+
+    The standard normals are drawn on the generator's device in ``factor``'s dtype, then moved to
+    ``factor``'s device, so a CPU generator drives a module on any device and the draws are the same there.
+    """
+    if generator is None:
+        z = torch.randn(*shape, factor.shape[-1], dtype=factor.dtype, device=factor.device)
+    else:
+        z = torch.randn(*shape, factor.shape[-1], dtype=factor.dtype, device=generator.device,
+                        generator=generator).to(factor.device)
+    return z @ factor.mT
+
+
+class _Controller(nn.Module):
+    """Shared parts: sensor/motor counts, the actuator noise θ ~ N(0, D2) (Eq. 5) and its generator."""
+
+    def __init__(self, n_sensors: int, n_motors: int, D2, generator: torch.Generator | None,
+                 dtype: torch.dtype, device: torch.device):
+        super().__init__()
+        self.n_sensors, self.n_motors = n_sensors, n_motors
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+        self.generator = generator
+        if D2 is None:
+            self.register_buffer("D2", None)
+            self.register_buffer("D2_cholesky", None)
+        else:
+            D2 = _matrix(D2, "D2", (n_motors, n_motors)).to(dtype=dtype, device=device)
+            check_spd(D2, "D2")
+            self.register_buffer("D2", D2.clone())
+            self.register_buffer("D2_cholesky", torch.linalg.cholesky(D2))
+
+    def _check_s(self, s: torch.Tensor) -> None:
+        if not isinstance(s, torch.Tensor) or s.ndim < 1 or s.shape[-1] != self.n_sensors:
+            shape = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
+            raise ValueError(f"s must have shape (B, {self.n_sensors}), got {shape}")
+
+    def _noisy(self, a: torch.Tensor) -> torch.Tensor:
+        if self.D2_cholesky is None:
+            return a
+        return a + _gaussian(tuple(a.shape[:-1]), self.D2_cholesky, self.generator)
+
+    def extra_repr(self) -> str:
+        return f"n_sensors={self.n_sensors}, n_motors={self.n_motors}, noise={self.D2 is not None}"
+
+
+class LinearController(_Controller):
+    r"""The linear controller a = C s + θ, θ ~ N(0, D2) (Eq. 5, 8).
+
+    Args:
+        C: controller matrix, shape (m, n); becomes the parameter ``C``.
+        D2: actuator-noise covariance (m, m), symmetric positive definite, or None for a = C s exactly.
+        generator: source of θ (see the module docstring).
+        learnable: whether ``C`` requires grad.
+
+    Example:
+        >>> import torch
+        >>> ctrl = LinearController(torch.eye(2, dtype=torch.float64))
+        >>> ctrl(torch.ones(4, 2, dtype=torch.float64)).shape
+        torch.Size([4, 2])
+    """
+
+    def __init__(self, C, D2=None, generator: torch.Generator | None = None, learnable: bool = True):
+        C = _matrix(C, "C")
+        super().__init__(C.shape[1], C.shape[0], D2, generator, C.dtype, C.device)
+        self.C = nn.Parameter(C.detach().clone(), requires_grad=learnable)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        """a = C s (+ θ) for s of shape (B, n); returns (B, m)."""
+        self._check_s(s)
+        return self._noisy(s @ self.C.mT)
+
+
+class RotationController(_Controller):
+    r"""The paper's oscillator controller C = c U(φ) (Eq. 27, 28), n = m = 2; a = C s + θ.
+
+    In the random world (T = 0, V = 1) it makes R = c U(φ) (Eq. 28), in the oscillator world
+    R = c U(φ) + w U(ω) (Eq. 32).
+
+    Args:
+        c: gain (scalar); becomes the parameter ``c``. |c| < 1 keeps the random world stable.
+        phi: rotation angle φ (scalar, radians); becomes the parameter ``phi``.
+        learn_c, learn_phi: whether ``c`` resp. ``phi`` require grad.
+        D2: actuator-noise covariance (2, 2), or None.
+        generator: source of θ.
+    """
+
+    def __init__(self, c, phi, learn_c: bool = True, learn_phi: bool = True, D2=None,
+                 generator: torch.Generator | None = None):
+        c_t = _scalar(c, "c", phi if isinstance(phi, torch.Tensor) and phi.is_floating_point() else None)
+        phi_t = _scalar(phi, "phi", c_t)
+        dtype = torch.promote_types(c_t.dtype, phi_t.dtype)
+        super().__init__(2, 2, D2, generator, dtype, c_t.device)
+        self.c = nn.Parameter(c_t.to(dtype), requires_grad=learn_c)
+        self.phi = nn.Parameter(phi_t.to(dtype=dtype, device=c_t.device), requires_grad=learn_phi)
+
+    @property
+    def C(self) -> torch.Tensor:
+        """C = c U(φ) (Eq. 27, 28), shape (2, 2); differentiable in ``c`` and ``phi``."""
+        return self.c * rotation(self.phi)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        """a = c U(φ) s (+ θ) for s of shape (B, 2); returns (B, 2)."""
+        self._check_s(s)
+        return self._noisy(s @ self.C.mT)
+
+
+class TanhController(_Controller):
+    r"""The nonlinear controller a = g(C s + h) + θ with g = tanh (Martius, Der, Ay 2013; see DESIGN.md).
+
+    Linearized at z = C s + h it is a linear controller with gain diag(g′(z)) C, so the loop's linear
+    response is L = V diag(g′(z)) C + T (the tanh analogue of Eq. 10).
+
+    Args:
+        C: controller matrix (m, n); becomes the parameter ``C``.
+        h: bias (m,); becomes the parameter ``h`` (default zeros).
+        D2: actuator-noise covariance (m, m), added after the tanh (Eq. 5), or None.
+        generator: source of θ.
+    """
+
+    def __init__(self, C, h=None, D2=None, generator: torch.Generator | None = None):
+        C = _matrix(C, "C")
+        m = C.shape[0]
+        super().__init__(C.shape[1], m, D2, generator, C.dtype, C.device)
+        if h is None:
+            h = torch.zeros(m, dtype=C.dtype, device=C.device)
+        else:
+            h = torch.as_tensor(h, dtype=C.dtype, device=C.device) if not isinstance(h, torch.Tensor) else h
+            if tuple(h.shape) != (m,):
+                raise ValueError(f"h must have shape ({m},), got {tuple(h.shape)}")
+            check_finite(h, "h")
+            h = h.detach().clone().to(dtype=C.dtype, device=C.device)
+        self.C = nn.Parameter(C.detach().clone())
+        self.h = nn.Parameter(h)
+
+    def pre_activation(self, s: torch.Tensor) -> torch.Tensor:
+        """z = C s + h, shape (B, m)."""
+        self._check_s(s)
+        return s @ self.C.mT + self.h
+
+    def derivative(self, s: torch.Tensor) -> torch.Tensor:
+        """g′(z) = 1 − tanh²(z) at z = C s + h, shape (B, m)."""
+        return 1 - torch.tanh(self.pre_activation(s)) ** 2
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        """a = tanh(C s + h) (+ θ) for s of shape (B, n); returns (B, m)."""
+        return self._noisy(torch.tanh(self.pre_activation(s)))

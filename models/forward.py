@@ -1,0 +1,219 @@
+r"""The learned forward model ŝ_{t+1} = A a_t + S s_t + b: the estimate of V, T (Eq. 8) and D (Eq. 9).
+
+A plays V and S plays T (LpzRobots' names; ``.V`` and ``.T`` return them). One model serves the whole batch:
+the B worlds are samples of the same loop. Two online estimators:
+
+* ``"rls"``: exponentially weighted least squares from sufficient statistics. With regressors
+  x = [a; s; 1] and targets y = s_{t+1}, per step
+
+  .. math::
+      R_{xx} \leftarrow \lambda R_{xx} + \textstyle\sum_b x x^\top,\qquad
+      R_{xy} \leftarrow \lambda R_{xy} + \textstyle\sum_b x y^\top,\qquad
+      (R_{xx} + \delta 1)\,W = R_{xy} + \delta W_0,
+
+  W = [A S b]ᵀ, solved with ``torch.linalg.solve``. The ridge δ pulls W towards its initial value W₀, so the
+  solution exists from the first step and stays bounded when the excitation dies out.
+* ``"sgd"``: the gradient step of LpzRobots / TiPI, averaged over the batch:
+  A += ε ⟨ξ aᵀ⟩, S += ε ⟨ξ sᵀ⟩, b += ε ⟨ξ⟩, with the prediction error ξ = s_{t+1} − ŝ_{t+1}.
+
+The noise covariance D is the exponentially weighted mean of ξ ξᵀ over the batch,
+D ← (1 − r) D + r (⟨ξ ξᵀ⟩ + ν 1), D₀ = ``noise_init`` · 1; as a convex combination of positive definite
+matrices it stays symmetric positive definite (λ_min ≥ min(noise_init, ν), ν = ``NOISE_FLOOR``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from pitorch._checks import check_finite
+
+from .controllers import _matrix
+
+__all__ = ["LinearForwardModel"]
+
+NOISE_FLOOR = 1e-9
+"""ν: the floor added to each ⟨ξ ξᵀ⟩ so that the estimate D stays positive definite."""
+
+
+def _positive_int(x, name: str) -> int:
+    if isinstance(x, bool) or not isinstance(x, int) or x < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {x!r}")
+    return x
+
+
+def _number(x, name: str, low: float, high: float = math.inf, low_open: bool = True) -> float:
+    ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    ok = ok and (x > low if low_open else x >= low) and x <= high
+    if not ok:
+        bounds = f"{low} {'<' if low_open else '<='} {name}" + (f" <= {high}" if high < math.inf else "")
+        raise ValueError(f"{name} must be a finite number with {bounds}, got {x!r}")
+    return float(x)
+
+
+class LinearForwardModel(nn.Module):
+    r"""ŝ_{t+1} = A a_t + S s_t + b, learned online from (s_t, a_t, s_{t+1}) (Eq. 8; ξ and D as in Eq. 9).
+
+    Args:
+        n_sensors: n.
+        n_motors: m.
+        estimator: ``"rls"`` (exponentially weighted least squares, default) or ``"sgd"`` (see the module).
+        forgetting: λ ∈ (0, 1] of RLS (an effective memory of 1 / (1 − λ) steps); unused by SGD.
+        learn_world: learn S (the model of T); with False S stays at ``S0``.
+        lr: ε > 0 of SGD; unused by RLS.
+        ridge: δ > 0 of RLS, the weight of the pull towards the initial (A0, S0, b0).
+        noise_rate: r ∈ (0, 1], the weight of each step's ⟨ξ ξᵀ⟩ in D.
+        noise_init: D₀ = noise_init · 1 (> 0).
+        A0: initial A (n, m), default the (rectangular) identity, as in LpzRobots.
+        S0: initial S (n, n), default 0.
+        b0: initial b (n,), default 0.
+        check: validate the shapes, dtypes and finiteness of what ``predict`` and ``learn`` get.
+        dtype, device: of the state (default float64 on the default device).
+
+    The state (A, S, b, D, the RLS statistics and the update count) lives in buffers, so ``state_dict``
+    round-trips and ``.to()`` moves it.
+
+    Example:
+        >>> import torch
+        >>> model = LinearForwardModel(2, 2)
+        >>> s, a = torch.randn(8, 2, dtype=torch.float64), torch.randn(8, 2, dtype=torch.float64)
+        >>> xi = model.learn(s, a, 0.5 * s + a)
+        >>> xi.shape, model.V.shape, model.T.shape
+        (torch.Size([8, 2]), torch.Size([2, 2]), torch.Size([2, 2]))
+    """
+
+    def __init__(self, n_sensors: int, n_motors: int, *, estimator: str = "rls", forgetting: float = 0.999,
+                 learn_world: bool = True, lr: float = 0.05, ridge: float = 1e-3, noise_rate: float = 0.01,
+                 noise_init: float = 0.01, A0=None, S0=None, b0=None, check: bool = True,
+                 dtype: torch.dtype = torch.float64, device: torch.device | str | None = None):
+        super().__init__()
+        n = self.n_sensors = _positive_int(n_sensors, "n_sensors")
+        m = self.n_motors = _positive_int(n_motors, "n_motors")
+        if estimator not in ("rls", "sgd"):
+            raise ValueError(f"estimator must be 'rls' or 'sgd', got {estimator!r}")
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
+        self.estimator = estimator
+        self.forgetting = _number(forgetting, "forgetting", 0.0, 1.0)
+        self.learn_world = bool(learn_world)
+        self.lr = _number(lr, "lr", 0.0)
+        self.ridge = _number(ridge, "ridge", 0.0)
+        self.noise_rate = _number(noise_rate, "noise_rate", 0.0, 1.0)
+        self.noise_init = _number(noise_init, "noise_init", 0.0)
+        self.check = bool(check)
+        kw = {"dtype": dtype, "device": device}
+        A0 = torch.eye(n, m, **kw) if A0 is None else _matrix(A0, "A0", (n, m)).to(**kw)
+        S0 = torch.zeros(n, n, **kw) if S0 is None else _matrix(S0, "S0", (n, n)).to(**kw)
+        if b0 is None:
+            b0 = torch.zeros(n, **kw)
+        else:
+            b0 = torch.as_tensor(b0).to(**kw)
+            if tuple(b0.shape) != (n,):
+                raise ValueError(f"b0 must have shape ({n},), got {tuple(b0.shape)}")
+            check_finite(b0, "b0")
+        self.register_buffer("A", A0.detach().clone())
+        self.register_buffer("S", S0.detach().clone())
+        self.register_buffer("b", b0.detach().clone())
+        self.register_buffer("D", self.noise_init * torch.eye(n, **kw))
+        self.register_buffer("n_updates", torch.zeros((), dtype=torch.int64, device=device))
+        if estimator == "rls":
+            p = m + (n if self.learn_world else 0) + 1
+            self.register_buffer("Rxx", torch.zeros(p, p, **kw))
+            self.register_buffer("Rxy", torch.zeros(p, n, **kw))
+            self.register_buffer("prior", self._weights().clone())
+
+    # -- the model --------------------------------------------------------------------------------------
+
+    @property
+    def V(self) -> torch.Tensor:
+        """Â = the model of V, shape (n, m)."""
+        return self.A
+
+    @property
+    def T(self) -> torch.Tensor:
+        """Ŝ = the model of T, shape (n, n)."""
+        return self.S
+
+    def predict(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """ŝ_{t+1} = A a_t + S s_t + b for s (B, n), a (B, m); returns (B, n), differentiable in s and a."""
+        if self.check:
+            self._check(s=s, a=a)
+        return a @ self.A.mT + s @ self.S.mT + self.b
+
+    def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Same as :meth:`predict`."""
+        return self.predict(s, a)
+
+    def closed_loop(self, C: torch.Tensor) -> torch.Tensor:
+        """R̂ = Ŝ + Â C, the model's Eq. 10, for C of shape (..., m, n)."""
+        C = getattr(C, "C", C)
+        return self.S + self.A @ C
+
+    # -- learning ---------------------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def learn(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
+        """One online update from a batch of transitions (s_t, a_t, s_{t+1}), each (B, n) / (B, m) / (B, n).
+
+        Returns:
+            the prediction error ξ = s_{t+1} − ŝ_{t+1}, shape (B, n), computed before the update.
+        """
+        if self.check:
+            self._check(s=s, a=a, s_next=s_next)
+        s, a, s_next = s.detach(), a.detach(), s_next.detach()
+        xi = s_next - (a @ self.A.mT + s @ self.S.mT + self.b)
+        B = s.shape[0]
+        if self.estimator == "rls":
+            parts = [a, s] if self.learn_world else [a]
+            x = torch.cat([*parts, torch.ones(B, 1, dtype=s.dtype, device=s.device)], dim=1)
+            y = s_next if self.learn_world else s_next - s @ self.S.mT
+            lam = self.forgetting
+            self.Rxx.mul_(lam).add_(x.mT @ x)
+            self.Rxy.mul_(lam).add_(x.mT @ y)
+            eye = torch.eye(x.shape[1], dtype=s.dtype, device=s.device)
+            W = torch.linalg.solve(self.Rxx + self.ridge * eye, self.Rxy + self.ridge * self.prior)
+            self._set_weights(W)
+        else:
+            self.A.add_(xi.mT @ a, alpha=self.lr / B)
+            if self.learn_world:
+                self.S.add_(xi.mT @ s, alpha=self.lr / B)
+            self.b.add_(xi.mean(0), alpha=self.lr)
+        n = self.n_sensors
+        M = xi.mT @ xi / B + NOISE_FLOOR * torch.eye(n, dtype=s.dtype, device=s.device)
+        D = (1 - self.noise_rate) * self.D + self.noise_rate * M
+        self.D.copy_(0.5 * (D + D.mT))
+        self.n_updates.add_(1)
+        return xi
+
+    def _weights(self) -> torch.Tensor:
+        """W = [A S b]ᵀ (S only when ``learn_world``), shape (p, n)."""
+        parts = [self.A.mT, self.S.mT] if self.learn_world else [self.A.mT]
+        return torch.cat([*parts, self.b.unsqueeze(0)], dim=0)
+
+    def _set_weights(self, W: torch.Tensor) -> None:
+        m, n = self.n_motors, self.n_sensors
+        self.A.copy_(W[:m].mT)
+        if self.learn_world:
+            self.S.copy_(W[m:m + n].mT)
+        self.b.copy_(W[-1])
+
+    def _check(self, **tensors: torch.Tensor) -> None:
+        s = tensors["s"]
+        dims = {"s": self.n_sensors, "a": self.n_motors, "s_next": self.n_sensors}
+        for name, x in tensors.items():
+            if not isinstance(x, torch.Tensor) or x.ndim != 2 or x.shape[1] != dims[name]:
+                shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+                raise ValueError(f"{name} must have shape (B, {dims[name]}), got {shape}")
+            if x.shape[0] != s.shape[0]:
+                raise ValueError(f"{name} must have shape ({s.shape[0]}, {dims[name]}) to match s, got "
+                                 f"{tuple(x.shape)}")
+            if x.dtype != self.A.dtype:
+                raise ValueError(f"{name} must have the model's dtype {self.A.dtype}, got {x.dtype}")
+        for name, x in tensors.items():
+            check_finite(x, name)
+
+    def extra_repr(self) -> str:
+        return (f"n_sensors={self.n_sensors}, n_motors={self.n_motors}, estimator={self.estimator!r}, "
+                f"learn_world={self.learn_world}")
