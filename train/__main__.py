@@ -1,31 +1,129 @@
-"""``python -m train``: until the training loop lands, the smallest honest demo of the PI core.
+"""``python -m train``: run a self-organization experiment and watch it in TensorBoard.
 
-Prints the predictive information of the paper's stochastic oscillator (random world, R = c U(φ),
-anisotropic noise, Eq. 29) over a few rotation angles φ, from the Lyapunov solve and from Eq. 29.
+Examples::
+
+    python -m train                                  # the default experiment (sweep), under a minute
+    python -m train --list
+    python -m train --experiment resonance --set omega=0.8 --steps 3000
+    python -m train --config my.toml --seed 3
+    python -m train --resume runs/sweep__1__1765650000 --steps 4000
 """
 
-import math
+from __future__ import annotations
+
+import argparse
+import json
+import signal
 import sys
+import textwrap
+from pathlib import Path
 
-import torch
+from .config import ConfigError, apply_overrides, describe, from_dict, load_toml, parse_set
+from .experiments import EXPERIMENTS
+from .loop import STOP, WorldDivergedError
+from .runner import make_run_dir, resolve_device, run_experiment
 
-import pitorch
-from pitorch import oscillator
+DEFAULT = "sweep"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # exit 2 with one paragraph, never a traceback
+        self.exit(2, f"python -m train: error: {message}. See python -m train --help.\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--list", action="store_true", help="list the experiments and their config fields, then exit")
+    p.add_argument("--experiment", default=None, help=f"experiment name (default {DEFAULT}; see --list)")
+    p.add_argument("--steps", type=int, default=None, help="total loop steps")
+    p.add_argument("--seed", type=int, default=None, help="seed")
+    p.add_argument("--batch", type=int, default=None, help="parallel worlds B")
+    p.add_argument("--device", default=None, help="torch device (cpu, cuda)")
+    p.add_argument("--logdir", default="runs", help="TensorBoard log root (default runs/)")
+    p.add_argument("--config", default=None, help="TOML file of config fields")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="set any config field (repeatable)")
+    p.add_argument("--resume", default=None, metavar="RUN_DIR",
+                   help="continue RUN_DIR from its checkpoint with its own config, up to --steps")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _fail(message: str) -> int:
+    print("python -m train: error: " + textwrap.fill(message, width=110, break_long_words=False,
+                                                      break_on_hyphens=False), file=sys.stderr)
+    return 2
+
+
+def _print_list() -> None:
+    for name, exp in EXPERIMENTS.items():
+        print(f"{name:12s} {exp.summary}")
+    print("\nconfig fields (set with --set key=value or in a --config TOML file):")
+    for name, exp in EXPERIMENTS.items():
+        print(f"\n{name}:")
+        print("\n".join(describe(exp.config)))
+
+
+def _handle_signal(signum, frame):
+    STOP.set()
 
 
 def main(argv=None) -> int:
-    c, m = 0.9, 0.8
-    phis = torch.linspace(0, math.pi, 9, dtype=torch.float64)
-    R = c * pitorch.rotation(phis)
-    D = oscillator.anisotropic_noise(m)
-    exact = pitorch.predictive_information(R, D)
-    closed = oscillator.random_world_pi(c, m, phis)
-    print(f"PI of the stochastic oscillator, random world, c = {c}, m = {m} (nats)")
-    print(f"{'phi':>8} {'phi/pi':>7} {'Lyapunov':>10} {'Eq. 29':>10}")
-    for p, a, b in zip(phis.tolist(), exact.tolist(), closed.tolist(), strict=True):
-        print(f"{p:8.4f} {p / math.pi:7.3f} {a:10.6f} {b:10.6f}")
-    best = phis[exact.argmax()].item()
-    print(f"maximum at phi = {best:.4f} = {best / math.pi:.3f} pi (the paper: pi/2, period 4)")
+    args = _parser().parse_args(argv)
+    if args.list:
+        _print_list()
+        return 0
+    cli = {k: v for k, v in (("steps", args.steps), ("seed", args.seed), ("batch", args.batch),
+                             ("device", args.device)) if v is not None}
+    try:
+        if args.resume:
+            run_dir = Path(args.resume)
+            if not (run_dir / "config.json").exists():
+                return _fail(f"--resume {args.resume!r} is not a run directory (no config.json in it)")
+            name = run_dir.name.split("__")[0]
+            if name not in EXPERIMENTS:
+                return _fail(f"cannot tell the experiment of {args.resume!r}; run directories are named "
+                             f"{{experiment}}__{{seed}}__{{timestamp}} with experiment one of {', '.join(EXPERIMENTS)}")
+            exp = EXPERIMENTS[name]
+            cfg = from_dict(exp.config, json.loads((run_dir / "config.json").read_text()))
+            if "steps" in cli:
+                cfg = apply_overrides(cfg, {"steps": cli["steps"]})
+            if args.set or args.config:
+                return _fail("--resume continues a run with its own config: --set and --config cannot be used with it")
+        else:
+            name = args.experiment or DEFAULT
+            if name not in EXPERIMENTS:
+                return _fail(f"unknown experiment {name!r}; valid experiments: {', '.join(EXPERIMENTS)}")
+            exp = EXPERIMENTS[name]
+            cfg = exp.config()
+            if args.config:
+                cfg = apply_overrides(cfg, load_toml(args.config))
+            cfg = apply_overrides(cfg, parse_set(args.set))
+            cfg = apply_overrides(cfg, cli)
+            exp.variants(cfg)  # validates variant selections
+            resolve_device(cfg.device)
+            run_dir = make_run_dir(args.logdir, name, cfg.seed)
+    except ConfigError as exc:
+        return _fail(str(exc))
+    print(f"{exp.name}: logging to {run_dir}\n  watch it with: tensorboard --logdir {run_dir.parent}")
+    old = {s: signal.signal(s, _handle_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        summary = run_experiment(exp, cfg, run_dir, resume=bool(args.resume), progress=not args.no_progress)
+    except WorldDivergedError as exc:
+        print(f"python -m train: stopped: {exc}", file=sys.stderr)
+        return 1
+    except ConfigError as exc:
+        return _fail(str(exc))
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if summary["status"] != "done":
+        print(f"\ninterrupted at a step boundary; checkpoint and logs are in {run_dir}\n"
+              f"  continue with: python -m train --resume {run_dir}")
+        return 130
+    print(f"\nsummary: {run_dir / 'summary.json'}  ({summary['wall_time']:.1f} s, "
+          f"{summary['env_steps_per_second'] or 0:.0f} env-steps/s)\n"
+          f"  tensorboard --logdir {run_dir.parent}")
     return 0
 
 

@@ -3,7 +3,8 @@
 * naive rule (Eq. 36, 38): ``torch.optim.SGD`` on ``-pitorch.pi_objective`` — no class needed;
 * :class:`MetricGradient` — gradient under any metric of ``pitorch.metrics`` (Eq. 66, 72, 73);
 * :class:`PullbackGradient` — the consistent rule (Eq. 43, 44, 65-71);
-* :class:`HebbianPI` — the local stochastic rule from sensor values only (Eq. 52, 53).
+* :class:`HebbianPI` — the local stochastic rule from sensor values only (Eq. 52, 53);
+* :class:`TiPI` — the time-local PI rule for tanh controllers with a learned forward model (Martius, Der, Ay 2013).
 
 The naive rule is plain SGD on the negated objective, through R = T + V C:
 
@@ -20,5 +21,6 @@ True
 
 from .hebbian import HebbianPI
 from .metric_gradient import MetricGradient, PullbackGradient
+from .tipi import TiPI, tipi_update
 
-__all__ = ["HebbianPI", "MetricGradient", "PullbackGradient"]
+__all__ = ["HebbianPI", "MetricGradient", "PullbackGradient", "TiPI", "tipi_update"]

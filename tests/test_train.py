@@ -1,0 +1,206 @@
+"""`python -m train` end to end: every experiment, the TensorBoard tag contract, claims at default budgets,
+resume after SIGINT / SIGKILL equals an uninterrupted run, determinism, and the CLI's exit status 2."""
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from train.experiments import EXPERIMENTS
+from train.logging import TAGS
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--steps", "40", "--batch", "4", "--no-progress", "--set", "warmup=5", "--set", "histogram_every=10",
+        "--set", "checkpoint_every=20"]
+
+
+def run_train(*args, check=True, **kw):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "train", *args], cwd=ROOT, capture_output=True, text=True,
+                          env=env, check=check, timeout=600, **kw)
+
+
+def only_run_dir(logdir: Path) -> Path:
+    dirs = [p for p in logdir.iterdir() if p.is_dir()]
+    assert len(dirs) == 1, dirs
+    return dirs[0]
+
+
+def event_tags(directory: Path) -> dict:
+    acc = EventAccumulator(str(directory), size_guidance={"scalars": 0, "histograms": 0, "images": 0})
+    acc.Reload()
+    return acc.Tags()
+
+
+def variant_dirs(run_dir: Path) -> list[Path]:
+    subs = [p for p in run_dir.iterdir() if p.is_dir()]
+    return subs or [run_dir]
+
+
+@pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n != "landscape"])
+def test_each_experiment_end_to_end(name, tmp_path):
+    out = run_train("--experiment", name, "--logdir", str(tmp_path), *TINY)
+    run_dir = only_run_dir(tmp_path)
+    assert run_dir.name.startswith(f"{name}__1__")
+    assert f"tensorboard --logdir {tmp_path}" in out.stdout
+    assert "paper:" in out.stdout and "measured:" in out.stdout
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["steps"] == 40 and config["batch"] == 4
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "done" and summary["env_steps_per_second"] > 0
+    assert summary["config"] == config and summary["claims"]
+    for vdir in variant_dirs(run_dir):
+        tags = event_tags(vdir)
+        for tag in TAGS:
+            assert tag in tags["scalars"], (vdir, tag)
+        assert "controller/C" in tags["histograms"]
+        assert any(t.startswith("figures/phase_portrait") for t in tags["images"])
+        assert (vdir / "checkpoint.pt").exists()
+        rows = [json.loads(line) for line in (vdir / "metrics.jsonl").read_text().splitlines()]
+        assert rows[-1]["step"] == 40
+    for tag in ("info/pi_true", "info/pi_model", "controller/spectral_radius"):
+        key = tag if tag in summary["scalars"] else next(k for k in summary["scalars"] if k.endswith("/" + tag))
+        assert math.isfinite(float(summary["scalars"][key]))
+
+
+def test_landscape_experiment(tmp_path):
+    out = run_train("--experiment", "landscape", "--logdir", str(tmp_path), "--no-progress")
+    run_dir = only_run_dir(tmp_path)
+    assert "tau = 4: global max" in out.stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert all(c["holds"] for c in summary["claims"]) and len(summary["claims"]) == 4
+    assert "figures/landscape" in event_tags(run_dir)["images"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name,target", [("sweep", math.pi / 2), ("resonance", 1.2)])
+def test_claims_at_default_budget(name, target, tmp_path):
+    """sweep: φ → π/2 and resonance: φ → ω = 1.2, within 0.1 rad, with the learned model, default budget."""
+    run_train("--experiment", name, "--logdir", str(tmp_path), "--no-progress", "--set", "variants=phi")
+    summary = json.loads((only_run_dir(tmp_path) / "summary.json").read_text())
+    assert abs(summary["scalars"]["controller/angle"] - target) < 0.1
+    assert all(c["holds"] for c in summary["claims"])
+
+
+def _metrics(run_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+RESUME = ["--experiment", "sweep", "--no-progress", "--set", "variants=phi", "--batch", "8",
+          "--set", "checkpoint_every=25", "--set", "log_every=5", "--set", "warmup=10"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_interrupted_and_resumed_equals_uninterrupted(sig, tmp_path):
+    """Stop a run mid-way (SIGINT: clean stop after a checkpoint; SIGKILL: at a random moment), resume it, and
+    get exactly the logged values and final parameters of an uninterrupted run."""
+    steps = "600"
+    ref_dir = tmp_path / "ref"
+    run_train(*RESUME, "--steps", steps, "--logdir", str(ref_dir))
+    ref = only_run_dir(ref_dir)
+
+    logdir = tmp_path / "cut"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "train", *RESUME, "--steps", steps, "--logdir", str(logdir)],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        dirs = list(logdir.glob("sweep__*")) if logdir.exists() else []
+        if dirs and (dirs[0] / "checkpoint.pt").exists():
+            break
+        time.sleep(0.05)
+    time.sleep(0.3)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=120)
+    cut = only_run_dir(logdir)
+    if sig == signal.SIGINT:
+        assert proc.returncode in (0, 130), err
+        assert "Traceback" not in err
+        if proc.returncode == 130:
+            assert "--resume" in out
+    else:
+        assert proc.returncode == -signal.SIGKILL
+    stopped_at = _metrics(cut)[-1]["step"]
+    resumed = run_train("--resume", str(cut), "--no-progress")
+    assert "Traceback" not in resumed.stderr
+    a, b = _metrics(ref), _metrics(cut)
+    assert [r["step"] for r in a] == [r["step"] for r in b]
+    assert a == b, f"logged values differ after resuming (stopped near step {stopped_at})"
+    sa = json.loads((ref / "summary.json").read_text())["scalars"]
+    sb = json.loads((cut / "summary.json").read_text())["scalars"]
+    assert sa == sb
+
+
+def test_same_seed_same_run_other_seed_other_run(tmp_path):
+    args = ["--experiment", "consistency", "--set", "variants=pullback", *TINY]
+    run_train(*args, "--logdir", str(tmp_path / "a"))
+    run_train(*args, "--logdir", str(tmp_path / "b"))
+    run_train(*args, "--seed", "2", "--logdir", str(tmp_path / "c"))
+    a, b, c = (_metrics(only_run_dir(tmp_path / x)) for x in "abc")
+    assert a == b
+    assert a != c
+
+
+def test_config_file_and_set(tmp_path):
+    toml = tmp_path / "cfg.toml"
+    toml.write_text("omega = 0.8\nbatch = 4\n[extra]\nlr = 0.25\n")
+    run_train("--experiment", "resonance", "--config", str(toml), "--set", "variants=phi", "--steps", "20",
+              "--no-progress", "--logdir", str(tmp_path / "runs"))
+    config = json.loads((only_run_dir(tmp_path / "runs") / "config.json").read_text())
+    assert config["omega"] == 0.8 and config["lr"] == 0.25 and config["batch"] == 4 and config["steps"] == 20
+
+
+def test_list_and_help():
+    out = run_train("--list").stdout
+    for name in EXPERIMENTS:
+        assert name in out
+    assert "omega" in out and "damping" in out
+    assert "--resume" in run_train("--help").stdout
+
+
+BAD = {
+    "unknown experiment": (["--experiment", "nope"], "valid experiments: sweep"),
+    "unknown key": (["--set", "nope=1"], "valid keys: steps"),
+    "wrong type": (["--set", "steps=many"], "steps must be an integer"),
+    "negative steps": (["--steps", "-5"], "steps = -5 is out of range"),
+    "bad float": (["--set", "lr=nan"], "lr must be a finite number"),
+    "bad choice": (["--set", "dtype=float16"], "dtype must be one of float64, float32"),
+    "set without =": (["--set", "steps"], "--set expects key=value"),
+    "missing config": (["--config", "/nonexistent.toml"], "does not exist"),
+    "bad resume": (["--resume", "/nonexistent"], "is not a run directory"),
+    "bad variant": (["--set", "variants=phi,psi"], "variants must be a comma-separated subset"),
+    "argparse": (["--steps", "ten"], "invalid int value"),
+    "unstable start": (["--experiment", "resonance", "--set", "c=0.6"], "c + w must be < 1"),
+    "no cuda": (["--device", "cuda"], "is not available"),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD))
+def test_bad_cli_exits_2(name, tmp_path):
+    args, message = BAD[name]
+    if name == "no cuda":
+        import torch
+        if torch.cuda.is_available():
+            pytest.skip("this machine has CUDA")
+    out = run_train(*args, "--logdir", str(tmp_path), check=False)
+    assert out.returncode == 2, (out.stdout, out.stderr)
+    assert message in out.stderr
+    assert "Traceback" not in out.stderr
+    assert not any(tmp_path.iterdir())
+
+
+def test_run_dirs_are_unique(tmp_path):
+    from train.runner import make_run_dir
+
+    a = make_run_dir(tmp_path, "sweep", 1)
+    b = make_run_dir(tmp_path, "sweep", 1)
+    assert a != b and a.exists() and b.exists()
+    shutil.rmtree(a)

@@ -1,0 +1,58 @@
+"""Atomic checkpoints: write to a temporary file in the same directory, fsync, then rename over the old one.
+
+A reader (or a resumed run) therefore sees either the previous complete checkpoint or the new complete one,
+never a torn file, whenever the writer is killed (SIGKILL included).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+__all__ = ["CHECKPOINT_NAME", "save_atomic", "load", "checkpoint_path"]
+
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+def checkpoint_path(run_dir: str | Path) -> Path:
+    return Path(run_dir) / CHECKPOINT_NAME
+
+
+def save_atomic(obj, path: str | Path) -> None:
+    """torch.save ``obj`` to ``path`` atomically (temporary file + fsync + os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def save_text_atomic(text: str, path: str | Path) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def load(path: str | Path) -> dict:
+    """Load a checkpoint written by :func:`save_atomic` (on CPU; the loop moves tensors to its device)."""
+    return torch.load(Path(path), map_location="cpu", weights_only=False)

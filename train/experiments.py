@@ -1,0 +1,516 @@
+"""The named experiments of ``python -m train``: each reproduces a claim of the paper.
+
+An :class:`Experiment` has a config dataclass, a ``build(cfg, variant, generator)`` that returns the
+:class:`train.loop.Setup` of one run, its variants (run side by side in sub-directories, so TensorBoard
+overlays them), and a ``claims(cfg, results)`` that sets the paper's claim beside the measured value.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+
+import pitorch
+from models import LinearController, LinearForwardModel, LinearWorld, RotationController
+from pitorch import oscillator as osc
+from pitorch.optim import HebbianPI, PullbackGradient
+
+from .config import BaseConfig, ConfigError, doc
+from .loop import GradientRule, HebbianRule, Setup
+
+__all__ = ["Experiment", "EXPERIMENTS", "Claim"]
+
+V_NON_NORMAL = [[1.0, 0.5, 0.0], [0.0, 1.2, 0.3], [0.2, 0.0, 0.8]]
+
+
+@dataclass
+class Claim:
+    claim: str
+    measured: str
+    holds: bool
+
+    def line(self) -> str:
+        return f"  [{'ok' if self.holds else 'NOT MET'}] paper: {self.claim}\n        measured: {self.measured}"
+
+
+@dataclass
+class Experiment:
+    name: str
+    summary: str
+    config: type
+    build: Callable | None
+    claims: Callable
+    variants: Callable = field(default=lambda cfg: [("", {})])
+    run: Callable | None = None   # a custom runner (no loop), e.g. the landscape
+
+
+def _dtype(cfg) -> torch.dtype:
+    return {"float64": torch.float64, "float32": torch.float32}[cfg.dtype]
+
+
+def _model(cfg, n: int, m: int, *, learn_world: bool = True, device=None) -> LinearForwardModel:
+    return LinearForwardModel(n, m, estimator=cfg.estimator, forgetting=cfg.forgetting, lr=cfg.model_lr,
+                              noise_rate=cfg.noise_rate, learn_world=learn_world, dtype=_dtype(cfg), device=device)
+
+
+def _guard(cfg, optimizer) -> dict:
+    """The guard settings and the learning-rate schedule of a config, as keyword arguments of a rule."""
+    sched = None
+    if cfg.lr_schedule == "cosine":
+        total = max(cfg.steps - cfg.warmup, 1)
+        final = cfg.lr_final
+
+        def factor(k):
+            return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(k, total) / total))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+    return {"max_delta": cfg.max_delta, "scheduler": sched}
+
+
+def _D2(cfg, m: int):
+    return cfg.actuator_noise * torch.eye(m, dtype=_dtype(cfg)) if cfg.actuator_noise > 0 else None
+
+
+def _landscape_figure(loop, world_T, c_of, title: str, mark: float | None = None):
+    """PI(φ) of the true loop at the controller's current c, with the logged learning trajectory on it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    su = loop.setup
+    dtype = su.model.D.dtype
+    phis = torch.linspace(0, math.pi, 361, dtype=dtype)
+    D = su.world.noise_covariance(su.controller.D2)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    c_now = c_of()
+    R = world_T + c_now * pitorch.rotation(phis)
+    ok = pitorch.spectral_radius(R) < 0.999
+    pi = torch.full_like(phis, float("nan"))
+    if bool(ok.any()):
+        pi[ok] = pitorch.predictive_information(R[ok], D)
+    ax.plot(phis.numpy(), pi.numpy(), color="0.3", label=f"PI(φ) of the true loop at c = {c_now:.3f}")
+    traj = [(p["controller/angle"], p["info/pi_true"]) for p in loop.trajectory
+            if "controller/angle" in p and "info/pi_true" in p]
+    if traj:
+        x, y = zip(*traj, strict=True)
+        ax.plot(x, y, ".-", color="tab:red", ms=3, lw=0.8, label="learning trajectory (φ, PI)")
+        ax.plot(x[-1], y[-1], "o", color="tab:red")
+    if mark is not None:
+        ax.axvline(mark, ls="--", color="tab:blue", lw=0.8)
+    ax.set_xlabel("φ (rad)")
+    ax.set_ylabel("I(S_t+1; S_t) (nats)")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def phase_portrait(loop):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = loop.phase.cpu().numpy()
+    fig, ax = plt.subplots(figsize=(4, 4))
+    if x.shape[1] >= 2:
+        ax.plot(x[:, 0], x[:, 1], lw=0.5)
+        ax.set_xlabel("s_0")
+        ax.set_ylabel("s_1")
+    else:
+        ax.plot(x[:, 0], lw=0.5)
+        ax.set_xlabel("t")
+        ax.set_ylabel("s_0")
+    ax.set_title(f"sensors of world 0, last {len(x)} steps")
+    fig.tight_layout()
+    return fig
+
+
+# ---- sweep -----------------------------------------------------------------------------------------------
+
+@dataclass
+class SweepConfig(BaseConfig):
+    """Random world T = 0, V = 1, anisotropic noise; rotation controller C = c U(φ) learning φ (Eq. 27-29)."""
+
+    c: float = doc(0.5, "initial gain c of C = c U(phi)", lambda x: 0 < x < 1)
+    phi0: float = doc(0.05, "initial rotation angle phi (radians)")
+    m: float = doc(0.8, "noise anisotropy, D1 = sigma2 diag(1 - m, 1 + m)", lambda x: -1 < x < 1)
+    actuator_noise: float = doc(0.2, "actuator noise variance (makes V and T identifiable)", lambda x: x >= 0)
+    sigma2: float = doc(1.0, "world noise level", lambda x: x > 0)
+    lr: float = doc(1.0, "learning rate of the gradient ascent on phi (and c)", lambda x: x > 0)
+    lr_c: float = doc(0.02, "learning rate of c in the variant that learns c", lambda x: x > 0)
+    damping: float = doc(0.1, "damping lambda of K = I - lambda tr Sigma in the variant that learns c",
+                         lambda x: x >= 0)
+    variants: str = doc("phi,phi+c", "comma-separated variants to run: phi (only phi learned), phi+c")
+
+
+def _rotation_variants(cfg):
+    names = [v.strip() for v in cfg.variants.split(",") if v.strip()]
+    bad = [v for v in names if v not in ("phi", "phi+c")]
+    if bad or not names:
+        raise ConfigError(f"variants must be a comma-separated subset of phi, phi+c, got {cfg.variants!r}")
+    return [(v, {"learn_c": v == "phi+c"}) for v in names]
+
+
+def _build_rotation(cfg, variant, g, world):
+    dtype = _dtype(cfg)
+    learn_c = variant["learn_c"]
+    controller = RotationController(torch.tensor(cfg.c, dtype=dtype), torch.tensor(cfg.phi0, dtype=dtype),
+                                    learn_c=learn_c, learn_phi=True, D2=_D2(cfg, 2), generator=g)
+    model = _model(cfg, 2, 2)
+    groups = [{"params": [controller.phi], "lr": cfg.lr}]
+    if learn_c:
+        groups.append({"params": [controller.c], "lr": cfg.lr_c})
+    opt = torch.optim.SGD(groups, lr=cfg.lr)
+    rule = GradientRule(opt, controller, model, damping=cfg.damping if learn_c else 0.0, **_guard(cfg, opt))
+    return controller, model, rule
+
+
+def build_sweep(cfg, variant, g):
+    world = LinearWorld.random(2, m=cfg.m, sigma2=cfg.sigma2, batch=cfg.batch, generator=g)
+    world = world.to(_dtype(cfg))
+    controller, model, rule = _build_rotation(cfg, variant, g, world)
+    figs = lambda loop: {  # noqa: E731
+        "figures/landscape": _landscape_figure(loop, world.T, lambda: controller.c.item(),
+                                               "frequency sweep (random world)", math.pi / 2),
+        "figures/phase_portrait": phase_portrait(loop)}
+    return Setup(world, controller, model, rule, g, figures=figs)
+
+
+def claims_sweep(cfg, results):
+    out = []
+    for name, res in results.items():
+        phi = res["controller/angle"]
+        if name == "phi":
+            out.append(Claim("only phi learned, the anisotropic noise sweeps phi up to pi/2 = 1.5708 (period 4)",
+                             f"phi = {phi:.4f} after {cfg.steps} steps (|phi - pi/2| = {abs(phi - math.pi / 2):.4f})",
+                             abs(phi - math.pi / 2) < 0.1))
+        else:
+            c = res["controller/c"]
+            out.append(Claim("phi and c learned (damped): phi still sweeps towards pi/2 while c grows",
+                             f"phi = {phi:.4f}, c = {c:.4f} (c0 = {cfg.c})",
+                             abs(phi - math.pi / 2) < 0.1 and c > cfg.c))
+    return out
+
+
+# ---- resonance -------------------------------------------------------------------------------------------
+
+@dataclass
+class ResonanceConfig(BaseConfig):
+    """Oscillator world T = w U(omega), V = 1, isotropic noise; C = c U(phi) learns phi (Eq. 32-34)."""
+
+    w: float = doc(0.5, "damping w of the world's own oscillation", lambda x: 0 < x < 1)
+    omega: float = doc(1.2, "the world's angle per step omega (radians)", lambda x: 0 <= x <= math.pi)
+    c: float = doc(0.4, "initial gain c (c + w < 1)", lambda x: 0 < x < 1)
+    phi0: float = doc(0.05, "initial rotation angle phi (radians)")
+    sigma2: float = doc(1.0, "world noise level (isotropic)", lambda x: x > 0)
+    m: float = doc(0.0, "noise anisotropy (0: isotropic, as in the paper's resonance section)",
+                   lambda x: -1 < x < 1)
+    lr: float = doc(0.5, "learning rate of phi", lambda x: x > 0)
+    lr_c: float = doc(0.02, "learning rate of c in the variant that learns c", lambda x: x > 0)
+    damping: float = doc(0.05, "damping lambda of K = I - lambda tr Sigma in the variant that learns c",
+                         lambda x: x >= 0)
+    variants: str = doc("phi,phi+c", "comma-separated variants: phi (only phi learned), phi+c")
+
+    def validate(self):
+        if self.c + self.w >= 1:
+            raise ConfigError(f"c + w must be < 1 so that the loop starts stable (Eq. 34), got c = {self.c}, "
+                              f"w = {self.w}")
+
+
+def build_resonance(cfg, variant, g):
+    world = LinearWorld.oscillator(cfg.w, cfg.omega, m=cfg.m, sigma2=cfg.sigma2, batch=cfg.batch, generator=g)
+    world = world.to(_dtype(cfg))
+    controller, model, rule = _build_rotation(cfg, variant, g, world)
+    figs = lambda loop: {  # noqa: E731
+        "figures/landscape": _landscape_figure(loop, world.T, lambda: controller.c.item(),
+                                               "resonance (oscillator world)", cfg.omega),
+        "figures/phase_portrait": phase_portrait(loop)}
+    return Setup(world, controller, model, rule, g, figures=figs)
+
+
+def claims_resonance(cfg, results):
+    out = []
+    for name, res in results.items():
+        phi = res["controller/angle"]
+        if name == "phi":
+            out.append(Claim(f"only phi learned: phi locks onto the world's omega = {cfg.omega:.4f} (resonance)",
+                             f"phi = {phi:.4f} (|phi - omega| = {abs(phi - cfg.omega):.4f})",
+                             abs(phi - cfg.omega) < 0.1))
+        else:
+            c = res["controller/c"]
+            out.append(Claim("c learned too: the resonance is incomplete, phi stops short of omega as c grows",
+                             f"phi = {phi:.4f} vs omega = {cfg.omega:.4f}, c = {c:.4f} (c0 = {cfg.c})",
+                             phi < cfg.omega - 0.05 and c > cfg.c))
+    return out
+
+
+# ---- consistency ------------------------------------------------------------------------------------------
+
+@dataclass
+class ConsistencyConfig(BaseConfig):
+    """Non-normal V = [[1, .5, 0], [0, 1.2, .3], [.2, 0, .8]], T = 0, isotropic noise, normal R0: the naive
+    rule (SGD, Eq. 38) beside the pull-back rule (Eq. 44)."""
+
+    steps: int = doc(1500, "total loop steps", lambda x: x > 0)
+    r0: float = doc(0.5, "R0 = r0 * (a rotation by 0.4 rad in the (1,2)-plane, 0.6 on the third axis)",
+                    lambda x: 0 < x < 1)
+    lr: float = doc(0.01, "learning rate of both rules", lambda x: x > 0)
+    damping: float = doc(0.1, "damping lambda of K = I - lambda tr Sigma", lambda x: x >= 0)
+    actuator_noise: float = doc(0.0, "actuator noise variance (0 keeps D isotropic)", lambda x: x >= 0)
+    variants: str = doc("naive,pullback", "comma-separated subset of naive, pullback")
+
+
+def _choose(cfg, allowed):
+    names = [v.strip() for v in cfg.variants.split(",") if v.strip()]
+    if not names or any(v not in allowed for v in names):
+        raise ConfigError(f"variants must be a comma-separated subset of {', '.join(allowed)}, got {cfg.variants!r}")
+    return [(v, {"rule": v}) for v in names]
+
+
+def _R0(r0, dtype):
+    c, s = math.cos(0.4), math.sin(0.4)
+    return r0 * torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 0.6]], dtype=dtype)
+
+
+def build_consistency(cfg, variant, g):
+    dtype = _dtype(cfg)
+    V = torch.tensor(V_NON_NORMAL, dtype=dtype)
+    world = LinearWorld(torch.zeros(3, 3, dtype=dtype), V, torch.eye(3, dtype=dtype), batch=cfg.batch,
+                        generator=g)
+    controller = LinearController(torch.linalg.solve(V, _R0(cfg.r0, dtype)), D2=_D2(cfg, 3), generator=g)
+    model = _model(cfg, 3, 3, learn_world=False)
+    if variant["rule"] == "pullback":
+        opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V)
+    else:
+        opt = torch.optim.SGD([controller.C], lr=cfg.lr)
+    rule = GradientRule(opt, controller, model, damping=cfg.damping, **_guard(cfg, opt))
+    return Setup(world, controller, model, rule, g,
+                 figures=lambda loop: {"figures/phase_portrait": phase_portrait(loop)})
+
+
+def claims_consistency(cfg, results):
+    out = []
+    for name, res in results.items():
+        nrm = res["controller/max_normality"]
+        if name == "pullback":
+            out.append(Claim("the pull-back (consistent) rule keeps R normal along the path",
+                             f"max ||[R, R^T]||_F = {nrm:.2e} (with a learned V-hat), PI = {res['info/pi_true']:.4f}",
+                             nrm < 0.05))
+        else:
+            out.append(Claim("the naive rule leaves the set of normal matrices",
+                             f"max ||[R, R^T]||_F = {nrm:.2e}, PI = {res['info/pi_true']:.4f}", nrm > 0.05))
+    return out
+
+
+# ---- hebbian ----------------------------------------------------------------------------------------------
+
+@dataclass
+class HebbianConfig(BaseConfig):
+    """The local rule (Eq. 52, 53) with backprojection through the learned V-hat, damped (pair estimate of
+    Sigma^2), driving a loop with the non-normal V; fixed point R R^T = 1 - lambda D."""
+
+    steps: int = doc(2000, "total loop steps", lambda x: x > 0)
+    batch: int = doc(256, "parallel worlds: the batch is the paper's window N", lambda x: x > 0)
+    r0: float = doc(0.3, "initial R0 = r0 * a normal matrix", lambda x: 0 < x < 1)
+    lr: float = doc(0.01, "learning rate epsilon", lambda x: x > 0)
+    damping: float = doc(0.5, "damping lambda of the Hebbian rule: fixed point Sigma = 1/lambda", lambda x: x >= 0)
+    actuator_noise: float = doc(0.0, "actuator noise variance", lambda x: x >= 0)
+
+
+def build_hebbian(cfg, variant, g):
+    dtype = _dtype(cfg)
+    V = torch.tensor(V_NON_NORMAL, dtype=dtype)
+    world = LinearWorld(torch.zeros(3, 3, dtype=dtype), V, torch.eye(3, dtype=dtype), batch=cfg.batch,
+                        generator=g)
+    controller = LinearController(torch.linalg.solve(V, _R0(cfg.r0, dtype)), D2=_D2(cfg, 3), generator=g)
+    model = _model(cfg, 3, 3, learn_world=False)
+    opt = HebbianPI([controller.C], lr=cfg.lr, response=lambda: model.V, world=lambda: model.T,
+                    damping=cfg.damping)
+    rule = HebbianRule(opt, controller, model, **_guard(cfg, opt))
+
+    def extra(loop):
+        R = world.closed_loop(controller.C.detach())
+        D = world.noise_covariance(controller.D2)
+        target = torch.eye(3, dtype=dtype) - cfg.damping * D
+        return {"controller/fixed_point_error": torch.linalg.matrix_norm(R @ R.mT - target).item()}
+
+    return Setup(world, controller, model, rule, g, extra_scalars=extra,
+                 figures=lambda loop: {"figures/phase_portrait": phase_portrait(loop)})
+
+
+def claims_hebbian(cfg, results):
+    res = results[""]
+    err = res["controller/fixed_point_error"]
+    n = 3
+    pi_fixed = -n / 2 * math.log(cfg.damping) if cfg.damping > 0 else float("inf")  # ½ln|Σ| − ½ln|D|, Σ = 1/λ, D = 1
+    return [
+        Claim("the local Hebbian rule (no inverse of 1 - R R^T) climbs the PI like the consistent rule; with "
+              "damping lambda it settles at R R^T = 1 - lambda D (Sigma = 1/lambda)",
+              f"||R R^T - (1 - lambda D)||_F = {err:.3f}; PI = {res['info/pi_true']:.4f} "
+              f"(fixed point: -(n/2) ln lambda = {pi_fixed:.4f})",
+              err < 0.1),
+    ]
+
+
+# ---- stationary -------------------------------------------------------------------------------------------
+
+@dataclass
+class StationaryConfig(BaseConfig):
+    """The damped consistent rule on the full matrix C (Eq. 44): R R^T -> gamma 1 (Eq. 39, 45)."""
+
+    steps: int = doc(1500, "total loop steps", lambda x: x > 0)
+    n: int = doc(3, "number of sensors = motors", lambda x: x >= 1)
+    lr: float = doc(0.02, "learning rate epsilon", lambda x: x > 0)
+    damping: float = doc(0.1, "damping lambda of K = I - lambda tr Sigma; gamma = 1 - 2 lambda sigma2",
+                         lambda x: x >= 0)
+    sigma2: float = doc(1.0, "isotropic world noise", lambda x: x > 0)
+    r0: float = doc(0.3, "initial R0 = r0 1", lambda x: 0 < x < 1)
+    actuator_noise: float = doc(0.0, "actuator noise variance (0 keeps D isotropic)", lambda x: x >= 0)
+
+
+def build_stationary(cfg, variant, g):
+    dtype = _dtype(cfg)
+    n = cfg.n
+    V = torch.eye(n, dtype=dtype) + 0.3 * torch.triu(torch.ones(n, n, dtype=dtype), 1)
+    world = LinearWorld(torch.zeros(n, n, dtype=dtype), V, cfg.sigma2 * torch.eye(n, dtype=dtype),
+                        batch=cfg.batch, generator=g)
+    controller = LinearController(torch.linalg.solve(V, cfg.r0 * torch.eye(n, dtype=dtype)), D2=_D2(cfg, n),
+                                  generator=g)
+    model = _model(cfg, n, n, learn_world=False)
+    opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V)
+    rule = GradientRule(opt, controller, model, damping=cfg.damping, **_guard(cfg, opt))
+
+    def extra(loop):
+        R = world.closed_loop(controller.C.detach())
+        gamma = 1 - 2 * cfg.damping * cfg.sigma2
+        target = gamma * torch.eye(n, dtype=dtype)
+        return {"controller/fixed_point_error": torch.linalg.matrix_norm(R @ R.mT - target).item()}
+
+    return Setup(world, controller, model, rule, g, extra_scalars=extra,
+                 figures=lambda loop: {"figures/phase_portrait": phase_portrait(loop)})
+
+
+def claims_stationary(cfg, results):
+    res = results[""]
+    gamma = 1 - 2 * cfg.damping * cfg.sigma2
+    err = res["controller/fixed_point_error"]
+    out = [Claim(f"the damped rule converges to R R^T = gamma 1 (Eq. 39), gamma = 1 - 2 lambda sigma2 = {gamma:.3f}",
+                 f"||R R^T - gamma 1||_F = {err:.2e}", err < 0.05)]
+    if 0 < gamma < 1:
+        exact = cfg.n / 2 * math.log(1 / (1 - gamma))
+        paper = 0.5 * math.log(1 / (1 - gamma))
+        out.append(Claim(f"PI at the fixed point = 1/2 ln(eps/lambda) = {paper:.4f} (Eq. 40, as printed); "
+                         f"correct for n sensors: (n/2) ln(eps/lambda) = {exact:.4f}",
+                         f"PI = {res['info/pi_true']:.4f} (n = {cfg.n})",
+                         abs(res["info/pi_true"] - exact) < 0.05))
+    return out
+
+
+# ---- landscape --------------------------------------------------------------------------------------------
+
+@dataclass
+class LandscapeConfig(BaseConfig):
+    """The PI over tau steps as a function of phi (Fig. 2): random world, C = c U(phi), no learning."""
+
+    steps: int = doc(1, "unused (no learning); kept for a uniform CLI", lambda x: x > 0)
+    c: float = doc(0.9, "gain c", lambda x: 0 < x < 1)
+    m: float = doc(0.8, "noise anisotropy", lambda x: -1 < x < 1)
+    taus: str = doc("1,2,3,4", "comma-separated time lags tau")
+    points: int = doc(3601, "grid points on [0, pi]", lambda x: x >= 11)
+
+
+def _taus(cfg):
+    try:
+        taus = [int(t) for t in cfg.taus.split(",") if t.strip()]
+    except ValueError:
+        raise ConfigError(f"taus must be comma-separated integers >= 1, got {cfg.taus!r}") from None
+    if not taus or min(taus) < 1:
+        raise ConfigError(f"taus must be comma-separated integers >= 1, got {cfg.taus!r}")
+    return taus
+
+
+def landscape_maxima(c: float, m: float, taus: list[int], points: int):
+    phis = torch.linspace(0, math.pi, points, dtype=torch.float64)
+    R = c * pitorch.rotation(phis)
+    D = osc.anisotropic_noise(m)
+    curves, maxima = {}, {}
+    for tau in taus:
+        pi = pitorch.predictive_information(R, D, tau=tau)
+        x = pi.tolist()
+        peaks = [i for i in range(1, len(x) - 1) if x[i] > x[i - 1] and x[i] >= x[i + 1]]
+        top = max(x[i] for i in peaks)
+        maxima[tau] = [(phis[i].item(), x[i], "global" if x[i] > top - 1e-9 else "local") for i in peaks]
+        curves[tau] = pi
+    return phis, curves, maxima
+
+
+def run_landscape(cfg, run_dir, logger):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    taus = _taus(cfg)
+    phis, curves, maxima = landscape_maxima(cfg.c, cfg.m, taus, cfg.points)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for tau in taus:
+        ax.plot(phis.numpy(), curves[tau].numpy(), label=f"tau = {tau}")
+        for p, v, kind in maxima[tau]:
+            ax.plot(p, v, "o" if kind == "global" else "x", color="k", ms=4)
+    ax.set_xlabel("phi (rad)")
+    ax.set_ylabel("I(S_t+tau; S_t) (nats)")
+    ax.set_title(f"Fig. 2: random world, c = {cfg.c}, m = {cfg.m}")
+    ax.legend()
+    fig.tight_layout()
+    logger.figure("figures/landscape", fig, 0)
+    values = {}
+    for tau in taus:
+        g = [p for p, _, k in maxima[tau] if k == "global"]
+        values[f"landscape/tau{tau}_n_global"] = len(g)
+        values[f"landscape/tau{tau}_n_local"] = len(maxima[tau]) - len(g)
+        values[f"landscape/tau{tau}_phi_max"] = min(g)
+        values[f"landscape/tau{tau}_pi_max"] = max(v for _, v, _ in maxima[tau])
+    logger.scalars(0, values)
+    text = "\n".join(f"tau = {tau}: " + ", ".join(f"{k} max at phi = {p:.4f} (PI {v:.4f})" for p, v, k in maxima[tau])
+                     for tau in taus)
+    logger.text("landscape/maxima", text)
+    print(text)
+    return values
+
+
+def claims_landscape(cfg, results):
+    res = results[""]
+    expect = {1: (1, 0), 2: (2, 0), 3: (2, 1), 4: (2, 2)}
+    out = []
+    for tau in _taus(cfg):
+        got = (int(res[f"landscape/tau{tau}_n_global"]), int(res[f"landscape/tau{tau}_n_local"]))
+        if tau in expect and cfg.c == 0.9 and cfg.m == 0.8:
+            e = expect[tau]
+            out.append(Claim(f"tau = {tau}: {e[0]} global and {e[1]} local maxima on [0, pi] (Fig. 2)",
+                             f"{got[0]} global, {got[1]} local; lowest global max at phi = "
+                             f"{res[f'landscape/tau{tau}_phi_max']:.4f}", got == e))
+    return out
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    e.name: e for e in [
+        Experiment("sweep", "frequency sweep: random world, anisotropic noise, phi -> pi/2 (period 4)",
+                   SweepConfig, build_sweep, claims_sweep, _rotation_variants),
+        Experiment("resonance", "oscillator world T = w U(omega): phi locks onto omega; with c learned, "
+                   "incomplete resonance", ResonanceConfig, build_resonance, claims_resonance, _rotation_variants),
+        Experiment("consistency", "non-normal V: the naive rule beside the pull-back rule (normality, PI)",
+                   ConsistencyConfig, build_consistency, claims_consistency,
+                   lambda cfg: _choose(cfg, ("naive", "pullback"))),
+        Experiment("hebbian", "the local Hebbian rule (Eq. 52, 53) with backprojection driving the loop",
+                   HebbianConfig, build_hebbian, claims_hebbian),
+        Experiment("landscape", "the PI over tau steps as a function of phi (Fig. 2), maxima printed",
+                   LandscapeConfig, None, claims_landscape, run=run_landscape),
+        Experiment("stationary", "the damped full-matrix rule converging to R R^T = gamma 1 (Eq. 39, 40)",
+                   StationaryConfig, build_stationary, claims_stationary),
+    ]
+}

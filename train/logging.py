@@ -1,0 +1,94 @@
+"""TensorBoard logging with a documented tag contract, plus a JSON-lines copy of every scalar.
+
+Tags (grouped with slashes):
+
+=============================  =====================================================================
+tag                            meaning
+=============================  =====================================================================
+info/pi_true                   closed-form PI of the true closed loop R = T + V C with D = D1 + V D2 Vᵀ
+info/pi_model                  closed-form PI of the learned model R̂ = T̂ + V̂ C with the learned noise D̂
+info/pi_estimate               online Gaussian plug-in estimate from the sampled sensor stream
+controller/phi                 rotation angle (radians, [0, π]) of the dominant eigenvalue of R (n ≥ 2)
+controller/spectral_radius     spectral radius of R
+controller/normality           ‖[R, Rᵀ]‖_F (0 for normal R)
+controller/c, controller/angle the rotation controller's own c and φ (rotation controllers only)
+model/prediction_error         mean squared prediction error ‖ξ‖² of the forward model
+model/response_error           ‖V̂ − V‖_F (where the true V is known)
+model/world_error              ‖T̂ − T‖_F
+guard/...                      counts of the loop's numerical guards (rejected steps, unstable models)
+=============================  =====================================================================
+
+``metrics.jsonl`` in the run directory holds one line per logging step with every scalar of that step, so
+runs can be compared exactly (resume tests do) without parsing event files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from torch.utils.tensorboard import SummaryWriter
+
+__all__ = ["RunLogger", "TAGS"]
+
+TAGS = ("info/pi_true", "info/pi_model", "info/pi_estimate", "controller/phi", "controller/spectral_radius",
+        "controller/normality", "model/prediction_error", "model/response_error")
+
+
+class RunLogger:
+    """Scalars, histograms and figures to TensorBoard and ``metrics.jsonl``.
+
+    Args:
+        run_dir: the run directory (created).
+        purge_step: on resume, the checkpoint's step: later events of the interrupted run are dropped from
+            TensorBoard (``SummaryWriter(purge_step=...)``) and from ``metrics.jsonl``.
+    """
+
+    def __init__(self, run_dir: str | Path, purge_step: int | None = None):
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.writer = SummaryWriter(str(self.run_dir), purge_step=purge_step)
+        self.jsonl = self.run_dir / "metrics.jsonl"
+        if purge_step is not None and self.jsonl.exists():
+            keep = [line for line in self.jsonl.read_text().splitlines()
+                    if line and json.loads(line)["step"] <= purge_step]
+            self.jsonl.write_text("".join(k + "\n" for k in keep))
+        self.last: dict[str, float] = {}
+        if self.jsonl.exists():
+            for line in self.jsonl.read_text().splitlines():
+                row = json.loads(line)
+                self.last.update({k: v for k, v in row.items() if k != "step"})
+        self._fh = open(self.jsonl, "a")  # noqa: SIM115 (kept open for the run)
+
+    def scalars(self, step: int, values: dict[str, float]) -> None:
+        row = {"step": int(step)}
+        for tag, value in values.items():
+            value = float(value)
+            self.writer.add_scalar(tag, value, global_step=step)
+            row[tag] = value if math.isfinite(value) else str(value)
+            self.last[tag] = row[tag]
+        self._fh.write(json.dumps(row) + "\n")
+
+    def histogram(self, tag: str, values, step: int) -> None:
+        self.writer.add_histogram(tag, values, global_step=step)
+
+    def figure(self, tag: str, fig, step: int) -> None:
+        self.writer.add_figure(tag, fig, global_step=step, close=True)
+
+    def text(self, tag: str, text: str, step: int = 0) -> None:
+        self.writer.add_text(tag, text, global_step=step)
+
+    def hparams(self, hparams: dict, metrics: dict) -> None:
+        clean = {k: v for k, v in hparams.items() if isinstance(v, (int, float, str, bool))}
+        finite = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(v)}
+        self.writer.add_hparams(clean, finite, run_name=".")
+
+    def flush(self) -> None:
+        self._fh.flush()
+        self.writer.flush()
+
+    def close(self) -> None:
+        self.flush()
+        self._fh.close()
+        self.writer.close()

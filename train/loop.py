@@ -1,0 +1,338 @@
+"""The one training loop: act, step the worlds, learn the forward model, take the controller's PI step, log.
+
+Only the pieces differ between experiments: a world (``reset``, ``step``; optionally the true ``T``, ``V``,
+``D1`` for diagnostics), a controller module, a forward model (``learn``, ``V``, ``T``, ``D``) and a rule
+that updates the controller from the model. The rule never sees the world's true matrices; those feed only
+the ``info/pi_true`` and ``model/*_error`` logs.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+
+import pitorch
+from pitorch.estimators import OnlineGaussianPI
+
+from .checkpoint import checkpoint_path, load, save_atomic
+from .logging import RunLogger
+
+STOP = threading.Event()
+"""Set by the CLI's SIGINT/SIGTERM handler: the loop stops at the next step boundary after a checkpoint."""
+
+__all__ = ["STOP", "Rule", "GradientRule", "HebbianRule", "Setup", "Loop", "WorldDivergedError", "diagnostics"]
+
+
+class WorldDivergedError(RuntimeError):
+    """The world returned NaN or inf: the run stops after checkpointing the last good state."""
+
+
+class Rule(Protocol):
+    """Updates the controller once per loop step from the model; returns guard counters to log."""
+
+    def step(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> dict[str, int]: ...
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, state: dict) -> None: ...
+
+
+class _GuardedRule:
+    """The loop's numerical guard around a controller update (see the README's Reliability section).
+
+    After the update, the model's loop R̂ = T̂ + V̂ C must keep spectral radius < ``max_radius`` and move by at
+    most ``max_delta`` (Frobenius norm of ΔR̂). Otherwise the step is scaled back by halves (the rules here
+    take steps proportional to their learning rate: SGD without momentum, MetricGradient, PullbackGradient,
+    HebbianPI), up to ``retries`` times, and dropped if none is acceptable. ``guard/shrunk`` counts the
+    steps that were shrunk, ``guard/rejected`` those dropped, ``guard/unstable_model`` the steps skipped
+    because the learned model itself has no stationary state.
+    """
+
+    def __init__(self, optimizer, controller, model, *, max_radius: float = 0.995, max_delta: float = 0.05,
+                 retries: int = 6, scheduler=None):
+        self.optimizer, self.controller, self.model = optimizer, controller, model
+        self.max_radius, self.max_delta, self.retries = max_radius, max_delta, retries
+        self.scheduler = scheduler
+        self.params = [p for g in optimizer.param_groups for p in g["params"]]
+
+    def _update(self, s, a, s_next) -> dict[str, int] | None:
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def _acceptable(self, R_before) -> bool:
+        R = self.model.closed_loop(self.controller.C)
+        return bool(pitorch.spectral_radius(R) < self.max_radius) and \
+            bool(torch.linalg.matrix_norm(R - R_before) <= self.max_delta)
+
+    def step(self, s, a, s_next) -> dict[str, int]:
+        with torch.no_grad():
+            R_before = self.model.closed_loop(self.controller.C).detach()
+        before = [p.detach().clone() for p in self.params]
+        skipped = self._update(s, a, s_next)
+        if self.scheduler is not None:
+            self.scheduler.step()
+        if skipped:
+            return skipped
+        if self._acceptable(R_before):
+            return {}
+        with torch.no_grad():
+            delta = [p.detach() - b for p, b in zip(self.params, before, strict=True)]
+            for _ in range(self.retries):
+                delta = [0.5 * d for d in delta]
+                for p, b, d in zip(self.params, before, delta, strict=True):
+                    p.copy_(b + d)
+                if self._acceptable(R_before):
+                    return {"guard/shrunk": 1}
+            for p, b in zip(self.params, before, strict=True):
+                p.copy_(b)
+        return {"guard/rejected": 1}
+
+    def state_dict(self) -> dict:
+        out = {"optimizer": self.optimizer.state_dict()}
+        if self.scheduler is not None:
+            out["scheduler"] = self.scheduler.state_dict()
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.scheduler is not None:
+            self.scheduler.load_state_dict(state["scheduler"])
+
+
+class GradientRule(_GuardedRule):
+    r"""Gradient ascent on K = I − damping · tr Σ (Eq. 37) of the *model's* loop R̂ = T̂ + V̂ C with D̂.
+
+    Any torch optimizer does the step (``torch.optim.SGD``: the naive rule, Eq. 36, 38;
+    :class:`pitorch.optim.PullbackGradient` with ``response=lambda: model.V``: the consistent rule, Eq. 43, 44).
+    The PI grows without bound towards spectral radius 1 (the paper: the rule holds "as long as all
+    eigenvalues of RRᵀ are less than one"), so undamped ascent meets the guard of :class:`_GuardedRule`
+    instead of NaN.
+    """
+
+    def __init__(self, optimizer, controller, model, *, damping: float = 0.0, tau: int = 1, **guard):
+        super().__init__(optimizer, controller, model, **guard)
+        self.damping, self.tau = damping, tau
+
+    def objective(self) -> torch.Tensor:
+        R = self.model.closed_loop(self.controller.C)
+        return pitorch.pi_objective(R, self.model.D, damping=self.damping, tau=self.tau)
+
+    def _update(self, s, a, s_next):
+        self.optimizer.zero_grad()
+        try:
+            loss = -self.objective()
+        except pitorch.UnstableDynamicsError:
+            return {"guard/unstable_model": 1}
+        loss.backward()
+        self.optimizer.step()
+        return None
+
+
+class HebbianRule(_GuardedRule):
+    """The local rule (Eq. 52, 53): :class:`pitorch.optim.HebbianPI` fed with each step's sensor batch s_{t+1}."""
+
+    def _update(self, s, a, s_next):
+        self.optimizer.step(s_next)
+        return None
+
+
+@dataclass
+class Setup:
+    """The pieces of one run. ``extra_scalars(loop)`` may add experiment-specific scalars at log steps;
+    ``figures(loop)`` may return {tag: matplotlib figure} at the end."""
+
+    world: Any
+    controller: torch.nn.Module
+    model: Any
+    rule: Any
+    generator: torch.Generator
+    extra_scalars: Any = None
+    figures: Any = None
+    info: dict = field(default_factory=dict)
+
+
+def _dominant_angle(R: torch.Tensor) -> float:
+    lam = torch.linalg.eigvals(R)
+    top = lam[lam.abs().argmax()]
+    return abs(math.atan2(top.imag.item(), top.real.item()))
+
+
+def _pi_or_nan(R, D) -> float:
+    try:
+        return pitorch.predictive_information(R, D).item()
+    except (pitorch.UnstableDynamicsError, ValueError):
+        return float("nan")
+
+
+@torch.no_grad()
+def diagnostics(world, controller, model) -> dict[str, float]:
+    """The contract scalars for the current controller (one host synchronisation point)."""
+    C = controller.C.detach()
+    out: dict[str, float] = {}
+    R_model = model.closed_loop(C)
+    out["info/pi_model"] = _pi_or_nan(R_model, model.D)
+    true_R = None
+    if all(hasattr(world, k) for k in ("T", "V", "D1")):
+        true_R = world.closed_loop(C)
+        D2 = getattr(controller, "D2", None)
+        out["info/pi_true"] = _pi_or_nan(true_R, world.noise_covariance(D2))
+        out["model/response_error"] = torch.linalg.matrix_norm(model.V - world.V).item()
+        out["model/world_error"] = torch.linalg.matrix_norm(model.T - world.T).item()
+    R = true_R if true_R is not None else R_model
+    out["controller/spectral_radius"] = pitorch.spectral_radius(R).item()
+    out["controller/normality"] = torch.linalg.matrix_norm(R @ R.mT - R.mT @ R).item()
+    if R.shape[-1] >= 2:
+        out["controller/phi"] = _dominant_angle(R)
+    if hasattr(controller, "phi") and hasattr(controller, "c"):
+        out["controller/angle"] = controller.phi.item()
+        out["controller/c"] = controller.c.item()
+    return out
+
+
+class Loop:
+    """Runs a :class:`Setup` for a number of steps with logging and checkpoints in ``run_dir``.
+
+    Args:
+        setup: the pieces.
+        run_dir: where TensorBoard events, ``metrics.jsonl`` and ``checkpoint.pt`` go.
+        cfg: the experiment config (fields of :class:`train.config.BaseConfig` are used).
+        progress: show a tqdm bar.
+    """
+
+    def __init__(self, setup: Setup, run_dir: str | Path, cfg, *, progress: bool = True):
+        self.setup, self.run_dir, self.cfg, self.progress = setup, Path(run_dir), cfg, progress
+        self.step = 0
+        n = setup.model.n_sensors
+        dtype = setup.model.D.dtype
+        device = setup.model.D.device
+        self.pi_estimate = OnlineGaussianPI(n, tau=1, decay=cfg.pi_decay, dtype=dtype, device=device)
+        self.phase = torch.zeros(0, n, dtype=dtype, device=device)
+        self.trajectory: list[dict[str, float]] = []
+        self.guards: dict[str, int] = {}
+        self.err_sum = torch.zeros((), dtype=dtype, device=device)
+        self.err_count = 0
+        self.stop_requested = False
+        self.loop_seconds = 0.0
+        self.steps_run = 0
+
+    # -- checkpoints ------------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        su = self.setup
+        return {
+            "step": self.step,
+            "world": su.world.state_dict(),
+            "controller": su.controller.state_dict(),
+            "model": su.model.state_dict(),
+            "rule": su.rule.state_dict(),
+            "generator": su.generator.get_state(),
+            "pi_estimate": self.pi_estimate.state_dict(),
+            "phase": self.phase.cpu(),
+            "trajectory": list(self.trajectory),
+            "guards": dict(self.guards),
+            "err_sum": self.err_sum.cpu(),
+            "err_count": self.err_count,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        su = self.setup
+        device = su.model.D.device
+        self.step = int(state["step"])
+        su.world.load_state_dict(state["world"])
+        su.controller.load_state_dict(state["controller"])
+        su.model.load_state_dict(state["model"])
+        su.rule.load_state_dict(state["rule"])
+        su.generator.set_state(state["generator"])
+        self.pi_estimate.load_state_dict(state["pi_estimate"])
+        self.phase = state["phase"].to(device)
+        self.trajectory = list(state["trajectory"])
+        self.guards = dict(state["guards"])
+        self.err_sum = state["err_sum"].to(device)
+        self.err_count = int(state["err_count"])
+
+    def save(self) -> None:
+        save_atomic(self.state_dict(), checkpoint_path(self.run_dir))
+
+    def resume(self) -> None:
+        self.load_state_dict(load(checkpoint_path(self.run_dir)))
+
+    # -- the loop ---------------------------------------------------------------------------------------
+
+    def _log(self, logger: RunLogger) -> None:
+        su = self.setup
+        values = diagnostics(su.world, su.controller, su.model)
+        values["info/pi_estimate"] = self.pi_estimate.value().item()
+        if self.err_count:
+            values["model/prediction_error"] = (self.err_sum / self.err_count).item()
+        self.err_sum.zero_()
+        self.err_count = 0
+        for k, v in self.guards.items():
+            values[k] = float(v)
+        if su.extra_scalars is not None:
+            values.update(su.extra_scalars(self))
+        logger.scalars(self.step, values)
+        self.trajectory.append({"step": self.step, **{k: v for k, v in values.items()
+                                                      if isinstance(v, float) and math.isfinite(v)}})
+        if self.step % self.cfg.histogram_every == 0:
+            logger.histogram("controller/C", su.controller.C.detach().cpu(), self.step)
+
+    def run(self, total_steps: int, logger: RunLogger) -> str:
+        """Run until ``total_steps``; returns "done" or "interrupted" (after a checkpoint)."""
+        from tqdm.auto import tqdm
+
+        su, cfg = self.setup, self.cfg
+        if self.step == 0 and not self.trajectory:
+            su.world.reset()
+            self._log(logger)
+        s = su.world.state
+        bar = tqdm(total=total_steps, initial=self.step, disable=not self.progress, desc=self.run_dir.name,
+                   dynamic_ncols=True, leave=False)
+        t0 = time.perf_counter()
+        start_step = self.step
+        status = "done"
+        try:
+            while self.step < total_steps:
+                if self.stop_requested or STOP.is_set():
+                    status = "interrupted"
+                    break
+                with torch.no_grad():
+                    a = su.controller(s)
+                    s_next = su.world.step(a)
+                if not bool(torch.isfinite(s_next).all()):
+                    bad = (~torch.isfinite(s_next)).nonzero()[0].tolist()
+                    su.world.state = s          # the last good state
+                    self.save()
+                    raise WorldDivergedError(
+                        f"the world returned a non-finite sensor value at step {self.step + 1}: "
+                        f"s[{bad[0]}] = {s_next[bad[0]].tolist()} (the last good state is checkpointed in "
+                        f"{checkpoint_path(self.run_dir)})")
+                xi = su.model.learn(s, a, s_next)
+                self.err_sum += (xi * xi).sum(-1).mean()
+                self.err_count += 1
+                self.pi_estimate.update(s_next)
+                if self.step >= cfg.warmup:
+                    for k, v in su.rule.step(s, a, s_next).items():
+                        self.guards[k] = self.guards.get(k, 0) + v
+                s = s_next
+                self.step += 1
+                rows = 500
+                self.phase = torch.cat([self.phase[-(rows - 1):], s[:1].detach()], 0)
+                if self.step % cfg.log_every == 0 or self.step == total_steps:
+                    self._log(logger)
+                    bar.update(self.step - bar.n)
+                if self.step % cfg.checkpoint_every == 0 and self.step < total_steps:
+                    logger.flush()      # the logs up to the checkpoint are on disk before it is
+                    self.save()
+        finally:
+            self.loop_seconds += time.perf_counter() - t0
+            self.steps_run += self.step - start_step
+            bar.close()
+        logger.flush()
+        self.save()
+        return status
