@@ -15,7 +15,7 @@ $(VENV)/.installed: $(VENV)/bin/activate pyproject.toml constraints.txt
 	touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.installed
-	$(PIP) -e '.[dev]'
+	$(PIP) -e '.[dev,mujoco]'
 	touch $@
 
 train: $(VENV)/.installed

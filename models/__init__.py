@@ -5,13 +5,16 @@ Imports point one way: ``models`` uses ``pitorch`` and never ``train``.
 
 from .controllers import LinearController, RotationController, TanhController
 from .forward import LinearForwardModel
+from .gym import GymWorld, MissingExtraError
 from .worlds import ChainWorld, LinearWorld
 
 __all__ = [
     "ChainWorld",
+    "GymWorld",
     "LinearController",
     "LinearForwardModel",
     "LinearWorld",
+    "MissingExtraError",
     "RotationController",
     "TanhController",
 ]

@@ -57,16 +57,20 @@ def test_each_experiment_end_to_end(name, tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "done" and summary["env_steps_per_second"] > 0
     assert summary["config"] == config and summary["claims"]
+    # a physics engine has no true T, V, D: no closed-form true PI and no response error there; and the PI of
+    # the model's linearization exists only while that is stable (not logged otherwise, never NaN)
+    required = [t for t in TAGS if name != "swimmer" or t not in ("info/pi_true", "model/response_error",
+                                                                  "info/pi_model")]
     for vdir in variant_dirs(run_dir):
         tags = event_tags(vdir)
-        for tag in TAGS:
+        for tag in required:
             assert tag in tags["scalars"], (vdir, tag)
         assert "controller/C" in tags["histograms"]
         assert any(t.startswith("figures/phase_portrait") for t in tags["images"])
         assert (vdir / "checkpoint.pt").exists()
         rows = [json.loads(line) for line in (vdir / "metrics.jsonl").read_text().splitlines()]
         assert rows[-1]["step"] == 40
-    for tag in ("info/pi_true", "info/pi_model", "controller/spectral_radius"):
+    for tag in ("controller/spectral_radius",) + (("info/pi_true", "info/pi_model") if name != "swimmer" else ()):
         key = tag if tag in summary["scalars"] else next(k for k in summary["scalars"] if k.endswith("/" + tag))
         assert math.isfinite(float(summary["scalars"][key]))
 
@@ -204,3 +208,27 @@ def test_run_dirs_are_unique(tmp_path):
     b = make_run_dir(tmp_path, "sweep", 1)
     assert a != b and a.exists() and b.exists()
     shutil.rmtree(a)
+
+
+@pytest.mark.slow
+def test_tanh_chain_pi_estimate_rises(tmp_path):
+    """TiPI on the ChainWorld at its default budget: the sampled PI of the sensor stream rises during the run
+    and ends above that of the initial controller held fixed."""
+    run_train("--experiment", "tanh-chain", "--logdir", str(tmp_path), "--no-progress",
+              "--set", "variants=tipi,initial")
+    run_dir = only_run_dir(tmp_path)
+    rows = _metrics(run_dir / "tipi")
+    early = next(r["info/pi_estimate"] for r in rows if r["step"] >= 300)
+    final = float(rows[-1]["info/pi_estimate"])
+    assert final > early + 1.0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert final > float(summary["variants"]["initial"]["info/pi_estimate"])
+    assert all(c["holds"] for c in summary["claims"])
+
+
+def test_swimmer_summary_has_distance(tmp_path):
+    pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
+    run_train("--experiment", "swimmer", "--logdir", str(tmp_path), *TINY, "--set", "variants=tipi,random")
+    summary = json.loads((only_run_dir(tmp_path) / "summary.json").read_text())
+    assert set(summary["distance"]) == {"tipi", "random"}
+    assert all(math.isfinite(float(x)) for x in summary["distance"].values())

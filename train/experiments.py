@@ -14,12 +14,20 @@ from dataclasses import dataclass, field
 import torch
 
 import pitorch
-from models import LinearController, LinearForwardModel, LinearWorld, RotationController
+from models import (
+    ChainWorld,
+    GymWorld,
+    LinearController,
+    LinearForwardModel,
+    LinearWorld,
+    RotationController,
+    TanhController,
+)
 from pitorch import oscillator as osc
-from pitorch.optim import HebbianPI, PullbackGradient
+from pitorch.optim import HebbianPI, PullbackGradient, TiPI
 
 from .config import BaseConfig, ConfigError, doc
-from .loop import GradientRule, HebbianRule, Setup
+from .loop import GradientRule, HebbianRule, LinearizedPIRule, Setup, TiPIRule
 
 __all__ = ["Experiment", "EXPERIMENTS", "Claim"]
 
@@ -497,6 +505,158 @@ def claims_landscape(cfg, results):
     return out
 
 
+# ---- nonlinear loops: tanh controllers, TiPI ---------------------------------------------------------------
+
+class _FixedRule:
+    """No learning: the baselines (the initial controller, a fixed random controller)."""
+
+    def step(self, s, a, s_next):
+        return {}
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+
+@dataclass
+class TanhConfig(BaseConfig):
+    """Shared fields of the tanh experiments: TanhController a = tanh(C s + h), LinearForwardModel, TiPI."""
+
+    steps: int = doc(3000, "total loop steps", lambda x: x > 0)
+    batch: int = doc(16, "parallel worlds (robots) sharing one controller", lambda x: x > 0)
+    warmup: int = doc(20, "steps of model learning before the controller learns", lambda x: x >= 0)
+    c0: float = doc(1.0, "initial controller C0 = c0 * 1 (h0 = 0)")
+    random_gain: float = doc(1.0, "the random baseline's C has i.i.d. N(0, (gain^2) / n) entries", lambda x: x > 0)
+    lr: float = doc(0.1, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1)))", lambda x: x >= 0)
+    tau: int = doc(2, "TiPI's window tau >= 2", lambda x: x >= 2)
+    metric: bool = doc(True, "TiPI's 1/g'^2 metric")
+    lin_lr: float = doc(0.002, "learning rate of the linearized-PI rule (PullbackGradient)", lambda x: x > 0)
+    lin_damping: float = doc(0.01, "damping of the linearized-PI objective", lambda x: x >= 0)
+    model_sgd: bool = doc(False, "learn the forward model with TiPI's SGD (A += eps xi a^T) instead of RLS")
+    lr_schedule: str = doc("constant", "controller learning-rate schedule", choices=("constant", "cosine"))
+    max_delta: float = doc(1.0, "guard: largest accepted change of the linearized model loop per step",
+                           lambda x: x > 0)
+    forgetting: float = doc(0.99, "RLS forgetting factor (a short memory: the loop changes as it organizes)",
+                            lambda x: 0 < x <= 1)
+    actuator_noise: float = doc(0.0, "actuator noise variance", lambda x: x >= 0)
+    variants: str = doc("tipi,linearized,initial,random",
+                        "comma-separated subset of tipi, linearized (the generic alternative), initial "
+                        "(C0 fixed), random (a fixed random C)")
+
+
+@dataclass
+class ChainConfig(TanhConfig):
+    """TanhController + LinearForwardModel + TiPI on the ChainWorld ring (sensors x_i <- k x_i + (1 - k) a_i +
+    q x_{i+1} + noise)."""
+
+    n: int = doc(6, "ring size (sensors = motors)", lambda x: x >= 2)
+    inertia: float = doc(0.5, "k, the inertia of each sensor", lambda x: 0 <= x < 1)
+    coupling: float = doc(-0.3, "q, the pull of the neighbour (negative: the alternating mode is slowest)")
+    noise: float = doc(0.05, "standard deviation of each sensor's noise", lambda x: x > 0)
+
+
+@dataclass
+class SwimmerConfig(TanhConfig):
+    """TanhController + LinearForwardModel + TiPI on MuJoCo Swimmer-v5 (gymnasium vector envs), sensors the
+    two joint angles (optionally with their velocities)."""
+
+    steps: int = doc(3000, "total loop steps (each a Swimmer step of 4 MuJoCo frames)", lambda x: x > 0)
+    batch: int = doc(4, "parallel Swimmer environments", lambda x: x > 0)
+    dtype: str = doc("float64", "float64 or float32", choices=("float64", "float32"))
+    velocities: bool = doc(False, "add the two joint velocities to the sensors")
+    max_episode_steps: int = doc(100000, "episode length before gymnasium resets a Swimmer", lambda x: x > 0)
+    c0: float = doc(1.0, "initial controller C0 = c0 * 1 (h0 = 0)")
+    lr: float = doc(1.0, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1)))", lambda x: x >= 0)
+    actuator_noise: float = doc(0.05, "actuator noise variance: MuJoCo has no sensor noise, and without any "
+                                      "noise a saturated posture carries no information to climb",
+                                lambda x: x >= 0)
+
+
+def _tanh_variants(cfg):
+    return [(v, {"rule": v}) for v in (x for x, _ in _choose(cfg, ("tipi", "linearized", "initial", "random")))]
+
+
+def _tanh_setup(cfg, variant, g, world, n, m):
+    dtype = _dtype(cfg)
+    if variant["rule"] == "random":
+        gen = torch.Generator().manual_seed(cfg.seed + 1000)
+        C0 = cfg.random_gain / math.sqrt(n) * torch.randn(m, n, dtype=dtype, generator=gen)
+    else:
+        C0 = cfg.c0 * torch.eye(m, n, dtype=dtype)
+    controller = TanhController(C0, D2=_D2(cfg, m), generator=g)
+    model = LinearForwardModel(n, m, estimator="sgd" if cfg.model_sgd else cfg.estimator, forgetting=cfg.forgetting,
+                               lr=cfg.model_lr, noise_rate=cfg.noise_rate, dtype=dtype)
+    if variant["rule"] == "tipi":
+        rule = TiPIRule(TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric))
+    elif variant["rule"] == "linearized":
+        opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
+                               response=lambda: model.A * _mean_gprime(controller, world.state).unsqueeze(0),
+                               regularization=1e-6)
+        rule = LinearizedPIRule(opt, controller, model, damping=cfg.lin_damping, **_guard(cfg, opt))
+    else:
+        rule = _FixedRule()
+    return controller, model, rule
+
+
+def _mean_gprime(controller, s):
+    with torch.no_grad():
+        return controller.derivative(s.to(controller.C.dtype)).mean(0)
+
+
+def build_chain(cfg, variant, g):
+    world = ChainWorld(cfg.n, batch=cfg.batch, generator=g, inertia=cfg.inertia, coupling=cfg.coupling,
+                       noise=cfg.noise)
+    controller, model, rule = _tanh_setup(cfg, variant, g, world, cfg.n, cfg.n)
+    return Setup(world, controller, model, rule, g,
+                 figures=lambda loop: {"figures/phase_portrait": phase_portrait(loop)})
+
+
+def build_swimmer(cfg, variant, g):
+    world = GymWorld("Swimmer-v5", batch=cfg.batch, seed=cfg.seed, velocities=cfg.velocities,
+                     env_kwargs={"max_episode_steps": cfg.max_episode_steps})
+    controller, model, rule = _tanh_setup(cfg, variant, g, world, world.n_sensors, world.n_motors)
+    return Setup(world, controller, model, rule, g,
+                 figures=lambda loop: {"figures/phase_portrait": phase_portrait(loop)})
+
+
+def _num(x) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _tanh_claims(cfg, results, distance: bool):
+    out = []
+    results = {v: {k: _num(x) for k, x in r.items()} for v, r in results.items()}
+    keys = ["info/pi_estimate", "sensors/dominant_frequency"] + (["world/distance"] if distance else [])
+    table = {v: {k: results[v].get(k) for k in keys} for v in results}
+    fmt = "; ".join(f"{v}: " + ", ".join(f"{k.split('/')[-1]} = {x:.4g}" if x is not None else f"{k}: -"
+                                          for k, x in vals.items()) for v, vals in table.items())
+    if "tipi" in results:
+        tipi = results["tipi"].get("info/pi_estimate", float("nan"))
+        others = {v: results[v].get("info/pi_estimate", float("nan")) for v in ("initial", "random") if v in results}
+        out.append(Claim("TiPI raises the predictive information of the sensor stream above that of the initial "
+                         "and of a fixed random controller (Martius, Der, Ay 2013)", fmt,
+                         all(tipi > x for x in others.values())))
+    if "linearized" in results and "tipi" in results:
+        lin = results["linearized"].get("info/pi_estimate", float("nan"))
+        out.append(Claim("the generic linearized-PI rule organizes the loop too (compare with TiPI)",
+                         f"pi_estimate: linearized {lin:.4g} vs tipi {results['tipi'].get('info/pi_estimate'):.4g}",
+                         lin > results.get("initial", {}).get("info/pi_estimate", -math.inf)))
+    return out
+
+
+def claims_chain(cfg, results):
+    return _tanh_claims(cfg, results, distance=False)
+
+
+def claims_swimmer(cfg, results):
+    return _tanh_claims(cfg, results, distance=True)
+
+
 EXPERIMENTS: dict[str, Experiment] = {
     e.name: e for e in [
         Experiment("sweep", "frequency sweep: random world, anisotropic noise, phi -> pi/2 (period 4)",
@@ -512,5 +672,9 @@ EXPERIMENTS: dict[str, Experiment] = {
                    LandscapeConfig, None, claims_landscape, run=run_landscape),
         Experiment("stationary", "the damped full-matrix rule converging to R R^T = gamma 1 (Eq. 39, 40)",
                    StationaryConfig, build_stationary, claims_stationary),
+        Experiment("tanh-chain", "tanh controller + learned model + TiPI on the ChainWorld ring (vs linearized "
+                   "PI rule, initial and random controllers)", ChainConfig, build_chain, claims_chain, _tanh_variants),
+        Experiment("swimmer", "tanh controller + learned model + TiPI on MuJoCo Swimmer-v5 (needs the mujoco "
+                   "extra)", SwimmerConfig, build_swimmer, claims_swimmer, _tanh_variants),
     ]
 }

@@ -23,10 +23,12 @@ from pitorch.estimators import OnlineGaussianPI
 from .checkpoint import checkpoint_path, load, save_atomic
 from .logging import RunLogger
 
+SPECTRUM_STEPS = 256
 STOP = threading.Event()
 """Set by the CLI's SIGINT/SIGTERM handler: the loop stops at the next step boundary after a checkpoint."""
 
-__all__ = ["STOP", "Rule", "GradientRule", "HebbianRule", "Setup", "Loop", "WorldDivergedError", "diagnostics"]
+__all__ = ["STOP", "Rule", "GradientRule", "HebbianRule", "TiPIRule", "LinearizedPIRule", "linearized_loop",
+           "Setup", "Loop", "WorldDivergedError", "diagnostics"]
 
 
 class WorldDivergedError(RuntimeError):
@@ -142,6 +144,75 @@ class HebbianRule(_GuardedRule):
         return None
 
 
+class TiPIRule:
+    """The TiPI rule (Martius, Der, Ay 2013; DESIGN.md) driving a tanh controller: :class:`pitorch.optim.TiPI`
+    is fed the sensor batch s_t the controller acted on. TiPI clips its own steps, so no guard is added."""
+
+    def __init__(self, optimizer):
+        self.optimizer = optimizer
+
+    def step(self, s, a, s_next) -> dict[str, int]:
+        self.optimizer.step(s)
+        return {}
+
+    def state_dict(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
+def linearized_loop(controller, model, s: torch.Tensor) -> torch.Tensor:
+    r"""R_b = Â diag(g′(z_b)) C + Ŝ at the states s_b (B, n), z = C s + h, g′ = 1 − tanh²: (B, n, n).
+
+    The tanh loop's linear response at each state (the nonlinear counterpart of Eq. 10), differentiable in
+    the controller's C and h."""
+    z = s @ controller.C.mT + controller.h
+    gp = 1 - torch.tanh(z) ** 2
+    return model.S + (model.A * gp.unsqueeze(-2)) @ controller.C
+
+
+class LinearizedPIRule(_GuardedRule):
+    r"""The generic alternative to TiPI from the linear machinery: ascent on the mean over recent states of
+    K(R_b) = I(R_b, D̂) − damping tr Σ(R_b), R_b the loop linearized at state b (:func:`linearized_loop`),
+    differentiated by autograd in C and h through the Lyapunov solve, and stepped with
+    :class:`pitorch.optim.PullbackGradient` whose response is the effective motor response Â diag(⟨g′⟩).
+
+    States whose linearization has spectral radius ≥ ``max_radius`` (the PI of Eq. 18 does not exist there)
+    are left out of the mean; a step with none left is skipped (``guard/unstable_model``).
+    """
+
+    def __init__(self, optimizer, controller, model, *, damping: float = 0.01, window: int = 4, **guard):
+        super().__init__(optimizer, controller, model, **guard)
+        self.damping, self.window = damping, window
+        self.recent: list[torch.Tensor] = []
+
+    def _acceptable(self, R_before) -> bool:
+        return True  # the PI is evaluated only where the linearization is stable; TiPI-like steps are small
+
+    def _update(self, s, a, s_next):
+        self.recent = (self.recent + [s.detach()])[-self.window:]
+        states = torch.cat(self.recent, 0)
+        self.optimizer.zero_grad()
+        R = linearized_loop(self.controller, self.model, states)
+        with torch.no_grad():
+            keep = pitorch.spectral_radius(R) < self.max_radius
+        if not bool(keep.any()):
+            return {"guard/unstable_model": 1}
+        K = pitorch.pi_objective(R[keep], self.model.D, damping=self.damping)
+        (-K.mean()).backward()
+        self.optimizer.step()
+        return None
+
+    def state_dict(self) -> dict:
+        return super().state_dict() | {"recent": [x.cpu() for x in self.recent]}
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        device = self.model.D.device
+        self.recent = [x.to(device) for x in state["recent"]]
+
+
 @dataclass
 class Setup:
     """The pieces of one run. ``extra_scalars(loop)`` may add experiment-specific scalars at log steps;
@@ -170,10 +241,19 @@ def _pi_or_nan(R, D) -> float:
         return float("nan")
 
 
-@torch.no_grad()
-def diagnostics(world, controller, model) -> dict[str, float]:
-    """The contract scalars for the current controller (one host synchronisation point)."""
+def effective_gain(controller, s: torch.Tensor | None) -> torch.Tensor:
+    """C for a linear controller; diag(⟨g′(C s + h)⟩) C, the batch-mean linearization, for a tanh controller."""
     C = controller.C.detach()
+    if s is not None and hasattr(controller, "derivative"):
+        C = controller.derivative(s).mean(0).unsqueeze(-1) * C
+    return C
+
+
+@torch.no_grad()
+def diagnostics(world, controller, model, s: torch.Tensor | None = None) -> dict[str, float]:
+    """The contract scalars for the current controller (one host synchronisation point). For a tanh
+    controller the loop is linearized at the current states (batch-mean gain g′)."""
+    C = effective_gain(controller, s)
     out: dict[str, float] = {}
     R_model = model.closed_loop(C)
     out["info/pi_model"] = _pi_or_nan(R_model, model.D)
@@ -189,6 +269,8 @@ def diagnostics(world, controller, model) -> dict[str, float]:
     out["controller/normality"] = torch.linalg.matrix_norm(R @ R.mT - R.mT @ R).item()
     if R.shape[-1] >= 2:
         out["controller/phi"] = _dominant_angle(R)
+    # a PI that does not exist (the loop, or its linearization, has spectral radius >= 1) is not logged
+    out = {k: v for k, v in out.items() if math.isfinite(v)}
     if hasattr(controller, "phi") and hasattr(controller, "c"):
         out["controller/angle"] = controller.phi.item()
         out["controller/c"] = controller.c.item()
@@ -213,6 +295,7 @@ class Loop:
         device = setup.model.D.device
         self.pi_estimate = OnlineGaussianPI(n, tau=1, decay=cfg.pi_decay, dtype=dtype, device=device)
         self.phase = torch.zeros(0, n, dtype=dtype, device=device)
+        self.recent = torch.zeros(0, min(setup.world.batch, 8), n, dtype=dtype, device=device)
         self.trajectory: list[dict[str, float]] = []
         self.guards: dict[str, int] = {}
         self.err_sum = torch.zeros((), dtype=dtype, device=device)
@@ -234,6 +317,7 @@ class Loop:
             "generator": su.generator.get_state(),
             "pi_estimate": self.pi_estimate.state_dict(),
             "phase": self.phase.cpu(),
+            "recent": self.recent.cpu(),
             "trajectory": list(self.trajectory),
             "guards": dict(self.guards),
             "err_sum": self.err_sum.cpu(),
@@ -251,6 +335,7 @@ class Loop:
         su.generator.set_state(state["generator"])
         self.pi_estimate.load_state_dict(state["pi_estimate"])
         self.phase = state["phase"].to(device)
+        self.recent = state["recent"].to(device)
         self.trajectory = list(state["trajectory"])
         self.guards = dict(state["guards"])
         self.err_sum = state["err_sum"].to(device)
@@ -262,11 +347,28 @@ class Loop:
     def resume(self) -> None:
         self.load_state_dict(load(checkpoint_path(self.run_dir)))
 
+    def dominant_frequency(self) -> float | None:
+        """Frequency (cycles per step, in (0, ½]) of the largest peak of the sensors' power spectrum over the
+        last SPECTRUM_STEPS steps (Hann window, mean removed, summed over sensors and up to 8 worlds)."""
+        x = self.recent
+        if x.shape[0] < SPECTRUM_STEPS // 2:
+            return None
+        x = x - x.mean(0)
+        w = torch.hann_window(x.shape[0], periodic=False, dtype=x.dtype, device=x.device)
+        power = torch.fft.rfft(x * w[:, None, None], dim=0).abs().pow(2).sum((1, 2))
+        k = int(power[1:].argmax()) + 1
+        return k / x.shape[0]
+
     # -- the loop ---------------------------------------------------------------------------------------
 
     def _log(self, logger: RunLogger) -> None:
         su = self.setup
-        values = diagnostics(su.world, su.controller, su.model)
+        values = diagnostics(su.world, su.controller, su.model, su.world.state)
+        freq = self.dominant_frequency()
+        if freq is not None:
+            values["sensors/dominant_frequency"] = freq
+        if hasattr(su.world, "distance"):
+            values["world/distance"] = float(su.world.distance.mean())
         values["info/pi_estimate"] = self.pi_estimate.value().item()
         if self.err_count:
             values["model/prediction_error"] = (self.err_sum / self.err_count).item()
@@ -312,17 +414,24 @@ class Loop:
                         f"the world returned a non-finite sensor value at step {self.step + 1}: "
                         f"s[{bad[0]}] = {s_next[bad[0]].tolist()} (the last good state is checkpointed in "
                         f"{checkpoint_path(self.run_dir)})")
-                xi = su.model.learn(s, a, s_next)
-                self.err_sum += (xi * xi).sum(-1).mean()
-                self.err_count += 1
+                done = getattr(su.world, "done", None)
+                if done is not None and done.any():   # reset copies: no transition to learn from
+                    keep = torch.as_tensor(~done, device=s.device)
+                    xi = su.model.learn(s[keep], a[keep], s_next[keep]) if bool(keep.any()) else s_next[:0]
+                else:
+                    xi = su.model.learn(s, a, s_next)
+                if xi.shape[0]:
+                    self.err_sum += (xi * xi).sum(-1).mean()
+                    self.err_count += 1
                 self.pi_estimate.update(s_next)
                 if self.step >= cfg.warmup:
                     for k, v in su.rule.step(s, a, s_next).items():
                         self.guards[k] = self.guards.get(k, 0) + v
                 s = s_next
                 self.step += 1
-                rows = 500
-                self.phase = torch.cat([self.phase[-(rows - 1):], s[:1].detach()], 0)
+                self.phase = torch.cat([self.phase[-499:], s[:1].detach()], 0)
+                self.recent = torch.cat([self.recent[-(SPECTRUM_STEPS - 1):],
+                                         s[None, :self.recent.shape[1]].detach()], 0)
                 if self.step % cfg.log_every == 0 or self.step == total_steps:
                     self._log(logger)
                     bar.update(self.step - bar.n)

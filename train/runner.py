@@ -86,6 +86,8 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
             logger.hparams({k: v for k, v in to_dict(cfg).items()} | {"variant": name or exp.name}, final)
         finally:
             logger.close()
+            if hasattr(setup.world, "close"):
+                setup.world.close()
         loop_seconds += loop.loop_seconds
         env_steps += loop.steps_run * cfg.batch
         if status != "done":
@@ -102,6 +104,9 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
     else:
         summary["scalars"] = {f"{v}/{k}": x for v, r in results.items() for k, x in r.items()}
         summary["variants"] = results
+    distance = {v: r["world/distance"] for v, r in results.items() if "world/distance" in r}
+    if distance:
+        summary["distance"] = distance[variants[0][0]] if len(variants) == 1 else distance
     if status == "done":
         claims = exp.claims(cfg, results)
         summary["claims"] = [{"claim": c.claim, "measured": c.measured, "holds": c.holds} for c in claims]
