@@ -13,7 +13,9 @@ this reduces to −½ ln|1 − R Rᵀ| (Eq. 25, :func:`isotropic_pi`).
 
 Numerics: Σ_{τ|0} is accumulated as the finite sum (P ← R P Rᵀ + D, τ − 1 times) rather than as the
 difference Σ − R^τ Σ R^τᵀ, which cancels catastrophically near the stability boundary (for τ = 1 it is D
-itself). Log-determinants come from Cholesky factors.
+itself). The ratio of determinants is evaluated as ½ ln|1 + G Gᵀ| with G = L_c⁻¹ R^τ L (Cholesky factors
+Σ_{τ|0} = L_c L_cᵀ, Σ = L Lᵀ), which follows from Σ = Σ_{τ|0} + R^τ Σ R^τᵀ: every eigenvalue of 1 + G Gᵀ is
+≥ 1, so the result is ≥ 0 in floating point too and small PIs keep their relative precision.
 """
 
 from __future__ import annotations
@@ -33,13 +35,6 @@ def _check_tau(tau) -> int:
     return tau
 
 
-def _logdet_spd(X: torch.Tensor, name: str) -> torch.Tensor:
-    L, info = torch.linalg.cholesky_ex(X)
-    if bool((info != 0).any()):
-        raise ValueError(f"{name} is not positive definite (numerically singular); the PI is not finite")
-    return 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-
-
 def conditional_covariance(R, D, tau: int = 1) -> torch.Tensor:
     r"""Σ_{t+τ|t} = Σ_{k=0}^{τ−1} R^k D R^kᵀ, the covariance of s_{t+τ} given s_t (Eq. 12)."""
     tau = _check_tau(tau)
@@ -51,13 +46,28 @@ def conditional_covariance(R, D, tau: int = 1) -> torch.Tensor:
     return P
 
 
+def _cholesky(X: torch.Tensor, name: str) -> torch.Tensor:
+    L, info = torch.linalg.cholesky_ex(X)
+    if bool((info != 0).any()):
+        raise ValueError(f"{name} is not positive definite (numerically singular); the PI is not finite")
+    return L
+
+
 def _pi_and_sigma(R, D, tau: int, method: str):
     tau = _check_tau(tau)
     Sigma = lyapunov(R, D, method=method)
-    R = as_matrix(R, "R").to(Sigma.dtype)
+    R = as_matrix(R, "R").to(Sigma.dtype).expand_as(Sigma)
     D = as_matrix(D, "D").to(Sigma.dtype)
-    cond = conditional_covariance(R, D, tau)
-    pi = 0.5 * (_logdet_spd(Sigma, "Sigma") - _logdet_spd(cond.expand_as(Sigma), "Sigma_t+tau|t"))
+    cond = conditional_covariance(R, D, tau).expand_as(Sigma)
+    # |Σ| / |Σ_c| = |1 + G Gᵀ| with Σ_c = L_c L_cᵀ, Σ = L L ᵀ, G = L_c⁻¹ R^τ L (since Σ = Σ_c + R^τ Σ R^τᵀ):
+    # a log-determinant of a matrix whose eigenvalues are all >= 1, so the PI is >= 0 in rounding too and
+    # keeps its relative precision when it is small (no difference of two large log-determinants).
+    L_c = _cholesky(cond, "Sigma_t+tau|t")
+    L = _cholesky(Sigma, "Sigma")
+    G = torch.linalg.solve_triangular(L_c, torch.linalg.matrix_power(R, tau) @ L, upper=False)
+    n = Sigma.shape[-1]
+    M = torch.eye(n, dtype=Sigma.dtype, device=Sigma.device) + G @ G.mT
+    pi = torch.log(torch.diagonal(_cholesky(M, "1 + G G^T"), dim1=-2, dim2=-1)).sum(-1)
     return pi, Sigma
 
 
@@ -110,6 +120,9 @@ def pi_objective(R, D, damping: float = 0.0, tau: int = 1, *, method: str = "aut
 
 def _sym_sqrt_and_invsqrt(S: torch.Tensor):
     lam, Q = torch.linalg.eigh(S)
+    if not bool((lam > 0).all()):
+        raise ValueError(f"Sigma is numerically singular (smallest eigenvalue {lam.min().item():.3g}): its "
+                         f"square root and the whitened operator do not exist in this precision")
     r = lam.sqrt()
     return (Q * r.unsqueeze(-2)) @ Q.mT, (Q / r.unsqueeze(-2)) @ Q.mT
 

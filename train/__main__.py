@@ -101,6 +101,7 @@ def main(argv=None) -> int:
             cfg = apply_overrides(cfg, parse_set(args.set))
             cfg = apply_overrides(cfg, cli)
             exp.variants(cfg)  # validates variant selections
+            exp.check_requirements()
             resolve_device(cfg.device)
             run_dir = make_run_dir(args.logdir, name, cfg.seed)
     except ConfigError as exc:

@@ -53,6 +53,18 @@ class Experiment:
     claims: Callable
     variants: Callable = field(default=lambda cfg: [("", {})])
     run: Callable | None = None   # a custom runner (no loop), e.g. the landscape
+    requires: tuple = ()          # (module, pip extra) pairs checked before a run starts
+
+    def check_requirements(self) -> None:
+        import importlib
+
+        for module, extra in self.requires:
+            try:
+                importlib.import_module(module)
+            except ImportError:
+                raise ConfigError(f"experiment {self.name!r} needs the Python module {module!r}, which is not "
+                                  f"installed: install the optional extra with "
+                                  f"pip install 'pitorch[{extra}]'") from None
 
 
 def _dtype(cfg) -> torch.dtype:
@@ -675,6 +687,7 @@ EXPERIMENTS: dict[str, Experiment] = {
         Experiment("tanh-chain", "tanh controller + learned model + TiPI on the ChainWorld ring (vs linearized "
                    "PI rule, initial and random controllers)", ChainConfig, build_chain, claims_chain, _tanh_variants),
         Experiment("swimmer", "tanh controller + learned model + TiPI on MuJoCo Swimmer-v5 (needs the mujoco "
-                   "extra)", SwimmerConfig, build_swimmer, claims_swimmer, _tanh_variants),
+                   "extra)", SwimmerConfig, build_swimmer, claims_swimmer, _tanh_variants,
+                   requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco"))),
     ]
 }

@@ -24,6 +24,8 @@ from .checkpoint import checkpoint_path, load, save_atomic
 from .logging import RunLogger
 
 SPECTRUM_STEPS = 256
+CHECKPOINT_SECONDS = 30.0
+"""A checkpoint is written after the first step, every ``checkpoint_every`` steps, and at least this often."""
 STOP = threading.Event()
 """Set by the CLI's SIGINT/SIGTERM handler: the loop stops at the next step boundary after a checkpoint."""
 
@@ -378,6 +380,11 @@ class Loop:
             values[k] = float(v)
         if su.extra_scalars is not None:
             values.update(su.extra_scalars(self))
+        bad = [k for k, v in values.items() if not math.isfinite(v)]
+        if bad:   # e.g. a PI estimate of +inf for an exactly linear sensor relation: never logged as a value
+            self.guards["guard/nonfinite_scalars"] = self.guards.get("guard/nonfinite_scalars", 0) + len(bad)
+            values = {k: v for k, v in values.items() if k not in bad}
+            values["guard/nonfinite_scalars"] = float(self.guards["guard/nonfinite_scalars"])
         logger.scalars(self.step, values)
         self.trajectory.append({"step": self.step, **{k: v for k, v in values.items()
                                                       if isinstance(v, float) and math.isfinite(v)}})
@@ -395,7 +402,7 @@ class Loop:
         s = su.world.state
         bar = tqdm(total=total_steps, initial=self.step, disable=not self.progress, desc=self.run_dir.name,
                    dynamic_ncols=True, leave=False)
-        t0 = time.perf_counter()
+        t0 = last_save = time.perf_counter()
         start_step = self.step
         status = "done"
         try:
@@ -435,9 +442,12 @@ class Loop:
                 if self.step % cfg.log_every == 0 or self.step == total_steps:
                     self._log(logger)
                     bar.update(self.step - bar.n)
-                if self.step % cfg.checkpoint_every == 0 and self.step < total_steps:
+                due = self.step % cfg.checkpoint_every == 0 or self.step == start_step + 1 or \
+                    time.perf_counter() - last_save > CHECKPOINT_SECONDS
+                if due and self.step < total_steps:
                     logger.flush()      # the logs up to the checkpoint are on disk before it is
                     self.save()
+                    last_save = time.perf_counter()
         finally:
             self.loop_seconds += time.perf_counter() - t0
             self.steps_run += self.step - start_step

@@ -1,0 +1,243 @@
+"""Reliability: extreme and random inputs give a finite correct result or a documented error (never a silent
+NaN); divergence is guarded; a diverging world stops with a clear error after a checkpoint; missing extras
+are named; SIGTERM stops cleanly."""
+
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import random_spd, random_stable
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
+import pitorch
+from pitorch.optim import HebbianPI, PullbackGradient
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCUMENTED = (pitorch.UnstableDynamicsError, ValueError)
+
+
+@st.composite
+def loops(draw):
+    """Random and extreme linear loops: n = 1 … 5, spectral radius up to 0.9999 (and beyond 1), D from well
+    conditioned to nearly singular, float32 and float64, optional batch dimension."""
+    n = draw(st.integers(1, 5))
+    rho = draw(st.sampled_from([0.0, 0.1, 0.5, 0.9, 0.99, 0.999, 0.9999, 1.0, 1.0001, 2.0]))
+    cond = draw(st.sampled_from([1.0, 10.0, 1e4, 1e8, 1e12]))
+    seed = draw(st.integers(0, 2**16))
+    normal = draw(st.booleans())
+    dtype = draw(st.sampled_from([torch.float64, torch.float32]))
+    batch = draw(st.sampled_from([(), (1,), (3,)]))
+    R = random_stable(n, max(rho, 1e-12), seed, normal=normal) if rho > 0 else np.zeros((n, n))
+    D = random_spd(n, seed + 1, cond=cond)
+    R = torch.tensor(R, dtype=dtype).expand(*batch, n, n)
+    D = torch.tensor(D, dtype=dtype)
+    return R, D, draw(st.integers(1, 4))
+
+
+def _finite(x):
+    return bool(torch.isfinite(x).all())
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(loops())
+def test_pi_is_finite_or_a_documented_error(case):
+    R, D, tau = case
+    try:
+        pi = pitorch.predictive_information(R, D, tau=tau)
+    except DOCUMENTED:
+        return
+    assert _finite(pi) and bool((pi >= -1e-3).all()), pi     # the PI is a mutual information: >= 0
+    if R.dtype == torch.float64 and pitorch.spectral_radius(R).max() < 0.99:
+        ref = pitorch.predictive_information(R, D, tau=tau, method="kronecker") if R.shape[-1] <= 8 else pi
+        torch.testing.assert_close(pi, ref, rtol=1e-6, atol=1e-8)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(loops())
+def test_lyapunov_solution_has_a_small_residual_or_raises(case):
+    R, D, _ = case
+    try:
+        S = pitorch.lyapunov(R, D)
+    except DOCUMENTED:
+        assume(False)
+        return
+    assert _finite(S)
+    residual = S - R @ S @ R.mT - D
+    scale = S.abs().amax() + D.abs().amax()
+    tol = 1e-9 if R.dtype == torch.float64 else 1e-3
+    assert (residual.abs().amax() / scale).item() < tol
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(loops())
+def test_gradients_are_finite_or_the_forward_raises(case):
+    R, D, tau = case
+    R = R.detach().clone().requires_grad_()
+    try:
+        K = pitorch.pi_objective(R, D, damping=0.01, tau=tau).sum()
+    except DOCUMENTED:
+        return
+    K.backward()
+    assert _finite(R.grad)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(loops())
+def test_whitened_operator_finite_or_raises(case):
+    R, D, tau = case
+    try:
+        W = pitorch.whitened_operator(R, D, tau=tau)
+    except DOCUMENTED:
+        return
+    assert _finite(W)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 4), st.sampled_from([1.0, 1e-6, 1e-12, 0.0]), st.sampled_from([torch.float64, torch.float32]),
+       st.integers(1, 3))
+def test_pullback_with_near_singular_V(n, smallest, dtype, batch):
+    """A near-singular V either gives a finite step or the documented SingularMetricError; never NaN."""
+    V = torch.diag(torch.tensor([1.0] * (n - 1) + [smallest], dtype=dtype))
+    C = torch.nn.Parameter(torch.zeros(n, n, dtype=dtype))
+    C.grad = torch.ones(n, n, dtype=dtype)
+    opt = PullbackGradient([C], lr=0.1, response=V)
+    try:
+        opt.step()
+    except ValueError as exc:
+        assert "singular" in str(exc)
+        return
+    assert _finite(C)
+    s = torch.randn(batch, n, dtype=dtype)
+    heb = HebbianPI([C], lr=0.1, response=V)
+    try:
+        heb.step(s)
+    except (ValueError, RuntimeError) as exc:  # torch.linalg.solve reports an exactly singular V
+        assert "singular" in str(exc).lower()
+        return
+    assert _finite(C)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_nonfinite_inputs_are_named(bad):
+    R = torch.tensor([[0.5, bad], [0.0, 0.5]], dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"R must be finite, found .* at index \(0, 1\)"):
+        pitorch.predictive_information(R, torch.eye(2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="s must be finite"):
+        HebbianPI([torch.nn.Parameter(torch.zeros(2, 2))], response=torch.eye(2)).step(
+            torch.tensor([[0.0, bad]]))
+
+
+def test_estimators_reject_nonfinite_samples():
+    x = torch.randn(100, 2, dtype=torch.float64)
+    x[10, 1] = float("nan")
+    for f in (pitorch.gaussian_pi, pitorch.ksg_pi):
+        with pytest.raises(ValueError, match="finite"):
+            f(x)
+
+
+# ---- the loop ---------------------------------------------------------------------------------------------
+
+def run_train(*args, check=True):
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.run([sys.executable, "-m", "train", *args], cwd=ROOT, capture_output=True, text=True,
+                          env=env, check=check, timeout=600)
+
+
+def test_undamped_stationary_stays_finite_under_the_guard(tmp_path):
+    """`stationary --set damping=0`: the PI grows towards the stability boundary; the guard keeps every
+    logged value finite and reports itself under guard/..."""
+    import json
+
+    run_train("--experiment", "stationary", "--set", "damping=0", "--steps", "800", "--no-progress",
+              "--logdir", str(tmp_path))
+    run_dir = next(tmp_path.iterdir())
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    for row in rows:
+        for k, v in row.items():
+            assert isinstance(v, (int, float)) and math.isfinite(v), (row["step"], k, v)
+    last = rows[-1]
+    assert last["controller/spectral_radius"] < 1
+    assert last.get("guard/shrunk", 0) + last.get("guard/rejected", 0) > 0
+    assert last["info/pi_true"] > 3.0   # beyond the damped fixed point (2.41): the PI climbs towards the boundary
+
+
+class _NaNWorld(torch.nn.Module):
+    """A LinearWorld that returns NaN from its 25th step on."""
+
+    def __init__(self, inner, at):
+        super().__init__()
+        self.inner, self.at, self.t = inner, at, 0
+        self.batch = inner.batch
+
+    def __getattr__(self, name):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(self.inner, name)
+
+    def reset(self):
+        return self.inner.reset()
+
+    def step(self, a):
+        self.t += 1
+        s = self.inner.step(a)
+        return s * float("nan") if self.t >= self.at else s
+
+
+def test_diverging_world_stops_with_step_and_values_after_a_checkpoint(tmp_path):
+    from train.checkpoint import load
+    from train.config import apply_overrides
+    from train.experiments import EXPERIMENTS
+    from train.logging import RunLogger
+    from train.loop import Loop, WorldDivergedError
+
+    exp = EXPERIMENTS["consistency"]
+    cfg = apply_overrides(exp.config(), {"steps": 100, "batch": 4, "warmup": 5})
+    setup = exp.build(cfg, {"rule": "pullback"}, torch.Generator().manual_seed(0))
+    setup.world = _NaNWorld(setup.world, at=25)
+    loop = Loop(setup, tmp_path, cfg, progress=False)
+    logger = RunLogger(tmp_path)
+    with pytest.raises(WorldDivergedError, match=r"non-finite sensor value at step 25: s\[0\] = \[nan"):
+        loop.run(100, logger)
+    logger.close()
+    state = load(tmp_path / "checkpoint.pt")
+    assert state["step"] == 24 and bool(torch.isfinite(state["world"]["inner.state"]).all())
+
+
+def test_missing_extra_exits_2_naming_it(monkeypatch, capsys, tmp_path):
+    from train.__main__ import main
+
+    monkeypatch.setitem(sys.modules, "mujoco", None)
+    assert main(["--experiment", "swimmer", "--logdir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "pip install 'pitorch[mujoco]'" in err
+    assert not any(tmp_path.iterdir())
+
+
+def test_sigterm_stops_cleanly_after_a_checkpoint(tmp_path):
+    import time
+
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "train", "--experiment", "hebbian", "--steps", "100000",
+                             "--no-progress", "--logdir", str(tmp_path)], cwd=ROOT, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    t0 = time.time()
+    while time.time() - t0 < 60 and not list(tmp_path.glob("*/checkpoint.pt")):
+        time.sleep(0.05)
+    assert list(tmp_path.glob("*/checkpoint.pt")), "no checkpoint within the first seconds"
+    assert time.time() - t0 < 30
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err
+    assert "continue with: python -m train --resume" in out
+    run_dir = next(tmp_path.iterdir())
+    import json
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "interrupted"
