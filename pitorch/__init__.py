@@ -8,7 +8,14 @@ logging: see ``models`` and ``train`` for those.
 from . import metrics, optim, oscillator, rules
 from ._checks import UnstableDynamicsError, spectral_radius
 from .estimators import OnlineGaussianPI, gaussian_pi, ksg_pi
-from .info import conditional_covariance, isotropic_pi, pi_objective, predictive_information, whitened_operator
+from .info import (
+    conditional_covariance,
+    isotropic_pi,
+    pi_objective,
+    predictive_information,
+    time_local_pi,
+    whitened_operator,
+)
 from .lyapunov import lyapunov
 from .oscillator import rotation
 
@@ -28,6 +35,7 @@ __all__ = [
     "rotation",
     "rules",
     "spectral_radius",
+    "time_local_pi",
     "whitened_operator",
 ]
 

@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import as_matrix
+from ._checks import as_matrix, check_finite, check_spd, spectral_radius
 from .lyapunov import lyapunov
 
 __all__ = ["predictive_information", "whitened_operator", "pi_objective", "isotropic_pi",
-           "conditional_covariance"]
+           "conditional_covariance", "time_local_pi"]
 
 
 def _check_tau(tau) -> int:
@@ -44,6 +44,42 @@ def conditional_covariance(R, D, tau: int = 1) -> torch.Tensor:
     for _ in range(tau - 1):
         P = R @ P @ R.mT + D
     return P
+
+
+def time_local_pi(R, D, tau: int = 2) -> torch.Tensor:
+    r"""The time-local PI I(S_t; S_{t−1} | S_{t−τ}) = ½ ln|Σ_{τ|0}| − ½ ln|D| of s_{t+1} = R s_t + ξ (nats).
+
+    Σ_{τ|0} = Σ_{k<τ} R^k D R^kᵀ is the covariance of s_t given s_{t−τ} (Eq. 12); the loop is Markov, so given
+    s_{t−1} the rest of the past adds nothing and the conditional entropy is ½ ln|D| (Eq. 16). Unlike the
+    stationary PI (Eq. 18) it exists for every R, also for an unstable linearization of a bounded nonlinear
+    loop, and it increases to Eq. 18 as τ → ∞ when ρ(R) < 1. It is the quantity the TiPI rule ascends
+    (Martius, Der, Ay 2013). For τ = 1 it is 0.
+
+    Args:
+        R: (..., n, n), any spectral radius. D: (..., n, n) symmetric positive definite. tau: τ ≥ 1.
+    """
+    tau = _check_tau(tau)
+    R = as_matrix(R, "R")
+    D = as_matrix(D, "D")
+    check_finite(R, "R")
+    check_finite(D, "D")
+    check_spd(D, "D")
+    dtype = torch.promote_types(R.dtype, D.dtype)
+    R, D = R.to(dtype), D.to(dtype)
+    # ½ ln|D⁻¹ Σ_τ| = ½ ln|1 + Σ_{1≤k<τ} (L⁻¹R^k L)(L⁻¹R^k L)ᵀ| with D = L Lᵀ: all eigenvalues ≥ 1
+    L = _cholesky(D, "D")
+    n = R.shape[-1]
+    eye = torch.eye(n, dtype=dtype, device=R.device)
+    M = eye.expand(torch.broadcast_shapes(R.shape, D.shape))
+    Rk = eye
+    for _ in range(tau - 1):
+        Rk = R @ Rk
+        G = torch.linalg.solve_triangular(L, Rk @ L, upper=False)
+        M = M + G @ G.mT
+    if not bool(torch.isfinite(M).all()):
+        raise ValueError(f"the time-local PI over tau = {tau} steps overflows for this R (spectral radius "
+                         f"{spectral_radius(R).max().item():.4g}): use a smaller tau")
+    return torch.log(torch.diagonal(_cholesky(M, "1 + sum G G^T"), dim1=-2, dim2=-1)).sum(-1)
 
 
 def _cholesky(X: torch.Tensor, name: str) -> torch.Tensor:

@@ -179,3 +179,28 @@ def test_invariance_under_regular_transformations(case):
     D2 = 0.5 * (D2 + D2.T)
     pi2 = pitorch.predictive_information(torch.tensor(R2), torch.tensor(D2), tau=tau).item()
     assert pi2 == pytest.approx(pi, rel=1e-7, abs=1e-9)
+
+
+@pytest.mark.parametrize("name", ["paper_random_world_c0.9_m0.8_phi_pi/2", "non_normal", "random_n5"])
+@pytest.mark.parametrize("tau", [1, 2, 3, 6])
+def test_time_local_pi(name, tau):
+    """I(S_t; S_t−1 | S_t−τ) = ½ ln|Σ_{τ|0}| − ½ ln|D| (Eq. 12, 16), 0 for τ = 1, → Eq. 18 as τ → ∞."""
+    R, D = CASES[name]
+    cond = sum(np.linalg.matrix_power(R, k) @ D @ np.linalg.matrix_power(R, k).T for k in range(tau))
+    expect = 0.5 * (np.linalg.slogdet(cond)[1] - np.linalg.slogdet(D)[1])
+    got = pitorch.time_local_pi(torch.tensor(R), torch.tensor(D), tau).item()
+    assert got == pytest.approx(expect, rel=1e-10, abs=1e-12)
+    far = pitorch.time_local_pi(torch.tensor(R), torch.tensor(D), 400).item()
+    assert far == pytest.approx(numpy_pi(R, D), rel=1e-8)
+
+
+def test_time_local_pi_exists_for_unstable_R_and_is_differentiable():
+    R = torch.tensor([[1.2, 0.3], [-0.4, 0.9]], dtype=torch.float64, requires_grad=True)
+    D = torch.diag(torch.tensor([0.5, 1.5], dtype=torch.float64))
+    with pytest.raises(pitorch.UnstableDynamicsError):
+        pitorch.predictive_information(R, D)
+    v = pitorch.time_local_pi(R, D, 3)
+    assert torch.isfinite(v) and v.item() > 0
+    assert torch.autograd.gradcheck(lambda R: pitorch.time_local_pi(R, D, 3), (R,))
+    with pytest.raises(ValueError, match="overflows"):
+        pitorch.time_local_pi(torch.tensor([[1e100]], dtype=torch.float64), torch.eye(1, dtype=torch.float64), 5)

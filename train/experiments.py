@@ -544,8 +544,8 @@ class TanhConfig(BaseConfig):
     lr: float = doc(0.1, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1)))", lambda x: x >= 0)
     tau: int = doc(2, "TiPI's window tau >= 2", lambda x: x >= 2)
     metric: bool = doc(True, "TiPI's 1/g'^2 metric")
-    lin_lr: float = doc(0.002, "learning rate of the linearized-PI rule (PullbackGradient)", lambda x: x > 0)
-    lin_damping: float = doc(0.01, "damping of the linearized-PI objective", lambda x: x >= 0)
+    lin_lr: float = doc(0.001, "learning rate of the linearized time-local PI rule (PullbackGradient; its steps "
+                               "are clipped like TiPI's)", lambda x: x > 0)
     model_sgd: bool = doc(False, "learn the forward model with TiPI's SGD (A += eps xi a^T) instead of RLS")
     lr_schedule: str = doc("constant", "controller learning-rate schedule", choices=("constant", "cosine"))
     max_delta: float = doc(1.0, "guard: largest accepted change of the linearized model loop per step",
@@ -605,8 +605,8 @@ def _tanh_setup(cfg, variant, g, world, n, m):
     elif variant["rule"] == "linearized":
         opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
                                response=lambda: model.A * _mean_gprime(controller, world.state).unsqueeze(0),
-                               regularization=1e-6)
-        rule = LinearizedPIRule(opt, controller, model, damping=cfg.lin_damping, **_guard(cfg, opt))
+                               regularization=1e-3)
+        rule = LinearizedPIRule(opt, controller, model, tau=cfg.tau, **_guard(cfg, opt))
     else:
         rule = _FixedRule()
     return controller, model, rule

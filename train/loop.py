@@ -175,35 +175,38 @@ def linearized_loop(controller, model, s: torch.Tensor) -> torch.Tensor:
 
 
 class LinearizedPIRule(_GuardedRule):
-    r"""The generic alternative to TiPI from the linear machinery: ascent on the mean over recent states of
-    K(R_b) = I(R_b, D̂) − damping tr Σ(R_b), R_b the loop linearized at state b (:func:`linearized_loop`),
-    differentiated by autograd in C and h through the Lyapunov solve, and stepped with
-    :class:`pitorch.optim.PullbackGradient` whose response is the effective motor response Â diag(⟨g′⟩).
+    r"""The generic alternative to TiPI from the linear machinery: ascent on the mean over recent states of the
+    time-local PI of the loop linearized at each state, ½ ln|Σ_{τ|0}(R_b, D̂)| − ½ ln|D̂|
+    (:func:`pitorch.time_local_pi`), R_b = Â diag(g′(z_b)) C + Ŝ (:func:`linearized_loop`), differentiated by
+    autograd in C and h, stepped with :class:`pitorch.optim.PullbackGradient` whose response is the effective
+    motor response Â diag(⟨g′⟩) (its (VᵀV)⁻¹ is TiPI's 1/g′² metric when Â = 1).
 
-    States whose linearization has spectral radius ≥ ``max_radius`` (the PI of Eq. 18 does not exist there)
-    are left out of the mean; a step with none left is skipped (``guard/unstable_model``).
+    The stationary PI (Eq. 18) would not do: it does not exist where the linearization is unstable, which is
+    exactly where a bounded tanh loop oscillates. The steps are clipped elementwise like TiPI's (±``clip_C``
+    for C, ±``clip_h`` for h), so that the comparison with TiPI is one of directions.
     """
 
-    def __init__(self, optimizer, controller, model, *, damping: float = 0.01, window: int = 4, **guard):
+    def __init__(self, optimizer, controller, model, *, tau: int = 2, window: int = 4, clip_C: float = 0.015,
+                 clip_h: float = 0.05, **guard):
         super().__init__(optimizer, controller, model, **guard)
-        self.damping, self.window = damping, window
+        self.tau, self.window, self.clip_C, self.clip_h = tau, window, clip_C, clip_h
         self.recent: list[torch.Tensor] = []
 
     def _acceptable(self, R_before) -> bool:
-        return True  # the PI is evaluated only where the linearization is stable; TiPI-like steps are small
+        return True  # the time-local PI exists for every R; the steps are clipped instead
 
     def _update(self, s, a, s_next):
         self.recent = (self.recent + [s.detach()])[-self.window:]
         states = torch.cat(self.recent, 0)
+        C, h = self.controller.C, self.controller.h
+        before = C.detach().clone(), h.detach().clone()
         self.optimizer.zero_grad()
         R = linearized_loop(self.controller, self.model, states)
-        with torch.no_grad():
-            keep = pitorch.spectral_radius(R) < self.max_radius
-        if not bool(keep.any()):
-            return {"guard/unstable_model": 1}
-        K = pitorch.pi_objective(R[keep], self.model.D, damping=self.damping)
-        (-K.mean()).backward()
+        (-pitorch.time_local_pi(R, self.model.D, self.tau).mean()).backward()
         self.optimizer.step()
+        with torch.no_grad():
+            C.copy_(before[0] + (C - before[0]).clamp(-self.clip_C, self.clip_C))
+            h.copy_(before[1] + (h - before[1]).clamp(-self.clip_h, self.clip_h))
         return None
 
     def state_dict(self) -> dict:
