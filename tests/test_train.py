@@ -232,3 +232,11 @@ def test_swimmer_summary_has_distance(tmp_path):
     summary = json.loads((only_run_dir(tmp_path) / "summary.json").read_text())
     assert set(summary["distance"]) == {"tipi", "random"}
     assert all(math.isfinite(float(x)) for x in summary["distance"].values())
+
+
+def test_report_figure(tmp_path):
+    run_train("--experiment", "tanh-chain", "--logdir", str(tmp_path / "runs"), *TINY, "--set", "variants=tipi,initial")
+    run_dir = only_run_dir(tmp_path / "runs")
+    out = subprocess.run([sys.executable, "-m", "train.report", str(run_dir), "--out", str(tmp_path / "r.png")],
+                         cwd=ROOT, capture_output=True, text=True, check=True)
+    assert (tmp_path / "r.png").stat().st_size > 10_000 and "r.png" in out.stdout

@@ -1,8 +1,8 @@
 """``python -m train.report RUN_DIR [--out FILE.png]``: a one-page figure of a finished run for reports.
 
 For every variant of the run: the sampled PI of the sensor stream (``info/pi_estimate``) over the steps, and
-the dominant oscillation frequency; beside them the sensors' phase portrait of the first variant's world 0
-(from its checkpoint). Reads ``metrics.jsonl`` and ``checkpoint.pt``, so it works on any run directory.
+the dominant oscillation frequency; beside them the sensors' phase portrait of world 0 of one variant (TiPI's
+where there is one), from its checkpoint. Reads ``metrics.jsonl`` and ``checkpoint.pt``, so it works on any run directory.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ def _rows(vdir: Path) -> list[dict]:
     return [json.loads(line) for line in (vdir / "metrics.jsonl").read_text().splitlines()]
 
 
-def figure(run_dir: str | Path):
+def figure(run_dir: str | Path, phase_variant: str | None = None):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -41,9 +41,12 @@ def figure(run_dir: str | Path):
     for ax in axes[:2]:
         ax.set_xlabel("step")
         ax.legend(fontsize=7)
-    phase = load(checkpoint_path(vdirs[0]))["phase"].numpy()
+    names = [v.name for v in vdirs]
+    pick = vdirs[names.index(phase_variant)] if phase_variant in names else \
+        vdirs[names.index("tipi")] if "tipi" in names else vdirs[0]
+    phase = load(checkpoint_path(pick))["phase"].numpy()
     axes[2].plot(phase[:, 0], phase[:, 1] if phase.shape[1] > 1 else range(len(phase)), lw=0.6)
-    axes[2].set_title(f"{vdirs[0].name}: sensors 0 and 1 of world 0, last {len(phase)} steps", fontsize=8)
+    axes[2].set_title(f"{pick.name}: sensors 0 and 1 of world 0, last {len(phase)} steps", fontsize=8)
     axes[2].set_xlabel("s_0")
     axes[2].set_ylabel("s_1")
     fig.suptitle(run_dir.name, fontsize=9)
@@ -55,13 +58,14 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m train.report", description=__doc__)
     p.add_argument("run_dir")
     p.add_argument("--out", default=None, help="PNG file (default RUN_DIR/report.png)")
+    p.add_argument("--phase", default=None, help="variant whose phase portrait to draw (default tipi, else the first)")
     args = p.parse_args(argv)
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
         print(f"python -m train.report: error: {args.run_dir!r} is not a run directory", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else run_dir / "report.png"
-    figure(run_dir).savefig(out, dpi=110)
+    figure(run_dir, args.phase).savefig(out, dpi=110)
     print(out)
     return 0
 
