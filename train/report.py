@@ -2,7 +2,8 @@
 
 For every variant of the run: the sampled PI of the sensor stream (``info/pi_estimate``) over the steps, and
 the dominant oscillation frequency; beside them the sensors' phase portrait of world 0 of one variant (TiPI's
-where there is one), from its checkpoint. Reads ``metrics.jsonl`` and ``checkpoint.pt``, so it works on any run directory.
+where there is one), from its checkpoint. Reads ``metrics.jsonl`` and ``checkpoint.pt``, so it works on any
+run directory.
 """
 
 from __future__ import annotations
