@@ -176,7 +176,9 @@ def _rotation_variants(cfg):
     return [(v, {"learn_c": v == "phi+c"}) for v in names]
 
 
-def _build_rotation(cfg, variant, g, world):
+def _build_rotation(cfg, variant, g, world, title: str, mark: float) -> Setup:
+    """The rotation-controller set-up shared by sweep and resonance: C = c U(φ) learning φ (and c), SGD on the
+    model's PI, the landscape figure with the learning trajectory."""
     dtype = _dtype(cfg)
     learn_c = variant["learn_c"]
     controller = RotationController(torch.tensor(cfg.c, dtype=dtype), torch.tensor(cfg.phi0, dtype=dtype),
@@ -187,18 +189,21 @@ def _build_rotation(cfg, variant, g, world):
         groups.append({"params": [controller.c], "lr": cfg.lr_c})
     opt = torch.optim.SGD(groups, lr=cfg.lr)
     rule = GradientRule(opt, controller, model, damping=cfg.damping if learn_c else 0.0, **_guard(cfg, opt))
-    return controller, model, rule
+
+    def figures(loop):
+        return {"figures/landscape": _landscape_figure(loop, world.T, lambda: controller.c.item(), title, mark),
+                "figures/phase_portrait": phase_portrait(loop)}
+
+    return Setup(world, controller, model, rule, g, figures=figures)
+
+
+def _phase_only(loop):
+    return {"figures/phase_portrait": phase_portrait(loop)}
 
 
 def build_sweep(cfg, variant, g):
-    world = LinearWorld.random(2, m=cfg.m, sigma2=cfg.sigma2, batch=cfg.batch, generator=g)
-    world = world.to(_dtype(cfg))
-    controller, model, rule = _build_rotation(cfg, variant, g, world)
-    figs = lambda loop: {  # noqa: E731
-        "figures/landscape": _landscape_figure(loop, world.T, lambda: controller.c.item(),
-                                               "frequency sweep (random world)", math.pi / 2),
-        "figures/phase_portrait": phase_portrait(loop)}
-    return Setup(world, controller, model, rule, g, figures=figs)
+    world = LinearWorld.random(2, m=cfg.m, sigma2=cfg.sigma2, batch=cfg.batch, generator=g).to(_dtype(cfg))
+    return _build_rotation(cfg, variant, g, world, "frequency sweep (random world)", math.pi / 2)
 
 
 def claims_sweep(cfg, results):
@@ -244,13 +249,7 @@ class ResonanceConfig(BaseConfig):
 
 def build_resonance(cfg, variant, g):
     world = LinearWorld.oscillator(cfg.w, cfg.omega, m=cfg.m, sigma2=cfg.sigma2, batch=cfg.batch, generator=g)
-    world = world.to(_dtype(cfg))
-    controller, model, rule = _build_rotation(cfg, variant, g, world)
-    figs = lambda loop: {  # noqa: E731
-        "figures/landscape": _landscape_figure(loop, world.T, lambda: controller.c.item(),
-                                               "resonance (oscillator world)", cfg.omega),
-        "figures/phase_portrait": phase_portrait(loop)}
-    return Setup(world, controller, model, rule, g, figures=figs)
+    return _build_rotation(cfg, variant, g, world.to(_dtype(cfg)), "resonance (oscillator world)", cfg.omega)
 
 
 def claims_resonance(cfg, results):
@@ -310,7 +309,7 @@ def build_consistency(cfg, variant, g):
         opt = torch.optim.SGD([controller.C], lr=cfg.lr)
     rule = GradientRule(opt, controller, model, damping=cfg.damping, **_guard(cfg, opt))
     return Setup(world, controller, model, rule, g,
-                 figures=lambda loop: {"figures/phase_portrait": phase_portrait(loop)})
+                 figures=_phase_only)
 
 
 def claims_consistency(cfg, results):
@@ -360,7 +359,7 @@ def build_hebbian(cfg, variant, g):
         return {"controller/fixed_point_error": torch.linalg.matrix_norm(R @ R.mT - target).item()}
 
     return Setup(world, controller, model, rule, g, extra_scalars=extra,
-                 figures=lambda loop: {"figures/phase_portrait": phase_portrait(loop)})
+                 figures=_phase_only)
 
 
 def claims_hebbian(cfg, results):
@@ -412,7 +411,7 @@ def build_stationary(cfg, variant, g):
         return {"controller/fixed_point_error": torch.linalg.matrix_norm(R @ R.mT - target).item()}
 
     return Setup(world, controller, model, rule, g, extra_scalars=extra,
-                 figures=lambda loop: {"figures/phase_portrait": phase_portrait(loop)})
+                 figures=_phase_only)
 
 
 def claims_stationary(cfg, results):
@@ -622,7 +621,7 @@ def build_chain(cfg, variant, g):
                        noise=cfg.noise)
     controller, model, rule = _tanh_setup(cfg, variant, g, world, cfg.n, cfg.n)
     return Setup(world, controller, model, rule, g,
-                 figures=lambda loop: {"figures/phase_portrait": phase_portrait(loop)})
+                 figures=_phase_only)
 
 
 def build_swimmer(cfg, variant, g):
@@ -630,7 +629,7 @@ def build_swimmer(cfg, variant, g):
                      env_kwargs={"max_episode_steps": cfg.max_episode_steps})
     controller, model, rule = _tanh_setup(cfg, variant, g, world, world.n_sensors, world.n_motors)
     return Setup(world, controller, model, rule, g,
-                 figures=lambda loop: {"figures/phase_portrait": phase_portrait(loop)})
+                 figures=_phase_only)
 
 
 def _num(x) -> float:
