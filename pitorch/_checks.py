@@ -39,7 +39,7 @@ def as_matrix(x, name: str, *, square: bool = True, min_dim: int = 2) -> torch.T
             x = torch.as_tensor(x, dtype=torch.float64)
         except (TypeError, ValueError, RuntimeError) as exc:
             raise ValueError(f"{name} must be a tensor or array of floats, got {type(x).__name__}") from exc
-    if not x.is_floating_point():
+    if x.dtype not in (torch.float32, torch.float64):
         raise ValueError(f"{name} must have a floating dtype (float32 or float64), got {x.dtype}")
     if x.ndim < min_dim:
         raise ValueError(f"{name} must have shape (..., n, n) with at least {min_dim} dimensions, got shape "

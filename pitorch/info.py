@@ -13,12 +13,14 @@ this reduces to −½ ln|1 − R Rᵀ| (Eq. 25, :func:`isotropic_pi`).
 
 Numerics: Σ_{τ|0} is accumulated as the finite sum (P ← R P Rᵀ + D, τ − 1 times) rather than as the
 difference Σ − R^τ Σ R^τᵀ, which cancels catastrophically near the stability boundary (for τ = 1 it is D
-itself). The ratio of determinants is evaluated as ½ ln|1 + G Gᵀ| with G = L_c⁻¹ R^τ L (Cholesky factors
-Σ_{τ|0} = L_c L_cᵀ, Σ = L Lᵀ), which follows from Σ = Σ_{τ|0} + R^τ Σ R^τᵀ: every eigenvalue of 1 + G Gᵀ is
-≥ 1, so the result is ≥ 0 in floating point too and small PIs keep their relative precision.
+itself). The ratio of determinants is evaluated as ½ Σ_i log1p(λ_i(G Gᵀ)) with G = L_c⁻¹ R^τ L (Cholesky
+factors Σ_{τ|0} = L_c L_cᵀ, Σ = L Lᵀ), which follows from Σ = Σ_{τ|0} + R^τ Σ R^τᵀ: the result is ≥ 0 in
+floating point too, and small PIs keep their relative precision (no 1 + tiny that rounds away).
 """
 
 from __future__ import annotations
+
+import numbers
 
 import torch
 
@@ -30,9 +32,16 @@ __all__ = ["predictive_information", "whitened_operator", "pi_objective", "isotr
 
 
 def _check_tau(tau) -> int:
-    if isinstance(tau, bool) or not isinstance(tau, int) or tau < 1:
+    if isinstance(tau, bool) or not isinstance(tau, numbers.Integral) or tau < 1:
         raise ValueError(f"tau must be an integer >= 1, got {tau!r}")
-    return tau
+    return int(tau)
+
+
+def _half_log1p(M: torch.Tensor) -> torch.Tensor:
+    """½ ln|1 + M| for symmetric positive semi-definite M, from its eigenvalues with log1p: precise also when
+    every eigenvalue is far below machine epsilon (where 1 + M rounds to 1). The eigenvalue-only backward
+    V diag(ḡ) Vᵀ has no division by eigenvalue gaps, so it is stable at repeated eigenvalues."""
+    return 0.5 * torch.log1p(torch.linalg.eigvalsh(0.5 * (M + M.mT)).clamp_min(0)).sum(-1)
 
 
 def conditional_covariance(R, D, tau: int = 1) -> torch.Tensor:
@@ -70,7 +79,7 @@ def time_local_pi(R, D, tau: int = 2) -> torch.Tensor:
     L = _cholesky(D, "D")
     n = R.shape[-1]
     eye = torch.eye(n, dtype=dtype, device=R.device)
-    M = eye.expand(torch.broadcast_shapes(R.shape, D.shape))
+    M = torch.zeros(torch.broadcast_shapes(R.shape, D.shape), dtype=dtype, device=R.device)
     Rk = eye
     for _ in range(tau - 1):
         Rk = R @ Rk
@@ -79,7 +88,7 @@ def time_local_pi(R, D, tau: int = 2) -> torch.Tensor:
     if not bool(torch.isfinite(M).all()):
         raise ValueError(f"the time-local PI over tau = {tau} steps overflows for this R (spectral radius "
                          f"{spectral_radius(R).max().item():.4g}): use a smaller tau")
-    return torch.log(torch.diagonal(_cholesky(M, "1 + sum G G^T"), dim1=-2, dim2=-1)).sum(-1)
+    return _half_log1p(M)
 
 
 def _cholesky(X: torch.Tensor, name: str) -> torch.Tensor:
@@ -95,16 +104,12 @@ def _pi_and_sigma(R, D, tau: int, method: str):
     R = as_matrix(R, "R").to(Sigma.dtype).expand_as(Sigma)
     D = as_matrix(D, "D").to(Sigma.dtype)
     cond = conditional_covariance(R, D, tau).expand_as(Sigma)
-    # |Σ| / |Σ_c| = |1 + G Gᵀ| with Σ_c = L_c L_cᵀ, Σ = L L ᵀ, G = L_c⁻¹ R^τ L (since Σ = Σ_c + R^τ Σ R^τᵀ):
-    # a log-determinant of a matrix whose eigenvalues are all >= 1, so the PI is >= 0 in rounding too and
-    # keeps its relative precision when it is small (no difference of two large log-determinants).
+    # |Σ| / |Σ_c| = |1 + G Gᵀ| with Σ_c = L_c L_cᵀ, Σ = L Lᵀ, G = L_c⁻¹ R^τ L (since Σ = Σ_c + R^τ Σ R^τᵀ):
+    # ½ Σ_i log1p(λ_i(G Gᵀ)) is >= 0 in rounding too and keeps its relative precision when it is small.
     L_c = _cholesky(cond, "Sigma_t+tau|t")
     L = _cholesky(Sigma, "Sigma")
     G = torch.linalg.solve_triangular(L_c, torch.linalg.matrix_power(R, tau) @ L, upper=False)
-    n = Sigma.shape[-1]
-    M = torch.eye(n, dtype=Sigma.dtype, device=Sigma.device) + G @ G.mT
-    pi = torch.log(torch.diagonal(_cholesky(M, "1 + G G^T"), dim1=-2, dim2=-1)).sum(-1)
-    return pi, Sigma
+    return _half_log1p(G @ G.mT), Sigma
 
 
 def predictive_information(R, D, tau: int = 1, *, method: str = "auto") -> torch.Tensor:
@@ -154,27 +159,46 @@ def pi_objective(R, D, damping: float = 0.0, tau: int = 1, *, method: str = "aut
     return pi - damping * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1)
 
 
-def _sym_sqrt_and_invsqrt(S: torch.Tensor):
-    lam, Q = torch.linalg.eigh(S)
-    if not bool((lam > 0).all()):
-        raise ValueError(f"Sigma is numerically singular (smallest eigenvalue {lam.min().item():.3g}): its "
-                         f"square root and the whitened operator do not exist in this precision")
-    r = lam.sqrt()
-    return (Q * r.unsqueeze(-2)) @ Q.mT, (Q / r.unsqueeze(-2)) @ Q.mT
+class _SymSqrt(torch.autograd.Function):
+    """X = S^½ of a symmetric positive definite S, with the backward of the Sylvester equation X dX + dX X = dS:
+    in the eigenbasis of S, dX_ij = dS_ij / (√λ_i + √λ_j), which is finite at repeated eigenvalues (where the
+    backward of ``eigh`` divides by zero)."""
+
+    @staticmethod
+    def forward(S):
+        lam, Q = torch.linalg.eigh(S)
+        if not bool((lam > 0).all()):
+            raise ValueError(f"Sigma is numerically singular (smallest eigenvalue {lam.min().item():.3g}): its "
+                             f"square root and the whitened operator do not exist in this precision")
+        r = lam.sqrt()
+        return (Q * r.unsqueeze(-2)) @ Q.mT, r, Q
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        _, r, Q = output
+        ctx.save_for_backward(r, Q)
+        ctx.mark_non_differentiable(r, Q)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_X, _grad_r, _grad_Q):
+        r, Q = ctx.saved_tensors
+        G = Q.mT @ grad_X @ Q
+        return Q @ (G / (r.unsqueeze(-1) + r.unsqueeze(-2))) @ Q.mT
 
 
 def whitened_operator(R, D, tau: int = 1, *, method: str = "auto") -> torch.Tensor:
     r"""The pre-whitened operator W_τ = Σ^{−½} R^τ Σ^{½} (Eq. 26, 57), with symmetric square roots.
 
-    I(S_{t+τ}; S_t) = −½ ln|1 − W_τ W_τᵀ| (Eq. 56). Σ^{±½} come from a symmetric eigendecomposition, whose
-    derivative is undefined at repeated eigenvalues (isotropic Σ): differentiate
-    :func:`predictive_information` rather than this function.
+    I(S_{t+τ}; S_t) = −½ ln|1 − W_τ W_τᵀ| (Eq. 56). Σ^{½} comes from a symmetric eigendecomposition with its
+    own backward (the Sylvester equation of the square root), so the derivative is finite also at repeated
+    eigenvalues (isotropic Σ); Σ^{−½} is applied as a solve.
     """
     tau = _check_tau(tau)
     Sigma = lyapunov(R, D, method=method)
     R = as_matrix(R, "R").to(Sigma.dtype).expand_as(Sigma)
-    half, inv_half = _sym_sqrt_and_invsqrt(Sigma)
-    return inv_half @ torch.linalg.matrix_power(R, tau) @ half
+    half, _, _ = _SymSqrt.apply(Sigma)
+    return torch.linalg.solve(half, torch.linalg.matrix_power(R, tau) @ half)
 
 
 def isotropic_pi(R) -> torch.Tensor:

@@ -15,7 +15,9 @@ Two solvers, both batched over leading dimensions and on any device:
 
 The backward pass is the adjoint equation, not an unrolled graph: with Ḡ = ∂L/∂Σ solve Λ = Rᵀ Λ R + Ḡ with
 the same solver; then ∂L/∂D = Λ and ∂L/∂R = Λ R Σᵀ + Λᵀ R Σ (= (Λ + Λᵀ) R Σ for symmetric Σ). The backward is
-itself built from differentiable operations, so second derivatives work too.
+itself built from differentiable operations, so second derivatives work too. ``torch.func.grad`` works;
+``vmap``, ``jvp`` and ``jacfwd`` do not (the iteration stops on a data-dependent test and the function has
+no forward-mode rule): batch with leading dimensions instead, which is what the solver is built for.
 """
 
 from __future__ import annotations
@@ -149,13 +151,14 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
     except RuntimeError as exc:
         raise ValueError(f"the batch shapes of R {tuple(R.shape[:-2])} and D {tuple(D.shape[:-2])} "
                          f"do not broadcast") from exc
-    dtype = common_dtype(R, D)
-    R = R.to(dtype).expand(*batch, n, n)
-    D = D.to(dtype).expand(*batch, n, n)
-    if check:
+    if check:   # in the inputs' own dtypes, so that a float32 D is judged by float32 rounding
         check_finite(R, "R")
         check_finite(D, "D")
         check_spd(D, "D")
+    dtype = common_dtype(R, D)
+    R = R.to(dtype).expand(*batch, n, n)
+    D = D.to(dtype)
+    D = (0.5 * (D + D.mT)).expand(*batch, n, n)
     if method == "kronecker":
         if n > KRONECKER_MAX_N:
             raise ValueError(f"method='kronecker' solves an n^2 x n^2 system and is limited to n <= "
@@ -166,16 +169,25 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
         method = "doubling"
     S, converged, _ = _Lyapunov.apply(R, D, method, None)
     if not bool(converged.all()):
-        _raise_if_unstable(spectral_radius(R), converged, max_doubling_steps(R.dtype))
+        _raise_if_unstable(spectral_radius(R), converged, max_doubling_steps(R.dtype), S)
     if not bool(torch.isfinite(S).all()):
-        raise UnstableDynamicsError(spectral_radius(R).max().item())
+        _raise_if_unstable(spectral_radius(R), torch.isfinite(S).all(-1).all(-1), None, S)
     return S
 
 
-def _raise_if_unstable(rho: torch.Tensor, ok: torch.Tensor, steps: int | None = None) -> None:
+def _raise_if_unstable(rho: torch.Tensor, ok: torch.Tensor, steps: int | None = None, S=None) -> None:
     if bool(ok.all()):
         return
     bad = (~ok).nonzero()
     idx = tuple(int(i) for i in bad[0]) if bad.numel() else ()
     value = rho[idx].item() if rho.ndim else rho.item()
+    if value != value:
+        raise ValueError(f"R must be finite, but its batch element {idx} holds NaN or inf")
+    close = steps is not None and value > 1 - 64 / 2.0 ** steps
+    if value < 1 and not close:
+        # stable, yet the series did not converge: ‖R^k‖ grows by many orders before it decays (R far from
+        # normal) and Σ, or the iteration, overflows this precision
+        raise ValueError(f"R has spectral radius {value:.6g} < 1, but its stationary covariance Sigma is not "
+                         f"representable in {rho.dtype if S is None else S.dtype} (the powers R^k grow by many "
+                         f"orders of magnitude before they decay: R is far from normal) at batch index {idx}")
     raise UnstableDynamicsError(value, idx, doubling_steps=steps)

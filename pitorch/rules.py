@@ -33,8 +33,21 @@ __all__ = ["gamma_from_damping", "r_space_gradient", "naive_rule", "consistent_r
 
 
 def gamma_from_damping(damping: float, sigma2: float = 1.0) -> float:
-    """γ = 1 − 2 · damping · σ²: the fixed-point level R Rᵀ = γ 1 (Eq. 39) of ascent on K = I − damping tr Σ."""
-    return 1.0 - 2.0 * damping * sigma2
+    """γ = 1 − 2 · damping · σ²: the fixed-point level R Rᵀ = γ 1 (Eq. 39) of ascent on K = I − damping tr Σ.
+
+    (:class:`pitorch.optim.HebbianPI` counts its damping λ differently: its fixed point is γ = 1 − λσ², so
+    HebbianPI(damping=λ) corresponds to ``pi_objective(damping=λ/2)``.)
+
+    Raises ValueError unless damping ≥ 0, σ² > 0 and γ > 0 (for 2·damping·σ² ≥ 1 there is no fixed point:
+    the damped gradient points to R = 0).
+    """
+    if not damping >= 0 or not sigma2 > 0:
+        raise ValueError(f"damping must be >= 0 and sigma2 > 0, got damping={damping!r}, sigma2={sigma2!r}")
+    gamma = 1.0 - 2.0 * damping * sigma2
+    if not gamma > 0:
+        raise ValueError(f"2 * damping * sigma2 = {2 * damping * sigma2:g} >= 1: the damped rule has no fixed point "
+                         f"R R^T = gamma 1 with gamma > 0")
+    return gamma
 
 
 def _eye_like(R):
@@ -83,8 +96,8 @@ def anisotropic_rule(R, D, V) -> torch.Tensor:
     r"""Eq. 49 as printed: V⁻¹ (1 − R̂R̂ᵀ)⁻¹ R̂ with R̂ = Σ⁻¹ R Σ, the paper's approximation for any R and D.
 
     The derivation before Eq. 49 gives Σ^{−½} (1 − WWᵀ)⁻¹ W Σ^{½}, which equals (1 − R̂Rᵀ)⁻¹ R̂ = D⁻¹ R Σ, not
-    (1 − R̂R̂ᵀ)⁻¹ R̂: see :func:`anisotropic_rule_corrected` and the README. Both drop the dependence of Σ
-    on R; the exact gradient is autograd through :func:`pitorch.pi_objective`.
+    (1 − R̂R̂ᵀ)⁻¹ R̂: see :func:`anisotropic_rule_corrected` and the README (Notes on the paper). Both drop
+    the dependence of Σ on R; the exact gradient is autograd through :func:`pitorch.pi_objective`.
     """
     R = as_matrix(R, "R")
     Sigma = lyapunov(R, D)

@@ -241,3 +241,76 @@ def test_sigterm_stops_cleanly_after_a_checkpoint(tmp_path):
     import json
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "interrupted"
+
+
+# ---- findings of the review (each failed before its fix) ----------------------------------------------------
+
+@pytest.mark.parametrize("scale", [1e-4, 1e-3, 1e-2, 0.1])
+def test_small_pi_keeps_relative_precision_in_float32(scale):
+    """PI ≈ ½ tr(R Rᵀ)/… for tiny R: float32 must not round 1 + tiny to 1 (relative error < 1e-4)."""
+    R64 = scale * torch.tensor([[0.3, -0.5], [0.4, 0.2]], dtype=torch.float64)
+    D64 = torch.diag(torch.tensor([0.5, 1.5], dtype=torch.float64))
+    ref = pitorch.predictive_information(R64, D64).item()
+    got = pitorch.predictive_information(R64.float(), D64.float()).item()
+    assert got == pytest.approx(ref, rel=1e-4)
+    ref_tl = pitorch.time_local_pi(R64, D64, 3).item()
+    assert pitorch.time_local_pi(R64.float(), D64.float(), 3).item() == pytest.approx(ref_tl, rel=1e-4)
+
+
+def test_float32_D_with_float64_R_is_judged_in_float32():
+    g = torch.Generator().manual_seed(0)
+    V = torch.randn(16, 16, generator=g)
+    D = torch.eye(16) + V @ torch.diag(torch.rand(16, generator=g)) @ V.T      # float32, asymmetric by ~1e-7
+    R = 0.5 * torch.eye(16, dtype=torch.float64)
+    S = pitorch.lyapunov(R, D)
+    assert S.dtype == torch.float64 and torch.equal(S, S.mT)
+
+
+def test_whitened_operator_gradient_is_finite_at_isotropic_sigma():
+    R = (0.5 * torch.eye(2, dtype=torch.float64)).requires_grad_()
+    pitorch.whitened_operator(R, torch.eye(2, dtype=torch.float64)).sum().backward()
+    assert bool(torch.isfinite(R.grad).all())
+    X = torch.tensor([[0.4, 0.1], [-0.2, 0.3]], dtype=torch.float64, requires_grad=True)
+    D = torch.tensor([[1.0, 0.3], [0.3, 2.0]], dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda R: pitorch.whitened_operator(R, D, tau=2), (X,))
+
+
+def test_overflow_of_a_stable_but_far_from_normal_R_is_not_called_unstable():
+    R = torch.tensor([[0.5, 1e22], [0.0, 0.5]], dtype=torch.float32)
+    with pytest.raises(ValueError, match="not representable") as info:
+        pitorch.lyapunov(R, torch.eye(2))
+    assert not isinstance(info.value, pitorch.UnstableDynamicsError)
+
+
+def test_dtype_and_integer_edge_cases():
+    with pytest.raises(ValueError, match="float32 or float64"):
+        pitorch.lyapunov(0.5 * torch.eye(2, dtype=torch.float16), torch.eye(2, dtype=torch.float16))
+    R, D = 0.5 * torch.eye(2, dtype=torch.float64), torch.eye(2, dtype=torch.float64)
+    assert pitorch.predictive_information(R, D, tau=np.int64(2)).item() == pytest.approx(
+        pitorch.predictive_information(R, D, tau=2).item())
+    from pitorch.rules import gamma_from_damping
+    with pytest.raises(ValueError, match="no fixed point"):
+        gamma_from_damping(0.6, 1.0)
+    with pytest.raises(ValueError, match="Invalid maximize"):
+        HebbianPI([torch.nn.Parameter(torch.zeros(2, 2))], response=torch.eye(2), maximize="yes")
+
+
+def test_hebbian_damping_on_one_trajectory_is_nearly_unbiased():
+    """The damping term multiplies two half-batch averages: rows from one long trajectory give (nearly) the
+    same mean step as independent samples (the product of two per-row pairs would be biased by P² + tr P·P)."""
+    R = 0.7 * pitorch.rotation(torch.tensor(0.4, dtype=torch.float64))
+    I2 = torch.eye(2, dtype=torch.float64)
+    C = torch.nn.Parameter(R.clone())
+    opt = HebbianPI([C], lr=1.0, response=I2, damping=0.5)
+    g = torch.Generator().manual_seed(0)
+    T = 200_000
+    xi = torch.randn(T, 2, dtype=torch.float64, generator=g)
+    traj = torch.zeros(T, 2, dtype=torch.float64)
+    s = torch.zeros(2, dtype=torch.float64)
+    for t in range(T):  # noqa: B007
+        s = R @ s + xi[t]
+        traj[t] = s
+    Sigma = pitorch.lyapunov(R, I2)
+    exact = (Sigma - 0.5 * Sigma @ Sigma) @ R
+    d = opt.direction(C.detach(), traj, True, 0.5)
+    assert torch.dist(d, exact).item() < 0.05 * exact.norm().item() + 0.05

@@ -28,17 +28,24 @@ class HebbianPI(Optimizer):
     is ε σ² times the consistent rule (Eq. 43), and with ``backprojection=False`` ε σ² times the naive rule
     (Eq. 36, when [VVᵀ, R] = 0). A batch of N samples (the B parallel worlds, or N time steps) is the paper's
     window N: the step's mean does not depend on N and its standard deviation falls as ε/√N, so lr and batch
-    size trade as in any stochastic gradient: N steps of lr/N on single samples ≈ one step of lr on N.
+    size trade as in any stochastic gradient: N steps of lr/N on single samples ≈ one step of lr on N (Eq. 52).
 
     Without damping the rule only grows R (Σ ⪰ D), as the undamped PI gradient does: its fate is the
     stability boundary. ``damping`` λ > 0 adds the sample form of the variance penalty of Eq. 44:
 
     .. math::
-        \Delta C = \varepsilon\, V^{-1}\Big\langle s s^\top - \lambda\, s_b s_b^\top s_{b'} s_{b'}^\top \Big\rangle R,
+        \Delta C = \varepsilon\, V^{-1}\Big(\hat\Sigma - \tfrac{\lambda}{2}(\hat\Sigma_1 \hat\Sigma_2
+                    + \hat\Sigma_2 \hat\Sigma_1)\Big) R,
 
-    where b' ≠ b is another sample of the batch (so that the product estimates Σ² without bias). The mean is
-    ε V⁻¹ Σ (1 − λΣ) R, stationary at Σ = 1/λ, i.e. RRᵀ = (1 − λσ²) 1 for isotropic noise: the fixed point
-    γ = 1 − λσ² of Eq. 39 and 45 (with σ² absorbed in the rates, as the paper does for Eq. 51).
+    where Σ̂ = ⟨s sᵀ⟩ over the batch and Σ̂₁, Σ̂₂ are the same average over its two halves, so that the
+    product of two independent averages estimates Σ² without bias. The mean is ε V⁻¹ Σ (1 − λΣ) R, stationary
+    at Σ = 1/λ, i.e. RRᵀ = 1 − λD (for isotropic noise γ = 1 − λσ², the fixed point of Eq. 39 and 45, with σ²
+    absorbed in the rates as the paper does for Eq. 51). This damping λ corresponds to
+    ``pitorch.pi_objective(damping=λ/2)``, whose fixed point is γ = 1 − 2·damping·σ².
+
+    The rows of a batch should be independent samples of the stationary loop, such as the B parallel worlds
+    of one time step. With time-correlated rows (one trajectory's steps) the undamped mean is still Σ̂ R, but
+    the damping term is biased at the seam between the halves, by about (correlation time)/N.
 
     Args:
         params: the controller matrix C, shape (m, n).
@@ -70,6 +77,8 @@ class HebbianPI(Optimizer):
             raise ValueError(f"Invalid damping: {damping}")
         if not isinstance(backprojection, bool):
             raise ValueError(f"Invalid backprojection flag: {backprojection!r}")
+        if not isinstance(maximize, bool):
+            raise ValueError(f"Invalid maximize flag: {maximize!r}")
         super().__init__(params, dict(lr=lr, damping=float(damping), backprojection=backprojection,
                                       maximize=maximize))
         self.response, self.world = response, world
@@ -97,9 +106,9 @@ class HebbianPI(Optimizer):
         if damping:
             if N < 2:
                 raise ValueError(f"damping > 0 needs at least 2 samples per step, got {N}")
-            partner = s.roll(1, dims=0)                        # b' ≠ b: an independent sample
-            inner = (s * partner).sum(-1, keepdim=True)        # s_bᵀ s_b'
-            M = M - damping * (s * inner).mT @ partner / N     # ⟨s_b (s_bᵀ s_b') s_b'ᵀ⟩ ≈ Σ²
+            a, b = s[: N // 2], s[N // 2:]
+            M1, M2 = a.mT @ a / a.shape[0], b.mT @ b / b.shape[0]   # two independent estimates of Σ
+            M = M - 0.5 * damping * (M1 @ M2 + M2 @ M1)             # their product estimates Σ² without bias
         X = M @ R                                              # ⟨s s̃ᵀ⟩ with s̃ = Rᵀ s
         return backproject(V, X) if backprojection else V.mT @ X
 
