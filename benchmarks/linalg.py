@@ -18,6 +18,8 @@ with W standard normal; float64; τ = 1.
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 import scipy.linalg
 import torch
@@ -80,8 +82,17 @@ def _torch_fns(R: torch.Tensor, D: torch.Tensor, method: str = "auto"):
     return fwd, fwd_bwd
 
 
+def _doubling_steps(R: torch.Tensor, D: torch.Tensor) -> float:
+    """Doubling steps the library's solver takes on this batch (NaN if its internals have changed)."""
+    try:
+        return float(importlib.import_module("pitorch.lyapunov")._doubling(R, D)[1])
+    except Exception:  # noqa: BLE001 (a private helper: only a diagnostic)
+        return float("nan")
+
+
 def pi_vs_scipy(sizes: dict[int, int], *, baseline_max: int = 1024, threads: list[int] | None = None,
-                repeats: int = 5, min_time: float = 0.02, seed: int = 0) -> dict:
+                other_threads_ns: list[int] | None = None, repeats: int = 5, min_time: float = 0.02,
+                seed: int = 0) -> dict:
     """Times per batch (seconds) of pitorch and the SciPy loop, for each n with its batch size B.
 
     Args:
@@ -89,6 +100,7 @@ def pi_vs_scipy(sizes: dict[int, int], *, baseline_max: int = 1024, threads: lis
         baseline_max: the SciPy loop is timed on the first min(B, baseline_max) problems and scaled to B (its
             cost is linear in the number of problems: one Python iteration each).
         threads: torch thread counts to time pitorch at (the first one is the headline); default the current.
+        other_threads_ns: the n at which the thread counts after the first are timed (None: every n).
         repeats, min_time: see :func:`benchmarks.timing.interleaved`.
 
     Returns:
@@ -113,17 +125,26 @@ def pi_vs_scipy(sizes: dict[int, int], *, baseline_max: int = 1024, threads: lis
                "torch": {}}
         scale = B / k
         for i, th in enumerate(threads):
+            if i > 0 and other_threads_ns is not None and n not in other_threads_ns:
+                continue
             fns = {"fwd": fwd, "fwd_bwd": fwd_bwd}
             if i == 0:   # the baseline is timed interleaved with the headline thread count
                 fns |= {"scipy_fwd": lambda a=Rn, b=Dn: scipy_pi(a, b),
                         "scipy_fwd_bwd": lambda a=Rn, b=Dn: scipy_pi_and_grad(a, b)}
-            with num_threads(th):
-                res = interleaved(fns, repeats=repeats, min_time=min_time)
+            with num_threads(th):   # the other thread counts: fewer repeats (they can be very slow under load)
+                res = interleaved(fns, repeats=repeats if i == 0 else max(2, (repeats + 1) // 2), min_time=min_time)
             if i == 0:
                 row["scipy_fwd"] = res["scipy_fwd"].median * scale
                 row["scipy_fwd_bwd"] = res["scipy_fwd_bwd"].median * scale
             row["torch"][str(th)] = {"fwd": res["fwd"].median, "fwd_bwd": res["fwd_bwd"].median,
                                      "raw": {k_: dict(v) for k_, v in res.items()}}
+        # the floor of the doubling solve: 3 batched matmuls per step (S + A S Aᵀ, A²), at the headline threads
+        steps = _doubling_steps(R, D)
+        with num_threads(threads[0]):
+            bmm = interleaved({"bmm": lambda R=R, D=D: R @ D}, repeats=repeats, min_time=min_time)["bmm"].median
+        row["doubling_steps"], row["bmm"] = steps, bmm
+        row["matmul_floor_fwd"] = 3 * steps * bmm
+        row["speedup_ceiling_fwd"] = ratio(row["scipy_fwd"], row["matmul_floor_fwd"])
         head = row["torch"][str(threads[0])]
         row["torch_fwd"], row["torch_fwd_bwd"] = head["fwd"], head["fwd_bwd"]
         row["speedup_fwd"] = ratio(row["scipy_fwd"], row["torch_fwd"])
@@ -136,11 +157,18 @@ def pi_vs_scipy(sizes: dict[int, int], *, baseline_max: int = 1024, threads: lis
     return {"threads": threads, "rho_range": list(RHO_RANGE), "rows": rows}
 
 
-def stability_check(sizes: dict[int, int], *, repeats: int = 5, min_time: float = 0.02, seed: int = 0) -> dict:
-    """Cost of ``pitorch.spectral_radius`` (batched eigvals) and of ``check=True`` relative to the solve."""
+def stability_check(sizes: list[tuple[int, int]], *, repeats: int = 5, min_time: float = 0.02,
+                    seed: int = 0) -> dict:
+    """Cost of ``pitorch.spectral_radius`` (batched eigvals) and of ``check=True`` relative to the solve.
+
+    Args:
+        sizes: (n, B) pairs; B = 1 means a single unbatched (n, n) problem (the training loop's case).
+    """
     rows = []
-    for n, B in sizes.items():
+    for n, B in sizes:
         R, D = random_problems(n, B, seed + n)
+        if B == 1:
+            R, D = R[0], D[0]
         res = interleaved({
             "lyapunov": lambda R=R, D=D: pitorch.lyapunov(R, D),
             "lyapunov_nocheck": lambda R=R, D=D: pitorch.lyapunov(R, D, check=False),

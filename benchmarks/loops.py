@@ -31,10 +31,10 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from .timing import num_threads, ratio
+from .timing import interleaved, num_threads, ratio
 
 __all__ = ["NumpyLinearLoop", "make_config", "torch_pieces", "bare_step", "linear_loop", "loop_configs",
-           "rule_agreement"]
+           "rule_agreement", "rule_breakdown"]
 
 NOISE_FLOOR = 1e-9  # models.forward.NOISE_FLOOR
 
@@ -190,15 +190,70 @@ def bare_step(n: int, B: int, seed: int = 0):
     return step
 
 
-def _time_steps(step, steps: int, repeats: int) -> list[float]:
-    """Seconds per step of ``repeats`` blocks of ``steps`` steps (after the caller's warm-up)."""
-    out = []
-    for _ in range(repeats):
-        t = time.perf_counter()
+class _LoopRunner:
+    """train.loop.Loop, run on for ``k`` more steps per block; timed by the Loop's own ``loop_seconds``."""
+
+    def __init__(self, cfg, seed: int, tmp: str):
+        from train.logging import RunLogger
+        from train.loop import Loop
+
+        self.logger = RunLogger(tmp)
+        self.loop = Loop(torch_pieces(cfg, seed), tmp, cfg, progress=False)
+        self.guards = self.loop.guards
+
+    def warm(self, steps: int):
+        self.loop.run(self.loop.step + steps, self.logger)
+        self.guards = self.loop.guards
+
+    def block(self, k: int) -> float:
+        before = self.loop.loop_seconds
+        self.loop.run(self.loop.step + k, self.logger)
+        self.guards = self.loop.guards
+        return (self.loop.loop_seconds - before) / k
+
+    def close(self):
+        self.logger.close()
+
+
+class _StepRunner:
+    """Anything with a ``step()``: timed with perf_counter around ``k`` calls."""
+
+    def __init__(self, stepper):
+        self.stepper = stepper
+        self.step = stepper if callable(stepper) else stepper.step
+
+    @property
+    def guards(self):
+        return getattr(self.stepper, "guards", None)
+
+    def warm(self, steps: int):
         for _ in range(steps):
-            step()
-        out.append((time.perf_counter() - t) / steps)
-    return out
+            self.step()
+
+    def block(self, k: int) -> float:
+        t = time.perf_counter()
+        for _ in range(k):
+            self.step()
+        return (time.perf_counter() - t) / k
+
+    def close(self):
+        pass
+
+
+def _runner(name: str, cfg, n: int, B: int, seed: int, tmp: str):
+    if name == "loop":
+        return _LoopRunner(cfg, seed, tempfile.mkdtemp(prefix=f"loop{seed}-", dir=tmp))
+    if name in ("pieces", "pieces_unchecked"):
+        return _StepRunner(_PiecesLoop(torch_pieces(cfg, seed, check=name == "pieces"), cfg.warmup))
+    if name == "numpy":
+        return _StepRunner(NumpyLinearLoop(cfg, seed))
+    if name == "bare":
+        return _StepRunner(bare_step(n, B, seed))
+    raise ValueError(f"unknown variant {name!r}")
+
+
+MAX_RESTARTS = 3
+"""A run that fails (the learning can drive a world unstable at B = 1) is restarted with the next seed."""
 
 
 def linear_loop(configs: list[tuple[int, int]], *, steps: int = 200, warmup: int = 100, repeats: int = 5,
@@ -213,81 +268,75 @@ def linear_loop(configs: list[tuple[int, int]], *, steps: int = 200, warmup: int
         warmup: untimed steps first (the model learns; the PI step starts at ``warmup`` too).
         repeats: timed blocks per variant, interleaved across the variants; the median is reported.
         threads: torch threads (None: leave as is).
+
+    A run that raises (at B = 1 the learned model can be wrong enough for the controller to drive the true
+    world unstable) is restarted from scratch with the next seed, up to MAX_RESTARTS times; the errors and
+    the restarts are reported, and a variant that keeps failing gets NaN.
     """
-    from train.logging import RunLogger
-    from train.loop import Loop
-
-    rows = []
-    for n, B in configs:
-        k = steps
-        cfg = make_config(n, B, warmup=warmup)
-        tmp = tempfile.mkdtemp(prefix="pitorch-bench-")
-        runners: dict[str, object] = {}
-        loggers = []
-        with num_threads(threads):
-            try:
-                if "loop" in variants:
-                    loop = Loop(torch_pieces(cfg, seed), tmp, cfg, progress=False)
-                    logger = RunLogger(tmp)
-                    loggers.append(logger)
-                    loop.run(warmup + 10, logger)
-                    target = {"total": warmup + 10}
-
-                    def run_loop(loop=loop, logger=logger, target=target, k=k):
-                        before = loop.loop_seconds
-                        target["total"] += k
-                        loop.run(target["total"], logger)
-                        return loop.loop_seconds - before
-
-                    runners["loop"] = run_loop
-                for name, check in (("pieces", True), ("pieces_unchecked", False)):
-                    if name in variants:
-                        pl = _PiecesLoop(torch_pieces(cfg, seed, check=check), warmup)
-                        for _ in range(warmup + 10):
-                            pl.step()
-                        runners[name] = pl
-                if "numpy" in variants:
-                    nl = NumpyLinearLoop(cfg, seed)
-                    for _ in range(warmup + 10):
-                        nl.step()
-                    runners["numpy"] = nl
-                if "bare" in variants:
-                    bs = bare_step(n, B, seed)
-                    for _ in range(10):
-                        bs()
-                    runners["bare"] = bs
-                samples: dict[str, list[float]] = {name: [] for name in runners}
-                for _ in range(max(1, repeats)):
-                    for name, r in runners.items():
-                        if name == "loop":
-                            samples[name].append(r() / k)
-                        else:
-                            fn = r if callable(r) else r.step
-                            samples[name].extend(_time_steps(fn, k, 1))
-            finally:
-                for lg in loggers:
-                    lg.close()
-                shutil.rmtree(tmp, ignore_errors=True)
-        row = {"n": n, "B": B, "steps_per_block": k, "sec_per_step": {}, "env_steps_per_s": {}, "samples": samples,
-               "guards": {}}
-        for name, v in samples.items():
-            med = float(np.median(v))
-            row["sec_per_step"][name] = med
-            row["env_steps_per_s"][name] = B / med
-        for name, r in runners.items():
-            g = getattr(r, "guards", None)
-            if name == "loop":
-                g = loop.guards
-            if g is not None:
-                row["guards"][name] = dict(g)
-        sps = row["env_steps_per_s"]
-        row["loop_over_bare"] = ratio(sps.get("loop"), sps.get("bare"))
-        row["loop_over_numpy"] = ratio(sps.get("loop"), sps.get("numpy"))
-        row["pieces_over_bare"] = ratio(sps.get("pieces"), sps.get("bare"))
-        row["pieces_over_numpy"] = ratio(sps.get("pieces"), sps.get("numpy"))
-        row["unchecked_gain"] = ratio(sps.get("pieces_unchecked"), sps.get("pieces"))
-        rows.append(row)
+    with num_threads(threads):
+        rows = [_loop_row(n, B, steps, warmup, repeats, variants, seed) for n, B in configs]
     return {"threads": threads if threads is not None else torch.get_num_threads(), "rows": rows}
+
+
+def _loop_row(n: int, B: int, steps: int, warmup: int, repeats: int, variants, seed: int) -> dict:
+    cfg = make_config(n, B, warmup=warmup)
+    tmp = tempfile.mkdtemp(prefix="pitorch-bench-")
+    runners: dict = {}
+    errors: dict[str, list[str]] = {}
+    restarts = dict.fromkeys(variants, 0)
+    samples: dict[str, list[float]] = {}
+
+    def fresh(name):
+        """Build and warm up a run of ``name``; restart on failure. Returns False when it gave up."""
+        while restarts[name] <= MAX_RESTARTS:
+            old = runners.pop(name, None)
+            if old is not None:
+                old.close()
+            try:
+                r = _runner(name, cfg, n, B, seed + restarts[name], tmp)
+                runners[name] = r
+                r.warm(warmup + 10 if name != "bare" else 10)
+                return True
+            except Exception as exc:  # noqa: BLE001 (reported, not hidden)
+                errors.setdefault(name, []).append(f"{type(exc).__name__}: {exc}")
+                restarts[name] += 1
+        return False
+
+    try:
+        for name in variants:
+            if fresh(name):
+                samples[name] = []
+        for _ in range(max(1, repeats)):
+            for name in list(samples):
+                try:
+                    samples[name].append(runners[name].block(steps))
+                except Exception as exc:  # noqa: BLE001
+                    errors.setdefault(name, []).append(f"{type(exc).__name__}: {exc}")
+                    restarts[name] += 1
+                    if not fresh(name):
+                        del samples[name]
+    finally:
+        for r in runners.values():
+            r.close()
+        shutil.rmtree(tmp, ignore_errors=True)
+    row = {"n": n, "B": B, "steps_per_block": steps, "sec_per_step": {}, "env_steps_per_s": {},
+           "samples": samples, "guards": {}, "errors": errors, "restarts": restarts}
+    for name in variants:
+        v = samples.get(name)
+        med = float(np.median(v)) if v else float("nan")
+        row["sec_per_step"][name] = med
+        row["env_steps_per_s"][name] = B / med if v else float("nan")
+        r = runners.get(name)
+        if r is not None and r.guards is not None:
+            row["guards"][name] = dict(r.guards)
+    sps = row["env_steps_per_s"]
+    row["loop_over_bare"] = ratio(sps.get("loop"), sps.get("bare"))
+    row["loop_over_numpy"] = ratio(sps.get("loop"), sps.get("numpy"))
+    row["bare_over_numpy"] = ratio(sps.get("bare"), sps.get("numpy"))
+    row["pieces_over_bare"] = ratio(sps.get("pieces"), sps.get("bare"))
+    row["pieces_over_numpy"] = ratio(sps.get("pieces"), sps.get("numpy"))
+    row["unchecked_gain"] = ratio(sps.get("pieces_unchecked"), sps.get("pieces"))
+    return row
 
 
 def loop_configs(ns=(2, 8), batches=(1, 64, 4096)) -> list[tuple[int, int]]:
@@ -322,3 +371,67 @@ def rule_agreement(n: int = 3, B: int = 64, seed: int = 0) -> dict:
     dC_numpy = nl.C - C0
     return {"n": n, "max_abs_diff": float(np.abs(dC_torch - dC_numpy).max()),
             "max_abs_step": float(np.abs(dC_torch).max()), "numpy_guards": dict(nl.guards)}
+
+
+def rule_breakdown(ns=(2, 8), B: int = 64, *, learn_steps: int = 150, repeats: int = 5, min_time: float = 0.02,
+                   threads: int | None = None, seed: int = 0) -> dict:
+    """Microseconds of one controller update (B-independent: one n × n problem) and of its parts, torch vs NumPy.
+
+    Each timed call restores C first, so every call takes the same step from the same state.
+    """
+    with num_threads(threads):
+        return {"rows": [_rule_row(n, B, learn_steps, repeats, min_time, seed) for n in ns]}
+
+
+def _rule_row(n: int, B: int, learn_steps: int, repeats: int, min_time: float, seed: int) -> dict:
+    cfg = make_config(n, B, warmup=0)
+    su = torch_pieces(cfg, seed)
+    s = su.world.reset()
+    for _ in range(learn_steps):
+        with torch.no_grad():
+            a = su.controller(s)
+            s_next = su.world.step(a)
+        su.model.learn(s, a, s_next)
+        s = s_next
+    rule, C = su.rule, su.controller.C
+    C0 = C.detach().clone()
+    R0 = su.model.closed_loop(C0)
+    nl = NumpyLinearLoop(cfg, seed)
+    nl.C, nl.A = C0.numpy().copy(), su.model.A.numpy().copy()
+    nl.S, nl.b, nl.D = su.model.S.numpy().copy(), su.model.b.numpy().copy(), su.model.D.numpy().copy()
+    nC0 = nl.C.copy()
+
+    def torch_rule():
+        with torch.no_grad():
+            C.copy_(C0)
+        rule.step(s, a, s)
+
+    def objective_fwd():
+        with torch.no_grad():
+            return rule.objective()
+
+    def objective_fwd_bwd():
+        rule.optimizer.zero_grad()
+        (-rule.objective()).backward()
+
+    def optimizer_step():
+        with torch.no_grad():
+            C.copy_(C0)
+        C.grad = torch.zeros_like(C)
+        rule.optimizer.step()
+
+    def guard():
+        return rule._acceptable(R0)
+
+    def numpy_rule():
+        nl.C = nC0
+        nl.rule()
+
+    res = interleaved({"torch_rule": torch_rule, "objective_fwd": objective_fwd,
+                       "objective_fwd_bwd": objective_fwd_bwd, "optimizer_step": optimizer_step, "guard": guard,
+                       "numpy_rule": numpy_rule, "numpy_gradient": nl.gradient}, repeats=repeats, min_time=min_time)
+    with torch.no_grad():
+        C.copy_(C0)
+    row = {"n": n, **{k: v.median for k, v in res.items()}}
+    row["torch_over_numpy"] = ratio(row["torch_rule"], row["numpy_rule"])
+    return row
