@@ -78,9 +78,14 @@ def check_spd(D: torch.Tensor, name: str = "D") -> None:
     if bool((info != 0).any()):
         idx = tuple(int(i) for i in (info != 0).nonzero()[0])
         bad = D.detach()[idx] if idx else D.detach()
-        lam = torch.linalg.eigvalsh(bad).min().item()
+        lam = torch.linalg.eigvalsh(bad)
         where = f" at batch index {idx}" if idx else ""
-        raise ValueError(f"{name} must be positive definite, but its smallest eigenvalue is {lam:.6g}{where}")
+        if bool(lam.min() > 0):
+            raise ValueError(f"{name} must be positive definite, but it is numerically singular (its Cholesky "
+                             f"factorization fails; eigenvalues from {lam.min().item():.3g} to "
+                             f"{lam.max().item():.3g}){where}")
+        raise ValueError(f"{name} must be positive definite, but its smallest eigenvalue is "
+                         f"{lam.min().item():.6g}{where}")
 
 
 def spectral_radius(R: torch.Tensor) -> torch.Tensor:

@@ -98,9 +98,9 @@ def _cholesky(X: torch.Tensor, name: str) -> torch.Tensor:
     return L
 
 
-def _pi_and_sigma(R, D, tau: int, method: str):
+def _pi_and_sigma(R, D, tau: int, method: str, check: bool = True):
     tau = _check_tau(tau)
-    Sigma = lyapunov(R, D, method=method)
+    Sigma = lyapunov(R, D, method=method, check=check)
     R = as_matrix(R, "R").to(Sigma.dtype).expand_as(Sigma)
     D = as_matrix(D, "D").to(Sigma.dtype)
     cond = conditional_covariance(R, D, tau).expand_as(Sigma)
@@ -112,7 +112,7 @@ def _pi_and_sigma(R, D, tau: int, method: str):
     return _half_log1p(G @ G.mT), Sigma
 
 
-def predictive_information(R, D, tau: int = 1, *, method: str = "auto") -> torch.Tensor:
+def predictive_information(R, D, tau: int = 1, *, method: str = "auto", check: bool = True) -> torch.Tensor:
     r"""I(S_{t+τ}; S_t) of the stationary loop s_{t+1} = R s_t + ξ, ξ ~ N(0, D), in nats (Eq. 18, 55).
 
     .. math:: I = \tfrac12 \ln|\Sigma| - \tfrac12 \ln|\Sigma - R^\tau \Sigma R^{\tau\top}|
@@ -122,6 +122,7 @@ def predictive_information(R, D, tau: int = 1, *, method: str = "auto") -> torch
         D: noise covariance (..., n, n), symmetric positive definite, broadcastable against R.
         tau: time lag τ ≥ 1 (default 1, the PI of the Markov sensor process, Eq. 7).
         method: Lyapunov solver, see :func:`pitorch.lyapunov`.
+        check: validate R and D (finite; D symmetric positive definite). The stability check always runs.
 
     Returns:
         Tensor of the broadcast batch shape; differentiable in R and D.
@@ -137,23 +138,24 @@ def predictive_information(R, D, tau: int = 1, *, method: str = "auto") -> torch
         >>> round(pitorch.predictive_information(R, D).item(), 6)  # Eq. 29 at c = 0.9, m = 0.8, φ = π/2
         2.168018
     """
-    return _pi_and_sigma(R, D, tau, method)[0]
+    return _pi_and_sigma(R, D, tau, method, check)[0]
 
 
-def pi_objective(R, D, damping: float = 0.0, tau: int = 1, *, method: str = "auto") -> torch.Tensor:
+def pi_objective(R, D, damping: float = 0.0, tau: int = 1, *, method: str = "auto",
+                 check: bool = True) -> torch.Tensor:
     r"""The damped objective K = I(S_{t+τ}; S_t) − damping · tr Σ (Eq. 37).
 
     With isotropic noise D = σ² 1 and normal R, ascent on K has its fixed point at R Rᵀ = γ 1 with
     γ = 1 − 2 · damping · σ² (Eq. 39, 45; the paper writes γ = 1 − λ/ε with the factor 2 σ² absorbed in λ).
 
     Args:
-        R, D, tau, method: as in :func:`predictive_information`.
+        R, D, tau, method, check: as in :func:`predictive_information`.
         damping: λ ≥ 0, the weight of the variance penalty.
     """
     if isinstance(damping, bool) or not isinstance(damping, (int, float)) or not damping >= 0 \
             or damping != damping or damping == float("inf"):
         raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
-    pi, Sigma = _pi_and_sigma(R, D, tau, method)
+    pi, Sigma = _pi_and_sigma(R, D, tau, method, check)
     if damping == 0:
         return pi
     return pi - damping * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1)

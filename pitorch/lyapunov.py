@@ -12,6 +12,8 @@ Two solvers, both batched over leading dimensions and on any device:
   then of order ε² relative); an element whose A_j does not vanish within :func:`max_doubling_steps` has
   spectral radius ≥ 1 and raises :class:`UnstableDynamicsError`. O(n³) per step, about 16 steps at ρ = 0.999.
 * ``"kronecker"``: vec Σ = (1 − R ⊗ R)⁻¹ vec D, a direct solve of an n² × n² system, O(n⁶): only for small n.
+* ``"closed"`` (the default for n ≤ 2): Cramer's rule on the three unknowns of the symmetric 2 × 2 Σ, with
+  the closed-form 2 × 2 spectral radius as the stability check — 15× the doubling at n = 2, B = 4096.
 
 The backward pass is the adjoint equation, not an unrolled graph: with Ḡ = ∂L/∂Σ solve Λ = Rᵀ Λ R + Ḡ with
 the same solver; then ∂L/∂D = Λ and ∂L/∂R = Λ R Σᵀ + Λᵀ R Σ (= (Λ + Λᵀ) R Σ for symmetric Σ). The backward is
@@ -72,6 +74,30 @@ def _kronecker(R: torch.Tensor, D: torch.Tensor) -> torch.Tensor:
     return vec.reshape(D.shape)
 
 
+def _det3(m):
+    (a, b, c), (d, e, f), (g, h, i) = m
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+
+
+def _closed(R: torch.Tensor, D: torch.Tensor) -> torch.Tensor:
+    """Closed-form solve for n ≤ 2 with D read as symmetric: n = 1, σ = d / (1 − r²); n = 2, the three unknowns
+    (σ11, σ12, σ22) of Σ − R Σ Rᵀ = D by Cramer's rule — elementwise over the batch, no LAPACK call."""
+    if R.shape[-1] == 1:
+        return D / (1 - R * R)
+    a, b, c, d = R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1]
+    y = (D[..., 0, 0], 0.5 * (D[..., 0, 1] + D[..., 1, 0]), D[..., 1, 1])
+    M = [[1 - a * a, -2 * a * b, -b * b],
+         [-a * c, 1 - a * d - b * c, -b * d],
+         [-c * c, -2 * c * d, 1 - d * d]]
+    det = _det3(M)
+    x = []
+    for k in range(3):
+        Mk = [[y[r] if j == k else M[r][j] for j in range(3)] for r in range(3)]
+        x.append(_det3(Mk) / det)
+    s11, s12, s22 = x
+    return torch.stack([torch.stack([s11, s12], -1), torch.stack([s12, s22], -1)], -2)
+
+
 class _Lyapunov(torch.autograd.Function):
     """Σ = R Σ Rᵀ + D with the adjoint backward. Inputs are already validated and broadcast.
 
@@ -81,8 +107,8 @@ class _Lyapunov(torch.autograd.Function):
 
     @staticmethod
     def forward(R, D, method, steps):
-        if method == "kronecker":
-            S = _kronecker(R, D)
+        if method in ("kronecker", "closed"):
+            S = _kronecker(R, D) if method == "kronecker" else _closed(R, D)
             converged = torch.ones(R.shape[:-2], dtype=torch.bool, device=R.device)
             taken = 0
         else:
@@ -100,6 +126,8 @@ class _Lyapunov(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad_sigma, _grad_converged, _grad_taken):
         R, S = ctx.saved_tensors
+        if ctx.method == "closed":   # it reads D as symmetric: its gradient is that of Σ(R, sym D), sym Λ
+            grad_sigma = 0.5 * (grad_sigma + grad_sigma.mT)
         # adjoint equation Λ = Rᵀ Λ R + Ḡ, solved by the same (differentiable) function, same step count
         Lam, _, _ = _Lyapunov.apply(R.mT, grad_sigma, ctx.method, ctx.steps)
         grad_R = grad_D = None
@@ -117,8 +145,9 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
         R: closed-loop operator, shape (..., n, n), spectral radius < 1 (Eq. 10: R = T + V C).
         D: noise covariance, symmetric positive definite, shape (..., n, n) broadcastable against R
             (Eq. 9: D = D1 + V D2 Vᵀ).
-        method: ``"doubling"``, ``"kronecker"`` (n ≤ 8 only) or ``"auto"`` (doubling; the Kronecker solve is
-            kept as an alternative and for cross-checks).
+        method: ``"doubling"``, ``"kronecker"`` (n ≤ 8 only), ``"closed"`` (n ≤ 2: Cramer's rule on the three
+            unknowns of a symmetric 2 × 2 Σ, elementwise over the batch) or ``"auto"`` (closed for n ≤ 2, doubling
+            otherwise; see ``python -m benchmarks`` for the measurement behind the choice).
         check: validate D (symmetric positive definite) and R (finite). The spectral radius is always
             checked: the doubling iteration detects it for free, the Kronecker path computes it.
 
@@ -138,8 +167,8 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
     """
     R = as_matrix(R, "R")
     D = as_matrix(D, "D")
-    if method not in ("auto", "doubling", "kronecker"):
-        raise ValueError(f"method must be 'auto', 'doubling' or 'kronecker', got {method!r}")
+    if method not in ("auto", "doubling", "kronecker", "closed"):
+        raise ValueError(f"method must be 'auto', 'doubling', 'kronecker' or 'closed', got {method!r}")
     n = R.shape[-1]
     if D.shape[-1] != n:
         raise ValueError(f"D must have shape (..., {n}, {n}) to match R of shape {tuple(R.shape)}, "
@@ -159,14 +188,16 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
     R = R.to(dtype).expand(*batch, n, n)
     D = D.to(dtype)
     D = (0.5 * (D + D.mT)).expand(*batch, n, n)
-    if method == "kronecker":
-        if n > KRONECKER_MAX_N:
-            raise ValueError(f"method='kronecker' solves an n^2 x n^2 system and is limited to n <= "
-                             f"{KRONECKER_MAX_N}, got n = {n}; use method='doubling'")
-        rho = spectral_radius(R)
+    if method == "auto":
+        method = "closed" if n <= 2 else "doubling"
+    if method == "closed" and n > 2:
+        raise ValueError(f"method='closed' is for n <= 2, got n = {n}; use method='doubling'")
+    if method == "kronecker" and n > KRONECKER_MAX_N:
+        raise ValueError(f"method='kronecker' solves an n^2 x n^2 system and is limited to n <= "
+                         f"{KRONECKER_MAX_N}, got n = {n}; use method='doubling'")
+    if method in ("kronecker", "closed"):
+        rho = spectral_radius(R)   # closed form for n <= 2, batched eigenvalues otherwise
         _raise_if_unstable(rho, rho < 1)
-    else:
-        method = "doubling"
     S, converged, _ = _Lyapunov.apply(R, D, method, None)
     if not bool(converged.all()):
         _raise_if_unstable(spectral_radius(R), converged, max_doubling_steps(R.dtype), S)

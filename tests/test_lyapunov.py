@@ -42,11 +42,13 @@ def _rel(a, b):
 
 
 @pytest.mark.parametrize("name", list(CASES))
-@pytest.mark.parametrize("method", ["doubling", "kronecker"])
+@pytest.mark.parametrize("method", ["doubling", "kronecker", "closed"])
 def test_matches_scipy_and_residual(name, method):
     R, D = CASES[name]
     if method == "kronecker" and R.shape[0] > pitorch.lyapunov.__globals__["KRONECKER_MAX_N"]:
         pytest.skip("Kronecker solve limited to small n")
+    if method == "closed" and R.shape[0] > 2:
+        pytest.skip("closed form for n <= 2 only")
     S = pitorch.lyapunov(torch.tensor(R), torch.tensor(D), method=method).numpy()
     ref = sl.solve_discrete_lyapunov(R, D)
     residual = S - R @ S @ R.T - D
@@ -141,8 +143,9 @@ def test_unstable_names_batch_element():
     with pytest.raises(pitorch.UnstableDynamicsError, match=r"batch index \(2,\)") as info:
         pitorch.lyapunov(Rs, torch.eye(2, dtype=torch.float64))
     assert info.value.spectral_radius == pytest.approx(1.2)
-    with pytest.raises(pitorch.UnstableDynamicsError):
-        pitorch.lyapunov(Rs, torch.eye(2, dtype=torch.float64), method="kronecker")
+    for method in ("kronecker", "doubling"):
+        with pytest.raises(pitorch.UnstableDynamicsError, match=r"batch index \(2,\)"):
+            pitorch.lyapunov(Rs, torch.eye(2, dtype=torch.float64), method=method)
 
 
 BAD = {
@@ -172,6 +175,21 @@ def test_bad_dtype_and_method():
         pitorch.lyapunov(0.5 * torch.eye(2), torch.eye(2), method="bartels")
     with pytest.raises(ValueError, match="n <= 8"):
         pitorch.lyapunov(0.5 * torch.eye(9), torch.eye(9), method="kronecker")
+    with pytest.raises(ValueError, match="n <= 2"):
+        pitorch.lyapunov(0.5 * torch.eye(3), torch.eye(3), method="closed")
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_closed_form_gradcheck_and_auto_choice(n):
+    g = torch.Generator().manual_seed(5)
+    R = (0.4 * torch.randn(3, n, n, dtype=torch.float64, generator=g)).requires_grad_()
+    X = torch.randn(3, n, n, dtype=torch.float64, generator=g).requires_grad_()
+    f = lambda R, X: pitorch.lyapunov(R, _sym(X), method="closed")  # noqa: E731
+    assert torch.autograd.gradcheck(f, (R, X))
+    assert torch.autograd.gradgradcheck(f, (R, X))
+    a = pitorch.lyapunov(R, _sym(X))                       # auto = closed for n <= 2
+    b = pitorch.lyapunov(R, _sym(X), method="doubling")
+    torch.testing.assert_close(a, b, rtol=1e-12, atol=0)
 
 
 def test_accepts_numpy_and_promotes():

@@ -45,6 +45,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="set any config field (repeatable)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue RUN_DIR from its checkpoint with its own config, up to --steps")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (default 1: the loop's small matrices are fastest single-threaded; "
+                        "see python -m benchmarks)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -73,6 +76,11 @@ def main(argv=None) -> int:
     if args.list:
         _print_list()
         return 0
+    if args.threads < 1:
+        return _fail(f"--threads must be >= 1, got {args.threads}")
+    import torch
+
+    torch.set_num_threads(args.threads)
     cli = {k: v for k, v in (("steps", args.steps), ("seed", args.seed), ("batch", args.batch),
                              ("device", args.device)) if v is not None}
     try:

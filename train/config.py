@@ -45,6 +45,10 @@ class BaseConfig:
     device: str = doc("cpu", "torch device, e.g. cpu or cuda")
     dtype: str = doc("float64", "float64 or float32", choices=("float64", "float32"))
     warmup: int = doc(100, "steps of model learning before the controller starts to learn", _nonneg)
+    update_every: int = doc(1, "take the controller's learning step every k loop steps (1: every step)",
+                            _positive)
+    max_abs_sensor: float = doc(1e8, "stop with an error when a sensor value exceeds this in magnitude (the "
+                                     "world diverged)", _positive)
     log_every: int = doc(10, "log scalars every k steps (the only host synchronisation of the loop)", _positive)
     histogram_every: int = doc(100, "log histograms of C every k steps", _positive)
     checkpoint_every: int = doc(250, "write a checkpoint every k steps (and at the end)", _positive)

@@ -125,15 +125,20 @@ class GradientRule(_GuardedRule):
 
     def objective(self) -> torch.Tensor:
         R = self.model.closed_loop(self.controller.C)
-        return pitorch.pi_objective(R, self.model.D, damping=self.damping, tau=self.tau)
+        # the model's D̂ is symmetric positive definite by construction: skip the input validation (the
+        # stability check still runs); a non-finite value is caught below
+        return pitorch.pi_objective(R, self.model.D, damping=self.damping, tau=self.tau, check=False)
 
     def _update(self, s, a, s_next):
         self.optimizer.zero_grad()
         try:
             loss = -self.objective()
-        except pitorch.UnstableDynamicsError:
+        except (pitorch.UnstableDynamicsError, ValueError):
             return {"guard/unstable_model": 1}
         loss.backward()
+        grads_ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.params)
+        if not (bool(torch.isfinite(loss)) and grads_ok):
+            return {"guard/unstable_model": 1}
         self.optimizer.step()
         return None
 
@@ -416,12 +421,14 @@ class Loop:
                 with torch.no_grad():
                     a = su.controller(s)
                     s_next = su.world.step(a)
-                if not bool(torch.isfinite(s_next).all()):
-                    bad = (~torch.isfinite(s_next)).nonzero()[0].tolist()
+                if not bool((s_next.abs() <= cfg.max_abs_sensor).all()):   # NaN fails this test too
+                    bad = (~(s_next.abs() <= cfg.max_abs_sensor)).nonzero()[0].tolist()
                     su.world.state = s          # the last good state
                     self.save()
+                    what = "a non-finite" if not bool(torch.isfinite(s_next[bad[0]]).all()) else \
+                        f"a diverging (|s| > max_abs_sensor = {cfg.max_abs_sensor:g})"
                     raise WorldDivergedError(
-                        f"the world returned a non-finite sensor value at step {self.step + 1}: "
+                        f"the world returned {what} sensor value at step {self.step + 1}: "
                         f"s[{bad[0]}] = {s_next[bad[0]].tolist()} (the last good state is checkpointed in "
                         f"{checkpoint_path(self.run_dir)})")
                 done = getattr(su.world, "done", None)
@@ -434,7 +441,7 @@ class Loop:
                     self.err_sum += (xi * xi).sum(-1).mean()
                     self.err_count += 1
                 self.pi_estimate.update(s_next)
-                if self.step >= cfg.warmup:
+                if self.step >= cfg.warmup and (self.step - cfg.warmup) % cfg.update_every == 0:
                     for k, v in su.rule.step(s, a, s_next).items():
                         self.guards[k] = self.guards.get(k, 0) + v
                 s = s_next

@@ -70,6 +70,9 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
         setup = exp.build(cfg, options, generator)
         for module in (setup.world, setup.controller, setup.model):
             module.to(device=device, dtype=dtype)
+        for module in (setup.world, setup.model):   # the loop validates what crosses its boundary itself
+            if hasattr(module, "check"):
+                module.check = False
         loop = Loop(setup, vdir, cfg, progress=progress)
         purge = None
         if resume and checkpoint_path(vdir).exists():
