@@ -40,7 +40,15 @@ def _check_tau(tau) -> int:
 def _half_log1p(M: torch.Tensor) -> torch.Tensor:
     """½ ln|1 + M| for symmetric positive semi-definite M, from its eigenvalues with log1p: precise also when
     every eigenvalue is far below machine epsilon (where 1 + M rounds to 1). The eigenvalue-only backward
-    V diag(ḡ) Vᵀ has no division by eigenvalue gaps, so it is stable at repeated eigenvalues."""
+    V diag(ḡ) Vᵀ has no division by eigenvalue gaps, so it is stable at repeated eigenvalues. For n ≤ 2 the
+    same without LAPACK: |1 + M| = 1 + tr M + det M (n = 2), both terms ≥ 0 for M ⪰ 0."""
+    n = M.shape[-1]
+    if n == 1:
+        return 0.5 * torch.log1p(M[..., 0, 0].clamp_min(0))
+    if n == 2:
+        tr = M[..., 0, 0] + M[..., 1, 1]
+        det = M[..., 0, 0] * M[..., 1, 1] - M[..., 0, 1] * M[..., 1, 0]
+        return 0.5 * torch.log1p((tr + det.clamp_min(0)).clamp_min(0))
     return 0.5 * torch.log1p(torch.linalg.eigvalsh(0.5 * (M + M.mT)).clamp_min(0)).sum(-1)
 
 
@@ -106,9 +114,23 @@ def _pi_and_sigma(R, D, tau: int, method: str, check: bool = True):
     cond = conditional_covariance(R, D, tau).expand_as(Sigma)
     # |Σ| / |Σ_c| = |1 + G Gᵀ| with Σ_c = L_c L_cᵀ, Σ = L Lᵀ, G = L_c⁻¹ R^τ L (since Σ = Σ_c + R^τ Σ R^τᵀ):
     # ½ Σ_i log1p(λ_i(G Gᵀ)) is >= 0 in rounding too and keeps its relative precision when it is small.
+    Rt = torch.linalg.matrix_power(R, tau)
+    if Sigma.shape[-1] <= 2:
+        # the same identity in closed form, elementwise: |1 + X| = 1 + tr X + det X for X = Σ_c⁻¹ R^τ Σ R^τᵀ
+        # (similar to G Gᵀ, so tr X, det X >= 0); no LAPACK call for the paper's two-dimensional loops
+        P = Rt @ Sigma @ Rt.mT
+        if Sigma.shape[-1] == 1:
+            return 0.5 * torch.log1p((P / cond)[..., 0, 0].clamp_min(0)), Sigma
+        c00, c01, c10, c11 = cond[..., 0, 0], cond[..., 0, 1], cond[..., 1, 0], cond[..., 1, 1]
+        det_c = c00 * c11 - c01 * c10
+        if not bool((det_c > 0).all()):
+            raise ValueError("Sigma_t+tau|t is not positive definite (numerically singular); the PI is not finite")
+        tr = (c11 * P[..., 0, 0] - c01 * P[..., 1, 0] - c10 * P[..., 0, 1] + c00 * P[..., 1, 1]) / det_c
+        det = (P[..., 0, 0] * P[..., 1, 1] - P[..., 0, 1] * P[..., 1, 0]) / det_c
+        return 0.5 * torch.log1p((tr + det.clamp_min(0)).clamp_min(0)), Sigma
     L_c = _cholesky(cond, "Sigma_t+tau|t")
     L = _cholesky(Sigma, "Sigma")
-    G = torch.linalg.solve_triangular(L_c, torch.linalg.matrix_power(R, tau) @ L, upper=False)
+    G = torch.linalg.solve_triangular(L_c, Rt @ L, upper=False)
     return _half_log1p(G @ G.mT), Sigma
 
 

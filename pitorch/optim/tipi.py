@@ -142,14 +142,20 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
     _check_buffer(Sigma, "Sigma", (n, n))
 
     gp = g_prime(z)                                                     # g′_{t−l}, (τ, B, m)
-    # L_{t−l} = A diag(g′_{t−l}) C + S for every lag and robot, (τ, B, n, n); L[0] is not used.
-    L = A @ (gp.unsqueeze(-1) * C) + S
+    # L_{t−l} = A diag(g′_{t−l}) C + S per lag and robot, applied without forming it (rows of a batch):
+    # L v = A (g′ ⊙ C v) + S v and Lᵀ u = Cᵀ (g′ ⊙ Aᵀ u) + Sᵀ u — O(B n m) instead of O(B n² m).
+
+    def L_apply(lag, v):
+        return ((v @ C.mT) * gp[lag]) @ A.mT + v @ S.mT
+
+    def LT_apply(lag, u):
+        return ((u @ A) * gp[lag]) @ C + u @ S
 
     # Step 2: δs_{t−τ} = 0, δs_{t−l} = L_{t−l−1} δs_{t−l−1} + ξ_{t−l} for l = τ−1 … 0.
     ds = [None] * tau
     prev = torch.zeros_like(xi[0])
     for lag in range(tau - 1, -1, -1):
-        prev = xi[lag] if lag == tau - 1 else (L[lag + 1] @ prev.unsqueeze(-1)).squeeze(-1) + xi[lag]
+        prev = xi[lag] if lag == tau - 1 else L_apply(lag + 1, prev) + xi[lag]
         ds[lag] = prev
     ds[0] = _clip(ds[0], clip_delta)
 
@@ -160,7 +166,7 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
     eye = torch.eye(n, dtype=Sigma.dtype, device=Sigma.device)
     du = [None, torch.linalg.solve(Sigma + SIGMA_REGULARIZATION * eye, ds[0].mT).mT]
     for lag in range(2, tau):
-        du.append((L[lag].mT @ du[lag - 1].unsqueeze(-1)).squeeze(-1))
+        du.append(LT_apply(lag, du[lag - 1]))
 
     dC = torch.zeros_like(C)
     dh = torch.zeros_like(h)
