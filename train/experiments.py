@@ -153,27 +153,30 @@ def phase_portrait(loop):
 # ---- sweep -----------------------------------------------------------------------------------------------
 
 @dataclass
-class SweepConfig(BaseConfig):
-    """Random world T = 0, V = 1, anisotropic noise; rotation controller C = c U(φ) learning φ (Eq. 27-29)."""
+class RotationConfig(BaseConfig):
+    """Fields shared by the rotation-controller experiments: C = c U(phi) (Eq. 27) learning phi (and c)."""
 
     c: float = doc(0.5, "initial gain c of C = c U(phi)", lambda x: 0 < x < 1)
     phi0: float = doc(0.05, "initial rotation angle phi (radians)")
-    m: float = doc(0.8, "noise anisotropy, D1 = sigma2 diag(1 - m, 1 + m)", lambda x: -1 < x < 1)
-    actuator_noise: float = doc(0.2, "actuator noise variance (makes V and T identifiable)", lambda x: x >= 0)
     sigma2: float = doc(1.0, "world noise level", lambda x: x > 0)
-    lr: float = doc(1.0, "learning rate of the gradient ascent on phi (and c)", lambda x: x > 0)
+    m: float = doc(0.0, "noise anisotropy, D1 = sigma2 diag(1 - m, 1 + m)", lambda x: -1 < x < 1)
+    lr: float = doc(1.0, "learning rate of the gradient ascent on phi", lambda x: x > 0)
     lr_c: float = doc(0.02, "learning rate of c in the variant that learns c", lambda x: x > 0)
     damping: float = doc(0.1, "damping lambda of K = I - lambda tr Sigma in the variant that learns c",
                          lambda x: x >= 0)
     variants: str = doc("phi,phi+c", "comma-separated variants to run: phi (only phi learned), phi+c")
 
 
+@dataclass
+class SweepConfig(RotationConfig):
+    """Random world T = 0, V = 1, anisotropic noise; rotation controller C = c U(φ) learning φ (Eq. 27-29)."""
+
+    m: float = doc(0.8, "noise anisotropy, D1 = sigma2 diag(1 - m, 1 + m)", lambda x: -1 < x < 1)
+    actuator_noise: float = doc(0.2, "actuator noise variance (makes V and T identifiable)", lambda x: x >= 0)
+
+
 def _rotation_variants(cfg):
-    names = [v.strip() for v in cfg.variants.split(",") if v.strip()]
-    bad = [v for v in names if v not in ("phi", "phi+c")]
-    if bad or not names:
-        raise ConfigError(f"variants must be a comma-separated subset of phi, phi+c, got {cfg.variants!r}")
-    return [(v, {"learn_c": v == "phi+c"}) for v in names]
+    return [(v, {"learn_c": v == "phi+c"}) for v, _ in _choose(cfg, ("phi", "phi+c"))]
 
 
 def _build_rotation(cfg, variant, g, world, title: str, mark: float) -> Setup:
@@ -225,21 +228,17 @@ def claims_sweep(cfg, results):
 # ---- resonance -------------------------------------------------------------------------------------------
 
 @dataclass
-class ResonanceConfig(BaseConfig):
+class ResonanceConfig(RotationConfig):
     """Oscillator world T = w U(omega), V = 1, isotropic noise; C = c U(phi) learns phi (Eq. 32-34)."""
 
     w: float = doc(0.5, "damping w of the world's own oscillation", lambda x: 0 < x < 1)
     omega: float = doc(1.2, "the world's angle per step omega (radians)", lambda x: 0 <= x <= math.pi)
     c: float = doc(0.4, "initial gain c (c + w < 1)", lambda x: 0 < x < 1)
-    phi0: float = doc(0.05, "initial rotation angle phi (radians)")
-    sigma2: float = doc(1.0, "world noise level (isotropic)", lambda x: x > 0)
     m: float = doc(0.0, "noise anisotropy (0: isotropic, as in the paper's resonance section)",
                    lambda x: -1 < x < 1)
     lr: float = doc(0.5, "learning rate of phi", lambda x: x > 0)
-    lr_c: float = doc(0.02, "learning rate of c in the variant that learns c", lambda x: x > 0)
     damping: float = doc(0.05, "damping lambda of K = I - lambda tr Sigma in the variant that learns c",
                          lambda x: x >= 0)
-    variants: str = doc("phi,phi+c", "comma-separated variants: phi (only phi learned), phi+c")
 
     def validate(self):
         if self.c + self.w >= 1:
@@ -586,7 +585,7 @@ class SwimmerConfig(TanhConfig):
 
 
 def _tanh_variants(cfg):
-    return [(v, {"rule": v}) for v in (x for x, _ in _choose(cfg, ("tipi", "linearized", "initial", "random")))]
+    return _choose(cfg, ("tipi", "linearized", "initial", "random"))
 
 
 def _tanh_setup(cfg, variant, g, world, n, m):
