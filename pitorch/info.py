@@ -57,6 +57,8 @@ def conditional_covariance(R, D, tau: int = 1) -> torch.Tensor:
     tau = _check_tau(tau)
     R = as_matrix(R, "R")
     D = as_matrix(D, "D")
+    if D.shape[-1] != R.shape[-1]:
+        raise ValueError(f"D must have shape (..., {R.shape[-1]}, {R.shape[-1]}) to match R, got {tuple(D.shape)}")
     P = D
     for _ in range(tau - 1):
         P = R @ P @ R.mT + D

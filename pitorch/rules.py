@@ -75,9 +75,12 @@ def _check_V(V, R) -> torch.Tensor:
 def backproject(V, X) -> torch.Tensor:
     r"""V⁻¹ X for square V, the least-squares (VᵀV)⁻¹ Vᵀ X for V with more rows than columns."""
     V = as_matrix(V, "V", square=False)
-    if V.shape[-1] == V.shape[-2]:
-        return torch.linalg.solve(V, X)
-    return torch.linalg.solve(V.mT @ V, V.mT @ X)
+    try:
+        if V.shape[-1] == V.shape[-2]:
+            return torch.linalg.solve(V, X)
+        return torch.linalg.solve(V.mT @ V, V.mT @ X)
+    except torch.linalg.LinAlgError as exc:
+        raise ValueError(f"V is singular: the backprojection V^-1 s does not exist ({exc})") from None
 
 
 def naive_rule(R, V, gamma: float | None = None) -> torch.Tensor:

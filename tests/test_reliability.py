@@ -118,7 +118,7 @@ def test_pullback_with_near_singular_V(n, smallest, dtype, batch):
     heb = HebbianPI([C], lr=0.1, response=V)
     try:
         heb.step(s)
-    except (ValueError, RuntimeError) as exc:  # torch.linalg.solve reports an exactly singular V
+    except ValueError as exc:  # an exactly singular V: "V is singular"
         assert "singular" in str(exc).lower()
         return
     assert _finite(C)
