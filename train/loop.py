@@ -34,7 +34,8 @@ __all__ = ["STOP", "Rule", "GradientRule", "HebbianRule", "TiPIRule", "Linearize
 
 
 class WorldDivergedError(RuntimeError):
-    """The world returned NaN or inf: the run stops after checkpointing the last good state."""
+    """The world returned NaN, inf or a sensor value beyond ``max_abs_sensor``: the run stops after
+    checkpointing the last good state."""
 
 
 class Rule(Protocol):
