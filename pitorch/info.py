@@ -27,7 +27,7 @@ import torch
 from ._checks import as_matrix, check_finite, check_spd, spectral_radius
 from .lyapunov import lyapunov
 
-__all__ = ["predictive_information", "whitened_operator", "pi_objective", "isotropic_pi",
+__all__ = ["predictive_information", "whitened_operator", "pi_objective", "pi_objective_grad", "isotropic_pi",
            "conditional_covariance", "time_local_pi"]
 
 
@@ -183,6 +183,34 @@ def pi_objective(R, D, damping: float = 0.0, tau: int = 1, *, method: str = "aut
     if damping == 0:
         return pi
     return pi - damping * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1)
+
+
+def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check: bool = True):
+    r"""K = I(S_{t+1}; S_t) − damping · tr Σ (Eq. 18, 37) and its exact gradient ∂K/∂R, without autograd.
+
+    With ∂K/∂Σ = ½ Σ⁻¹ − damping · 1 and Λ solving the adjoint equation Λ = Rᵀ Λ R + ∂K/∂Σ,
+    ∂K/∂R = 2 Λ R Σ (Σ and Λ symmetric). Two Lyapunov solves and a few products: the same numbers as
+    ``torch.autograd.grad(pi_objective(R, D, damping), R)`` at a fraction of the per-call cost, for loops
+    that take one controller step per time step. For normal R and D = σ² 1 this is Eq. 42/64.
+    τ = 1 only (for τ > 1 use autograd through :func:`pi_objective`).
+
+    Returns:
+        (K, dK_dR): shapes (...) and (..., n, n); neither carries an autograd graph.
+    """
+    if isinstance(damping, bool) or not isinstance(damping, (int, float)) or not 0 <= damping < float("inf"):
+        raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
+    with torch.no_grad():
+        pi, Sigma = _pi_and_sigma(R, D, 1, method, check)
+        R = as_matrix(R, "R").to(Sigma.dtype).expand_as(Sigma)
+        n = Sigma.shape[-1]
+        eye = torch.eye(n, dtype=Sigma.dtype, device=Sigma.device)
+        G = 0.5 * torch.linalg.solve(Sigma, eye.expand_as(Sigma)) - damping * eye
+        G = 0.5 * (G + G.mT)
+        # ½Σ⁻¹ − λ1 need not be positive definite: the solver itself does not need it (check=False)
+        Lam = lyapunov(R.mT, G, method=method, check=False)
+        grad = 2.0 * Lam @ R @ Sigma
+        K = pi - damping * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1) if damping else pi
+    return K, grad
 
 
 class _SymSqrt(torch.autograd.Function):

@@ -204,3 +204,29 @@ def test_time_local_pi_exists_for_unstable_R_and_is_differentiable():
     assert torch.autograd.gradcheck(lambda R: pitorch.time_local_pi(R, D, 3), (R,))
     with pytest.raises(ValueError, match="overflows"):
         pitorch.time_local_pi(torch.tensor([[1e100]], dtype=torch.float64), torch.eye(1, dtype=torch.float64), 5)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.parametrize("damping", [0.0, 0.3])
+def test_pi_objective_grad_equals_autograd(name, damping):
+    """The hand-written adjoint gradient ∂K/∂R = 2ΛRΣ, Λ = RᵀΛR + ½Σ⁻¹ − λ1, equals autograd."""
+    R, D = (torch.tensor(x) for x in CASES[name])
+    K, grad = pitorch.pi_objective_grad(R, D, damping)
+    Rg = R.clone().requires_grad_()
+    K_ref = pitorch.pi_objective(Rg, D, damping=damping)
+    (g_ref,) = torch.autograd.grad(K_ref, Rg)
+    assert K.item() == pytest.approx(K_ref.item(), rel=1e-12)
+    torch.testing.assert_close(grad, g_ref, rtol=1e-8, atol=1e-10)
+    assert grad.grad_fn is None
+
+
+def test_pi_objective_grad_batched_and_errors():
+    R = torch.stack([torch.tensor(CASES["random_n5"][0]), 0.5 * torch.eye(5, dtype=torch.float64)])
+    D = torch.tensor(CASES["random_n5"][1])
+    K, g = pitorch.pi_objective_grad(R, D, 0.1)
+    assert K.shape == (2,) and g.shape == (2, 5, 5)
+    torch.testing.assert_close(g[1], pitorch.pi_objective_grad(R[1], D, 0.1)[1])
+    with pytest.raises(ValueError, match="damping"):
+        pitorch.pi_objective_grad(R, D, -1.0)
+    with pytest.raises(pitorch.UnstableDynamicsError):
+        pitorch.pi_objective_grad(1.5 * torch.eye(2, dtype=torch.float64), torch.eye(2, dtype=torch.float64))

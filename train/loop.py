@@ -133,12 +133,23 @@ class GradientRule(_GuardedRule):
     def _update(self, s, a, s_next):
         self.optimizer.zero_grad()
         try:
-            loss = -self.objective()
+            if self.tau == 1:
+                # ∂K/∂R by the hand-written adjoint (no autograd graph through the Lyapunov solve), then
+                # ∂K/∂C = V̂ᵀ ∂K/∂R (Eq. 61) and through C(p) by autograd (c and φ of a rotation controller)
+                C = self.controller.C
+                K, dK_dR = pitorch.pi_objective_grad(self.model.closed_loop(C.detach()), self.model.D,
+                                                     self.damping, check=False)
+                if not (bool(torch.isfinite(K)) and bool(torch.isfinite(dK_dR).all())):
+                    return {"guard/unstable_model": 1}
+                C.backward(-(self.model.V.mT @ dK_dR))
+            else:
+                loss = -self.objective()
+                if not bool(torch.isfinite(loss)):
+                    return {"guard/unstable_model": 1}
+                loss.backward()
         except (pitorch.UnstableDynamicsError, ValueError):
             return {"guard/unstable_model": 1}
-        loss.backward()
-        grads_ok = all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.params)
-        if not (bool(torch.isfinite(loss)) and grads_ok):
+        if not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.params):
             return {"guard/unstable_model": 1}
         self.optimizer.step()
         return None
