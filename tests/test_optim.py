@@ -28,29 +28,21 @@ def _loss(C, V, T=None, damping=0.0, D=I3):
 
 
 @pytest.mark.parametrize("damping", [0.0, 0.1])
-def test_sgd_is_the_naive_rule(damping):
-    """Rule 1 needs no class: torch.optim.SGD on −K takes the step ε · Eq. 36 / 38."""
+@pytest.mark.parametrize("name", ["naive", "consistent"])
+def test_steps_equal_the_closed_form_rules(name, damping):
+    """Rule 1 needs no class: torch.optim.SGD on −K takes the step ε · Eq. 36 / 38; PullbackGradient takes
+    ε · Eq. 43 / 44 (normal R, isotropic noise)."""
     R0 = normal_matrix(3, seed=2)
     C = torch.nn.Parameter(torch.linalg.solve(V_NON_NORMAL, R0))
-    opt = torch.optim.SGD([C], lr=0.01)
+    if name == "naive":
+        opt, rule = torch.optim.SGD([C], lr=0.01), rules.naive_rule
+    else:
+        opt, rule = PullbackGradient([C], lr=0.01, response=V_NON_NORMAL), rules.consistent_rule
     before = C.detach().clone()
     _loss(C, V_NON_NORMAL, damping=damping).backward()
     opt.step()
     gamma = rules.gamma_from_damping(damping) if damping else None
-    torch.testing.assert_close((C.detach() - before) / 0.01, rules.naive_rule(R0, V_NON_NORMAL, gamma),
-                               rtol=1e-10, atol=1e-12)
-
-
-@pytest.mark.parametrize("damping", [0.0, 0.1])
-def test_pullback_step_is_the_consistent_rule(damping):
-    R0 = normal_matrix(3, seed=2)
-    C = torch.nn.Parameter(torch.linalg.solve(V_NON_NORMAL, R0))
-    opt = PullbackGradient([C], lr=0.01, response=V_NON_NORMAL)
-    before = C.detach().clone()
-    _loss(C, V_NON_NORMAL, damping=damping).backward()
-    opt.step()
-    gamma = rules.gamma_from_damping(damping) if damping else None
-    torch.testing.assert_close((C.detach() - before) / 0.01, rules.consistent_rule(R0, V_NON_NORMAL, gamma),
+    torch.testing.assert_close((C.detach() - before) / 0.01, rule(R0, V_NON_NORMAL, gamma),
                                rtol=1e-10, atol=1e-12)
 
 
