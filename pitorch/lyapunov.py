@@ -8,9 +8,10 @@ r"""The discrete Lyapunov equation Σ = R Σ Rᵀ + D (Eq. 14), batched and diff
 Two solvers, both batched over leading dimensions and on any device:
 
 * ``"doubling"`` (Smith's iteration): A₀ = R, S₀ = D; S_{j+1} = S_j + A_j S_j A_jᵀ, A_{j+1} = A_j². After j steps
-  S holds the first 2ʲ terms of Eq. 13. It stops when every ‖A_j‖ is below machine epsilon (the remainder is
-  then of order ε² relative); an element whose A_j does not vanish within :func:`max_doubling_steps` has
-  spectral radius ≥ 1 and raises :class:`UnstableDynamicsError`. O(n³) per step, about 16 steps at ρ = 0.999.
+  S holds the first 2ʲ terms of Eq. 13. It stops when every ‖A_j‖_F⁴ is below machine epsilon, which bounds
+  the remainder A_{j+1} Σ A_{j+1}ᵀ by eps relative (one step fewer than waiting for A_j itself to vanish); an
+  element whose A_j does not vanish within :func:`max_doubling_steps` has spectral radius ≥ 1 and raises
+  :class:`UnstableDynamicsError`. O(n³) per step: 9 steps at ρ = 0.95, 15 at ρ = 0.999.
 * ``"kronecker"``: vec Σ = (1 − R ⊗ R)⁻¹ vec D, a direct solve of an n² × n² system, O(n⁶): only for small n.
 * ``"closed"`` (the default for n ≤ 2): Cramer's rule on the three unknowns of the symmetric 2 × 2 Σ, with
   the closed-form 2 × 2 spectral radius as the stability check — 15× the doubling at n = 2, B = 4096.
@@ -57,7 +58,12 @@ def _mm_last(X: torch.Tensor, Y: torch.Tensor) -> torch.Tensor:
 
 
 def _doubling(R: torch.Tensor, D: torch.Tensor, steps: int | None = None) -> tuple[torch.Tensor, int, torch.Tensor]:
-    """Smith doubling. Returns (Σ, steps taken, converged mask over the batch)."""
+    """Smith doubling. Returns (Σ, steps taken, converged mask over the batch).
+
+    Step j adds A_j S_j A_jᵀ to S (S then holds 2^{j+1} terms of Eq. 13); the remainder is A_{j+1} Σ A_{j+1}ᵀ with
+    ‖A_{j+1}‖₂ ≤ ‖A_j‖_F², so ‖Σ − S‖₂ ≤ ‖A_j‖_F⁴ ‖Σ‖₂ and the iteration stops as soon as ‖A_j‖_F⁴ < eps for every
+    element, before the last squaring. With ``steps`` given, exactly that many S-updates are made, unchecked
+    (the adjoint solve reuses the forward's count)."""
     n = R.shape[-1]
     batch = R.shape[:-2]
     batch_last = len(batch) > 0 and n <= BATCH_LAST_MAX_N
@@ -68,22 +74,22 @@ def _doubling(R: torch.Tensor, D: torch.Tensor, steps: int | None = None) -> tup
         A, S = R, D
     eps = torch.finfo(R.dtype).eps
     converged = torch.ones(batch, dtype=torch.bool, device=R.device)
-    taken = 0
     limit = max_doubling_steps(R.dtype) if steps is None else steps
-    for _ in range(limit):
+    taken = 0
+    for j in range(limit):
         if batch_last:
             S = S + _mm_last(_mm_last(A, S), A.transpose(0, 1))
-            A = _mm_last(A, A)
         else:
             S = S + A @ S @ A.mT
-            A = A @ A
         taken += 1
         if steps is None:
-            size = A.abs().amax(dim=(0, 1)).reshape(batch) if batch_last else A.abs().amax(dim=(-2, -1))
-            converged = size < eps
+            size = (A * A).sum(dim=(0, 1)).reshape(batch) if batch_last else (A * A).sum(dim=(-2, -1))
+            converged = size * size < eps
             diverged = ~torch.isfinite(size) | (size > _DIVERGED)
             if bool((converged | diverged).all()):
                 break
+        if j + 1 < limit:
+            A = _mm_last(A, A) if batch_last else A @ A
     if batch_last:
         S = S.permute(2, 0, 1).reshape(*batch, n, n)
     return S, taken, converged
