@@ -44,19 +44,43 @@ def _scalar(x, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
     return t
 
 
+def _draw(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device,
+          generator: torch.Generator | None) -> torch.Tensor:
+    """Standard normals of ``shape`` on the generator's device, moved to ``device``."""
+    if generator is None:
+        return torch.randn(*shape, dtype=dtype, device=device)
+    return torch.randn(*shape, dtype=dtype, device=generator.device, generator=generator).to(device)
+
+
 def _gaussian(shape: tuple[int, ...], factor: torch.Tensor,
               generator: torch.Generator | None) -> torch.Tensor:
     """Draws of N(0, L Lᵀ) of shape (*shape, n) for a Cholesky factor L = ``factor`` (n, n).
 
     The standard normals are drawn on the generator's device in ``factor``'s dtype, then moved to
     ``factor``'s device, so a CPU generator drives a module on any device and the draws are the same there.
+    For a batch (``shape == (B,)``) the draws are made and returned *batch-last* in memory (a (B, n) view of an
+    (n, B) tensor; see :func:`affine`).
     """
-    if generator is None:
-        z = torch.randn(*shape, factor.shape[-1], dtype=factor.dtype, device=factor.device)
-    else:
-        z = torch.randn(*shape, factor.shape[-1], dtype=factor.dtype, device=generator.device,
-                        generator=generator).to(factor.device)
-    return z @ factor.mT
+    n = factor.shape[-1]
+    if len(shape) == 1:
+        return (factor @ _draw((n, shape[0]), factor.dtype, factor.device, generator)).mT
+    return _draw((*shape, n), factor.dtype, factor.device, generator) @ factor.mT
+
+
+def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    """x Mᵀ (+ add) for a batch x of shape (B, k) and M of shape (j, k); returns (B, j), stored batch-last.
+
+    Computed as (M xᵀ)ᵀ: when x is stored batch-last (xᵀ contiguous, as every batch this package's worlds and
+    controllers return) this is one wide matrix product, 3-6× faster than ``x @ M.mT`` at B = 4096, n ≤ 8 on
+    a CPU, where a GEMM with an inner dimension of 2-8 is slow. ``add`` (B, j) is added in the same call.
+    Differentiable; other shapes of x fall back to ``x @ M.mT``.
+    """
+    if x.ndim != 2:
+        out = x @ M.mT
+        return out if add is None else out + add
+    if add is None:
+        return (M @ x.mT).mT
+    return torch.addmm(add.mT, M, x.mT).mT
 
 
 class _Controller(nn.Module):
@@ -86,7 +110,14 @@ class _Controller(nn.Module):
     def _noisy(self, a: torch.Tensor) -> torch.Tensor:
         if self.D2_cholesky is None:
             return a
-        return a + _gaussian(tuple(a.shape[:-1]), self.D2_cholesky, self.generator)
+        noise = _gaussian(tuple(a.shape[:-1]), self.D2_cholesky, self.generator)
+        return a + noise
+
+    def _affine_noisy(self, s: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
+        """C s (+ θ) with the noise added inside the product (:func:`affine`)."""
+        if self.D2_cholesky is None or s.ndim != 2:
+            return self._noisy(affine(s, C))
+        return affine(s, C, _gaussian((s.shape[0],), self.D2_cholesky, self.generator))
 
     def extra_repr(self) -> str:
         return f"n_sensors={self.n_sensors}, n_motors={self.n_motors}, noise={self.D2 is not None}"
@@ -116,7 +147,7 @@ class LinearController(_Controller):
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = C s (+ θ) for s of shape (B, n); returns (B, m)."""
         self._check_s(s)
-        return self._noisy(s @ self.C.mT)
+        return self._affine_noisy(s, self.C)
 
 
 class RotationController(_Controller):
@@ -150,7 +181,7 @@ class RotationController(_Controller):
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = c U(φ) s (+ θ) for s of shape (B, 2); returns (B, 2)."""
         self._check_s(s)
-        return self._noisy(s @ self.C.mT)
+        return self._affine_noisy(s, self.C)
 
 
 class TanhController(_Controller):
@@ -184,7 +215,7 @@ class TanhController(_Controller):
     def pre_activation(self, s: torch.Tensor) -> torch.Tensor:
         """z = C s + h, shape (B, m)."""
         self._check_s(s)
-        return s @ self.C.mT + self.h
+        return affine(s, self.C) + self.h
 
     def derivative(self, s: torch.Tensor) -> torch.Tensor:
         """g′(z) = 1 − tanh²(z) at z = C s + h, shape (B, m)."""

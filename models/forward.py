@@ -30,7 +30,7 @@ from torch import nn
 
 from pitorch._checks import check_finite
 
-from .controllers import _matrix
+from .controllers import _matrix, affine
 
 __all__ = ["LinearForwardModel"]
 
@@ -140,6 +140,11 @@ class LinearForwardModel(nn.Module):
         """ŝ_{t+1} = A a_t + S s_t + b for s (B, n), a (B, m); returns (B, n), differentiable in s and a."""
         if self.check:
             self._check(s=s, a=a)
+        return self._predict(s, a)
+
+    def _predict(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        if s.ndim == 2 and a.ndim == 2:   # batch-last products (see models.affine)
+            return affine(s, self.S, affine(a, self.A, self.b.expand(s.shape[0], -1)))
         return a @ self.A.mT + s @ self.S.mT + self.b
 
     def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
@@ -163,16 +168,20 @@ class LinearForwardModel(nn.Module):
         if self.check:
             self._check(s=s, a=a, s_next=s_next)
         s, a, s_next = s.detach(), a.detach(), s_next.detach()
-        xi = s_next - (a @ self.A.mT + s @ self.S.mT + self.b)
         B = s.shape[0]
+        # batch-last products throughout (sᵀ, aᵀ are (n, B) / (m, B); see models.affine)
+        xi = s_next - self._predict(s, a)
         if self.estimator == "rls":
             parts = [a, s] if self.learn_world else [a]
-            x = torch.cat([*parts, torch.ones(B, 1, dtype=s.dtype, device=s.device)], dim=1)
-            y = s_next if self.learn_world else s_next - s @ self.S.mT
+            y = s_next if self.learn_world else s_next - affine(s, self.S)
+            ones = torch.ones(1, B, dtype=s.dtype, device=s.device)
+            Z = torch.cat([*(x.mT for x in parts), ones, y.mT], dim=0)   # (p + n, B)
+            G = Z @ Z.mT                                                 # [xᵀx, xᵀy; ·, ·] in one product
+            p = Z.shape[0] - self.n_sensors
             lam = self.forgetting
-            self.Rxx.mul_(lam).add_(x.mT @ x)
-            self.Rxy.mul_(lam).add_(x.mT @ y)
-            eye = torch.eye(x.shape[1], dtype=s.dtype, device=s.device)
+            self.Rxx.mul_(lam).add_(G[:p, :p])
+            self.Rxy.mul_(lam).add_(G[:p, p:])
+            eye = torch.eye(p, dtype=s.dtype, device=s.device)
             W = torch.linalg.solve(self.Rxx + self.ridge * eye, self.Rxy + self.ridge * self.prior)
             self._set_weights(W)
         else:

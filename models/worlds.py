@@ -13,7 +13,7 @@ from torch import nn
 from pitorch._checks import check_finite, check_spd
 from pitorch.oscillator import anisotropic_noise, rotation
 
-from .controllers import _gaussian, _matrix, _scalar
+from .controllers import _gaussian, _matrix, _scalar, affine
 
 __all__ = ["LinearWorld", "ChainWorld"]
 
@@ -91,7 +91,9 @@ class LinearWorld(nn.Module):
         self.register_buffer("V", V)
         self.register_buffer("D1", D1)
         self.register_buffer("D1_cholesky", torch.linalg.cholesky(D1))
-        self.register_buffer("state", torch.zeros(self.batch, n, dtype=dtype, device=T.device))
+        # batch-last in memory, like every state step() returns (see models.affine): a resumed run computes
+        # with the same layouts, hence the same rounding, as an uninterrupted one
+        self.register_buffer("state", torch.zeros(n, self.batch, dtype=dtype, device=T.device).mT)
 
     # -- simulation -------------------------------------------------------------------------------------
 
@@ -111,7 +113,7 @@ class LinearWorld(nn.Module):
         else:
             if self.check:
                 _check_rows(s, "s", (self.batch, self.n_sensors), self.T.dtype, self.T.device)
-            self.state = s.detach().clone()
+            self.state = torch.empty_like(s.mT, memory_format=torch.contiguous_format).copy_(s.detach().mT).mT
         return self.state
 
     def step(self, a: torch.Tensor, s: torch.Tensor | None = None) -> torch.Tensor:
@@ -126,7 +128,8 @@ class LinearWorld(nn.Module):
         if self.check:
             _check_rows(a, "a", (self.batch, self.n_motors), self.T.dtype, self.T.device)
             _check_rows(s, "s", (self.batch, self.n_sensors), self.T.dtype, self.T.device)
-        s_next = s @ self.T.mT + a @ self.V.mT + self.sample_noise()
+        # (T sᵀ + V aᵀ + ξᵀ)ᵀ, accumulated into the noise draw: batch-last products (see models.affine)
+        s_next = affine(a, self.V, affine(s, self.T, self.sample_noise()))
         self.state = s_next.detach()
         return s_next
 

@@ -328,7 +328,7 @@ class OnlineGaussianPI(nn.Module):
         B = s.shape[0]
         if self.batch_size is None:
             self.batch_size = B
-            self.history = self.history.new_zeros(self.tau, B, self.n)
+            self.history = self._new_history(B)
         elif B != self.batch_size:
             raise ValueError(f"s must keep the batch size of the earlier updates, B = {self.batch_size}, got "
                              f"shape {tuple(s.shape)} (call reset() to start over)")
@@ -337,11 +337,12 @@ class OnlineGaussianPI(nn.Module):
         if self.steps >= self.tau:
             u = self.steps - self.tau + 1
             alpha = 1.0 / u if self.decay == 1.0 else (1.0 - self.decay) / (1.0 - self.decay ** u)
-            z = torch.cat([self.history[slot], s], dim=1)  # (B, 2n): (s_{t−τ}, s_t)
-            zbar = z.mean(0)
-            zc = z - zbar
+            # batch-last (2n, B): rows (s_{t−τ}, s_t); the history is stored batch-last, so the product is wide
+            zT = torch.cat([self.history[slot].mT, s.mT], dim=0)
+            zbar = zT.mean(1)
+            zc = zT - zbar.unsqueeze(1)
             delta = zbar - self.mean
-            batch_cov = zc.mT @ zc / B
+            batch_cov = zc @ zc.mT / B
             self.cov.mul_(1.0 - alpha).add_((1.0 - alpha) * alpha * torch.outer(delta, delta)) \
                 .add_(alpha * batch_cov)
             self.mean.add_(alpha * delta)
@@ -364,6 +365,10 @@ class OnlineGaussianPI(nn.Module):
         mi, ok = _gaussian_mi_from_cov(C[:n, :n], C[n:, n:], C[:n, n:])
         return torch.where(ok, mi, zero)
 
+    def _new_history(self, B: int) -> torch.Tensor:
+        """Zeros of shape (τ, B, n) stored batch-last ((τ, n, B) in memory): see :meth:`update`."""
+        return self.history.new_zeros(self.tau, self.n, B).transpose(1, 2)
+
     def get_extra_state(self):
         return {"steps": self.steps, "batch_size": self.batch_size, "n": self.n, "tau": self.tau}
 
@@ -377,5 +382,7 @@ class OnlineGaussianPI(nn.Module):
         # the history buffer's B is data-dependent: take the saved shape before the default copy
         key = prefix + "history"
         if key in state_dict and state_dict[key].shape != self.history.shape:
-            self.history = self.history.new_zeros(state_dict[key].shape)
+            shape = state_dict[key].shape
+            self.history = self._new_history(shape[1]) if len(shape) == 3 and shape[0] == self.tau \
+                and shape[2] == self.n else self.history.new_zeros(shape)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)

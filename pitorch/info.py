@@ -25,7 +25,7 @@ import numbers
 import torch
 
 from ._checks import as_matrix, check_finite, check_spd, spectral_radius
-from .lyapunov import lyapunov
+from .lyapunov import KRONECKER_MAX_N, lyapunov
 
 __all__ = ["predictive_information", "whitened_operator", "pi_objective", "pi_objective_grad", "isotropic_pi",
            "conditional_covariance", "time_local_pi"]
@@ -199,6 +199,19 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
     """
     if isinstance(damping, bool) or not isinstance(damping, (int, float)) or not 0 <= damping < float("inf"):
         raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
+    if method == "auto" and isinstance(R, torch.Tensor) and isinstance(D, torch.Tensor) and R.ndim == 2 \
+            and D.ndim == 2 and R.shape[-1] <= KRONECKER_MAX_N and R.shape == D.shape and R.dtype == D.dtype \
+            and R.dtype in (torch.float32, torch.float64) and R.device == D.device and R.shape[-1] >= 1:
+        if check:
+            as_matrix(R, "R")
+            check_finite(R, "R")
+            check_finite(D, "D")
+            check_spd(D, "D")
+        with torch.no_grad():
+            out = _pi_objective_grad_single(R.detach(), D.detach(), float(damping))
+        if out is not None:
+            return out
+        # not stable, or a factorization failed: the general path below raises the precise error
     with torch.no_grad():
         pi, Sigma = _pi_and_sigma(R, D, 1, method, check)
         R = as_matrix(R, "R").to(Sigma.dtype).expand_as(Sigma)
@@ -211,6 +224,37 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
         grad = 2.0 * Lam @ R @ Sigma
         K = pi - damping * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1) if damping else pi
     return K, grad
+
+
+def _pi_objective_grad_single(R: torch.Tensor, D: torch.Tensor, damping: float):
+    """(K, ∂K/∂R) of :func:`pi_objective_grad` for one unbatched n × n problem, n ≤ 8, in about fifteen tensor
+    operations (a controller update of the training loop is one such problem per step, and its cost there is
+    per-operation overhead, not arithmetic).
+
+    Both Lyapunov equations come from one LU factorization of M = 1 − R ⊗ R: vec Σ = M⁻¹ vec D (row-major vec,
+    so (R ⊗ R) vec Σ = vec R Σ Rᵀ), and the adjoint equation Λ = Rᵀ Λ R + G has the matrix Mᵀ (a transposed
+    solve). Stability is Lyapunov's theorem: for D ≻ 0 the solution Σ is positive definite iff ρ(R) < 1, so the
+    Cholesky factor of Σ, needed anyway for Σ⁻¹ and the PI, is the check. Returns None where it fails (R not
+    stable, or not solvable in this precision): the general path then raises the precise error.
+    """
+    n = R.shape[-1]
+    kw = {"dtype": R.dtype, "device": R.device}
+    LU, piv, info = torch.linalg.lu_factor_ex(torch.eye(n * n, **kw) - torch.kron(R, R))
+    Sigma = torch.linalg.lu_solve(LU, piv, D.reshape(n * n, 1)).reshape(n, n)
+    Sigma = 0.5 * (Sigma + Sigma.mT)
+    L, info_s = torch.linalg.cholesky_ex(Sigma)
+    L_c, info_c = torch.linalg.cholesky_ex(D)
+    eye = torch.eye(n, **kw)
+    G = 0.5 * torch.cholesky_inverse(L) - damping * eye
+    Lam = torch.linalg.lu_solve(LU, piv, G.reshape(n * n, 1), adjoint=True).reshape(n, n)
+    grad = 2.0 * (0.5 * (Lam + Lam.mT)) @ R @ Sigma
+    W = torch.linalg.solve_triangular(L_c, R @ L, upper=False)
+    # ½ ln|Σ|/|D| = ½ ln|1 + W Wᵀ| (Σ = D + R Σ Rᵀ), from eigenvalues with log1p as in predictive_information
+    K = 0.5 * torch.log1p(torch.linalg.eigvalsh(W @ W.mT).clamp_min(0)).sum()
+    if damping:
+        K = K - damping * torch.diagonal(Sigma).sum()
+    ok = (info == 0) & (info_s == 0) & (info_c == 0) & torch.isfinite(K + grad.sum())
+    return (K, grad) if bool(ok) else None
 
 
 class _SymSqrt(torch.autograd.Function):

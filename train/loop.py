@@ -72,8 +72,8 @@ class _GuardedRule:
     @torch.no_grad()
     def _acceptable(self, R_before) -> bool:
         R = self.model.closed_loop(self.controller.C)
-        return bool(pitorch.spectral_radius(R) < self.max_radius) and \
-            bool(torch.linalg.matrix_norm(R - R_before) <= self.max_delta)
+        return bool((pitorch.spectral_radius(R) < self.max_radius)
+                    & (torch.linalg.matrix_norm(R - R_before) <= self.max_delta))   # one host synchronisation
 
     def step(self, s, a, s_next) -> dict[str, int]:
         with torch.no_grad():
@@ -139,9 +139,14 @@ class GradientRule(_GuardedRule):
                 C = self.controller.C
                 K, dK_dR = pitorch.pi_objective_grad(self.model.closed_loop(C.detach()), self.model.D,
                                                      self.damping, check=False)
-                if not (bool(torch.isfinite(K)) and bool(torch.isfinite(dK_dR).all())):
+                grad_C = -(self.model.V.mT @ dK_dR)
+                if not bool(torch.isfinite(K + grad_C.sum())):      # NaN and inf propagate into the sum
                     return {"guard/unstable_model": 1}
-                C.backward(-(self.model.V.mT @ dK_dR))
+                if C.is_leaf and C.requires_grad:   # a LinearController's C: set the gradient, no autograd
+                    C.grad = grad_C if C.grad is None else C.grad + grad_C
+                    self.optimizer.step()
+                    return None
+                C.backward(grad_C)
             else:
                 loss = -self.objective()
                 if not bool(torch.isfinite(loss)):
@@ -433,7 +438,8 @@ class Loop:
                 with torch.no_grad():
                     a = su.controller(s)
                     s_next = su.world.step(a)
-                if not bool((s_next.abs() <= cfg.max_abs_sensor).all()):   # NaN fails this test too
+                lo, hi = torch.aminmax(s_next.mT if s_next.mT.is_contiguous() else s_next)   # NaN: fails below
+                if not bool((lo >= -cfg.max_abs_sensor) & (hi <= cfg.max_abs_sensor)):
                     bad = (~(s_next.abs() <= cfg.max_abs_sensor)).nonzero()[0].tolist()
                     su.world.state = s          # the last good state
                     self.save()
