@@ -198,7 +198,8 @@ class _LoopRunner:
         from train.loop import Loop
 
         self.logger = RunLogger(tmp)
-        self.loop = Loop(torch_pieces(cfg, seed), tmp, cfg, progress=False)
+        # as train.runner builds it: the Loop validates each s_{t+1} itself, the world's and model's checks are off
+        self.loop = Loop(torch_pieces(cfg, seed, check=False), tmp, cfg, progress=False)
         self.guards = self.loop.guards
 
     def warm(self, steps: int):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 __all__ = ["UnstableDynamicsError", "as_matrix", "check_finite", "check_spd", "common_dtype", "spectral_radius"]
@@ -105,7 +107,7 @@ def spectral_radius(R: torch.Tensor) -> torch.Tensor:
     R = R.detach()
     if R.shape[-1] == 1:
         return R[..., 0, 0].abs()
-    if R.shape[-1] == 2 and R[..., 0, 0].numel() > 8:
+    if R.shape[-1] == 2 and math.prod(R.shape[:-2]) > 8:
         # closed form for 2x2: λ = tr/2 ± sqrt(tr²/4 − det), exact and far cheaper than LAPACK per matrix for a
         # batch; for a few matrices the one LAPACK call costs less than the dozen elementwise operations
         tr = R[..., 0, 0] + R[..., 1, 1]

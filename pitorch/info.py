@@ -185,7 +185,8 @@ def pi_objective(R, D, damping: float = 0.0, tau: int = 1, *, method: str = "aut
     return pi - damping * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1)
 
 
-def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check: bool = True):
+def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check: bool = True,
+                      value: bool = True):
     r"""K = I(S_{t+1}; S_t) − damping · tr Σ (Eq. 18, 37) and its exact gradient ∂K/∂R, without autograd.
 
     With ∂K/∂Σ = ½ Σ⁻¹ − damping · 1 and Λ solving the adjoint equation Λ = Rᵀ Λ R + ∂K/∂Σ,
@@ -193,6 +194,11 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
     ``torch.autograd.grad(pi_objective(R, D, damping), R)`` at a fraction of the per-call cost, for loops
     that take one controller step per time step. For normal R and D = σ² 1 this is Eq. 42/64.
     τ = 1 only (for τ > 1 use autograd through :func:`pi_objective`).
+
+    Args:
+        R, D, damping, method, check: as in :func:`pi_objective` (τ = 1).
+        value: also compute K. With ``value=False`` K is returned as None, which saves the eigenvalue
+            decomposition of the PI for a caller that only steps (the training loop's controller update).
 
     Returns:
         (K, dK_dR): shapes (...) and (..., n, n); neither carries an autograd graph.
@@ -208,7 +214,7 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
             check_finite(D, "D")
             check_spd(D, "D")
         with torch.no_grad():
-            out = _pi_objective_grad_single(R.detach(), D.detach(), float(damping))
+            out = _pi_objective_grad_single(R.detach(), D.detach(), float(damping), value)
         if out is not None:
             return out
         # not stable, or a factorization failed: the general path below raises the precise error
@@ -223,11 +229,23 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
         Lam = lyapunov(R.mT, G, method=method, check=False)
         grad = 2.0 * Lam @ R @ Sigma
         K = pi - damping * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1) if damping else pi
-    return K, grad
+    return (K if value else None), grad
 
 
-def _pi_objective_grad_single(R: torch.Tensor, D: torch.Tensor, damping: float):
-    """(K, ∂K/∂R) of :func:`pi_objective_grad` for one unbatched n × n problem, n ≤ 8, in about fifteen tensor
+_EYES: dict = {}
+
+
+def _eye(n: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """A cached identity (never written to): one tensor operation fewer per call on the hot path."""
+    key = (n, dtype, device)
+    eye = _EYES.get(key)
+    if eye is None:
+        eye = _EYES[key] = torch.eye(n, dtype=dtype, device=device)
+    return eye
+
+
+def _pi_objective_grad_single(R: torch.Tensor, D: torch.Tensor, damping: float, value: bool = True):
+    """(K, ∂K/∂R) of :func:`pi_objective_grad` for one unbatched n × n problem, n ≤ 8, in about twenty tensor
     operations (a controller update of the training loop is one such problem per step, and its cost there is
     per-operation overhead, not arithmetic).
 
@@ -238,23 +256,24 @@ def _pi_objective_grad_single(R: torch.Tensor, D: torch.Tensor, damping: float):
     stable, or not solvable in this precision): the general path then raises the precise error.
     """
     n = R.shape[-1]
-    kw = {"dtype": R.dtype, "device": R.device}
-    LU, piv, info = torch.linalg.lu_factor_ex(torch.eye(n * n, **kw) - torch.kron(R, R))
-    Sigma = torch.linalg.lu_solve(LU, piv, D.reshape(n * n, 1)).reshape(n, n)
+    LU, piv, _ = torch.linalg.lu_factor_ex(_eye(n * n, R.dtype, R.device) - torch.kron(R, R))
+    Sigma = torch.linalg.lu_solve(LU, piv, D.reshape(n * n, 1)).view(n, n)
     Sigma = 0.5 * (Sigma + Sigma.mT)
-    L, info_s = torch.linalg.cholesky_ex(Sigma)
-    L_c, info_c = torch.linalg.cholesky_ex(D)
-    eye = torch.eye(n, **kw)
-    G = 0.5 * torch.cholesky_inverse(L) - damping * eye
-    Lam = torch.linalg.lu_solve(LU, piv, G.reshape(n * n, 1), adjoint=True).reshape(n, n)
-    grad = 2.0 * (0.5 * (Lam + Lam.mT)) @ R @ Sigma
-    W = torch.linalg.solve_triangular(L_c, R @ L, upper=False)
-    # ½ ln|Σ|/|D| = ½ ln|1 + W Wᵀ| (Σ = D + R Σ Rᵀ), from eigenvalues with log1p as in predictive_information
+    L, info = torch.linalg.cholesky_ex(Sigma)   # a singular M leaves inf/NaN or an indefinite Σ: caught here
+    G = torch.add(torch.cholesky_inverse(L), _eye(n, R.dtype, R.device), alpha=-2.0 * damping)   # 2 ∂K/∂Σ
+    Lam = torch.linalg.lu_solve(LU, piv, G.reshape(n * n, 1), adjoint=True).view(n, n)   # 2 Λ
+    grad = (0.5 * (Lam + Lam.mT)) @ (R @ Sigma)
+    if not bool((info == 0) & torch.isfinite(grad.sum())):
+        return None
+    if not value:
+        return None, grad
+    # ½ ln|Σ|/|D| = ½ ln|1 + W Wᵀ| (Σ = D + R Σ Rᵀ), W = L_D⁻¹ R L, from eigenvalues with log1p as in
+    # predictive_information
+    W = torch.linalg.solve_triangular(torch.linalg.cholesky(D), R @ L, upper=False)
     K = 0.5 * torch.log1p(torch.linalg.eigvalsh(W @ W.mT).clamp_min(0)).sum()
     if damping:
         K = K - damping * torch.diagonal(Sigma).sum()
-    ok = (info == 0) & (info_s == 0) & (info_c == 0) & torch.isfinite(K + grad.sum())
-    return (K, grad) if bool(ok) else None
+    return K, grad
 
 
 class _SymSqrt(torch.autograd.Function):

@@ -24,6 +24,7 @@ from .checkpoint import checkpoint_path, load, save_atomic
 from .logging import RunLogger
 
 SPECTRUM_STEPS = 256
+PHASE_STEPS = 500
 CHECKPOINT_SECONDS = 30.0
 """A checkpoint is written after the first step, every ``checkpoint_every`` steps, and at least this often."""
 STOP = threading.Event()
@@ -31,6 +32,30 @@ STOP = threading.Event()
 
 __all__ = ["STOP", "Rule", "GradientRule", "HebbianRule", "TiPIRule", "LinearizedPIRule", "linearized_loop",
            "Setup", "Loop", "WorldDivergedError", "diagnostics"]
+
+
+class _Ring:
+    """The last ``capacity`` rows pushed, oldest first (``value()``), at one in-place copy per push."""
+
+    def __init__(self, capacity: int, shape: tuple[int, ...], dtype, device):
+        self.buf = torch.zeros(capacity, *shape, dtype=dtype, device=device)
+        self.count = 0
+
+    def push(self, row: torch.Tensor) -> None:
+        self.buf[self.count % self.buf.shape[0]] = row
+        self.count += 1
+
+    def value(self) -> torch.Tensor:
+        cap = self.buf.shape[0]
+        if self.count <= cap:
+            return self.buf[:self.count].clone()
+        return torch.roll(self.buf, -(self.count % cap), 0)
+
+    def load(self, rows: torch.Tensor) -> None:
+        rows = rows[-self.buf.shape[0]:].to(self.buf)
+        self.buf.zero_()
+        self.buf[:rows.shape[0]] = rows
+        self.count = rows.shape[0]
 
 
 class WorldDivergedError(RuntimeError):
@@ -77,7 +102,7 @@ class _GuardedRule:
 
     def step(self, s, a, s_next) -> dict[str, int]:
         with torch.no_grad():
-            R_before = self.model.closed_loop(self.controller.C).detach()
+            R_before = self._R_before = self.model.closed_loop(self.controller.C).detach()
         before = [p.detach().clone() for p in self.params]
         skipped = self._update(s, a, s_next)
         if self.scheduler is not None:
@@ -137,10 +162,11 @@ class GradientRule(_GuardedRule):
                 # ∂K/∂R by the hand-written adjoint (no autograd graph through the Lyapunov solve), then
                 # ∂K/∂C = V̂ᵀ ∂K/∂R (Eq. 61) and through C(p) by autograd (c and φ of a rotation controller)
                 C = self.controller.C
-                K, dK_dR = pitorch.pi_objective_grad(self.model.closed_loop(C.detach()), self.model.D,
-                                                     self.damping, check=False)
+                R = getattr(self, "_R_before", None)   # R̂ at the current C, from step()
+                _, dK_dR = pitorch.pi_objective_grad(R if R is not None else self.model.closed_loop(C.detach()),
+                                                     self.model.D, self.damping, check=False, value=False)
                 grad_C = -(self.model.V.mT @ dK_dR)
-                if not bool(torch.isfinite(K + grad_C.sum())):      # NaN and inf propagate into the sum
+                if not bool(torch.isfinite(grad_C.sum())):      # NaN and inf propagate into the sum
                     return {"guard/unstable_model": 1}
                 if C.is_leaf and C.requires_grad:   # a LinearController's C: set the gradient, no autograd
                     C.grad = grad_C if C.grad is None else C.grad + grad_C
@@ -321,8 +347,8 @@ class Loop:
         dtype = setup.model.D.dtype
         device = setup.model.D.device
         self.pi_estimate = OnlineGaussianPI(n, tau=1, decay=cfg.pi_decay, dtype=dtype, device=device)
-        self.phase = torch.zeros(0, n, dtype=dtype, device=device)
-        self.recent = torch.zeros(0, min(setup.world.batch, 8), n, dtype=dtype, device=device)
+        self._phase = _Ring(PHASE_STEPS, (n,), dtype, device)
+        self._recent = _Ring(SPECTRUM_STEPS, (min(setup.world.batch, 8), n), dtype, device)
         self.trajectory: list[dict[str, float]] = []
         self.guards: dict[str, int] = {}
         self.err_sum = torch.zeros((), dtype=dtype, device=device)
@@ -344,7 +370,7 @@ class Loop:
             "generator": su.generator.get_state(),
             "pi_estimate": self.pi_estimate.state_dict(),
             "phase": self.phase.cpu(),
-            "recent": self.recent.cpu(),
+            "recent": self.recent.cpu(),   # oldest first, as read back by load_state_dict
             "trajectory": list(self.trajectory),
             "guards": dict(self.guards),
             "err_sum": self.err_sum.cpu(),
@@ -361,8 +387,8 @@ class Loop:
         su.rule.load_state_dict(state["rule"])
         su.generator.set_state(state["generator"])
         self.pi_estimate.load_state_dict(state["pi_estimate"])
-        self.phase = state["phase"].to(device)
-        self.recent = state["recent"].to(device)
+        self._phase.load(state["phase"].to(device))
+        self._recent.load(state["recent"].to(device))
         self.trajectory = list(state["trajectory"])
         self.guards = dict(state["guards"])
         self.err_sum = state["err_sum"].to(device)
@@ -373,6 +399,16 @@ class Loop:
 
     def resume(self) -> None:
         self.load_state_dict(load(checkpoint_path(self.run_dir)))
+
+    @property
+    def phase(self) -> torch.Tensor:
+        """The first world's last PHASE_STEPS sensor states, oldest first, shape (≤ PHASE_STEPS, n)."""
+        return self._phase.value()
+
+    @property
+    def recent(self) -> torch.Tensor:
+        """Up to 8 worlds' last SPECTRUM_STEPS states, oldest first, shape (≤ SPECTRUM_STEPS, ≤ 8, n)."""
+        return self._recent.value()
 
     def dominant_frequency(self) -> float | None:
         """Frequency (cycles per step, in (0, ½]) of the largest peak of the sensors' power spectrum over the
@@ -464,13 +500,12 @@ class Loop:
                         self.guards[k] = self.guards.get(k, 0) + v
                 s = s_next
                 self.step += 1
-                self.phase = torch.cat([self.phase[-499:], s[:1].detach()], 0)
-                self.recent = torch.cat([self.recent[-(SPECTRUM_STEPS - 1):],
-                                         s[None, :self.recent.shape[1]].detach()], 0)
+                self._phase.push(s[0].detach())
+                self._recent.push(s[:self._recent.buf.shape[1]].detach())
                 if self.step % cfg.log_every == 0 or self.step == total_steps:
                     self._log(logger)
                     bar.update(self.step - bar.n)
-                due = self.step % cfg.checkpoint_every == 0 or self.step == start_step + 1 or \
+                due = self.step % cfg.checkpoint_every == 0 or self.step == 1 or \
                     time.perf_counter() - last_save > CHECKPOINT_SECONDS
                 if due and self.step < total_steps:
                     logger.flush()      # the logs up to the checkpoint are on disk before it is
