@@ -371,13 +371,16 @@ def report(res: dict) -> str:
                                     "ratio"], rows))
         if "rule" in S:
             rows = [[r["n"], _us(r["torch_rule"]), _us(r["objective_fwd"]), _us(r["objective_fwd_bwd"]),
-                     _us(r["optimizer_step"]), _us(r["guard"]), _us(r["numpy_rule"]), _us(r["numpy_gradient"]),
-                     _fmt(r["torch_over_numpy"], ".2f")] for r in S["rule"]["rows"]]
+                     _us(r.get("objective_grad")), _us(r["optimizer_step"]), _us(r["guard"]),
+                     _us(r["numpy_rule"]), _us(r["numpy_gradient"]), _fmt(r["torch_over_numpy"], ".2f")]
+                    for r in S["rule"]["rows"]]
             ag = S.get("rule_agreement", {})
             parts.append(table("2c. one controller update (us; independent of B: one n x n problem)",
-                               ["n", "GradientRule.step", "K fwd", "K fwd+bwd", "Pullback step", "guard", "NumPy rule",
-                                "NumPy grad", "torch/NumPy"], rows,
-                               [f"same step from the same state: max |dC_torch - dC_numpy| = "
+                               ["n", "GradientRule.step", "K fwd", "K fwd+bwd", "dK/dR (loop)", "Pullback step",
+                                "guard", "NumPy rule", "NumPy grad", "torch/NumPy"], rows,
+                               ["K fwd, K fwd+bwd: pi_objective and autograd (the loop's path for tau > 1); "
+                                "dK/dR (loop): pi_objective_grad(value=False), GradientRule's path for tau = 1",
+                                f"same step from the same state: max |dC_torch - dC_numpy| = "
                                 f"{_fmt(ag.get('max_abs_diff'), '.1e')} (|dC| up to "
                                 f"{_fmt(ag.get('max_abs_step'), '.1e')}, n = {ag.get('n')})"]))
     if "tanh" in S:
@@ -443,13 +446,11 @@ def report(res: dict) -> str:
             line = (f"TiPI steps 2+4 matrix-free (n = {r['n']}, B = {r['B']}, tau = {r['tau']}): "
                     f"{_us(r['formed'])} -> {_us(r['matrix_free'])} us ({_fmt(r['gain'], '.1f')}x, "
                     f"max diff {_fmt(r['max_abs_diff'], '.0e')})")
-            t = _row(S.get("tanh", {}).get("rows", []), world="ChainWorld", n=r["n"], B=r["B"])
-            if t:
-                loop_s = t["sec_per_step"]["loop"]
-                saved = r["formed"] - r["matrix_free"]
-                line += (f"; of the {_ms(t['breakdown']['tipi'])} ms TiPI step in section 3: estimated loop "
-                         f"{_ms(loop_s)} -> {_ms(loop_s - saved)} ms ({_fmt(ratio(loop_s, loop_s - saved), '.2f')}x)")
+            line += " (the library's tipi_update applies L this way: section 3 already includes the gain)"
             notes.append(line)
+        notes.append("all three were adopted; lib = the library as it is now, so lib and new agree where the "
+                     "library took the prototype over; the n = 2 prototype skips the validation of D and takes "
+                     "the PI as a difference of log-determinants (hence its |dPI|)")
         parts.append(table("5. prototypes of library fixes (ms per call; library vs prototype, same run)",
                            ["prototype", "n", "B", "lib fwd", "new fwd", "x", "lib f+b", "new f+b", "x", "|dPI|"],
                            rows, notes))

@@ -1,6 +1,7 @@
 r"""Section 5: prototypes of library fixes, measured beside the library code they would replace.
 
-Nothing here is used by the library; each prototype exists to put a number on a recommended change:
+Each prototype put a number on a recommended change, and all three were adopted; they stay as the measurement
+behind those choices ("lib" in the table is the library as it is now):
 
 * ``batch_last_doubling``: :func:`pitorch.lyapunov._doubling` with the batch as the *last* dimension for small
   n. torch's batched matmul on (B, n, n) with n ≤ 6 runs far below the machine's speed; the same products as
@@ -181,7 +182,7 @@ def _tipi_row(n: int, B: int, tau: int, g: torch.Generator, repeats: int, min_ti
     xi = 0.1 * torch.randn(tau, B, n, generator=g, dtype=dt)
     du1 = torch.randn(B, n, generator=g, dtype=dt)
 
-    def formed():   # pitorch/optim/tipi.py, tipi_update steps 2 and 4 as written
+    def formed():   # steps 2 and 4 as DESIGN.md writes them (the form tipi_update had before it went matrix-free)
         L = A @ (gp.unsqueeze(-1) * C) + S
         prev = xi[tau - 1]
         for lag in range(tau - 2, -1, -1):

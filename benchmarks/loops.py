@@ -31,6 +31,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
+import pitorch
+
 from .timing import interleaved, num_threads, ratio
 
 __all__ = ["NumpyLinearLoop", "make_config", "torch_pieces", "bare_step", "linear_loop", "loop_configs",
@@ -415,6 +417,9 @@ def _rule_row(n: int, B: int, learn_steps: int, repeats: int, min_time: float, s
         rule.optimizer.zero_grad()
         (-rule.objective()).backward()
 
+    def objective_grad():   # what GradientRule uses for tau = 1: the hand-written adjoint, no value of K
+        return pitorch.pi_objective_grad(R0, su.model.D, rule.damping, check=False, value=False)
+
     def optimizer_step():
         with torch.no_grad():
             C.copy_(C0)
@@ -429,7 +434,8 @@ def _rule_row(n: int, B: int, learn_steps: int, repeats: int, min_time: float, s
         nl.rule()
 
     res = interleaved({"torch_rule": torch_rule, "objective_fwd": objective_fwd,
-                       "objective_fwd_bwd": objective_fwd_bwd, "optimizer_step": optimizer_step, "guard": guard,
+                       "objective_fwd_bwd": objective_fwd_bwd, "objective_grad": objective_grad,
+                       "optimizer_step": optimizer_step, "guard": guard,
                        "numpy_rule": numpy_rule, "numpy_gradient": nl.gradient}, repeats=repeats, min_time=min_time)
     with torch.no_grad():
         C.copy_(C0)

@@ -58,13 +58,14 @@ def _gaussian(shape: tuple[int, ...], factor: torch.Tensor,
 
     The standard normals are drawn on the generator's device in ``factor``'s dtype, then moved to
     ``factor``'s device, so a CPU generator drives a module on any device and the draws are the same there.
-    For a batch (``shape == (B,)``) the draws are made and returned *batch-last* in memory (a (B, n) view of an
-    (n, B) tensor; see :func:`affine`).
+    For a batch (``shape == (B,)``) the result is stored *batch-last* (a (B, n) view of an (n, B) tensor; see
+    :func:`affine`); the normals are drawn in the same (B, n) order as for any other shape, so a seed gives the
+    same noise whatever the layout.
     """
-    n = factor.shape[-1]
+    z = _draw((*shape, factor.shape[-1]), factor.dtype, factor.device, generator)
     if len(shape) == 1:
-        return (factor @ _draw((n, shape[0]), factor.dtype, factor.device, generator)).mT
-    return _draw((*shape, n), factor.dtype, factor.device, generator) @ factor.mT
+        return (factor @ z.mT).mT
+    return z @ factor.mT
 
 
 def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:

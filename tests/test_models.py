@@ -137,7 +137,7 @@ def test_chain_world_is_the_ring_rule():
     x = torch.randn(B, n, dtype=F64, generator=_gen(8))
     a = torch.randn(B, n, dtype=F64, generator=_gen(9))
     out = world.step(a, x)
-    z = torch.randn(n, B, dtype=F64, generator=_gen(7)).T   # the noise is drawn batch-last, (n, B)
+    z = torch.randn(B, n, dtype=F64, generator=_gen(7))
     expect = torch.empty(B, n, dtype=F64)
     for i in range(n):
         expect[:, i] = k * x[:, i] + (1 - k) * a[:, i] + q * x[:, (i + 1) % n] + sigma * z[:, i]
