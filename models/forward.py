@@ -175,9 +175,9 @@ class LinearForwardModel(nn.Module):
             parts = [a, s] if self.learn_world else [a]
             y = s_next if self.learn_world else s_next - affine(s, self.S)
             ones = torch.ones(1, B, dtype=s.dtype, device=s.device)
-            Z = torch.cat([*(x.mT for x in parts), ones, y.mT], dim=0)   # (p + n, B)
-            G = Z @ Z.mT                                                 # [xᵀx, xᵀy; ·, ·] in one product
+            Z = torch.cat([*(x.mT for x in parts), ones, y.mT], dim=0)   # (p + n, B): rows x, then y
             p = Z.shape[0] - self.n_sensors
+            G = Z[:p] @ Z.mT                                             # [xᵀx | xᵀy] in one product
             lam = self.forgetting
             self.Rxx.mul_(lam).add_(G[:p, :p])
             self.Rxy.mul_(lam).add_(G[:p, p:])

@@ -102,14 +102,18 @@ class GymWorld(nn.Module):
         if not (np.all(np.isfinite(self.low)) and np.all(np.isfinite(self.high))):
             self.envs.close()
             raise ValueError(f"the action space of {env_id} must be bounded, got low={self.low}, high={self.high}")
-        self.register_buffer("state", torch.zeros(batch, self.n_sensors, dtype=torch.float64))
+        # batch-last in memory, like every state _sensors returns (see models.affine): a resumed run then
+        # computes with the same layouts, hence the same rounding, as an uninterrupted one
+        self.register_buffer("state", torch.zeros(self.n_sensors, batch, dtype=torch.float64).mT)
         self.done = np.zeros(batch, dtype=bool)
         self.info: dict = {}
         self.x_position = np.zeros(batch)
         self.distance = np.zeros(batch)
 
     def _sensors(self, obs) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(obs)[:, self.sensors], dtype=self.state.dtype).to(self.state.device)
+        """The selected observation columns as a (B, n) tensor stored batch-last (an (n, B) array in memory)."""
+        cols = np.ascontiguousarray(np.asarray(obs)[:, self.sensors].T)
+        return torch.as_tensor(cols, dtype=self.state.dtype).to(self.state.device).mT
 
     def reset(self) -> torch.Tensor:
         """Reset all B environments (seeds seed … seed + B − 1) and return the sensors, shape (B, n)."""
@@ -151,11 +155,24 @@ class GymWorld(nn.Module):
             return None
         return [e.unwrapped for e in envs]
 
+    @staticmethod
+    def _integration_state(body):
+        """MuJoCo's full integration state (time, qpos, qvel, act, the solver's warm start, controls, …):
+        what bit-identical continuation needs — qpos and qvel alone leave the constraint solver's warm start
+        behind, and the next step then differs in the last bits."""
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(body.model, spec), dtype=np.float64)
+        mujoco.mj_getState(body.model, body.data, state, spec)
+        return state
+
     def get_extra_state(self):
         bodies = self._mujoco_envs()
         return {
             "qpos": None if bodies is None else [b.data.qpos.copy() for b in bodies],
             "qvel": None if bodies is None else [b.data.qvel.copy() for b in bodies],
+            "mj_state": None if bodies is None else [self._integration_state(b) for b in bodies],
             "x_position": self.x_position.copy(), "distance": self.distance.copy(), "done": self.done.copy(),
         }
 
@@ -164,7 +181,14 @@ class GymWorld(nn.Module):
         environments restart their episodes (their simulator state is not restored)."""
         self.envs.reset(seed=self.seed)
         bodies = self._mujoco_envs()
-        if bodies is not None and state["qpos"] is not None:
+        if bodies is not None and state.get("mj_state") is not None:
+            import mujoco
+
+            for b, full in zip(bodies, state["mj_state"], strict=True):
+                mujoco.mj_setState(b.model, b.data, np.asarray(full, dtype=np.float64),
+                                   mujoco.mjtState.mjSTATE_INTEGRATION)
+                mujoco.mj_forward(b.model, b.data)
+        elif bodies is not None and state["qpos"] is not None:
             for b, qpos, qvel in zip(bodies, state["qpos"], state["qvel"], strict=True):
                 b.set_state(qpos, qvel)
         self.x_position = np.asarray(state["x_position"]).copy()

@@ -269,9 +269,11 @@ class OnlineGaussianPI(nn.Module):
         dtype: dtype of the moments (default float64; float32 works).
         device: device of the buffers (default: torch's default device). ``.to()`` moves them.
 
-    State: buffers ``history`` (τ, B, n) (allocated at the first update), ``mean`` (2n,), ``cov`` (2n, 2n),
-    and in the extra state the step count and B; :meth:`state_dict` / :meth:`load_state_dict` round-trip
-    them (B may differ from the module's current one).
+    State: buffers ``history`` (τ, B, n) (the last τ batches, each centred by its batch mean; allocated at the
+    first update), ``history_mean`` (τ, n) and ``history_cov`` (τ, n, n) (those batches' means and (1/B)
+    covariances, so that each update forms only the cross block and the new batch's block of S_z),
+    ``mean`` (2n,), ``cov`` (2n, 2n), and in the extra state the step count and B; :meth:`state_dict` /
+    :meth:`load_state_dict` round-trip them (B may differ from the module's current one).
 
     Example:
         >>> est = OnlineGaussianPI(n=2, tau=1, decay=0.999)
@@ -294,6 +296,8 @@ class OnlineGaussianPI(nn.Module):
         self.steps = 0  # update() calls so far (a Python int: reading it never synchronises)
         self.batch_size: int | None = None
         self.register_buffer("history", torch.zeros(tau, 0, n, dtype=dtype, device=device))
+        self.register_buffer("history_mean", torch.zeros(tau, n, dtype=dtype, device=device))
+        self.register_buffer("history_cov", torch.zeros(tau, n, n, dtype=dtype, device=device))
         self.register_buffer("mean", torch.zeros(2 * n, dtype=dtype, device=device))
         self.register_buffer("cov", torch.zeros(2 * n, 2 * n, dtype=dtype, device=device))
 
@@ -314,6 +318,8 @@ class OnlineGaussianPI(nn.Module):
         """Forget all data (keeps n, tau, decay, dtype and device)."""
         self.steps, self.batch_size = 0, None
         self.history = self.history.new_zeros(self.tau, 0, self.n)
+        self.history_mean.zero_()
+        self.history_cov.zero_()
         self.mean.zero_()
         self.cov.zero_()
 
@@ -334,19 +340,23 @@ class OnlineGaussianPI(nn.Module):
                              f"shape {tuple(s.shape)} (call reset() to start over)")
         s = s.detach().to(dtype=self.mean.dtype, device=self.mean.device)
         slot = self.steps % self.tau
+        # s_t centred by its batch mean, batch-last (n, B), and its (1/B) covariance: the s_t-block of the joint
+        # covariance now, and the s_{t−τ}-block τ steps from now (kept, not recomputed: half the products)
+        ybar = s.mT.mean(1)
+        yc = s.mT - ybar.unsqueeze(1)
+        yy = yc @ yc.mT / B
         if self.steps >= self.tau:
             u = self.steps - self.tau + 1
             alpha = 1.0 / u if self.decay == 1.0 else (1.0 - self.decay) / (1.0 - self.decay ** u)
-            # batch-last (2n, B): rows (s_{t−τ}, s_t); the history is stored batch-last, so the product is wide
-            zT = torch.cat([self.history[slot].mT, s.mT], dim=0)
-            zbar = zT.mean(1)
-            zc = zT - zbar.unsqueeze(1)
-            delta = zbar - self.mean
-            batch_cov = zc @ zc.mT / B
+            xy = self.history[slot].mT @ yc.mT / B          # cross block, (s_{t−τ} − mean)(s_t − mean)ᵀ / B
+            batch_cov = torch.cat([torch.cat([self.history_cov[slot], xy], 1), torch.cat([xy.mT, yy], 1)], 0)
+            delta = torch.cat([self.history_mean[slot], ybar]) - self.mean
             self.cov.mul_(1.0 - alpha).add_((1.0 - alpha) * alpha * torch.outer(delta, delta)) \
                 .add_(alpha * batch_cov)
             self.mean.add_(alpha * delta)
-        self.history[slot] = s
+        self.history[slot] = yc.mT
+        self.history_mean[slot] = ybar
+        self.history_cov[slot] = yy
         self.steps += 1
 
     @torch.no_grad()

@@ -64,7 +64,7 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
                 a: torch.Tensor, z: torch.Tensor, xi: torch.Tensor, Sigma: torch.Tensor, *, lr: float = 0.1,
                 sense: float = 1.0, damping: float = 1e-5, native: float = 1.2, metric: bool = True,
                 cov_rate: float = 0.01, bias_factor: float = 1.0, clip_C: float = 0.015, clip_h: float = 0.05,
-                clip_damp: float = 0.05, clip_delta: float = 0.1):
+                clip_damp: float = 0.05, clip_delta: float = 0.1, gp: torch.Tensor | None = None):
     r"""One step of the TiPI rule (DESIGN.md, steps 1-6): returns (ΔC, Δh, new Σ, δs_t).
 
     The buffers are indexed by the lag: ``s[l]`` is s_{t−l}, for l = 0 … τ−1, and τ is their length. With
@@ -112,6 +112,8 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
         Sigma: running covariance of δs_t (n, n).
         lr: ε_C.  sense: α.  damping: d.  native: the diagonal of C_native.  metric: use m = 1/g′².
         cov_rate: ε_Σ.  bias_factor: f_h.  clip_C, clip_h, clip_damp, clip_delta: the clip radii (inf: off).
+        gp: g′(z) (τ, B, m) if already known (default: computed from z); :class:`TiPI` passes 1.05 − a² of its
+            buffered noiseless a = tanh z, which saves the second tanh over the window.
 
     Returns:
         ΔC (m, n) and Δh (m,) to add to C and h, the updated Σ (n, n), and the clipped δs_t (B, n).
@@ -141,7 +143,7 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
     _check_buffer(xi, "xi", (tau, B, n))
     _check_buffer(Sigma, "Sigma", (n, n))
 
-    gp = g_prime(z)                                                     # g′_{t−l}, (τ, B, m)
+    gp = g_prime(z) if gp is None else gp                               # g′_{t−l}, (τ, B, m)
     # L_{t−l} = A diag(g′_{t−l}) C + S per lag and robot, applied without forming it (rows of a batch):
     # L v = A (g′ ⊙ C v) + S v and Lᵀ u = Cᵀ (g′ ⊙ Aᵀ u) + Sᵀ u — O(B n m) instead of O(B n² m).
 
@@ -360,9 +362,12 @@ class TiPI(Optimizer):
         if not isinstance(s, torch.Tensor) or s.ndim != 2 or s.shape[1] != n or s.shape[0] == 0:
             got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
             raise ValueError(f"Invalid s: expected a tensor of shape (B, {n}), got {got}")
-        if not bool(torch.isfinite(s).all()):
+        # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
+        # world would make every one of them a strided product; one copy here is cheaper)
+        s = s.detach().to(dtype=C.dtype, device=C.device).contiguous()
+        lo, hi = torch.aminmax(s)
+        if not bool(torch.isfinite(hi - lo)) and not bool(torch.isfinite(s).all()):
             raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
-        s = s.detach().to(dtype=C.dtype, device=C.device)
         B = s.shape[0]
         A, S, b = self._model(C)
         z = s @ C.mT + h
@@ -406,7 +411,8 @@ class TiPI(Optimizer):
             C, h, A, S, state["s"], state["a"], state["z"], state["xi"], state["Sigma"], lr=lr,
             sense=group["sense"], damping=group["damping"], native=group["native"], metric=group["metric"],
             cov_rate=group["cov_rate"], bias_factor=group["bias_factor"], clip_C=group["clip_C"],
-            clip_h=group["clip_h"], clip_damp=group["clip_damp"], clip_delta=group["clip_delta"])
+            clip_h=group["clip_h"], clip_damp=group["clip_damp"], clip_delta=group["clip_delta"],
+            gp=G_PRIME_OFFSET - state["a"] ** 2)   # = g_prime(z): state["a"] is tanh(z), bit for bit
         state["Sigma"], state["delta_s"] = Sigma, ds
         C.add_(dC)
         h.add_(dh)
