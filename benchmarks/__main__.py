@@ -351,7 +351,8 @@ def report(res: dict) -> str:
                            ["Loop = train.loop.Loop on build_stationary; pieces = world, controller, model, rule only; "
                             "unchecked = pieces with world.check = model.check = False",
                             "NumPy = the same mathematics in NumPy/SciPy (adjoint gradient from two "
-                            "solve_discrete_lyapunov calls); bare = s <- s R^T + randn in torch",
+                            "solve_discrete_lyapunov calls); bare = s <- s R^T + randn in torch (state batch-last, "
+                            "one addmm)",
                             "bare/NumPy bounds Loop/NumPy: a loop that cost nothing beyond the bare simulation",
                             *[f"restarted {len(v)}x: n={r['n']} B={r['B']} {k} ({v[0]})" for r in S["loop"]["rows"]
                               for k, v in r.get("errors", {}).items()]]))

@@ -15,8 +15,8 @@ K = I − λ tr Σ of the learned model, with the loop's guard). Four ways to ru
   pitorch would: NumPy's default generator, the RLS update with ``numpy.linalg.solve``, the PI gradient from
   two ``scipy.linalg.solve_discrete_lyapunov`` calls and the closed-form adjoint, the pull-back step, and the
   same guard (spectral radius by ``numpy.linalg.eigvals``, step halving). It leaves out the Loop's extras.
-* ``bare``: s ← s Rᵀ + ξ in torch with the same generator and dtype: the floor (random numbers and one
-  matrix product per step).
+* ``bare``: s ← s Rᵀ + ξ in torch with the same generator and dtype, state batch-last: the floor (random
+  numbers and one matrix product per step, in the fastest layout).
 
 All run float64 on the CPU; the PI step is on. env-steps/s = B × steps / seconds.
 """
@@ -180,14 +180,17 @@ class NumpyLinearLoop:
 
 
 def bare_step(n: int, B: int, seed: int = 0):
-    """s ← s Rᵀ + ξ, ξ ~ N(0, 1): the floor of any simulation of the loop (returns the step function)."""
+    """s ← s Rᵀ + ξ, ξ ~ N(0, 1): the floor of any simulation of the loop (returns the step function).
+
+    The state is kept batch-last, (n, B) in memory, and the step is one ``addmm`` into the fresh normals:
+    the fastest form of this step here (the row-major ``s @ R.mT`` is 3-6× slower for the product at
+    B = 4096), so that the floor is a floor and not a flattering baseline."""
     g = torch.Generator().manual_seed(seed)
     R = 0.5 * torch.linalg.qr(torch.randn(n, n, dtype=torch.float64, generator=g))[0]   # any stable R
-    Rt = R.mT.contiguous()
-    state = {"s": torch.zeros(B, n, dtype=torch.float64)}
+    state = {"sT": torch.zeros(n, B, dtype=torch.float64)}
 
     def step():
-        state["s"] = state["s"] @ Rt + torch.randn(B, n, dtype=torch.float64, generator=g)
+        state["sT"] = torch.addmm(torch.randn(n, B, dtype=torch.float64, generator=g), R, state["sT"])
 
     return step
 
