@@ -2,7 +2,10 @@ r"""Worlds s_{t+1} = T s_t + V a_t + ξ, ξ ~ N(0, D1) (Eq. 4, 8): the linear wo
 
 With the controller a = C s + θ, θ ~ N(0, D2) the sensor process is s_{t+1} = R s_t + ξ' with R = T + V C
 (Eq. 10) and ξ' ~ N(0, D), D = D1 + V D2 Vᵀ (Eq. 9); its stationary covariance is ``pitorch.lyapunov(R, D)``.
-A world simulates B independent copies of the loop at once (batch first, s of shape (B, n)).
+A world simulates B independent copies of the loop at once (batch first, s of shape (B, n)). The batches it
+returns are stored batch-last in memory ((B, n) views of (n, B) tensors): products with small matrices are
+several times faster that way on a CPU (see :func:`models.controllers.affine`); to torch code they are
+ordinary (B, n) tensors.
 """
 
 from __future__ import annotations
