@@ -113,7 +113,7 @@ class GymWorld(nn.Module):
     def _sensors(self, obs) -> torch.Tensor:
         """The selected observation columns as a (B, n) tensor stored batch-last (an (n, B) array in memory)."""
         cols = np.ascontiguousarray(np.asarray(obs)[:, self.sensors].T)
-        return torch.as_tensor(cols, dtype=self.state.dtype).to(self.state.device).mT
+        return torch.as_tensor(cols, dtype=self.state.dtype, device=self.state.device).mT
 
     def reset(self) -> torch.Tensor:
         """Reset all B environments (seeds seed … seed + B − 1) and return the sensors, shape (B, n)."""

@@ -354,7 +354,7 @@ def build_hebbian(cfg, variant, g):
     def extra(loop):
         R = world.closed_loop(controller.C.detach())
         D = world.noise_covariance(controller.D2)
-        target = torch.eye(3, dtype=dtype) - cfg.damping * D
+        target = torch.eye(3, dtype=dtype, device=D.device) - cfg.damping * D
         return {"controller/fixed_point_error": torch.linalg.matrix_norm(R @ R.mT - target).item()}
 
     return Setup(world, controller, model, rule, g, extra_scalars=extra,
@@ -406,7 +406,7 @@ def build_stationary(cfg, variant, g):
     def extra(loop):
         R = world.closed_loop(controller.C.detach())
         gamma = 1 - 2 * cfg.damping * cfg.sigma2
-        target = gamma * torch.eye(n, dtype=dtype)
+        target = gamma * torch.eye(n, dtype=dtype, device=R.device)
         return {"controller/fixed_point_error": torch.linalg.matrix_norm(R @ R.mT - target).item()}
 
     return Setup(world, controller, model, rule, g, extra_scalars=extra,

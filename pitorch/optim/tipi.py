@@ -384,7 +384,8 @@ class TiPI(Optimizer):
         state = self.state[C]
         if "step" not in state:
             kw = {"dtype": C.dtype, "device": C.device}
-            state["step"] = torch.zeros((), dtype=torch.int64)
+            # a host-side counter (as torch's optimizers keep "step"): reading it never synchronises a GPU
+            state["step"] = torch.zeros((), dtype=torch.int64, device="cpu")
             state["s"] = torch.zeros(tau, B, n, **kw)
             state["a"] = torch.zeros(tau, B, m, **kw)
             state["z"] = torch.zeros(tau, B, m, **kw)

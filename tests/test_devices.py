@@ -1,0 +1,37 @@
+"""Device plumbing, tested on the CPU: every experiment runs with torch's default device set to ``meta``.
+
+The modules live on the CPU; a tensor that some code path creates without naming a device (``torch.eye(n)``,
+``torch.as_tensor(array)``) lands on ``meta`` and the first operation that mixes it with the CPU tensors
+raises, as it would with a CUDA run and a CPU-made tensor. Nothing here needs a GPU."""
+
+import importlib.util
+
+import pytest
+import torch
+
+from train.config import apply_overrides
+from train.experiments import EXPERIMENTS
+from train.logging import RunLogger
+from train.loop import Loop
+
+# landscape has no modules and no configured device: its closed-form grid lives on the default device
+NAMES = sorted(name for name, exp in EXPERIMENTS.items() if exp.run is None)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_no_tensor_is_made_on_the_default_device(name, tmp_path):
+    if name == "swimmer" and importlib.util.find_spec("mujoco") is None:
+        pytest.skip("the optional extra mujoco is not installed")
+    exp = EXPERIMENTS[name]
+    overrides = {"steps": 25, "warmup": 5, "log_every": 10, "checkpoint_every": 20}
+    cfg = apply_overrides(exp.config(), overrides | {"batch": 4})
+    for k, (variant, options) in enumerate(exp.variants(cfg)):
+        setup = exp.build(cfg, options, torch.Generator().manual_seed(0))
+        run_dir = tmp_path / f"v{k}"
+        loop = Loop(setup, run_dir, cfg, progress=False)
+        logger = RunLogger(run_dir)
+        with torch.device("meta"):
+            assert loop.run(25, logger) == "done", variant
+        logger.close()
+        if hasattr(setup.world, "close"):
+            setup.world.close()
