@@ -28,7 +28,7 @@ import math
 import torch
 from torch import nn
 
-from pitorch._checks import check_finite
+from pitorch._checks import cached_eye, check_finite
 
 from .controllers import _matrix, affine
 
@@ -181,18 +181,21 @@ class LinearForwardModel(nn.Module):
             lam = self.forgetting
             self.Rxx.mul_(lam).add_(G[:p, :p])
             self.Rxy.mul_(lam).add_(G[:p, p:])
-            eye = torch.eye(p, dtype=s.dtype, device=s.device)
-            W = torch.linalg.solve(self.Rxx + self.ridge * eye, self.Rxy + self.ridge * self.prior)
+            lhs = torch.add(self.Rxx, cached_eye(p, s.dtype, s.device), alpha=self.ridge)
+            rhs = torch.add(self.Rxy, self.prior, alpha=self.ridge)
+            # Rxx + δ1 is symmetric positive definite for δ > 0: no singularity check (and no host sync) needed
+            W = torch.linalg.solve_ex(lhs, rhs)[0] if self.ridge > 0 else torch.linalg.solve(lhs, rhs)
             self._set_weights(W)
         else:
             self.A.add_(xi.mT @ a, alpha=self.lr / B)
             if self.learn_world:
                 self.S.add_(xi.mT @ s, alpha=self.lr / B)
             self.b.add_(xi.mean(0), alpha=self.lr)
-        n = self.n_sensors
-        M = xi.mT @ xi / B + NOISE_FLOOR * torch.eye(n, dtype=s.dtype, device=s.device)
-        D = (1 - self.noise_rate) * self.D + self.noise_rate * M
-        self.D.copy_(0.5 * (D + D.mT))
+        # D̂ ← (1 − r) D̂ + r (ξᵀξ / B + ν 1), then symmetrized exactly
+        r = self.noise_rate
+        D = torch.addmm(self.D, xi.mT, xi, beta=1 - r, alpha=r / B)
+        D.diagonal().add_(r * NOISE_FLOOR)
+        self.D.copy_(D).add_(D.mT).mul_(0.5)
         self.n_updates.add_(1)
         return xi
 

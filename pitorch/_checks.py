@@ -53,6 +53,19 @@ def as_matrix(x, name: str, *, square: bool = True, min_dim: int = 2) -> torch.T
     return x
 
 
+_EYES: dict = {}
+
+
+def cached_eye(n: int, dtype: torch.dtype, device) -> torch.Tensor:
+    """An identity matrix from a cache (callers never write to it): one tensor operation fewer per call on the
+    training loop's hot path."""
+    key = (n, dtype, torch.device(device))
+    eye = _EYES.get(key)
+    if eye is None:
+        eye = _EYES[key] = torch.eye(n, dtype=dtype, device=device)
+    return eye
+
+
 def check_finite(x: torch.Tensor, name: str) -> None:
     """Raise ValueError if ``x`` holds NaN or inf, naming the first offending index.
 
@@ -64,7 +77,8 @@ def check_finite(x: torch.Tensor, name: str) -> None:
         if y.ndim >= 2 and not y.is_contiguous() and y.mT.is_contiguous():
             y = y.mT           # a batch stored batch-last: the reduction is fast on the contiguous view
         lo, hi = torch.aminmax(y)
-        if bool(torch.isfinite(hi - lo)):   # both finite (a false alarm on overflow is settled below)
+        spread = hi - lo
+        if bool(spread - spread == 0):   # both finite (x − x == 0 iff x is finite; an overflow is settled below)
             return
     bad = ~torch.isfinite(x)
     if bool(bad.any()):

@@ -344,16 +344,15 @@ class OnlineGaussianPI(nn.Module):
         # covariance now, and the s_{t−τ}-block τ steps from now (kept, not recomputed: half the products)
         ybar = s.mT.mean(1)
         yc = s.mT - ybar.unsqueeze(1)
-        yy = yc @ yc.mT / B
+        yy = torch.mm(yc, yc.mT).div_(B)
         if self.steps >= self.tau:
             u = self.steps - self.tau + 1
             alpha = 1.0 / u if self.decay == 1.0 else (1.0 - self.decay) / (1.0 - self.decay ** u)
-            xy = self.history[slot].mT @ yc.mT / B          # cross block, (s_{t−τ} − mean)(s_t − mean)ᵀ / B
-            batch_cov = torch.cat([torch.cat([self.history_cov[slot], xy], 1), torch.cat([xy.mT, yy], 1)], 0)
-            delta = torch.cat([self.history_mean[slot], ybar]) - self.mean
-            self.cov.mul_(1.0 - alpha).add_((1.0 - alpha) * alpha * torch.outer(delta, delta)) \
-                .add_(alpha * batch_cov)
-            self.mean.add_(alpha * delta)
+            xy = self.history[slot].mT @ yc.mT                # cross block, B ⟨(s_{t−τ} − mean)(s_t − mean)ᵀ⟩
+            batch_cov = torch.cat([torch.cat([self.history_cov[slot], xy.div_(B)], 1), torch.cat([xy.mT, yy], 1)], 0)
+            delta = torch.cat([self.history_mean[slot], ybar]).sub_(self.mean)
+            self.cov.mul_(1.0 - alpha).addr_(delta, delta, alpha=(1.0 - alpha) * alpha).add_(batch_cov, alpha=alpha)
+            self.mean.add_(delta, alpha=alpha)
         self.history[slot] = yc.mT
         self.history_mean[slot] = ybar
         self.history_cov[slot] = yy

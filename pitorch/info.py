@@ -24,7 +24,7 @@ import numbers
 
 import torch
 
-from ._checks import as_matrix, check_finite, check_spd, spectral_radius
+from ._checks import as_matrix, cached_eye, check_finite, check_spd, spectral_radius
 from .lyapunov import KRONECKER_MAX_N, lyapunov
 
 __all__ = ["predictive_information", "whitened_operator", "pi_objective", "pi_objective_grad", "isotropic_pi",
@@ -232,18 +232,6 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
     return (K if value else None), grad
 
 
-_EYES: dict = {}
-
-
-def _eye(n: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """A cached identity (never written to): one tensor operation fewer per call on the hot path."""
-    key = (n, dtype, device)
-    eye = _EYES.get(key)
-    if eye is None:
-        eye = _EYES[key] = torch.eye(n, dtype=dtype, device=device)
-    return eye
-
-
 def _pi_objective_grad_single(R: torch.Tensor, D: torch.Tensor, damping: float, value: bool = True):
     """(K, ∂K/∂R) of :func:`pi_objective_grad` for one unbatched n × n problem, n ≤ 8, in about twenty tensor
     operations (a controller update of the training loop is one such problem per step, and its cost there is
@@ -256,14 +244,15 @@ def _pi_objective_grad_single(R: torch.Tensor, D: torch.Tensor, damping: float, 
     stable, or not solvable in this precision): the general path then raises the precise error.
     """
     n = R.shape[-1]
-    LU, piv, _ = torch.linalg.lu_factor_ex(_eye(n * n, R.dtype, R.device) - torch.kron(R, R))
+    LU, piv, _ = torch.linalg.lu_factor_ex(cached_eye(n * n, R.dtype, R.device) - torch.kron(R, R))
+    # Σ and Λ are symmetric up to rounding (the solves do not impose it; Cholesky reads one triangle)
     Sigma = torch.linalg.lu_solve(LU, piv, D.reshape(n * n, 1)).view(n, n)
-    Sigma = 0.5 * (Sigma + Sigma.mT)
     L, info = torch.linalg.cholesky_ex(Sigma)   # a singular M leaves inf/NaN or an indefinite Σ: caught here
-    G = torch.add(torch.cholesky_inverse(L), _eye(n, R.dtype, R.device), alpha=-2.0 * damping)   # 2 ∂K/∂Σ
-    Lam = torch.linalg.lu_solve(LU, piv, G.reshape(n * n, 1), adjoint=True).view(n, n)   # 2 Λ
-    grad = (0.5 * (Lam + Lam.mT)) @ (R @ Sigma)
-    if not bool((info == 0) & torch.isfinite(grad.sum())):
+    G = torch.add(torch.cholesky_inverse(L), cached_eye(n, R.dtype, R.device), alpha=-2.0 * damping)   # 2 ∂K/∂Σ
+    Lam2 = torch.linalg.lu_solve(LU, piv, G.reshape(n * n, 1), adjoint=True).view(n, n)   # 2 Λ
+    grad = Lam2 @ (R @ Sigma)
+    total = grad.sum()
+    if not bool((info == 0) & (total - total == 0)):   # x − x == 0 iff x is finite (NaN and ±inf give NaN)
         return None
     if not value:
         return None, grad

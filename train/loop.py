@@ -166,7 +166,8 @@ class GradientRule(_GuardedRule):
                 _, dK_dR = pitorch.pi_objective_grad(R if R is not None else self.model.closed_loop(C.detach()),
                                                      self.model.D, self.damping, check=False, value=False)
                 grad_C = -(self.model.V.mT @ dK_dR)
-                if not bool(torch.isfinite(grad_C.sum())):      # NaN and inf propagate into the sum
+                total = grad_C.sum()                  # NaN and inf propagate into the sum; x − x == 0 iff finite
+                if not bool(total - total == 0):
                     return {"guard/unstable_model": 1}
                 if C.is_leaf and C.requires_grad:   # a LinearController's C: set the gradient, no autograd
                     C.grad = grad_C if C.grad is None else C.grad + grad_C

@@ -24,7 +24,8 @@ def metric_gradient_step(params: list[torch.Tensor], grads: list[torch.Tensor], 
                          maximize: bool) -> None:
     r"""p ← p ∓ lr · grad_g f(p) for each parameter, grad_g = metric.gradient(∇f, p) (Eq. 66)."""
     for p, g in zip(params, grads, strict=True):
-        if not bool(torch.isfinite(g).all()):
+        total = g.sum()   # finite iff every entry is (or the sum overflowed: the exact test below settles it)
+        if not bool(total - total == 0) and not bool(torch.isfinite(g).all()):
             raise ValueError(f"the gradient of a parameter of shape {tuple(p.shape)} is not finite "
                              f"(NaN or inf): refusing to step")
         d = metric.gradient(g, p).to(p.dtype)
