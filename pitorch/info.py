@@ -205,6 +205,8 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
     """
     if isinstance(damping, bool) or not isinstance(damping, (int, float)) or not 0 <= damping < float("inf"):
         raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
+    if not isinstance(value, bool):
+        raise ValueError(f"value must be True or False, got {value!r}")
     if method == "auto" and isinstance(R, torch.Tensor) and isinstance(D, torch.Tensor) and R.ndim == 2 \
             and D.ndim == 2 and R.shape[-1] <= KRONECKER_MAX_N and R.shape == D.shape and R.dtype == D.dtype \
             and R.dtype in (torch.float32, torch.float64) and R.device == D.device and R.shape[-1] >= 1:

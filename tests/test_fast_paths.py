@@ -207,6 +207,8 @@ def test_single_problem_errors_are_those_of_the_general_path():
         pitorch.pi_objective_grad(0.5 * torch.eye(2, dtype=F64), -D)
     with pytest.raises(ValueError, match="R must be finite"):
         pitorch.pi_objective_grad(torch.tensor([[0.5, float("nan")], [0.0, 0.5]], dtype=F64), D)
+    with pytest.raises(ValueError, match="value must be True or False, got 'no'"):
+        pitorch.pi_objective_grad(0.5 * torch.eye(2, dtype=F64), D, value="no")
 
 
 def test_batched_problems_take_the_general_path_and_agree():
