@@ -289,8 +289,10 @@ def _dominant_angle(R: torch.Tensor) -> float:
 
 
 def _pi_or_nan(R, D) -> float:
+    # D is a learned D̂ or a world's D1 + V D2 Vᵀ, symmetric positive definite by construction: the input
+    # validation is skipped (a third of a log step); the stability check and the Cholesky factors still run
     try:
-        return pitorch.predictive_information(R, D).item()
+        return pitorch.predictive_information(R, D, check=False).item()
     except (pitorch.UnstableDynamicsError, ValueError):
         return float("nan")
 
