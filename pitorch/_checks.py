@@ -66,24 +66,31 @@ def cached_eye(n: int, dtype: torch.dtype, device) -> torch.Tensor:
     return eye
 
 
-def check_finite(x: torch.Tensor, name: str) -> None:
-    """Raise ValueError if ``x`` holds NaN or inf, naming the first offending index.
+def all_finite(x: torch.Tensor) -> bool:
+    """Whether ``x`` holds no NaN or inf (one host synchronisation).
 
-    The test is min and max of ``x`` (NaN propagates into both, ±inf shows in one): one pass without a
-    temporary, 3-7× cheaper than ``isfinite(x).all()`` on a (4096, 2) batch; the index is looked up only on
-    failure."""
-    if x.is_floating_point() and x.numel():
-        y = x.detach()
-        if y.ndim >= 2 and not y.is_contiguous() and y.mT.is_contiguous():
-            y = y.mT           # a batch stored batch-last: the reduction is fast on the contiguous view
-        lo, hi = torch.aminmax(y)
-        spread = hi - lo
-        if bool(spread - spread == 0):   # both finite (x − x == 0 iff x is finite; an overflow is settled below)
-            return
+    The fast test is min and max of ``x`` (NaN propagates into both, ±inf shows in one; x − x == 0 iff x is
+    finite): one pass without a temporary, several times cheaper than ``isfinite(x).all()`` on a (4096, n)
+    batch, on the contiguous view of a batch stored batch-last. Only where it fails (or max − min overflows)
+    does the exact elementwise test run."""
+    if not x.is_floating_point() or x.numel() == 0:
+        return True
+    y = x.detach()
+    if y.ndim >= 2 and not y.is_contiguous() and y.mT.is_contiguous():
+        y = y.mT
+    lo, hi = torch.aminmax(y)
+    spread = hi - lo
+    return bool(spread - spread == 0) or bool(torch.isfinite(y).all())
+
+
+def check_finite(x: torch.Tensor, name: str) -> None:
+    """Raise ValueError if ``x`` holds NaN or inf, naming the first offending index (looked up only on
+    failure; the test itself is :func:`all_finite`)."""
+    if all_finite(x):
+        return
     bad = ~torch.isfinite(x)
-    if bool(bad.any()):
-        idx = tuple(int(i) for i in bad.nonzero()[0])
-        raise ValueError(f"{name} must be finite, found {x[idx].item()} at index {idx}")
+    idx = tuple(int(i) for i in bad.nonzero()[0])
+    raise ValueError(f"{name} must be finite, found {x[idx].item()} at index {idx}")
 
 
 def common_dtype(*tensors: torch.Tensor) -> torch.dtype:

@@ -161,6 +161,21 @@ def test_check_finite_finds_and_names_the_bad_entry(layout, bad):
         check_finite(x, "x")
 
 
+def test_all_finite_agrees_with_isfinite():
+    from pitorch._checks import all_finite
+
+    g = _gen(13)
+    big = torch.finfo(F64).max
+    cases = [torch.randn(64, 3, dtype=F64, generator=g), torch.tensor([[big, -big]], dtype=F64),
+             torch.zeros(0, 2, dtype=F64), torch.tensor([1, 2]), torch.tensor(float("nan"), dtype=torch.float32)]
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        x = torch.randn(64, 3, dtype=F64, generator=g)
+        x[5, 1] = bad
+        cases += [x, _batch_last(x), x[:, :2]]
+    for x in cases:
+        assert all_finite(x) == bool(torch.isfinite(x).all()), x
+
+
 def test_check_finite_accepts_extreme_finite_values_and_empty_tensors():
     big = torch.finfo(F64).max
     check_finite(torch.tensor([[big, -big]], dtype=F64), "x")   # max − min overflows: settled exactly

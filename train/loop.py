@@ -18,6 +18,7 @@ from typing import Any, Protocol
 import torch
 
 import pitorch
+from pitorch._checks import all_finite
 from pitorch.estimators import OnlineGaussianPI
 
 from .checkpoint import checkpoint_path, load, save_atomic
@@ -166,8 +167,7 @@ class GradientRule(_GuardedRule):
                 _, dK_dR = pitorch.pi_objective_grad(R if R is not None else self.model.closed_loop(C.detach()),
                                                      self.model.D, self.damping, check=False, value=False)
                 grad_C = -(self.model.V.mT @ dK_dR)
-                total = grad_C.sum()                  # NaN and inf propagate into the sum; x − x == 0 iff finite
-                if not bool(total - total == 0):
+                if not all_finite(grad_C):
                     return {"guard/unstable_model": 1}
                 if C.is_leaf and C.requires_grad:   # a LinearController's C: set the gradient, no autograd
                     C.grad = grad_C if C.grad is None else C.grad + grad_C
@@ -181,7 +181,7 @@ class GradientRule(_GuardedRule):
                 loss.backward()
         except (pitorch.UnstableDynamicsError, ValueError):
             return {"guard/unstable_model": 1}
-        if not all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in self.params):
+        if not all(p.grad is None or all_finite(p.grad) for p in self.params):
             return {"guard/unstable_model": 1}
         self.optimizer.step()
         return None

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch.optim import Optimizer
 
+from .._checks import all_finite
 from ..metrics import _resolve
 from ..rules import backproject
 from .metric_gradient import _check_lr
@@ -98,7 +99,7 @@ class HebbianPI(Optimizer):
         if not isinstance(s, torch.Tensor) or s.ndim < 1 or s.shape[-1] != n:
             got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
             raise ValueError(f"s must be a tensor of shape (..., {n}), got {got}")
-        if not bool(torch.isfinite(s).all()):
+        if not all_finite(s):
             raise ValueError("s must be finite, found NaN or inf in the sensor batch")
         s = s.detach().reshape(-1, n).to(C.dtype)
         N = s.shape[0]

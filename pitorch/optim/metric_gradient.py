@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch.optim import Optimizer
 
+from .._checks import all_finite
 from ..metrics import Euclidean, Metric, Pullback
 
 __all__ = ["MetricGradient", "PullbackGradient", "metric_gradient_step"]
@@ -24,8 +25,7 @@ def metric_gradient_step(params: list[torch.Tensor], grads: list[torch.Tensor], 
                          maximize: bool) -> None:
     r"""p ← p ∓ lr · grad_g f(p) for each parameter, grad_g = metric.gradient(∇f, p) (Eq. 66)."""
     for p, g in zip(params, grads, strict=True):
-        total = g.sum()   # finite iff every entry is (or the sum overflowed: the exact test below settles it)
-        if not bool(total - total == 0) and not bool(torch.isfinite(g).all()):
+        if not all_finite(g):
             raise ValueError(f"the gradient of a parameter of shape {tuple(p.shape)} is not finite "
                              f"(NaN or inf): refusing to step")
         d = metric.gradient(g, p).to(p.dtype)

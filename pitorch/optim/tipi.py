@@ -24,6 +24,7 @@ import math
 import torch
 from torch.optim import Optimizer
 
+from .._checks import all_finite
 from .metric_gradient import _check_lr
 
 __all__ = ["TiPI", "g_prime", "tipi_update"]
@@ -222,7 +223,7 @@ def _model_matrices(model, dtype: torch.dtype, device: torch.device):
         if not isinstance(x, torch.Tensor) or not x.is_floating_point():
             raise ValueError(f"model {name} must be a floating tensor, got "
                              f"{x.dtype if isinstance(x, torch.Tensor) else type(x).__name__}")
-        if not bool(torch.isfinite(x).all()):
+        if not all_finite(x):
             raise ValueError(f"model {name} must be finite, found NaN or inf")
         out.append(x.detach().to(dtype=dtype, device=device))
     if len(out) == 2:
@@ -365,8 +366,7 @@ class TiPI(Optimizer):
         # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
         # world would make every one of them a strided product; one copy here is cheaper)
         s = s.detach().to(dtype=C.dtype, device=C.device).contiguous()
-        lo, hi = torch.aminmax(s)
-        if not bool(torch.isfinite(hi - lo)) and not bool(torch.isfinite(s).all()):
+        if not all_finite(s):
             raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
         B = s.shape[0]
         A, S, b = self._model(C)
