@@ -103,7 +103,7 @@ class _GuardedRule:
 
     def step(self, s, a, s_next) -> dict[str, int]:
         with torch.no_grad():
-            R_before = self._R_before = self.model.closed_loop(self.controller.C).detach()
+            R_before = self.model.closed_loop(self.controller.C).detach()
         before = [p.detach().clone() for p in self.params]
         skipped = self._update(s, a, s_next)
         if self.scheduler is not None:
@@ -163,28 +163,31 @@ class GradientRule(_GuardedRule):
                 # ∂K/∂R by the hand-written adjoint (no autograd graph through the Lyapunov solve), then
                 # ∂K/∂C = V̂ᵀ ∂K/∂R (Eq. 61) and through C(p) by autograd (c and φ of a rotation controller)
                 C = self.controller.C
-                R = getattr(self, "_R_before", None)   # R̂ at the current C, from step()
-                _, dK_dR = pitorch.pi_objective_grad(R if R is not None else self.model.closed_loop(C.detach()),
-                                                     self.model.D, self.damping, check=False, value=False)
+                _, dK_dR = pitorch.pi_objective_grad(self.model.closed_loop(C.detach()), self.model.D,
+                                                     self.damping, check=False, value=False)
                 grad_C = -(self.model.V.mT @ dK_dR)
                 if not all_finite(grad_C):
                     return {"guard/unstable_model": 1}
                 if C.is_leaf and C.requires_grad:   # a LinearController's C: set the gradient, no autograd
                     C.grad = grad_C if C.grad is None else C.grad + grad_C
-                    self.optimizer.step()
-                    return None
-                C.backward(grad_C)
+                else:
+                    C.backward(grad_C)
+                    if not self._grads_finite():
+                        return {"guard/unstable_model": 1}
             else:
                 loss = -self.objective()
                 if not bool(torch.isfinite(loss)):
                     return {"guard/unstable_model": 1}
                 loss.backward()
+                if not self._grads_finite():
+                    return {"guard/unstable_model": 1}
         except (pitorch.UnstableDynamicsError, ValueError):
-            return {"guard/unstable_model": 1}
-        if not all(p.grad is None or all_finite(p.grad) for p in self.params):
             return {"guard/unstable_model": 1}
         self.optimizer.step()
         return None
+
+    def _grads_finite(self) -> bool:
+        return all(p.grad is None or all_finite(p.grad) for p in self.params)
 
 
 class HebbianRule(_GuardedRule):
