@@ -111,8 +111,7 @@ class _Controller(nn.Module):
     def _noisy(self, a: torch.Tensor) -> torch.Tensor:
         if self.D2_cholesky is None:
             return a
-        noise = _gaussian(tuple(a.shape[:-1]), self.D2_cholesky, self.generator)
-        return a + noise
+        return a + _gaussian(tuple(a.shape[:-1]), self.D2_cholesky, self.generator)
 
     def _affine_noisy(self, s: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
         """C s (+ θ) with the noise added inside the product (:func:`affine`)."""
