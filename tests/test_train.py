@@ -22,8 +22,8 @@ TINY = ["--steps", "40", "--batch", "4", "--no-progress", "--set", "warmup=5", "
         "--set", "checkpoint_every=20"]
 
 
-def run_train(*args, check=True, **kw):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+def run_train(*args, check=True, env_extra=None, **kw):
+    env = dict(os.environ, OMP_NUM_THREADS="1", **(env_extra or {}))
     return subprocess.run([sys.executable, "-m", "train", *args], cwd=ROOT, capture_output=True, text=True,
                           env=env, check=check, timeout=600, **kw)
 
@@ -102,37 +102,32 @@ RESUME = ["--experiment", "sweep", "--no-progress", "--set", "variants=phi", "--
           "--set", "checkpoint_every=25", "--set", "log_every=5", "--set", "warmup=10"]
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
-def test_interrupted_and_resumed_equals_uninterrupted(sig, tmp_path):
-    """Stop a run mid-way (SIGINT: clean stop after a checkpoint; SIGKILL: at a random moment), resume it, and
-    get exactly the logged values and final parameters of an uninterrupted run."""
+@pytest.mark.parametrize("sig,at", [(signal.SIGINT, 137), (signal.SIGKILL, 262)])
+def test_interrupted_and_resumed_equals_uninterrupted(sig, at, tmp_path):
+    """Stop a run mid-way (SIGINT: a clean stop after a checkpoint; SIGKILL: a crash after logs past the last
+    checkpoint reached the disk), resume it, and get exactly the logged values and final parameters of an
+    uninterrupted run. The signal comes at a loop step (``PITORCH_FAULT``), not after a timer, so the run is
+    interrupted on any machine, however fast."""
     steps = "600"
     ref_dir = tmp_path / "ref"
     run_train(*RESUME, "--steps", steps, "--logdir", str(ref_dir))
     ref = only_run_dir(ref_dir)
 
     logdir = tmp_path / "cut"
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "train", *RESUME, "--steps", steps, "--logdir", str(logdir)],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        dirs = list(logdir.glob("sweep__*")) if logdir.exists() else []
-        if dirs and (dirs[0] / "checkpoint.pt").exists():
-            break
-        time.sleep(0.05)
-    time.sleep(0.3)
-    proc.send_signal(sig)
-    out, err = proc.communicate(timeout=120)
+    cut_run = run_train(*RESUME, "--steps", steps, "--logdir", str(logdir), check=False,
+                        env_extra={"PITORCH_FAULT": f"{signal.Signals(sig).name}@{at}"})
     cut = only_run_dir(logdir)
-    if sig == signal.SIGINT:
-        assert proc.returncode in (0, 130), err
-        assert "Traceback" not in err
-        if proc.returncode == 130:
-            assert "--resume" in out
-    else:
-        assert proc.returncode == -signal.SIGKILL
     stopped_at = _metrics(cut)[-1]["step"]
+    if sig == signal.SIGINT:
+        assert cut_run.returncode == 130, cut_run.stderr
+        assert "Traceback" not in cut_run.stderr
+        assert "--resume" in cut_run.stdout
+        assert stopped_at == at - at % 5
+        assert json.loads((cut / "summary.json").read_text())["status"] == "interrupted"
+    else:
+        assert cut_run.returncode == -signal.SIGKILL
+        assert stopped_at == 260   # logged past the checkpoint at step 250
+        assert not (cut / "summary.json").exists()
     resumed = run_train("--resume", str(cut), "--no-progress")
     assert "Traceback" not in resumed.stderr
     a, b = _metrics(ref), _metrics(cut)

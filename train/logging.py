@@ -41,8 +41,8 @@ class RunLogger:
 
     Args:
         run_dir: the run directory (created).
-        purge_step: on resume, the checkpoint's step: later events of the interrupted run are dropped from
-            TensorBoard (``SummaryWriter(purge_step=...)``) and from ``metrics.jsonl``.
+        purge_step: on resume, the first step after the checkpoint: the interrupted run's events from this
+            step on are dropped from TensorBoard (``SummaryWriter(purge_step=...)``) and from ``metrics.jsonl``.
     """
 
     def __init__(self, run_dir: str | Path, purge_step: int | None = None):
@@ -52,17 +52,20 @@ class RunLogger:
         self.jsonl = self.run_dir / "metrics.jsonl"
         if purge_step is not None and self.jsonl.exists():
             keep = [line for line in self.jsonl.read_text().splitlines()
-                    if line and json.loads(line)["step"] <= purge_step]
+                    if line and json.loads(line)["step"] < purge_step]
             self.jsonl.write_text("".join(k + "\n" for k in keep))
         self.last: dict[str, float] = {}
+        self.last_step = 0
         if self.jsonl.exists():
             for line in self.jsonl.read_text().splitlines():
                 row = json.loads(line)
+                self.last_step = max(self.last_step, int(row["step"]))
                 self.last.update({k: v for k, v in row.items() if k != "step"})
         self._fh = open(self.jsonl, "a")  # noqa: SIM115 (kept open for the run)
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
         row = {"step": int(step)}
+        self.last_step = max(self.last_step, int(step))
         for tag, value in values.items():
             value = float(value)
             self.writer.add_scalar(tag, value, global_step=step)
@@ -80,9 +83,25 @@ class RunLogger:
         self.writer.add_text(tag, text, global_step=step)
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
+        """The HPARAMS tab's entry for this run: its hyperparameters and the names of its final metrics.
+
+        Only the plugin's three summaries (experiment, session start, session end) are written, into this
+        run's own event file. The metric *values* are the last points of the run's own curves, which the
+        HPARAMS tab reads from the scalars of the same run. ``SummaryWriter.add_hparams`` would instead write
+        each metric again as a scalar at step 0: in the run directory that is a step going backwards, and
+        TensorBoard then drops every earlier point of the curve (one point per chart); in a sub-directory
+        it adds a second, one-point run beside every real one. A final metric that has no curve is written
+        once, as a scalar at the run's last step.
+        """
+        from torch.utils.tensorboard.summary import hparams as hparams_summaries
+
         clean = {k: v for k, v in hparams.items() if isinstance(v, (int, float, str, bool))}
-        finite = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(v)}
-        self.writer.add_hparams(clean, finite, run_name=".")
+        names = {k: 0.0 for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(v)}
+        for k in names:   # a final metric without a curve (e.g. controller/max_normality): one point at the end
+            if k not in self.last:
+                self.writer.add_scalar(k, float(metrics[k]), global_step=self.last_step)
+        for summary in hparams_summaries(clean, names):
+            self.writer.file_writer.add_summary(summary, global_step=self.last_step)
 
     def flush(self) -> None:
         self._fh.flush()

@@ -9,6 +9,8 @@ the ``info/pi_true`` and ``model/*_error`` logs.
 from __future__ import annotations
 
 import math
+import os
+import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -30,6 +32,22 @@ CHECKPOINT_SECONDS = 30.0
 """A checkpoint is written after the first step, every ``checkpoint_every`` steps, and at least this often."""
 STOP = threading.Event()
 """Set by the CLI's SIGINT/SIGTERM handler: the loop stops at the next step boundary after a checkpoint."""
+FAULT_ENV = "PITORCH_FAULT"
+"""Fault injection for tests of interruption and resume: ``PITORCH_FAULT=SIGKILL@k`` (or ``SIGINT@k``,
+``SIGTERM@k``) makes the process send itself that signal right after loop step k, once its logs are flushed
+(a crash after events past the last checkpoint reached the disk). Deterministic, unlike a timer."""
+
+
+def _fault_plan() -> tuple[int, int] | None:
+    spec = os.environ.get(FAULT_ENV)
+    if not spec:
+        return None
+    try:
+        name, step = spec.split("@")
+        return int(getattr(signal, name)), int(step)
+    except (ValueError, AttributeError):
+        raise ValueError(f"{FAULT_ENV} must look like SIGKILL@120 (a signal name and a loop step), "
+                         f"got {spec!r}") from None
 
 __all__ = ["STOP", "Rule", "GradientRule", "HebbianRule", "TiPIRule", "LinearizedPIRule", "linearized_loop",
            "Setup", "Loop", "WorldDivergedError", "diagnostics"]
@@ -471,6 +489,7 @@ class Loop:
                    dynamic_ncols=True, leave=False)
         t0 = last_save = time.perf_counter()
         start_step = self.step
+        fault = _fault_plan()
         status = "done"
         try:
             while self.step < total_steps:
@@ -517,6 +536,9 @@ class Loop:
                     logger.flush()      # the logs up to the checkpoint are on disk before it is
                     self.save()
                     last_save = time.perf_counter()
+                if fault is not None and self.step == fault[1]:
+                    logger.flush()
+                    os.kill(os.getpid(), fault[0])
         finally:
             self.loop_seconds += time.perf_counter() - t0
             self.steps_run += self.step - start_step

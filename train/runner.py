@@ -77,7 +77,7 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
         purge = None
         if resume and checkpoint_path(vdir).exists():
             loop.resume()
-            purge = loop.step
+            purge = loop.step + 1   # events at the checkpoint's step and before it stay
         logger = RunLogger(vdir, purge_step=purge)
         try:
             status = loop.run(cfg.steps, logger)

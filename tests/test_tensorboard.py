@@ -1,0 +1,174 @@
+"""What a user sees in TensorBoard: the real `tensorboard` program, queried over its HTTP API.
+
+Reading the event files with EventAccumulator is not enough: the server's loader drops the earlier points of
+a curve when a step goes backwards (the hparams summary once did that, leaving one point per chart), and it
+applies the purge of a resumed run. So these tests start `tensorboard` on a free loopback port and count the
+points it serves for every curve, against the rows of `metrics.jsonl`, for a fresh run and for a run that
+was killed after events past its last checkpoint reached the disk and was then resumed.
+"""
+
+import contextlib
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ARGS = ["--experiment", "sweep", "--steps", "200", "--batch", "8", "--no-progress", "--set", "warmup=10",
+        "--set", "checkpoint_every=50", "--set", "log_every=10"]
+
+
+def _train(*args, env=None, check=True):
+    env = dict(os.environ, OMP_NUM_THREADS="1", **(env or {}))
+    return subprocess.run([sys.executable, "-m", "train", *args], cwd=ROOT, capture_output=True, text=True,
+                          env=env, check=check, timeout=300)
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _tensorboard_program() -> str:
+    exe = Path(sys.executable).parent / "tensorboard"
+    if not exe.exists():
+        pytest.fail(f"the tensorboard program is not installed beside {sys.executable}")
+    return str(exe)
+
+
+class Server:
+    def __init__(self, base: str):
+        self.base = base
+
+    def get(self, path: str, **query):
+        url = f"{self.base}{path}" + ("?" + urllib.parse.urlencode(query) if query else "")
+        with urllib.request.urlopen(url, timeout=10) as r:
+            return json.loads(r.read())
+
+    def post(self, path: str, body: dict):
+        req = urllib.request.Request(f"{self.base}{path}", data=json.dumps(body).encode(), method="POST",
+                                     headers={"Content-Type": "application/json", "X-XSRF-Protected": "1"})
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return json.loads(r.read())
+
+    def scalars(self, run: str, tag: str) -> list:
+        return self.get("/data/plugin/scalars/scalars", run=run, tag=tag)
+
+    def session_groups(self) -> list:
+        body = {"experimentName": "", "allowedStatuses": ["STATUS_UNKNOWN", "STATUS_SUCCESS", "STATUS_FAILURE",
+                                                          "STATUS_RUNNING"],
+                "colParams": [], "startIndex": 0, "sliceSize": 1000}
+        return self.post("/data/plugin/hparams/session_groups", body)["sessionGroups"]
+
+
+@contextlib.contextmanager
+def tensorboard(logdir: Path):
+    """`tensorboard --logdir LOGDIR` on a free loopback port, stopped (and waited for) at the end."""
+    port = _free_port()
+    proc = subprocess.Popen([_tensorboard_program(), "--logdir", str(logdir), "--host", "127.0.0.1",
+                             "--port", str(port), "--reload_interval", "1"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    server = Server(f"http://127.0.0.1:{port}")
+    try:
+        deadline = time.time() + 60
+        while True:
+            try:
+                server.get("/data/runs")
+                break
+            except OSError:
+                if proc.poll() is not None or time.time() > deadline:
+                    pytest.fail(f"tensorboard did not start: {proc.stderr.read() if proc.poll() is not None else ''}")
+                time.sleep(0.2)
+        yield server
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def _wait_for(fn, timeout: float = 60.0):
+    """fn() until it returns a truthy value (TensorBoard loads event files in the background)."""
+    deadline = time.time() + timeout
+    while True:
+        value = fn()
+        if value or time.time() > deadline:
+            return value
+        time.sleep(0.5)
+
+
+def _rows(variant_dir: Path) -> list[dict]:
+    return [json.loads(line) for line in (variant_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def _check_curves(server: Server, logdir: Path, variant_dir: Path) -> None:
+    run = variant_dir.relative_to(logdir).as_posix()
+    rows = _rows(variant_dir)
+    tags = sorted({k for r in rows for k in r if k != "step"})
+    assert "controller/angle" in tags and "info/pi_true" in tags
+    _wait_for(lambda: run in server.get("/data/runs"))
+    for tag in tags:
+        expected = [(r["step"], r[tag]) for r in rows if tag in r and isinstance(r[tag], float)]
+
+        def served(tag=tag, expected=expected):
+            points = server.scalars(run, tag)
+            return points if len(points) == len(expected) else None
+
+        points = _wait_for(served) or server.scalars(run, tag)
+        assert len(points) == len(expected), (f"TensorBoard serves {len(points)} points of {tag} in {run}; "
+                                              f"metrics.jsonl has {len(expected)}")
+        assert [p[1] for p in points] == [s for s, _ in expected]
+        for (_, _, value), (_, want) in zip(points, expected, strict=True):
+            assert value == pytest.approx(want, rel=1e-6, abs=1e-30)   # stored as float32
+
+
+def _check_hparams(server: Server, logdir: Path, run_dir: Path) -> None:
+    summary = json.loads((run_dir / "summary.json").read_text())
+    variants = summary["variants"]
+
+    def groups():
+        got = {s["name"]: dict(s, hparams=g["hparams"]) for g in server.session_groups() for s in g["sessions"]}
+        names = {(run_dir / v).relative_to(logdir).as_posix() for v in variants}
+        return got if names <= set(got) else None
+
+    sessions = _wait_for(groups)
+    assert sessions, "the HPARAMS tab lists no session for this run"
+    for variant, final in variants.items():
+        session = sessions[(run_dir / variant).relative_to(logdir).as_posix()]
+        metrics = {m["name"]["tag"]: m["value"] for m in session["metricValues"]}
+        numeric = {k: v for k, v in final.items() if isinstance(v, float) and math.isfinite(v)}
+        assert set(numeric) <= set(metrics), sorted(set(numeric) - set(metrics))
+        for tag, want in numeric.items():
+            assert metrics[tag] == pytest.approx(want, rel=1e-6, abs=1e-30), tag
+        assert session["hparams"]["variant"] == variant
+
+
+def test_tensorboard_serves_whole_curves_and_hparams(tmp_path):
+    """A fresh run, and one killed after events past its checkpoint were written, then resumed: TensorBoard
+    serves every point of every curve, and the HPARAMS tab lists each variant with its final metrics."""
+    fresh, cut = tmp_path / "fresh", tmp_path / "cut"
+    _train(*ARGS, "--logdir", str(fresh))
+    killed = _train(*ARGS, "--logdir", str(cut), env={"PITORCH_FAULT": "SIGKILL@175"}, check=False)
+    assert killed.returncode == -9, killed.stderr
+    (cut_dir,) = cut.iterdir()
+    assert max(r["step"] for r in _rows(cut_dir / "phi")) == 170   # events past the checkpoint at step 150
+    resumed = _train("--resume", str(cut_dir), "--no-progress")
+    assert "Traceback" not in resumed.stderr
+    (fresh_dir,) = fresh.iterdir()
+    assert _rows(fresh_dir / "phi") == _rows(cut_dir / "phi")
+    with tensorboard(tmp_path) as server:
+        for run_dir in (fresh_dir, cut_dir):
+            for variant in ("phi", "phi+c"):
+                _check_curves(server, tmp_path, run_dir / variant)
+            _check_hparams(server, tmp_path, run_dir)
