@@ -6,7 +6,8 @@ import math
 
 import torch
 
-__all__ = ["UnstableDynamicsError", "as_matrix", "check_finite", "check_spd", "common_dtype", "spectral_radius"]
+__all__ = ["UnstableDynamicsError", "as_matrix", "check_finite", "check_spd", "check_psd", "common_dtype",
+           "spectral_radius"]
 
 
 class UnstableDynamicsError(ValueError):
@@ -100,14 +101,38 @@ def common_dtype(*tensors: torch.Tensor) -> torch.dtype:
     return dtype
 
 
-def check_spd(D: torch.Tensor, name: str = "D") -> None:
-    """Raise ValueError unless every matrix in ``D`` is symmetric positive definite."""
+def _check_symmetric(D: torch.Tensor, name: str) -> float:
     tol = 1e-10 if D.dtype == torch.float64 else 1e-5
     scale = D.detach().abs().amax(dim=(-2, -1), keepdim=True).clamp_min(torch.finfo(D.dtype).tiny)
     asym = ((D.detach() - D.detach().mT).abs() / scale).amax()
     if bool(asym > tol):
         raise ValueError(f"{name} must be symmetric, but max |{name} - {name}^T| / max |{name}| = "
                          f"{asym.item():.3g} > {tol:g}")
+    return tol
+
+
+def check_psd(D: torch.Tensor, name: str = "D") -> None:
+    """Raise ValueError unless every matrix in ``D`` is symmetric positive semi-definite: its smallest
+    eigenvalue at least −tol · (its largest |eigenvalue|), tol = 1e-10 in float64, 1e-5 in float32. A singular
+    D, such as D = V D2 Vᵀ with fewer motors than sensors (Eq. 10 with D1 = 0), passes. The eigenvalues are
+    computed only where the Cholesky factorization fails."""
+    tol = _check_symmetric(D, name)
+    info = torch.linalg.cholesky_ex(D.detach()).info
+    if not bool((info != 0).any()):
+        return
+    lam = torch.linalg.eigvalsh(0.5 * (D.detach() + D.detach().mT))
+    bound = -tol * lam.abs().amax(-1).clamp_min(torch.finfo(D.dtype).tiny)
+    bad = lam[..., 0] < bound
+    if bool(bad.any()):
+        idx = tuple(int(i) for i in bad.nonzero()[0]) if bad.ndim else ()
+        where = f" at batch index {idx}" if idx else ""
+        raise ValueError(f"{name} must be positive semi-definite, but its smallest eigenvalue is "
+                         f"{lam[idx][0].item():.6g}{where}")
+
+
+def check_spd(D: torch.Tensor, name: str = "D") -> None:
+    """Raise ValueError unless every matrix in ``D`` is symmetric positive definite."""
+    _check_symmetric(D, name)
     info = torch.linalg.cholesky_ex(D.detach()).info
     if bool((info != 0).any()):
         idx = tuple(int(i) for i in (info != 0).nonzero()[0])

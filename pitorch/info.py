@@ -108,6 +108,31 @@ def _cholesky(X: torch.Tensor, name: str) -> torch.Tensor:
     return L
 
 
+def _singular_conditional(tau: int) -> ValueError:
+    return ValueError(
+        f"Sigma_t+tau|t = sum_(k<tau) R^k D R^k^T is singular for tau = {tau}: the noise D is singular and "
+        f"{tau} step(s) of R do not spread it over every sensor direction, so s_t+tau is determined by s_t "
+        f"along some direction and the predictive information is infinite (it does not exist)")
+
+
+def _singular_sigma() -> ValueError:
+    return ValueError("Sigma is singular: the noise D never reaches some direction of the state space ((R, D) is "
+                      "not controllable), so the stationary distribution is degenerate and the predictive "
+                      "information does not exist")
+
+
+def _cholesky_or(X: torch.Tensor, error: ValueError) -> torch.Tensor:
+    """The Cholesky factor of X, or ``error`` where X is singular to rounding: a factorization that fails, or a
+    pivot whose square falls below 16 n eps times the largest (a rank-deficient X often factors with a pivot
+    at rounding level instead of failing)."""
+    L, info = torch.linalg.cholesky_ex(X)
+    d = torch.diagonal(L, dim1=-2, dim2=-1).abs()
+    tiny = 16 * X.shape[-1] * torch.finfo(X.dtype).eps
+    if bool((info != 0).any()) or not bool((d.amin(-1) ** 2 > tiny * d.amax(-1) ** 2).all()):
+        raise error
+    return L
+
+
 def _pi_and_sigma(R, D, tau: int, method: str, check: bool = True):
     tau = _check_tau(tau)
     Sigma = lyapunov(R, D, method=method, check=check)
@@ -122,16 +147,20 @@ def _pi_and_sigma(R, D, tau: int, method: str, check: bool = True):
         # (similar to G Gᵀ, so tr X, det X >= 0); no LAPACK call for the paper's two-dimensional loops
         P = Rt @ Sigma @ Rt.mT
         if Sigma.shape[-1] == 1:
+            if not bool((cond > 0).all()):
+                raise _singular_conditional(tau)
             return 0.5 * torch.log1p((P / cond)[..., 0, 0].clamp_min(0)), Sigma
         c00, c01, c10, c11 = cond[..., 0, 0], cond[..., 0, 1], cond[..., 1, 0], cond[..., 1, 1]
         det_c = c00 * c11 - c01 * c10
-        if not bool((det_c > 0).all()):
-            raise ValueError("Sigma_t+tau|t is not positive definite (numerically singular); the PI is not finite")
+        # relative to the scale of cond: a D = V D2 Vᵀ of rank 1 leaves det_c at rounding level, not at 0
+        scale = (c00.abs() + c11.abs()) ** 2
+        if not bool((det_c > 16 * torch.finfo(cond.dtype).eps * scale).all()):
+            raise _singular_conditional(tau)
         tr = (c11 * P[..., 0, 0] - c01 * P[..., 1, 0] - c10 * P[..., 0, 1] + c00 * P[..., 1, 1]) / det_c
         det = (P[..., 0, 0] * P[..., 1, 1] - P[..., 0, 1] * P[..., 1, 0]) / det_c
         return 0.5 * torch.log1p((tr + det.clamp_min(0)).clamp_min(0)), Sigma
-    L_c = _cholesky(cond, "Sigma_t+tau|t")
-    L = _cholesky(Sigma, "Sigma")
+    L_c = _cholesky_or(cond, _singular_conditional(tau))
+    L = _cholesky_or(Sigma, _singular_sigma())
     G = torch.linalg.solve_triangular(L_c, Rt @ L, upper=False)
     return _half_log1p(G @ G.mT), Sigma
 

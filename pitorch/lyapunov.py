@@ -29,7 +29,7 @@ import math
 
 import torch
 
-from ._checks import UnstableDynamicsError, as_matrix, check_finite, check_spd, common_dtype, spectral_radius
+from ._checks import UnstableDynamicsError, as_matrix, check_finite, check_psd, common_dtype, spectral_radius
 
 __all__ = ["lyapunov", "max_doubling_steps", "KRONECKER_MAX_N"]
 
@@ -172,12 +172,13 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
 
     Args:
         R: closed-loop operator, shape (..., n, n), spectral radius < 1 (Eq. 10: R = T + V C).
-        D: noise covariance, symmetric positive definite, shape (..., n, n) broadcastable against R
-            (Eq. 9: D = D1 + V D2 Vᵀ).
+        D: noise covariance, symmetric positive semi-definite, shape (..., n, n) broadcastable against R
+            (Eq. 9: D = D1 + V D2 Vᵀ, singular when D1 = 0 and there are fewer motors than sensors). Σ exists
+            for every such D when ρ(R) < 1; it is singular where the noise does not reach every direction.
         method: ``"doubling"``, ``"kronecker"`` (n ≤ 8 only), ``"closed"`` (n ≤ 2: Cramer's rule on the three
             unknowns of a symmetric 2 × 2 Σ, elementwise over the batch) or ``"auto"`` (closed for n ≤ 2, doubling
             otherwise; see ``python -m benchmarks`` for the measurement behind the choice).
-        check: validate D (symmetric positive definite) and R (finite). The spectral radius is always
+        check: validate D (symmetric positive semi-definite) and R (finite). The spectral radius is always
             checked: the doubling iteration detects it for free, the Kronecker path computes it.
 
     Returns:
@@ -185,7 +186,8 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
 
     Raises:
         UnstableDynamicsError: some batch element of R has spectral radius ≥ 1.
-        ValueError: wrong shapes, non-floating or non-finite input, D not symmetric positive definite.
+        ValueError: wrong shapes, non-floating or non-finite input, D not symmetric positive semi-definite
+            (an indefinite or non-symmetric D).
 
     Example:
         >>> import torch, pitorch
@@ -212,7 +214,7 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
     if check:   # in the inputs' own dtypes, so that a float32 D is judged by float32 rounding
         check_finite(R, "R")
         check_finite(D, "D")
-        check_spd(D, "D")
+        check_psd(D, "D")
     dtype = common_dtype(R, D)
     R = R.to(dtype).expand(*batch, n, n)
     D = D.to(dtype)

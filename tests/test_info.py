@@ -151,8 +151,10 @@ def test_bad_damping(damping):
 def test_errors_propagate():
     with pytest.raises(pitorch.UnstableDynamicsError, match="spectral radius"):
         pitorch.predictive_information(1.01 * torch.eye(2), torch.eye(2))
-    with pytest.raises(ValueError, match="positive definite"):
+    with pytest.raises(ValueError, match="D must be positive semi-definite"):
         pitorch.predictive_information(0.5 * torch.eye(2), -torch.eye(2))
+    with pytest.raises(ValueError, match="singular for tau = 1"):   # PSD, singular: the PI is infinite
+        pitorch.predictive_information(0.5 * torch.eye(2), torch.diag(torch.tensor([1.0, 0.0])))
 
 
 @st.composite

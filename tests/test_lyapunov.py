@@ -34,6 +34,11 @@ CASES = {
     "random_n32": (random_stable(32, 0.9, 9), random_spd(32, 10)),
     "random_n64": (random_stable(64, 0.95, 11), random_spd(64, 12)),
     "random_n64_rho0.999": (random_stable(64, 0.999, 13), random_spd(64, 14)),
+    # positive semi-definite D: D = D1 + V D2 Vᵀ (Eq. 10) with D1 = 0 and fewer motors than sensors
+    "scipy_psd_Q_diag(0,9)": (np.array([[0.0, 1.0], [-0.5, -1.0]]), np.diag([0.0, 9.0])),   # SciPy's own case
+    "psd_rank1_n3_one_motor": (0.5 * np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.3, -0.2, 0.4]]),
+                               np.outer([1.0, 0.5, 0.2], [1.0, 0.5, 0.2])),
+    "psd_zero_noise": (np.diag([0.5, -0.3]), np.zeros((2, 2))),
 }
 
 
@@ -41,19 +46,24 @@ def _rel(a, b):
     return np.max(np.abs(a - b)) / np.max(np.abs(b))
 
 
-@pytest.mark.parametrize("name", list(CASES))
-@pytest.mark.parametrize("method", ["doubling", "kronecker", "closed"])
+def _methods(n: int) -> list[str]:
+    """The solvers that take an n × n problem (Kronecker: n <= 8, closed form: n <= 2)."""
+    return ["doubling"] + (["kronecker"] if n <= pitorch.lyapunov.__globals__["KRONECKER_MAX_N"] else []) + \
+        (["closed"] if n <= 2 else [])
+
+
+@pytest.mark.parametrize("name,method", [(name, m) for name, (R, _) in CASES.items() for m in _methods(len(R))])
 def test_matches_scipy_and_residual(name, method):
     R, D = CASES[name]
-    if method == "kronecker" and R.shape[0] > pitorch.lyapunov.__globals__["KRONECKER_MAX_N"]:
-        pytest.skip("Kronecker solve limited to small n")
-    if method == "closed" and R.shape[0] > 2:
-        pytest.skip("closed form for n <= 2 only")
     S = pitorch.lyapunov(torch.tensor(R), torch.tensor(D), method=method).numpy()
     ref = sl.solve_discrete_lyapunov(R, D)
     residual = S - R @ S @ R.T - D
-    assert np.max(np.abs(residual)) / np.max(np.abs(S)) < 1e-12
-    assert _rel(S, ref) < 1e-10
+    scale = max(np.max(np.abs(S)), np.finfo(float).tiny)
+    assert np.max(np.abs(residual)) / scale < 1e-12
+    if np.any(ref):
+        assert _rel(S, ref) < 1e-10
+    else:
+        assert not np.any(S)
     assert np.allclose(S, S.T, rtol=0, atol=1e-12 * np.abs(S).max())
 
 
@@ -150,8 +160,9 @@ def test_unstable_names_batch_element():
 
 BAD = {
     "D not symmetric": (0.5 * np.eye(2), np.array([[1.0, 0.5], [0.0, 1.0]]), "symmetric"),
-    "D indefinite": (0.5 * np.eye(2), np.diag([1.0, -0.1]), "positive definite"),
-    "D singular": (0.5 * np.eye(2), np.diag([1.0, 0.0]), "positive definite"),
+    "D indefinite": (0.5 * np.eye(2), np.diag([1.0, -0.1]), "positive semi-definite, but its smallest "
+                                                            "eigenvalue is -0.1"),
+    "D indefinite n3": (0.5 * np.eye(3), np.diag([1.0, 2.0, -1e-3]), "positive semi-definite"),
     "D shape": (0.5 * np.eye(2), np.eye(3), r"D must have shape \(\.\.\., 2, 2\)"),
     "R not square": (np.ones((2, 3)), np.eye(2), "square"),
     "R vector": (np.ones(3), np.eye(3), "at least 2 dimensions"),
@@ -166,6 +177,35 @@ def test_bad_input(name):
     R, D, match = BAD[name]
     with pytest.raises(ValueError, match=match):
         pitorch.lyapunov(torch.tensor(R), torch.tensor(D))
+
+
+def test_pi_of_a_singular_conditional_covariance_is_a_clear_error():
+    """PSD D: Σ exists, but for τ = 1 Σ_{1|0} = D is singular and the PI is infinite; over τ = 2 steps the loop
+    spreads the noise over both sensors of SciPy's case, and the PI is finite and equals ½ ln|Σ| − ½ ln|Σ_τ|
+    from NumPy's determinants."""
+    R, D = CASES["scipy_psd_Q_diag(0,9)"]
+    for method in _methods(2):
+        with pytest.raises(ValueError, match="singular for tau = 1.*infinite"):
+            pitorch.predictive_information(torch.tensor(R), torch.tensor(D), method=method)
+        for tau in (2, 3):
+            S = sl.solve_discrete_lyapunov(R, D)
+            cond = S - np.linalg.matrix_power(R, tau) @ S @ np.linalg.matrix_power(R, tau).T
+            ref = 0.5 * (np.linalg.slogdet(S)[1] - np.linalg.slogdet(cond)[1])
+            got = pitorch.predictive_information(torch.tensor(R), torch.tensor(D), tau=tau, method=method)
+            assert got.item() == pytest.approx(ref, rel=1e-10)
+    R, D = CASES["psd_rank1_n3_one_motor"]   # one motor, three sensors: rank Σ_τ = min(τ, 3)
+    for tau in (1, 2):
+        with pytest.raises(ValueError, match=f"singular for tau = {tau}"):
+            pitorch.predictive_information(torch.tensor(R), torch.tensor(D), tau=tau)
+    S = sl.solve_discrete_lyapunov(R, D)
+    cond = S - np.linalg.matrix_power(R, 3) @ S @ np.linalg.matrix_power(R, 3).T
+    ref = 0.5 * (np.linalg.slogdet(S)[1] - np.linalg.slogdet(cond)[1])
+    assert pitorch.predictive_information(torch.tensor(R), torch.tensor(D), tau=3).item() == \
+        pytest.approx(ref, rel=1e-8)
+    with pytest.raises(ValueError, match="Sigma is singular|singular for tau = 1"):   # no noise at all
+        pitorch.predictive_information(*(torch.tensor(x) for x in CASES["psd_zero_noise"]))
+    with pytest.raises(ValueError, match="positive definite"):   # ½ ln|D| of the time-local PI needs D ≻ 0
+        pitorch.time_local_pi(torch.tensor(R), torch.tensor(D), tau=3)
 
 
 def test_bad_dtype_and_method():
