@@ -168,32 +168,41 @@ class GymWorld(nn.Module):
         return state
 
     def get_extra_state(self):
+        """Tensors and plain Python values only, so that a checkpoint loads with ``torch.load(...,
+        weights_only=True)`` (torch's default since 2.6: opening someone else's checkpoint runs no code)."""
         bodies = self._mujoco_envs()
+
+        def t(x):
+            return torch.from_numpy(np.array(x, copy=True))
+
         return {
-            "qpos": None if bodies is None else [b.data.qpos.copy() for b in bodies],
-            "qvel": None if bodies is None else [b.data.qvel.copy() for b in bodies],
-            "mj_state": None if bodies is None else [self._integration_state(b) for b in bodies],
-            "x_position": self.x_position.copy(), "distance": self.distance.copy(), "done": self.done.copy(),
+            "qpos": None if bodies is None else [t(b.data.qpos) for b in bodies],
+            "qvel": None if bodies is None else [t(b.data.qvel) for b in bodies],
+            "mj_state": None if bodies is None else [t(self._integration_state(b)) for b in bodies],
+            "x_position": t(self.x_position), "distance": t(self.distance), "done": t(self.done),
         }
 
     def set_extra_state(self, state) -> None:
-        """Reset the environments, then put each MuJoCo body back into its saved (qpos, qvel). Other
+        """Reset the environments, then put each MuJoCo body back into its saved integration state. Other
         environments restart their episodes (their simulator state is not restored)."""
+
+        def arr(x, dtype=np.float64):
+            return (x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)).astype(dtype, copy=True)
+
         self.envs.reset(seed=self.seed)
         bodies = self._mujoco_envs()
         if bodies is not None and state.get("mj_state") is not None:
             import mujoco
 
             for b, full in zip(bodies, state["mj_state"], strict=True):
-                mujoco.mj_setState(b.model, b.data, np.asarray(full, dtype=np.float64),
-                                   mujoco.mjtState.mjSTATE_INTEGRATION)
+                mujoco.mj_setState(b.model, b.data, arr(full), mujoco.mjtState.mjSTATE_INTEGRATION)
                 mujoco.mj_forward(b.model, b.data)
         elif bodies is not None and state["qpos"] is not None:
             for b, qpos, qvel in zip(bodies, state["qpos"], state["qvel"], strict=True):
-                b.set_state(qpos, qvel)
-        self.x_position = np.asarray(state["x_position"]).copy()
-        self.distance = np.asarray(state["distance"]).copy()
-        self.done = np.asarray(state["done"]).copy()
+                b.set_state(arr(qpos), arr(qvel))
+        self.x_position = arr(state["x_position"])
+        self.distance = arr(state["distance"])
+        self.done = arr(state["done"], bool)
 
     def close(self) -> None:
         self.envs.close()

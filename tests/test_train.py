@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from train.experiments import EXPERIMENTS
@@ -67,6 +68,7 @@ def test_each_experiment_end_to_end(name, tmp_path):
         assert "controller/C" in tags["histograms"]
         assert any(t.startswith("figures/phase_portrait") for t in tags["images"])
         assert (vdir / "checkpoint.pt").exists()
+        torch.load(vdir / "checkpoint.pt", weights_only=True)   # tensors and plain values only: no code runs
         rows = [json.loads(line) for line in (vdir / "metrics.jsonl").read_text().splitlines()]
         assert rows[-1]["step"] == 40
     for tag in ("controller/spectral_radius",) + (("info/pi_true", "info/pi_model") if name != "swimmer" else ()):
@@ -234,3 +236,54 @@ def test_report_figure(tmp_path):
     out = subprocess.run([sys.executable, "-m", "train.report", str(run_dir), "--out", str(tmp_path / "r.png")],
                          cwd=ROOT, capture_output=True, text=True, check=True)
     assert (tmp_path / "r.png").stat().st_size > 10_000 and "r.png" in out.stdout
+
+
+SCHEDULED = [("sweep", "phi"), ("consistency", "pullback"), ("hebbian", None), ("tanh-chain", "tipi"),
+             ("tanh-chain", "linearized")]
+
+
+@pytest.mark.parametrize("every", [1, 3, 7])
+@pytest.mark.parametrize("name,variant", SCHEDULED)
+def test_cosine_schedule_counts_loop_steps(name, variant, every, tmp_path):
+    """With update_every = k the scheduler steps once per update, yet it spans the run's loop steps: the rate
+    after the last update is lr · lr_final (it once ended near 0.5 lr for k > 1), for every rule, TiPI too."""
+    from train.config import apply_overrides
+    from train.logging import RunLogger
+    from train.loop import Loop
+
+    exp = EXPERIMENTS[name]
+    sets = {"steps": 103, "warmup": 10, "update_every": every, "lr_schedule": "cosine", "lr_final": 0.05,
+            "batch": 4, "log_every": 10}
+    cfg = apply_overrides(exp.config(), sets | ({"variants": variant} if variant else {}))
+    ((_, options),) = exp.variants(cfg)
+    setup = exp.build(cfg, options, torch.Generator().manual_seed(1))
+    loop, logger = Loop(setup, tmp_path, cfg, progress=False), RunLogger(tmp_path)
+    assert loop.run(cfg.steps, logger) == "done"
+    logger.close()
+    sched = setup.rule.scheduler
+    assert sched is not None
+    updates = len(range(cfg.warmup, cfg.steps, every))
+    assert sched.last_epoch == updates
+    for group, base in zip(setup.rule.optimizer.param_groups, sched.base_lrs, strict=True):
+        assert group["lr"] == pytest.approx(base * cfg.lr_final, rel=1e-12)
+    lrs = [r["controller/lr"] for r in _metrics(tmp_path)]
+    assert lrs[0] == pytest.approx(sched.base_lrs[0]) and all(a >= b for a, b in zip(lrs[:-1], lrs[1:], strict=True))
+
+
+def test_resume_beyond_the_budget_keeps_the_schedule(tmp_path):
+    """`--resume RUN --steps N` with N past the budget: the cosine ends where it was planned to, and the extra
+    steps run at lr_final · lr (stated in --help)."""
+    args = ["--experiment", "sweep", "--set", "variants=phi", "--steps", "60", "--batch", "4", "--no-progress",
+            "--set", "warmup=10", "--set", "log_every=10", "--logdir", str(tmp_path)]
+    run_train(*args)
+    run_dir = only_run_dir(tmp_path)
+    lr_end = _metrics(run_dir)[-1]["controller/lr"]
+    run_train("--resume", str(run_dir), "--steps", "100", "--no-progress")
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["steps"] == 100 and config["schedule_steps"] == 60
+    rows = _metrics(run_dir)
+    assert rows[-1]["step"] == 100
+    assert {r["controller/lr"] for r in rows if r["step"] >= 60} == {lr_end}
+    assert lr_end == pytest.approx(1.0 * 0.05)   # SweepConfig: lr = 1, lr_final = 0.05
+    assert "--steps beyond the run's budget keeps the learning-rate schedule" in \
+        " ".join(run_train("--help").stdout.split())

@@ -44,7 +44,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="set any config field (repeatable)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
-                   help="continue RUN_DIR from its checkpoint with its own config, up to --steps")
+                   help="continue RUN_DIR from its checkpoint with its own config, up to --steps. A --steps "
+                        "beyond the run's budget keeps the learning-rate schedule as it was (the cosine ends "
+                        "at the original budget, the extra steps run at lr_final * lr; recorded as "
+                        "schedule_steps in the run's config.json)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (default 1: the loop's small matrices are fastest single-threaded; "
                         "see python -m benchmarks)")
@@ -94,8 +97,10 @@ def main(argv=None) -> int:
                              f"{{experiment}}__{{seed}}__{{timestamp}} with experiment one of {', '.join(EXPERIMENTS)}")
             exp = EXPERIMENTS[name]
             cfg = from_dict(exp.config, json.loads((run_dir / "config.json").read_text()))
-            if "steps" in cli:
-                cfg = apply_overrides(cfg, {"steps": cli["steps"]})
+            if "steps" in cli and cli["steps"] != cfg.steps:
+                # the learning-rate schedule keeps the span it was started with (see --help)
+                keep = {"schedule_steps": cfg.schedule_steps or cfg.steps} if hasattr(cfg, "schedule_steps") else {}
+                cfg = apply_overrides(cfg, {"steps": cli["steps"], **keep})
             if args.set or args.config:
                 return _fail("--resume continues a run with its own config: --set and --config cannot be used with it")
         else:

@@ -54,5 +54,8 @@ def save_text_atomic(text: str, path: str | Path) -> None:
 
 
 def load(path: str | Path) -> dict:
-    """Load a checkpoint written by :func:`save_atomic` (on CPU; the loop moves tensors to its device)."""
-    return torch.load(Path(path), map_location="cpu", weights_only=False)
+    """Load a checkpoint written by :func:`save_atomic` (on CPU; the loop moves tensors to its device).
+
+    ``weights_only=True``: a checkpoint holds tensors and plain Python values only, so loading one from
+    elsewhere cannot run code."""
+    return torch.load(Path(path), map_location="cpu", weights_only=True)

@@ -60,6 +60,9 @@ class BaseConfig:
                                    "(memory about 1/rate steps)", lambda x: 0 < x <= 1)
     lr_schedule: str = doc("cosine", "controller learning-rate schedule over the run: constant or cosine "
                                      "(to lr_final * lr)", choices=("constant", "cosine"))
+    schedule_steps: int = doc(0, "loop steps the cosine schedule spans (0: steps). `--resume RUN --steps N` "
+                                 "with N beyond the run's budget sets it to the original steps: the schedule "
+                                 "is kept and the extra steps run at lr_final * lr", _nonneg)
     lr_final: float = doc(0.05, "final fraction of the learning rate under the cosine schedule",
                           lambda x: 0 <= x <= 1)
     max_delta: float = doc(0.05, "guard: largest accepted change ||dR||_F of the model loop per step",

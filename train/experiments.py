@@ -76,18 +76,28 @@ def _model(cfg, n: int, m: int, *, learn_world: bool = True, device=None) -> Lin
                               noise_rate=cfg.noise_rate, learn_world=learn_world, dtype=_dtype(cfg), device=device)
 
 
-def _guard(cfg, optimizer) -> dict:
-    """The guard settings and the learning-rate schedule of a config, as keyword arguments of a rule."""
-    sched = None
-    if cfg.lr_schedule == "cosine":
-        total = max(cfg.steps - cfg.warmup, 1)
-        final = cfg.lr_final
+def lr_schedule(cfg, optimizer):
+    """The controller's learning-rate schedule (``cfg.lr_schedule``), or None for a constant rate.
 
-        def factor(k):
-            return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * min(k, total) / total))
+    The cosine runs from lr to ``lr_final`` · lr over the *loop steps* after the warm-up,
+    ``schedule_steps`` (or ``steps``) − ``warmup`` of them. The scheduler is stepped once per controller
+    update, i.e. every ``update_every`` loop steps, so its k-th step stands for loop step k · update_every:
+    after the last update of the run the rate is exactly ``lr_final`` · lr, whatever ``update_every``."""
+    if cfg.lr_schedule != "cosine":
+        return None
+    total = max((cfg.schedule_steps or cfg.steps) - cfg.warmup, 1)
+    final, every = cfg.lr_final, cfg.update_every
 
-        sched = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
-    return {"max_delta": cfg.max_delta, "scheduler": sched}
+    def factor(updates: int) -> float:
+        t = min(updates * every, total)
+        return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t / total))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def _rule_options(cfg, optimizer) -> dict:
+    """The guard settings and the learning-rate schedule of a config, as keyword arguments of a guarded rule."""
+    return {"max_delta": cfg.max_delta, "scheduler": lr_schedule(cfg, optimizer)}
 
 
 def _D2(cfg, m: int):
@@ -191,7 +201,7 @@ def _build_rotation(cfg, variant, g, world, title: str, mark: float) -> Setup:
     if learn_c:
         groups.append({"params": [controller.c], "lr": cfg.lr_c})
     opt = torch.optim.SGD(groups, lr=cfg.lr)
-    rule = GradientRule(opt, controller, model, damping=cfg.damping if learn_c else 0.0, **_guard(cfg, opt))
+    rule = GradientRule(opt, controller, model, damping=cfg.damping if learn_c else 0.0, **_rule_options(cfg, opt))
 
     def figures(loop):
         return {"figures/landscape": _landscape_figure(loop, world.T, lambda: controller.c.item(), title, mark),
@@ -306,7 +316,7 @@ def build_consistency(cfg, variant, g):
         opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V)
     else:
         opt = torch.optim.SGD([controller.C], lr=cfg.lr)
-    rule = GradientRule(opt, controller, model, damping=cfg.damping, **_guard(cfg, opt))
+    rule = GradientRule(opt, controller, model, damping=cfg.damping, **_rule_options(cfg, opt))
     return Setup(world, controller, model, rule, g,
                  figures=_phase_only)
 
@@ -349,7 +359,7 @@ def build_hebbian(cfg, variant, g):
     model = _model(cfg, 3, 3, learn_world=False)
     opt = HebbianPI([controller.C], lr=cfg.lr, response=lambda: model.V, world=lambda: model.T,
                     damping=cfg.damping)
-    rule = HebbianRule(opt, controller, model, **_guard(cfg, opt))
+    rule = HebbianRule(opt, controller, model, **_rule_options(cfg, opt))
 
     def extra(loop):
         R = world.closed_loop(controller.C.detach())
@@ -401,7 +411,7 @@ def build_stationary(cfg, variant, g):
                                   generator=g)
     model = _model(cfg, n, n, learn_world=False)
     opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V)
-    rule = GradientRule(opt, controller, model, damping=cfg.damping, **_guard(cfg, opt))
+    rule = GradientRule(opt, controller, model, damping=cfg.damping, **_rule_options(cfg, opt))
 
     def extra(loop):
         R = world.closed_loop(controller.C.detach())
@@ -599,12 +609,13 @@ def _tanh_setup(cfg, variant, g, world, n, m):
     model = LinearForwardModel(n, m, estimator="sgd" if cfg.model_sgd else cfg.estimator, forgetting=cfg.forgetting,
                                lr=cfg.model_lr, noise_rate=cfg.noise_rate, dtype=dtype)
     if variant["rule"] == "tipi":
-        rule = TiPIRule(TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric))
+        opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric)
+        rule = TiPIRule(opt, scheduler=lr_schedule(cfg, opt))
     elif variant["rule"] == "linearized":
         opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
                                response=lambda: model.A * _mean_gprime(controller, world.state).unsqueeze(0),
                                regularization=1e-3)
-        rule = LinearizedPIRule(opt, controller, model, tau=cfg.tau, **_guard(cfg, opt))
+        rule = LinearizedPIRule(opt, controller, model, tau=cfg.tau, **_rule_options(cfg, opt))
     else:
         rule = _FixedRule()
     return controller, model, rule

@@ -12,6 +12,7 @@ controller/phi                 rotation angle (radians, [0, π]) of the dominant
 controller/spectral_radius     spectral radius of R
 controller/normality           ‖[R, Rᵀ]‖_F (0 for normal R)
 controller/c, controller/angle the rotation controller's own c and φ (rotation controllers only)
+controller/lr                  the learning rate of the controller's next update (first parameter group)
 model/prediction_error         mean squared prediction error ‖ξ‖² of the forward model
 model/response_error           ‖V̂ − V‖_F (where the true V is known)
 model/world_error              ‖T̂ − T‖_F

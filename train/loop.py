@@ -217,21 +217,29 @@ class HebbianRule(_GuardedRule):
 
 
 class TiPIRule:
-    """The TiPI rule (Martius, Der, Ay 2013; DESIGN.md) driving a tanh controller: :class:`pitorch.optim.TiPI`
-    is fed the sensor batch s_t the controller acted on. TiPI clips its own steps, so no guard is added."""
+    """The TiPI rule (Martius, Der, Ay 2013) driving a tanh controller: :class:`pitorch.optim.TiPI` is fed the
+    sensor batch s_t the controller acted on, and an optional learning-rate ``scheduler`` is stepped after each
+    update. TiPI clips its own steps, so no guard is added."""
 
-    def __init__(self, optimizer):
-        self.optimizer = optimizer
+    def __init__(self, optimizer, scheduler=None):
+        self.optimizer, self.scheduler = optimizer, scheduler
 
     def step(self, s, a, s_next) -> dict[str, int]:
         self.optimizer.step(s)
+        if self.scheduler is not None:
+            self.scheduler.step()
         return {}
 
     def state_dict(self) -> dict:
-        return {"optimizer": self.optimizer.state_dict()}
+        out = {"optimizer": self.optimizer.state_dict()}
+        if self.scheduler is not None:
+            out["scheduler"] = self.scheduler.state_dict()
+        return out
 
     def load_state_dict(self, state: dict) -> None:
         self.optimizer.load_state_dict(state["optimizer"])
+        if self.scheduler is not None:
+            self.scheduler.load_state_dict(state["scheduler"])
 
 
 def linearized_loop(controller, model, s: torch.Tensor) -> torch.Tensor:
@@ -463,6 +471,9 @@ class Loop:
         self.err_count = 0
         for k, v in self.guards.items():
             values[k] = float(v)
+        optimizer = getattr(su.rule, "optimizer", None)
+        if optimizer is not None:   # the rate the next controller update will take (its schedule, as a curve)
+            values["controller/lr"] = float(optimizer.param_groups[0]["lr"])
         if su.extra_scalars is not None:
             values.update(su.extra_scalars(self))
         bad = [k for k, v in values.items() if not math.isfinite(v)]

@@ -52,8 +52,7 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
     exp = EXPERIMENTS[exp] if isinstance(exp, str) else exp
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    if not resume or not (run_dir / "config.json").exists():
-        save_text_atomic(dumps(cfg), run_dir / "config.json")
+    save_text_atomic(dumps(cfg), run_dir / "config.json")   # on resume: the new steps (and schedule_steps)
     device = resolve_device(cfg.device)
     dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.dtype]
     variants = exp.variants(cfg)
