@@ -287,3 +287,18 @@ def test_resume_beyond_the_budget_keeps_the_schedule(tmp_path):
     assert lr_end == pytest.approx(1.0 * 0.05)   # SweepConfig: lr = 1, lr_final = 0.05
     assert "--steps beyond the run's budget keeps the learning-rate schedule" in \
         " ".join(run_train("--help").stdout.split())
+
+
+def test_a_claim_whose_comparison_did_not_run_is_not_measured(tmp_path):
+    """`--set variants=tipi` runs no baseline: the TiPI claim prints [not measured] (never [ok]) and says so in
+    summary.json; with the baselines run, the same claim is decided."""
+    out = run_train("--experiment", "tanh-chain", "--set", "variants=tipi", *TINY, "--logdir", str(tmp_path / "a"))
+    assert "[not measured] paper: TiPI raises" in out.stdout and "[ok]" not in out.stdout
+    (claim,) = json.loads((only_run_dir(tmp_path / "a") / "summary.json").read_text())["claims"]
+    assert claim["holds"] is None and claim["status"] == "not measured" and "not run: initial, random" in \
+        claim["measured"]
+    out = run_train("--experiment", "tanh-chain", "--set", "variants=tipi,initial,random", *TINY,
+                    "--logdir", str(tmp_path / "b"))
+    (claim,) = json.loads((only_run_dir(tmp_path / "b") / "summary.json").read_text())["claims"]
+    assert claim["holds"] in (True, False) and claim["status"] in ("ok", "NOT MET")
+    assert "[not measured]" not in out.stdout

@@ -36,12 +36,19 @@ V_NON_NORMAL = [[1.0, 0.5, 0.0], [0.0, 1.2, 0.3], [0.2, 0.0, 0.8]]
 
 @dataclass
 class Claim:
+    """A claim beside its measurement. ``holds`` is None where the comparison it needs was not run (for
+    example a variant left out with ``--set variants=...``): printed ``[not measured]``, never ``[ok]``."""
+
     claim: str
     measured: str
-    holds: bool
+    holds: bool | None
+
+    @property
+    def status(self) -> str:
+        return "not measured" if self.holds is None else ("ok" if self.holds else "NOT MET")
 
     def line(self) -> str:
-        return f"  [{'ok' if self.holds else 'NOT MET'}] paper: {self.claim}\n        measured: {self.measured}"
+        return f"  [{self.status}] paper: {self.claim}\n        measured: {self.measured}"
 
 
 @dataclass
@@ -659,14 +666,20 @@ def _tanh_claims(cfg, results, distance: bool):
     if "tipi" in results:
         tipi = results["tipi"].get("info/pi_estimate", float("nan"))
         others = {v: results[v].get("info/pi_estimate", float("nan")) for v in ("initial", "random") if v in results}
+        missing = [v for v in ("initial", "random") if v not in results]
         out.append(Claim("TiPI raises the predictive information of the sensor stream above that of the initial "
-                         "and of a fixed random controller (Martius, Der, Ay 2013)", fmt,
-                         all(tipi > x for x in others.values())))
-    if "linearized" in results and "tipi" in results:
+                         "and of a fixed random controller (Martius, Der, Ay 2013)",
+                         fmt + (f" (not run: {', '.join(missing)})" if missing else ""),
+                         None if missing else all(tipi > x for x in others.values())))
+    if "linearized" in results:
         lin = results["linearized"].get("info/pi_estimate", float("nan"))
-        out.append(Claim("the generic linearized-PI rule organizes the loop too (compare with TiPI)",
-                         f"pi_estimate: linearized {lin:.4g} vs tipi {results['tipi'].get('info/pi_estimate'):.4g}",
-                         lin > results.get("initial", {}).get("info/pi_estimate", -math.inf)))
+        tipi = results.get("tipi", {}).get("info/pi_estimate")
+        vs_tipi = f" vs tipi {tipi:.4g}" if tipi is not None else ""
+        initial = results.get("initial", {}).get("info/pi_estimate")
+        out.append(Claim("the generic linearized-PI rule organizes the loop too: its PI is above the initial "
+                         "controller's", f"pi_estimate: linearized {lin:.4g}{vs_tipi}"
+                         + (f", initial {initial:.4g}" if initial is not None else " (initial not run)"),
+                         None if initial is None else lin > initial))
     return out
 
 

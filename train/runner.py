@@ -111,7 +111,8 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
         summary["distance"] = distance[variants[0][0]] if len(variants) == 1 else distance
     if status == "done":
         claims = exp.claims(cfg, results)
-        summary["claims"] = [{"claim": c.claim, "measured": c.measured, "holds": c.holds} for c in claims]
+        summary["claims"] = [{"claim": c.claim, "measured": c.measured, "holds": c.holds, "status": c.status}
+                             for c in claims]
         print(f"\n{exp.name}: the paper's claims beside the measured values")
         for c in claims:
             print(c.line())
