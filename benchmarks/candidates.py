@@ -182,7 +182,7 @@ def _tipi_row(n: int, B: int, tau: int, g: torch.Generator, repeats: int, min_ti
     xi = 0.1 * torch.randn(tau, B, n, generator=g, dtype=dt)
     du1 = torch.randn(B, n, generator=g, dtype=dt)
 
-    def formed():   # steps 2 and 4 as DESIGN.md writes them (the form tipi_update had before it went matrix-free)
+    def formed():   # steps 2 and 4 as LpzRobots writes them (the form tipi_update had before it went matrix-free)
         L = A @ (gp.unsqueeze(-1) * C) + S
         prev = xi[tau - 1]
         for lag in range(tau - 2, -1, -1):

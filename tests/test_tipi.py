@@ -1,4 +1,4 @@
-"""pitorch.optim.tipi: the TiPI rule (DESIGN.md, "The nonlinear rule") — one step against a literal loop-by-loop
+"""pitorch.optim.tipi: the TiPI rule (Martius, Der, Ay 2013; LpzRobots' pimax.cpp; written out in docs/design.md, "TiPI") — one step against a literal loop-by-loop
 re-implementation, batching, the linear limit against the gradient of the linear time-local PI, the loop it moves,
 the state_dict round trip, and the error paths."""
 
@@ -27,7 +27,7 @@ S_BUF = [[0.3, -0.2], [0.1, 0.4], [-0.5, 0.2]]          # s_t, s_{t−1}, s_{t�
 XI_BUF = [[0.04, -0.03], [0.02, 0.05], [-0.01, 0.03]]   # ξ_t, ξ_{t−1}, ξ_{t−2}
 
 
-# -- a literal re-implementation of DESIGN.md, one robot, explicit loops ----------------------------------------------
+# -- a literal re-implementation of the published rule (docs/design.md), one robot, explicit loops --------
 
 def _clip(x, r):
     return min(max(x, -r), r)
@@ -35,7 +35,7 @@ def _clip(x, r):
 
 def reference_update(C, h, A, S, s, a, z, xi, Sigma, *, lr=0.1, sense=1.0, damping=1e-5, native=1.2, metric=True,
                      cov_rate=0.01, bias_factor=1.0, clip_C=0.015, clip_h=0.05, clip_damp=0.05, clip_delta=0.1):
-    """Steps 1-6 of DESIGN.md for B = 1; buffers are lists indexed by the lag (s[l] = s_{t−l}).
+    """Steps 1-6 of the rule (docs/design.md, "TiPI") for B = 1; buffers are lists indexed by the lag (s[l] = s_{t−l}).
 
     Returns (ΔC, Δh, Σ, δs_t, clipped) with ``clipped`` the set of clips that were active."""
     m, n, tau = len(C), len(C[0]), len(s)

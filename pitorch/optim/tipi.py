@@ -1,6 +1,6 @@
 r"""TiPI: maximization of the time-local predictive information of a tanh loop (Martius, Der, Ay 2013).
 
-The nonlinear rule of DESIGN.md ("The nonlinear rule"), as published by Martius, Der and Ay (2013, PLoS ONE,
+The nonlinear rule of docs/design.md ("TiPI"), as published by Martius, Der and Ay (2013, PLoS ONE,
 "Information driven self-organization of complex robotic behaviors") and implemented in LpzRobots' PiMax
 controller. The controller is a = g(C s + h) with g = tanh; a forward model ŝ_{t+1} = A a_t + S s_t + b
 (A plays V, S plays T of the linear theory) linearizes the loop around the recent past,
@@ -66,7 +66,7 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
                 sense: float = 1.0, damping: float = 1e-5, native: float = 1.2, metric: bool = True,
                 cov_rate: float = 0.01, bias_factor: float = 1.0, clip_C: float = 0.015, clip_h: float = 0.05,
                 clip_damp: float = 0.05, clip_delta: float = 0.1, gp: torch.Tensor | None = None):
-    r"""One step of the TiPI rule (DESIGN.md, steps 1-6): returns (ΔC, Δh, new Σ, δs_t).
+    r"""One step of the TiPI rule (docs/design.md, "TiPI", steps 1-6): returns (ΔC, Δh, new Σ, δs_t).
 
     The buffers are indexed by the lag: ``s[l]`` is s_{t−l}, for l = 0 … τ−1, and τ is their length. With
     g′ = 1.05 − tanh²(z), L_{t−l} = A diag(g′(z_{t−l})) C + S and ⟨·⟩ the mean over the batch of B robots:
@@ -88,14 +88,14 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
             \big\langle m \odot \rho \odot a_{t-l} \big\rangle\Big)
         \end{aligned}
 
-    Index conventions (how the ambiguities of DESIGN.md are resolved):
+    Index conventions (how the ambiguities of the published rule are resolved):
 
     * at lag l the rule takes a, s and g′ at time t−l, with ``a[l]`` the action emitted then and ``z[l]`` the
       pre-activation it was emitted at (so a = tanh(z)); ``s[0]``, ``a[0]`` and ``z[0]`` are not used (ξ_t in
       ``xi[0]`` already carries s_t).
     * every L is formed from the *current* A, S, C and the buffered g′ (LpzRobots buffers L with the A, C of
       the step it was formed at; for τ = 2, the only L used is L_{t−1}, formed now in both).
-    * δu_l = L_{t−l}ᵀ δu_{l−1} exactly as DESIGN.md and LpzRobots write it (exact backpropagation would use
+    * δu_l = L_{t−l}ᵀ δu_{l−1} exactly as LpzRobots writes it (pimax.cpp) (exact backpropagation would use
       L_{t−l+1}ᵀ; the two agree for a loop whose L does not change over the window, and for τ = 2).
     * ρ uses the C of the start of the step at every lag (LpzRobots adds each lag's increment to C before the
       next lag; the difference is of order ε/(100(τ−1)), and nil for τ = 2); only δs_t is clipped, the
@@ -240,7 +240,7 @@ class TiPI(Optimizer):
         \delta u_1 = (\Sigma + 10^{-4} \mathbb 1)^{-1} \delta s_t,
 
     gradient ascent on ½ ln|Σ_δs| of the loop linearized by the forward model, L = A diag(g′) C + S: in full
-    in :func:`tipi_update` and DESIGN.md ("The nonlinear rule", steps 1-6). Step 7 (learning the forward model)
+    in :func:`tipi_update` and docs/design.md ("TiPI", steps 1-6). Step 7 (learning the forward model)
     is not part of this optimizer: the model learns itself elsewhere (e.g. ``LinearForwardModel.learn``), and
     the optimizer reads its current A, S, b at every step. For LpzRobots' order, call ``step`` before the
     model's update.
