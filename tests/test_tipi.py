@@ -1,6 +1,6 @@
-"""pitorch.optim.tipi: the TiPI rule (Martius, Der, Ay 2013; LpzRobots' pimax.cpp; written out in docs/design.md, "TiPI") — one step against a literal loop-by-loop
-re-implementation, batching, the linear limit against the gradient of the linear time-local PI, the loop it moves,
-the state_dict round trip, and the error paths."""
+"""pitorch.optim.tipi: the TiPI rule (Martius, Der, Ay 2013; LpzRobots' pimax.cpp; written out in docs/design.md,
+"TiPI") — one step against a literal loop-by-loop re-implementation, batching, the linear limit against the gradient
+of the linear time-local PI, the loop it moves, the state_dict round trip, and the error paths."""
 
 import copy
 import io
