@@ -3,13 +3,14 @@
 Imports point one way: ``models`` uses ``pitorch`` and never ``train``.
 """
 
-from .controllers import LinearController, RotationController, TanhController
+from .controllers import DEPController, LinearController, RotationController, TanhController
 from .forward import LinearForwardModel
 from .gym import GymWorld, MissingExtraError
 from .worlds import ChainWorld, LinearWorld
 
 __all__ = [
     "ChainWorld",
+    "DEPController",
     "GymWorld",
     "LinearController",
     "LinearForwardModel",

@@ -14,7 +14,7 @@ from torch import nn
 from pitorch._checks import as_matrix, check_finite, check_spd
 from pitorch.oscillator import rotation
 
-__all__ = ["LinearController", "RotationController", "TanhController"]
+__all__ = ["LinearController", "RotationController", "TanhController", "DEPController"]
 
 
 def _matrix(x, name: str, shape: tuple[int, int] | None = None, square: bool = False) -> torch.Tensor:
@@ -224,3 +224,57 @@ class TanhController(_Controller):
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = tanh(C s + h) (+ θ) for s of shape (B, n); returns (B, m)."""
         return self._noisy(torch.tanh(self.pre_activation(s)))
+
+
+class DEPController(_Controller):
+    r"""The controller of differential extrinsic plasticity (Der & Martius 2015): a = tanh(κ q / ‖q‖ + h) + θ,
+    q = C s, with ‖q‖ the Euclidean norm over the motors of each batch row (+ δ = 1e-12).
+
+    The pre-activation has norm κ whatever the scale of C, so only C's direction and the relative size of its
+    rows matter; :class:`pitorch.optim.DEP` recomputes C every step. With C = 0 (before DEP has seen any
+    motion) a = tanh(h).
+
+    Args:
+        C: controller matrix (m, n); becomes the parameter ``C`` (written by DEP, not by gradients).
+        h: bias (m,); becomes the parameter ``h`` (default zeros).
+        kappa: κ > 0 (default 10).
+        D2: actuator-noise covariance (m, m), or None. generator: source of θ.
+    """
+
+    REGULARIZATION = 1e-12
+
+    def __init__(self, C, h=None, kappa: float = 10.0, D2=None, generator: torch.Generator | None = None):
+        C = _matrix(C, "C")
+        m = C.shape[0]
+        super().__init__(C.shape[1], m, D2, generator, C.dtype, C.device)
+        if isinstance(kappa, bool) or not isinstance(kappa, (int, float)) or not 0 < kappa < float("inf"):
+            raise ValueError(f"kappa must be a finite number > 0, got {kappa!r}")
+        self.kappa = float(kappa)
+        h = torch.zeros(m, dtype=C.dtype, device=C.device) if h is None else \
+            _matrix(torch.as_tensor(h, dtype=C.dtype).reshape(1, -1), "h", (1, m))[0]
+        self.C = nn.Parameter(C.detach().clone(), requires_grad=False)
+        self.h = nn.Parameter(h.detach().clone().to(device=C.device), requires_grad=False)
+
+    def pre_activation(self, s: torch.Tensor) -> torch.Tensor:
+        """z = κ q / (‖q‖ + δ) + h with q = C s, shape (B, m)."""
+        self._check_s(s)
+        q = affine(s, self.C)
+        return q * (self.kappa / (torch.linalg.vector_norm(q, dim=-1, keepdim=True) + self.REGULARIZATION)) + self.h
+
+    def gain(self, s: torch.Tensor) -> torch.Tensor:
+        r"""The batch-mean linear response ∂a/∂s = diag(g′(z)) κ/‖q‖ (1 − q̂ q̂ᵀ) C, shape (m, n)."""
+        self._check_s(s)
+        q = affine(s, self.C)
+        norm = torch.linalg.vector_norm(q, dim=-1, keepdim=True) + self.REGULARIZATION
+        qh = q / norm
+        gp = 1 - torch.tanh(self.pre_activation(s)) ** 2
+        eye = torch.eye(self.n_motors, dtype=q.dtype, device=q.device)
+        J = (gp * self.kappa / norm).unsqueeze(-1) * (eye - qh.unsqueeze(-1) * qh.unsqueeze(-2))
+        return (J @ self.C).mean(0)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        """a = tanh(κ q/‖q‖ + h) (+ θ) for s of shape (B, n); returns (B, m)."""
+        return self._noisy(torch.tanh(self.pre_activation(s)))
+
+    def extra_repr(self) -> str:
+        return super().extra_repr() + f", kappa={self.kappa}"

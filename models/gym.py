@@ -6,25 +6,31 @@ without it, constructing a GymWorld raises :class:`MissingExtraError` naming the
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["GymWorld", "MissingExtraError", "SENSOR_PRESETS"]
+__all__ = ["GymWorld", "MissingExtraError", "JointSensors", "joint_sensors", "colored_noise_step", "default_gl"]
 
 
 class MissingExtraError(ImportError):
     """An optional dependency is missing; the message names the pip extra that installs it."""
 
 
-# Observation indices of the joint angles and joint velocities of MuJoCo bodies (gymnasium v5 layouts,
-# with the default exclude_current_positions_from_observation=True).
-SENSOR_PRESETS: dict[str, dict[str, list[int]]] = {
-    # Swimmer: obs = [tip angle, joint 1, joint 2, vx, vy, tip angular velocity, joint 1 vel, joint 2 vel]
-    "Swimmer-v5": {"angles": [1, 2], "velocities": [6, 7]},
-    # HalfCheetah: obs = [rootz, rooty, 6 joint angles, 9 velocities (3 root, 6 joints)]
-    "HalfCheetah-v5": {"angles": [2, 3, 4, 5, 6, 7], "velocities": [11, 12, 13, 14, 15, 16]},
-}
+def default_gl() -> None:
+    """On Linux without a display, make MuJoCo render offscreen through EGL unless MUJOCO_GL says otherwise.
+
+    MuJoCo reads ``MUJOCO_GL`` once, when it is first imported; its default (GLFW) needs a display. Called before
+    the first import of mujoco (by :class:`GymWorld` and ``python -m train.render``); does nothing after it."""
+    import os
+    import sys
+
+    if "mujoco" in sys.modules or "MUJOCO_GL" in os.environ or os.environ.get("DISPLAY"):
+        return
+    if sys.platform.startswith("linux"):
+        os.environ["MUJOCO_GL"] = "egl"
 
 
 def _gymnasium():
@@ -37,91 +43,260 @@ def _gymnasium():
     return gymnasium
 
 
+NO_TIME_LIMIT = 2**62
+"""``max_episode_steps`` that stands for "never": a body is not reset by gymnasium's time limit during a run."""
+
+
+class JointSensors:
+    """Where the actuated joints of a MuJoCo model live and how their angles are scaled (:func:`joint_sensors`).
+
+    Attributes (numpy arrays, one entry per actuator): ``names`` (joint names), ``qpos`` (indices into
+    ``data.qpos``), ``qvel`` (indices into ``data.qvel``), ``low``, ``high`` (the joint ranges,
+    ``jnt_range``). ``scale(q)`` maps angles q ∈ [low, high] affinely onto [−1, 1].
+    """
+
+    def __init__(self, names, qpos, qvel, low, high):
+        self.names, self.qpos, self.qvel = list(names), np.asarray(qpos), np.asarray(qvel)
+        self.low, self.high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+        self.center, self.half = 0.5 * (self.low + self.high), 0.5 * (self.high - self.low)
+
+    def scale(self, q: np.ndarray) -> np.ndarray:
+        return (q - self.center) / self.half
+
+
+def joint_sensors(model, env_id: str = "this body") -> JointSensors:
+    """The joints that ``model``'s actuators drive, read from the MuJoCo model itself: ``actuator_trnid`` names
+    each actuator's joint, ``jnt_qposadr`` / ``jnt_dofadr`` its place in qpos / qvel, ``jnt_range`` its limits.
+
+    Raises:
+        ValueError: the body has no actuators, an actuator drives something other than a hinge joint (a
+            tendon, a site, a slide or ball joint), or a driven joint has no range (``limited`` off).
+    """
+    import mujoco
+
+    if model.nu == 0:
+        raise ValueError(f"{env_id} has no actuators: joint-angle sensors need hinge actuators")
+    names, qpos, qvel, low, high = [], [], [], [], []
+    for a in range(model.nu):
+        aname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
+        if int(model.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT):
+            raise ValueError(f"actuator {aname!r} of {env_id} does not drive a joint (transmission type "
+                             f"{mujoco.mjtTrn(int(model.actuator_trntype[a])).name}): joint-angle sensors need "
+                             f"hinge actuators; pass sensors='observation' or observation indices instead")
+        j = int(model.actuator_trnid[a, 0])
+        jname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+        if int(model.jnt_type[j]) != int(mujoco.mjtJoint.mjJNT_HINGE):
+            raise ValueError(f"actuator {aname!r} of {env_id} drives joint {jname!r}, a "
+                             f"{mujoco.mjtJoint(int(model.jnt_type[j])).name} joint, not a hinge: joint-angle "
+                             f"sensors need hinge actuators")
+        lo, hi = (float(x) for x in model.jnt_range[j])
+        if not bool(model.jnt_limited[j]) or not hi > lo:
+            raise ValueError(f"joint {jname!r} of {env_id} (driven by actuator {aname!r}) has no joint range "
+                             f"(limited={bool(model.jnt_limited[j])}, range=[{lo:g}, {hi:g}]): the angle cannot "
+                             f"be scaled to [-1, 1]")
+        names.append(jname)
+        qpos.append(int(model.jnt_qposadr[j]))
+        qvel.append(int(model.jnt_dofadr[j]))
+        low.append(lo)
+        high.append(hi)
+    return JointSensors(names, qpos, qvel, low, high)
+
+
+def colored_noise_step(n: torch.Tensor, rate: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    r"""One step of coloured uniform noise (LpzRobots' ``ColorUniformNoise``): n ← n + √r · U(−1, 1) − r · n.
+
+    An AR(1) process with lag-k autocorrelation (1 − r)^k and stationary variance 1 / (3 (2 − r)) (r = 1:
+    white uniform noise of variance 1/3). The uniforms are drawn on the generator's device in n's dtype, in
+    n's (B, n) order.
+    """
+    u = torch.rand(n.shape, dtype=n.dtype, device=generator.device if generator is not None else n.device,
+                   generator=generator).to(n.device)
+    return n + math.sqrt(rate) * (2 * u - 1) - rate * n
+
+
+def _accepts(env_id: str, gym, name: str) -> bool:
+    """Whether the environment class behind ``env_id`` takes the keyword ``name``."""
+    import inspect
+
+    try:
+        entry = gym.spec(env_id).entry_point
+        cls = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+        return name in inspect.signature(cls).parameters
+    except Exception:   # noqa: BLE001 (an unusual registration: do not guess)
+        return False
+
+
 class GymWorld(nn.Module):
-    r"""A batch of B gymnasium environments (a vector env) seen through a sensor selection.
+    r"""A batch of B gymnasium environments (a sync vector env) seen through a sensor selection.
 
     ``step(a)`` takes motor values a ∈ [−1, 1]^m (a tanh controller's range), maps them affinely onto the
-    action space's bounds, steps all B environments and returns the selected sensors s_{t+1}, shape (B, n).
-    Episodes that end (termination or time limit) are reset inside the vector env in the same step
-    (gymnasium's ``AutoresetMode.SAME_STEP``): the returned s_{t+1} of such a copy is its new first
-    observation, and ``done`` marks it so that the loop does not learn the forward model across the reset.
+    action space's bounds, steps all B environments and returns the sensors s_{t+1}, shape (B, n).
+
+    Sensing (docs/design.md, "Bodies"). For a MuJoCo body the default sensors are the angles of the joints
+    that the actuators drive, scaled to [−1, 1] by each joint's range, both read from the MuJoCo model
+    (:func:`joint_sensors`), so any body with hinge actuators works without an index table; ``velocities``
+    adds the joint velocities times ``velocity_scale`` seconds over the half range (the fraction of the half
+    range crossed in that time). Coloured sensor noise of strength σ (``noise``) and rate r (``noise_rate``)
+    is added on top: s ← s + σ n with n ← n + √r U(−1, 1) − r n per step (:func:`colored_noise_step`).
+
+    Continuity. By default no body is reset by gymnasium's time limit during a run (``max_episode_steps``
+    "never"), and a body class with a health termination (``terminate_when_unhealthy``, e.g. Ant, Hopper)
+    gets it switched off. An episode that still ends is reset inside the vector env in the same step
+    (``AutoresetMode.SAME_STEP``): its s_{t+1} is the new first observation and ``done`` marks it, so that the
+    loop does not learn the forward model across the reset.
 
     Args:
         env_id: a registered gymnasium id with Box observation and action spaces, e.g. ``"Swimmer-v5"``.
         batch: number of environments B.
         seed: seeds the B environments (seed, seed + 1, ...) at ``reset``.
-        sensors: observation indices to use as sensors; default: for MuJoCo bodies in
-            :data:`SENSOR_PRESETS` the joint angles (plus joint velocities with ``velocities=True``), for
-            other environments the whole observation.
-        velocities: add the joint velocities of the preset.
-        vectorization_mode: ``"sync"`` (default; cheap bodies) or ``"async"`` (one process per env).
-        env_kwargs: passed to the environment (e.g. ``max_episode_steps``, ``xml_file``).
+        sensors: ``"joints"`` (default for MuJoCo bodies), ``"observation"`` (the env's observation vector;
+            the default for other environments) or a list of observation indices.
+        velocities: with joint sensors, add the scaled joint velocities (n = 2m).
+        velocity_scale: seconds; a joint velocity enters as qvel · velocity_scale / half range.
+        noise: strength σ ≥ 0 of the coloured sensor noise (0: none).
+        noise_rate: its rate r ∈ (0, 1] (LpzRobots' default colour is 0.1; 1 is white noise).
+        generator: source of the sensor noise (a seeded ``torch.Generator`` reproduces it).
+        env_kwargs: passed to the environment (e.g. ``max_episode_steps``, ``xml_file``,
+            ``render_mode``).
 
     Attributes:
         done: (B,) bool, the copies reset in the last step. ``info``: the last step's info dict.
-        x_position: (B,) numpy array, the body's x position where the env reports it (``info["x_position"]``).
+        joints: the :class:`JointSensors` (joint sensing only). ``dt``: simulated seconds per step.
+        x_position: (B,) numpy array, the x position of each body's root (``data.xpos[1]``).
         distance: (B,) numpy array, the x distance travelled, summed over steps within episodes.
+        clean: (B, n) the last sensors before the noise.
     """
 
-    def __init__(self, env_id: str, batch: int = 1, *, seed: int = 0, sensors: list[int] | None = None,
-                 velocities: bool = False, vectorization_mode: str = "sync", env_kwargs: dict | None = None):
+    def __init__(self, env_id: str, batch: int = 1, *, seed: int = 0, sensors: str | list[int] | None = None,
+                 velocities: bool = False, velocity_scale: float = 0.1, noise: float = 0.0,
+                 noise_rate: float = 0.1, generator: torch.Generator | None = None,
+                 env_kwargs: dict | None = None):
         super().__init__()
+        default_gl()
         gym = _gymnasium()
         if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
             raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
-        if vectorization_mode not in ("sync", "async"):
-            raise ValueError(f"vectorization_mode must be 'sync' or 'async', got {vectorization_mode!r}")
+        for name, value, ok in (("noise", noise, noise >= 0), ("noise_rate", noise_rate, 0 < noise_rate <= 1),
+                                ("velocity_scale", velocity_scale, velocity_scale > 0)):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok:
+                want = {"noise": ">= 0", "noise_rate": "in (0, 1]", "velocity_scale": "> 0"}[name]
+                raise ValueError(f"{name} must be a finite number {want}, got {value!r}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+        kwargs = dict(env_kwargs or {})
+        kwargs.setdefault("max_episode_steps", NO_TIME_LIMIT)
+        if "terminate_when_unhealthy" not in kwargs and _accepts(env_id, gym, "terminate_when_unhealthy"):
+            kwargs["terminate_when_unhealthy"] = False
         try:
-            self.envs = gym.make_vec(env_id, num_envs=batch, vectorization_mode=vectorization_mode,
+            self.envs = gym.make_vec(env_id, num_envs=batch, vectorization_mode="sync",
                                      vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
-                                     **(env_kwargs or {}))
+                                     **kwargs)
         except gym.error.DependencyNotInstalled as exc:
             raise MissingExtraError(f"{env_id} needs a dependency that is not installed ({exc}); install "
                                     f"pip install 'pitorch[mujoco]'") from exc
         except gym.error.Error as exc:
             raise ValueError(f"env_id {env_id!r} cannot be made: {exc}") from exc
-        obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
-        Box = gym.spaces.Box
-        if not isinstance(obs_space, Box) or not isinstance(act_space, Box):
+        try:
+            self._setup(gym, env_id, sensors, velocities)
+        except BaseException:
             self.envs.close()
-            raise ValueError(f"GymWorld needs Box observation and action spaces; {env_id} has "
-                             f"{type(obs_space).__name__} and {type(act_space).__name__}")
-        n_obs = obs_space.shape[0]
-        if sensors is None:
-            preset = SENSOR_PRESETS.get(env_id)
-            sensors = (preset["angles"] + (preset["velocities"] if velocities else [])) if preset else \
-                list(range(n_obs))
-        sensors = [int(i) for i in sensors]
-        if not sensors or min(sensors) < 0 or max(sensors) >= n_obs:
-            self.envs.close()
-            raise ValueError(f"sensors must be indices into the {n_obs} observations of {env_id}, got {sensors}")
-        self.env_id, self.batch, self.seed, self.sensors = env_id, batch, int(seed), sensors
-        self.n_sensors, self.n_motors = len(sensors), act_space.shape[0]
-        self.low = np.asarray(act_space.low, dtype=np.float64)
-        self.high = np.asarray(act_space.high, dtype=np.float64)
-        if not (np.all(np.isfinite(self.low)) and np.all(np.isfinite(self.high))):
-            self.envs.close()
-            raise ValueError(f"the action space of {env_id} must be bounded, got low={self.low}, high={self.high}")
+            raise
+        self.env_id, self.batch, self.seed = env_id, batch, int(seed)
+        self.velocities, self.velocity_scale = bool(velocities), float(velocity_scale)
+        self.noise, self.noise_rate, self.generator = float(noise), float(noise_rate), generator
         # batch-last in memory, like every state _sensors returns (see models.affine): a resumed run then
         # computes with the same layouts, hence the same rounding, as an uninterrupted one
         self.register_buffer("state", torch.zeros(self.n_sensors, batch, dtype=torch.float64).mT)
+        self.register_buffer("color", torch.zeros(batch, self.n_sensors, dtype=torch.float64))
+        self.clean = self.state
         self.done = np.zeros(batch, dtype=bool)
         self.info: dict = {}
         self.x_position = np.zeros(batch)
         self.distance = np.zeros(batch)
+        self._dx: list[np.ndarray] = []        # per step: x displacement of each body (0 across a reset)
+        self._path: list[np.ndarray] = []      # per step: (B, 2) root x, y
+        self._angles: list[np.ndarray] = []    # per step: (B, m) scaled joint angles, before the noise
+
+    def _setup(self, gym, env_id, sensors, velocities) -> None:
+        obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
+        Box = gym.spaces.Box
+        if not isinstance(obs_space, Box) or not isinstance(act_space, Box):
+            raise ValueError(f"GymWorld needs Box observation and action spaces; {env_id} has "
+                             f"{type(obs_space).__name__} and {type(act_space).__name__}")
+        bodies = self._mujoco_envs()
+        if sensors is None:
+            sensors = "joints" if bodies is not None else "observation"
+        n_obs = obs_space.shape[0]
+        self.joints = None
+        if sensors == "joints":
+            if bodies is None:
+                raise ValueError(f"sensors='joints' needs a MuJoCo body; {env_id} is not one (use "
+                                 f"sensors='observation' or observation indices)")
+            self.joints = joint_sensors(bodies[0].model, env_id)
+            self.sensors = None
+            self.n_sensors = len(self.joints.names) * (2 if velocities else 1)
+        elif velocities:
+            raise ValueError("velocities=True needs sensors='joints' (the joint velocities of the driven joints)")
+        else:
+            idx = list(range(n_obs)) if sensors == "observation" else sensors
+            if isinstance(idx, str):
+                raise ValueError(f"sensors must be 'joints', 'observation' or a list of observation indices, "
+                                 f"got {sensors!r}")
+            idx = [int(i) for i in idx]
+            if not idx or min(idx) < 0 or max(idx) >= n_obs:
+                raise ValueError(f"sensors must be indices into the {n_obs} observations of {env_id}, got {idx}")
+            self.sensors = idx
+            self.n_sensors = len(idx)
+        self.n_motors = act_space.shape[0]
+        self.low = np.asarray(act_space.low, dtype=np.float64)
+        self.high = np.asarray(act_space.high, dtype=np.float64)
+        if not (np.all(np.isfinite(self.low)) and np.all(np.isfinite(self.high))):
+            raise ValueError(f"the action space of {env_id} must be bounded, got low={self.low}, high={self.high}")
+        self.dt = float(getattr(bodies[0], "dt", 1.0)) if bodies is not None else 1.0
+
+    # -- sensing --------------------------------------------------------------------------------------------
+
+    def _read(self, obs) -> np.ndarray:
+        """The sensors before the noise, an (n, B) array."""
+        if self.joints is None:
+            return np.ascontiguousarray(np.asarray(obs, dtype=np.float64)[:, self.sensors].T)
+        bodies = self._mujoco_envs()
+        qpos = np.stack([b.data.qpos[self.joints.qpos] for b in bodies], 1)      # (m, B)
+        out = self.joints.scale(qpos.T).T
+        if self.velocities:
+            qvel = np.stack([b.data.qvel[self.joints.qvel] for b in bodies], 1)
+            out = np.concatenate([out, (qvel.T * self.velocity_scale / self.joints.half).T], 0)
+        return np.ascontiguousarray(out)
 
     def _sensors(self, obs) -> torch.Tensor:
-        """The selected observation columns as a (B, n) tensor stored batch-last (an (n, B) array in memory)."""
-        cols = np.ascontiguousarray(np.asarray(obs)[:, self.sensors].T)
-        return torch.as_tensor(cols, dtype=self.state.dtype, device=self.state.device).mT
+        """The sensors with the coloured noise, a (B, n) tensor stored batch-last (an (n, B) array in memory)."""
+        cols = self._read(obs)
+        clean = torch.as_tensor(cols, dtype=self.state.dtype, device=self.state.device).mT
+        self.clean = clean
+        if self.joints is not None:
+            self._angles.append(cols[:len(self.joints.names)].T.copy())
+        if self.noise == 0:
+            return clean
+        self.color = colored_noise_step(self.color, self.noise_rate, self.generator)
+        return torch.add(clean.mT, self.color.mT, alpha=self.noise).mT
+
+    def _root(self) -> np.ndarray:
+        """(B, 2): x, y of each body's root (the first body after the world), or zeros."""
+        bodies = self._mujoco_envs()
+        if bodies is None:
+            return np.zeros((self.batch, 2))
+        return np.stack([b.data.xpos[1, :2] for b in bodies]).astype(np.float64)
 
     def reset(self) -> torch.Tensor:
         """Reset all B environments (seeds seed … seed + B − 1) and return the sensors, shape (B, n)."""
         obs, info = self.envs.reset(seed=self.seed)
         self.info = info
         self.done = np.zeros(self.batch, dtype=bool)
-        self.x_position = np.asarray(info.get("x_position", np.zeros(self.batch)), dtype=np.float64)
+        root = self._root()
+        self.x_position = root[:, 0].copy()
         self.distance = np.zeros(self.batch)
+        self._dx, self._path, self._angles = [], [root], []
+        self.color = torch.zeros_like(self.color)
         self.state = self._sensors(obs)
         return self.state
 
@@ -140,12 +315,41 @@ class GymWorld(nn.Module):
         obs, _, terminated, truncated, info = self.envs.step(self.scale_action(a))
         self.done = np.asarray(terminated) | np.asarray(truncated)
         self.info = info
-        if "x_position" in info:
-            x = np.asarray(info["x_position"], dtype=np.float64)
-            self.distance += np.where(self.done, 0.0, x - self.x_position)
-            self.x_position = x
+        root = self._root()
+        dx = np.where(self.done, 0.0, root[:, 0] - self.x_position)
+        self.distance += dx
+        self.x_position = root[:, 0].copy()
+        self._dx.append(dx)
+        self._path.append(root)
         self.state = self._sensors(obs)
         return self.state
+
+    # -- measures of behaviour ------------------------------------------------------------------------------
+
+    @property
+    def steps_taken(self) -> int:
+        return len(self._dx)
+
+    def speed(self, window: int) -> float:
+        """|Δx| over the last ``window`` steps divided by their simulated seconds, mean over bodies (m/s).
+        Locomotion without a reward has no preferred direction, hence the absolute value per body."""
+        w = min(int(window), len(self._dx))
+        if w < 1:
+            return 0.0
+        dx = np.sum(self._dx[-w:], axis=0)
+        return float(np.mean(np.abs(dx)) / (w * self.dt))
+
+    def joint_amplitude(self, window: int) -> float:
+        """Standard deviation over the last ``window`` steps of the scaled joint angles (before the noise),
+        mean over joints and bodies: 1/√3 ≈ 0.58 for angles spread evenly over the whole range."""
+        if not self._angles:
+            return 0.0
+        x = np.stack(self._angles[-max(int(window), 2):])
+        return float(x.std(0).mean())
+
+    def path(self) -> np.ndarray:
+        """(steps + 1, B, 2): the x, y path of each body's root since the reset."""
+        return np.stack(self._path)
 
     # -- checkpoints: MuJoCo bodies of a sync vector env restore their exact simulator state ----------------
 
@@ -175,11 +379,15 @@ class GymWorld(nn.Module):
         def t(x):
             return torch.from_numpy(np.array(x, copy=True))
 
+        def hist(rows, shape):
+            return t(np.stack(rows)) if rows else torch.zeros((0, *shape), dtype=torch.float64)
+
+        m = len(self.joints.names) if self.joints is not None else 0
         return {
-            "qpos": None if bodies is None else [t(b.data.qpos) for b in bodies],
-            "qvel": None if bodies is None else [t(b.data.qvel) for b in bodies],
             "mj_state": None if bodies is None else [t(self._integration_state(b)) for b in bodies],
             "x_position": t(self.x_position), "distance": t(self.distance), "done": t(self.done),
+            "dx": hist(self._dx, (self.batch,)), "path": hist(self._path, (self.batch, 2)),
+            "angles": hist(self._angles, (self.batch, m)), "clean": self.clean.detach().cpu().clone(),
         }
 
     def set_extra_state(self, state) -> None:
@@ -197,15 +405,19 @@ class GymWorld(nn.Module):
             for b, full in zip(bodies, state["mj_state"], strict=True):
                 mujoco.mj_setState(b.model, b.data, arr(full), mujoco.mjtState.mjSTATE_INTEGRATION)
                 mujoco.mj_forward(b.model, b.data)
-        elif bodies is not None and state["qpos"] is not None:
-            for b, qpos, qvel in zip(bodies, state["qpos"], state["qvel"], strict=True):
-                b.set_state(arr(qpos), arr(qvel))
         self.x_position = arr(state["x_position"])
         self.distance = arr(state["distance"])
         self.done = arr(state["done"], bool)
+        self._dx = list(arr(state["dx"]))
+        self._path = list(arr(state["path"]))
+        self._angles = list(arr(state["angles"]))
+        clean = state["clean"].to(dtype=self.state.dtype, device=self.state.device)
+        self.clean = clean.mT.contiguous().mT
 
     def close(self) -> None:
         self.envs.close()
 
     def extra_repr(self) -> str:
-        return f"{self.env_id!r}, batch={self.batch}, sensors={self.sensors}, n_motors={self.n_motors}"
+        what = f"joints={self.joints.names}" if self.joints is not None else f"sensors={self.sensors}"
+        return (f"{self.env_id!r}, batch={self.batch}, {what}, n_motors={self.n_motors}, noise={self.noise}, "
+                f"noise_rate={self.noise_rate}")

@@ -20,7 +20,7 @@ NAMES = sorted(name for name, exp in EXPERIMENTS.items() if exp.run is None)
 
 @pytest.mark.parametrize("name", NAMES)
 def test_no_tensor_is_made_on_the_default_device(name, tmp_path):
-    if name == "swimmer" and importlib.util.find_spec("mujoco") is None:
+    if name in ("swimmer", "halfcheetah") and importlib.util.find_spec("mujoco") is None:
         pytest.skip("the optional extra mujoco is not installed")
     exp = EXPERIMENTS[name]
     overrides = {"steps": 25, "warmup": 5, "log_every": 10, "checkpoint_every": 20}

@@ -136,20 +136,26 @@ def _check_curves(server: Server, logdir: Path, variant_dir: Path) -> None:
 def _check_hparams(server: Server, logdir: Path, run_dir: Path) -> None:
     summary = json.loads((run_dir / "summary.json").read_text())
     variants = summary["variants"]
+    names = {v: (run_dir / v).relative_to(logdir).as_posix() for v in variants}
+    wanted = {v: {k: x for k, x in final.items() if isinstance(x, float) and math.isfinite(x)}
+              for v, final in variants.items()}
 
-    def groups():
+    def metrics_of(session):
+        return {m["name"]["tag"]: m["value"] for m in session["metricValues"]}
+
+    def groups():   # until every session lists every final metric (the server loads event files in the background)
         got = {s["name"]: dict(s, hparams=g["hparams"]) for g in server.session_groups() for s in g["sessions"]}
-        names = {(run_dir / v).relative_to(logdir).as_posix() for v in variants}
-        return got if names <= set(got) else None
+        ready = all(names[v] in got and set(wanted[v]) <= set(metrics_of(got[names[v]])) for v in variants)
+        return got if ready else None
 
-    sessions = _wait_for(groups)
-    assert sessions, "the HPARAMS tab lists no session for this run"
-    for variant, final in variants.items():
-        session = sessions[(run_dir / variant).relative_to(logdir).as_posix()]
-        metrics = {m["name"]["tag"]: m["value"] for m in session["metricValues"]}
-        numeric = {k: v for k, v in final.items() if isinstance(v, float) and math.isfinite(v)}
-        assert set(numeric) <= set(metrics), sorted(set(numeric) - set(metrics))
-        for tag, want in numeric.items():
+    sessions = _wait_for(groups) or {s["name"]: dict(s, hparams=g["hparams"]) for g in server.session_groups()
+                                      for s in g["sessions"]}
+    for variant in variants:
+        assert names[variant] in sessions, f"the HPARAMS tab does not list {names[variant]}"
+        session = sessions[names[variant]]
+        metrics = metrics_of(session)
+        assert set(wanted[variant]) <= set(metrics), sorted(set(wanted[variant]) - set(metrics))
+        for tag, want in wanted[variant].items():
             assert metrics[tag] == pytest.approx(want, rel=1e-6, abs=1e-30), tag
         assert session["hparams"]["variant"] == variant
 

@@ -45,9 +45,13 @@ def variant_dirs(run_dir: Path) -> list[Path]:
     return subs or [run_dir]
 
 
+BODIES = ("swimmer", "halfcheetah")
+
+
 @pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n != "landscape"])
 def test_each_experiment_end_to_end(name, tmp_path):
-    out = run_train("--experiment", name, "--logdir", str(tmp_path), *TINY)
+    out = run_train("--experiment", name, "--logdir", str(tmp_path), *TINY,
+                    *(["--set", "clip_steps=8"] if name in BODIES else []))
     run_dir = only_run_dir(tmp_path)
     assert run_dir.name.startswith(f"{name}__1__")
     assert f"tensorboard --logdir {tmp_path}" in out.stdout
@@ -59,8 +63,8 @@ def test_each_experiment_end_to_end(name, tmp_path):
     assert summary["config"] == config and summary["claims"]
     # a physics engine has no true T, V, D: no closed-form true PI and no response error there; and the PI of
     # the model's linearization exists only while that is stable (not logged otherwise, never NaN)
-    required = [t for t in TAGS if name != "swimmer" or t not in ("info/pi_true", "model/response_error",
-                                                                  "info/pi_model")]
+    required = [t for t in TAGS if name not in BODIES or t not in ("info/pi_true", "model/response_error",
+                                                                   "info/pi_model")]
     for vdir in variant_dirs(run_dir):
         tags = event_tags(vdir)
         for tag in required:
@@ -71,7 +75,12 @@ def test_each_experiment_end_to_end(name, tmp_path):
         torch.load(vdir / "checkpoint.pt", weights_only=True)   # tensors and plain values only: no code runs
         rows = [json.loads(line) for line in (vdir / "metrics.jsonl").read_text().splitlines()]
         assert rows[-1]["step"] == 40
-    for tag in ("controller/spectral_radius",) + (("info/pi_true", "info/pi_model") if name != "swimmer" else ()):
+    if name in BODIES:
+        for vdir in variant_dirs(run_dir):
+            tags = event_tags(vdir)
+            assert {"world/speed", "world/joint_amplitude", "world/distance"} <= set(tags["scalars"]), vdir
+            assert {"figures/paths", "world/clip"} <= set(tags["images"]), vdir
+    for tag in ("controller/spectral_radius",) + (("info/pi_true", "info/pi_model") if name not in BODIES else ()):
         key = tag if tag in summary["scalars"] else next(k for k in summary["scalars"] if k.endswith("/" + tag))
         assert math.isfinite(float(summary["scalars"][key]))
 
@@ -224,7 +233,8 @@ def test_tanh_chain_pi_estimate_rises(tmp_path):
 
 def test_swimmer_summary_has_distance(tmp_path):
     pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
-    run_train("--experiment", "swimmer", "--logdir", str(tmp_path), *TINY, "--set", "variants=tipi,random")
+    run_train("--experiment", "swimmer", "--logdir", str(tmp_path), *TINY, "--set", "variants=tipi,random",
+              "--set", "clip_steps=0")
     summary = json.loads((only_run_dir(tmp_path) / "summary.json").read_text())
     assert set(summary["distance"]) == {"tipi", "random"}
     assert all(math.isfinite(float(x)) for x in summary["distance"].values())

@@ -75,6 +75,9 @@ def _handle_signal(signum, frame):
 
 
 def main(argv=None) -> int:
+    from models.gym import default_gl
+
+    default_gl()   # before anything imports mujoco: offscreen rendering (the body clips) through EGL
     args = _parser().parse_args(argv)
     if args.list:
         _print_list()

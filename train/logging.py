@@ -80,6 +80,20 @@ class RunLogger:
     def figure(self, tag: str, fig, step: int) -> None:
         self.writer.add_figure(tag, fig, global_step=step, close=True)
 
+    def animation(self, tag: str, frames, step: int, fps: float = 12.5) -> None:
+        """Frames (T, H, W, 3) uint8 as one animated GIF image: TensorBoard's IMAGES tab shows it playing
+        (what ``add_video`` does, without its moviepy dependency)."""
+        import io
+
+        import imageio.v3 as iio
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        buf = io.BytesIO()
+        iio.imwrite(buf, frames, extension=".gif", duration=1000.0 / fps, loop=0)
+        T, H, W, _ = frames.shape
+        image = Summary.Image(height=H, width=W, colorspace=3, encoded_image_string=buf.getvalue())
+        self.writer.file_writer.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), global_step=step)
+
     def text(self, tag: str, text: str, step: int = 0) -> None:
         self.writer.add_text(tag, text, global_step=step)
 

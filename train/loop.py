@@ -49,7 +49,7 @@ def _fault_plan() -> tuple[int, int] | None:
         raise ValueError(f"{FAULT_ENV} must look like SIGKILL@120 (a signal name and a loop step), "
                          f"got {spec!r}") from None
 
-__all__ = ["STOP", "Rule", "GradientRule", "HebbianRule", "TiPIRule", "LinearizedPIRule", "linearized_loop",
+__all__ = ["STOP", "Rule", "GradientRule", "HebbianRule", "TiPIRule", "DEPRule", "LinearizedPIRule", "linearized_loop",
            "Setup", "Loop", "WorldDivergedError", "diagnostics"]
 
 
@@ -242,6 +242,25 @@ class TiPIRule:
             self.scheduler.load_state_dict(state["scheduler"])
 
 
+class DEPRule:
+    """Differential extrinsic plasticity (:class:`pitorch.optim.DEP`) driving a :class:`models.DEPController`:
+    after each world step it is fed the new sensors s_{t+1} and the motor values a_t that led to them. DEP
+    rewrites C from its window every step, so there is no learning rate to schedule and no guard."""
+
+    def __init__(self, optimizer):
+        self.optimizer = optimizer
+
+    def step(self, s, a, s_next) -> dict[str, int]:
+        self.optimizer.step(s_next, a)
+        return {}
+
+    def state_dict(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
 def linearized_loop(controller, model, s: torch.Tensor) -> torch.Tensor:
     r"""R_b = Â diag(g′(z_b)) C + Ŝ at the states s_b (B, n), z = C s + h, g′ = 1 − tanh²: (B, n, n).
 
@@ -327,8 +346,11 @@ def _pi_or_nan(R, D) -> float:
 
 
 def effective_gain(controller, s: torch.Tensor | None) -> torch.Tensor:
-    """C for a linear controller; diag(⟨g′(C s + h)⟩) C, the batch-mean linearization, for a tanh controller."""
+    """C for a linear controller; diag(⟨g′(C s + h)⟩) C, the batch-mean linearization, for a tanh controller;
+    the controller's own ``gain(s)`` where it has one (the DEP controller's normalized response)."""
     C = controller.C.detach()
+    if s is not None and hasattr(controller, "gain"):
+        return controller.gain(s.to(C.dtype)).detach()
     if s is not None and hasattr(controller, "derivative"):
         C = controller.derivative(s).mean(0).unsqueeze(-1) * C
     return C
@@ -472,7 +494,7 @@ class Loop:
         for k, v in self.guards.items():
             values[k] = float(v)
         optimizer = getattr(su.rule, "optimizer", None)
-        if optimizer is not None:   # the rate the next controller update will take (its schedule, as a curve)
+        if optimizer is not None and "lr" in optimizer.param_groups[0]:   # the next update's rate, as a curve
             values["controller/lr"] = float(optimizer.param_groups[0]["lr"])
         if su.extra_scalars is not None:
             values.update(su.extra_scalars(self))

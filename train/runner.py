@@ -82,7 +82,10 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
             status = loop.run(cfg.steps, logger)
             if status == "done" and setup.figures is not None:
                 for tag, fig in setup.figures(loop).items():
-                    logger.figure(tag, fig, loop.step)
+                    if hasattr(fig, "savefig"):
+                        logger.figure(tag, fig, loop.step)
+                    else:   # frames (T, H, W, 3) of a rendered body: an animation
+                        logger.animation(tag, fig, loop.step, fps=1.0 / (2 * getattr(setup.world, "dt", 0.08)))
             results[name] = _results(loop, logger)
             final = {k: v for k, v in results[name].items() if isinstance(v, float)}
             logger.hparams({k: v for k, v in to_dict(cfg).items()} | {"variant": name or exp.name}, final)

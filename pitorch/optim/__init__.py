@@ -4,7 +4,9 @@
 * :class:`MetricGradient` — gradient under any metric of ``pitorch.metrics`` (Eq. 66, 72, 73);
 * :class:`PullbackGradient` — the consistent rule (Eq. 43, 44, 65-71);
 * :class:`HebbianPI` — the local stochastic rule from sensor values only (Eq. 52, 53);
-* :class:`TiPI` — the time-local PI rule for tanh controllers with a learned forward model (Martius, Der, Ay 2013).
+* :class:`TiPI` — the time-local PI rule for tanh controllers with a learned forward model (Martius, Der, Ay 2013);
+* :class:`DEP` — differential extrinsic plasticity (Der & Martius 2015), no gradient: C from the time-delayed
+  correlation of sensor velocities.
 
 The naive rule is plain SGD on the negated objective, through R = T + V C:
 
@@ -19,8 +21,10 @@ The naive rule is plain SGD on the negated objective, through R = T + V C:
 True
 """
 
+from .dep import DEP, dep_matrix, dep_normalize
 from .hebbian import HebbianPI
 from .metric_gradient import MetricGradient, PullbackGradient
 from .tipi import TiPI, tipi_update
 
-__all__ = ["HebbianPI", "MetricGradient", "PullbackGradient", "TiPI", "tipi_update"]
+__all__ = ["DEP", "dep_matrix", "dep_normalize", "HebbianPI", "MetricGradient", "PullbackGradient", "TiPI",
+           "tipi_update"]

@@ -1,0 +1,175 @@
+r"""DEP: differential extrinsic plasticity (Der & Martius 2015, PNAS, "Novel plasticity rule can explain the
+development of sensorimotor intelligence"), as a torch optimizer over a normalized tanh controller.
+
+The controller (:class:`models.DEPController`) is y = tanh(κ q / ‖q‖ + h), q = C x. DEP has no gradient and
+no learning rate: at every step it *recomputes* C from the time-delayed correlation of sensor velocities
+ẋ_u = x_u − x_{u−1} through an inverse model M (motor space ← sensor space),
+
+.. math::
+    C_t = \sum_{k=1}^{K} M\,\dot x_{t-k}\;\dot x_{t-k-\theta}^\top, \qquad K = \min(t - \theta,\ \tau) - 2,
+
+averaged over the batch of bodies, then normalizes each row i to κ / ‖(C Mᵀ)_i‖ (the "independent"
+normalization of the paper's maintained implementation, martius-lab/depRL), and moves the bias against the
+last motor values, h ← h − clip(r_b ⟨y_{t−1}⟩, ±0.05) − 0.001 h. The sum runs over the τ − 2 lags before the
+newest velocity (the newest, ẋ_t, is the immediate response to y_{t−1} and is left out, as in depRL). For
+angle sensors of torque or position joints M = +1: a motor value moves its own joint angle the same way.
+(depRL's default M = −1 is for muscle lengths, which shorten when the muscle is activated.)
+
+Why it organizes behaviour: a body that moves a little makes ẋ_{t−θ} predict ẋ_t; C then feeds each joint's
+past velocity back into the motors, which amplifies the modes in which the body itself carries the motion
+from one step to the next (its natural oscillations), and the row normalization keeps the loop at the edge.
+
+* :func:`dep_matrix` — C from a window of sensor values (a plain function, the formula above);
+* :func:`dep_normalize` — the row normalization;
+* :class:`DEP` — the ``torch.optim.Optimizer`` that keeps the window, writes C and h of the controller.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch.optim import Optimizer
+
+from .._checks import all_finite
+
+__all__ = ["DEP", "dep_matrix", "dep_normalize"]
+
+BIAS_CLIP = 0.05
+"""The bias step is clipped elementwise to ±0.05 (depRL)."""
+
+BIAS_DECAY = 0.001
+"""The bias decays by 0.1 % per step (depRL)."""
+
+
+def dep_matrix(x: torch.Tensor, M: torch.Tensor, tau: int, time_dist: int) -> torch.Tensor:
+    r"""C = Σ_{k=1}^{K} M ẋ_{t−k} ẋ_{t−k−θ}ᵀ averaged over the batch, K = min(t − θ, τ) − 2 (module docstring).
+
+    Args:
+        x: the window of sensor values, oldest first, shape (L, B, n): x[-1] is x_t, and L − 1 plays t, the
+            number of earlier steps seen (the window holds at most τ + θ of them, all that the sum reads).
+        M: the inverse model (m, n).
+        tau: τ, the window of lags. time_dist: θ ≥ 1, the delay between the correlated velocities.
+
+    Returns:
+        C, shape (m, n); zeros while the window is too short (K < 1).
+    """
+    L = x.shape[0]
+    K = min(L - 1 - time_dist, tau) - 2
+    C = torch.zeros(M.shape[0], x.shape[-1], dtype=x.dtype, device=x.device)
+    if K < 1:
+        return C
+    v = x[1:] - x[:-1]                      # v[j] = ẋ at window index j + 1; ẋ_{t−k} = v[L − 2 − k]
+    ks = torch.arange(1, K + 1, device=x.device)
+    now = v[L - 2 - ks]                     # (K, B, n): ẋ_{t−k}
+    past = v[L - 2 - ks - time_dist]        # (K, B, n): ẋ_{t−k−θ}
+    mu = now @ M.mT                         # (K, B, m): M ẋ_{t−k}
+    return torch.einsum("kbi,kbj->ij", mu, past) / x.shape[1]
+
+
+def dep_normalize(C: torch.Tensor, M: torch.Tensor, kappa: float, regularization: float = 1e-12) -> torch.Tensor:
+    r"""C̃_i = κ C_i / (‖(C Mᵀ)_i‖ + δ): each row scaled so that the motor-space response R = C Mᵀ has row norm κ."""
+    R = C @ M.mT
+    return C * (kappa / (torch.linalg.vector_norm(R, dim=-1, keepdim=True) + regularization))
+
+
+class DEP(Optimizer):
+    r"""Differential extrinsic plasticity (Der & Martius 2015) as an optimizer over a DEP controller's C and h.
+
+    ``step(x, y_prev)`` takes the newest sensor batch x_t (B, n) and the motor values y_{t−1} (B, m) that
+    produced it, appends x_t to the window, recomputes C (:func:`dep_matrix`, :func:`dep_normalize`) once the
+    window is long enough, writes it into the controller's C and steps the bias h (module docstring).
+
+    Args:
+        params: ``[C, h]`` of a :class:`models.DEPController` (C (m, n), h (m,)), or ``[C]`` alone.
+        kappa: κ > 0 of the row normalization (default 10; depRL's 100 is for muscles).
+        tau: τ ≥ 3, lags in the correlation window (default 20, depRL's).
+        time_dist: θ ≥ 1, the delay between the correlated velocities (default 5).
+        bias_rate: r_b ≥ 0 of the bias step (default 2e-5, depRL's).
+        inverse_model: M (m, n); default ``torch.eye(m, n)``: each motor reads its own joint's angle, the
+            first m sensors (M = +1 for angle sensors of torque or position joints).
+        regularization: δ of the normalization (default 1e-12).
+
+    Example:
+        >>> import torch
+        >>> from models import DEPController
+        >>> ctrl = DEPController(torch.zeros(2, 2, dtype=torch.float64), kappa=10.0)
+        >>> opt = DEP([ctrl.C, ctrl.h], kappa=10.0, tau=8, time_dist=2)
+        >>> g = torch.Generator().manual_seed(0)
+        >>> x = torch.zeros(1, 2, dtype=torch.float64)
+        >>> for t in range(40):     # a body oscillating by itself: joint 1 follows joint 0 by a quarter period
+        ...     x = torch.tensor([[math.sin(0.3 * t), math.sin(0.3 * t - math.pi / 2)]], dtype=torch.float64)
+        ...     opt.step(x, ctrl(x))
+        >>> bool(torch.linalg.matrix_norm(ctrl.C) > 0)
+        True
+    """
+
+    def __init__(self, params, kappa: float = 10.0, *, tau: int = 20, time_dist: int = 5, bias_rate: float = 2e-5,
+                 inverse_model: torch.Tensor | None = None, regularization: float = 1e-12):
+        if isinstance(kappa, bool) or not isinstance(kappa, (int, float)) or not 0 < kappa < math.inf:
+            raise ValueError(f"Invalid kappa: {kappa} (must be a finite number > 0)")
+        if isinstance(tau, bool) or not isinstance(tau, int) or tau < 3:
+            raise ValueError(f"Invalid tau: {tau!r} (must be an integer >= 3: the sum has tau - 2 terms)")
+        if isinstance(time_dist, bool) or not isinstance(time_dist, int) or time_dist < 1:
+            raise ValueError(f"Invalid time_dist: {time_dist!r} (must be an integer >= 1)")
+        if isinstance(bias_rate, bool) or not isinstance(bias_rate, (int, float)) or not 0 <= bias_rate < math.inf:
+            raise ValueError(f"Invalid bias_rate: {bias_rate} (must be a finite number >= 0)")
+        if not isinstance(regularization, (int, float)) or not 0 <= regularization < math.inf:
+            raise ValueError(f"Invalid regularization: {regularization} (must be a finite number >= 0)")
+        defaults = dict(kappa=float(kappa), tau=tau, time_dist=time_dist, bias_rate=float(bias_rate),
+                        regularization=float(regularization))
+        super().__init__(params, defaults)
+        if len(self.param_groups) != 1 or not 1 <= len(self.param_groups[0]["params"]) <= 2:
+            raise ValueError("DEP takes one parameter group [C, h] (or [C]) of a DEP controller")
+        C = self.param_groups[0]["params"][0]
+        if C.ndim != 2:
+            raise ValueError(f"the first parameter must be the controller matrix C (m, n), got shape {tuple(C.shape)}")
+        m, n = C.shape
+        if len(self.param_groups[0]["params"]) == 2 and tuple(self.param_groups[0]["params"][1].shape) != (m,):
+            raise ValueError(f"the second parameter must be the bias h of shape ({m},), got "
+                             f"{tuple(self.param_groups[0]['params'][1].shape)}")
+        if inverse_model is None:
+            inverse_model = torch.eye(m, n, dtype=C.dtype, device=C.device)
+        if not isinstance(inverse_model, torch.Tensor) or tuple(inverse_model.shape) != (m, n):
+            got = tuple(inverse_model.shape) if isinstance(inverse_model, torch.Tensor) else type(inverse_model)
+            raise ValueError(f"inverse_model must be a tensor of shape ({m}, {n}), got {got}")
+        self.inverse_model = inverse_model.detach().to(dtype=C.dtype, device=C.device)
+
+    @property
+    def window(self) -> torch.Tensor | None:
+        """The sensor values kept, oldest first, (L, B, n); None before the first step."""
+        return self.state[self.param_groups[0]["params"][0]].get("x")
+
+    @torch.no_grad()
+    def step(self, x: torch.Tensor, y_prev: torch.Tensor | None = None, closure=None):
+        """Append x_t, recompute C, step h with y_{t−1} (the motor values that led to x_t; None: no bias step)."""
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        group = self.param_groups[0]
+        C = group["params"][0]
+        h = group["params"][1] if len(group["params"]) == 2 else None
+        m, n = C.shape
+        if not isinstance(x, torch.Tensor) or x.ndim != 2 or x.shape[-1] != n:
+            got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+            raise ValueError(f"x must have shape (B, {n}), got {got}")
+        if not all_finite(x):
+            raise ValueError("x must be finite, found NaN or inf in the sensor values")
+        state = self.state[C]
+        keep = group["tau"] + group["time_dist"]
+        x = x.detach().to(C.dtype).unsqueeze(0)
+        window = state.get("x")
+        if window is not None and window.shape[1:] != x.shape[1:]:
+            raise ValueError(f"x must keep its batch shape {tuple(window.shape[1:])}, got {tuple(x.shape[1:])}")
+        window = x.clone() if window is None else torch.cat([window, x])[-(keep + 1):]
+        state["x"] = window
+        state["t"] = state.get("t", 0) + 1
+        if window.shape[0] < group["time_dist"] + 3:
+            return loss
+        raw = dep_matrix(window, self.inverse_model, group["tau"], group["time_dist"])
+        C.copy_(dep_normalize(raw, self.inverse_model, group["kappa"], group["regularization"]))
+        if h is not None and y_prev is not None:
+            y = y_prev.detach().to(h.dtype).reshape(-1, m).mean(0)
+            h.sub_((group["bias_rate"] * y).clamp(-BIAS_CLIP, BIAS_CLIP) + BIAS_DECAY * h)
+        return loss

@@ -1,0 +1,65 @@
+"""The named experiments of ``python -m train``: each reproduces a claim of the paper.
+
+An :class:`Experiment` has a config dataclass, a ``build(cfg, variant, generator)`` that returns the
+:class:`train.loop.Setup` of one run, its variants (run side by side in sub-directories, so TensorBoard
+overlays them), and a ``claims(cfg, results)`` that sets the paper's claim beside the measured value.
+
+One module per family: ``rotation`` (sweep, resonance), ``matrix`` (consistency, hebbian, stationary),
+``landscape``, ``tanh`` (tanh-chain) and ``bodies`` (MuJoCo bodies); ``common`` holds what they share.
+"""
+
+from __future__ import annotations
+
+from .bodies import HalfCheetahConfig, SwimmerConfig, _body_variants, build_body, claims_body
+from .common import Claim, Experiment, _choose, lr_schedule
+from .landscape import LandscapeConfig, claims_landscape, landscape_maxima, run_landscape
+from .matrix import (
+    ConsistencyConfig,
+    HebbianConfig,
+    StationaryConfig,
+    build_consistency,
+    build_hebbian,
+    build_stationary,
+    claims_consistency,
+    claims_hebbian,
+    claims_stationary,
+)
+from .rotation import (
+    ResonanceConfig,
+    SweepConfig,
+    _rotation_variants,
+    build_resonance,
+    build_sweep,
+    claims_resonance,
+    claims_sweep,
+)
+from .tanh import ChainConfig, _tanh_variants, build_chain, claims_chain
+
+__all__ = ["Experiment", "EXPERIMENTS", "Claim", "lr_schedule", "landscape_maxima"]
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    e.name: e for e in [
+        Experiment("sweep", "frequency sweep: random world, anisotropic noise, phi -> pi/2 (period 4)",
+                   SweepConfig, build_sweep, claims_sweep, _rotation_variants),
+        Experiment("resonance", "oscillator world T = w U(omega): phi locks onto omega; with c learned, "
+                   "incomplete resonance", ResonanceConfig, build_resonance, claims_resonance, _rotation_variants),
+        Experiment("consistency", "non-normal V: the naive rule beside the pull-back rule (normality, PI)",
+                   ConsistencyConfig, build_consistency, claims_consistency,
+                   lambda cfg: _choose(cfg, ("naive", "pullback"))),
+        Experiment("hebbian", "the local Hebbian rule (Eq. 52, 53) with backprojection driving the loop",
+                   HebbianConfig, build_hebbian, claims_hebbian),
+        Experiment("landscape", "the PI over tau steps as a function of phi (Fig. 2), maxima printed",
+                   LandscapeConfig, None, claims_landscape, run=run_landscape),
+        Experiment("stationary", "the damped full-matrix rule converging to R R^T = gamma 1 (Eq. 39, 40)",
+                   StationaryConfig, build_stationary, claims_stationary),
+        Experiment("tanh-chain", "tanh controller + learned model + TiPI on the ChainWorld ring (vs linearized "
+                   "PI rule, initial and random controllers)", ChainConfig, build_chain, claims_chain, _tanh_variants),
+        Experiment("swimmer", "TiPI and DEP organize MuJoCo Swimmer-v5 from its joint angles, no reward (needs "
+                   "the mujoco extra)", SwimmerConfig, build_body, claims_body, _body_variants,
+                   requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco"))),
+        Experiment("halfcheetah", "TiPI and DEP organize MuJoCo HalfCheetah-v5 from its joint angles, no reward "
+                   "(needs the mujoco extra)", HalfCheetahConfig, build_body, claims_body, _body_variants,
+                   requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco"))),
+    ]
+}

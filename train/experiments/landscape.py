@@ -1,0 +1,101 @@
+"""The PI over tau steps as a function of phi (Fig. 2): no learning, the maxima printed."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+import pitorch
+from pitorch import oscillator as osc
+
+from ..config import BaseConfig, ConfigError, doc
+from .common import Claim
+
+# ---- landscape --------------------------------------------------------------------------------------------
+
+@dataclass
+class LandscapeConfig(BaseConfig):
+    """The PI over tau steps as a function of phi (Fig. 2): random world, C = c U(phi), no learning."""
+
+    steps: int = doc(1, "unused (no learning); kept for a uniform CLI", lambda x: x > 0)
+    c: float = doc(0.9, "gain c", lambda x: 0 < x < 1)
+    m: float = doc(0.8, "noise anisotropy", lambda x: -1 < x < 1)
+    taus: str = doc("1,2,3,4", "comma-separated time lags tau")
+    points: int = doc(3601, "grid points on [0, pi]", lambda x: x >= 11)
+
+
+def _taus(cfg):
+    try:
+        taus = [int(t) for t in cfg.taus.split(",") if t.strip()]
+    except ValueError:
+        raise ConfigError(f"taus must be comma-separated integers >= 1, got {cfg.taus!r}") from None
+    if not taus or min(taus) < 1:
+        raise ConfigError(f"taus must be comma-separated integers >= 1, got {cfg.taus!r}")
+    return taus
+
+
+def landscape_maxima(c: float, m: float, taus: list[int], points: int):
+    phis = torch.linspace(0, math.pi, points, dtype=torch.float64)
+    R = c * pitorch.rotation(phis)
+    D = osc.anisotropic_noise(m)
+    curves, maxima = {}, {}
+    for tau in taus:
+        pi = pitorch.predictive_information(R, D, tau=tau)
+        x = pi.tolist()
+        peaks = [i for i in range(1, len(x) - 1) if x[i] > x[i - 1] and x[i] >= x[i + 1]]
+        top = max(x[i] for i in peaks)
+        maxima[tau] = [(phis[i].item(), x[i], "global" if x[i] > top - 1e-9 else "local") for i in peaks]
+        curves[tau] = pi
+    return phis, curves, maxima
+
+
+def run_landscape(cfg, run_dir, logger):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    taus = _taus(cfg)
+    phis, curves, maxima = landscape_maxima(cfg.c, cfg.m, taus, cfg.points)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for tau in taus:
+        ax.plot(phis.numpy(), curves[tau].numpy(), label=f"tau = {tau}")
+        for p, v, kind in maxima[tau]:
+            ax.plot(p, v, "o" if kind == "global" else "x", color="k", ms=4)
+    ax.set_xlabel("phi (rad)")
+    ax.set_ylabel("I(S_t+tau; S_t) (nats)")
+    ax.set_title(f"Fig. 2: random world, c = {cfg.c}, m = {cfg.m}")
+    ax.legend()
+    fig.tight_layout()
+    logger.figure("figures/landscape", fig, 0)
+    values = {}
+    for tau in taus:
+        g = [p for p, _, k in maxima[tau] if k == "global"]
+        values[f"landscape/tau{tau}_n_global"] = len(g)
+        values[f"landscape/tau{tau}_n_local"] = len(maxima[tau]) - len(g)
+        values[f"landscape/tau{tau}_phi_max"] = min(g)
+        values[f"landscape/tau{tau}_pi_max"] = max(v for _, v, _ in maxima[tau])
+    logger.scalars(0, values)
+    text = "\n".join(f"tau = {tau}: " + ", ".join(f"{k} max at phi = {p:.4f} (PI {v:.4f})" for p, v, k in maxima[tau])
+                     for tau in taus)
+    logger.text("landscape/maxima", text)
+    print(text)
+    return values
+
+
+def claims_landscape(cfg, results):
+    res = results[""]
+    expect = {1: (1, 0), 2: (2, 0), 3: (2, 1), 4: (2, 2)}
+    out = []
+    for tau in _taus(cfg):
+        got = (int(res[f"landscape/tau{tau}_n_global"]), int(res[f"landscape/tau{tau}_n_local"]))
+        if tau in expect and cfg.c == 0.9 and cfg.m == 0.8:
+            e = expect[tau]
+            out.append(Claim(f"tau = {tau}: {e[0]} global and {e[1]} local maxima on [0, pi] (Fig. 2)",
+                             f"{got[0]} global, {got[1]} local; lowest global max at phi = "
+                             f"{res[f'landscape/tau{tau}_phi_max']:.4f}", got == e))
+    return out
+
+

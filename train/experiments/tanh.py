@@ -1,0 +1,150 @@
+"""Tanh controllers in cheap worlds: TiPI beside the linearized-PI rule and fixed baselines (Martius, Der, Ay 2013)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from models import (
+    ChainWorld,
+    LinearForwardModel,
+    TanhController,
+)
+from pitorch.optim import PullbackGradient, TiPI
+
+from ..config import BaseConfig, doc
+from ..loop import LinearizedPIRule, Setup, TiPIRule
+from .common import _D2, Claim, _choose, _dtype, _num, _phase_only, _rule_options, lr_schedule
+
+# ---- nonlinear loops: tanh controllers, TiPI ---------------------------------------------------------------
+
+class _FixedRule:
+    """No learning: the baselines (the initial controller, a fixed random controller)."""
+
+    def step(self, s, a, s_next):
+        return {}
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+
+@dataclass
+class TanhConfig(BaseConfig):
+    """Shared fields of the tanh experiments: TanhController a = tanh(C s + h), LinearForwardModel, TiPI."""
+
+    steps: int = doc(3000, "total loop steps", lambda x: x > 0)
+    batch: int = doc(16, "parallel worlds (robots) sharing one controller", lambda x: x > 0)
+    warmup: int = doc(20, "steps of model learning before the controller learns", lambda x: x >= 0)
+    c0: float = doc(1.0, "initial controller C0 = c0 * 1 (h0 = 0)")
+    random_gain: float = doc(1.0, "the random baseline's C has i.i.d. N(0, (gain^2) / n) entries", lambda x: x > 0)
+    lr: float = doc(0.1, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1)))", lambda x: x >= 0)
+    tau: int = doc(2, "TiPI's window tau >= 2", lambda x: x >= 2)
+    metric: bool = doc(True, "TiPI's 1/g'^2 metric")
+    lin_lr: float = doc(0.001, "learning rate of the linearized time-local PI rule (PullbackGradient; its steps "
+                               "are clipped like TiPI's)", lambda x: x > 0)
+    model_sgd: bool = doc(False, "learn the forward model with TiPI's SGD (A += eps xi a^T) instead of RLS")
+    learn_world: bool = doc(True, "learn S, the model's part for the sensors' own dynamics; false: S stays at "
+                                  "model_s0 * 1, as in LpzRobots' PiMax")
+    model_s0: float = doc(0.0, "initial (or, without learn_world, fixed) S = model_s0 * 1")
+    lr_schedule: str = doc("constant", "controller learning-rate schedule", choices=("constant", "cosine"))
+    max_delta: float = doc(1.0, "guard: largest accepted change of the linearized model loop per step",
+                           lambda x: x > 0)
+    forgetting: float = doc(0.99, "RLS forgetting factor (a short memory: the loop changes as it organizes)",
+                            lambda x: 0 < x <= 1)
+    actuator_noise: float = doc(0.0, "actuator noise variance", lambda x: x >= 0)
+    variants: str = doc("tipi,linearized,initial,random",
+                        "comma-separated subset of tipi, linearized (the generic alternative), initial "
+                        "(C0 fixed), random (a fixed random C)")
+
+
+@dataclass
+class ChainConfig(TanhConfig):
+    """TanhController + LinearForwardModel + TiPI on the ChainWorld ring (sensors x_i <- k x_i + (1 - k) a_i +
+    q x_{i+1} + noise)."""
+
+    n: int = doc(6, "ring size (sensors = motors)", lambda x: x >= 2)
+    inertia: float = doc(0.5, "k, the inertia of each sensor", lambda x: 0 <= x < 1)
+    coupling: float = doc(-0.3, "q, the pull of the neighbour (negative: the alternating mode is slowest)")
+    noise: float = doc(0.05, "standard deviation of each sensor's noise", lambda x: x > 0)
+
+
+
+
+def _tanh_variants(cfg):
+    return _choose(cfg, ("tipi", "linearized", "initial", "random"))
+
+
+def _tanh_setup(cfg, variant, g, world, n, m):
+    dtype = _dtype(cfg)
+    if variant["rule"] == "random":
+        gen = torch.Generator().manual_seed(cfg.seed + 1000)
+        C0 = cfg.random_gain / math.sqrt(n) * torch.randn(m, n, dtype=dtype, generator=gen)
+    else:
+        C0 = cfg.c0 * torch.eye(m, n, dtype=dtype)
+    controller = TanhController(C0, D2=_D2(cfg, m), generator=g)
+    model = LinearForwardModel(n, m, estimator="sgd" if cfg.model_sgd else cfg.estimator, forgetting=cfg.forgetting,
+                               learn_world=cfg.learn_world, S0=cfg.model_s0 * torch.eye(n, dtype=dtype),
+                               lr=cfg.model_lr, noise_rate=cfg.noise_rate, dtype=dtype)
+    if variant["rule"] == "tipi":
+        opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric)
+        rule = TiPIRule(opt, scheduler=lr_schedule(cfg, opt))
+    elif variant["rule"] == "linearized":
+        opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
+                               response=lambda: model.A * _mean_gprime(controller, world.state).unsqueeze(0),
+                               regularization=1e-3)
+        rule = LinearizedPIRule(opt, controller, model, tau=cfg.tau, **_rule_options(cfg, opt))
+    else:
+        rule = _FixedRule()
+    return controller, model, rule
+
+
+def _mean_gprime(controller, s):
+    with torch.no_grad():
+        return controller.derivative(s.to(controller.C.dtype)).mean(0)
+
+
+def build_chain(cfg, variant, g):
+    world = ChainWorld(cfg.n, batch=cfg.batch, generator=g, inertia=cfg.inertia, coupling=cfg.coupling,
+                       noise=cfg.noise)
+    controller, model, rule = _tanh_setup(cfg, variant, g, world, cfg.n, cfg.n)
+    return Setup(world, controller, model, rule, g,
+                 figures=_phase_only)
+
+
+
+def _tanh_claims(cfg, results, distance: bool):
+    out = []
+    results = {v: {k: _num(x) for k, x in r.items()} for v, r in results.items()}
+    keys = ["info/pi_estimate", "sensors/dominant_frequency"] + (["world/distance"] if distance else [])
+    table = {v: {k: results[v].get(k) for k in keys} for v in results}
+    fmt = "; ".join(f"{v}: " + ", ".join(f"{k.split('/')[-1]} = {x:.4g}" if x is not None else f"{k}: -"
+                                          for k, x in vals.items()) for v, vals in table.items())
+    if "tipi" in results:
+        tipi = results["tipi"].get("info/pi_estimate", float("nan"))
+        others = {v: results[v].get("info/pi_estimate", float("nan")) for v in ("initial", "random") if v in results}
+        missing = [v for v in ("initial", "random") if v not in results]
+        out.append(Claim("TiPI raises the predictive information of the sensor stream above that of the initial "
+                         "and of a fixed random controller (Martius, Der, Ay 2013)",
+                         fmt + (f" (not run: {', '.join(missing)})" if missing else ""),
+                         None if missing else all(tipi > x for x in others.values())))
+    if "linearized" in results:
+        lin = results["linearized"].get("info/pi_estimate", float("nan"))
+        tipi = results.get("tipi", {}).get("info/pi_estimate")
+        vs_tipi = f" vs tipi {tipi:.4g}" if tipi is not None else ""
+        initial = results.get("initial", {}).get("info/pi_estimate")
+        out.append(Claim("the generic linearized-PI rule organizes the loop too: its PI is above the initial "
+                         "controller's", f"pi_estimate: linearized {lin:.4g}{vs_tipi}"
+                         + (f", initial {initial:.4g}" if initial is not None else " (initial not run)"),
+                         None if initial is None else lin > initial))
+    return out
+
+
+def claims_chain(cfg, results):
+    return _tanh_claims(cfg, results, distance=False)
+
+
