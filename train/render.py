@@ -82,9 +82,27 @@ def render_body(world, controller, steps: int, *, every: int = 2, width: int = 3
     return np.stack(frames)
 
 
+def _recenter(model, data) -> None:
+    """Move the body horizontally back to the origin of the floor: the root's x/y slide joints (Swimmer, the
+    planar runners) or its free joint's x, y (Ant, Humanoid) are set to 0. The rendered floor is finite, and a
+    body that has travelled tens of metres would move on an empty background; the dynamics of these bodies do
+    not depend on where they stand on the (infinite) physical plane."""
+    import mujoco
+
+    for j in range(model.njnt):
+        if int(model.jnt_bodyid[j]) != 1:
+            continue
+        adr, kind = int(model.jnt_qposadr[j]), int(model.jnt_type[j])
+        if kind == int(mujoco.mjtJoint.mjJNT_FREE):
+            data.qpos[adr:adr + 2] = 0.0
+        elif kind == int(mujoco.mjtJoint.mjJNT_SLIDE) and abs(float(model.jnt_axis[j][2])) < 0.5:
+            data.qpos[adr] = 0.0
+
+
 def _body_copy(world, batch_index: int = 0):
-    """A one-body GymWorld of the same kind, in body ``batch_index``'s current simulator state (noise drawn from
-    a fresh generator, so the source world's stream is not disturbed)."""
+    """A one-body GymWorld of the same kind, in body ``batch_index``'s current simulator state moved back to the
+    floor's origin (:func:`_recenter`), its noise drawn from a fresh generator (the source world's stream is not
+    disturbed)."""
     import mujoco
 
     from models import GymWorld
@@ -96,6 +114,7 @@ def _body_copy(world, batch_index: int = 0):
     src = world._mujoco_envs()[batch_index]
     dst = copy._mujoco_envs()[0]
     mujoco.mj_setState(dst.model, dst.data, world._integration_state(src), mujoco.mjtState.mjSTATE_INTEGRATION)
+    _recenter(dst.model, dst.data)
     mujoco.mj_forward(dst.model, dst.data)
     copy.state = copy._sensors(None)
     return copy
