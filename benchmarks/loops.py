@@ -199,8 +199,8 @@ class _LoopRunner:
     """train.loop.Loop, run on for ``k`` more steps per block; timed by the Loop's own ``loop_seconds``."""
 
     def __init__(self, cfg, seed: int, tmp: str):
-        from train.logging import RunLogger
         from train.loop import Loop
+        from train.tensorboard import RunLogger
 
         self.logger = RunLogger(tmp)
         # as train.runner builds it: the Loop validates each s_{t+1} itself, the world's and model's checks are off
@@ -208,12 +208,12 @@ class _LoopRunner:
         self.guards = self.loop.guards
 
     def warm(self, steps: int):
-        self.loop.run(self.loop.step + steps, self.logger)
+        self.loop.run(self.loop.global_step + steps, self.logger)
         self.guards = self.loop.guards
 
     def block(self, k: int) -> float:
         before = self.loop.loop_seconds
-        self.loop.run(self.loop.step + k, self.logger)
+        self.loop.run(self.loop.global_step + k, self.logger)
         self.guards = self.loop.guards
         return (self.loop.loop_seconds - before) / k
 
@@ -423,14 +423,15 @@ def _rule_row(n: int, B: int, learn_steps: int, repeats: int, min_time: float, s
     def objective_grad():   # what GradientRule uses for tau = 1: the hand-written adjoint, no value of K
         return pitorch.pi_objective_grad(R0, su.model.D, rule.damping, check=False, value=False)
 
-    def optimizer_step():
+    def optimizer_step():   # the optimizer's step with the guard's hooks around it (train.guard.StepGuard)
         with torch.no_grad():
             C.copy_(C0)
         C.grad = torch.zeros_like(C)
         rule.optimizer.step()
 
     def guard():
-        return rule._acceptable(R0)
+        rule.guard._R_before = R0
+        return rule.guard._acceptable()
 
     def numpy_rule():
         nl.C = nC0

@@ -11,8 +11,8 @@ import torch
 
 from train.config import apply_overrides
 from train.experiments import EXPERIMENTS
-from train.logging import RunLogger
 from train.loop import Loop
+from train.tensorboard import RunLogger
 
 # landscape has no modules and no configured device: its closed-form grid lives on the default device
 NAMES = sorted(name for name, exp in EXPERIMENTS.items() if exp.run is None)

@@ -274,7 +274,7 @@ def test_spectral_radius_paths_agree():
 # ---- the loop's ring buffers ------------------------------------------------------------------------------------
 
 def test_ring_keeps_the_last_rows_oldest_first():
-    from train.loop import _Ring
+    from train.diagnostics import Ring as _Ring
 
     ring = _Ring(5, (2,), F64, "cpu")
     rows = [torch.full((2,), float(k), dtype=F64) for k in range(13)]
@@ -292,9 +292,10 @@ def test_ring_keeps_the_last_rows_oldest_first():
 
 
 def test_loop_windows_match_a_plain_record(tmp_path):
+    from train.diagnostics import PHASE_STEPS, SPECTRUM_STEPS
     from train.experiments import StationaryConfig, build_stationary
-    from train.logging import RunLogger
-    from train.loop import PHASE_STEPS, SPECTRUM_STEPS, Loop
+    from train.loop import Loop
+    from train.tensorboard import RunLogger
 
     cfg = StationaryConfig(n=2, batch=64, steps=600, warmup=50, log_every=1000, checkpoint_every=1000)
     setup = build_stationary(cfg, {}, _gen(12))

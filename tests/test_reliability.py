@@ -195,8 +195,8 @@ def test_diverging_world_stops_with_step_and_values_after_a_checkpoint(tmp_path)
     from train.checkpoint import load
     from train.config import apply_overrides
     from train.experiments import EXPERIMENTS
-    from train.logging import RunLogger
     from train.loop import Loop, WorldDivergedError
+    from train.tensorboard import RunLogger
 
     exp = EXPERIMENTS["consistency"]
     cfg = apply_overrides(exp.config(), {"steps": 100, "batch": 4, "warmup": 5})

@@ -163,8 +163,11 @@ def _check_hparams(server: Server, logdir: Path, run_dir: Path) -> None:
 def test_tensorboard_serves_whole_curves_and_hparams(tmp_path):
     """A fresh run, and one killed after events past its checkpoint were written, then resumed: TensorBoard
     serves every point of every curve, and the HPARAMS tab lists each variant with its final metrics."""
-    fresh, cut = tmp_path / "fresh", tmp_path / "cut"
+    fresh, cut, other = tmp_path / "fresh", tmp_path / "cut", tmp_path / "other"
     _train(*ARGS, "--logdir", str(fresh))
+    # a run of another experiment under the same logdir: its own metrics (and hparams) appear in the table too
+    _train("--experiment", "consistency", "--steps", "60", "--batch", "4", "--no-progress", "--set", "warmup=5",
+           "--logdir", str(other))
     killed = _train(*ARGS, "--logdir", str(cut), env={"PITORCH_FAULT": "SIGKILL@175"}, check=False)
     assert killed.returncode == -9, killed.stderr
     (cut_dir,) = cut.iterdir()
@@ -173,8 +176,10 @@ def test_tensorboard_serves_whole_curves_and_hparams(tmp_path):
     assert "Traceback" not in resumed.stderr
     (fresh_dir,) = fresh.iterdir()
     assert _rows(fresh_dir / "phi") == _rows(cut_dir / "phi")
+    (other_dir,) = other.iterdir()
     with tensorboard(tmp_path) as server:
         for run_dir in (fresh_dir, cut_dir):
             for variant in ("phi", "phi+c"):
                 _check_curves(server, tmp_path, run_dir / variant)
             _check_hparams(server, tmp_path, run_dir)
+        _check_hparams(server, tmp_path, other_dir)

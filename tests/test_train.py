@@ -15,7 +15,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from train.experiments import EXPERIMENTS
-from train.logging import TAGS
+from train.tensorboard import TAGS
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--steps", "40", "--batch", "4", "--no-progress", "--set", "warmup=5", "--set", "histogram_every=10",
@@ -258,8 +258,8 @@ def test_cosine_schedule_counts_loop_steps(name, variant, every, tmp_path):
     """With update_every = k the scheduler steps once per update, yet it spans the run's loop steps: the rate
     after the last update is lr · lr_final (it once ended near 0.5 lr for k > 1), for every rule, TiPI too."""
     from train.config import apply_overrides
-    from train.logging import RunLogger
     from train.loop import Loop
+    from train.tensorboard import RunLogger
 
     exp = EXPERIMENTS[name]
     sets = {"steps": 103, "warmup": 10, "update_every": every, "lr_schedule": "cosine", "lr_final": 0.05,

@@ -11,8 +11,8 @@ import torch
 from .checkpoint import checkpoint_path, save_text_atomic
 from .config import ConfigError, dumps, to_dict
 from .experiments import EXPERIMENTS, Experiment
-from .logging import RunLogger
 from .loop import Loop
+from .tensorboard import RunLogger
 
 __all__ = ["make_run_dir", "run_experiment", "resolve_device"]
 
@@ -76,16 +76,16 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
         purge = None
         if resume and checkpoint_path(vdir).exists():
             loop.resume()
-            purge = loop.step + 1   # events at the checkpoint's step and before it stay
+            purge = loop.global_step + 1   # events at the checkpoint's step and before it stay
         logger = RunLogger(vdir, purge_step=purge)
         try:
             status = loop.run(cfg.steps, logger)
             if status == "done" and setup.figures is not None:
                 for tag, fig in setup.figures(loop).items():
                     if hasattr(fig, "savefig"):
-                        logger.figure(tag, fig, loop.step)
+                        logger.figure(tag, fig, loop.global_step)
                     else:   # frames (T, H, W, 3) of a rendered body: an animation
-                        logger.animation(tag, fig, loop.step, fps=1.0 / (2 * getattr(setup.world, "dt", 0.08)))
+                        logger.animation(tag, fig, loop.global_step, fps=1.0 / (2 * getattr(setup.world, "dt", 0.08)))
             results[name] = _results(loop, logger)
             final = {k: v for k, v in results[name].items() if isinstance(v, float)}
             logger.hparams({k: v for k, v in to_dict(cfg).items()} | {"variant": name or exp.name}, final)

@@ -17,7 +17,8 @@ from models import DEPController, GymWorld, LinearForwardModel
 from pitorch.optim import DEP
 
 from ..config import ConfigError, doc
-from ..loop import DEPRule, Setup
+from ..loop import Setup
+from ..rules import DEPRule
 from .common import _D2, Claim, _choose, _dtype, _num, phase_portrait
 from .tanh import TanhConfig, _tanh_claims, _tanh_setup
 

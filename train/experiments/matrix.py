@@ -15,7 +15,8 @@ from models import (
 from pitorch.optim import HebbianPI, PullbackGradient
 
 from ..config import BaseConfig, doc
-from ..loop import GradientRule, HebbianRule, Setup
+from ..loop import Setup
+from ..rules import GradientRule, HebbianRule
 from .common import _D2, Claim, _dtype, _model, _phase_only, _rule_options
 
 V_NON_NORMAL = [[1.0, 0.5, 0.0], [0.0, 1.2, 0.3], [0.2, 0.0, 0.8]]

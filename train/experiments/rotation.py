@@ -15,7 +15,8 @@ from models import (
 )
 
 from ..config import BaseConfig, ConfigError, doc
-from ..loop import GradientRule, Setup
+from ..loop import Setup
+from ..rules import GradientRule
 from .common import _D2, Claim, _choose, _dtype, _model, _rule_options, phase_portrait
 
 

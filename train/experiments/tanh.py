@@ -15,23 +15,11 @@ from models import (
 from pitorch.optim import PullbackGradient, TiPI
 
 from ..config import BaseConfig, doc
-from ..loop import LinearizedPIRule, Setup, TiPIRule
-from .common import _D2, Claim, _choose, _dtype, _num, _phase_only, _rule_options, lr_schedule
+from ..loop import Setup
+from ..rules import FixedRule, LinearizedPIRule, TiPIRule
+from .common import _D2, Claim, _choose, _dtype, _num, _phase_only, lr_schedule
 
 # ---- nonlinear loops: tanh controllers, TiPI ---------------------------------------------------------------
-
-class _FixedRule:
-    """No learning: the baselines (the initial controller, a fixed random controller)."""
-
-    def step(self, s, a, s_next):
-        return {}
-
-    def state_dict(self):
-        return {}
-
-    def load_state_dict(self, state):
-        pass
-
 
 @dataclass
 class TanhConfig(BaseConfig):
@@ -97,9 +85,9 @@ def _tanh_setup(cfg, variant, g, world, n, m):
         opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
                                response=lambda: model.A * _mean_gprime(controller, world.state).unsqueeze(0),
                                regularization=1e-3)
-        rule = LinearizedPIRule(opt, controller, model, tau=cfg.tau, **_rule_options(cfg, opt))
+        rule = LinearizedPIRule(opt, controller, model, tau=cfg.tau, scheduler=lr_schedule(cfg, opt))
     else:
-        rule = _FixedRule()
+        rule = FixedRule()
     return controller, model, rule
 
 

@@ -98,15 +98,18 @@ class RunLogger:
         self.writer.add_text(tag, text, global_step=step)
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
-        """The HPARAMS tab's entry for this run: its hyperparameters and the names of its final metrics.
+        """The HPARAMS tab's entry for this run: its hyperparameters and, as its metrics, its curves.
 
-        Only the plugin's three summaries (experiment, session start, session end) are written, into this
-        run's own event file. The metric *values* are the last points of the run's own curves, which the
-        HPARAMS tab reads from the scalars of the same run. ``SummaryWriter.add_hparams`` would instead write
-        each metric again as a scalar at step 0: in the run directory that is a step going backwards, and
-        TensorBoard then drops every earlier point of the curve (one point per chart); in a sub-directory
-        it adds a second, one-point run beside every real one. A final metric that has no curve is written
-        once, as a scalar at the run's last step.
+        Only the session summaries of the hparams plugin (session start with the hyperparameters, session end)
+        are written, into this run's own event file, and no experiment summary: TensorBoard then builds the
+        table from every session under the logdir, with the union of their hyperparameters and of their scalar
+        tags as metrics, whose values are the last points of each run's own curves. (An experiment summary per
+        run would list only that run's metrics, and TensorBoard shows the first one it finds, so runs of other
+        experiments, or variants with other guard counters, would lose columns.) ``SummaryWriter.add_hparams``
+        would also write each metric again as a scalar at step 0: in the run directory that is a step going
+        backwards, and TensorBoard then drops every earlier point of the curve (one point per chart); in a
+        sub-directory it adds a second, one-point run beside every real one. A final metric that has no curve
+        (``controller/max_normality``) is written once, as a scalar at the run's last step.
         """
         from torch.utils.tensorboard.summary import hparams as hparams_summaries
 
@@ -115,7 +118,8 @@ class RunLogger:
         for k in names:   # a final metric without a curve (e.g. controller/max_normality): one point at the end
             if k not in self.last:
                 self.writer.add_scalar(k, float(metrics[k]), global_step=self.last_step)
-        for summary in hparams_summaries(clean, names):
+        _, session_start, session_end = hparams_summaries(clean, names)
+        for summary in (session_start, session_end):
             self.writer.file_writer.add_summary(summary, global_step=self.last_step)
 
     def flush(self) -> None:

@@ -1,0 +1,68 @@
+"""train.guard.StepGuard: the loop's numerical guard as optimizer step hooks."""
+
+import pytest
+import torch
+
+from train.guard import StepGuard
+
+F64 = torch.float64
+
+
+def _sgd(C, lr=1.0, **kw):
+    return torch.optim.SGD([C], lr=lr, **kw)
+
+
+def test_accepts_a_small_step_untouched():
+    C = torch.nn.Parameter(0.5 * torch.eye(2, dtype=F64))
+    opt = _sgd(C)
+    guard = StepGuard(opt, lambda: C, max_delta=0.1)
+    C.grad = -0.01 * torch.ones(2, 2, dtype=F64)
+    opt.step()
+    assert guard.outcome == {}
+    torch.testing.assert_close(C.detach(), 0.5 * torch.eye(2, dtype=F64) + 0.01, rtol=0, atol=0)
+
+
+def test_shrinks_by_halves_until_acceptable():
+    """A step to spectral radius 1.3 is halved until ρ < 0.995 and ‖ΔR‖ <= max_delta: 0.8 + 0.5/2^k."""
+    C = torch.nn.Parameter(0.8 * torch.eye(2, dtype=F64))
+    opt = _sgd(C)
+    guard = StepGuard(opt, lambda: C, max_delta=0.5)
+    C.grad = -0.5 * torch.eye(2, dtype=F64)
+    opt.step()
+    assert guard.outcome == {"guard/shrunk": 1}
+    # 0.8 + 0.25 = 1.05 (unstable), 0.8 + 0.125 = 0.925: stable and ‖ΔR‖_F = 0.177 <= 0.5
+    torch.testing.assert_close(C.detach(), 0.925 * torch.eye(2, dtype=F64), rtol=0, atol=1e-15)
+
+
+def test_rejects_when_no_halving_is_acceptable():
+    C = torch.nn.Parameter(0.8 * torch.eye(2, dtype=F64))
+    opt = _sgd(C)
+    guard = StepGuard(opt, lambda: C, max_delta=1e-6, retries=3)
+    C.grad = -torch.eye(2, dtype=F64)
+    opt.step()
+    assert guard.outcome == {"guard/rejected": 1}
+    assert torch.equal(C.detach(), 0.8 * torch.eye(2, dtype=F64))
+    guard.remove()
+    C.grad = -torch.eye(2, dtype=F64)
+    opt.step()                                    # no hooks any more: the step goes through
+    assert torch.equal(C.detach(), 1.8 * torch.eye(2, dtype=F64))
+
+
+@pytest.mark.parametrize("make,match", [
+    (lambda C: torch.optim.SGD([C], lr=0.1, momentum=0.9), "momentum = 0.9"),
+    (lambda C: torch.optim.Adam([C], lr=0.1), "running moments"),
+])
+def test_refuses_steps_not_proportional_to_the_rate(make, match):
+    C = torch.nn.Parameter(torch.zeros(2, 2, dtype=F64))
+    with pytest.raises(ValueError, match=match):
+        StepGuard(make(C), lambda: C)
+
+
+def test_guarded_rules_refuse_momentum_at_construction():
+    from models import LinearController, LinearForwardModel
+    from train.rules import GradientRule
+
+    ctrl = LinearController(0.3 * torch.eye(2, dtype=F64))
+    model = LinearForwardModel(2, 2)
+    with pytest.raises(ValueError, match="proportional to the learning rate"):
+        GradientRule(torch.optim.SGD([ctrl.C], lr=0.1, momentum=0.5), ctrl, model)

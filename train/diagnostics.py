@@ -1,0 +1,108 @@
+"""The contract scalars of a loop step (README, "TensorBoard tags"), computed at log steps only, and the ring
+buffers of recent sensor states behind the spectrum and the phase portrait."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+import pitorch
+
+__all__ = ["SPECTRUM_STEPS", "PHASE_STEPS", "Ring", "effective_gain", "diagnostics", "dominant_frequency"]
+
+SPECTRUM_STEPS = 256
+"""Steps of sensor history behind ``sensors/dominant_frequency``."""
+PHASE_STEPS = 500
+"""Steps of world 0's sensors kept for the phase portrait."""
+
+
+class Ring:
+    """The last ``capacity`` rows pushed, oldest first (``value()``), at one in-place copy per push."""
+
+    def __init__(self, capacity: int, shape: tuple[int, ...], dtype, device):
+        self.buf = torch.zeros(capacity, *shape, dtype=dtype, device=device)
+        self.count = 0
+
+    def push(self, row: torch.Tensor) -> None:
+        self.buf[self.count % self.buf.shape[0]] = row
+        self.count += 1
+
+    def value(self) -> torch.Tensor:
+        cap = self.buf.shape[0]
+        if self.count <= cap:
+            return self.buf[:self.count].clone()
+        return torch.roll(self.buf, -(self.count % cap), 0)
+
+    def load(self, rows: torch.Tensor) -> None:
+        rows = rows[-self.buf.shape[0]:].to(self.buf)
+        self.buf.zero_()
+        self.buf[:rows.shape[0]] = rows
+        self.count = rows.shape[0]
+
+
+
+def dominant_frequency(x: torch.Tensor) -> float | None:
+    """Frequency (cycles per step, in (0, ½]) of the largest peak of the power spectrum of x (T, B, n): Hann
+    window, mean removed, summed over sensors and worlds; None for fewer than SPECTRUM_STEPS / 2 steps."""
+    if x.shape[0] < SPECTRUM_STEPS // 2:
+        return None
+    x = x - x.mean(0)
+    w = torch.hann_window(x.shape[0], periodic=False, dtype=x.dtype, device=x.device)
+    power = torch.fft.rfft(x * w[:, None, None], dim=0).abs().pow(2).sum((1, 2))
+    k = int(power[1:].argmax()) + 1
+    return k / x.shape[0]
+
+
+def _dominant_angle(R: torch.Tensor) -> float:
+    lam = torch.linalg.eigvals(R)
+    top = lam[lam.abs().argmax()]
+    return abs(math.atan2(top.imag.item(), top.real.item()))
+
+
+def _pi_or_nan(R, D) -> float:
+    # D is a learned D̂ or a world's D1 + V D2 Vᵀ, symmetric positive definite by construction: the input
+    # validation is skipped (a third of a log step); the stability check and the Cholesky factors still run
+    try:
+        return pitorch.predictive_information(R, D, check=False).item()
+    except (pitorch.UnstableDynamicsError, ValueError):
+        return float("nan")
+
+
+def effective_gain(controller, s: torch.Tensor | None) -> torch.Tensor:
+    """C for a linear controller; diag(⟨g′(C s + h)⟩) C, the batch-mean linearization, for a tanh controller;
+    the controller's own ``gain(s)`` where it has one (the DEP controller's normalized response)."""
+    C = controller.C.detach()
+    if s is not None and hasattr(controller, "gain"):
+        return controller.gain(s.to(C.dtype)).detach()
+    if s is not None and hasattr(controller, "derivative"):
+        C = controller.derivative(s).mean(0).unsqueeze(-1) * C
+    return C
+
+
+@torch.no_grad()
+def diagnostics(world, controller, model, s: torch.Tensor | None = None) -> dict[str, float]:
+    """The contract scalars for the current controller (one host synchronisation point). For a tanh
+    controller the loop is linearized at the current states (batch-mean gain g′)."""
+    C = effective_gain(controller, s)
+    out: dict[str, float] = {}
+    R_model = model.closed_loop(C)
+    out["info/pi_model"] = _pi_or_nan(R_model, model.D)
+    true_R = None
+    if all(hasattr(world, k) for k in ("T", "V", "D1")):
+        true_R = world.closed_loop(C)
+        D2 = getattr(controller, "D2", None)
+        out["info/pi_true"] = _pi_or_nan(true_R, world.noise_covariance(D2))
+        out["model/response_error"] = torch.linalg.matrix_norm(model.V - world.V).item()
+        out["model/world_error"] = torch.linalg.matrix_norm(model.T - world.T).item()
+    R = true_R if true_R is not None else R_model
+    out["controller/spectral_radius"] = pitorch.spectral_radius(R).item()
+    out["controller/normality"] = torch.linalg.matrix_norm(R @ R.mT - R.mT @ R).item()
+    if R.shape[-1] >= 2:
+        out["controller/phi"] = _dominant_angle(R)
+    # a PI that does not exist (the loop, or its linearization, has spectral radius >= 1) is not logged
+    out = {k: v for k, v in out.items() if math.isfinite(v)}
+    if hasattr(controller, "phi") and hasattr(controller, "c"):
+        out["controller/angle"] = controller.phi.item()
+        out["controller/c"] = controller.c.item()
+    return out
