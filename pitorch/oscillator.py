@@ -19,7 +19,7 @@ import torch
 
 from ._checks import UnstableDynamicsError
 
-__all__ = ["rotation", "anisotropic_noise", "random_world_pi", "random_world_sigma_det",
+__all__ = ["rotation", "anisotropic_noise", "random_world_pi", "random_world_sigma_det", "landscape_maxima",
            "random_world_covariance", "resonance_pi"]
 
 
@@ -111,3 +111,25 @@ def resonance_pi(c, w, phi, omega) -> torch.Tensor:
     if bool((mu >= 1).any()):
         raise UnstableDynamicsError(math.sqrt(mu.max().item()), name="R = c U(phi) + w U(omega)")
     return -torch.log(1 - mu)
+
+
+def landscape_maxima(c: float, m: float, taus: list[int], points: int):
+    r"""The PI over τ steps of the random world R = c U(φ), D = diag(1 − m, 1 + m) on a grid of φ ∈ [0, π] and its
+    local maxima (Fig. 2): returns (φ grid, {τ: PI(φ)}, {τ: [(φ, PI, "global" | "local"), ...]}).
+
+    A grid point is a maximum if it exceeds its left neighbour and is not below its right one; the maxima within
+    1e-9 of the largest are "global"."""
+    from .info import predictive_information
+
+    phis = torch.linspace(0, math.pi, points, dtype=torch.float64)
+    R = c * rotation(phis)
+    D = anisotropic_noise(m)
+    curves, maxima = {}, {}
+    for tau in taus:
+        pi = predictive_information(R, D, tau=tau)
+        x = pi.tolist()
+        peaks = [i for i in range(1, len(x) - 1) if x[i] > x[i - 1] and x[i] >= x[i + 1]]
+        top = max(x[i] for i in peaks)
+        maxima[tau] = [(phis[i].item(), x[i], "global" if x[i] > top - 1e-9 else "local") for i in peaks]
+        curves[tau] = pi
+    return phis, curves, maxima

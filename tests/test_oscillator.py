@@ -121,3 +121,16 @@ def test_errors():
         osc.rotation(float("nan"))
     with pytest.raises(ValueError, match="floating"):
         osc.rotation(torch.tensor(1))
+
+
+def test_landscape_maxima_fig2():
+    """Fig. 2 (c = 0.9, m = 0.8): 1, 2, 2 + 1, 2 + 2 maxima for tau = 1..4; tau = 1 peaks at pi/2 with the
+    value of Eq. 29 there (2.168018, the README's table)."""
+    from pitorch.oscillator import landscape_maxima
+
+    phis, curves, maxima = landscape_maxima(0.9, 0.8, [1, 2, 3, 4], 3601)
+    counts = {tau: (sum(k == "global" for *_, k in m), sum(k == "local" for *_, k in m)) for tau, m in maxima.items()}
+    assert counts == {1: (1, 0), 2: (2, 0), 3: (2, 1), 4: (2, 2)}
+    ((phi, pi, _),) = maxima[1]
+    assert phi == pytest.approx(math.pi / 2, abs=1e-3) and pi == pytest.approx(2.168018, abs=1e-6)
+    assert curves[1].shape == phis.shape == (3601,)

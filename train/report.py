@@ -21,11 +21,9 @@ def _rows(vdir: Path) -> list[dict]:
 
 
 def figure(run_dir: str | Path, phase_variant: str | None = None):
-    import matplotlib
+    from .plots import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     run_dir = Path(run_dir)
     vdirs = sorted(p for p in run_dir.iterdir() if (p / "metrics.jsonl").exists()) or [run_dir]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))

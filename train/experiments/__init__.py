@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from .bodies import HalfCheetahConfig, SwimmerConfig, _body_variants, build_body, claims_body
 from .common import Claim, Experiment, _choose, lr_schedule
-from .landscape import LandscapeConfig, claims_landscape, landscape_maxima, run_landscape
+from .landscape import LandscapeConfig, claims_landscape, run_landscape
 from .matrix import (
     ConsistencyConfig,
     HebbianConfig,
@@ -35,7 +35,7 @@ from .rotation import (
 )
 from .tanh import ChainConfig, _tanh_variants, build_chain, claims_chain
 
-__all__ = ["Experiment", "EXPERIMENTS", "Claim", "lr_schedule", "landscape_maxima"]
+__all__ = ["Experiment", "EXPERIMENTS", "Claim", "lr_schedule"]
 
 
 EXPERIMENTS: dict[str, Experiment] = {

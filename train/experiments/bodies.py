@@ -16,14 +16,14 @@ import torch
 from models import DEPController, GymWorld, LinearForwardModel
 from pitorch.optim import DEP
 
+from .. import plots
 from ..config import ConfigError, doc
 from ..loop import Setup
 from ..rules import DEPRule
-from .common import _D2, Claim, _choose, _dtype, _num, phase_portrait
+from .common import _D2, Claim, _choose, _dtype, _num
 from .tanh import TanhConfig, _tanh_claims, _tanh_setup
 
-__all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "build_body", "claims_body", "paths_figure",
-           "SPEED_TARGET"]
+__all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "build_body", "claims_body", "SPEED_TARGET"]
 
 SPEED_TARGET = 0.05
 """m/s: the speed at which a body is said to locomote (the claims of the body experiments)."""
@@ -109,27 +109,6 @@ def _window(cfg) -> int:
     return max(cfg.steps // 5, 1)
 
 
-def paths_figure(world, title: str):
-    """Top view of the bodies' root x-y paths since the start (start: circle, end: cross)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path = world.path()
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
-    for b in range(path.shape[1]):
-        ax.plot(path[:, b, 0], path[:, b, 1], lw=0.8)
-        ax.plot(path[0, b, 0], path[0, b, 1], "o", color="k", ms=3)
-        ax.plot(path[-1, b, 0], path[-1, b, 1], "x", color="k", ms=5)
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    return fig
-
-
 def build_body(cfg, variant, g):
     world = _make_world(cfg, g)
     n, m = world.n_sensors, world.n_motors
@@ -150,8 +129,8 @@ def build_body(cfg, variant, g):
         return {"world/speed": world.speed(window), "world/joint_amplitude": world.joint_amplitude(window)}
 
     def figures(loop):
-        out = {"figures/phase_portrait": phase_portrait(loop),
-               "figures/paths": paths_figure(world, f"{cfg.env_id}, {variant['rule']}: root paths over "
+        out = {"figures/phase_portrait": plots.phase_portrait(loop),
+               "figures/paths": plots.paths(world, f"{cfg.env_id}, {variant['rule']}: root paths over "
                                                     f"{world.steps_taken} steps")}
         if cfg.clip_steps > 0:
             from ..render import RenderError, clip_from_world

@@ -94,29 +94,10 @@ def _D2(cfg, m: int):
 
 
 
-def phase_portrait(loop):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    x = loop.phase.cpu().numpy()
-    fig, ax = plt.subplots(figsize=(4, 4))
-    if x.shape[1] >= 2:
-        ax.plot(x[:, 0], x[:, 1], lw=0.5)
-        ax.set_xlabel("s_0")
-        ax.set_ylabel("s_1")
-    else:
-        ax.plot(x[:, 0], lw=0.5)
-        ax.set_xlabel("t")
-        ax.set_ylabel("s_0")
-    ax.set_title(f"sensors of world 0, last {len(x)} steps")
-    fig.tight_layout()
-    return fig
-
-
 def _phase_only(loop):
-    return {"figures/phase_portrait": phase_portrait(loop)}
+    from .. import plots
+
+    return {"figures/phase_portrait": plots.phase_portrait(loop)}
 
 
 

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-import torch
+from pitorch.oscillator import landscape_maxima
 
-import pitorch
-from pitorch import oscillator as osc
-
+from .. import plots
 from ..config import BaseConfig, ConfigError, doc
 from .common import Claim
 
@@ -36,40 +33,11 @@ def _taus(cfg):
     return taus
 
 
-def landscape_maxima(c: float, m: float, taus: list[int], points: int):
-    phis = torch.linspace(0, math.pi, points, dtype=torch.float64)
-    R = c * pitorch.rotation(phis)
-    D = osc.anisotropic_noise(m)
-    curves, maxima = {}, {}
-    for tau in taus:
-        pi = pitorch.predictive_information(R, D, tau=tau)
-        x = pi.tolist()
-        peaks = [i for i in range(1, len(x) - 1) if x[i] > x[i - 1] and x[i] >= x[i + 1]]
-        top = max(x[i] for i in peaks)
-        maxima[tau] = [(phis[i].item(), x[i], "global" if x[i] > top - 1e-9 else "local") for i in peaks]
-        curves[tau] = pi
-    return phis, curves, maxima
-
-
 def run_landscape(cfg, run_dir, logger):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     taus = _taus(cfg)
     phis, curves, maxima = landscape_maxima(cfg.c, cfg.m, taus, cfg.points)
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for tau in taus:
-        ax.plot(phis.numpy(), curves[tau].numpy(), label=f"tau = {tau}")
-        for p, v, kind in maxima[tau]:
-            ax.plot(p, v, "o" if kind == "global" else "x", color="k", ms=4)
-    ax.set_xlabel("phi (rad)")
-    ax.set_ylabel("I(S_t+tau; S_t) (nats)")
-    ax.set_title(f"Fig. 2: random world, c = {cfg.c}, m = {cfg.m}")
-    ax.legend()
-    fig.tight_layout()
-    logger.figure("figures/landscape", fig, 0)
+    logger.figure("figures/landscape", plots.landscape_curves(phis, curves, maxima,
+                                                              f"Fig. 2: random world, c = {cfg.c}, m = {cfg.m}"), 0)
     values = {}
     for tau in taus:
         g = [p for p, _, k in maxima[tau] if k == "global"]

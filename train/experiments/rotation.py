@@ -8,54 +8,16 @@ from dataclasses import dataclass
 
 import torch
 
-import pitorch
 from models import (
     LinearWorld,
     RotationController,
 )
 
+from .. import plots
 from ..config import BaseConfig, ConfigError, doc
 from ..loop import Setup
 from ..rules import GradientRule
-from .common import _D2, Claim, _choose, _dtype, _model, _rule_options, phase_portrait
-
-
-def _landscape_figure(loop, world_T, c_of, title: str, mark: float | None = None):
-    """PI(φ) of the true loop at the controller's current c, with the logged learning trajectory on it."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    su = loop.setup
-    dtype = su.model.D.dtype
-    phis = torch.linspace(0, math.pi, 361, dtype=dtype)
-    D = su.world.noise_covariance(su.controller.D2)
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    c_now = c_of()
-    R = world_T + c_now * pitorch.rotation(phis)
-    ok = pitorch.spectral_radius(R) < 0.999
-    pi = torch.full_like(phis, float("nan"))
-    if bool(ok.any()):
-        pi[ok] = pitorch.predictive_information(R[ok], D)
-    ax.plot(phis.numpy(), pi.numpy(), color="0.3", label=f"PI(φ) of the true loop at c = {c_now:.3f}")
-    traj = [(p["controller/angle"], p["info/pi_true"]) for p in loop.trajectory
-            if "controller/angle" in p and "info/pi_true" in p]
-    if traj:
-        x, y = zip(*traj, strict=True)
-        ax.plot(x, y, ".-", color="tab:red", ms=3, lw=0.8, label="learning trajectory (φ, PI)")
-        ax.plot(x[-1], y[-1], "o", color="tab:red")
-    if mark is not None:
-        ax.axvline(mark, ls="--", color="tab:blue", lw=0.8)
-    ax.set_xlabel("φ (rad)")
-    ax.set_ylabel("I(S_t+1; S_t) (nats)")
-    ax.set_title(title)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    return fig
-
-
-
+from .common import _D2, Claim, _choose, _dtype, _model, _rule_options
 
 # ---- sweep -----------------------------------------------------------------------------------------------
 
@@ -101,8 +63,9 @@ def _build_rotation(cfg, variant, g, world, title: str, mark: float) -> Setup:
     rule = GradientRule(opt, controller, model, damping=cfg.damping if learn_c else 0.0, **_rule_options(cfg, opt))
 
     def figures(loop):
-        return {"figures/landscape": _landscape_figure(loop, world.T, lambda: controller.c.item(), title, mark),
-                "figures/phase_portrait": phase_portrait(loop)}
+        return {"figures/landscape": plots.landscape_trajectory(loop, world.T, lambda: controller.c.item(), title,
+                                                                mark),
+                "figures/phase_portrait": plots.phase_portrait(loop)}
 
     return Setup(world, controller, model, rule, g, figures=figures)
 

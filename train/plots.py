@@ -1,0 +1,109 @@
+"""Every figure of ``python -m train``, and matplotlib configured once for them (off-screen, the Agg backend)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+import pitorch
+
+__all__ = ["pyplot", "phase_portrait", "landscape_trajectory", "landscape_curves", "paths"]
+
+_PLT = None
+
+
+def pyplot():
+    """``matplotlib.pyplot`` with the Agg backend (no display needed), configured on the first call."""
+    global _PLT
+    if _PLT is None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        plt.rcParams.update({"figure.dpi": 100, "axes.grid": False, "font.size": 9})
+        _PLT = plt
+    return _PLT
+
+
+def phase_portrait(loop):
+    """The first world's sensors over the last steps of the run: (s_0, s_1), or s_0 against time for n = 1."""
+    plt = pyplot()
+    x = loop.phase.cpu().numpy()
+    fig, ax = plt.subplots(figsize=(4, 4))
+    if x.shape[1] >= 2:
+        ax.plot(x[:, 0], x[:, 1], lw=0.5)
+        ax.set_xlabel("s_0")
+        ax.set_ylabel("s_1")
+    else:
+        ax.plot(x[:, 0], lw=0.5)
+        ax.set_xlabel("t")
+        ax.set_ylabel("s_0")
+    ax.set_title(f"sensors of world 0, last {len(x)} steps")
+    fig.tight_layout()
+    return fig
+
+
+def landscape_trajectory(loop, world_T, c_of, title: str, mark: float | None = None):
+    """PI(φ) of the true loop at the controller's current c, with the logged learning trajectory on it."""
+    plt = pyplot()
+    su = loop.setup
+    dtype = su.model.D.dtype
+    phis = torch.linspace(0, math.pi, 361, dtype=dtype)
+    D = su.world.noise_covariance(su.controller.D2)
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    c_now = c_of()
+    R = world_T + c_now * pitorch.rotation(phis)
+    ok = pitorch.spectral_radius(R) < 0.999
+    pi = torch.full_like(phis, float("nan"))
+    if bool(ok.any()):
+        pi[ok] = pitorch.predictive_information(R[ok], D)
+    ax.plot(phis.numpy(), pi.numpy(), color="0.3", label=f"PI(φ) of the true loop at c = {c_now:.3f}")
+    traj = [(p["controller/angle"], p["info/pi_true"]) for p in loop.trajectory
+            if "controller/angle" in p and "info/pi_true" in p]
+    if traj:
+        x, y = zip(*traj, strict=True)
+        ax.plot(x, y, ".-", color="tab:red", ms=3, lw=0.8, label="learning trajectory (φ, PI)")
+        ax.plot(x[-1], y[-1], "o", color="tab:red")
+    if mark is not None:
+        ax.axvline(mark, ls="--", color="tab:blue", lw=0.8)
+    ax.set_xlabel("φ (rad)")
+    ax.set_ylabel("I(S_t+1; S_t) (nats)")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def landscape_curves(phis, curves: dict, maxima: dict, title: str):
+    """PI(φ) for each τ with its maxima marked (global: dots, local: crosses), Fig. 2."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for tau, pi in curves.items():
+        ax.plot(phis.numpy(), pi.numpy(), label=f"tau = {tau}")
+        for p, v, kind in maxima[tau]:
+            ax.plot(p, v, "o" if kind == "global" else "x", color="k", ms=4)
+    ax.set_xlabel("phi (rad)")
+    ax.set_ylabel("I(S_t+tau; S_t) (nats)")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    return fig
+
+
+def paths(world, title: str):
+    """Top view of the bodies' root x-y paths since the start (start: circle, end: cross)."""
+    plt = pyplot()
+    path = world.path()
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    for b in range(path.shape[1]):
+        ax.plot(path[:, b, 0], path[:, b, 1], lw=0.8)
+        ax.plot(path[0, b, 0], path[0, b, 1], "o", color="k", ms=3)
+        ax.plot(path[-1, b, 0], path[-1, b, 1], "x", color="k", ms=5)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig
