@@ -11,77 +11,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pitorch._checks import as_matrix, check_finite, check_spd
+from pitorch.checks import check_finite, check_spd
 from pitorch.oscillator import rotation
 
+from .tensors import affine, gaussian, matrix, scalar
+
 __all__ = ["LinearController", "RotationController", "TanhController", "DEPController"]
-
-
-def _matrix(x, name: str, shape: tuple[int, int] | None = None, square: bool = False) -> torch.Tensor:
-    """``x`` as a finite floating 2-D tensor (float64 from python numbers), optionally of a given shape."""
-    x = as_matrix(x, name, square=square)
-    if x.ndim != 2:
-        raise ValueError(f"{name} must be a matrix (2 dimensions), got shape {tuple(x.shape)}")
-    if shape is not None and tuple(x.shape) != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {tuple(x.shape)}")
-    check_finite(x, name)
-    return x
-
-
-def _scalar(x, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
-    if isinstance(x, torch.Tensor):
-        t = x.detach().clone()
-        if not t.is_floating_point():
-            t = t.to(torch.float64 if like is None else like.dtype)
-    else:
-        try:
-            t = torch.as_tensor(x, dtype=torch.float64 if like is None else like.dtype)
-        except (TypeError, ValueError, RuntimeError) as exc:
-            raise ValueError(f"{name} must be a number or a scalar tensor, got {x!r}") from exc
-    if t.ndim != 0:
-        raise ValueError(f"{name} must be a scalar, got shape {tuple(t.shape)}")
-    check_finite(t, name)
-    return t
-
-
-def _draw(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device,
-          generator: torch.Generator | None) -> torch.Tensor:
-    """Standard normals of ``shape`` on the generator's device, moved to ``device``."""
-    if generator is None:
-        return torch.randn(*shape, dtype=dtype, device=device)
-    return torch.randn(*shape, dtype=dtype, device=generator.device, generator=generator).to(device)
-
-
-def _gaussian(shape: tuple[int, ...], factor: torch.Tensor,
-              generator: torch.Generator | None) -> torch.Tensor:
-    """Draws of N(0, L Lᵀ) of shape (*shape, n) for a Cholesky factor L = ``factor`` (n, n).
-
-    The standard normals are drawn on the generator's device in ``factor``'s dtype, then moved to
-    ``factor``'s device, so a CPU generator drives a module on any device and the draws are the same there.
-    For a batch (``shape == (B,)``) the result is stored *batch-last* (a (B, n) view of an (n, B) tensor; see
-    :func:`affine`); the normals are drawn in the same (B, n) order as for any other shape, so a seed gives the
-    same noise whatever the layout.
-    """
-    z = _draw((*shape, factor.shape[-1]), factor.dtype, factor.device, generator)
-    if len(shape) == 1:
-        return (factor @ z.mT).mT
-    return z @ factor.mT
-
-
-def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
-    """x Mᵀ (+ add) for a batch x of shape (B, k) and M of shape (j, k); returns (B, j), stored batch-last.
-
-    Computed as (M xᵀ)ᵀ: when x is stored batch-last (xᵀ contiguous, as every batch this package's worlds and
-    controllers return) this is one wide matrix product, 3-6× faster than ``x @ M.mT`` at B = 4096, n ≤ 8 on
-    a CPU, where a GEMM with an inner dimension of 2-8 is slow. ``add`` (B, j) is added in the same call.
-    Differentiable; other shapes of x fall back to ``x @ M.mT``.
-    """
-    if x.ndim != 2:
-        out = x @ M.mT
-        return out if add is None else out + add
-    if add is None:
-        return (M @ x.mT).mT
-    return torch.addmm(add.mT, M, x.mT).mT
 
 
 class _Controller(nn.Module):
@@ -98,7 +33,7 @@ class _Controller(nn.Module):
             self.register_buffer("D2", None)
             self.register_buffer("D2_cholesky", None)
         else:
-            D2 = _matrix(D2, "D2", (n_motors, n_motors)).to(dtype=dtype, device=device)
+            D2 = matrix(D2, "D2", (n_motors, n_motors)).to(dtype=dtype, device=device)
             check_spd(D2, "D2")
             self.register_buffer("D2", D2.clone())
             self.register_buffer("D2_cholesky", torch.linalg.cholesky(D2))
@@ -111,13 +46,13 @@ class _Controller(nn.Module):
     def _noisy(self, a: torch.Tensor) -> torch.Tensor:
         if self.D2_cholesky is None:
             return a
-        return a + _gaussian(tuple(a.shape[:-1]), self.D2_cholesky, self.generator)
+        return a + gaussian(tuple(a.shape[:-1]), self.D2_cholesky, self.generator)
 
     def _affine_noisy(self, s: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
         """C s (+ θ) with the noise added inside the product (:func:`affine`)."""
         if self.D2_cholesky is None or s.ndim != 2:
             return self._noisy(affine(s, C))
-        return affine(s, C, _gaussian((s.shape[0],), self.D2_cholesky, self.generator))
+        return affine(s, C, gaussian((s.shape[0],), self.D2_cholesky, self.generator))
 
     def extra_repr(self) -> str:
         return f"n_sensors={self.n_sensors}, n_motors={self.n_motors}, noise={self.D2 is not None}"
@@ -140,7 +75,7 @@ class LinearController(_Controller):
     """
 
     def __init__(self, C, D2=None, generator: torch.Generator | None = None, learnable: bool = True):
-        C = _matrix(C, "C")
+        C = matrix(C, "C")
         super().__init__(C.shape[1], C.shape[0], D2, generator, C.dtype, C.device)
         self.C = nn.Parameter(C.detach().clone(), requires_grad=learnable)
 
@@ -166,8 +101,8 @@ class RotationController(_Controller):
 
     def __init__(self, c, phi, learn_c: bool = True, learn_phi: bool = True, D2=None,
                  generator: torch.Generator | None = None):
-        c_t = _scalar(c, "c", phi if isinstance(phi, torch.Tensor) and phi.is_floating_point() else None)
-        phi_t = _scalar(phi, "phi", c_t)
+        c_t = scalar(c, "c", phi if isinstance(phi, torch.Tensor) and phi.is_floating_point() else None)
+        phi_t = scalar(phi, "phi", c_t)
         dtype = torch.promote_types(c_t.dtype, phi_t.dtype)
         super().__init__(2, 2, D2, generator, dtype, c_t.device)
         self.c = nn.Parameter(c_t.to(dtype), requires_grad=learn_c)
@@ -198,7 +133,7 @@ class TanhController(_Controller):
     """
 
     def __init__(self, C, h=None, D2=None, generator: torch.Generator | None = None):
-        C = _matrix(C, "C")
+        C = matrix(C, "C")
         m = C.shape[0]
         super().__init__(C.shape[1], m, D2, generator, C.dtype, C.device)
         if h is None:
@@ -244,14 +179,14 @@ class DEPController(_Controller):
     REGULARIZATION = 1e-12
 
     def __init__(self, C, h=None, kappa: float = 10.0, D2=None, generator: torch.Generator | None = None):
-        C = _matrix(C, "C")
+        C = matrix(C, "C")
         m = C.shape[0]
         super().__init__(C.shape[1], m, D2, generator, C.dtype, C.device)
         if isinstance(kappa, bool) or not isinstance(kappa, (int, float)) or not 0 < kappa < float("inf"):
             raise ValueError(f"kappa must be a finite number > 0, got {kappa!r}")
         self.kappa = float(kappa)
         h = torch.zeros(m, dtype=C.dtype, device=C.device) if h is None else \
-            _matrix(torch.as_tensor(h, dtype=C.dtype).reshape(1, -1), "h", (1, m))[0]
+            matrix(torch.as_tensor(h, dtype=C.dtype).reshape(1, -1), "h", (1, m))[0]
         self.C = nn.Parameter(C.detach().clone(), requires_grad=False)
         self.h = nn.Parameter(h.detach().clone().to(device=C.device), requires_grad=False)
 

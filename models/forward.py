@@ -28,9 +28,9 @@ import math
 import torch
 from torch import nn
 
-from pitorch._checks import cached_eye, check_finite
+from pitorch.checks import cached_eye, check_finite
 
-from .controllers import _matrix, affine
+from .tensors import affine, matrix
 
 __all__ = ["LinearForwardModel"]
 
@@ -104,8 +104,8 @@ class LinearForwardModel(nn.Module):
         self.noise_init = _number(noise_init, "noise_init", 0.0)
         self.check = bool(check)
         kw = {"dtype": dtype, "device": device}
-        A0 = torch.eye(n, m, **kw) if A0 is None else _matrix(A0, "A0", (n, m)).to(**kw)
-        S0 = torch.zeros(n, n, **kw) if S0 is None else _matrix(S0, "S0", (n, n)).to(**kw)
+        A0 = torch.eye(n, m, **kw) if A0 is None else matrix(A0, "A0", (n, m)).to(**kw)
+        S0 = torch.zeros(n, n, **kw) if S0 is None else matrix(S0, "S0", (n, n)).to(**kw)
         if b0 is None:
             b0 = torch.zeros(n, **kw)
         else:
@@ -143,7 +143,7 @@ class LinearForwardModel(nn.Module):
         return self._predict(s, a)
 
     def _predict(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        if s.ndim == 2 and a.ndim == 2:   # batch-last products (see models.affine)
+        if s.ndim == 2 and a.ndim == 2:   # batch-last products (see models.tensors.affine)
             return affine(s, self.S, affine(a, self.A, self.b.expand(s.shape[0], -1)))
         return a @ self.A.mT + s @ self.S.mT + self.b
 
@@ -169,7 +169,7 @@ class LinearForwardModel(nn.Module):
             self._check(s=s, a=a, s_next=s_next)
         s, a, s_next = s.detach(), a.detach(), s_next.detach()
         B = s.shape[0]
-        # batch-last products throughout (sᵀ, aᵀ are (n, B) / (m, B); see models.affine)
+        # batch-last products throughout (sᵀ, aᵀ are (n, B) / (m, B); see models.tensors.affine)
         xi = s_next - self._predict(s, a)
         if self.estimator == "rls":
             parts = [a, s] if self.learn_world else [a]

@@ -204,7 +204,7 @@ class GymWorld(nn.Module):
         self.env_id, self.batch, self.seed = env_id, batch, int(seed)
         self.velocities, self.velocity_scale = bool(velocities), float(velocity_scale)
         self.noise, self.noise_rate, self.generator = float(noise), float(noise_rate), generator
-        # batch-last in memory, like every state _sensors returns (see models.affine): a resumed run then
+        # batch-last in memory, like every state _sensors returns (see models.tensors.affine): a resumed run then
         # computes with the same layouts, hence the same rounding, as an uninterrupted one
         self.register_buffer("state", torch.zeros(self.n_sensors, batch, dtype=torch.float64).mT)
         self.register_buffer("color", torch.zeros(batch, self.n_sensors, dtype=torch.float64))

@@ -4,7 +4,7 @@ With the controller a = C s + θ, θ ~ N(0, D2) the sensor process is s_{t+1} = 
 (Eq. 10) and ξ' ~ N(0, D), D = D1 + V D2 Vᵀ (Eq. 9); its stationary covariance is ``pitorch.lyapunov(R, D)``.
 A world simulates B independent copies of the loop at once (batch first, s of shape (B, n)). The batches it
 returns are stored batch-last in memory ((B, n) views of (n, B) tensors): products with small matrices are
-several times faster that way on a CPU (see :func:`models.controllers.affine`); to torch code they are
+several times faster that way on a CPU (see :func:`models.tensors.affine`); to torch code they are
 ordinary (B, n) tensors.
 """
 
@@ -13,10 +13,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pitorch._checks import check_finite, check_spd
+from pitorch.checks import check_finite, check_spd
 from pitorch.oscillator import anisotropic_noise, rotation
 
-from .controllers import _gaussian, _matrix, _scalar, affine
+from .tensors import affine, gaussian, matrix, scalar
 
 __all__ = ["LinearWorld", "ChainWorld"]
 
@@ -70,13 +70,13 @@ class LinearWorld(nn.Module):
     def __init__(self, T, V, D1, batch: int = 1, generator: torch.Generator | None = None, *,
                  check: bool = True):
         super().__init__()
-        T = _matrix(T, "T", square=True)
+        T = matrix(T, "T", square=True)
         n = T.shape[0]
-        V = _matrix(V, "V")
+        V = matrix(V, "V")
         if V.shape[0] != n:
             raise ValueError(f"V must have n = {n} rows to match T of shape {tuple(T.shape)}, got shape "
                              f"{tuple(V.shape)}")
-        D1 = _matrix(D1, "D1", square=True)
+        D1 = matrix(D1, "D1", square=True)
         if tuple(D1.shape) != (n, n):
             raise ValueError(f"D1 must have shape ({n}, {n}) to match T, got {tuple(D1.shape)}")
         if len({T.device, V.device, D1.device}) != 1:
@@ -94,7 +94,7 @@ class LinearWorld(nn.Module):
         self.register_buffer("V", V)
         self.register_buffer("D1", D1)
         self.register_buffer("D1_cholesky", torch.linalg.cholesky(D1))
-        # batch-last in memory, like every state step() returns (see models.affine): a resumed run computes
+        # batch-last in memory, like every state step() returns (see models.tensors.affine): a resumed run computes
         # with the same layouts, hence the same rounding, as an uninterrupted one
         self.register_buffer("state", torch.zeros(n, self.batch, dtype=dtype, device=T.device).mT)
 
@@ -102,7 +102,7 @@ class LinearWorld(nn.Module):
 
     def sample_noise(self) -> torch.Tensor:
         """One draw ξ ~ N(0, D1) per copy, shape (B, n)."""
-        return _gaussian((self.batch,), self.D1_cholesky, self.generator)
+        return gaussian((self.batch,), self.D1_cholesky, self.generator)
 
     def reset(self, s: torch.Tensor | None = None) -> torch.Tensor:
         """Start every copy afresh and return the state, shape (B, n).
@@ -131,7 +131,7 @@ class LinearWorld(nn.Module):
         if self.check:
             _check_rows(a, "a", (self.batch, self.n_motors), self.T.dtype, self.T.device)
             _check_rows(s, "s", (self.batch, self.n_sensors), self.T.dtype, self.T.device)
-        # (T sᵀ + V aᵀ + ξᵀ)ᵀ, accumulated into the noise draw: batch-last products (see models.affine)
+        # (T sᵀ + V aᵀ + ξᵀ)ᵀ, accumulated into the noise draw: batch-last products (see models.tensors.affine)
         s_next = affine(a, self.V, affine(s, self.T, self.sample_noise()))
         self.state = s_next.detach()
         return s_next
@@ -197,8 +197,8 @@ class LinearWorld(nn.Module):
             V: motor response (2, m) (default the identity, as in the paper).
             batch, generator, check: as in :class:`LinearWorld`.
         """
-        w_t = _scalar(w, "w")
-        omega_t = _scalar(omega, "omega", w_t)
+        w_t = scalar(w, "w")
+        omega_t = scalar(omega, "omega", w_t)
         T = w_t * rotation(omega_t)
         D1 = _noise(2, m, sigma2).to(T.dtype)
         V = torch.eye(2, dtype=T.dtype) if V is None else V
@@ -208,10 +208,10 @@ class LinearWorld(nn.Module):
 def _noise(n: int, m, sigma2) -> torch.Tensor:
     if n == 2:
         return anisotropic_noise(m, sigma2)
-    if float(_scalar(m, "m")) != 0.0:
+    if float(scalar(m, "m")) != 0.0:
         raise ValueError(f"m (the noise anisotropy diag(1 - m, 1 + m)) is defined for n = 2 only, got "
                          f"m = {m} with n = {n}")
-    s2 = _scalar(sigma2, "sigma2")
+    s2 = scalar(sigma2, "sigma2")
     if not bool(s2 > 0):
         raise ValueError(f"sigma2 must be > 0, got {sigma2}")
     return s2 * torch.eye(n, dtype=s2.dtype)
@@ -239,7 +239,7 @@ class ChainWorld(LinearWorld):
                  inertia: float = 0.5, coupling: float = 0.3, noise: float = 0.05, *, check: bool = True):
         if isinstance(n, bool) or not isinstance(n, int) or n < 2:
             raise ValueError(f"n must be an integer >= 2 (a ring), got {n!r}")
-        k, q, sigma = (float(_scalar(x, name)) for x, name in
+        k, q, sigma = (float(scalar(x, name)) for x, name in
                        ((inertia, "inertia"), (coupling, "coupling"), (noise, "noise")))
         if not 0 <= k < 1:
             raise ValueError(f"inertia must satisfy 0 <= inertia < 1, got {inertia}")

@@ -6,7 +6,7 @@ logging: see ``models`` and ``train`` for those.
 """
 
 from . import metrics, optim, oscillator, rules
-from ._checks import UnstableDynamicsError, spectral_radius
+from .checks import UnstableDynamicsError, spectral_radius
 from .estimators import OnlineGaussianPI, gaussian_pi, ksg_pi
 from .info import (
     conditional_covariance,

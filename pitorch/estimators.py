@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 from scipy.special import digamma
 from torch import nn
 
-from ._checks import check_finite
+from .checks import check_finite
 
 __all__ = ["gaussian_pi", "ksg_pi", "OnlineGaussianPI"]
 

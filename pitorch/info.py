@@ -24,7 +24,7 @@ import numbers
 
 import torch
 
-from ._checks import as_matrix, cached_eye, check_finite, check_spd, spectral_radius
+from .checks import as_matrix, cached_eye, check_finite, check_spd, spectral_radius
 from .lyapunov import KRONECKER_MAX_N, lyapunov
 
 __all__ = ["predictive_information", "whitened_operator", "pi_objective", "pi_objective_grad", "isotropic_pi",
@@ -348,7 +348,7 @@ def isotropic_pi(R) -> torch.Tensor:
         UnstableDynamicsError: spectral radius ≥ 1.
         ValueError: 1 − R Rᵀ not positive definite although ρ(R) < 1 (R non-normal with ‖R‖₂ ≥ 1).
     """
-    from ._checks import UnstableDynamicsError, check_finite, spectral_radius
+    from .checks import UnstableDynamicsError, check_finite, spectral_radius
 
     R = as_matrix(R, "R")
     check_finite(R, "R")

@@ -21,16 +21,18 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import check_finite
+from .checks import check_finite
 
-__all__ = ["Metric", "Euclidean", "TwoSided", "Pullback", "RightInvariant", "SingularMetricError"]
+__all__ = ["Metric", "Euclidean", "TwoSided", "Pullback", "RightInvariant", "SingularMetricError", "resolve"]
 
 
 class SingularMetricError(ValueError):
     """The metric is degenerate at this point (e.g. the response V of a Pullback metric is singular)."""
 
 
-def _resolve(x, name: str) -> torch.Tensor:
+def resolve(x, name: str) -> torch.Tensor:
+    """A matrix given as a tensor or as a zero-argument callable (e.g. ``lambda: model.V``, read at every step),
+    checked (floating, 2-D, finite) and detached; ValueError naming ``name`` otherwise."""
     value = x() if callable(x) else x
     if not isinstance(value, torch.Tensor):
         raise ValueError(f"{name} must be a tensor or a zero-argument callable returning one, got "
@@ -83,7 +85,7 @@ class TwoSided(Metric):
         if F is None:
             return None
         value = F(param) if callable(F) else F
-        return _resolve(value, name)
+        return resolve(value, name)
 
     def left(self, param):
         return self._factor(self.H, param, "H")
@@ -131,7 +133,7 @@ class Pullback(TwoSided):
         self.response, self.regularization, self.rcond = response, float(regularization), float(rcond)
 
     def left(self, param):
-        V = _resolve(self.response, "response V")
+        V = resolve(self.response, "response V")
         m = param.shape[0]
         if V.shape[1] != m:
             raise ValueError(f"response V of shape {tuple(V.shape)} does not fit a parameter of shape "

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import torch
 
-from ._checks import as_matrix, check_finite
+from .checks import as_matrix, check_finite
 from .lyapunov import lyapunov
 
 __all__ = ["gamma_from_damping", "r_space_gradient", "naive_rule", "consistent_rule", "anisotropic_rule",

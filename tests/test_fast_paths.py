@@ -12,8 +12,9 @@ import torch
 
 import pitorch
 from models import LinearController, LinearForwardModel, LinearWorld
-from models.controllers import _gaussian, affine
-from pitorch._checks import check_finite
+from models.tensors import affine
+from models.tensors import gaussian as _gaussian
+from pitorch.checks import check_finite
 from pitorch.estimators import OnlineGaussianPI
 from pitorch.lyapunov import _doubling
 
@@ -162,7 +163,7 @@ def test_check_finite_finds_and_names_the_bad_entry(layout, bad):
 
 
 def test_all_finite_agrees_with_isfinite():
-    from pitorch._checks import all_finite
+    from pitorch.checks import all_finite
 
     g = _gen(13)
     big = torch.finfo(F64).max

@@ -18,7 +18,7 @@ from typing import Protocol
 import torch
 
 import pitorch
-from pitorch._checks import all_finite
+from pitorch.checks import all_finite
 
 from .guard import StepGuard
 

@@ -31,7 +31,7 @@ import math
 import torch
 from torch.optim import Optimizer
 
-from .._checks import all_finite
+from ..checks import all_finite
 
 __all__ = ["DEP", "dep_matrix", "dep_normalize"]
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch.optim import Optimizer
 
-from .._checks import all_finite
-from ..metrics import _resolve
+from ..checks import all_finite
+from ..metrics import resolve
 from ..rules import backproject
 from .metric_gradient import _check_lr
 
@@ -86,13 +86,13 @@ class HebbianPI(Optimizer):
 
     def direction(self, C: torch.Tensor, s: torch.Tensor, backprojection: bool, damping: float) -> torch.Tensor:
         """The mean of ã s̃ᵀ (minus the damping term) for the sensor batch s, per unit learning rate."""
-        V = _resolve(self.response, "response V").to(C.dtype)
+        V = resolve(self.response, "response V").to(C.dtype)
         m, n = C.shape
         if V.shape != (n, m):
             raise ValueError(f"response V must have shape {(n, m)} for C of shape {(m, n)}, got {tuple(V.shape)}")
         R = V @ C
         if self.world is not None:
-            T = _resolve(self.world, "world T").to(C.dtype)
+            T = resolve(self.world, "world T").to(C.dtype)
             if T.shape != (n, n):
                 raise ValueError(f"world T must have shape {(n, n)}, got {tuple(T.shape)}")
             R = R + T

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch.optim import Optimizer
 
-from .._checks import all_finite
+from ..checks import all_finite
 from ..metrics import Euclidean, Metric, Pullback
 
 __all__ = ["MetricGradient", "PullbackGradient", "metric_gradient_step"]

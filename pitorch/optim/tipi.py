@@ -24,7 +24,7 @@ import math
 import torch
 from torch.optim import Optimizer
 
-from .._checks import all_finite
+from ..checks import all_finite
 from .metric_gradient import _check_lr
 
 __all__ = ["TiPI", "g_prime", "tipi_update"]

@@ -1,4 +1,12 @@
-"""Input validation shared by the public functions: clear ValueErrors that name the argument and the value."""
+"""Input validation and numerical checks, shared by ``pitorch``, ``models`` and ``train``: clear ValueErrors
+that name the argument and the value, and cheap finiteness tests for the hot path.
+
+* shapes and dtypes: :func:`as_matrix`, :func:`common_dtype`;
+* values: :func:`check_finite` (and the one-synchronisation test :func:`all_finite` behind it),
+  :func:`check_spd` (symmetric positive definite), :func:`check_psd` (symmetric positive semi-definite);
+* dynamics: :func:`spectral_radius`, :class:`UnstableDynamicsError`;
+* :func:`cached_eye`: identity matrices from a cache, for code that runs every loop step.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +14,8 @@ import math
 
 import torch
 
-__all__ = ["UnstableDynamicsError", "as_matrix", "check_finite", "check_spd", "check_psd", "common_dtype",
-           "spectral_radius"]
+__all__ = ["UnstableDynamicsError", "as_matrix", "all_finite", "cached_eye", "check_finite", "check_spd", "check_psd",
+           "common_dtype", "spectral_radius"]
 
 
 class UnstableDynamicsError(ValueError):

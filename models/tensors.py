@@ -1,0 +1,77 @@
+"""The tensor helpers the modules share: validated matrices and scalars, seeded Gaussian draws, and the
+batch-last affine product ``affine`` that every world, controller and the forward model use on the hot path."""
+
+from __future__ import annotations
+
+import torch
+
+from pitorch.checks import as_matrix, check_finite
+
+__all__ = ["matrix", "scalar", "draw_normal", "gaussian", "affine"]
+
+
+def matrix(x, name: str, shape: tuple[int, int] | None = None, square: bool = False) -> torch.Tensor:
+    """``x`` as a finite floating 2-D tensor (float64 from python numbers), optionally of a given shape."""
+    x = as_matrix(x, name, square=square)
+    if x.ndim != 2:
+        raise ValueError(f"{name} must be a matrix (2 dimensions), got shape {tuple(x.shape)}")
+    if shape is not None and tuple(x.shape) != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(x.shape)}")
+    check_finite(x, name)
+    return x
+
+
+def scalar(x, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        t = x.detach().clone()
+        if not t.is_floating_point():
+            t = t.to(torch.float64 if like is None else like.dtype)
+    else:
+        try:
+            t = torch.as_tensor(x, dtype=torch.float64 if like is None else like.dtype)
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(f"{name} must be a number or a scalar tensor, got {x!r}") from exc
+    if t.ndim != 0:
+        raise ValueError(f"{name} must be a scalar, got shape {tuple(t.shape)}")
+    check_finite(t, name)
+    return t
+
+
+def draw_normal(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device,
+          generator: torch.Generator | None) -> torch.Tensor:
+    """Standard normals of ``shape`` on the generator's device, moved to ``device``."""
+    if generator is None:
+        return torch.randn(*shape, dtype=dtype, device=device)
+    return torch.randn(*shape, dtype=dtype, device=generator.device, generator=generator).to(device)
+
+
+def gaussian(shape: tuple[int, ...], factor: torch.Tensor,
+              generator: torch.Generator | None) -> torch.Tensor:
+    """Draws of N(0, L Lᵀ) of shape (*shape, n) for a Cholesky factor L = ``factor`` (n, n).
+
+    The standard normals are drawn on the generator's device in ``factor``'s dtype, then moved to
+    ``factor``'s device, so a CPU generator drives a module on any device and the draws are the same there.
+    For a batch (``shape == (B,)``) the result is stored *batch-last* (a (B, n) view of an (n, B) tensor; see
+    :func:`affine`); the normals are drawn in the same (B, n) order as for any other shape, so a seed gives the
+    same noise whatever the layout.
+    """
+    z = draw_normal((*shape, factor.shape[-1]), factor.dtype, factor.device, generator)
+    if len(shape) == 1:
+        return (factor @ z.mT).mT
+    return z @ factor.mT
+
+
+def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    """x Mᵀ (+ add) for a batch x of shape (B, k) and M of shape (j, k); returns (B, j), stored batch-last.
+
+    Computed as (M xᵀ)ᵀ: when x is stored batch-last (xᵀ contiguous, as every batch this package's worlds and
+    controllers return) this is one wide matrix product, 3-6× faster than ``x @ M.mT`` at B = 4096, n ≤ 8 on
+    a CPU, where a GEMM with an inner dimension of 2-8 is slow. ``add`` (B, j) is added in the same call.
+    Differentiable; other shapes of x fall back to ``x @ M.mT``.
+    """
+    if x.ndim != 2:
+        out = x @ M.mT
+        return out if add is None else out + add
+    if add is None:
+        return (M @ x.mT).mT
+    return torch.addmm(add.mT, M, x.mT).mT
