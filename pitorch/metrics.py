@@ -121,7 +121,9 @@ class Pullback(TwoSided):
         response: V, shape (n_sensors, n_motors), or a zero-argument callable returning the current V
             (e.g. ``lambda: model.V`` for a learned forward model).
         regularization: δ ≥ 0; use (VᵀV + δ 1)⁻¹. With δ = 0 a singular V raises SingularMetricError.
-        rcond: V counts as singular when σ_min(V) ≤ rcond · σ_max(V) (only checked when δ = 0).
+        rcond: V counts as singular when the Cholesky factorization of VᵀV fails or its smallest pivot is
+            ≤ rcond times its largest (the pivots are |diag R| of V = QR, which bound σ_min(V) from above and
+            σ_max(V) from below); only checked when δ = 0.
     """
 
     def __init__(self, response, regularization: float = 0.0, rcond: float = 1e-10):
@@ -141,15 +143,19 @@ class Pullback(TwoSided):
         if V.shape[0] < V.shape[1] and self.regularization == 0:
             raise SingularMetricError(f"response V of shape {tuple(V.shape)} has fewer sensors than motors: "
                                       f"V^T V is singular; set regularization > 0")
-        if self.regularization == 0:
-            sv = torch.linalg.svdvals(V)
-            if bool(sv[-1] <= self.rcond * sv[0]):
-                raise SingularMetricError(f"response V is singular: smallest singular value {sv[-1].item():.3g} "
-                                          f"<= rcond * largest ({self.rcond:g} * {sv[0].item():.3g}); set "
-                                          f"regularization > 0 to use (V^T V + delta 1)^-1")
         H = V.mT @ V
         if self.regularization:
-            H = H + self.regularization * torch.eye(m, dtype=H.dtype, device=H.device)
+            return H + self.regularization * torch.eye(m, dtype=H.dtype, device=H.device)
+        # singular V <=> V^T V not positive definite: the Cholesky factorization says so at the cost of one small
+        # factorization and one host synchronisation (the singular values are computed only for the message)
+        L, info = torch.linalg.cholesky_ex(H)
+        pivots = torch.diagonal(L, dim1=-2, dim2=-1)
+        if bool((info != 0) | (pivots.amin() <= self.rcond * pivots.amax())):
+            sv = torch.linalg.svdvals(V)
+            raise SingularMetricError(f"response V is singular: smallest singular value {sv[-1].item():.3g}, "
+                                      f"largest {sv[0].item():.3g} (V^T V has no Cholesky factor with pivots above "
+                                      f"rcond = {self.rcond:g} times the largest); set regularization > 0 to use "
+                                      f"(V^T V + delta 1)^-1")
         return H
 
     def __repr__(self):

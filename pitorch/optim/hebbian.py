@@ -121,7 +121,7 @@ class HebbianPI(Optimizer):
             with torch.enable_grad():
                 loss = closure()
         for group in self.param_groups:
-            lr = _check_lr(group["lr"])
+            lr = group["lr"]   # checked in __init__, as torch.optim does
             for C in group["params"]:
                 if C.ndim != 2:
                     raise ValueError(f"HebbianPI updates a controller matrix C of shape (m, n), got "

@@ -87,7 +87,7 @@ class MetricGradient(Optimizer):
         for group in self.param_groups:
             params = [p for p in group["params"] if p.grad is not None]
             grads = [p.grad for p in params]
-            metric_gradient_step(params, grads, self.metric, _check_lr(group["lr"]), group["maximize"])
+            metric_gradient_step(params, grads, self.metric, group["lr"], group["maximize"])   # checked in __init__
         return loss
 
 

@@ -358,7 +358,7 @@ class TiPI(Optimizer):
                 loss = closure()
         group = self.param_groups[0]
         C, h = group["params"]
-        lr, tau = _check_lr(group["lr"]), group["tau"]
+        lr, tau = group["lr"], group["tau"]   # lr checked in __init__, as torch.optim does
         m, n = C.shape
         if not isinstance(s, torch.Tensor) or s.ndim != 2 or s.shape[1] != n or s.shape[0] == 0:
             got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
