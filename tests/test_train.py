@@ -220,7 +220,7 @@ def test_tanh_chain_pi_estimate_rises(tmp_path):
     """TiPI on the ChainWorld at its default budget: the sampled PI of the sensor stream rises during the run
     and ends above that of the initial controller held fixed."""
     run_train("--experiment", "tanh-chain", "--logdir", str(tmp_path), "--no-progress",
-              "--set", "variants=tipi,initial")
+              "--set", "variants=tipi,initial,random")   # both baselines: the claim is measured, not "not measured"
     run_dir = only_run_dir(tmp_path)
     rows = _metrics(run_dir / "tipi")
     early = next(r["info/pi_estimate"] for r in rows if r["step"] >= 300)
@@ -312,3 +312,24 @@ def test_a_claim_whose_comparison_did_not_run_is_not_measured(tmp_path):
     (claim,) = json.loads((only_run_dir(tmp_path / "b") / "summary.json").read_text())["claims"]
     assert claim["holds"] in (True, False) and claim["status"] in ("ok", "NOT MET")
     assert "[not measured]" not in out.stdout
+
+
+def test_tuple_fields_from_set_toml_and_config_json(tmp_path):
+    """variants and taus are tuple fields: a comma-separated --set, a TOML list and config.json's JSON list all
+    give the same tuple; an unknown or repeated variant is a ConfigError naming the valid ones."""
+    from train.config import ConfigError, apply_overrides, dumps, from_dict, load_toml
+
+    exp = EXPERIMENTS["tanh-chain"]
+    a = apply_overrides(exp.config(), {"variants": "tipi, random"})
+    toml = tmp_path / "c.toml"
+    toml.write_text('variants = ["tipi", "random"]\n')
+    b = apply_overrides(exp.config(), load_toml(toml))
+    c = from_dict(exp.config, json.loads(dumps(a)))
+    assert a.variants == b.variants == c.variants == ("tipi", "random")
+    land = apply_overrides(EXPERIMENTS["landscape"].config(), {"taus": "2,3"})
+    assert land.taus == (2, 3)
+    for bad in ("tipi,bogus", "tipi,tipi", ""):
+        with pytest.raises(ConfigError, match="variants"):
+            apply_overrides(exp.config(), {"variants": bad})
+    with pytest.raises(ConfigError, match="taus"):
+        apply_overrides(EXPERIMENTS["landscape"].config(), {"taus": "0,1"})

@@ -83,19 +83,27 @@ def _type_of(cfg_cls, name: str):
     return hints[name]
 
 
+def _type_name(t) -> str:
+    if typing.get_origin(t) is tuple:
+        return f"tuple of {typing.get_args(t)[0].__name__}, comma-separated"
+    return getattr(t, "__name__", str(t))
+
+
 def describe(cfg_cls) -> list[str]:
     """One line per field: name, type, default, help."""
     lines = []
     for name, f in _fields(cfg_cls).items():
         t = _type_of(cfg_cls, name)
-        tname = getattr(t, "__name__", str(t))
-        extra = f" (one of {', '.join(f.metadata['choices'])})" if f.metadata.get("choices") else ""
-        lines.append(f"  {name} ({tname}, default {f.default!r}): {f.metadata.get('help', '')}{extra}")
+        tname = _type_name(t)
+        many = typing.get_origin(t) is tuple
+        extra = f" ({'a subset' if many else 'one'} of {', '.join(f.metadata['choices'])})" \
+            if f.metadata.get("choices") else ""
+        default = ",".join(map(str, f.default)) if many else repr(f.default)
+        lines.append(f"  {name} ({tname}, default {default}): {f.metadata.get('help', '')}{extra}")
     return lines
 
 
-def _convert(cfg_cls, name: str, value):
-    t = _type_of(cfg_cls, name)
+def _convert_one(t, name: str, value):
     if t is bool:
         if isinstance(value, bool):
             return value
@@ -126,12 +134,35 @@ def _convert(cfg_cls, name: str, value):
     raise ConfigError(f"{name} has an unsupported type {t}")
 
 
+def _convert(cfg_cls, name: str, value):
+    """``value`` (a string from --set, a TOML or JSON value) as the field's type. A ``tuple[X, ...]`` field takes
+    a comma-separated string ("tipi,dep") or a list, each item converted to X."""
+    t = _type_of(cfg_cls, name)
+    if typing.get_origin(t) is tuple:
+        item = typing.get_args(t)[0]
+        if isinstance(value, str):
+            items = [v.strip() for v in value.split(",") if v.strip()]
+        elif isinstance(value, (list, tuple)):
+            items = list(value)
+        else:
+            raise ConfigError(f"{name} must be a comma-separated list of {item.__name__} values, got {value!r}")
+        if not items:
+            raise ConfigError(f"{name} must name at least one value, got {value!r}")
+        return tuple(_convert_one(item, name, v) for v in items)
+    return _convert_one(t, name, value)
+
+
 def validate(cfg) -> None:
     """Check every field's range and choices; raise ConfigError naming the field, the value and what is valid."""
     for name, f in _fields(type(cfg)).items():
         value = getattr(cfg, name)
         choices = f.metadata.get("choices")
-        if choices and value not in choices:
+        if choices and isinstance(value, tuple):
+            bad = [v for v in value if v not in choices]
+            if bad or len(set(value)) != len(value):
+                raise ConfigError(f"{name} must be a comma-separated subset of {', '.join(choices)} (each once), "
+                                  f"got {','.join(map(str, value))!r}")
+        elif choices and value not in choices:
             raise ConfigError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
         check = f.metadata.get("check")
         if check is not None and not check(value):

@@ -88,7 +88,8 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
                         logger.animation(tag, fig, loop.global_step, fps=1.0 / (2 * getattr(setup.world, "dt", 0.08)))
             results[name] = _results(loop, logger)
             final = {k: v for k, v in results[name].items() if isinstance(v, float)}
-            logger.hparams({k: v for k, v in to_dict(cfg).items()} | {"variant": name or exp.name}, final)
+            hparams = {k: ",".join(map(str, v)) if isinstance(v, (tuple, list)) else v for k, v in to_dict(cfg).items()}
+            logger.hparams(hparams | {"variant": name or exp.name}, final)
         finally:
             logger.close()
             if hasattr(setup.world, "close"):

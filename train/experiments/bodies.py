@@ -67,12 +67,13 @@ class BodyConfig(TanhConfig):
     dep_bias_rate: float = doc(2e-5, "DEP's bias rate", lambda x: x >= 0)
     clip_steps: int = doc(150, "steps of the final behaviour rendered into TensorBoard (world/clip; 0: none)",
                           lambda x: x >= 0)
-    variants: str = doc("tipi,dep,initial,random",
-                        "comma-separated subset of tipi, dep (differential extrinsic plasticity), linearized (the "
-                        "generic linearized-PI rule), initial (C0 fixed), random (a fixed random C)")
+    variants: tuple[str, ...] = doc(("tipi", "dep", "initial", "random"),
+                                    "variants to run: tipi, dep (differential extrinsic plasticity), linearized (the "
+                                    "generic linearized-PI rule), initial (C0 fixed), random (a fixed random C)",
+                                    choices=("tipi", "dep", "linearized", "initial", "random"))
 
     def validate(self):
-        names = [v.strip() for v in self.variants.split(",")]
+        names = self.variants
         if "dep" in names and self.lr_schedule != "constant":
             raise ConfigError(f"lr_schedule = {self.lr_schedule!r} cannot apply to the dep variant: DEP has no "
                               f"learning rate (it recomputes C from its window every step); drop dep from "

@@ -102,9 +102,10 @@ def _phase_only(loop):
 
 
 def _choose(cfg, allowed):
-    names = [v.strip() for v in cfg.variants.split(",") if v.strip()]
+    names = list(cfg.variants)
     if not names or any(v not in allowed for v in names):
-        raise ConfigError(f"variants must be a comma-separated subset of {', '.join(allowed)}, got {cfg.variants!r}")
+        raise ConfigError(f"variants must be a comma-separated subset of {', '.join(allowed)}, got "
+                          f"{','.join(names)!r}")
     return [(v, {"rule": v}) for v in names]
 
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pitorch.oscillator import landscape_maxima
 
 from .. import plots
-from ..config import BaseConfig, ConfigError, doc
+from ..config import BaseConfig, doc
 from .common import Claim
 
 # ---- landscape --------------------------------------------------------------------------------------------
@@ -19,18 +19,12 @@ class LandscapeConfig(BaseConfig):
     steps: int = doc(1, "unused (no learning); kept for a uniform CLI", lambda x: x > 0)
     c: float = doc(0.9, "gain c", lambda x: 0 < x < 1)
     m: float = doc(0.8, "noise anisotropy", lambda x: -1 < x < 1)
-    taus: str = doc("1,2,3,4", "comma-separated time lags tau")
+    taus: tuple[int, ...] = doc((1, 2, 3, 4), "time lags tau (each >= 1)", lambda x: min(x) >= 1)
     points: int = doc(3601, "grid points on [0, pi]", lambda x: x >= 11)
 
 
 def _taus(cfg):
-    try:
-        taus = [int(t) for t in cfg.taus.split(",") if t.strip()]
-    except ValueError:
-        raise ConfigError(f"taus must be comma-separated integers >= 1, got {cfg.taus!r}") from None
-    if not taus or min(taus) < 1:
-        raise ConfigError(f"taus must be comma-separated integers >= 1, got {cfg.taus!r}")
-    return taus
+    return list(cfg.taus)
 
 
 def run_landscape(cfg, run_dir, logger):

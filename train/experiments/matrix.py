@@ -35,7 +35,8 @@ class ConsistencyConfig(BaseConfig):
     lr: float = doc(0.01, "learning rate of both rules", lambda x: x > 0)
     damping: float = doc(0.1, "damping lambda of K = I - lambda tr Sigma", lambda x: x >= 0)
     actuator_noise: float = doc(0.0, "actuator noise variance (0 keeps D isotropic)", lambda x: x >= 0)
-    variants: str = doc("naive,pullback", "comma-separated subset of naive, pullback")
+    variants: tuple[str, ...] = doc(("naive", "pullback"), "variants to run: naive (SGD, Eq. 38), pullback (Eq. 44)",
+                                    choices=("naive", "pullback"))
 
 
 

@@ -33,7 +33,8 @@ class RotationConfig(BaseConfig):
     lr_c: float = doc(0.02, "learning rate of c in the variant that learns c", lambda x: x > 0)
     damping: float = doc(0.1, "damping lambda of K = I - lambda tr Sigma in the variant that learns c",
                          lambda x: x >= 0)
-    variants: str = doc("phi,phi+c", "comma-separated variants to run: phi (only phi learned), phi+c")
+    variants: tuple[str, ...] = doc(("phi", "phi+c"), "variants to run: phi (only phi learned), phi+c",
+                                    choices=("phi", "phi+c"))
 
 
 @dataclass

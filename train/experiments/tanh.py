@@ -45,9 +45,10 @@ class TanhConfig(BaseConfig):
     forgetting: float = doc(0.99, "RLS forgetting factor (a short memory: the loop changes as it organizes)",
                             lambda x: 0 < x <= 1)
     actuator_noise: float = doc(0.0, "actuator noise variance", lambda x: x >= 0)
-    variants: str = doc("tipi,linearized,initial,random",
-                        "comma-separated subset of tipi, linearized (the generic alternative), initial "
-                        "(C0 fixed), random (a fixed random C)")
+    variants: tuple[str, ...] = doc(("tipi", "linearized", "initial", "random"),
+                                    "variants to run: tipi, linearized (the generic alternative), initial (C0 "
+                                    "fixed), random (a fixed random C)",
+                                    choices=("tipi", "linearized", "initial", "random"))
 
 
 @dataclass
