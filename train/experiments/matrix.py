@@ -45,13 +45,18 @@ def _R0(r0, dtype):
     return r0 * torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 0.6]], dtype=dtype)
 
 
-def build_consistency(cfg, variant, g):
+def _non_normal_loop(cfg, g):
+    """The world T = 0 with the non-normal V, the linear controller with R0 = V C0 normal, the model learning V̂."""
     dtype = _dtype(cfg)
     V = torch.tensor(V_NON_NORMAL, dtype=dtype)
     world = LinearWorld(torch.zeros(3, 3, dtype=dtype), V, torch.eye(3, dtype=dtype), batch=cfg.batch,
                         generator=g)
     controller = LinearController(torch.linalg.solve(V, _R0(cfg.r0, dtype)), D2=_D2(cfg, 3), generator=g)
-    model = _model(cfg, 3, 3, learn_world=False)
+    return world, controller, _model(cfg, 3, 3, learn_world=False)
+
+
+def build_consistency(cfg, variant, g):
+    world, controller, model = _non_normal_loop(cfg, g)
     if variant["rule"] == "pullback":
         opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V)
     else:
@@ -91,12 +96,7 @@ class HebbianConfig(BaseConfig):
 
 
 def build_hebbian(cfg, variant, g):
-    dtype = _dtype(cfg)
-    V = torch.tensor(V_NON_NORMAL, dtype=dtype)
-    world = LinearWorld(torch.zeros(3, 3, dtype=dtype), V, torch.eye(3, dtype=dtype), batch=cfg.batch,
-                        generator=g)
-    controller = LinearController(torch.linalg.solve(V, _R0(cfg.r0, dtype)), D2=_D2(cfg, 3), generator=g)
-    model = _model(cfg, 3, 3, learn_world=False)
+    world, controller, model = _non_normal_loop(cfg, g)
     opt = HebbianPI([controller.C], lr=cfg.lr, response=lambda: model.V, world=lambda: model.T,
                     damping=cfg.damping)
     rule = HebbianRule(opt, controller, model, **_rule_options(cfg, opt))
@@ -104,7 +104,7 @@ def build_hebbian(cfg, variant, g):
     def extra(loop):
         R = world.closed_loop(controller.C.detach())
         D = world.noise_covariance(controller.D2)
-        target = torch.eye(3, dtype=dtype, device=D.device) - cfg.damping * D
+        target = torch.eye(3, dtype=D.dtype, device=D.device) - cfg.damping * D
         return {"controller/fixed_point_error": torch.linalg.matrix_norm(R @ R.mT - target).item()}
 
     return Setup(world, controller, model, rule, g, extra_scalars=extra,
