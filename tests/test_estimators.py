@@ -305,3 +305,64 @@ def test_online_update_errors():
     est.update(torch.zeros(4, 2, dtype=torch.float64))
     with pytest.raises(ValueError, match="s must keep the batch size of the earlier updates, B = 4"):
         est.update(torch.zeros(5, 2, dtype=torch.float64))
+
+
+def _ksg_by_definition(x: np.ndarray, y: np.ndarray, k: int) -> float:
+    """Kraskov, Stögbauer, Grassberger (2004), algorithm 1, written over all pairs: for each i, ε_i is the
+    max-norm distance to the k-th nearest other point in the joint space; n_x(i), n_y(i) count the other points
+    whose marginal max-norm distance is strictly smaller than ε_i; I = ψ(k) + ψ(N) − ⟨ψ(n_x + 1) + ψ(n_y + 1)⟩."""
+    from scipy.special import digamma
+
+    N = len(x)
+    dx = np.abs(x[:, None, :] - x[None, :, :]).max(-1)
+    dy = np.abs(y[:, None, :] - y[None, :, :]).max(-1)
+    total = 0.0
+    for i in range(N):
+        joint = [max(dx[i, j], dy[i, j]) for j in range(N) if j != i]
+        eps = sorted(joint)[k - 1]
+        nx = sum(1 for j in range(N) if j != i and dx[i, j] < eps)
+        ny = sum(1 for j in range(N) if j != i and dy[i, j] < eps)
+        total += digamma(nx + 1) + digamma(ny + 1)
+    return float(digamma(k) + digamma(N) - total / N)
+
+
+@pytest.mark.parametrize("k,tau,seed", [(1, 1, 0), (4, 1, 1), (4, 2, 2), (7, 3, 3)])
+def test_ksg_equals_its_definition_over_all_pairs(k, tau, seed):
+    """The tree-based estimate equals the O(N²) definition to rounding: an off-by-one in the neighbour counts, or
+    counting points at distance ε_i instead of strictly closer, moves it by 0.01-0.03 nats and fails here."""
+    rng = np.random.default_rng(seed)
+    T = 160
+    s = np.zeros((T, 2))
+    R = np.array([[0.6, -0.5], [0.4, 0.5]])
+    for t in range(1, T):
+        s[t] = R @ s[t - 1] + rng.standard_normal(2)
+    x, y = s[:-tau], s[tau:]
+    want = _ksg_by_definition(x / x.std(0), y / y.std(0), k)
+    got = ksg_pi(torch.tensor(s), k=k, tau=tau).item()
+    assert got == pytest.approx(want, abs=1e-12)
+    assert ksg_pi(torch.tensor(s), k=k, tau=tau, standardize=False).item() == pytest.approx(
+        _ksg_by_definition(x, y, k), abs=1e-12)
+
+
+@pytest.mark.parametrize("decay,tau", [(0.9, 1), (0.7, 2), (0.0, 1)])
+def test_online_estimate_with_decay_is_the_beta_weighted_covariance(decay, tau):
+    """decay = β < 1: the running moments are the mean and covariance of all pairs z = (s_{t−τ}, s_t) seen, each
+    update's B pairs weighted by β^age (normalized weights), and value() is the Gaussian MI of that covariance,
+    ½ ln|C_xx| + ½ ln|C_yy| − ½ ln|C|. Written out directly here, not recursively."""
+    g = torch.Generator().manual_seed(int(10 * decay) + tau)
+    T, B, n = 40, 5, 2
+    s = torch.randn(T, B, n, dtype=torch.float64, generator=g).cumsum(0) * 0.3
+    est = OnlineGaussianPI(n, tau=tau, decay=decay)
+    for t in range(T):
+        est.update(s[t])
+    z = torch.cat([s[:-tau], s[tau:]], dim=-1)                  # (U, B, 2n), oldest first
+    U = z.shape[0]
+    w = torch.tensor([decay ** (U - 1 - u) for u in range(U)], dtype=torch.float64)
+    w = w / w.sum()
+    mean = (w[:, None, None] * z).sum(0).mean(0)
+    d = z - mean
+    cov = (w[:, None, None, None] * (d.unsqueeze(-1) * d.unsqueeze(-2))).sum(0).mean(0)
+    torch.testing.assert_close(est.mean, mean, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(est.cov, cov, rtol=1e-10, atol=1e-12)
+    mi = 0.5 * (torch.logdet(cov[:n, :n]) + torch.logdet(cov[n:, n:]) - torch.logdet(cov))
+    assert est.value().item() == pytest.approx(mi.item(), rel=1e-9)

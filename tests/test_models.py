@@ -566,3 +566,57 @@ def test_bad_step_leaves_state_unchanged():
     with pytest.raises(ValueError):
         world.step(NAN_A)
     assert torch.equal(world.state, s)
+
+
+@pytest.mark.parametrize("forgetting", [0.8, 0.95, 1.0])
+def test_rls_forgetting_is_a_weighted_ridge_regression(forgetting):
+    """RLS with forgetting λ after T steps equals the ridge regression that weights step t's transitions by
+    λ^(T−t) and pulls towards the initial weights W0 with weight δ: W = (Σ λ^age x xᵀ + δ1)⁻¹ (Σ λ^age x yᵀ + δ W0),
+    x = [a; s; 1], y = s_next — written out here from the stacked data, not recursively."""
+    from models import LinearForwardModel
+
+    g = torch.Generator().manual_seed(3)
+    T, B, n, m = 30, 3, 2, 2
+    model = LinearForwardModel(n, m, forgetting=forgetting, ridge=0.5)
+    W0 = torch.cat([model.A.mT, model.S.mT, model.b.unsqueeze(0)])
+    xs, ys = [], []
+    for _ in range(T):
+        s = torch.randn(B, n, dtype=torch.float64, generator=g)
+        a = torch.randn(B, m, dtype=torch.float64, generator=g)
+        s_next = s @ torch.tensor([[0.5, 0.1], [0.0, 0.4]], dtype=torch.float64).T + a + \
+            0.1 * torch.randn(B, n, dtype=torch.float64, generator=g)
+        model.learn(s, a, s_next)
+        xs.append(torch.cat([a, s, torch.ones(B, 1, dtype=torch.float64)], 1))
+        ys.append(s_next)
+    lhs = 0.5 * torch.eye(m + n + 1, dtype=torch.float64)
+    rhs = 0.5 * W0
+    for t, (x, y) in enumerate(zip(xs, ys, strict=True)):
+        w = forgetting ** (T - 1 - t)
+        lhs = lhs + w * x.T @ x
+        rhs = rhs + w * x.T @ y
+    W = torch.linalg.solve(lhs, rhs)
+    torch.testing.assert_close(model.A, W[:m].T, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(model.S, W[m:m + n].T, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(model.b, W[-1], rtol=1e-10, atol=1e-12)
+
+
+def test_rls_forgetting_tracks_a_world_whose_response_switches():
+    """V switches from V1 to V2 at step 300: with forgetting 0.95 (a memory of ~20 steps) V-hat is within 0.02 of
+    V2 by step 400; without forgetting it is the least-squares blend of all 400 steps, three quarters V1."""
+    from models import LinearForwardModel
+
+    V1 = torch.tensor([[1.0, 0.3], [0.0, 0.8]], dtype=torch.float64)
+    V2 = torch.tensor([[0.4, -0.5], [0.6, 1.2]], dtype=torch.float64)
+    errors = {}
+    for forgetting in (0.95, 1.0):
+        g = torch.Generator().manual_seed(0)
+        model = LinearForwardModel(2, 2, forgetting=forgetting, learn_world=False)
+        for t in range(400):
+            V = V1 if t < 300 else V2
+            s = torch.randn(8, 2, dtype=torch.float64, generator=g)
+            a = torch.randn(8, 2, dtype=torch.float64, generator=g)
+            model.learn(s, a, a @ V.T + 0.05 * torch.randn(8, 2, dtype=torch.float64, generator=g))
+        errors[forgetting] = (torch.linalg.matrix_norm(model.V - V2).item(),
+                              torch.linalg.matrix_norm(model.V - V1).item())
+    assert errors[0.95][0] < 0.02
+    assert errors[1.0][0] > 0.5 and errors[1.0][1] > 0.2    # ‖V2 − V1‖_F = 1.20: a blend 0.75 V1 + 0.25 V2
