@@ -4,6 +4,7 @@ numbers under the expected keys, and the NumPy / SciPy references compute what p
 No timing is asserted anywhere (the machines are shared and noisy); only structure, finiteness and agreement.
 """
 
+import importlib.util
 import json
 import math
 import subprocess
@@ -90,7 +91,11 @@ def test_tiny_tanh_growth_candidates(tiny):
         assert row["finite"] and _finite(row["overhead"])
         assert set(row["breakdown"]) == {"controller", "tipi", "world", "model"}
     sw = S["tanh"]["swimmer"]
-    assert sw["ran"] or sw["skipped_because"]
+    if importlib.util.find_spec("mujoco") is not None:   # installed: a failing Swimmer benchmark is a failure
+        assert sw["ran"], sw["skipped_because"]
+        assert any(row["world"].startswith("Swimmer") for row in rows)
+    else:
+        assert not sw["ran"] and "mujoco" in sw["skipped_because"]
     for n, row in S["growth_pi"]["sec_per_call"].items():
         assert row and all(_finite(t) and t > 0 for t in row.values()), n
     for n, row in S["growth_loop"]["sec_per_step"].items():

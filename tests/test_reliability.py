@@ -4,7 +4,6 @@ are named; SIGTERM stops cleanly."""
 
 import math
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -45,6 +44,17 @@ def _finite(x):
     return bool(torch.isfinite(x).all())
 
 
+def _well_posed(R, D) -> bool:
+    """Inputs on which every function must succeed: stable with margin and a well-conditioned D, for the
+    precision at hand. An error there is a bug, not a documented refusal."""
+    rho = pitorch.spectral_radius(R).max().item()
+    lam = torch.linalg.eigvalsh(D.double())
+    cond = (lam.max() / lam.min()).item()
+    if R.dtype == torch.float64:
+        return rho <= 0.99 and cond <= 1e8
+    return rho <= 0.9 and cond <= 1e4
+
+
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(loops())
 def test_pi_is_finite_or_a_documented_error(case):
@@ -52,8 +62,9 @@ def test_pi_is_finite_or_a_documented_error(case):
     try:
         pi = pitorch.predictive_information(R, D, tau=tau)
     except DOCUMENTED:
+        assert not _well_posed(R, D), "a stable, well-conditioned loop was refused"
         return
-    assert _finite(pi) and bool((pi >= -1e-3).all()), pi     # the PI is a mutual information: >= 0
+    assert _finite(pi) and bool((pi >= 0).all()), pi     # a mutual information, >= 0 in floating point too
     if R.dtype == torch.float64 and pitorch.spectral_radius(R).max() < 0.99:
         ref = pitorch.predictive_information(R, D, tau=tau, method="kronecker") if R.shape[-1] <= 8 else pi
         torch.testing.assert_close(pi, ref, rtol=1e-6, atol=1e-8)
@@ -66,6 +77,7 @@ def test_lyapunov_solution_has_a_small_residual_or_raises(case):
     try:
         S = pitorch.lyapunov(R, D)
     except DOCUMENTED:
+        assert not _well_posed(R, D), "a stable, well-conditioned loop was refused"
         assume(False)
         return
     assert _finite(S)
@@ -83,6 +95,7 @@ def test_gradients_are_finite_or_the_forward_raises(case):
     try:
         K = pitorch.pi_objective(R, D, damping=0.01, tau=tau).sum()
     except DOCUMENTED:
+        assert not _well_posed(R, D), "a stable, well-conditioned loop was refused"
         return
     K.backward()
     assert _finite(R.grad)
@@ -95,6 +108,7 @@ def test_whitened_operator_finite_or_raises(case):
     try:
         W = pitorch.whitened_operator(R, D, tau=tau)
     except DOCUMENTED:
+        assert not _well_posed(R, D), "a stable, well-conditioned loop was refused"
         return
     assert _finite(W)
 
@@ -222,25 +236,23 @@ def test_missing_extra_exits_2_naming_it(monkeypatch, capsys, tmp_path):
 
 
 def test_sigterm_stops_cleanly_after_a_checkpoint(tmp_path):
-    import time
-
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "train", "--experiment", "hebbian", "--steps", "100000",
-                             "--no-progress", "--logdir", str(tmp_path)], cwd=ROOT, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    t0 = time.time()
-    while time.time() - t0 < 60 and not list(tmp_path.glob("*/checkpoint.pt")):
-        time.sleep(0.05)
-    assert list(tmp_path.glob("*/checkpoint.pt")), "no checkpoint within the first seconds"
-    assert time.time() - t0 < 30
-    proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "Traceback" not in err
-    assert "continue with: python -m train --resume" in out
-    run_dir = next(tmp_path.iterdir())
+    """SIGTERM at loop step 180 of a 100 000-step run (``PITORCH_FAULT``, not a timer): the run stops at the step
+    boundary, checkpoints, exits 130 and says how to continue; it did not run to its end."""
     import json
-    summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["status"] == "interrupted"
+
+    env = dict(os.environ, OMP_NUM_THREADS="1", PITORCH_FAULT="SIGTERM@180")
+    done = subprocess.run([sys.executable, "-m", "train", "--experiment", "hebbian", "--steps", "100000",
+                           "--no-progress", "--set", "log_every=10", "--logdir", str(tmp_path)], cwd=ROOT, env=env,
+                          text=True, capture_output=True, timeout=120)
+    assert done.returncode == 130 and "Traceback" not in done.stderr, done.stderr
+    assert "continue with: python -m train --resume" in done.stdout
+    run_dir = next(tmp_path.iterdir())
+    assert json.loads((run_dir / "summary.json").read_text())["status"] == "interrupted"
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["step"] == 180   # stopped right after the signal, far from the end
+    from train.checkpoint import load
+
+    assert load(run_dir / "checkpoint.pt")["step"] == 180
 
 
 # ---- findings of the review (each failed before its fix) ----------------------------------------------------
