@@ -23,12 +23,12 @@ matrices it stays symmetric positive definite (λ_min ≥ min(noise_init, ν), �
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
 from pitorch.checks import cached_eye, check_finite
+from pitorch.checks import check_int as _positive_int
+from pitorch.checks import check_number as _number
 
 from .tensors import affine, matrix
 
@@ -36,21 +36,6 @@ __all__ = ["LinearForwardModel"]
 
 NOISE_FLOOR = 1e-9
 """ν: the floor added to each ⟨ξ ξᵀ⟩ so that the estimate D stays positive definite."""
-
-
-def _positive_int(x, name: str) -> int:
-    if isinstance(x, bool) or not isinstance(x, int) or x < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {x!r}")
-    return x
-
-
-def _number(x, name: str, low: float, high: float = math.inf, low_open: bool = True) -> float:
-    ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-    ok = ok and (x > low if low_open else x >= low) and x <= high
-    if not ok:
-        bounds = f"{low} {'<' if low_open else '<='} {name}" + (f" <= {high}" if high < math.inf else "")
-        raise ValueError(f"{name} must be a finite number with {bounds}, got {x!r}")
-    return float(x)
 
 
 class LinearForwardModel(nn.Module):

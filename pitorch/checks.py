@@ -5,6 +5,9 @@ that name the argument and the value, and cheap finiteness tests for the hot pat
 * values: :func:`check_finite` (and the one-synchronisation test :func:`all_finite` behind it),
   :func:`check_spd` (symmetric positive definite), :func:`check_psd` (symmetric positive semi-definite);
 * dynamics: :func:`spectral_radius`, :class:`UnstableDynamicsError`;
+* numbers and hyperparameters: :func:`check_int`, :func:`check_number`, :func:`check_lr` and
+  :func:`check_hyperparameter` (torch.optim's wording, "Invalid learning rate: -1.0"), used by every
+  constructor of ``pitorch``, ``models`` and ``train``, once, at the boundary;
 * :func:`cached_eye`: identity matrices from a cache, for code that runs every loop step.
 """
 
@@ -15,7 +18,48 @@ import math
 import torch
 
 __all__ = ["UnstableDynamicsError", "as_matrix", "all_finite", "cached_eye", "check_finite", "check_spd", "check_psd",
-           "common_dtype", "spectral_radius"]
+           "common_dtype", "spectral_radius", "check_int", "check_number", "check_lr", "check_hyperparameter"]
+
+
+def check_int(value, name: str, minimum: int = 1) -> int:
+    """``value`` as an int ≥ ``minimum`` (bools refused); ValueError "{name} must be an integer >= …" otherwise."""
+    import numbers
+
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def check_number(x, name: str, low: float = -math.inf, high: float = math.inf, *, low_open: bool = True) -> float:
+    """``x`` as a finite float in (low, high] (or [low, high] with ``low_open=False``); bools refused."""
+    ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+    ok = ok and (x > low if low_open else x >= low) and x <= high
+    if not ok:
+        bounds = f"{low} {'<' if low_open else '<='} {name}" + (f" <= {high}" if high < math.inf else "")
+        raise ValueError(f"{name} must be a finite number with {bounds}, got {x!r}")
+    return float(x)
+
+
+def check_lr(lr) -> float:
+    """A learning rate ≥ 0 (a float or a one-element tensor), in torch.optim's wording."""
+    if isinstance(lr, torch.Tensor):
+        if lr.numel() != 1:
+            raise ValueError(f"Invalid learning rate: {lr}")
+        lr = lr.item()
+    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0.0 <= lr < float("inf"):
+        raise ValueError(f"Invalid learning rate: {lr}")
+    return lr
+
+
+def check_hyperparameter(x, name: str, low: float = -math.inf, *, allow_inf: bool = False,
+                         low_open: bool = False) -> float:
+    """An optimizer's number ≥ ``low`` (> with ``low_open``), in torch.optim's wording: "Invalid {name}: …"."""
+    ok = isinstance(x, (int, float)) and not isinstance(x, bool) and x == x
+    ok = ok and (allow_inf or math.isfinite(x)) and (x > low if low_open else x >= low)
+    if not ok:
+        bound = "" if low == -math.inf else f" (expected a number {'>' if low_open else '>='} {low})"
+        raise ValueError(f"Invalid {name}: {x!r}{bound}")
+    return float(x)
 
 
 class UnstableDynamicsError(ValueError):

@@ -44,14 +44,9 @@ from scipy.special import digamma
 from torch import nn
 
 from .checks import check_finite
+from .checks import check_int as _check_int
 
 __all__ = ["gaussian_pi", "ksg_pi", "OnlineGaussianPI"]
-
-
-def _check_int(value, name: str, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def _as_samples(samples) -> torch.Tensor:

@@ -20,21 +20,17 @@ floating point too, and small PIs keep their relative precision (no 1 + tiny tha
 
 from __future__ import annotations
 
-import numbers
-
 import torch
 
-from .checks import as_matrix, cached_eye, check_finite, check_spd, spectral_radius
+from .checks import as_matrix, cached_eye, check_finite, check_int, check_spd, spectral_radius
 from .lyapunov import KRONECKER_MAX_N, lyapunov
-
-__all__ = ["predictive_information", "whitened_operator", "pi_objective", "pi_objective_grad", "isotropic_pi",
-           "conditional_covariance", "time_local_pi"]
 
 
 def _check_tau(tau) -> int:
-    if isinstance(tau, bool) or not isinstance(tau, numbers.Integral) or tau < 1:
-        raise ValueError(f"tau must be an integer >= 1, got {tau!r}")
-    return int(tau)
+    return check_int(tau, "tau")
+
+__all__ = ["predictive_information", "whitened_operator", "pi_objective", "pi_objective_grad", "isotropic_pi",
+           "conditional_covariance", "time_local_pi"]
 
 
 def _half_log1p(M: torch.Tensor) -> torch.Tensor:

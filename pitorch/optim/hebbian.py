@@ -6,9 +6,9 @@ import torch
 from torch.optim import Optimizer
 
 from ..checks import all_finite
+from ..checks import check_lr as _check_lr
 from ..metrics import resolve
 from ..rules import backproject
-from .metric_gradient import _check_lr
 
 __all__ = ["HebbianPI"]
 

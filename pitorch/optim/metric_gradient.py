@@ -6,19 +6,10 @@ import torch
 from torch.optim import Optimizer
 
 from ..checks import all_finite
+from ..checks import check_lr as _check_lr
 from ..metrics import Euclidean, Metric, Pullback
 
 __all__ = ["MetricGradient", "PullbackGradient", "metric_gradient_step"]
-
-
-def _check_lr(lr) -> float:
-    if isinstance(lr, torch.Tensor):
-        if lr.numel() != 1:
-            raise ValueError(f"Invalid learning rate: {lr}")
-        lr = lr.item()
-    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0.0 <= lr < float("inf"):
-        raise ValueError(f"Invalid learning rate: {lr}")
-    return lr
 
 
 def metric_gradient_step(params: list[torch.Tensor], grads: list[torch.Tensor], metric: Metric, lr: float,

@@ -25,7 +25,8 @@ import torch
 from torch.optim import Optimizer
 
 from ..checks import all_finite
-from .metric_gradient import _check_lr
+from ..checks import check_hyperparameter as _finite_number
+from ..checks import check_lr as _check_lr
 
 __all__ = ["TiPI", "g_prime", "tipi_update"]
 
@@ -191,15 +192,6 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
         C_native = native * torch.eye(m, n, dtype=C.dtype, device=C.device)
         dC = dC + _clip(damping * (C_native - (C + dC)) ** 3, clip_damp)
     return dC, dh, Sigma, ds[0]
-
-
-def _finite_number(x, name: str, low: float = -math.inf, *, allow_inf: bool = False, low_open: bool = False):
-    ok = isinstance(x, (int, float)) and not isinstance(x, bool) and x == x
-    ok = ok and (allow_inf or math.isfinite(x)) and (x > low if low_open else x >= low)
-    if not ok:
-        bound = "" if low == -math.inf else f" (expected a number {'>' if low_open else '>='} {low})"
-        raise ValueError(f"Invalid {name}: {x!r}{bound}")
-    return float(x)
 
 
 def _model_matrices(model, dtype: torch.dtype, device: torch.device):
