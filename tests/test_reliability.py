@@ -2,6 +2,7 @@
 NaN); divergence is guarded; a diverging world stops with a clear error after a checkpoint; missing extras
 are named; SIGTERM stops cleanly."""
 
+import importlib.util
 import math
 import os
 import subprocess
@@ -326,3 +327,15 @@ def test_hebbian_damping_on_one_trajectory_is_nearly_unbiased():
     exact = (Sigma - 0.5 * Sigma @ Sigma) @ R
     d = opt.direction(C.detach(), traj, True, 0.5)
     assert torch.dist(d, exact).item() < 0.05 * exact.norm().item() + 0.05
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mujoco") is None, reason="the optional extra mujoco is not installed")
+@pytest.mark.parametrize("env_id,match", [("NoSuchBody-v0", "cannot be made"), ("Reacher-v5", "has no joint range"),
+                                          ("InvertedPendulum-v5", "not a hinge")])
+def test_unusable_body_exits_2_before_a_run_directory(env_id, match, capsys, tmp_path):
+    from train.__main__ import main
+
+    assert main(["--experiment", "halfcheetah", "--set", f"env_id={env_id}", "--logdir", str(tmp_path)]) == 2
+    err = " ".join(capsys.readouterr().err.split())   # the message is wrapped at 110 columns
+    assert f"env_id = '{env_id}' cannot be used" in err and match in err and "Traceback" not in err
+    assert not any(tmp_path.iterdir())

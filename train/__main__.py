@@ -118,6 +118,8 @@ def main(argv=None) -> int:
             cfg = apply_overrides(cfg, cli)
             exp.variants(cfg)  # validates variant selections
             exp.check_requirements()
+            if exp.preflight is not None:
+                exp.preflight(cfg)
             resolve_device(cfg.device)
             run_dir = make_run_dir(args.logdir, name, cfg.seed)
     except ConfigError as exc:

@@ -10,7 +10,7 @@ One module per family: ``rotation`` (sweep, resonance), ``matrix`` (consistency,
 
 from __future__ import annotations
 
-from .bodies import HalfCheetahConfig, SwimmerConfig, _body_variants, build_body, claims_body
+from .bodies import HalfCheetahConfig, SwimmerConfig, _body_variants, build_body, claims_body, preflight_body
 from .common import Claim, Experiment, _choose, lr_schedule
 from .landscape import LandscapeConfig, claims_landscape, run_landscape
 from .matrix import (
@@ -57,9 +57,9 @@ EXPERIMENTS: dict[str, Experiment] = {
                    "PI rule, initial and random controllers)", ChainConfig, build_chain, claims_chain, _tanh_variants),
         Experiment("swimmer", "TiPI and DEP organize MuJoCo Swimmer-v5 from its joint angles, no reward (needs "
                    "the mujoco extra)", SwimmerConfig, build_body, claims_body, _body_variants,
-                   requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco"))),
+                   requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco")), preflight=preflight_body),
         Experiment("halfcheetah", "TiPI and DEP organize MuJoCo HalfCheetah-v5 from its joint angles, no reward "
                    "(needs the mujoco extra)", HalfCheetahConfig, build_body, claims_body, _body_variants,
-                   requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco"))),
+                   requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco")), preflight=preflight_body),
     ]
 }

@@ -23,7 +23,8 @@ from ..rules import DEPRule
 from .common import _D2, Claim, _choose, _dtype, _num
 from .tanh import TanhConfig, _tanh_claims, _tanh_setup
 
-__all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "build_body", "claims_body", "SPEED_TARGET"]
+__all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "build_body", "claims_body", "preflight_body",
+           "SPEED_TARGET"]
 
 SPEED_TARGET = 0.05
 """m/s: the speed at which a body is said to locomote (the claims of the body experiments)."""
@@ -93,6 +94,15 @@ class HalfCheetahConfig(BodyConfig):
     """HalfCheetah-v5: a planar runner with six torque-driven hinge joints."""
 
     env_id: str = doc("HalfCheetah-v5", "gymnasium id of a MuJoCo body with hinge actuators")
+
+
+def preflight_body(cfg) -> None:
+    """Make the body once (one copy, closed again), so that an unknown env_id or a body without hinge actuators
+    or joint ranges is a ConfigError (exit status 2) before a run directory exists."""
+    try:
+        GymWorld(cfg.env_id, batch=1, seed=cfg.seed, velocities=cfg.velocities).close()
+    except ValueError as exc:
+        raise ConfigError(f"env_id = {cfg.env_id!r} cannot be used: {exc}") from None
 
 
 def _body_variants(cfg):

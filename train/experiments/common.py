@@ -42,6 +42,7 @@ class Experiment:
     variants: Callable = field(default=lambda cfg: [("", {})])
     run: Callable | None = None   # a custom runner (no loop), e.g. the landscape
     requires: tuple = ()          # (module, pip extra) pairs checked before a run starts
+    preflight: Callable | None = None   # preflight(cfg): raise ConfigError before any run directory exists
 
     def check_requirements(self) -> None:
         import importlib
