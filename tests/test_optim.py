@@ -304,3 +304,25 @@ def test_pullback_callable_response_follows_a_learned_model():
     model.V = 2 * I3
     opt.step()
     torch.testing.assert_close(C.detach(), -torch.full((3, 3), 1.25, dtype=F64))
+
+
+def test_check_finite_off_skips_only_the_test():
+    """check_finite=False (for callers that check at their own boundary) takes the same step on finite input and
+    no longer raises on a non-finite gradient; the default raises with the parameter's shape."""
+    from pitorch.optim import PullbackGradient
+
+    V = torch.tensor([[1.0, 0.2], [0.0, 0.9]], dtype=torch.float64)
+    steps = []
+    for check in (True, False):
+        C = torch.nn.Parameter(0.3 * torch.eye(2, dtype=torch.float64))
+        opt = PullbackGradient([C], lr=0.1, response=V, check_finite=check)
+        C.grad = torch.tensor([[0.5, -0.1], [0.2, 0.3]], dtype=torch.float64)
+        opt.step()
+        steps.append(C.detach().clone())
+    assert torch.equal(steps[0], steps[1])
+    C = torch.nn.Parameter(torch.zeros(2, 2, dtype=torch.float64))
+    C.grad = torch.full((2, 2), float("nan"), dtype=torch.float64)
+    with pytest.raises(ValueError, match=r"shape \(2, 2\) is not finite"):
+        PullbackGradient([C], lr=0.1, response=V).step()
+    with pytest.raises(ValueError, match="Invalid check_finite flag"):
+        PullbackGradient([C], lr=0.1, response=V, check_finite="no")

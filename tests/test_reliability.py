@@ -49,8 +49,8 @@ def _well_posed(R, D) -> bool:
     """Inputs on which every function must succeed: stable with margin and a well-conditioned D, for the
     precision at hand. An error there is a bug, not a documented refusal."""
     rho = pitorch.spectral_radius(R).max().item()
-    lam = torch.linalg.eigvalsh(D.double())
-    cond = (lam.max() / lam.min()).item()
+    lam = torch.linalg.eigvalsh(D.double())      # of D as stored: rounding can make it singular or indefinite
+    cond = (lam.max() / lam.min()).item() if lam.min() > 0 else math.inf
     if R.dtype == torch.float64:
         return rho <= 0.99 and cond <= 1e8
     return rho <= 0.9 and cond <= 1e4

@@ -89,6 +89,9 @@ class DEP(Optimizer):
         inverse_model: M (m, n); default ``torch.eye(m, n)``: each motor reads its own joint's angle, the
             first m sensors (M = +1 for angle sensors of torque or position joints).
         regularization: δ of the normalization (default 1e-12).
+        check_finite: test the sensor batch for NaN/inf at every step (default True: a named ValueError, never a
+            silent NaN); one host synchronisation per test on a GPU, so a caller that checks at its own
+            boundary, as ``python -m train``'s loop does, passes False.
 
     Example:
         >>> import torch
@@ -105,7 +108,7 @@ class DEP(Optimizer):
     """
 
     def __init__(self, params, kappa: float = 10.0, *, tau: int = 20, time_dist: int = 5, bias_rate: float = 2e-5,
-                 inverse_model: torch.Tensor | None = None, regularization: float = 1e-12):
+                 inverse_model: torch.Tensor | None = None, regularization: float = 1e-12, check_finite: bool = True):
         if isinstance(kappa, bool) or not isinstance(kappa, (int, float)) or not 0 < kappa < math.inf:
             raise ValueError(f"Invalid kappa: {kappa} (must be a finite number > 0)")
         if isinstance(tau, bool) or not isinstance(tau, int) or tau < 3:
@@ -116,6 +119,9 @@ class DEP(Optimizer):
             raise ValueError(f"Invalid bias_rate: {bias_rate} (must be a finite number >= 0)")
         if not isinstance(regularization, (int, float)) or not 0 <= regularization < math.inf:
             raise ValueError(f"Invalid regularization: {regularization} (must be a finite number >= 0)")
+        if not isinstance(check_finite, bool):
+            raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
+        self.check_finite = check_finite
         defaults = dict(kappa=float(kappa), tau=tau, time_dist=time_dist, bias_rate=float(bias_rate),
                         regularization=float(regularization))
         super().__init__(params, defaults)
@@ -154,7 +160,7 @@ class DEP(Optimizer):
         if not isinstance(x, torch.Tensor) or x.ndim != 2 or x.shape[-1] != n:
             got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
             raise ValueError(f"x must have shape (B, {n}), got {got}")
-        if not all_finite(x):
+        if self.check_finite and not all_finite(x):
             raise ValueError("x must be finite, found NaN or inf in the sensor values")
         state = self.state[C]
         keep = group["tau"] + group["time_dist"]

@@ -57,6 +57,9 @@ class HebbianPI(Optimizer):
         damping: λ ≥ 0 (default 0); needs batches of at least 2 samples.
         maximize: kept for torch.optim symmetry; the rule is an ascent rule, so the default True ascends
             and False descends (negates the step).
+        check_finite: test the sensor batch for NaN/inf at every step (default True: a named ValueError, never a
+            silent NaN); one host synchronisation per test on a GPU, so a caller that checks at its own
+            boundary, as ``python -m train``'s loop does, passes False.
 
     ``step(s)`` takes the sensor batch s of shape (..., n); the update uses the mean over all leading
     dimensions. There is no closure: the rule needs no loss.
@@ -70,8 +73,11 @@ class HebbianPI(Optimizer):
     """
 
     def __init__(self, params, lr: float = 1e-3, response=None, world=None, *, backprojection: bool = True,
-                 damping: float = 0.0, maximize: bool = True):
+                 damping: float = 0.0, maximize: bool = True, check_finite: bool = True):
         lr = _check_lr(lr)
+        if not isinstance(check_finite, bool):
+            raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
+        self.check_finite = check_finite
         if response is None:
             raise ValueError("Invalid response: HebbianPI needs response=V (a tensor or a callable)")
         if isinstance(damping, bool) or not isinstance(damping, (int, float)) or not 0 <= damping < float("inf"):
@@ -99,7 +105,7 @@ class HebbianPI(Optimizer):
         if not isinstance(s, torch.Tensor) or s.ndim < 1 or s.shape[-1] != n:
             got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
             raise ValueError(f"s must be a tensor of shape (..., {n}), got {got}")
-        if not all_finite(s):
+        if self.check_finite and not all_finite(s):
             raise ValueError("s must be finite, found NaN or inf in the sensor batch")
         s = s.detach().reshape(-1, n).to(C.dtype)
         N = s.shape[0]

@@ -13,10 +13,10 @@ __all__ = ["MetricGradient", "PullbackGradient", "metric_gradient_step"]
 
 
 def metric_gradient_step(params: list[torch.Tensor], grads: list[torch.Tensor], metric: Metric, lr: float,
-                         maximize: bool) -> None:
+                         maximize: bool, check_finite: bool = True) -> None:
     r"""p ← p ∓ lr · grad_g f(p) for each parameter, grad_g = metric.gradient(∇f, p) (Eq. 66)."""
     for p, g in zip(params, grads, strict=True):
-        if not all_finite(g):
+        if check_finite and not all_finite(g):
             raise ValueError(f"the gradient of a parameter of shape {tuple(p.shape)} is not finite "
                              f"(NaN or inf): refusing to step")
         d = metric.gradient(g, p).to(p.dtype)
@@ -44,6 +44,9 @@ class MetricGradient(Optimizer):
         metric: a :class:`pitorch.metrics.Metric` (default Euclidean). One metric per optimizer; it is
             not part of the state dict (it may hold a callable such as ``lambda: model.V``).
         maximize: ascend instead of descend (default False).
+        check_finite: test the gradients for NaN/inf at every step (default True: a named ValueError, never a
+            silent NaN); one host synchronisation per test on a GPU, so a caller that checks at its own
+            boundary, as ``python -m train``'s loop does, passes False.
 
     Example:
         >>> import torch, pitorch
@@ -58,14 +61,17 @@ class MetricGradient(Optimizer):
         ...     _ = opt.step()
     """
 
-    def __init__(self, params, lr: float = 1e-2, metric: Metric | None = None, *, maximize: bool = False):
+    def __init__(self, params, lr: float = 1e-2, metric: Metric | None = None, *, maximize: bool = False,
+                 check_finite: bool = True):
         lr = _check_lr(lr)
+        if not isinstance(check_finite, bool):
+            raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
         metric = Euclidean() if metric is None else metric
         if not isinstance(metric, Metric):
             raise ValueError(f"Invalid metric: {metric!r} (expected a pitorch.metrics.Metric)")
         if not isinstance(maximize, bool):
             raise ValueError(f"Invalid maximize flag: {maximize!r}")
-        super().__init__(params, dict(lr=lr, maximize=maximize))
+        super().__init__(params, dict(lr=lr, maximize=maximize, check_finite=check_finite))
         self.metric = metric
 
     @torch.no_grad()
@@ -78,7 +84,8 @@ class MetricGradient(Optimizer):
         for group in self.param_groups:
             params = [p for p in group["params"] if p.grad is not None]
             grads = [p.grad for p in params]
-            metric_gradient_step(params, grads, self.metric, group["lr"], group["maximize"])   # checked in __init__
+            metric_gradient_step(params, grads, self.metric, group["lr"], group["maximize"],   # lr: see __init__
+                                 group.get("check_finite", True))
         return loss
 
 
@@ -102,6 +109,9 @@ class PullbackGradient(MetricGradient):
             :class:`pitorch.metrics.SingularMetricError` (a ValueError).
         rcond: relative singular-value threshold for "singular" (default 1e-10).
         maximize: ascend instead of descend.
+        check_finite: test the gradients for NaN/inf at every step (default True: a named ValueError, never a
+            silent NaN); one host synchronisation per test on a GPU, so a caller that checks at its own
+            boundary, as ``python -m train``'s loop does, passes False.
 
     Example (the paper's consistent rule, ascent on K = I − λ tr Σ):
         >>> import torch, pitorch
@@ -120,7 +130,8 @@ class PullbackGradient(MetricGradient):
     """
 
     def __init__(self, params, lr: float = 1e-2, response=None, *, regularization: float = 0.0,
-                 rcond: float = 1e-10, maximize: bool = False):
+                 rcond: float = 1e-10, maximize: bool = False, check_finite: bool = True):
         if response is None:
             raise ValueError("Invalid response: PullbackGradient needs response=V (a tensor or a callable)")
-        super().__init__(params, lr, Pullback(response, regularization, rcond), maximize=maximize)
+        super().__init__(params, lr, Pullback(response, regularization, rcond), maximize=maximize,
+                         check_finite=check_finite)

@@ -194,7 +194,7 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
     return dC, dh, Sigma, ds[0]
 
 
-def _model_matrices(model, dtype: torch.dtype, device: torch.device):
+def _model_matrices(model, dtype: torch.dtype, device: torch.device, check_finite: bool = True):
     """(A, S, b) of the forward model: attributes A/V, S/T, b, or a zero-argument callable, or a tuple."""
     if isinstance(model, (tuple, list)):
         parts = tuple(model)
@@ -215,7 +215,7 @@ def _model_matrices(model, dtype: torch.dtype, device: torch.device):
         if not isinstance(x, torch.Tensor) or not x.is_floating_point():
             raise ValueError(f"model {name} must be a floating tensor, got "
                              f"{x.dtype if isinstance(x, torch.Tensor) else type(x).__name__}")
-        if not all_finite(x):
+        if check_finite and not all_finite(x):
             raise ValueError(f"model {name} must be finite, found NaN or inf")
         out.append(x.detach().to(dtype=dtype, device=device))
     if len(out) == 2:
@@ -273,6 +273,9 @@ class TiPI(Optimizer):
         bias_factor: f_h ≥ 0, the relative rate of h (default 1).
         clip_C, clip_h, clip_damp, clip_delta: clip radii > 0 of ΔC per lag (0.015), Δh per lag (0.05), the
             damping (0.05) and δs_t (0.1); ``float("inf")`` switches a clip off.
+        check_finite: test the sensor batch and the model for NaN/inf at every step (default True: a named
+            ValueError, never a silent NaN); one host synchronisation per test on a GPU, so a caller that checks
+            at its own boundary, as ``python -m train``'s loop does, passes False.
 
     Example (four robots in the linear world s' = tanh(C s + h) + 0.05 s + noise, the model exact):
         >>> import torch
@@ -293,8 +296,11 @@ class TiPI(Optimizer):
     def __init__(self, params, lr: float = 0.1, *, model=None, tau: int = 2, sense: float = 1.0,
                  damping: float = 1e-5, native: float = 1.2, metric: bool = True, cov_rate: float = 0.01,
                  bias_factor: float = 1.0, clip_C: float = 0.015, clip_h: float = 0.05, clip_damp: float = 0.05,
-                 clip_delta: float = 0.1):
+                 clip_delta: float = 0.1, check_finite: bool = True):
         lr = _check_lr(lr)
+        if not isinstance(check_finite, bool):
+            raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
+        self.check_finite = check_finite
         if isinstance(tau, bool) or not isinstance(tau, int) or tau < 2:
             raise ValueError(f"Invalid tau: {tau!r} (expected an integer >= 2)")
         if not isinstance(metric, bool):
@@ -327,7 +333,7 @@ class TiPI(Optimizer):
 
     def _model(self, C: torch.Tensor):
         m, n = C.shape
-        A, S, b = _model_matrices(self.model, C.dtype, C.device)
+        A, S, b = _model_matrices(self.model, C.dtype, C.device, self.check_finite)
         for name, x, shape in (("A", A, (n, m)), ("S", S, (n, n)), ("b", b, (n,))):
             if tuple(x.shape) != shape:
                 raise ValueError(f"model {name} must have shape {shape} for C of shape {(m, n)}, got "
@@ -358,7 +364,7 @@ class TiPI(Optimizer):
         # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
         # world would make every one of them a strided product; one copy here is cheaper)
         s = s.detach().to(dtype=C.dtype, device=C.device).contiguous()
-        if not all_finite(s):
+        if self.check_finite and not all_finite(s):
             raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
         B = s.shape[0]
         A, S, b = self._model(C)

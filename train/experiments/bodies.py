@@ -130,7 +130,8 @@ def build_body(cfg, variant, g):
                                    forgetting=cfg.forgetting, learn_world=cfg.learn_world,
                                    S0=cfg.model_s0 * torch.eye(n, dtype=dtype), lr=cfg.model_lr,
                                    noise_rate=cfg.noise_rate, dtype=dtype)
-        rule = DEPRule(DEP([controller.C, controller.h], kappa=cfg.dep_kappa, tau=cfg.dep_tau,
+        # the loop has checked the sensors it passes (check_finite=False: no second synchronisation)
+        rule = DEPRule(DEP([controller.C, controller.h], kappa=cfg.dep_kappa, tau=cfg.dep_tau, check_finite=False,
                            time_dist=cfg.dep_time_dist, bias_rate=cfg.dep_bias_rate))
     else:
         controller, model, rule = _tanh_setup(cfg, variant, g, world, n, m)

@@ -58,7 +58,8 @@ def _non_normal_loop(cfg, g):
 def build_consistency(cfg, variant, g):
     world, controller, model = _non_normal_loop(cfg, g)
     if variant["rule"] == "pullback":
-        opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V)
+        opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V,
+                               check_finite=False)   # GradientRule checks the gradient itself
     else:
         opt = torch.optim.SGD([controller.C], lr=cfg.lr)
     rule = GradientRule(opt, controller, model, damping=cfg.damping, **_rule_options(cfg, opt))
@@ -97,7 +98,8 @@ class HebbianConfig(BaseConfig):
 
 def build_hebbian(cfg, variant, g):
     world, controller, model = _non_normal_loop(cfg, g)
-    opt = HebbianPI([controller.C], lr=cfg.lr, response=lambda: model.V, world=lambda: model.T,
+    # the loop has checked the sensor batch it passes (check_finite=False: no second synchronisation)
+    opt = HebbianPI([controller.C], lr=cfg.lr, response=lambda: model.V, world=lambda: model.T, check_finite=False,
                     damping=cfg.damping)
     rule = HebbianRule(opt, controller, model, **_rule_options(cfg, opt))
 
@@ -150,7 +152,8 @@ def build_stationary(cfg, variant, g):
     controller = LinearController(torch.linalg.solve(V, cfg.r0 * torch.eye(n, dtype=dtype)), D2=_D2(cfg, n),
                                   generator=g)
     model = _model(cfg, n, n, learn_world=False)
-    opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V)
+    opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V,
+                           check_finite=False)   # GradientRule checks the gradient itself
     rule = GradientRule(opt, controller, model, damping=cfg.damping, **_rule_options(cfg, opt))
 
     def extra(loop):
