@@ -9,6 +9,7 @@ import torch
 from conftest import random_spd, random_stable
 
 import pitorch
+from pitorch.info import KRONECKER_MAX_N  # (pitorch.lyapunov is the function, not its module)
 from pitorch.oscillator import anisotropic_noise, rotation
 
 
@@ -48,8 +49,7 @@ def _rel(a, b):
 
 def _methods(n: int) -> list[str]:
     """The solvers that take an n × n problem (Kronecker: n <= 8, closed form: n <= 2)."""
-    return ["doubling"] + (["kronecker"] if n <= pitorch.lyapunov.__globals__["KRONECKER_MAX_N"] else []) + \
-        (["closed"] if n <= 2 else [])
+    return ["doubling"] + (["kronecker"] if n <= KRONECKER_MAX_N else []) + (["closed"] if n <= 2 else [])
 
 
 @pytest.mark.parametrize("name,method", [(name, m) for name, (R, _) in CASES.items() for m in _methods(len(R))])
