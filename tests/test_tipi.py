@@ -28,6 +28,20 @@ XI_BUF = [[0.04, -0.03], [0.02, 0.05], [-0.01, 0.03]]   # ξ_t, ξ_{t−1}, ξ_{
 
 
 # -- a literal re-implementation of the published rule (docs/design.md), one robot, explicit loops --------
+#
+# Every constant below is checked against the independent source, LpzRobots' PiMax 1.0 (selforg/controller/
+# pimax.cpp and pimax.h, georgmartius/lpzrobots at commit 89cc518), not against pitorch's own constants:
+#   g'(z) = 1.05 - tanh(z)^2                      pimax.h, g_s ("regularized")
+#   eps_C / (100 (tau - 1))                       pimax.cpp, learn(): epsCN
+#   (Sigma + 1e-4 1)^-1 ds_t                      pimax.cpp, learn(): lambda = 0.0001, pluslambdaI
+#   Sigma_0 = 0.01 1, eps_Sigma = 0.01            pimax.cpp, init() and the constructor
+#   clip 0.1 of ds_t; 0.015 of dC, 0.05 of dh     pimax.cpp, learn(): ds[0].mapP(0.1), C ... mapP(.015), h ... mapP(.05)
+#   damping d = 1e-5 to C_native = 1.2 1, cube,   pimax.cpp: damping default 0.00001, C_native *= 1.2,
+#   clip 0.05                                     (C_native - C).map(power3) * damping, mapP(.05)
+#   eps_C = 0.1, alpha (sense) = 1, f_h = 1       pimax.cpp, the constructor's defaults (epsC, sense, factorH)
+#   ds_{t-l} = L_{t-l-1} ds_{t-l-1} + xi_{t-l};   pimax.cpp, learn(): L_buffer[t-(l+1)] and L_buffer[t-l]^T,
+#   du_l = L_{t-l}^T du_{l-1}                     i.e. the lags as published (see the README's note for tau >= 3)
+# A constant changed in pitorch without the source changing therefore fails the tests below.
 
 def _clip(x, r):
     return min(max(x, -r), r)
