@@ -354,10 +354,14 @@ class GymWorld(nn.Module):
     # -- checkpoints: MuJoCo bodies of a sync vector env restore their exact simulator state ----------------
 
     def _mujoco_envs(self):
-        envs = getattr(self.envs, "envs", None)
-        if envs is None or not all(hasattr(e.unwrapped, "set_state") and hasattr(e.unwrapped, "data") for e in envs):
-            return None
-        return [e.unwrapped for e in envs]
+        """The B MuJoCo environments behind the vector env (None for other environments), found once: they
+        are read on every step (sensors, root positions)."""
+        if not hasattr(self, "_bodies"):
+            envs = getattr(self.envs, "envs", None)
+            ok = envs is not None and all(hasattr(e.unwrapped, "set_state") and hasattr(e.unwrapped, "data")
+                                          for e in envs)
+            self._bodies = [e.unwrapped for e in envs] if ok else None
+        return self._bodies
 
     @staticmethod
     def _integration_state(body):

@@ -22,7 +22,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["RenderError", "render_body", "clip_from_world", "write_animation", "main"]
+__all__ = ["RenderError", "render_body", "clip_from_world", "write_animation", "main", "CLIP_EVERY"]
+
+CLIP_EVERY = 2
+"""The TensorBoard clip of a body run renders every second step (its frame rate is 1 / (2 dt))."""
 
 
 class RenderError(RuntimeError):
@@ -120,7 +123,7 @@ def _body_copy(world, batch_index: int = 0):
     return copy
 
 
-def clip_from_world(world, controller, steps: int, *, every: int = 2, width: int = 320,
+def clip_from_world(world, controller, steps: int, *, every: int = CLIP_EVERY, width: int = 320,
                     height: int = 240) -> np.ndarray:
     """Frames of body 0's final behaviour: a copy of the body, driven by ``controller`` from the body's current
     state (the training world itself is not stepped)."""
@@ -208,11 +211,10 @@ def main(argv=None) -> int:
     state = load(checkpoint_path(vdir))
     setup = exp.build(cfg, variants[variant], torch.Generator().manual_seed(cfg.seed))
     world, controller = setup.world, setup.controller
+    if not hasattr(world, "_mujoco_envs"):
+        return _fail(f"experiment {name!r} has no MuJoCo body to render")
     try:
-        if not hasattr(world, "_mujoco_envs"):
-            return _fail(f"experiment {name!r} has no MuJoCo body to render")
-        world.reset()
-        world.load_state_dict(state["world"])
+        world.load_state_dict(state["world"])   # its set_extra_state resets the envs and restores the bodies
         controller.load_state_dict(state["controller"])
         one = _body_copy(world)
     finally:

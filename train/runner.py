@@ -84,8 +84,10 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
                 for tag, fig in setup.figures(loop).items():
                     if hasattr(fig, "savefig"):
                         logger.figure(tag, fig, loop.global_step)
-                    else:   # frames (T, H, W, 3) of a rendered body: an animation
-                        logger.animation(tag, fig, loop.global_step, fps=1.0 / (2 * getattr(setup.world, "dt", 0.08)))
+                    else:   # frames (T, H, W, 3) of a rendered body (train.render.clip_from_world): an animation
+                        from .render import CLIP_EVERY
+
+                        logger.animation(tag, fig, loop.global_step, fps=1.0 / (CLIP_EVERY * setup.world.dt))
             results[name] = _results(loop, logger)
             final = {k: v for k, v in results[name].items() if isinstance(v, float)}
             hparams = {k: ",".join(map(str, v)) if isinstance(v, (tuple, list)) else v for k, v in to_dict(cfg).items()}

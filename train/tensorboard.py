@@ -51,17 +51,17 @@ class RunLogger:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.writer = SummaryWriter(str(self.run_dir), purge_step=purge_step)
         self.jsonl = self.run_dir / "metrics.jsonl"
-        if purge_step is not None and self.jsonl.exists():
-            keep = [line for line in self.jsonl.read_text().splitlines()
-                    if line and json.loads(line)["step"] < purge_step]
-            self.jsonl.write_text("".join(k + "\n" for k in keep))
+        lines = [line for line in self.jsonl.read_text().splitlines() if line] if self.jsonl.exists() else []
+        rows = [json.loads(line) for line in lines]
+        if purge_step is not None and lines:
+            kept = [(line, row) for line, row in zip(lines, rows, strict=True) if row["step"] < purge_step]
+            self.jsonl.write_text("".join(line + "\n" for line, _ in kept))
+            rows = [row for _, row in kept]
         self.last: dict[str, float] = {}
         self.last_step = 0
-        if self.jsonl.exists():
-            for line in self.jsonl.read_text().splitlines():
-                row = json.loads(line)
-                self.last_step = max(self.last_step, int(row["step"]))
-                self.last.update({k: v for k, v in row.items() if k != "step"})
+        for row in rows:
+            self.last_step = max(self.last_step, int(row["step"]))
+            self.last.update({k: v for k, v in row.items() if k != "step"})
         self._fh = open(self.jsonl, "a")  # noqa: SIM115 (kept open for the run)
 
     def scalars(self, step: int, values: dict[str, float]) -> None:

@@ -26,12 +26,10 @@ from one step to the next (its natural oscillations), and the row normalization 
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch.optim import Optimizer
 
-from ..checks import all_finite
+from ..checks import all_finite, check_hyperparameter
 
 __all__ = ["DEP", "dep_matrix", "dep_normalize"]
 
@@ -94,7 +92,7 @@ class DEP(Optimizer):
             boundary, as ``python -m train``'s loop does, passes False.
 
     Example:
-        >>> import torch
+        >>> import math, torch
         >>> from models import DEPController
         >>> ctrl = DEPController(torch.zeros(2, 2, dtype=torch.float64), kappa=10.0)
         >>> opt = DEP([ctrl.C, ctrl.h], kappa=10.0, tau=8, time_dist=2)
@@ -109,21 +107,17 @@ class DEP(Optimizer):
 
     def __init__(self, params, kappa: float = 10.0, *, tau: int = 20, time_dist: int = 5, bias_rate: float = 2e-5,
                  inverse_model: torch.Tensor | None = None, regularization: float = 1e-12, check_finite: bool = True):
-        if isinstance(kappa, bool) or not isinstance(kappa, (int, float)) or not 0 < kappa < math.inf:
-            raise ValueError(f"Invalid kappa: {kappa} (must be a finite number > 0)")
+        kappa = check_hyperparameter(kappa, "kappa", 0.0, low_open=True)
         if isinstance(tau, bool) or not isinstance(tau, int) or tau < 3:
             raise ValueError(f"Invalid tau: {tau!r} (must be an integer >= 3: the sum has tau - 2 terms)")
         if isinstance(time_dist, bool) or not isinstance(time_dist, int) or time_dist < 1:
             raise ValueError(f"Invalid time_dist: {time_dist!r} (must be an integer >= 1)")
-        if isinstance(bias_rate, bool) or not isinstance(bias_rate, (int, float)) or not 0 <= bias_rate < math.inf:
-            raise ValueError(f"Invalid bias_rate: {bias_rate} (must be a finite number >= 0)")
-        if not isinstance(regularization, (int, float)) or not 0 <= regularization < math.inf:
-            raise ValueError(f"Invalid regularization: {regularization} (must be a finite number >= 0)")
+        bias_rate = check_hyperparameter(bias_rate, "bias_rate", 0.0)
+        regularization = check_hyperparameter(regularization, "regularization", 0.0)
         if not isinstance(check_finite, bool):
             raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
         self.check_finite = check_finite
-        defaults = dict(kappa=float(kappa), tau=tau, time_dist=time_dist, bias_rate=float(bias_rate),
-                        regularization=float(regularization))
+        defaults = dict(kappa=kappa, tau=tau, time_dist=time_dist, bias_rate=bias_rate, regularization=regularization)
         super().__init__(params, defaults)
         if len(self.param_groups) != 1 or not 1 <= len(self.param_groups[0]["params"]) <= 2:
             raise ValueError("DEP takes one parameter group [C, h] (or [C]) of a DEP controller")
@@ -170,7 +164,6 @@ class DEP(Optimizer):
             raise ValueError(f"x must keep its batch shape {tuple(window.shape[1:])}, got {tuple(x.shape[1:])}")
         window = x.clone() if window is None else torch.cat([window, x])[-(keep + 1):]
         state["x"] = window
-        state["t"] = state.get("t", 0) + 1
         if window.shape[0] < group["time_dist"] + 3:
             return loss
         raw = dep_matrix(window, self.inverse_model, group["tau"], group["time_dist"])

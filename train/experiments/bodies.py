@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from models import DEPController, GymWorld, LinearForwardModel
+from models import DEPController, GymWorld
 from pitorch.optim import DEP
 
 from .. import plots
@@ -21,7 +21,7 @@ from ..config import ConfigError, doc
 from ..loop import Setup
 from ..rules import DEPRule
 from .common import _D2, Claim, _choose, _dtype, _num
-from .tanh import TanhConfig, _tanh_claims, _tanh_setup
+from .tanh import TanhConfig, _tanh_claims, _tanh_setup, tanh_model
 
 __all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "build_body", "claims_body", "preflight_body",
            "SPEED_TARGET"]
@@ -71,7 +71,7 @@ class BodyConfig(TanhConfig):
     variants: tuple[str, ...] = doc(("tipi", "dep", "initial", "random"),
                                     "variants to run: tipi, dep (differential extrinsic plasticity), linearized (the "
                                     "generic linearized-PI rule), initial (C0 fixed), random (a fixed random C)",
-                                    choices=("tipi", "dep", "linearized", "initial", "random"))
+                                    choices=BODY_VARIANTS)
 
     def validate(self):
         names = self.variants
@@ -109,10 +109,9 @@ def _body_variants(cfg):
     return _choose(cfg, BODY_VARIANTS)
 
 
-def _make_world(cfg, g, batch: int | None = None, env_kwargs: dict | None = None) -> GymWorld:
-    return GymWorld(cfg.env_id, batch=cfg.batch if batch is None else batch, seed=cfg.seed, velocities=cfg.velocities,
-                    velocity_scale=cfg.velocity_scale, noise=cfg.sensor_noise, noise_rate=cfg.noise_color, generator=g,
-                    env_kwargs=env_kwargs)
+def _make_world(cfg, g) -> GymWorld:
+    return GymWorld(cfg.env_id, batch=cfg.batch, seed=cfg.seed, velocities=cfg.velocities,
+                    velocity_scale=cfg.velocity_scale, noise=cfg.sensor_noise, noise_rate=cfg.noise_color, generator=g)
 
 
 def _window(cfg) -> int:
@@ -124,12 +123,9 @@ def build_body(cfg, variant, g):
     world = _make_world(cfg, g)
     n, m = world.n_sensors, world.n_motors
     if variant["rule"] == "dep":
-        dtype = _dtype(cfg)
-        controller = DEPController(torch.zeros(m, n, dtype=dtype), kappa=cfg.dep_kappa, D2=_D2(cfg, m), generator=g)
-        model = LinearForwardModel(n, m, estimator="sgd" if cfg.model_sgd else cfg.estimator,
-                                   forgetting=cfg.forgetting, learn_world=cfg.learn_world,
-                                   S0=cfg.model_s0 * torch.eye(n, dtype=dtype), lr=cfg.model_lr,
-                                   noise_rate=cfg.noise_rate, dtype=dtype)
+        controller = DEPController(torch.zeros(m, n, dtype=_dtype(cfg)), kappa=cfg.dep_kappa, D2=_D2(cfg, m),
+                                   generator=g)
+        model = tanh_model(cfg, n, m)
         # the loop has checked the sensors it passes (check_finite=False: no second synchronisation)
         rule = DEPRule(DEP([controller.C, controller.h], kappa=cfg.dep_kappa, tau=cfg.dep_tau, check_finite=False,
                            time_dist=cfg.dep_time_dist, bias_rate=cfg.dep_bias_rate))

@@ -68,6 +68,15 @@ def _tanh_variants(cfg):
     return _choose(cfg, ("tipi", "linearized", "initial", "random"))
 
 
+def tanh_model(cfg, n: int, m: int) -> LinearForwardModel:
+    """The forward model of the tanh experiments: RLS, or TiPI's SGD with ``model_sgd``; S learned or fixed at
+    ``model_s0`` · 1 (``learn_world``)."""
+    dtype = _dtype(cfg)
+    return LinearForwardModel(n, m, estimator="sgd" if cfg.model_sgd else cfg.estimator, forgetting=cfg.forgetting,
+                              learn_world=cfg.learn_world, S0=cfg.model_s0 * torch.eye(n, dtype=dtype),
+                              lr=cfg.model_lr, noise_rate=cfg.noise_rate, dtype=dtype)
+
+
 def _tanh_setup(cfg, variant, g, world, n, m):
     dtype = _dtype(cfg)
     if variant["rule"] == "random":
@@ -76,9 +85,7 @@ def _tanh_setup(cfg, variant, g, world, n, m):
     else:
         C0 = cfg.c0 * torch.eye(m, n, dtype=dtype)
     controller = TanhController(C0, D2=_D2(cfg, m), generator=g)
-    model = LinearForwardModel(n, m, estimator="sgd" if cfg.model_sgd else cfg.estimator, forgetting=cfg.forgetting,
-                               learn_world=cfg.learn_world, S0=cfg.model_s0 * torch.eye(n, dtype=dtype),
-                               lr=cfg.model_lr, noise_rate=cfg.noise_rate, dtype=dtype)
+    model = tanh_model(cfg, n, m)
     if variant["rule"] == "tipi":
         opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric)
         rule = TiPIRule(opt, scheduler=lr_schedule(cfg, opt))
