@@ -19,6 +19,12 @@ from .tensors import affine, gaussian, matrix, scalar
 __all__ = ["LinearController", "RotationController", "TanhController", "DEPController"]
 
 
+def _members(generator) -> bool:
+    """A list of member generators (a population, :func:`models.tensors.draw_normal`)."""
+    return isinstance(generator, (list, tuple)) and len(generator) > 0 and \
+        all(isinstance(g, torch.Generator) for g in generator)
+
+
 class _Controller(nn.Module):
     """Shared parts: sensor/motor counts, the actuator noise θ ~ N(0, D2) (Eq. 5) and its generator."""
 
@@ -26,7 +32,7 @@ class _Controller(nn.Module):
                  dtype: torch.dtype, device: torch.device):
         super().__init__()
         self.n_sensors, self.n_motors = n_sensors, n_motors
-        if generator is not None and not isinstance(generator, torch.Generator):
+        if generator is not None and not isinstance(generator, torch.Generator) and not _members(generator):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         self.generator = generator
         if D2 is None:
@@ -111,7 +117,7 @@ class RotationController(_Controller):
     @property
     def C(self) -> torch.Tensor:
         """C = c U(φ) (Eq. 27, 28), shape (2, 2); differentiable in ``c`` and ``phi``."""
-        return self.c * rotation(self.phi)
+        return self.c[..., None, None] * rotation(self.phi)   # c, φ of shape (P,) in a population: (P, 2, 2)
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = c U(φ) s (+ θ) for s of shape (B, 2); returns (B, 2)."""
@@ -150,7 +156,7 @@ class TanhController(_Controller):
     def pre_activation(self, s: torch.Tensor) -> torch.Tensor:
         """z = C s + h, shape (B, m)."""
         self._check_s(s)
-        return affine(s, self.C) + self.h
+        return affine(s, self.C) + (self.h if self.h.ndim == 1 else self.h.unsqueeze(-2))   # (P, m) in a population
 
     def derivative(self, s: torch.Tensor) -> torch.Tensor:
         """g′(z) = 1 − tanh²(z) at z = C s + h, shape (B, m)."""

@@ -128,9 +128,10 @@ class LinearForwardModel(nn.Module):
         return self._predict(s, a)
 
     def _predict(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        if s.ndim == 2 and a.ndim == 2:   # batch-last products (see models.tensors.affine)
+        if s.ndim == 2 and a.ndim == 2 and self.A.ndim == 2:   # batch-last products (see models.tensors.affine)
             return affine(s, self.S, affine(a, self.A, self.b.expand(s.shape[0], -1)))
-        return a @ self.A.mT + s @ self.S.mT + self.b
+        b = self.b if self.b.ndim == 1 else self.b.unsqueeze(-2)    # (P, n) in a population's stacked model
+        return a @ self.A.mT + s @ self.S.mT + b
 
     def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Same as :meth:`predict`."""
@@ -153,6 +154,8 @@ class LinearForwardModel(nn.Module):
         if self.check:
             self._check(s=s, a=a, s_next=s_next)
         s, a, s_next = s.detach(), a.detach(), s_next.detach()
+        if self.A.ndim == 3:
+            return self._learn_members(s, a, s_next)
         B = s.shape[0]
         # batch-last products throughout (sᵀ, aᵀ are (n, B) / (m, B); see models.tensors.affine)
         xi = s_next - self._predict(s, a)
@@ -184,6 +187,37 @@ class LinearForwardModel(nn.Module):
         self.n_updates.add_(1)
         return xi
 
+    def _learn_members(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
+        """:meth:`learn` for a population's stacked model: every buffer has a leading member dimension P and
+        the batches are (P, B, ·); member k is updated from its own rows only, as its single run would be."""
+        B = s.shape[-2]
+        xi = s_next - self._predict(s, a)
+        if self.estimator == "rls":
+            parts = [a, s] if self.learn_world else [a]
+            y = s_next if self.learn_world else s_next - s @ self.S.mT
+            ones = torch.ones(s.shape[0], 1, B, dtype=s.dtype, device=s.device)
+            Z = torch.cat([*(x.mT for x in parts), ones, y.mT], dim=-2)   # (P, p + n, B)
+            p = Z.shape[-2] - self.n_sensors
+            G = Z[:, :p] @ Z.mT
+            lam = self.forgetting
+            self.Rxx.mul_(lam).add_(G[:, :p, :p])
+            self.Rxy.mul_(lam).add_(G[:, :p, p:])
+            lhs = torch.add(self.Rxx, cached_eye(p, s.dtype, s.device), alpha=self.ridge)
+            rhs = torch.add(self.Rxy, self.prior, alpha=self.ridge)
+            W = torch.linalg.solve_ex(lhs, rhs)[0] if self.ridge > 0 else torch.linalg.solve(lhs, rhs)
+            self._set_weights(W)
+        else:
+            self.A.add_(xi.mT @ a, alpha=self.lr / B)
+            if self.learn_world:
+                self.S.add_(xi.mT @ s, alpha=self.lr / B)
+            self.b.add_(xi.mean(-2), alpha=self.lr)
+        r = self.noise_rate
+        D = torch.baddbmm(self.D, xi.mT, xi, beta=1 - r, alpha=r / B)
+        D.diagonal(dim1=-2, dim2=-1).add_(r * NOISE_FLOOR)
+        self.D.copy_(D).add_(D.mT).mul_(0.5)
+        self.n_updates.add_(1)
+        return xi
+
     def _weights(self) -> torch.Tensor:
         """W = [A S b]ᵀ (S only when ``learn_world``), shape (p, n)."""
         parts = [self.A.mT, self.S.mT] if self.learn_world else [self.A.mT]
@@ -191,10 +225,10 @@ class LinearForwardModel(nn.Module):
 
     def _set_weights(self, W: torch.Tensor) -> None:
         m, n = self.n_motors, self.n_sensors
-        self.A.copy_(W[:m].mT)
+        self.A.copy_(W[..., :m, :].mT)
         if self.learn_world:
-            self.S.copy_(W[m:m + n].mT)
-        self.b.copy_(W[-1])
+            self.S.copy_(W[..., m:m + n, :].mT)
+        self.b.copy_(W[..., -1, :])
 
     def _check(self, **tensors: torch.Tensor) -> None:
         s = tensors["s"]

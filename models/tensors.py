@@ -38,25 +38,35 @@ def scalar(x, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
 
 
 def draw_normal(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device,
-          generator: torch.Generator | None) -> torch.Tensor:
-    """Standard normals of ``shape`` on the generator's device, moved to ``device``."""
+          generator) -> torch.Tensor:
+    """Standard normals of ``shape`` on the generator's device, moved to ``device``.
+
+    ``generator`` may also be a list of P generators, one per member of a population (:mod:`train.population`):
+    then ``shape[0]`` must be P and member k's normals of shape ``shape[1:]`` come from generator k, drawn
+    exactly as a single run with that generator draws them (so member k of a population sees its single
+    run's noise)."""
+    if isinstance(generator, (list, tuple)):
+        if shape[0] != len(generator):
+            raise ValueError(f"a draw for {len(generator)} members needs shape (P = {len(generator)}, ...), got "
+                             f"{tuple(shape)}")
+        return torch.stack([draw_normal(tuple(shape[1:]), dtype, device, g) for g in generator])
     if generator is None:
         return torch.randn(*shape, dtype=dtype, device=device)
     return torch.randn(*shape, dtype=dtype, device=generator.device, generator=generator).to(device)
 
 
-def gaussian(shape: tuple[int, ...], factor: torch.Tensor,
-              generator: torch.Generator | None) -> torch.Tensor:
+def gaussian(shape: tuple[int, ...], factor: torch.Tensor, generator) -> torch.Tensor:
     """Draws of N(0, L Lᵀ) of shape (*shape, n) for a Cholesky factor L = ``factor`` (n, n).
 
     The standard normals are drawn on the generator's device in ``factor``'s dtype, then moved to
     ``factor``'s device, so a CPU generator drives a module on any device and the draws are the same there.
     For a batch (``shape == (B,)``) the result is stored *batch-last* (a (B, n) view of an (n, B) tensor; see
     :func:`affine`); the normals are drawn in the same (B, n) order as for any other shape, so a seed gives the
-    same noise whatever the layout.
+    same noise whatever the layout. With a list of member generators (:func:`draw_normal`) ``factor`` may
+    be one factor per member, (P, n, n).
     """
     z = draw_normal((*shape, factor.shape[-1]), factor.dtype, factor.device, generator)
-    if len(shape) == 1:
+    if len(shape) == 1 and factor.ndim == 2:
         return (factor @ z.mT).mT
     return z @ factor.mT
 

@@ -101,8 +101,10 @@ class LinearWorld(nn.Module):
     # -- simulation -------------------------------------------------------------------------------------
 
     def sample_noise(self) -> torch.Tensor:
-        """One draw ξ ~ N(0, D1) per copy, shape (B, n)."""
-        return gaussian((self.batch,), self.D1_cholesky, self.generator)
+        """One draw ξ ~ N(0, D1) per copy, shape (B, n); (P, B, n) for a population's stacked world."""
+        members = getattr(self, "members", None)
+        shape = (self.batch,) if members is None else (members, self.batch)
+        return gaussian(shape, self.D1_cholesky, self.generator)
 
     def reset(self, s: torch.Tensor | None = None) -> torch.Tensor:
         """Start every copy afresh and return the state, shape (B, n).
@@ -250,6 +252,10 @@ class ChainWorld(LinearWorld):
         super().__init__(k * eye + q * shift, (1 - k) * eye, sigma**2 * eye, batch=batch, generator=generator,
                          check=check)
         self.inertia, self.coupling, self.noise_std = k, q, sigma
+
+    member_attributes = ("inertia", "coupling", "noise_std")
+    """Plain attributes that may differ between the members of a population (they only describe the
+    matrices); a stacked world holds the tuple of the members' values."""
 
     def extra_repr(self) -> str:
         return (f"{super().extra_repr()}, inertia={self.inertia}, coupling={self.coupling}, "

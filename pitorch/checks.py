@@ -8,6 +8,9 @@ that name the argument and the value, and cheap finiteness tests for the hot pat
 * numbers and hyperparameters: :func:`check_int`, :func:`check_number`, :func:`check_lr` and
   :func:`check_hyperparameter` (torch.optim's wording, "Invalid learning rate: -1.0"), used by every
   constructor of ``pitorch``, ``models`` and ``train``, once, at the boundary;
+* populations (many independent learners stacked along a leading member dimension, ``train.population``):
+  :func:`check_member_values` (one hyperparameter value per member) and :func:`per_member` (such a vector
+  shaped to broadcast over a stacked parameter);
 * :func:`cached_eye`: identity matrices from a cache, for code that runs every loop step.
 """
 
@@ -18,7 +21,8 @@ import math
 import torch
 
 __all__ = ["UnstableDynamicsError", "as_matrix", "all_finite", "cached_eye", "check_finite", "check_spd", "check_psd",
-           "common_dtype", "spectral_radius", "check_int", "check_number", "check_lr", "check_hyperparameter"]
+           "common_dtype", "spectral_radius", "check_int", "check_number", "check_lr", "check_hyperparameter",
+           "check_member_values", "per_member"]
 
 
 def check_int(value, name: str, minimum: int = 1) -> int:
@@ -49,6 +53,25 @@ def check_lr(lr) -> float:
     if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not 0.0 <= lr < float("inf"):
         raise ValueError(f"Invalid learning rate: {lr}")
     return lr
+
+
+def check_member_values(x, name: str, low: float = 0.0) -> torch.Tensor:
+    """A 1-D floating tensor of one finite value ≥ ``low`` per population member (e.g. each member's learning
+    rate), in torch.optim's wording ("Invalid learning rate: …")."""
+    if not isinstance(x, torch.Tensor) or x.ndim != 1 or x.numel() == 0 or not x.is_floating_point():
+        raise ValueError(f"Invalid {name}: expected a number, or a 1-D floating tensor with one value per member, "
+                         f"got {x!r}")
+    if not bool(torch.isfinite(x).all()) or bool((x < low).any()):
+        raise ValueError(f"Invalid {name}: every member's value must be finite and >= {low}, got {x.tolist()}")
+    return x
+
+
+def per_member(x, like: torch.Tensor):
+    """``x`` unchanged if it is a number; a per-member vector (P,) viewed as (P, 1, …, 1) to broadcast over a
+    stacked tensor ``like`` of shape (P, …), in ``like``'s dtype and device."""
+    if not isinstance(x, torch.Tensor):
+        return x
+    return x.to(dtype=like.dtype, device=like.device).reshape(-1, *([1] * (like.ndim - 1)))
 
 
 def check_hyperparameter(x, name: str, low: float = -math.inf, *, allow_inf: bool = False,

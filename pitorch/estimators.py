@@ -89,11 +89,12 @@ def _gaussian_mi_from_cov(cxx: torch.Tensor, cyy: torch.Tensor, cxy: torch.Tenso
     Lx, ix = torch.linalg.cholesky_ex(cxx)
     Ly, iy = torch.linalg.cholesky_ex(cyy)
     ok = (ix == 0) & (iy == 0)
-    Lx = torch.where(ok, Lx, torch.eye(cxx.shape[-1], dtype=cxx.dtype, device=cxx.device))
-    Ly = torch.where(ok, Ly, torch.eye(cyy.shape[-1], dtype=cyy.dtype, device=cyy.device))
+    okm = ok[..., None, None]   # per matrix of a batch
+    Lx = torch.where(okm, Lx, torch.eye(cxx.shape[-1], dtype=cxx.dtype, device=cxx.device))
+    Ly = torch.where(okm, Ly, torch.eye(cyy.shape[-1], dtype=cyy.dtype, device=cyy.device))
     W = torch.linalg.solve_triangular(Lx, cxy, upper=False)
     W = torch.linalg.solve_triangular(Ly, W.mT, upper=False).mT
-    W = torch.where(ok & torch.isfinite(W).all(), W, torch.zeros_like(W))
+    W = torch.where((ok & torch.isfinite(W).all(-1).all(-1))[..., None, None], W, torch.zeros_like(W))
     M = torch.eye(W.shape[-2], dtype=W.dtype, device=W.device) - W @ W.mT
     L, info = torch.linalg.cholesky_ex(0.5 * (M + M.mT))
     mi = -torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
@@ -279,7 +280,7 @@ class OnlineGaussianPI(nn.Module):
     """
 
     def __init__(self, n: int, tau: int = 1, decay: float = 0.99, dtype: torch.dtype = torch.float64,
-                 device=None):
+                 device=None, *, members: int | None = None):
         super().__init__()
         n = _check_int(n, "n")
         tau = _check_int(tau, "tau")
@@ -288,13 +289,15 @@ class OnlineGaussianPI(nn.Module):
         if not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating dtype (float32 or float64), got {dtype}")
         self.n, self.tau, self.decay = n, tau, float(decay)
+        self.members = None if members is None else _check_int(members, "members")
+        lead = () if members is None else (self.members,)
         self.steps = 0  # update() calls so far (a Python int: reading it never synchronises)
         self.batch_size: int | None = None
-        self.register_buffer("history", torch.zeros(tau, 0, n, dtype=dtype, device=device))
-        self.register_buffer("history_mean", torch.zeros(tau, n, dtype=dtype, device=device))
-        self.register_buffer("history_cov", torch.zeros(tau, n, n, dtype=dtype, device=device))
-        self.register_buffer("mean", torch.zeros(2 * n, dtype=dtype, device=device))
-        self.register_buffer("cov", torch.zeros(2 * n, 2 * n, dtype=dtype, device=device))
+        self.register_buffer("history", torch.zeros(tau, *lead, 0, n, dtype=dtype, device=device))
+        self.register_buffer("history_mean", torch.zeros(tau, *lead, n, dtype=dtype, device=device))
+        self.register_buffer("history_cov", torch.zeros(tau, *lead, n, n, dtype=dtype, device=device))
+        self.register_buffer("mean", torch.zeros(*lead, 2 * n, dtype=dtype, device=device))
+        self.register_buffer("cov", torch.zeros(*lead, 2 * n, 2 * n, dtype=dtype, device=device))
 
     def extra_repr(self) -> str:
         return f"n={self.n}, tau={self.tau}, decay={self.decay}"
@@ -320,7 +323,10 @@ class OnlineGaussianPI(nn.Module):
 
     @torch.no_grad()
     def update(self, s: torch.Tensor) -> None:
-        """Feed the sensor batch s_t of shape (B, n); B must stay the same between calls (or :meth:`reset`)."""
+        """Feed the sensor batch s_t of shape (B, n); B must stay the same between calls (or :meth:`reset`).
+        With ``members=P`` the batch is (P, B, n) and each member's moments come from its own B rows."""
+        if self.members is not None:
+            return self._update_members(s)
         if not isinstance(s, torch.Tensor) or not s.is_floating_point():
             raise ValueError(f"s must be a floating tensor of shape (B, {self.n}), got "
                              f"{getattr(s, 'dtype', type(s).__name__)}")
@@ -353,6 +359,38 @@ class OnlineGaussianPI(nn.Module):
         self.history_cov[slot] = yy
         self.steps += 1
 
+    def _update_members(self, s: torch.Tensor) -> None:
+        """:meth:`update` of P independent estimators at once (a population, ``members=P``)."""
+        P, n = self.members, self.n
+        if not isinstance(s, torch.Tensor) or s.ndim != 3 or s.shape[0] != P or s.shape[2] != n or s.shape[1] == 0:
+            got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
+            raise ValueError(f"s must have shape (P = {P}, B, {n}) with B >= 1, got {got}")
+        B = s.shape[1]
+        if self.batch_size is None:
+            self.batch_size = B
+            self.history = self.history.new_zeros(self.tau, P, B, n)
+        elif B != self.batch_size:
+            raise ValueError(f"s must keep the batch size of the earlier updates, B = {self.batch_size}, got "
+                             f"shape {tuple(s.shape)} (call reset() to start over)")
+        s = s.detach().to(dtype=self.mean.dtype, device=self.mean.device)
+        slot = self.steps % self.tau
+        ybar = s.mean(-2)                                   # (P, n)
+        yc = s - ybar.unsqueeze(-2)                         # (P, B, n)
+        yy = (yc.mT @ yc).div_(B)
+        if self.steps >= self.tau:
+            u = self.steps - self.tau + 1
+            alpha = 1.0 / u if self.decay == 1.0 else (1.0 - self.decay) / (1.0 - self.decay ** u)
+            xy = (self.history[slot].mT @ yc).div_(B)
+            batch_cov = torch.cat([torch.cat([self.history_cov[slot], xy], -1), torch.cat([xy.mT, yy], -1)], -2)
+            delta = torch.cat([self.history_mean[slot], ybar], -1).sub_(self.mean)
+            outer = delta.unsqueeze(-1) * delta.unsqueeze(-2)
+            self.cov.mul_(1.0 - alpha).add_(outer, alpha=(1.0 - alpha) * alpha).add_(batch_cov, alpha=alpha)
+            self.mean.add_(delta, alpha=alpha)
+        self.history[slot] = yc
+        self.history_mean[slot] = ybar
+        self.history_cov[slot] = yy
+        self.steps += 1
+
     @torch.no_grad()
     def value(self) -> torch.Tensor:
         """Current estimate in nats, a 0-dim tensor of the module's dtype and device (no host synchronisation).
@@ -361,12 +399,12 @@ class OnlineGaussianPI(nn.Module):
         singular (a constant sensor); +inf for an exact linear relation between s_{t−τ} and s_t. Never NaN
         for finite inputs.
         """
-        zero = self.mean.new_zeros(())
+        zero = self.mean.new_zeros(self.mean.shape[:-1])   # () or, with members=P, (P,)
         if not self.ready:
             return zero
         n = self.n
         C = self.cov
-        mi, ok = _gaussian_mi_from_cov(C[:n, :n], C[n:, n:], C[:n, n:])
+        mi, ok = _gaussian_mi_from_cov(C[..., :n, :n], C[..., n:, n:], C[..., :n, n:])
         return torch.where(ok, mi, zero)
 
     def _new_history(self, B: int) -> torch.Tensor:
@@ -374,7 +412,8 @@ class OnlineGaussianPI(nn.Module):
         return self.history.new_zeros(self.tau, self.n, B).transpose(1, 2)
 
     def get_extra_state(self):
-        return {"steps": self.steps, "batch_size": self.batch_size, "n": self.n, "tau": self.tau}
+        return {"steps": self.steps, "batch_size": self.batch_size, "n": self.n, "tau": self.tau,
+                "members": self.members}
 
     def set_extra_state(self, state) -> None:
         if state["n"] != self.n or state["tau"] != self.tau:
@@ -385,7 +424,9 @@ class OnlineGaussianPI(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # the history buffer's B is data-dependent: take the saved shape before the default copy
         key = prefix + "history"
-        if key in state_dict and state_dict[key].shape != self.history.shape:
+        if key in state_dict and state_dict[key].shape != self.history.shape and self.members is not None:
+            self.history = self.history.new_zeros(state_dict[key].shape)
+        elif key in state_dict and state_dict[key].shape != self.history.shape:
             shape = state_dict[key].shape
             self.history = self._new_history(shape[1]) if len(shape) == 3 and shape[0] == self.tau \
                 and shape[2] == self.n else self.history.new_zeros(shape)

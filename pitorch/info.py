@@ -22,7 +22,16 @@ from __future__ import annotations
 
 import torch
 
-from .checks import as_matrix, cached_eye, check_finite, check_int, check_spd, spectral_radius
+from .checks import (
+    as_matrix,
+    cached_eye,
+    check_finite,
+    check_int,
+    check_member_values,
+    check_spd,
+    per_member,
+    spectral_radius,
+)
 from .lyapunov import KRONECKER_MAX_N, lyapunov
 
 
@@ -221,19 +230,27 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
     τ = 1 only (for τ > 1 use autograd through :func:`pi_objective`).
 
     Args:
-        R, D, damping, method, check: as in :func:`pi_objective` (τ = 1).
+        R, D, damping, method, check: as in :func:`pi_objective` (τ = 1); for a population's stacked loops
+            R, D of shape (P, n, n), ``damping`` may be a tensor (P,) of one value per member.
         value: also compute K. With ``value=False`` K is returned as None, which saves the eigenvalue
             decomposition of the PI for a caller that only steps (the training loop's controller update).
 
     Returns:
         (K, dK_dR): shapes (...) and (..., n, n); neither carries an autograd graph.
     """
-    if isinstance(damping, bool) or not isinstance(damping, (int, float)) or not 0 <= damping < float("inf"):
+    members = isinstance(damping, torch.Tensor)
+    if members:   # one damping per member of a population, R and D of shape (P, n, n)
+        check_member_values(damping, "damping")
+        if not (isinstance(R, torch.Tensor) and R.ndim == 3 and R.shape[0] == damping.shape[0]):
+            raise ValueError(f"damping: one value per member needs R of shape (P = {damping.shape[0]}, n, n), got "
+                             f"{tuple(R.shape) if isinstance(R, torch.Tensor) else type(R).__name__}")
+    elif isinstance(damping, bool) or not isinstance(damping, (int, float)) or not 0 <= damping < float("inf"):
         raise ValueError(f"damping must be a finite number >= 0, got {damping!r}")
     if not isinstance(value, bool):
         raise ValueError(f"value must be True or False, got {value!r}")
-    if method == "auto" and isinstance(R, torch.Tensor) and isinstance(D, torch.Tensor) and R.ndim == 2 \
-            and D.ndim == 2 and R.shape[-1] <= KRONECKER_MAX_N and R.shape == D.shape and R.dtype == D.dtype \
+    if not members and method == "auto" and isinstance(R, torch.Tensor) and isinstance(D, torch.Tensor) \
+            and R.ndim == 2 and D.ndim == 2 and R.shape[-1] <= KRONECKER_MAX_N and R.shape == D.shape \
+            and R.dtype == D.dtype \
             and R.dtype in (torch.float32, torch.float64) and R.device == D.device and R.shape[-1] >= 1:
         if check:
             as_matrix(R, "R")
@@ -250,12 +267,14 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
         R = as_matrix(R, "R").to(Sigma.dtype).expand_as(Sigma)
         n = Sigma.shape[-1]
         eye = torch.eye(n, dtype=Sigma.dtype, device=Sigma.device)
-        G = 0.5 * torch.linalg.solve(Sigma, eye.expand_as(Sigma)) - damping * eye
+        lam = per_member(damping, Sigma) if members else damping
+        G = 0.5 * torch.linalg.solve(Sigma, eye.expand_as(Sigma)) - lam * eye
         G = 0.5 * (G + G.mT)
         # ½Σ⁻¹ − λ1 need not be positive definite: the solver itself does not need it (check=False)
         Lam = lyapunov(R.mT, G, method=method, check=False)
         grad = 2.0 * Lam @ R @ Sigma
-        K = pi - damping * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1) if damping else pi
+        K = pi - damping.to(pi) * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1) if members else \
+            (pi - damping * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1) if damping else pi)
     return (K if value else None), grad
 
 

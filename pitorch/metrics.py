@@ -30,7 +30,7 @@ class SingularMetricError(ValueError):
     """The metric is degenerate at this point (e.g. the response V of a Pullback metric is singular)."""
 
 
-def resolve(x, name: str) -> torch.Tensor:
+def resolve(x, name: str, members: bool = False) -> torch.Tensor:
     """A matrix given as a tensor or as a zero-argument callable (e.g. ``lambda: model.V``, read at every step),
     checked (floating, 2-D, finite) and detached; ValueError naming ``name`` otherwise."""
     value = x() if callable(x) else x
@@ -39,8 +39,9 @@ def resolve(x, name: str) -> torch.Tensor:
                          f"{type(value).__name__}")
     if not value.is_floating_point():
         raise ValueError(f"{name} must have a floating dtype, got {value.dtype}")
-    if value.ndim != 2:
-        raise ValueError(f"{name} must be a matrix, got shape {tuple(value.shape)}")
+    if value.ndim != 2 + members:
+        what = "a matrix" if not members else "a stack of matrices, one per member"
+        raise ValueError(f"{name} must be {what}, got shape {tuple(value.shape)}")
     check_finite(value, name)
     return value.detach()
 
@@ -56,7 +57,7 @@ def _as_columns(grad: torch.Tensor) -> tuple[torch.Tensor, bool]:
 class Metric:
     """A metric on parameter space; :meth:`gradient` maps ∇f (Euclidean) to grad_g f."""
 
-    def gradient(self, egrad: torch.Tensor, param: torch.Tensor) -> torch.Tensor:
+    def gradient(self, egrad: torch.Tensor, param: torch.Tensor, members: bool = False) -> torch.Tensor:
         raise NotImplementedError
 
     def __repr__(self) -> str:
@@ -66,7 +67,7 @@ class Metric:
 class Euclidean(Metric):
     """⟨X, Y⟩ = Tr XᵀY: the gradient is the Euclidean one (the paper's naive rule, Eq. 36, 38)."""
 
-    def gradient(self, egrad, param):
+    def gradient(self, egrad, param, members=False):
         return egrad
 
 
@@ -93,7 +94,9 @@ class TwoSided(Metric):
     def right(self, param):
         return self._factor(self.G, param, "G")
 
-    def gradient(self, egrad, param):
+    def gradient(self, egrad, param, members=False):
+        if members:
+            return self._member_gradient(egrad, param)
         X, vector = _as_columns(egrad)
         H, G = self.left(param), self.right(param)
         if H is not None:
@@ -109,6 +112,14 @@ class TwoSided(Metric):
                                  f"{tuple(param.shape)}, got {tuple(G.shape)}")
             X = torch.linalg.solve(G.to(X.dtype), X.mT).mT  # X G⁻¹ with G symmetric
         return X.squeeze(-1) if vector else X
+
+
+    def _member_gradient(self, egrad, param):
+        """The gradient of each member of a stacked parameter (P, m, n) or (P, m) (vectors as columns)."""
+        if self.H is not None or self.G is not None:
+            raise ValueError(f"{type(self).__name__} with explicit factors H, G has no per-member form; use "
+                             f"Pullback for a population")
+        return egrad
 
 
 class Pullback(TwoSided):
@@ -157,6 +168,30 @@ class Pullback(TwoSided):
                                       f"rcond = {self.rcond:g} times the largest); set regularization > 0 to use "
                                       f"(V^T V + delta 1)^-1")
         return H
+
+    def _member_gradient(self, egrad, param):
+        """(V_kᵀV_k)⁻¹ ∇_k for each member k of a stacked parameter (P, m, n) or (P, m), V of shape (P, n, m)."""
+        V = resolve(self.response, "response V", members=True)
+        P, m = param.shape[0], param.shape[1]
+        if V.shape[0] != P or V.shape[2] != m:
+            raise ValueError(f"response V of shape {tuple(V.shape)} does not fit a stacked parameter of shape "
+                             f"{tuple(param.shape)}: V must have shape (P = {P}, n, m = {m})")
+        H = V.mT @ V
+        if self.regularization:
+            H = H + self.regularization * torch.eye(m, dtype=H.dtype, device=H.device)
+        else:
+            L, info = torch.linalg.cholesky_ex(H)
+            pivots = torch.diagonal(L, dim1=-2, dim2=-1)
+            bad = (info != 0) | (pivots.amin(-1) <= self.rcond * pivots.amax(-1))
+            if bool(bad.any()):
+                k = int(bad.nonzero()[0, 0])
+                raise SingularMetricError(f"response V of member {k} is singular (V^T V has no Cholesky factor "
+                                          f"with pivots above rcond = {self.rcond:g} times the largest); set "
+                                          f"regularization > 0")
+        vector = egrad.ndim == 2
+        X = egrad.unsqueeze(-1) if vector else egrad
+        X = torch.linalg.solve(H.to(X.dtype), X)
+        return X.squeeze(-1) if vector else X
 
     def __repr__(self):
         return f"Pullback(regularization={self.regularization:g})"

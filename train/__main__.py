@@ -7,6 +7,8 @@ Examples::
     python -m train --experiment resonance --set omega=0.8 --steps 3000
     python -m train --config my.toml --seed 3
     python -m train --resume runs/sweep__1__1765650000 --steps 4000
+    python -m train --experiment sweep --seeds 1:16               # 16 learners as one batched program
+    python -m train --experiment stationary --grid lr=0.01,0.02 --grid damping=0.05,0.1 --seeds 1:4
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pathlib import Path
 from .config import ConfigError, apply_overrides, describe, from_dict, load_toml, parse_set
 from .experiments import EXPERIMENTS
 from .loop import STOP, WorldDivergedError
-from .runner import make_run_dir, resolve_device, run_experiment
+from .runner import make_run_dir, resolve_device, run_experiment, run_population
 
 DEFAULT = "sweep"
 
@@ -52,6 +54,16 @@ def _parser() -> argparse.ArgumentParser:
                    help="torch CPU threads (default 1: the loop's small matrices are fastest single-threaded; "
                         "see python -m benchmarks)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--population", type=int, default=None, metavar="P",
+                   help="run P independent learners (seeds SEED .. SEED+P-1) as one batched program; each member "
+                        "logs to its own sub-directory and summary.json aggregates the claims over them")
+    p.add_argument("--seeds", default=None, metavar="SEEDS",
+                   help="one member per seed: 1:16 (both ends included) or 1,4,9")
+    p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2",
+                   help="one member per value (repeatable; grids and seeds combine into their product). Members "
+                        "that differ only in per-member fields (seed, learning rates, damping, initial values, "
+                        "world parameters: MEMBER_FIELDS of the config) run as one batched program; other "
+                        "fields split the population into batches run one after another")
     return p
 
 
@@ -89,6 +101,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     cli = {k: v for k, v in (("steps", args.steps), ("seed", args.seed), ("batch", args.batch),
                              ("device", args.device)) if v is not None}
+    members = None
     try:
         if args.resume:
             run_dir = Path(args.resume)
@@ -106,6 +119,15 @@ def main(argv=None) -> int:
                 cfg = apply_overrides(cfg, {"steps": cli["steps"], **keep})
             if args.set or args.config:
                 return _fail("--resume continues a run with its own config: --set and --config cannot be used with it")
+            if args.population is not None or args.seeds or args.grid:
+                return _fail("--resume continues a population with its own members: --population, --seeds and "
+                             "--grid cannot be used with it")
+            if (run_dir / "population.json").exists():
+                from .population import Member
+
+                pop = json.loads((run_dir / "population.json").read_text())
+                members = [Member(m["name"], m["overrides"], apply_overrides(cfg, m["overrides"]))
+                           for m in pop["members"]]
         else:
             name = args.experiment or DEFAULT
             if name not in EXPERIMENTS:
@@ -121,13 +143,28 @@ def main(argv=None) -> int:
             if exp.preflight is not None:
                 exp.preflight(cfg)
             resolve_device(cfg.device)
-            run_dir = make_run_dir(args.logdir, name, cfg.seed)
+            if args.population is not None or args.seeds or args.grid:
+                from .population import make_members, parse_grid, parse_seeds
+
+                if exp.build is None or exp.requires:
+                    return _fail(f"--population, --seeds and --grid need an experiment with a batched training loop; "
+                                 f"{name!r} is not one yet (the MuJoCo bodies and the computed landscape run one "
+                                 f"by one)")
+                members = make_members(cfg, population=args.population,
+                                       seeds=parse_seeds(args.seeds) if args.seeds else None,
+                                       grid=parse_grid(args.grid))
+                run_dir = make_run_dir(args.logdir, name, f"pop{len(members)}")
+            else:
+                run_dir = make_run_dir(args.logdir, name, cfg.seed)
     except ConfigError as exc:
         return _fail(str(exc))
     print(f"{exp.name}: logging to {run_dir}\n  watch it with: tensorboard --logdir {run_dir.parent}")
     old = {s: signal.signal(s, _handle_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        summary = run_experiment(exp, cfg, run_dir, resume=bool(args.resume), progress=not args.no_progress)
+        if members is not None:
+            summary = run_population(exp, members, run_dir, resume=bool(args.resume), progress=not args.no_progress)
+        else:
+            summary = run_experiment(exp, cfg, run_dir, resume=bool(args.resume), progress=not args.no_progress)
     except WorldDivergedError as exc:
         print(f"python -m train: stopped: {exc}", file=sys.stderr)
         return 1

@@ -9,7 +9,8 @@ import torch
 
 import pitorch
 
-__all__ = ["SPECTRUM_STEPS", "PHASE_STEPS", "Ring", "effective_gain", "diagnostics", "dominant_frequency"]
+__all__ = ["SPECTRUM_STEPS", "PHASE_STEPS", "Ring", "effective_gain", "diagnostics", "member_diagnostics",
+           "dominant_frequency"]
 
 SPECTRUM_STEPS = 256
 """Steps of sensor history behind ``sensors/dominant_frequency``."""
@@ -76,7 +77,7 @@ def effective_gain(controller, s: torch.Tensor | None) -> torch.Tensor:
     if s is not None and hasattr(controller, "gain"):
         return controller.gain(s.to(C.dtype)).detach()
     if s is not None and hasattr(controller, "derivative"):
-        C = controller.derivative(s).mean(0).unsqueeze(-1) * C
+        C = controller.derivative(s).mean(-2).unsqueeze(-1) * C   # the mean over the batch (of each member)
     return C
 
 
@@ -105,4 +106,48 @@ def diagnostics(world, controller, model, s: torch.Tensor | None = None) -> dict
     if hasattr(controller, "phi") and hasattr(controller, "c"):
         out["controller/angle"] = controller.phi.item()
         out["controller/c"] = controller.c.item()
+    return out
+
+
+def _pi_members(R: torch.Tensor, D: torch.Tensor) -> torch.Tensor:
+    """The PI (Eq. 18) of each member's loop, (P,); NaN where it does not exist (spectral radius ≥ 1)."""
+    out = torch.full(R.shape[:1], float("nan"), dtype=R.dtype, device=R.device)
+    ok = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(D).flatten(1).all(1)
+    ok &= pitorch.spectral_radius(torch.nan_to_num(R)) < 1
+    idx = ok.nonzero().flatten()
+    if idx.numel():
+        try:
+            out[idx] = pitorch.predictive_information(R[idx], D[idx], check=False)
+        except (pitorch.UnstableDynamicsError, ValueError):   # near the boundary: member by member
+            for k in idx.tolist():
+                out[k] = _pi_or_nan(R[k], D[k])
+    return out
+
+
+@torch.no_grad()
+def member_diagnostics(world, controller, model, s: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """:func:`diagnostics` for a population's stacked world, controller and model: each contract scalar as a
+    tensor (P,) of the members' values, NaN where a member's value does not exist."""
+    C = effective_gain(controller, s)
+    out: dict[str, torch.Tensor] = {}
+    out["info/pi_model"] = _pi_members(model.closed_loop(C), model.D)
+    true_R = None
+    if all(hasattr(world, k) for k in ("T", "V", "D1")):
+        true_R = world.closed_loop(C)
+        out["info/pi_true"] = _pi_members(true_R, world.noise_covariance(getattr(controller, "D2", None)))
+        out["model/response_error"] = torch.linalg.matrix_norm(model.V - world.V)
+        out["model/world_error"] = torch.linalg.matrix_norm(model.T - world.T)
+    R = true_R if true_R is not None else model.closed_loop(C)
+    finite = torch.isfinite(R).flatten(1).all(1)
+    R = torch.nan_to_num(R)
+    nan = torch.tensor(float("nan"), dtype=R.dtype, device=R.device)
+    out["controller/spectral_radius"] = torch.where(finite, pitorch.spectral_radius(R), nan)
+    out["controller/normality"] = torch.where(finite, torch.linalg.matrix_norm(R @ R.mT - R.mT @ R), nan)
+    if R.shape[-1] >= 2:
+        lam = torch.linalg.eigvals(R)
+        top = lam.gather(-1, lam.abs().argmax(-1, keepdim=True)).squeeze(-1)
+        out["controller/phi"] = torch.where(finite, torch.atan2(top.imag, top.real).abs().to(R.dtype), nan)
+    if hasattr(controller, "phi") and hasattr(controller, "c"):
+        out["controller/angle"] = controller.phi.detach()
+        out["controller/c"] = controller.c.detach()
     return out

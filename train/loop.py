@@ -220,6 +220,17 @@ class Loop:
         if self.global_step % self.cfg.histogram_every == 0:
             logger.histogram("controller/C", su.controller.C.detach().cpu(), self.global_step)
 
+    def _account(self, xi: torch.Tensor) -> None:
+        """Add the step's mean squared prediction error to the sums behind ``model/prediction_error``."""
+        if xi.shape[0]:
+            self.err_sum += (xi * xi).sum(-1).mean()
+            self.err_count += 1
+
+    def _push(self, s: torch.Tensor) -> None:
+        """Keep the new states for the phase portrait (world 0) and the spectrum (up to 8 worlds)."""
+        self._phase.push(s[0].detach())
+        self._recent.push(s[:self._recent.buf.shape[1]].detach())
+
     def run(self, total_steps: int, logger: RunLogger) -> str:
         """Run until ``total_steps``; returns "done" or "interrupted" (after a checkpoint)."""
         from tqdm.auto import tqdm
@@ -245,14 +256,15 @@ class Loop:
                     s_next = su.world.step(a)
                 lo, hi = torch.aminmax(s_next.mT if s_next.mT.is_contiguous() else s_next)   # NaN: fails below
                 if not bool((lo >= -cfg.max_abs_sensor) & (hi <= cfg.max_abs_sensor)):
-                    bad = (~(s_next.abs() <= cfg.max_abs_sensor)).nonzero()[0].tolist()
+                    bad = tuple((~(s_next.abs() <= cfg.max_abs_sensor)).nonzero()[0].tolist()[:-1])
                     su.world.state = s          # the last good state
                     self.save()
-                    what = "a non-finite" if not bool(torch.isfinite(s_next[bad[0]]).all()) else \
+                    what = "a non-finite" if not bool(torch.isfinite(s_next[bad]).all()) else \
                         f"a diverging (|s| > max_abs_sensor = {cfg.max_abs_sensor:g})"
+                    where = f"s[{bad[0]}]" if len(bad) == 1 else f"member {bad[0]}'s s[{bad[1]}]"
                     raise WorldDivergedError(
                         f"the world returned {what} sensor value at step {self.global_step + 1}: "
-                        f"s[{bad[0]}] = {s_next[bad[0]].tolist()} (the last good state is checkpointed in "
+                        f"{where} = {s_next[bad].tolist()} (the last good state is checkpointed in "
                         f"{checkpoint_path(self.run_dir)})")
                 done = getattr(su.world, "done", None)
                 if done is not None and done.any():   # reset copies: no transition to learn from
@@ -260,17 +272,14 @@ class Loop:
                     xi = su.model.learn(s[keep], a[keep], s_next[keep]) if bool(keep.any()) else s_next[:0]
                 else:
                     xi = su.model.learn(s, a, s_next)
-                if xi.shape[0]:
-                    self.err_sum += (xi * xi).sum(-1).mean()
-                    self.err_count += 1
+                self._account(xi)
                 self.pi_estimate.update(s_next)
                 if self.global_step >= cfg.warmup and (self.global_step - cfg.warmup) % cfg.update_every == 0:
                     for k, v in su.rule.step(s, a, s_next).items():
                         self.guards[k] = self.guards.get(k, 0) + v
                 s = s_next
                 self.global_step += 1
-                self._phase.push(s[0].detach())
-                self._recent.push(s[:self._recent.buf.shape[1]].detach())
+                self._push(s)
                 if self.global_step % cfg.log_every == 0 or self.global_step == total_steps:
                     self._log(logger)
                     bar.update(self.global_step - bar.n)

@@ -186,9 +186,14 @@ def linearized_loop(controller, model, s: torch.Tensor) -> torch.Tensor:
 
     The tanh loop's linear response at each state (the nonlinear counterpart of Eq. 10), differentiable in
     the controller's C and h."""
-    z = s @ controller.C.mT + controller.h
+    C, h, A, S = controller.C, controller.h, model.A, model.S
+    if C.ndim == 3:   # a population's stacked members: s (P, N, n) gives R (P, N, n, n)
+        h, C, A, S = h.unsqueeze(-2), C.unsqueeze(-3), A.unsqueeze(-3), S.unsqueeze(-3)
+        z = s @ controller.C.mT + h
+    else:
+        z = s @ C.mT + h
     gp = 1 - torch.tanh(z) ** 2
-    return model.S + (model.A * gp.unsqueeze(-2)) @ controller.C
+    return S + (A * gp.unsqueeze(-2)) @ C
 
 
 class LinearizedPIRule(_OptimizerRule):
@@ -213,12 +218,14 @@ class LinearizedPIRule(_OptimizerRule):
 
     def step(self, s, a, s_next) -> dict[str, int]:
         self.recent = (self.recent + [s.detach()])[-self.window:]
-        states = torch.cat(self.recent, 0)
+        states = torch.cat(self.recent, -2)
         C, h = self.controller.C, self.controller.h
         before = C.detach().clone(), h.detach().clone()
         self.optimizer.zero_grad()
         R = linearized_loop(self.controller, self.model, states)
-        (-pitorch.time_local_pi(R, self.model.D, self.tau).mean()).backward()
+        D = self.model.D if self.model.D.ndim == 2 else self.model.D.unsqueeze(-3)
+        # the mean over states of each member (and the sum over the members of a population: independent grads)
+        (-pitorch.time_local_pi(R, D, self.tau).mean(-1).sum()).backward()
         self.optimizer.step()
         with torch.no_grad():
             C.copy_(before[0] + (C - before[0]).clamp(-self.clip_C, self.clip_C))

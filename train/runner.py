@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -14,11 +15,12 @@ from .experiments import EXPERIMENTS, Experiment
 from .loop import Loop
 from .tensorboard import RunLogger
 
-__all__ = ["make_run_dir", "run_experiment", "resolve_device"]
+__all__ = ["make_run_dir", "run_experiment", "run_population", "resolve_device"]
 
 
-def make_run_dir(logdir: str | Path, experiment: str, seed: int) -> Path:
-    """``{logdir}/{experiment}__{seed}__{timestamp}`` (CleanRL's naming), made unique with a suffix."""
+def make_run_dir(logdir: str | Path, experiment: str, seed) -> Path:
+    """``{logdir}/{experiment}__{seed}__{timestamp}`` (CleanRL's naming), made unique with a suffix; a population
+    passes ``pop{P}`` for the seed."""
     base = Path(logdir) / f"{experiment}__{seed}__{int(time.time())}"
     path, k = base, 1
     while path.exists():
@@ -122,5 +124,172 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
         print(f"\n{exp.name}: the paper's claims beside the measured values")
         for c in claims:
             print(c.line())
+    save_text_atomic(json.dumps(summary, indent=2, default=str), run_dir / "summary.json")
+    return summary
+
+
+FIGURE_MEMBERS = 8
+"""A population draws the end-of-run figures (landscape, phase portrait) of its first this many members only:
+each figure costs a fraction of a second, a study of hundreds of members would spend minutes drawing."""
+
+
+def _aggregate(values: list[float]) -> dict:
+    x = [v for v in values if isinstance(v, (int, float)) and math.isfinite(v)]
+    if not x:
+        return {"n": 0}
+    mean = sum(x) / len(x)
+    std = math.sqrt(sum((v - mean) ** 2 for v in x) / (len(x) - 1)) if len(x) > 1 else 0.0
+    return {"n": len(x), "mean": mean, "std": std, "min": min(x), "max": max(x)}
+
+
+def _claims_table(exp: Experiment, members, results: list[dict]) -> list[dict]:
+    """Per claim (in the experiment's order), over the members: how many it holds for, and the mean, standard
+    deviation, min and max of its measured value (``Claim.value``)."""
+    per_member = [exp.claims(m.cfg, res) for m, res in zip(members, results, strict=True)]
+    table = []
+    for i, first in enumerate(per_member[0]):
+        claims = [cl[i] for cl in per_member]
+        measured = [c for c in claims if c.holds is not None]
+        table.append({
+            "claim": first.claim,
+            "claim_varies": any(c.claim != first.claim for c in claims),   # a grid over a value the claim names
+            "quantity": first.quantity,
+            "members": len(claims),
+            "measured": len(measured),
+            "holds": sum(bool(c.holds) for c in measured),
+            "value": _aggregate([c.value for c in claims if c.value is not None]),
+            "per_member": [{"member": m.name, "measured": c.measured, "holds": c.holds, "value": c.value}
+                           for m, c in zip(members, claims, strict=True)],
+        })
+    return table
+
+
+def _claim_lines(table: list[dict], what: str) -> list[str]:
+    lines = []
+    for row in table:
+        if not row["measured"]:
+            lines.append(f"  [not measured] paper: {row['claim']}")
+            continue
+        v = row["value"]
+        value = f", {row['quantity']} = {v['mean']:.4g} ± {v['std']:.2g} (min {v['min']:.4g}, max {v['max']:.4g})" \
+            if row["quantity"] and v.get("n") else ""
+        note = " (the first member's; the claim's numbers differ between members)" if row["claim_varies"] else ""
+        lines.append(f"  [{row['holds']} of {row['measured']}] paper: {row['claim']}{note}\n"
+                     f"        measured: holds in {row['holds']} of {row['measured']} {what}{value}")
+    return lines
+
+
+def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resume: bool = False,
+                   progress: bool = True) -> dict:
+    """Run (or resume) the members of a population (:func:`train.population.make_members`) in ``run_dir``:
+    each stackable group of members as one batched program (:mod:`train.population`), each member logging to
+    ``run_dir/{member}`` (TensorBoard overlays them; the HPARAMS tab lists each member with its grid values),
+    ``run_dir/{member}/summary.json`` as a single run's, and ``run_dir/summary.json`` with every member's
+    scalars and, per claim, the count of members it holds for and the mean ± std, min, max of its value."""
+    from .population import MemberLoggers, PopulationLoop, groups, stack_setups
+
+    exp = EXPERIMENTS[exp] if isinstance(exp, str) else exp
+    if exp.build is None:
+        raise ConfigError(f"experiment {exp.name!r} has no training loop (it is computed, not learned): run it "
+                          f"without --population/--seeds/--grid")
+    if exp.requires:
+        raise ConfigError(f"populations of the MuJoCo bodies are not supported yet (experiment {exp.name!r}); run "
+                          f"its seeds one by one")
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    base = members[0].cfg
+    save_text_atomic(json.dumps({"experiment": exp.name, "members": [
+        {"name": m.name, "overrides": m.overrides} for m in members]}, indent=2, default=str),
+        run_dir / "population.json")
+    save_text_atomic(dumps(base), run_dir / "config.json")
+    device = resolve_device(base.device)
+    dtype = {"float64": torch.float64, "float32": torch.float32}[base.dtype]
+    variants = exp.variants(base)
+    results: list[dict] = [{} for _ in members]
+    status, t_start, loop_seconds, env_steps = "done", time.perf_counter(), 0.0, 0
+    batches = groups(members)
+    for name, options in variants:
+        for gi, idx in enumerate(batches):
+            group = [members[k] for k in idx]
+            setups = []
+            for m in group:
+                su = exp.build(m.cfg, options, torch.Generator().manual_seed(m.cfg.seed))
+                for module in (su.world, su.controller, su.model):
+                    module.to(device=device, dtype=dtype)
+                for module in (su.world, su.model):
+                    if hasattr(module, "check"):
+                        module.check = False
+                setups.append(su)
+            stacked = stack_setups(setups)
+            cfg = group[0].cfg
+            state_dir = run_dir / ".batches" / f"{name or exp.name}-{gi}"
+            loop = PopulationLoop(stacked, state_dir, cfg, [m.cfg for m in group], progress=progress)
+            purge = None
+            if resume and checkpoint_path(state_dir).exists():
+                loop.resume()
+                purge = loop.global_step + 1
+            vdirs = [run_dir / m.name / name if len(variants) > 1 else run_dir / m.name for m in group]
+            loggers = MemberLoggers(RunLogger(d, purge_step=purge) for d in vdirs)
+            try:
+                status = loop.run(cfg.steps, loggers)
+                for j, (m, logger) in enumerate(zip(group, loggers.loggers, strict=True)):
+                    if status != "done":
+                        break
+                    view = None
+                    su = setups[j]
+                    if su.figures is not None and idx[j] < FIGURE_MEMBERS:
+                        view = loop.member_view(j)
+                        for tag, fig in su.figures(view).items():
+                            logger.figure(tag, fig, loop.global_step)
+                    res = dict(logger.last)
+                    norms = [p["controller/normality"] for p in loop.trajectories[j] if "controller/normality" in p]
+                    if norms:
+                        res["controller/max_normality"] = max(norms)
+                    results[idx[j]][name] = res
+                    final = {k: v for k, v in res.items() if isinstance(v, float)}
+                    hp = {k: ",".join(map(str, v)) if isinstance(v, (tuple, list)) else v
+                          for k, v in to_dict(m.cfg).items()}
+                    logger.hparams(hp | {"variant": name or exp.name, "member": m.name}, final)
+            finally:
+                loggers.close()
+            loop_seconds += loop.loop_seconds
+            env_steps += loop.steps_run * cfg.batch * len(group)
+            if status != "done":
+                break
+        if status != "done":
+            break
+    summary = {
+        "experiment": exp.name,
+        "status": status,
+        "population": len(members),
+        "batches": len(batches),
+        "config": to_dict(base),
+        "wall_time": time.perf_counter() - t_start,
+        "env_steps_per_second": env_steps / loop_seconds if loop_seconds > 0 else None,
+    }
+    flat = []
+    for res in results:
+        one = res.get(variants[0][0], {}) if len(variants) == 1 else \
+            {f"{v}/{k}": x for v, r in res.items() for k, x in r.items()}
+        flat.append(one)
+    summary["members"] = [{"name": m.name, "overrides": m.overrides, "scalars": sc}
+                          for m, sc in zip(members, flat, strict=True)]
+    if status == "done":
+        per = [{v: r for v, r in res.items()} for res in results]
+        for m, res, sc in zip(members, per, flat, strict=True):
+            claims = exp.claims(m.cfg, res)
+            own = {"experiment": exp.name, "status": status, "member": m.name, "config": to_dict(m.cfg),
+                   "scalars": sc, "claims": [{"claim": c.claim, "measured": c.measured, "holds": c.holds,
+                                              "status": c.status, "value": c.value} for c in claims]}
+            if len(variants) > 1:
+                own["variants"] = res
+            save_text_atomic(json.dumps(own, indent=2, default=str), run_dir / m.name / "summary.json")
+            save_text_atomic(dumps(m.cfg), run_dir / m.name / "config.json")
+        table = _claims_table(exp, members, per)
+        summary["claims"] = table
+        what = "seeds" if all(set(m.overrides) == {"seed"} for m in members) else "members"
+        print(f"\n{exp.name}: the paper's claims beside the measured values, over {len(members)} {what}")
+        for line in _claim_lines(table, what):
+            print(line)
     save_text_atomic(json.dumps(summary, indent=2, default=str), run_dir / "summary.json")
     return summary

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch.optim import Optimizer
 
-from ..checks import all_finite
+from ..checks import all_finite, check_member_values, per_member
 from ..checks import check_lr as _check_lr
 from ..metrics import resolve
 from ..rules import backproject
@@ -73,25 +73,34 @@ class HebbianPI(Optimizer):
     """
 
     def __init__(self, params, lr: float = 1e-3, response=None, world=None, *, backprojection: bool = True,
-                 damping: float = 0.0, maximize: bool = True, check_finite: bool = True):
-        lr = _check_lr(lr)
+                 damping: float = 0.0, maximize: bool = True, check_finite: bool = True, members: bool = False):
+        if not isinstance(members, bool):
+            raise ValueError(f"Invalid members flag: {members!r}")
+        tensor = members and isinstance(lr, torch.Tensor) and lr.ndim == 1
+        lr = check_member_values(lr, "learning rate") if tensor else _check_lr(lr)
         if not isinstance(check_finite, bool):
             raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
         self.check_finite = check_finite
         if response is None:
             raise ValueError("Invalid response: HebbianPI needs response=V (a tensor or a callable)")
-        if isinstance(damping, bool) or not isinstance(damping, (int, float)) or not 0 <= damping < float("inf"):
+        if members and isinstance(damping, torch.Tensor):
+            damping = check_member_values(damping, "damping")
+        elif isinstance(damping, bool) or not isinstance(damping, (int, float)) or not 0 <= damping < float("inf"):
             raise ValueError(f"Invalid damping: {damping}")
+        else:
+            damping = float(damping)
         if not isinstance(backprojection, bool):
             raise ValueError(f"Invalid backprojection flag: {backprojection!r}")
         if not isinstance(maximize, bool):
             raise ValueError(f"Invalid maximize flag: {maximize!r}")
-        super().__init__(params, dict(lr=lr, damping=float(damping), backprojection=backprojection,
-                                      maximize=maximize))
+        super().__init__(params, dict(lr=lr, damping=damping, backprojection=backprojection,
+                                      maximize=maximize, members=members))
         self.response, self.world = response, world
 
     def direction(self, C: torch.Tensor, s: torch.Tensor, backprojection: bool, damping: float) -> torch.Tensor:
         """The mean of ã s̃ᵀ (minus the damping term) for the sensor batch s, per unit learning rate."""
+        if C.ndim == 3:
+            return self._member_direction(C, s, backprojection, damping)
         V = resolve(self.response, "response V").to(C.dtype)
         m, n = C.shape
         if V.shape != (n, m):
@@ -119,6 +128,37 @@ class HebbianPI(Optimizer):
         X = M @ R                                              # ⟨s s̃ᵀ⟩ with s̃ = Rᵀ s
         return backproject(V, X) if backprojection else V.mT @ X
 
+    def _member_direction(self, C, s, backprojection, damping):
+        """:meth:`direction` for a population: C (P, m, n), s (P, B, n), the response V (P, n, m) and the world
+        T (P, n, n) stacked per member, ``damping`` a number or one value per member (P,)."""
+        V = resolve(self.response, "response V", members=True).to(C.dtype)
+        P, m, n = C.shape
+        if V.shape != (P, n, m):
+            raise ValueError(f"response V must have shape {(P, n, m)} for C of shape {(P, m, n)}, got "
+                             f"{tuple(V.shape)}")
+        R = V @ C
+        if self.world is not None:
+            T = resolve(self.world, "world T", members=True).to(C.dtype)
+            if T.shape != (P, n, n):
+                raise ValueError(f"world T must have shape {(P, n, n)}, got {tuple(T.shape)}")
+            R = R + T
+        if not isinstance(s, torch.Tensor) or s.ndim != 3 or s.shape[0] != P or s.shape[-1] != n:
+            got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
+            raise ValueError(f"s must be a tensor of shape ({P}, B, {n}), got {got}")
+        if self.check_finite and not all_finite(s):
+            raise ValueError("s must be finite, found NaN or inf in the sensor batch")
+        s = s.detach().to(C.dtype)
+        N = s.shape[1]
+        M = s.mT @ s / N
+        if isinstance(damping, torch.Tensor) or damping:
+            if N < 2:
+                raise ValueError(f"damping > 0 needs at least 2 samples per step, got {N}")
+            a, b = s[:, : N // 2], s[:, N // 2:]
+            M1, M2 = a.mT @ a / a.shape[1], b.mT @ b / b.shape[1]
+            M = M - (0.5 * per_member(damping, M)) * (M1 @ M2 + M2 @ M1)
+        X = M @ R
+        return backproject(V, X) if backprojection else V.mT @ X
+
     @torch.no_grad()
     def step(self, s, closure=None):
         """One Hebbian step from the sensor batch ``s`` (..., n)."""
@@ -129,9 +169,12 @@ class HebbianPI(Optimizer):
         for group in self.param_groups:
             lr = group["lr"]   # checked in __init__, as torch.optim does
             for C in group["params"]:
-                if C.ndim != 2:
-                    raise ValueError(f"HebbianPI updates a controller matrix C of shape (m, n), got "
-                                     f"{tuple(C.shape)}")
+                if C.ndim != 2 + group.get("members", False):
+                    raise ValueError(f"HebbianPI updates a controller matrix C of shape (m, n) (a stack (P, m, n) "
+                                     f"with members=True), got {tuple(C.shape)}")
                 d = self.direction(C, s, group["backprojection"], group["damping"])
-                C.add_(d, alpha=lr if group["maximize"] else -lr)
+                if isinstance(lr, torch.Tensor):
+                    C.add_(d * per_member(lr if group["maximize"] else -lr, C))
+                else:
+                    C.add_(d, alpha=lr if group["maximize"] else -lr)
         return loss

@@ -5,22 +5,28 @@ from __future__ import annotations
 import torch
 from torch.optim import Optimizer
 
-from ..checks import all_finite
+from ..checks import all_finite, check_member_values, per_member
 from ..checks import check_lr as _check_lr
 from ..metrics import Euclidean, Metric, Pullback
 
 __all__ = ["MetricGradient", "PullbackGradient", "metric_gradient_step"]
 
 
-def metric_gradient_step(params: list[torch.Tensor], grads: list[torch.Tensor], metric: Metric, lr: float,
-                         maximize: bool, check_finite: bool = True) -> None:
-    r"""p ← p ∓ lr · grad_g f(p) for each parameter, grad_g = metric.gradient(∇f, p) (Eq. 66)."""
+def metric_gradient_step(params: list[torch.Tensor], grads: list[torch.Tensor], metric: Metric, lr,
+                         maximize: bool, check_finite: bool = True, members: bool = False) -> None:
+    r"""p ← p ∓ lr · grad_g f(p) for each parameter, grad_g = metric.gradient(∇f, p) (Eq. 66).
+
+    With ``members`` each parameter is a population's stack (P, …) of independent members, the metric acts
+    on each member with its own factors, and ``lr`` may be a tensor (P,) of one rate per member."""
     for p, g in zip(params, grads, strict=True):
         if check_finite and not all_finite(g):
             raise ValueError(f"the gradient of a parameter of shape {tuple(p.shape)} is not finite "
                              f"(NaN or inf): refusing to step")
-        d = metric.gradient(g, p).to(p.dtype)
-        p.add_(d, alpha=lr if maximize else -lr)
+        d = (metric.gradient(g, p, members=True) if members else metric.gradient(g, p)).to(p.dtype)
+        if isinstance(lr, torch.Tensor):
+            p.add_(d * per_member(lr if maximize else -lr, p))
+        else:
+            p.add_(d, alpha=lr if maximize else -lr)
 
 
 class MetricGradient(Optimizer):
@@ -62,8 +68,11 @@ class MetricGradient(Optimizer):
     """
 
     def __init__(self, params, lr: float = 1e-2, metric: Metric | None = None, *, maximize: bool = False,
-                 check_finite: bool = True):
-        lr = _check_lr(lr)
+                 check_finite: bool = True, members: bool = False):
+        if not isinstance(members, bool):
+            raise ValueError(f"Invalid members flag: {members!r}")
+        lr = check_member_values(lr, "learning rate") if members and isinstance(lr, torch.Tensor) and lr.ndim == 1 \
+            else _check_lr(lr)
         if not isinstance(check_finite, bool):
             raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
         metric = Euclidean() if metric is None else metric
@@ -71,7 +80,7 @@ class MetricGradient(Optimizer):
             raise ValueError(f"Invalid metric: {metric!r} (expected a pitorch.metrics.Metric)")
         if not isinstance(maximize, bool):
             raise ValueError(f"Invalid maximize flag: {maximize!r}")
-        super().__init__(params, dict(lr=lr, maximize=maximize, check_finite=check_finite))
+        super().__init__(params, dict(lr=lr, maximize=maximize, check_finite=check_finite, members=members))
         self.metric = metric
 
     @torch.no_grad()
@@ -85,7 +94,7 @@ class MetricGradient(Optimizer):
             params = [p for p in group["params"] if p.grad is not None]
             grads = [p.grad for p in params]
             metric_gradient_step(params, grads, self.metric, group["lr"], group["maximize"],   # lr: see __init__
-                                 group.get("check_finite", True))
+                                 group.get("check_finite", True), group.get("members", False))
         return loss
 
 
@@ -130,8 +139,8 @@ class PullbackGradient(MetricGradient):
     """
 
     def __init__(self, params, lr: float = 1e-2, response=None, *, regularization: float = 0.0,
-                 rcond: float = 1e-10, maximize: bool = False, check_finite: bool = True):
+                 rcond: float = 1e-10, maximize: bool = False, check_finite: bool = True, members: bool = False):
         if response is None:
             raise ValueError("Invalid response: PullbackGradient needs response=V (a tensor or a callable)")
         super().__init__(params, lr, Pullback(response, regularization, rcond), maximize=maximize,
-                         check_finite=check_finite)
+                         check_finite=check_finite, members=members)

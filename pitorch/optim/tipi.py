@@ -24,7 +24,7 @@ import math
 import torch
 from torch.optim import Optimizer
 
-from ..checks import all_finite
+from ..checks import all_finite, check_member_values, per_member
 from ..checks import check_hyperparameter as _finite_number
 from ..checks import check_lr as _check_lr
 
@@ -130,20 +130,23 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
         >>> dC.shape, dh.shape, ds.shape
         (torch.Size([2, 2]), torch.Size([2]), torch.Size([1, 2]))
     """
-    m, n = C.shape
-    tau = s.shape[0] if isinstance(s, torch.Tensor) and s.ndim == 3 else None
+    m, n = C.shape[-2:]
+    lead = tuple(C.shape[:-2])          # () for one learner; (P,) for a population's stacked members
+    tau = s.shape[0] if isinstance(s, torch.Tensor) and s.ndim == 3 + len(lead) else None
     if tau is None or tau < 2:
-        raise ValueError(f"s must be a tensor of shape (tau, B, {n}) with tau >= 2, got "
-                         f"{tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__}")
-    B = s.shape[1]
-    _check_buffer(h, "h", (m,))
-    _check_buffer(A, "A", (n, m))
-    _check_buffer(S, "S", (n, n))
-    _check_buffer(s, "s", (tau, B, n))
-    _check_buffer(a, "a", (tau, B, m))
-    _check_buffer(z, "z", (tau, B, m))
-    _check_buffer(xi, "xi", (tau, B, n))
-    _check_buffer(Sigma, "Sigma", (n, n))
+        raise ValueError(f"s must be a tensor of shape (tau, {', '.join(map(str, lead + ('B', n)))}) with "
+                         f"tau >= 2, got {tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__}")
+    B = s.shape[-2]
+    _check_buffer(h, "h", (*lead, m))
+    _check_buffer(A, "A", (*lead, n, m))
+    _check_buffer(S, "S", (*lead, n, n))
+    _check_buffer(s, "s", (tau, *lead, B, n))
+    _check_buffer(a, "a", (tau, *lead, B, m))
+    _check_buffer(z, "z", (tau, *lead, B, m))
+    _check_buffer(xi, "xi", (tau, *lead, B, n))
+    _check_buffer(Sigma, "Sigma", (*lead, n, n))
+    if isinstance(lr, torch.Tensor) and not lead:
+        raise ValueError("lr: one rate per member needs stacked members (C of shape (P, m, n))")
 
     gp = g_prime(z) if gp is None else gp                               # g′_{t−l}, (τ, B, m)
     # L_{t−l} = A diag(g′_{t−l}) C + S per lag and robot, applied without forming it (rows of a batch):
@@ -174,9 +177,13 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
 
     dC = torch.zeros_like(C)
     dh = torch.zeros_like(h)
-    if lr == 0:
+    members_lr = isinstance(lr, torch.Tensor)
+    if not members_lr and lr == 0:
         return dC, dh, Sigma, ds[0]
     rate = lr / (RATE_SCALE * (tau - 1))
+    rate_h = rate
+    if members_lr:   # one ε_C per member: (P,) viewed to broadcast over ΔC (P, m, n) and Δh (P, m)
+        rate, rate_h = per_member(rate, C), per_member(rate, h)
     # Step 5, per lag: μ, ρ, the metric, and the batch means of the two increments, each clipped.
     for lag in range(1, tau):
         g = gp[lag]
@@ -186,11 +193,14 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
         rho_a = rho * a[lag]
         X = (w * mu).mT @ ds[lag] - (w * rho_a).mT @ s[lag]            # Σ_b diag(m)(μ δsᵀ − (ρ⊙a) sᵀ)
         dC = dC + _clip(rate / B * X, clip_C)
-        dh = dh + _clip(-rate * bias_factor * (w * rho_a).mean(0), clip_h)
+        dh = dh + _clip(-rate_h * bias_factor * (w * rho_a).mean(-2), clip_h)
     # Step 6: damping towards C_native, after the learning increments.
     if damping:
         C_native = native * torch.eye(m, n, dtype=C.dtype, device=C.device)
         dC = dC + _clip(damping * (C_native - (C + dC)) ** 3, clip_damp)
+    if members_lr:   # ε_C = 0 switches a member's whole update off, damping included, as for one learner
+        on = lr != 0
+        dC, dh = dC * per_member(on, C), dh * per_member(on, h)
     return dC, dh, Sigma, ds[0]
 
 
@@ -276,6 +286,9 @@ class TiPI(Optimizer):
         check_finite: test the sensor batch and the model for NaN/inf at every step (default True: a named
             ValueError, never a silent NaN); one host synchronisation per test on a GPU, so a caller that checks
             at its own boundary, as ``python -m train``'s loop does, passes False.
+        members: ``C`` (P, m, n) and ``h`` (P, m) are a population's stacks of P independent learners, ``s`` is
+            (P, B, n), the model's A, S, b are stacked the same way, and ``lr`` may be a tensor (P,) of one ε_C
+            per member; every buffer gets the leading P.
 
     Example (four robots in the linear world s' = tanh(C s + h) + 0.05 s + noise, the model exact):
         >>> import torch
@@ -296,8 +309,12 @@ class TiPI(Optimizer):
     def __init__(self, params, lr: float = 0.1, *, model=None, tau: int = 2, sense: float = 1.0,
                  damping: float = 1e-5, native: float = 1.2, metric: bool = True, cov_rate: float = 0.01,
                  bias_factor: float = 1.0, clip_C: float = 0.015, clip_h: float = 0.05, clip_damp: float = 0.05,
-                 clip_delta: float = 0.1, check_finite: bool = True):
-        lr = _check_lr(lr)
+                 clip_delta: float = 0.1, check_finite: bool = True, members: bool = False):
+        if not isinstance(members, bool):
+            raise ValueError(f"Invalid members flag: {members!r}")
+        self.members = members
+        lr = check_member_values(lr, "learning rate") if members and isinstance(lr, torch.Tensor) and lr.ndim == 1 \
+            else _check_lr(lr)
         if not isinstance(check_finite, bool):
             raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
         self.check_finite = check_finite
@@ -320,23 +337,26 @@ class TiPI(Optimizer):
             raise ValueError(f"Invalid params: TiPI needs params=[C, h] (one group, C of shape (m, n) then h of "
                              f"shape (m,)), got parameter shapes {shapes}")
         C, h = self.param_groups[0]["params"]
-        if C.ndim != 2 or not C.is_floating_point() or C.shape[0] == 0 or C.shape[1] == 0:
+        lead = "P, " if members else ""
+        if C.ndim != 2 + members or not C.is_floating_point() or C.shape[-2] == 0 or C.shape[-1] == 0:
             raise ValueError(f"Invalid params: the first parameter must be the controller matrix C of shape "
-                             f"(m, n), got shape {tuple(C.shape)} and dtype {C.dtype}")
-        if tuple(h.shape) != (C.shape[0],) or h.dtype != C.dtype or h.device != C.device:
-            raise ValueError(f"Invalid params: the second parameter must be the bias h of shape ({C.shape[0]},) "
-                             f"with C's dtype {C.dtype}, got shape {tuple(h.shape)} and dtype {h.dtype}")
+                             f"({lead}m, n), got shape {tuple(C.shape)} and dtype {C.dtype}")
+        if tuple(h.shape) != tuple(C.shape[:-1]) or h.dtype != C.dtype or h.device != C.device:
+            raise ValueError(f"Invalid params: the second parameter must be the bias h of shape ({lead}"
+                             f"{C.shape[-2]},) with C's dtype {C.dtype}, got shape {tuple(h.shape)} and dtype "
+                             f"{h.dtype}")
         if model is None:
             raise ValueError("Invalid model: TiPI needs model= (the forward model's A, S, b)")
         self.model = model
         self._model(C)                                   # fail early on a model that does not fit C
 
     def _model(self, C: torch.Tensor):
-        m, n = C.shape
+        m, n = C.shape[-2:]
+        lead = tuple(C.shape[:-2])
         A, S, b = _model_matrices(self.model, C.dtype, C.device, self.check_finite)
-        for name, x, shape in (("A", A, (n, m)), ("S", S, (n, n)), ("b", b, (n,))):
+        for name, x, shape in (("A", A, (*lead, n, m)), ("S", S, (*lead, n, n)), ("b", b, (*lead, n))):
             if tuple(x.shape) != shape:
-                raise ValueError(f"model {name} must have shape {shape} for C of shape {(m, n)}, got "
+                raise ValueError(f"model {name} must have shape {shape} for C of shape {tuple(C.shape)}, got "
                                  f"{tuple(x.shape)}")
         return A, S, b
 
@@ -357,21 +377,24 @@ class TiPI(Optimizer):
         group = self.param_groups[0]
         C, h = group["params"]
         lr, tau = group["lr"], group["tau"]   # lr checked in __init__, as torch.optim does
-        m, n = C.shape
-        if not isinstance(s, torch.Tensor) or s.ndim != 2 or s.shape[1] != n or s.shape[0] == 0:
+        m, n = C.shape[-2:]
+        lead = tuple(C.shape[:-2])
+        if not isinstance(s, torch.Tensor) or s.ndim != 2 + len(lead) or tuple(s.shape[:-2]) != lead \
+                or s.shape[-1] != n or s.shape[-2] == 0:
             got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
-            raise ValueError(f"Invalid s: expected a tensor of shape (B, {n}), got {got}")
+            raise ValueError(f"Invalid s: expected a tensor of shape ({', '.join(map(str, lead + ('B', n)))}), "
+                             f"got {got}")
         # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
         # world would make every one of them a strided product; one copy here is cheaper)
         s = s.detach().to(dtype=C.dtype, device=C.device).contiguous()
         if self.check_finite and not all_finite(s):
             raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
-        B = s.shape[0]
+        B = s.shape[-2]
         A, S, b = self._model(C)
-        z = s @ C.mT + h
+        z = s @ C.mT + (h.unsqueeze(-2) if lead else h)
         act = torch.tanh(z)
         if a is not None:
-            if not isinstance(a, torch.Tensor) or tuple(a.shape) != (B, m):
+            if not isinstance(a, torch.Tensor) or tuple(a.shape) != (*lead, B, m):
                 got = tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__
                 raise ValueError(f"Invalid a: expected a tensor of shape ({B}, {m}), got {got}")
             if not torch.allclose(a.detach().to(act), act, rtol=1e-5, atol=1e-5):
@@ -384,20 +407,20 @@ class TiPI(Optimizer):
             kw = {"dtype": C.dtype, "device": C.device}
             # a host-side counter (as torch's optimizers keep "step"): reading it never synchronises a GPU
             state["step"] = torch.zeros((), dtype=torch.int64, device="cpu")
-            state["s"] = torch.zeros(tau, B, n, **kw)
-            state["a"] = torch.zeros(tau, B, m, **kw)
-            state["z"] = torch.zeros(tau, B, m, **kw)
-            state["xi"] = torch.zeros(tau, B, n, **kw)
-            state["delta_s"] = torch.zeros(B, n, **kw)
+            state["s"] = torch.zeros(tau, *lead, B, n, **kw)
+            state["a"] = torch.zeros(tau, *lead, B, m, **kw)
+            state["z"] = torch.zeros(tau, *lead, B, m, **kw)
+            state["xi"] = torch.zeros(tau, *lead, B, n, **kw)
+            state["delta_s"] = torch.zeros(*lead, B, n, **kw)
         if "Sigma" not in state:
-            state["Sigma"] = SIGMA_INIT * torch.eye(n, dtype=C.dtype, device=C.device)
-        if tuple(state["s"].shape[:2]) != (tau, B):
+            state["Sigma"] = (SIGMA_INIT * torch.eye(n, dtype=C.dtype, device=C.device)).expand(*lead, n, n).clone()
+        if state["s"].shape[0] != tau or state["s"].shape[-2] != B:
             raise ValueError(f"Invalid s: the buffers hold tau={state['s'].shape[0]} steps of "
-                             f"B={state['s'].shape[1]} robots, got B={B} with tau={tau}; call reset_buffers() "
+                             f"B={state['s'].shape[-2]} robots, got B={B} with tau={tau}; call reset_buffers() "
                              f"to start a new window")
         t = int(state["step"])
         if t >= 1:
-            xi = s - (state["a"][0] @ A.mT + state["s"][0] @ S.mT + b)
+            xi = s - (state["a"][0] @ A.mT + state["s"][0] @ S.mT + (b.unsqueeze(-2) if lead else b))
         else:
             xi = torch.zeros_like(s)
         # New tensors, never in place: an optimizer loaded from this one's state_dict shares its tensors.

@@ -167,6 +167,6 @@ def claims_body(cfg, results):
             f" m/s (|dx| over the last {window_s} steps)" + (f"; not run: {', '.join(missing)}" if missing else "")
         holds = None if missing else (v >= SPEED_TARGET and all(v > speeds[b] for b in ("initial", "random")))
         out.append(Claim(f"{name} makes {cfg.env_id} locomote with no reward: world/speed >= {SPEED_TARGET} m/s, "
-                         f"above the initial and the random controller", measured, holds))
+                         f"above the initial and the random controller", measured, holds, v, f"{rule} world/speed"))
     return out + _tanh_claims(cfg, results, distance=True)
 

@@ -18,11 +18,15 @@ from ..config import ConfigError
 @dataclass
 class Claim:
     """A claim beside its measurement. ``holds`` is None where the comparison it needs was not run (for
-    example a variant left out with ``--set variants=...``): printed ``[not measured]``, never ``[ok]``."""
+    example a variant left out with ``--set variants=...``): printed ``[not measured]``, never ``[ok]``. ``value``
+    and ``quantity`` name the one number the claim is judged by, so that a population can report its mean,
+    standard deviation, min and max over the members."""
 
     claim: str
     measured: str
     holds: bool | None
+    value: float | None = None   # the measured number behind the claim, aggregated over a population's members
+    quantity: str = ""           # what ``value`` is, e.g. "|phi - pi/2|"
 
     @property
     def status(self) -> str:

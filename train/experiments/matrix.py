@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
@@ -37,6 +38,7 @@ class ConsistencyConfig(BaseConfig):
     actuator_noise: float = doc(0.0, "actuator noise variance (0 keeps D isotropic)", lambda x: x >= 0)
     variants: tuple[str, ...] = doc(("naive", "pullback"), "variants to run: naive (SGD, Eq. 38), pullback (Eq. 44)",
                                     choices=("naive", "pullback"))
+    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = ("r0", "lr", "damping")
 
 
 
@@ -74,10 +76,11 @@ def claims_consistency(cfg, results):
         if name == "pullback":
             out.append(Claim("the pull-back (consistent) rule keeps R normal along the path",
                              f"max ||[R, R^T]||_F = {nrm:.2e} (with a learned V-hat), PI = {res['info/pi_true']:.4f}",
-                             nrm < 0.05))
+                             nrm < 0.05, nrm, "max ||[R, R^T]||_F"))
         else:
             out.append(Claim("the naive rule leaves the set of normal matrices",
-                             f"max ||[R, R^T]||_F = {nrm:.2e}, PI = {res['info/pi_true']:.4f}", nrm > 0.05))
+                             f"max ||[R, R^T]||_F = {nrm:.2e}, PI = {res['info/pi_true']:.4f}", nrm > 0.05, nrm,
+                             "max ||[R, R^T]||_F"))
     return out
 
 
@@ -94,6 +97,7 @@ class HebbianConfig(BaseConfig):
     lr: float = doc(0.01, "learning rate epsilon", lambda x: x > 0)
     damping: float = doc(0.5, "damping lambda of the Hebbian rule: fixed point Sigma = 1/lambda", lambda x: x >= 0)
     actuator_noise: float = doc(0.0, "actuator noise variance", lambda x: x >= 0)
+    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = ("r0", "lr", "damping")
 
 
 def build_hebbian(cfg, variant, g):
@@ -123,7 +127,7 @@ def claims_hebbian(cfg, results):
               "damping lambda it settles at R R^T = 1 - lambda D (Sigma = 1/lambda)",
               f"||R R^T - (1 - lambda D)||_F = {err:.3f}; PI = {res['info/pi_true']:.4f} "
               f"(fixed point: -(n/2) ln lambda = {pi_fixed:.4f})",
-              err < 0.1),
+              err < 0.1, err, "||R R^T - (1 - lambda D)||_F"),
     ]
 
 
@@ -140,6 +144,7 @@ class StationaryConfig(BaseConfig):
                          lambda x: x >= 0)
     sigma2: float = doc(1.0, "isotropic world noise", lambda x: x > 0)
     r0: float = doc(0.3, "initial R0 = r0 1", lambda x: 0 < x < 1)
+    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = ("r0", "lr", "damping", "sigma2")
     actuator_noise: float = doc(0.0, "actuator noise variance (0 keeps D isotropic)", lambda x: x >= 0)
 
 
@@ -171,14 +176,14 @@ def claims_stationary(cfg, results):
     gamma = 1 - 2 * cfg.damping * cfg.sigma2
     err = res["controller/fixed_point_error"]
     out = [Claim(f"the damped rule converges to R R^T = gamma 1 (Eq. 39), gamma = 1 - 2 lambda sigma2 = {gamma:.3f}",
-                 f"||R R^T - gamma 1||_F = {err:.2e}", err < 0.05)]
+                 f"||R R^T - gamma 1||_F = {err:.2e}", err < 0.05, err, "||R R^T - gamma 1||_F")]
     if 0 < gamma < 1:
         exact = cfg.n / 2 * math.log(1 / (1 - gamma))
         paper = 0.5 * math.log(1 / (1 - gamma))
         out.append(Claim(f"PI at the fixed point = 1/2 ln(eps/lambda) = {paper:.4f} (Eq. 40, as printed); "
                          f"correct for n sensors: (n/2) ln(eps/lambda) = {exact:.4f}",
                          f"PI = {res['info/pi_true']:.4f} (n = {cfg.n})",
-                         abs(res["info/pi_true"] - exact) < 0.05))
+                         abs(res["info/pi_true"] - exact) < 0.05, res["info/pi_true"], "PI"))
     return out
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
@@ -35,6 +36,7 @@ class RotationConfig(BaseConfig):
                          lambda x: x >= 0)
     variants: tuple[str, ...] = doc(("phi", "phi+c"), "variants to run: phi (only phi learned), phi+c",
                                     choices=("phi", "phi+c"))
+    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = ("c", "phi0", "sigma2", "m", "lr", "lr_c", "damping")
 
 
 @dataclass
@@ -84,12 +86,12 @@ def claims_sweep(cfg, results):
         if name == "phi":
             out.append(Claim("only phi learned, the anisotropic noise sweeps phi up to pi/2 = 1.5708 (period 4)",
                              f"phi = {phi:.4f} after {cfg.steps} steps (|phi - pi/2| = {abs(phi - math.pi / 2):.4f})",
-                             abs(phi - math.pi / 2) < 0.1))
+                             abs(phi - math.pi / 2) < 0.1, abs(phi - math.pi / 2), "|phi - pi/2|"))
         else:
             c = res["controller/c"]
             out.append(Claim("phi and c learned (damped): phi still sweeps towards pi/2 while c grows",
                              f"phi = {phi:.4f}, c = {c:.4f} (c0 = {cfg.c})",
-                             abs(phi - math.pi / 2) < 0.1 and c > cfg.c))
+                             abs(phi - math.pi / 2) < 0.1 and c > cfg.c, abs(phi - math.pi / 2), "|phi - pi/2|"))
     return out
 
 
@@ -107,6 +109,7 @@ class ResonanceConfig(RotationConfig):
     lr: float = doc(0.5, "learning rate of phi", lambda x: x > 0)
     damping: float = doc(0.05, "damping lambda of K = I - lambda tr Sigma in the variant that learns c",
                          lambda x: x >= 0)
+    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = RotationConfig.MEMBER_FIELDS + ("w", "omega")
 
     def validate(self):
         if self.c + self.w >= 1:
@@ -126,12 +129,12 @@ def claims_resonance(cfg, results):
         if name == "phi":
             out.append(Claim(f"only phi learned: phi locks onto the world's omega = {cfg.omega:.4f} (resonance)",
                              f"phi = {phi:.4f} (|phi - omega| = {abs(phi - cfg.omega):.4f})",
-                             abs(phi - cfg.omega) < 0.1))
+                             abs(phi - cfg.omega) < 0.1, abs(phi - cfg.omega), "|phi - omega|"))
         else:
             c = res["controller/c"]
             out.append(Claim("c learned too: the resonance is incomplete, phi stops short of omega as c grows",
                              f"phi = {phi:.4f} vs omega = {cfg.omega:.4f}, c = {c:.4f} (c0 = {cfg.c})",
-                             phi < cfg.omega - 0.05 and c > cfg.c))
+                             phi < cfg.omega - 0.05 and c > cfg.c, cfg.omega - phi, "omega - phi"))
     return out
 
 

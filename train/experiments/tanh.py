@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
@@ -49,6 +50,7 @@ class TanhConfig(BaseConfig):
                                     "variants to run: tipi, linearized (the generic alternative), initial (C0 "
                                     "fixed), random (a fixed random C)",
                                     choices=("tipi", "linearized", "initial", "random"))
+    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = ("c0", "random_gain", "lr", "lin_lr", "model_s0")
 
 
 @dataclass
@@ -60,6 +62,7 @@ class ChainConfig(TanhConfig):
     inertia: float = doc(0.5, "k, the inertia of each sensor", lambda x: 0 <= x < 1)
     coupling: float = doc(-0.3, "q, the pull of the neighbour (negative: the alternating mode is slowest)")
     noise: float = doc(0.05, "standard deviation of each sensor's noise", lambda x: x > 0)
+    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = TanhConfig.MEMBER_FIELDS + ("inertia", "coupling", "noise")
 
 
 
@@ -91,7 +94,7 @@ def _tanh_setup(cfg, variant, g, world, n, m):
         rule = TiPIRule(opt, scheduler=lr_schedule(cfg, opt))
     elif variant["rule"] == "linearized":
         opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
-                               response=lambda: model.A * _mean_gprime(controller, world.state).unsqueeze(0),
+                               response=lambda: model.A * _mean_gprime(controller, world.state).unsqueeze(-2),
                                regularization=1e-3)
         rule = LinearizedPIRule(opt, controller, model, tau=cfg.tau, scheduler=lr_schedule(cfg, opt))
     else:
@@ -101,7 +104,7 @@ def _tanh_setup(cfg, variant, g, world, n, m):
 
 def _mean_gprime(controller, s):
     with torch.no_grad():
-        return controller.derivative(s.to(controller.C.dtype)).mean(0)
+        return controller.derivative(s.to(controller.C.dtype)).mean(-2)   # per member in a population
 
 
 def build_chain(cfg, variant, g):
@@ -127,7 +130,8 @@ def _tanh_claims(cfg, results, distance: bool):
         out.append(Claim("TiPI raises the predictive information of the sensor stream above that of the initial "
                          "and of a fixed random controller (Martius, Der, Ay 2013)",
                          fmt + (f" (not run: {', '.join(missing)})" if missing else ""),
-                         None if missing else all(tipi > x for x in others.values())))
+                         None if missing else all(tipi > x for x in others.values()), tipi,
+                         "tipi pi_estimate"))
     if "linearized" in results:
         lin = results["linearized"].get("info/pi_estimate", float("nan"))
         tipi = results.get("tipi", {}).get("info/pi_estimate")
@@ -136,7 +140,7 @@ def _tanh_claims(cfg, results, distance: bool):
         out.append(Claim("the generic linearized-PI rule organizes the loop too: its PI is above the initial "
                          "controller's", f"pi_estimate: linearized {lin:.4g}{vs_tipi}"
                          + (f", initial {initial:.4g}" if initial is not None else " (initial not run)"),
-                         None if initial is None else lin > initial))
+                         None if initial is None else lin > initial, lin, "linearized pi_estimate"))
     return out
 
 
