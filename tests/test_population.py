@@ -1,0 +1,286 @@
+"""Populations (``--population``, ``--seeds``, ``--grid``): member k of a batched population gives the numbers of
+the single run with its seed and config; the optimizers' stacked (members=True) steps equal their single steps;
+per-member guard decisions; aggregation of the claims; resume after SIGKILL; the CLI's errors."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+import pitorch
+from pitorch.optim import HebbianPI, MetricGradient, PullbackGradient, TiPI
+from train.config import ConfigError, apply_overrides
+from train.experiments import EXPERIMENTS
+from train.population import groups, make_members, parse_grid, parse_seeds, stack_modules
+from train.runner import run_experiment, run_population
+
+ROOT = Path(__file__).resolve().parents[1]
+TOL = 1e-6
+
+
+def _compare(exp_name: str, tmp_path: Path, overrides: dict, *, seeds=(1, 2, 3), grid=None):
+    """Run a population and each member's single run; every summary scalar must agree to TOL (relative to
+    values above 1, absolute below); returns the largest such error."""
+    exp = EXPERIMENTS[exp_name]
+    cfg = apply_overrides(exp.config(), overrides)
+    members = make_members(cfg, seeds=list(seeds), grid=grid)
+    pop = run_population(exp, members, tmp_path / "pop", progress=False)
+    assert pop["status"] == "done" and pop["population"] == len(members)
+    worst = 0.0
+    for m, row in zip(members, pop["members"], strict=True):
+        single = run_experiment(exp, m.cfg, tmp_path / f"single-{m.name}", progress=False)["scalars"]
+        got = row["scalars"]
+        assert sorted(got) == sorted(single), (m.name, set(got) ^ set(single))
+        for k, want in single.items():
+            if isinstance(want, float) and math.isfinite(want):
+                err = abs(got[k] - want) / max(1.0, abs(want))   # relative to values above 1
+                worst = max(worst, err)
+                assert err <= TOL, (m.name, k, got[k], want)
+            else:
+                assert str(got[k]) == str(want), (m.name, k)
+    return pop, members, worst
+
+
+@pytest.mark.parametrize("name, overrides, grid", [
+    ("sweep", {"steps": 400}, {"lr": ["0.5", "1"]}),
+    ("resonance", {"steps": 400, "variants": "phi"}, {"omega": ["0.8", "1.2"]}),
+    ("consistency", {"steps": 300}, {"lr": ["0.01", "0.03"]}),
+    ("stationary", {"steps": 300}, {"damping": ["0.05", "0.1"], "lr": ["0.02", "2.0"]}),
+    ("hebbian", {"steps": 300, "batch": 64}, {"damping": ["0.3", "0.5"]}),
+    ("tanh-chain", {"steps": 300}, {"inertia": ["0.4", "0.5"], "lr": ["0.1", "0.3"]}),
+])
+def test_member_equals_its_single_run(name, overrides, grid, tmp_path):
+    """Every logged scalar of every member equals its single run's to 1e-6 (float64, CPU); the grids vary
+    learning rates, dampings and world parameters within one batched program."""
+    pop, members, worst = _compare(name, tmp_path, overrides, grid=grid)
+    assert pop["batches"] == 1
+    assert worst <= TOL
+
+
+def test_resonance_learning_c_agrees_until_the_guard_decides_at_every_step(tmp_path):
+    """With c learned the resonance loop presses against the guard's spectral radius limit, and halving a step
+    or not is a discrete decision: the members agree with their single runs to 1e-6 over the first 100 steps,
+    before the guard acts at every step (README: what a population changes)."""
+    _, _, worst = _compare("resonance", tmp_path, {"steps": 100, "variants": "phi+c"})
+    assert worst <= TOL
+
+
+@pytest.mark.slow
+def test_sweep_default_budget_members_equal_single_runs(tmp_path):
+    _, _, worst = _compare("sweep", tmp_path, {"variants": "phi"}, seeds=(1, 2, 3, 4))
+    assert worst <= TOL
+
+
+def test_structural_fields_split_into_batches(tmp_path):
+    """A grid over a field that changes the program (the batch size) runs as two batched programs, each member
+    still equal to its single run."""
+    pop, members, _ = _compare("stationary", tmp_path, {"steps": 200}, seeds=(1, 2), grid={"batch": ["8", "16"]})
+    assert pop["batches"] == 2 and len(members) == 4
+    assert groups(members) == [[0, 1], [2, 3]]
+
+
+def test_guard_decides_member_by_member(tmp_path):
+    """A learning rate 100 times too large makes the guard shrink or reject that member's steps only."""
+    pop, members, _ = _compare("stationary", tmp_path, {"steps": 200}, seeds=(1,), grid={"lr": ["0.02", "2.0"]})
+    by = {m.name: row["scalars"] for m, row in zip(members, pop["members"], strict=True)}
+    small, large = by["lr=0.02,seed=1"], by["lr=2,seed=1"]
+    assert small.get("guard/shrunk", 0) + small.get("guard/rejected", 0) == 0
+    assert large.get("guard/shrunk", 0) + large.get("guard/rejected", 0) > 0
+
+
+def test_summary_aggregates_claims(tmp_path):
+    exp = EXPERIMENTS["sweep"]
+    cfg = apply_overrides(exp.config(), {"steps": 300, "variants": "phi"})
+    members = make_members(cfg, seeds=[1, 2, 3, 4])
+    summary = run_population(exp, members, tmp_path / "pop", progress=False)
+    on_disk = json.loads((tmp_path / "pop" / "summary.json").read_text())
+    assert on_disk["population"] == 4 and len(on_disk["members"]) == 4
+    (row,) = on_disk["claims"]
+    phis = [m["scalars"]["controller/angle"] for m in summary["members"]]
+    dev = [abs(p - math.pi / 2) for p in phis]
+    mean = sum(dev) / 4
+    std = math.sqrt(sum((d - mean) ** 2 for d in dev) / 3)
+    assert row["quantity"] == "|phi - pi/2|"
+    assert row["value"]["mean"] == pytest.approx(mean, abs=1e-12)
+    assert row["value"]["std"] == pytest.approx(std, abs=1e-12)
+    assert row["value"]["min"] == pytest.approx(min(dev)) and row["value"]["max"] == pytest.approx(max(dev))
+    assert row["holds"] == sum(d < 0.1 for d in dev) and row["members"] == 4
+    for m in members:   # each member's own directory: events, its summary and config
+        d = tmp_path / "pop" / m.name
+        assert (d / "metrics.jsonl").exists() and list(d.glob("events.out.tfevents.*"))
+        assert json.loads((d / "summary.json").read_text())["member"] == m.name
+        assert json.loads((d / "config.json").read_text())["seed"] == m.cfg.seed
+
+
+# ---- the optimizers with stacked members ------------------------------------------------------------------
+
+
+def _stack(xs):
+    return torch.nn.Parameter(torch.stack([x.detach() for x in xs]))
+
+
+def test_pullback_members_equal_single_steps():
+    g = torch.Generator().manual_seed(0)
+    P, n = 3, 3
+    Vs = [torch.eye(n, dtype=torch.float64) + 0.3 * torch.randn(n, n, generator=g, dtype=torch.float64)
+          for _ in range(P)]
+    C0 = [0.2 * torch.randn(n, n, generator=g, dtype=torch.float64) for _ in range(P)]
+    grads = [torch.randn(n, n, generator=g, dtype=torch.float64) for _ in range(P)]
+    lrs = [0.1, 0.05, 0.2]
+    singles = []
+    for C0k, V, G, lr in zip(C0, Vs, grads, lrs, strict=True):
+        C = torch.nn.Parameter(C0k.clone())
+        C.grad = G.clone()
+        PullbackGradient([C], lr=lr, response=V).step()
+        singles.append(C.detach())
+    S = _stack(C0)
+    S.grad = torch.stack(grads)
+    PullbackGradient([S], lr=torch.tensor(lrs, dtype=torch.float64), response=torch.stack(Vs), members=True).step()
+    for k in range(P):
+        torch.testing.assert_close(S[k].detach(), singles[k], rtol=0, atol=1e-14)
+
+
+def test_metric_gradient_members_is_sgd_per_member():
+    C = torch.nn.Parameter(torch.zeros(2, 2, 2, dtype=torch.float64))
+    C.grad = torch.ones(2, 2, 2, dtype=torch.float64)
+    MetricGradient([C], lr=torch.tensor([0.1, 0.3], dtype=torch.float64), members=True).step()
+    assert torch.equal(C.detach()[0], torch.full((2, 2), -0.1, dtype=torch.float64))
+    assert torch.equal(C.detach()[1], torch.full((2, 2), -0.3, dtype=torch.float64))
+
+
+def test_hebbian_members_equal_single_steps():
+    g = torch.Generator().manual_seed(1)
+    P, n, B = 3, 2, 16
+    V = [torch.eye(n, dtype=torch.float64) + 0.2 * torch.randn(n, n, generator=g, dtype=torch.float64)
+         for _ in range(P)]
+    C0 = [0.3 * torch.randn(n, n, generator=g, dtype=torch.float64) for _ in range(P)]
+    s = [torch.randn(B, n, generator=g, dtype=torch.float64) for _ in range(P)]
+    damp, lrs = [0.0, 0.3, 0.5], [0.01, 0.02, 0.05]
+    singles = []
+    for k in range(P):
+        C = torch.nn.Parameter(C0[k].clone())
+        HebbianPI([C], lr=lrs[k], response=V[k], damping=damp[k]).step(s[k])
+        singles.append(C.detach())
+    S = _stack(C0)
+    HebbianPI([S], lr=torch.tensor(lrs, dtype=torch.float64), response=torch.stack(V),
+              damping=torch.tensor(damp, dtype=torch.float64), members=True).step(torch.stack(s))
+    for k in range(P):
+        torch.testing.assert_close(S[k].detach(), singles[k], rtol=0, atol=1e-14)
+
+
+def test_tipi_members_equal_single_steps():
+    """TiPI with stacked members (its own model, window, Σ and ε_C per member) takes each member's single step."""
+    g = torch.Generator().manual_seed(2)
+    P, n, B, T = 3, 3, 4, 12
+    models = [(torch.eye(n, dtype=torch.float64) + 0.1 * torch.randn(n, n, generator=g, dtype=torch.float64),
+               0.1 * torch.randn(n, n, generator=g, dtype=torch.float64), torch.zeros(n, dtype=torch.float64))
+              for _ in range(P)]
+    C0 = [torch.eye(n, dtype=torch.float64) + 0.1 * torch.randn(n, n, generator=g, dtype=torch.float64)
+          for _ in range(P)]
+    stream = [[torch.randn(B, n, generator=g, dtype=torch.float64) for _ in range(T)] for _ in range(P)]
+    lrs = [0.1, 0.0, 0.5]
+    singles = []
+    for k in range(P):
+        C, h = torch.nn.Parameter(C0[k].clone()), torch.nn.Parameter(torch.zeros(n, dtype=torch.float64))
+        opt = TiPI([C, h], lr=lrs[k], model=models[k], tau=3)
+        for s in stream[k]:
+            opt.step(s)
+        singles.append((C.detach(), h.detach(), opt.state[C]["Sigma"]))
+    C, h = _stack(C0), torch.nn.Parameter(torch.zeros(P, n, dtype=torch.float64))
+    stacked = tuple(torch.stack([m[i] for m in models]) for i in range(3))
+    opt = TiPI([C, h], lr=torch.tensor(lrs, dtype=torch.float64), model=stacked, tau=3, members=True)
+    for t in range(T):
+        opt.step(torch.stack([stream[k][t] for k in range(P)]))
+    for k in range(P):
+        torch.testing.assert_close(C[k].detach(), singles[k][0], rtol=0, atol=1e-13)
+        torch.testing.assert_close(h[k].detach(), singles[k][1], rtol=0, atol=1e-13)
+        torch.testing.assert_close(opt.state[C]["Sigma"][k], singles[k][2], rtol=0, atol=1e-13)
+    assert torch.equal(C[1].detach(), C0[1])   # ε_C = 0 switches that member off, damping included
+
+
+def test_pi_objective_grad_with_one_damping_per_member():
+    g = torch.Generator().manual_seed(3)
+    R = 0.4 * torch.randn(4, 3, 3, generator=g, dtype=torch.float64)
+    D = torch.eye(3, dtype=torch.float64).expand(4, 3, 3)
+    lam = torch.tensor([0.0, 0.1, 0.2, 0.5], dtype=torch.float64)
+    K, G = pitorch.pi_objective_grad(R, D, lam)
+    for k in range(4):
+        Kk, Gk = pitorch.pi_objective_grad(R[k], D[k], float(lam[k]))
+        torch.testing.assert_close(K[k], Kk, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(G[k], Gk, rtol=1e-10, atol=1e-12)
+
+
+def test_stack_modules_refuses_structural_differences():
+    from models import LinearForwardModel
+
+    with pytest.raises(ValueError, match="forgetting"):
+        stack_modules([LinearForwardModel(2, 2, forgetting=0.99), LinearForwardModel(2, 2, forgetting=0.9)])
+
+
+# ---- the member list and the CLI ----------------------------------------------------------------------------
+
+
+def test_parse_seeds_and_grid():
+    assert parse_seeds("1:4") == [1, 2, 3, 4]
+    assert parse_seeds("1:2,7") == [1, 2, 7]
+    assert parse_grid(["lr=0.5,1", "damping=0.1"]) == {"lr": ["0.5", "1"], "damping": ["0.1"]}
+    for bad in ("4:1", "a", "1,1", ""):
+        with pytest.raises(ConfigError, match="--seeds"):
+            parse_seeds(bad)
+    with pytest.raises(ConfigError, match="--grid"):
+        parse_grid(["lr"])
+    cfg = EXPERIMENTS["sweep"].config()
+    with pytest.raises(ConfigError, match="lr"):
+        make_members(cfg, grid={"lr": ["-1"]})
+    with pytest.raises(ConfigError, match="unknown config key 'nope'"):
+        make_members(cfg, grid={"nope": ["1"]})
+    assert [m.cfg.seed for m in make_members(apply_overrides(cfg, {"seed": 5}), population=3)] == [5, 6, 7]
+
+
+def run_train(*args, env_extra=None):
+    env = dict(os.environ, OMP_NUM_THREADS="1", **(env_extra or {}))
+    return subprocess.run([sys.executable, "-m", "train", *args], cwd=ROOT, capture_output=True, text=True,
+                          env=env, timeout=600)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--population", "0"], "--population must be an integer >= 1"),
+    (["--seeds", "3:1"], "--seeds must look like"),
+    (["--grid", "lr=-1"], "lr = -1.0 is out of range"),
+    (["--experiment", "landscape", "--population", "2"], "batched training loop"),
+    (["--population", "2", "--seeds", "1:3"], "does not match"),
+])
+def test_cli_errors(args, message, tmp_path):
+    out = run_train(*args, "--logdir", str(tmp_path), "--no-progress")
+    assert out.returncode == 2, out.stderr
+    assert message in out.stderr
+    assert not any(tmp_path.iterdir())
+
+
+def test_population_sigkill_resume_is_bit_identical(tmp_path):
+    """SIGKILL at loop step 130 of a population (after its checkpoint at step 100 and events past it), then
+    --resume: every member's metrics.jsonl equals that of an uninterrupted population run, line for line."""
+    args = ["--experiment", "tanh-chain", "--seeds", "1:3", "--steps", "200", "--no-progress",
+            "--set", "checkpoint_every=100", "--set", "variants=tipi,random"]
+    full = run_train(*args, "--logdir", str(tmp_path / "full"))
+    assert full.returncode == 0, full.stderr
+    killed = run_train(*args, "--logdir", str(tmp_path / "killed"), env_extra={"PITORCH_FAULT": "SIGKILL@130"})
+    assert killed.returncode == -9
+    (run_dir,) = (tmp_path / "killed").iterdir()
+    resumed = run_train("--resume", str(run_dir), "--no-progress")
+    assert resumed.returncode == 0, resumed.stderr
+    assert "over 3 seeds" in resumed.stdout
+    (full_dir,) = (tmp_path / "full").iterdir()
+    for seed in (1, 2, 3):
+        for variant in ("tipi", "random"):
+            a = (full_dir / f"seed={seed}" / variant / "metrics.jsonl").read_text()
+            b = (run_dir / f"seed={seed}" / variant / "metrics.jsonl").read_text()
+            assert a == b, (seed, variant)
+    s_full = json.loads((full_dir / "summary.json").read_text())
+    s_res = json.loads((run_dir / "summary.json").read_text())
+    assert s_full["members"] == s_res["members"]
