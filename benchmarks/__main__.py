@@ -20,10 +20,10 @@ from pathlib import Path
 
 import torch
 
-from . import candidates, growth, linalg, loops, tanh
+from . import candidates, growth, linalg, loops, population, tanh
 from .timing import machine_facts, ratio
 
-SECTIONS = ("pi", "loop", "tanh", "growth", "candidates")
+SECTIONS = ("pi", "loop", "tanh", "population", "growth", "candidates")
 DEFAULT_OUT = Path(__file__).resolve().parent / "out"
 
 
@@ -53,6 +53,9 @@ class Plan:
     growth_loop_batches: list[int]
     cand_ns: list[int]
     cand_B: int
+    pop_sizes: list[int] = field(default_factory=lambda: [1, 8, 64, 256])
+    pop_steps: int = 100
+    pop_warmup: int = 150
     notes: list[str] = field(default_factory=list)
 
 
@@ -79,6 +82,7 @@ def make_plan(mode: str) -> Plan:
                     tanh_chain=[(8, 1), (8, 4096)], tanh_swimmer=[1], tanh_steps=40,
                     growth_ns=[2, 8, 32], growth_batches=[1, 64, 1024], growth_max_work=5e6,
                     growth_loop_batches=[1, 64, 4096], cand_ns=[2, 4], cand_B=4096,
+                    pop_sizes=[1, 8, 64], pop_steps=40, pop_warmup=120,
                     notes=["quick: smaller batches than the issue's at n >= 4 (n = 16 at B = 256), fewer repeats; "
                            "run without --quick for the numbers the targets are meant for"])
     if mode == "tiny":
@@ -88,7 +92,7 @@ def make_plan(mode: str) -> Plan:
                     loop_configs=[(2, 1), (2, 4)], loop_steps=3, loop_warmup=3, loop_thread_configs=[(2, 4)],
                     tanh_chain=[(3, 2)], tanh_swimmer=[1], tanh_steps=3,
                     growth_ns=[2, 3], growth_batches=[1, 4], growth_max_work=1e9, growth_loop_batches=[1, 4],
-                    cand_ns=[2], cand_B=8,
+                    cand_ns=[2], cand_B=8, pop_sizes=[1, 2], pop_steps=3, pop_warmup=3,
                     notes=["tiny: a smoke run; the sizes are far too small for the targets to mean anything"])
     raise ValueError(f"unknown mode {mode!r}")
 
@@ -149,6 +153,9 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
             ("tanh", lambda: tanh.tanh_section(plan.tanh_chain, plan.tanh_swimmer, steps=plan.tanh_steps,
                                                warmup=min(50, 5 * plan.tanh_steps), repeats=plan.repeats,
                                                threads=threads, seed=seed))],
+        "population": [
+            ("population", lambda: population.population_section(sizes=plan.pop_sizes, steps=plan.pop_steps,
+                                                                 warmup=plan.pop_warmup, repeats=plan.repeats))],
         "growth": [
             ("growth_pi", lambda: growth.pi_growth(plan.growth_ns, plan.growth_batches, max_work=plan.growth_max_work,
                                                    threads=threads, seed=seed, **kw)),
@@ -162,7 +169,8 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
                                                               **kw))],
     }
     titles = {"pi": "closed-form PI against the SciPy loop", "loop": "the linear training loop",
-              "tanh": "the tanh loop with TiPI", "growth": "growth with n and B",
+              "tanh": "the tanh loop with TiPI", "population": "populations against sequential single runs",
+              "growth": "growth with n and B",
               "candidates": "prototypes of library fixes"}
     old_threads = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -240,6 +248,12 @@ def evaluate_targets(res: dict) -> list[dict]:
             add(f"Loop env-steps/s / bare simulation, n={r['n']}, B={big}", r["loop_over_bare"], 0.25, ">=", o_bare)
             add(f"Loop env-steps/s / NumPy loop, n={r['n']}, B={big}", r["loop_over_numpy"], 10.0, ">=", o_np,
                 note=f"ceiling (bare torch simulation / NumPy loop): {r['bare_over_numpy']:.3g}x")
+    if "population" in S:
+        for name in ("sweep", "tanh-chain"):
+            r = _row(S["population"]["rows"], experiment=name, P=64)
+            if r is not None:
+                add(f"population of 64 vs 64 sequential single runs, {name}", r["speedup"], 20.0, ">=",
+                    note="env-steps/s ratio, logging every 10 steps included (table 3b)")
     return out
 
 
@@ -455,6 +469,14 @@ def report(res: dict) -> str:
         parts.append(table("5. prototypes of library fixes (ms per call; library vs prototype, same run)",
                            ["prototype", "n", "B", "lib fwd", "new fwd", "x", "lib f+b", "new f+b", "x", "|dPI|"],
                            rows, notes))
+    if "population" in S:
+        rows = [[r["experiment"], r["P"], r["batch"], _ms(r["single_s_per_step"]), _ms(r["population_s_per_step"]),
+                 _fmt(r["speedup"], ".1f"), _fmt(r["population_env_steps_per_s"], ".3g")]
+                for r in S["population"]["rows"]]
+        parts.append(table("3b. populations: P members as one batched program vs P sequential single runs "
+                           "(ms per loop step)",
+                           ["experiment", "P", "B", "single", "population", "x", "env-steps/s"], rows,
+                           [S["population"]["note"]]))
     if res.get("targets"):
         rows = []
         for t in res["targets"]:

@@ -49,7 +49,10 @@ def draw_normal(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device
         if shape[0] != len(generator):
             raise ValueError(f"a draw for {len(generator)} members needs shape (P = {len(generator)}, ...), got "
                              f"{tuple(shape)}")
-        return torch.stack([draw_normal(tuple(shape[1:]), dtype, device, g) for g in generator])
+        out = torch.empty(shape, dtype=dtype, device=generator[0].device)
+        for view, g in zip(out.unbind(0), generator, strict=True):   # normal_ is what randn does, in place
+            view.normal_(generator=g)
+        return out.to(device)
     if generator is None:
         return torch.randn(*shape, dtype=dtype, device=device)
     return torch.randn(*shape, dtype=dtype, device=generator.device, generator=generator).to(device)

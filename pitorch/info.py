@@ -311,6 +311,25 @@ def _pi_objective_grad_single(R: torch.Tensor, D: torch.Tensor, damping: float, 
     return K, grad
 
 
+def pi_objective_grad_members(R: torch.Tensor, D: torch.Tensor, damping: torch.Tensor):
+    """∂K/∂R of :func:`pi_objective_grad` (τ = 1) for a population's stacked loops R, D (P, n, n), n ≤ 8, with
+    one damping per member (P,): the arithmetic of the unbatched fast path, member by member in one batched
+    call (one batched LU of 1 − R ⊗ R). Returns (grad (P, n, n), ok (P,)); ``ok`` is False where a member's
+    factorization failed (its loop is not stable, or not solvable in this precision), and that member's
+    gradient is then to be computed by :func:`pi_objective_grad`, which raises the precise error."""
+    P, n = R.shape[0], R.shape[-1]
+    RR = (R[:, :, None, :, None] * R[:, None, :, None, :]).reshape(P, n * n, n * n)   # torch.kron per member
+    LU, piv, _ = torch.linalg.lu_factor_ex(cached_eye(n * n, R.dtype, R.device) - RR)
+    Sigma = torch.linalg.lu_solve(LU, piv, D.reshape(P, n * n, 1)).view(P, n, n)
+    L, info = torch.linalg.cholesky_ex(Sigma)
+    eye = cached_eye(n, R.dtype, R.device)
+    G = torch.cholesky_inverse(L) + (-2.0 * damping.to(R)).reshape(P, 1, 1) * eye
+    Lam2 = torch.linalg.lu_solve(LU, piv, G.reshape(P, n * n, 1), adjoint=True).view(P, n, n)
+    grad = Lam2 @ (R @ Sigma)
+    total = grad.sum((-2, -1))
+    return grad, (info == 0) & (total - total == 0)
+
+
 class _SymSqrt(torch.autograd.Function):
     """X = S^½ of a symmetric positive definite S, with the backward of the Sylvester equation X dX + dX X = dS:
     in the eigenbasis of S, dX_ij = dS_ij / (√λ_i + √λ_j), which is finite at repeated eigenvalues (where the

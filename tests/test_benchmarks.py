@@ -53,7 +53,7 @@ def test_tiny_run_writes_results_figure_and_report(tiny):
     assert not res["errors"]
     assert res["machine"]["nproc"] >= 1 and res["machine"]["torch"]
     expected = {"pi", "stability", "kronecker", "loop", "loop_threads", "rule", "rule_agreement", "tanh",
-                "growth_pi", "growth_loop", "cand_batch_last", "cand_2x2", "cand_tipi"}
+                "growth_pi", "growth_loop", "cand_batch_last", "cand_2x2", "cand_tipi", "population"}
     assert expected <= set(res["sections"])
     assert {t["target"].split(",")[0] for t in res["targets"]} >= {
         "PI forward vs SciPy loop", "Loop env-steps/s / bare simulation", "Loop env-steps/s / NumPy loop"}

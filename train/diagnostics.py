@@ -55,6 +55,26 @@ def dominant_frequency(x: torch.Tensor) -> float | None:
     return k / x.shape[0]
 
 
+def dominant_frequencies(buf: torch.Tensor, count: int) -> torch.Tensor | None:
+    """:func:`dominant_frequency` of each member of a population at once, from a :class:`Ring`'s buffer
+    (T, P, B, n) after ``count`` pushes, → (P,).
+
+    The buffer is read in place, without putting it in time order first: a circular shift of the samples
+    multiplies each Fourier coefficient by a phase, so the power spectrum of the shifted window w_c · buf, with
+    the Hann window shifted to match, is that of the ordered series (and the mean is order-free)."""
+    T = min(count, buf.shape[0])
+    if T < SPECTRUM_STEPS // 2:
+        return None
+    x = buf[:T]
+    w = torch.hann_window(T, periodic=False, dtype=x.dtype, device=x.device)
+    if count > buf.shape[0]:   # the oldest sample sits at count % T: that is where the window starts
+        w = torch.roll(w, count % T)
+    x = (x - x.mean(0)) * w[:, None, None, None]
+    power = torch.view_as_real(torch.fft.rfft(x, dim=0)).pow(2).sum((2, 3, 4))   # (F, P)
+    k = power[1:].argmax(0) + 1
+    return k.to(x.dtype) / x.shape[0]
+
+
 def _dominant_angle(R: torch.Tensor) -> float:
     lam = torch.linalg.eigvals(R)
     top = lam[lam.abs().argmax()]

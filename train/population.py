@@ -27,10 +27,11 @@ import torch
 
 import pitorch
 from pitorch.checks import per_member
+from pitorch.info import pi_objective_grad_members
 from pitorch.optim import HebbianPI, MetricGradient, PullbackGradient, TiPI
 
 from .config import ConfigError, apply_overrides, to_dict
-from .diagnostics import member_diagnostics
+from .diagnostics import dominant_frequencies, member_diagnostics
 from .loop import Loop, Setup
 from .rules import FixedRule, GradientRule, HebbianRule, LinearizedPIRule, TiPIRule, _OptimizerRule
 
@@ -345,20 +346,18 @@ class MemberGradientRule(_MemberOptimizerRule):
         R = self.model.closed_loop(C.detach())
         D = self.model.D
         P = R.shape[0]
-        ok = all_finite_rows(R) & (pitorch.spectral_radius(torch.nan_to_num(R)) < 1)
-        dK = torch.zeros_like(R)
-        idx = ok.nonzero().flatten()
-        if idx.numel():
-            try:
-                _, g = pitorch.pi_objective_grad(R[idx], D[idx], self.damping[idx], check=False, value=False)
-                dK[idx] = g
-            except (pitorch.UnstableDynamicsError, ValueError):   # near the boundary: member by member
-                for k in idx.tolist():
-                    try:
-                        dK[k] = pitorch.pi_objective_grad(R[k], D[k], float(self.damping[k]), check=False,
-                                                          value=False)[1]
-                    except (pitorch.UnstableDynamicsError, ValueError):
-                        ok[k] = False
+        finite = all_finite_rows(R)
+        dK, ok = pi_objective_grad_members(torch.nan_to_num(R), D, self.damping)
+        ok &= finite
+        if not bool(ok.all()):   # as a single run: the general path computes the gradient or says it does not exist
+            for k in (finite & ~ok).nonzero().flatten().tolist():
+                try:
+                    dK[k] = pitorch.pi_objective_grad(R[k], D[k], float(self.damping[k]), check=False,
+                                                      value=False)[1]
+                    ok[k] = True
+                except (pitorch.UnstableDynamicsError, ValueError):
+                    pass
+        dK = torch.where(per_member(ok, dK).to(torch.bool), dK, torch.zeros_like(dK))
         grad_C = -(self.model.V.mT @ dK)
         ok &= all_finite_rows(grad_C)
         grad_C = torch.where(per_member(ok, grad_C).to(torch.bool), grad_C, torch.zeros_like(grad_C))
@@ -566,21 +565,19 @@ class PopulationLoop(Loop):
         if optimizer is not None and "lr" in optimizer.param_groups[0]:
             lr = optimizer.param_groups[0]["lr"]
             values["controller/lr"] = lr if isinstance(lr, torch.Tensor) else torch.full((self.members,), float(lr))
+        freq = dominant_frequencies(self._recent.buf[:self._recent.count], self._recent.count)
+        if freq is not None:
+            values["sensors/dominant_frequency"] = freq
         host = {k: v.detach().cpu().to(torch.float64).tolist() for k, v in values.items()}
-        recent = self.recent
+        guards = {tag: (v.tolist() if isinstance(v, torch.Tensor) else [v] * self.members)
+                  for tag, v in self.guards.items()}
+        C = su.controller.C.detach().cpu() if self.global_step % self.cfg.histogram_every == 0 else None
         for k in range(self.members):
             row = {tag: float(v[k]) for tag, v in host.items()}
             row = {tag: v for tag, v in row.items() if not math.isnan(v)}   # e.g. a PI that does not exist
-            freq = None
-            if recent.shape[0]:
-                from .diagnostics import dominant_frequency
-                freq = dominant_frequency(recent[:, k])
-            if freq is not None:
-                row["sensors/dominant_frequency"] = freq
-            for tag, v in self.guards.items():   # a counter appears once it counts, as in a single run
-                count = float(v[k]) if isinstance(v, torch.Tensor) else float(v)
-                if count > 0:
-                    row[tag] = count
+            for tag, v in guards.items():   # a counter appears once it counts, as in a single run
+                if v[k] > 0:
+                    row[tag] = float(v[k])
             extra = self.member_extras[k]
             if extra is not None:
                 row.update({t: float(v) for t, v in extra(self.member_view(k)).items()})
@@ -593,8 +590,8 @@ class PopulationLoop(Loop):
                 row[tag] = float(counts[k])
             logger.loggers[k].scalars(self.global_step, row)
             self.trajectories[k].append({"step": self.global_step, **row})
-            if self.global_step % self.cfg.histogram_every == 0:
-                logger.loggers[k].histogram("controller/C", su.controller.C[k].detach().cpu(), self.global_step)
+            if C is not None:
+                logger.loggers[k].histogram("controller/C", C[k], self.global_step)
         self.trajectory = self.trajectories[0]
 
 

@@ -65,13 +65,21 @@ class RunLogger:
         self._fh = open(self.jsonl, "a")  # noqa: SIM115 (kept open for the run)
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
+        """One logging step's scalars: one TensorBoard event holding all of them (what ``add_scalar`` writes
+        per tag, a ``simple_value``, gathered into one summary: one write to the event queue instead of one
+        per tag) and one line of ``metrics.jsonl``."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
         row = {"step": int(step)}
         self.last_step = max(self.last_step, int(step))
+        summary = []
         for tag, value in values.items():
             value = float(value)
-            self.writer.add_scalar(tag, value, global_step=step)
+            summary.append(Summary.Value(tag=tag, simple_value=value))
             row[tag] = value if math.isfinite(value) else str(value)
             self.last[tag] = row[tag]
+        if summary:
+            self.writer.file_writer.add_summary(Summary(value=summary), global_step=int(step))
         self._fh.write(json.dumps(row) + "\n")
 
     def histogram(self, tag: str, values, step: int) -> None:

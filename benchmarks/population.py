@@ -1,0 +1,108 @@
+"""Populations against sequential single runs: env-steps/s of P members run as one batched program
+(:class:`train.population.PopulationLoop`) beside P single runs (:class:`train.loop.Loop`) of the same
+experiment, logging and diagnostics included, both timed by the loops' own ``loop_seconds`` in interleaved
+blocks. A run of P single runs one after another takes P times one single run's time per step (the runs are
+independent), so the ratio is P · t_single / t_population."""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+
+import torch
+
+from .timing import ratio
+
+
+def _cfg(name: str, steps: int):
+    from train.config import apply_overrides
+    from train.experiments import EXPERIMENTS
+
+    exp = EXPERIMENTS[name]
+    variant = {"sweep": "phi", "tanh-chain": "tipi"}[name]
+    # checkpoints off the timed path (written only at the end of a block, as in a long run), the default
+    # log_every: every tenth step logs its scalars to TensorBoard
+    return exp, apply_overrides(exp.config(), {"steps": steps, "variants": variant, "checkpoint_every": 10**9})
+
+
+class _Single:
+    def __init__(self, exp, cfg, seed: int, tmp: str):
+        from train.loop import Loop
+        from train.tensorboard import RunLogger
+
+        cfg = _with_seed(cfg, seed)
+        (variant,) = exp.variants(cfg)
+        su = exp.build(cfg, variant[1], torch.Generator().manual_seed(seed))
+        for m in (su.world, su.model):
+            m.check = False
+        self.loop = Loop(su, tmp, cfg, progress=False)
+        self.logger = RunLogger(tmp)
+
+    def block(self, k: int) -> float:
+        before = self.loop.loop_seconds
+        self.loop.run(self.loop.global_step + k, self.logger)
+        return (self.loop.loop_seconds - before) / k
+
+    def close(self):
+        self.logger.close()
+
+
+def _with_seed(cfg, seed):
+    from train.config import apply_overrides
+
+    return apply_overrides(cfg, {"seed": seed})
+
+
+class _Population:
+    def __init__(self, exp, cfg, P: int, tmp: str):
+        from pathlib import Path
+
+        from train.population import MemberLoggers, PopulationLoop, make_members, stack_setups
+        from train.tensorboard import RunLogger
+
+        members = make_members(cfg, population=P)
+        (variant,) = exp.variants(cfg)
+        setups = []
+        for m in members:
+            su = exp.build(m.cfg, variant[1], torch.Generator().manual_seed(m.cfg.seed))
+            for mod in (su.world, su.model):
+                mod.check = False
+            setups.append(su)
+        self.loop = PopulationLoop(stack_setups(setups), tmp, cfg, [m.cfg for m in members], progress=False)
+        self.loggers = MemberLoggers(RunLogger(Path(tmp) / m.name) for m in members)
+
+    def block(self, k: int) -> float:
+        before = self.loop.loop_seconds
+        self.loop.run(self.loop.global_step + k, self.loggers)
+        return (self.loop.loop_seconds - before) / k
+
+    def close(self):
+        self.loggers.close()
+
+
+def population_section(names=("sweep", "tanh-chain"), sizes=(1, 8, 64, 256), *, steps: int = 100,
+                       warmup: int = 150, repeats: int = 3, seed: int = 1) -> dict:
+    """Per experiment and P: seconds per loop step of one single run and of a population of P, and the
+    speed-up P · t_single / t_population (env-steps/s of the population over P sequential single runs)."""
+    rows = []
+    for name in names:
+        exp, cfg = _cfg(name, 10**9)
+        with tempfile.TemporaryDirectory(prefix="bench-pop-") as tmp:
+            single = _Single(exp, cfg, seed, tempfile.mkdtemp(dir=tmp))
+            single.block(warmup)
+            for P in sizes:
+                pop = _Population(exp, cfg, P, tempfile.mkdtemp(dir=tmp))
+                pop.block(warmup)
+                t_single, t_pop = [], []
+                for _ in range(repeats):   # interleaved blocks: the two see the same machine state
+                    t_single.append(single.block(steps))
+                    t_pop.append(pop.block(steps))
+                pop.close()
+                ts, tp = statistics.median(t_single), statistics.median(t_pop)
+                rows.append({"experiment": name, "P": P, "batch": cfg.batch, "single_s_per_step": ts,
+                             "population_s_per_step": tp, "speedup": ratio(P * ts, tp),
+                             "population_env_steps_per_s": P * cfg.batch / tp})
+            single.close()
+    return {"rows": rows, "steps": steps, "repeats": repeats,
+            "note": "single run and population in interleaved blocks of `steps` loop steps after `warmup` steps; "
+                    "speedup = P * t_single / t_population; logging every log_every = 10 steps included"}
