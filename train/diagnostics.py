@@ -70,7 +70,8 @@ def dominant_frequencies(buf: torch.Tensor, count: int) -> torch.Tensor | None:
     if count > buf.shape[0]:   # the oldest sample sits at count % T: that is where the window starts
         w = torch.roll(w, count % T)
     x = (x - x.mean(0)) * w[:, None, None, None]
-    power = torch.view_as_real(torch.fft.rfft(x, dim=0)).pow(2).sum((2, 3, 4))   # (F, P)
+    F = torch.view_as_real(torch.fft.rfft(x, dim=0).contiguous())   # rfft leaves the frequencies innermost
+    power = (F * F).sum((2, 3, 4))   # (F, P): a reduction over contiguous memory, several times faster
     k = power[1:].argmax(0) + 1
     return k.to(x.dtype) / x.shape[0]
 

@@ -25,16 +25,77 @@ runs can be compared exactly (resume tests do) without parsing event files.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
+import os
+import socket
+import time
 from pathlib import Path
 
-from torch.utils.tensorboard import SummaryWriter
-
-__all__ = ["RunLogger", "TAGS"]
+__all__ = ["RunLogger", "EventFile", "TAGS"]
 
 TAGS = ("info/pi_true", "info/pi_model", "info/pi_estimate", "controller/phi", "controller/spectral_radius",
         "controller/normality", "model/prediction_error", "model/response_error")
+
+
+_FILE_COUNTER = itertools.count()
+
+
+def _default_bins() -> list[float]:
+    """TensorFlow's default histogram bucket edges (what ``SummaryWriter.add_histogram(bins="tensorflow")``
+    uses): ±1e-12 · 1.1^k up to 1e20, and 0."""
+    edges, v = [], 1e-12
+    while v < 1e20:
+        edges.append(v)
+        v *= 1.1
+    return [-x for x in reversed(edges)] + [0.0] + edges
+
+
+_BINS = _default_bins()
+
+
+class EventFile:
+    """A TensorBoard event file written in the calling thread: TensorBoard's own record format
+    (``tensorboard.summary.writer.record_writer.RecordWriter``) and ``Event`` protos, but no writer thread and
+    no queue. ``torch.utils.tensorboard.SummaryWriter`` starts one thread per run directory; a population of
+    hundreds of members, each logging to its own directory, would run hundreds of threads that contend with
+    the training loop for the interpreter at every logging step.
+
+    The file is named as TensorBoard names its own (``events.out.tfevents.{time}.{host}.{pid}.{n}``) and starts
+    with the version record. With ``purge_step`` (a resumed run) a ``SessionLog.START`` at that step follows,
+    which tells TensorBoard to drop the earlier files' events from that step on, as ``SummaryWriter(purge_step=…)``
+    does. Records are buffered; :meth:`flush` puts them on disk.
+    """
+
+    def __init__(self, logdir: str | Path, purge_step: int | None = None):
+        from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+        from tensorboard.summary.writer.record_writer import RecordWriter
+
+        self._Event = Event
+        name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.{next(_FILE_COUNTER)}"
+        self.path = Path(logdir) / name
+        self._fh = open(self.path, "wb")  # noqa: SIM115 (kept open for the run)
+        self._records = RecordWriter(self._fh)
+        self.add_event(Event(wall_time=time.time(), file_version="brain.Event:2"))
+        if purge_step is not None:
+            self.add_event(Event(wall_time=time.time(), step=int(purge_step), file_version="brain.Event:2"))
+            self.add_event(Event(wall_time=time.time(), step=int(purge_step),
+                                 session_log=SessionLog(status=SessionLog.START)))
+
+    def add_event(self, event) -> None:
+        self._records.write(event.SerializeToString())
+
+    def add_summary(self, summary, global_step: int) -> None:
+        self.add_event(self._Event(wall_time=time.time(), step=int(global_step), summary=summary))
+
+    def flush(self) -> None:
+        self._fh.flush()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+            self._fh.close()
 
 
 class RunLogger:
@@ -49,7 +110,7 @@ class RunLogger:
     def __init__(self, run_dir: str | Path, purge_step: int | None = None):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.writer = SummaryWriter(str(self.run_dir), purge_step=purge_step)
+        self.events = EventFile(self.run_dir, purge_step=purge_step)
         self.jsonl = self.run_dir / "metrics.jsonl"
         lines = [line for line in self.jsonl.read_text().splitlines() if line] if self.jsonl.exists() else []
         rows = [json.loads(line) for line in lines]
@@ -66,8 +127,8 @@ class RunLogger:
 
     def scalars(self, step: int, values: dict[str, float]) -> None:
         """One logging step's scalars: one TensorBoard event holding all of them (what ``add_scalar`` writes
-        per tag, a ``simple_value``, gathered into one summary: one write to the event queue instead of one
-        per tag) and one line of ``metrics.jsonl``."""
+        per tag, a ``simple_value``, gathered into one summary: one record instead of one per tag) and one line
+        of ``metrics.jsonl``."""
         from tensorboard.compat.proto.summary_pb2 import Summary
 
         row = {"step": int(step)}
@@ -79,14 +140,28 @@ class RunLogger:
             row[tag] = value if math.isfinite(value) else str(value)
             self.last[tag] = row[tag]
         if summary:
-            self.writer.file_writer.add_summary(Summary(value=summary), global_step=int(step))
+            self.events.add_summary(Summary(value=summary), global_step=int(step))
         self._fh.write(json.dumps(row) + "\n")
 
     def histogram(self, tag: str, values, step: int) -> None:
-        self.writer.add_histogram(tag, values, global_step=step)
+        from torch.utils.tensorboard.summary import histogram
+
+        self.events.add_summary(histogram(tag, values, bins=_BINS), global_step=step)
 
     def figure(self, tag: str, fig, step: int) -> None:
-        self.writer.add_figure(tag, fig, global_step=step, close=True)
+        """A matplotlib figure as a PNG image (what ``SummaryWriter.add_figure`` shows); the figure is closed."""
+        import io
+
+        import matplotlib.pyplot as plt
+        from tensorboard.compat.proto.summary_pb2 import Summary
+
+        buf = io.BytesIO()
+        fig.canvas.draw()
+        W, H = fig.canvas.get_width_height()
+        fig.savefig(buf, format="png")
+        plt.close(fig)
+        image = Summary.Image(height=H, width=W, colorspace=4, encoded_image_string=buf.getvalue())
+        self.events.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), global_step=step)
 
     def animation(self, tag: str, frames, step: int, fps: float = 12.5) -> None:
         """Frames (T, H, W, 3) uint8 as one animated GIF image: TensorBoard's IMAGES tab shows it playing
@@ -100,10 +175,12 @@ class RunLogger:
         iio.imwrite(buf, frames, extension=".gif", duration=1000.0 / fps, loop=0)
         T, H, W, _ = frames.shape
         image = Summary.Image(height=H, width=W, colorspace=3, encoded_image_string=buf.getvalue())
-        self.writer.file_writer.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), global_step=step)
+        self.events.add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), global_step=step)
 
     def text(self, tag: str, text: str, step: int = 0) -> None:
-        self.writer.add_text(tag, text, global_step=step)
+        from torch.utils.tensorboard.summary import text as text_summary
+
+        self.events.add_summary(text_summary(tag, text), global_step=step)
 
     def hparams(self, hparams: dict, metrics: dict) -> None:
         """The HPARAMS tab's entry for this run: its hyperparameters and, as its metrics, its curves.
@@ -125,16 +202,19 @@ class RunLogger:
         names = {k: 0.0 for k, v in metrics.items() if isinstance(v, (int, float)) and math.isfinite(v)}
         for k in names:   # a final metric without a curve (e.g. controller/max_normality): one point at the end
             if k not in self.last:
-                self.writer.add_scalar(k, float(metrics[k]), global_step=self.last_step)
+                from tensorboard.compat.proto.summary_pb2 import Summary
+
+                value = Summary.Value(tag=k, simple_value=float(metrics[k]))
+                self.events.add_summary(Summary(value=[value]), global_step=self.last_step)
         _, session_start, session_end = hparams_summaries(clean, names)
         for summary in (session_start, session_end):
-            self.writer.file_writer.add_summary(summary, global_step=self.last_step)
+            self.events.add_summary(summary, global_step=self.last_step)
 
     def flush(self) -> None:
         self._fh.flush()
-        self.writer.flush()
+        self.events.flush()
 
     def close(self) -> None:
         self.flush()
         self._fh.close()
-        self.writer.close()
+        self.events.close()
