@@ -56,6 +56,7 @@ class Plan:
     pop_sizes: list[int] = field(default_factory=lambda: [1, 8, 64, 256])
     pop_steps: int = 100
     pop_warmup: int = 150
+    pop_sparse: int | None = 64   # P of the extra rows with log_every = 100
     notes: list[str] = field(default_factory=list)
 
 
@@ -92,7 +93,7 @@ def make_plan(mode: str) -> Plan:
                     loop_configs=[(2, 1), (2, 4)], loop_steps=3, loop_warmup=3, loop_thread_configs=[(2, 4)],
                     tanh_chain=[(3, 2)], tanh_swimmer=[1], tanh_steps=3,
                     growth_ns=[2, 3], growth_batches=[1, 4], growth_max_work=1e9, growth_loop_batches=[1, 4],
-                    cand_ns=[2], cand_B=8, pop_sizes=[1, 2], pop_steps=3, pop_warmup=3,
+                    cand_ns=[2], cand_B=8, pop_sizes=[1, 2], pop_steps=3, pop_warmup=3, pop_sparse=2,
                     notes=["tiny: a smoke run; the sizes are far too small for the targets to mean anything"])
     raise ValueError(f"unknown mode {mode!r}")
 
@@ -155,7 +156,8 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
                                                threads=threads, seed=seed))],
         "population": [
             ("population", lambda: population.population_section(sizes=plan.pop_sizes, steps=plan.pop_steps,
-                                                                 warmup=plan.pop_warmup, repeats=plan.repeats))],
+                                                                 warmup=plan.pop_warmup, repeats=plan.repeats,
+                                                                 sparse_log=plan.pop_sparse))],
         "growth": [
             ("growth_pi", lambda: growth.pi_growth(plan.growth_ns, plan.growth_batches, max_work=plan.growth_max_work,
                                                    threads=threads, seed=seed, **kw)),
@@ -250,7 +252,7 @@ def evaluate_targets(res: dict) -> list[dict]:
                 note=f"ceiling (bare torch simulation / NumPy loop): {r['bare_over_numpy']:.3g}x")
     if "population" in S:
         for name in ("sweep", "tanh-chain"):
-            r = _row(S["population"]["rows"], experiment=name, P=64)
+            r = _row(S["population"]["rows"], experiment=name, P=64, log_every=10)
             if r is not None:
                 add(f"population of 64 vs 64 sequential single runs, {name}", r["speedup"], 20.0, ">=",
                     note="env-steps/s ratio, logging every 10 steps included (table 3b)")
@@ -470,12 +472,13 @@ def report(res: dict) -> str:
                            ["prototype", "n", "B", "lib fwd", "new fwd", "x", "lib f+b", "new f+b", "x", "|dPI|"],
                            rows, notes))
     if "population" in S:
-        rows = [[r["experiment"], r["P"], r["batch"], _ms(r["single_s_per_step"]), _ms(r["population_s_per_step"]),
+        rows = [[r["experiment"], r["P"], r["batch"], r["log_every"], _ms(r["single_s_per_step"]),
+                 _ms(r["population_s_per_step"]),
                  _fmt(r["speedup"], ".1f"), _fmt(r["population_env_steps_per_s"], ".3g")]
                 for r in S["population"]["rows"]]
         parts.append(table("3b. populations: P members as one batched program vs P sequential single runs "
                            "(ms per loop step)",
-                           ["experiment", "P", "B", "single", "population", "x", "env-steps/s"], rows,
+                           ["experiment", "P", "B", "log_every", "single", "population", "x", "env-steps/s"], rows,
                            [S["population"]["note"]]))
     if res.get("targets"):
         rows = []
@@ -488,7 +491,7 @@ def report(res: dict) -> str:
             rows.append([t["target"], _fmt(v, ".3g"), t["goal"], met, _fmt(o, ".3g") if o is not None else "-"])
         others = _other_threads(res["threads"])
         notes = [f"{t['target']}: {t['note']}" for t in res["targets"] if t.get("note")]
-        parts.append(table("TARGETS (issue 7)", ["measure", f"value@{res['threads']}thr", "target", "",
+        parts.append(table("TARGETS (issues 7 and 14)", ["measure", f"value@{res['threads']}thr", "target", "",
                                                  f"value@{others[0] if others else '-'}thr"], rows, notes))
     for key, err in res.get("errors", {}).items():
         parts.append(f"\nERROR in {key}: {err}")

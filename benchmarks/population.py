@@ -14,7 +14,7 @@ import torch
 from .timing import ratio
 
 
-def _cfg(name: str, steps: int):
+def _cfg(name: str, steps: int, log_every: int = 10):
     from train.config import apply_overrides
     from train.experiments import EXPERIMENTS
 
@@ -22,7 +22,8 @@ def _cfg(name: str, steps: int):
     variant = {"sweep": "phi", "tanh-chain": "tipi"}[name]
     # checkpoints off the timed path (written only at the end of a block, as in a long run), the default
     # log_every: every tenth step logs its scalars to TensorBoard
-    return exp, apply_overrides(exp.config(), {"steps": steps, "variants": variant, "checkpoint_every": 10**9})
+    return exp, apply_overrides(exp.config(), {"steps": steps, "variants": variant, "checkpoint_every": 10**9,
+                                               "log_every": log_every, "histogram_every": 10 * log_every})
 
 
 class _Single:
@@ -81,16 +82,21 @@ class _Population:
 
 
 def population_section(names=("sweep", "tanh-chain"), sizes=(1, 8, 64, 256), *, steps: int = 100,
-                       warmup: int = 150, repeats: int = 3, seed: int = 1) -> dict:
+                       warmup: int = 150, repeats: int = 3, seed: int = 1, sparse_log: int | None = 64) -> dict:
     """Per experiment and P: seconds per loop step of one single run and of a population of P, and the
-    speed-up P · t_single / t_population (env-steps/s of the population over P sequential single runs)."""
+    speed-up P · t_single / t_population (env-steps/s of the population over P sequential single runs), at the
+    default ``log_every`` = 10 and, for P = ``sparse_log``, also at ``log_every`` = 100 (both sides), which
+    shows the share of the members' logging."""
     rows = []
-    for name in names:
-        exp, cfg = _cfg(name, 10**9)
+    plan = [(name, sizes, 10) for name in names]
+    if sparse_log:
+        plan += [(name, (sparse_log,), 100) for name in names]
+    for name, Ps, log_every in plan:
+        exp, cfg = _cfg(name, 10**9, log_every)
         with tempfile.TemporaryDirectory(prefix="bench-pop-") as tmp:
             single = _Single(exp, cfg, seed, tempfile.mkdtemp(dir=tmp))
             single.block(warmup)
-            for P in sizes:
+            for P in Ps:
                 pop = _Population(exp, cfg, P, tempfile.mkdtemp(dir=tmp))
                 pop.block(warmup)
                 t_single, t_pop = [], []
@@ -99,10 +105,12 @@ def population_section(names=("sweep", "tanh-chain"), sizes=(1, 8, 64, 256), *, 
                     t_pop.append(pop.block(steps))
                 pop.close()
                 ts, tp = statistics.median(t_single), statistics.median(t_pop)
-                rows.append({"experiment": name, "P": P, "batch": cfg.batch, "single_s_per_step": ts,
+                rows.append({"experiment": name, "P": P, "batch": cfg.batch, "log_every": log_every,
+                             "single_s_per_step": ts,
                              "population_s_per_step": tp, "speedup": ratio(P * ts, tp),
                              "population_env_steps_per_s": P * cfg.batch / tp})
             single.close()
     return {"rows": rows, "steps": steps, "repeats": repeats,
             "note": "single run and population in interleaved blocks of `steps` loop steps after `warmup` steps; "
-                    "speedup = P * t_single / t_population; logging every log_every = 10 steps included"}
+                    "speedup = P * t_single / t_population; logging every log_every steps included (histograms "
+                    "every 10 log_every)"}

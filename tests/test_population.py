@@ -284,3 +284,27 @@ def test_population_sigkill_resume_is_bit_identical(tmp_path):
     s_full = json.loads((full_dir / "summary.json").read_text())
     s_res = json.loads((run_dir / "summary.json").read_text())
     assert s_full["members"] == s_res["members"]
+
+
+def test_member_spectra_equal_the_single_spectrum_before_and_after_the_ring_wraps():
+    """dominant_frequencies reads the ring in place (window shifted instead of the samples): it must give
+    dominant_frequency of each member's time-ordered window, before and after the buffer wraps."""
+    from train.diagnostics import SPECTRUM_STEPS, Ring, dominant_frequencies, dominant_frequency
+
+    g = torch.Generator().manual_seed(0)
+    ring = Ring(SPECTRUM_STEPS, (5, 3, 2), torch.float64, "cpu")
+    freqs = 0.07 * torch.arange(1, 6, dtype=torch.float64)
+    seen = 0
+    for t in range(700):
+        x = torch.sin(2 * math.pi * freqs * t)[:, None, None] + 0.3 * torch.randn(5, 3, 2, generator=g,
+                                                                                   dtype=torch.float64)
+        ring.push(x)
+        if t + 1 in (100, 150, 256, 257, 400, 700):
+            got = dominant_frequencies(ring.buf, ring.count)
+            if t + 1 < SPECTRUM_STEPS // 2:
+                assert got is None
+                continue
+            want = [dominant_frequency(ring.value()[:, k]) for k in range(5)]
+            assert got.tolist() == want
+            seen += 1
+    assert seen == 5
