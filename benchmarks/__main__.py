@@ -57,6 +57,7 @@ class Plan:
     pop_steps: int = 100
     pop_warmup: int = 150
     pop_sparse: int | None = 64   # P of the extra rows with log_every = 100
+    pop_bodies: list[int] = field(default_factory=lambda: [1, 8, 32])   # swimmer populations (mujoco extra)
     notes: list[str] = field(default_factory=list)
 
 
@@ -83,7 +84,7 @@ def make_plan(mode: str) -> Plan:
                     tanh_chain=[(8, 1), (8, 4096)], tanh_swimmer=[1], tanh_steps=40,
                     growth_ns=[2, 8, 32], growth_batches=[1, 64, 1024], growth_max_work=5e6,
                     growth_loop_batches=[1, 64, 4096], cand_ns=[2, 4], cand_B=4096,
-                    pop_sizes=[1, 8, 64], pop_steps=40, pop_warmup=120,
+                    pop_sizes=[1, 8, 64], pop_steps=40, pop_warmup=120, pop_bodies=[1, 8],
                     notes=["quick: smaller batches than the issue's at n >= 4 (n = 16 at B = 256), fewer repeats; "
                            "run without --quick for the numbers the targets are meant for"])
     if mode == "tiny":
@@ -93,7 +94,7 @@ def make_plan(mode: str) -> Plan:
                     loop_configs=[(2, 1), (2, 4)], loop_steps=3, loop_warmup=3, loop_thread_configs=[(2, 4)],
                     tanh_chain=[(3, 2)], tanh_swimmer=[1], tanh_steps=3,
                     growth_ns=[2, 3], growth_batches=[1, 4], growth_max_work=1e9, growth_loop_batches=[1, 4],
-                    cand_ns=[2], cand_B=8, pop_sizes=[1, 2], pop_steps=3, pop_warmup=3, pop_sparse=2,
+                    cand_ns=[2], cand_B=8, pop_sizes=[1, 2], pop_steps=3, pop_warmup=3, pop_sparse=2, pop_bodies=[1, 2],
                     notes=["tiny: a smoke run; the sizes are far too small for the targets to mean anything"])
     raise ValueError(f"unknown mode {mode!r}")
 
@@ -157,7 +158,8 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
         "population": [
             ("population", lambda: population.population_section(sizes=plan.pop_sizes, steps=plan.pop_steps,
                                                                  warmup=plan.pop_warmup, repeats=plan.repeats,
-                                                                 sparse_log=plan.pop_sparse))],
+                                                                 sparse_log=plan.pop_sparse,
+                                                                 body_sizes=plan.pop_bodies))],
         "growth": [
             ("growth_pi", lambda: growth.pi_growth(plan.growth_ns, plan.growth_batches, max_work=plan.growth_max_work,
                                                    threads=threads, seed=seed, **kw)),

@@ -14,16 +14,19 @@ import torch
 from .timing import ratio
 
 
-def _cfg(name: str, steps: int, log_every: int = 10):
+def _cfg(name: str, steps: int, log_every: int | None = None):
     from train.config import apply_overrides
     from train.experiments import EXPERIMENTS
 
     exp = EXPERIMENTS[name]
-    variant = {"sweep": "phi", "tanh-chain": "tipi"}[name]
-    # checkpoints off the timed path (written only at the end of a block, as in a long run), the default
-    # log_every: every tenth step logs its scalars to TensorBoard
+    variant = {"sweep": "phi", "tanh-chain": "tipi", "swimmer": "tipi"}[name]
+    # checkpoints off the timed path (written only at the end of a block, as in a long run), the experiment's
+    # own log_every unless given (10 for the linear and tanh experiments, 100 for the bodies)
+    extra = {"clip_steps": 0} if name == "swimmer" else {}
+    if log_every is not None:
+        extra |= {"log_every": log_every, "histogram_every": 10 * log_every}
     return exp, apply_overrides(exp.config(), {"steps": steps, "variants": variant, "checkpoint_every": 10**9,
-                                               "log_every": log_every, "histogram_every": 10 * log_every})
+                                               **extra})
 
 
 class _Single:
@@ -82,15 +85,24 @@ class _Population:
 
 
 def population_section(names=("sweep", "tanh-chain"), sizes=(1, 8, 64, 256), *, steps: int = 100,
-                       warmup: int = 150, repeats: int = 3, seed: int = 1, sparse_log: int | None = 64) -> dict:
+                       warmup: int = 150, repeats: int = 3, seed: int = 1, sparse_log: int | None = 64,
+                       body_sizes=(1, 8, 32)) -> dict:
     """Per experiment and P: seconds per loop step of one single run and of a population of P, and the
     speed-up P · t_single / t_population (env-steps/s of the population over P sequential single runs), at the
-    default ``log_every`` = 10 and, for P = ``sparse_log``, also at ``log_every`` = 100 (both sides), which
-    shows the share of the members' logging."""
+    experiments' own ``log_every`` and, for P = ``sparse_log``, also at ``log_every`` = 100 (both sides), which
+    shows the share of the members' logging; with the MuJoCo extra also for the swimmer (TiPI, ``body_sizes``
+    members of one body each)."""
     rows = []
-    plan = [(name, sizes, 10) for name in names]
+    plan = [(name, sizes, None) for name in names]
     if sparse_log:
         plan += [(name, (sparse_log,), 100) for name in names]
+    if body_sizes:
+        try:
+            import gymnasium  # noqa: F401
+            import mujoco  # noqa: F401
+            plan.append(("swimmer", body_sizes, None))
+        except ImportError:
+            pass
     for name, Ps, log_every in plan:
         exp, cfg = _cfg(name, 10**9, log_every)
         with tempfile.TemporaryDirectory(prefix="bench-pop-") as tmp:
@@ -105,7 +117,7 @@ def population_section(names=("sweep", "tanh-chain"), sizes=(1, 8, 64, 256), *, 
                     t_pop.append(pop.block(steps))
                 pop.close()
                 ts, tp = statistics.median(t_single), statistics.median(t_pop)
-                rows.append({"experiment": name, "P": P, "batch": cfg.batch, "log_every": log_every,
+                rows.append({"experiment": name, "P": P, "batch": cfg.batch, "log_every": cfg.log_every,
                              "single_s_per_step": ts,
                              "population_s_per_step": tp, "speedup": ratio(P * ts, tp),
                              "population_env_steps_per_s": P * cfg.batch / tp})

@@ -200,7 +200,8 @@ class DEPController(_Controller):
         """z = κ q / (‖q‖ + δ) + h with q = C s, shape (B, m)."""
         self._check_s(s)
         q = affine(s, self.C)
-        return q * (self.kappa / (torch.linalg.vector_norm(q, dim=-1, keepdim=True) + self.REGULARIZATION)) + self.h
+        h = self.h if self.h.ndim == 1 else self.h.unsqueeze(-2)   # (P, m) in a population
+        return q * (self.kappa / (torch.linalg.vector_norm(q, dim=-1, keepdim=True) + self.REGULARIZATION)) + h
 
     def gain(self, s: torch.Tensor) -> torch.Tensor:
         r"""The batch-mean linear response ∂a/∂s = diag(g′(z)) κ/‖q‖ (1 − q̂ q̂ᵀ) C, shape (m, n)."""
@@ -211,7 +212,7 @@ class DEPController(_Controller):
         gp = 1 - torch.tanh(self.pre_activation(s)) ** 2
         eye = torch.eye(self.n_motors, dtype=q.dtype, device=q.device)
         J = (gp * self.kappa / norm).unsqueeze(-1) * (eye - qh.unsqueeze(-1) * qh.unsqueeze(-2))
-        return (J @ self.C).mean(0)
+        return (J @ self.C.unsqueeze(-3)).mean(-3)   # the mean over the batch (of each member)
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = tanh(κ q/‖q‖ + h) (+ θ) for s of shape (B, n); returns (B, m)."""

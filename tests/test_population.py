@@ -252,7 +252,7 @@ def run_train(*args, env_extra=None):
     (["--population", "0"], "--population must be an integer >= 1"),
     (["--seeds", "3:1"], "--seeds must look like"),
     (["--grid", "lr=-1"], "lr = -1.0 is out of range"),
-    (["--experiment", "landscape", "--population", "2"], "batched training loop"),
+    (["--experiment", "landscape", "--population", "2"], "training loop"),
     (["--population", "2", "--seeds", "1:3"], "does not match"),
 ])
 def test_cli_errors(args, message, tmp_path):
@@ -308,3 +308,40 @@ def test_member_spectra_equal_the_single_spectrum_before_and_after_the_ring_wrap
             assert got.tolist() == want
             seen += 1
     assert seen == 5
+
+
+def test_dep_members_equal_single_steps():
+    from pitorch.optim import DEP
+
+    g = torch.Generator().manual_seed(4)
+    P, n, B, T = 3, 3, 2, 40
+    xs = [[torch.randn(B, n, generator=g, dtype=torch.float64) for _ in range(T)] for _ in range(P)]
+    ys = [[torch.randn(B, n, generator=g, dtype=torch.float64) for _ in range(T)] for _ in range(P)]
+    singles = []
+    for k in range(P):
+        C = torch.nn.Parameter(torch.zeros(n, n, dtype=torch.float64), requires_grad=False)
+        h = torch.nn.Parameter(torch.zeros(n, dtype=torch.float64), requires_grad=False)
+        opt = DEP([C, h], kappa=2.0, tau=8, time_dist=2, bias_rate=1e-2)
+        for t in range(T):
+            opt.step(xs[k][t], ys[k][t])
+        singles.append((C.detach().clone(), h.detach().clone()))
+    C = torch.nn.Parameter(torch.zeros(P, n, n, dtype=torch.float64), requires_grad=False)
+    h = torch.nn.Parameter(torch.zeros(P, n, dtype=torch.float64), requires_grad=False)
+    opt = DEP([C, h], kappa=2.0, tau=8, time_dist=2, bias_rate=1e-2, members=True)
+    for t in range(T):
+        opt.step(torch.stack([xs[k][t] for k in range(P)]), torch.stack([ys[k][t] for k in range(P)]))
+    for k in range(P):
+        torch.testing.assert_close(C[k], singles[k][0], rtol=0, atol=1e-13)
+        torch.testing.assert_close(h[k], singles[k][1], rtol=0, atol=1e-15)
+
+
+def test_body_members_equal_their_single_runs(tmp_path):
+    """A population of swimmers (each member with its own bodies, seed and sensor noise; TiPI, DEP and the
+    random baseline batched): every scalar equals its single run's to 1e-6. The body's actions pass through
+    float32, so here the runs agree to about 1e-8."""
+    pytest.importorskip("mujoco")
+    pytest.importorskip("gymnasium")
+    pop, _, worst = _compare("swimmer", tmp_path, {"steps": 150, "variants": "tipi,dep,random", "clip_steps": 0,
+                                                   "log_every": 10}, seeds=(1, 2))
+    assert pop["batches"] == 1
+    assert worst <= TOL

@@ -146,10 +146,9 @@ def main(argv=None) -> int:
             if args.population is not None or args.seeds or args.grid:
                 from .population import make_members, parse_grid, parse_seeds
 
-                if exp.build is None or exp.requires:
-                    return _fail(f"--population, --seeds and --grid need an experiment with a batched training loop; "
-                                 f"{name!r} is not one yet (the MuJoCo bodies and the computed landscape run one "
-                                 f"by one)")
+                if exp.build is None:
+                    return _fail(f"--population, --seeds and --grid need an experiment with a training loop; "
+                                 f"{name!r} is computed, not learned")
                 members = make_members(cfg, population=args.population,
                                        seeds=parse_seeds(args.seeds) if args.seeds else None,
                                        grid=parse_grid(args.grid))

@@ -28,12 +28,12 @@ import torch
 import pitorch
 from pitorch.checks import per_member
 from pitorch.info import pi_objective_grad_members
-from pitorch.optim import HebbianPI, MetricGradient, PullbackGradient, TiPI
+from pitorch.optim import DEP, HebbianPI, MetricGradient, PullbackGradient, TiPI
 
 from .config import ConfigError, apply_overrides, to_dict
 from .diagnostics import dominant_frequencies, member_diagnostics
 from .loop import Loop, Setup
-from .rules import FixedRule, GradientRule, HebbianRule, LinearizedPIRule, TiPIRule, _OptimizerRule
+from .rules import DEPRule, FixedRule, GradientRule, HebbianRule, LinearizedPIRule, TiPIRule, _OptimizerRule
 
 __all__ = ["Member", "parse_seeds", "parse_grid", "make_members", "groups", "stack_setups", "PopulationLoop",
            "MemberStepGuard", "MemberLoggers"]
@@ -185,6 +185,65 @@ def stack_modules(modules: list[torch.nn.Module]) -> torch.nn.Module:
         out.generator = [mod.generator for mod in modules]
     out.members = len(modules)
     return out
+
+
+class BodyStack:
+    """The members' own bodies (:class:`models.GymWorld`, each with its environments, seed and noise generator)
+    behind one world interface with a leading member dimension: ``step(a)`` with a (P, B, m) steps member k's
+    bodies with a[k] and returns the stacked sensors (P, B, n). The physics is per body anyway (a vector env
+    steps its bodies one by one too); what the population batches is the controller, the model and the rule.
+    A member's measures of behaviour (speed, paths, the clip) are its own world's."""
+
+    def __init__(self, worlds):
+        self.worlds = list(worlds)
+        first = self.worlds[0]
+        self.members = len(self.worlds)
+        self.batch, self.n_sensors, self.n_motors = first.batch, first.n_sensors, first.n_motors
+        self.dt = getattr(first, "dt", None)
+
+    @property
+    def state(self) -> torch.Tensor:
+        return torch.stack([w.state for w in self.worlds])
+
+    @state.setter
+    def state(self, value: torch.Tensor) -> None:
+        for w, v in zip(self.worlds, value, strict=True):
+            w.state = v
+
+    @property
+    def done(self):
+        import numpy as np
+
+        done = np.stack([w.done for w in self.worlds])
+        if done.any():
+            k = int(np.argwhere(done)[0, 0])
+            raise RuntimeError(f"member {k}'s body ended its episode (terminated or truncated): a population cannot "
+                               f"leave one member's transition out of its batched model update; run it alone")
+        return None
+
+    def reset(self) -> torch.Tensor:
+        return torch.stack([w.reset() for w in self.worlds])
+
+    def step(self, a: torch.Tensor) -> torch.Tensor:
+        return torch.stack([w.step(ak) for w, ak in zip(self.worlds, a, strict=True)])
+
+    def state_dict(self) -> dict:
+        return {"members": [w.state_dict() for w in self.worlds]}
+
+    def load_state_dict(self, state: dict) -> None:
+        for w, st in zip(self.worlds, state["members"], strict=True):
+            w.load_state_dict(st)
+
+    def close(self) -> None:
+        for w in self.worlds:
+            w.close()
+
+
+def stack_worlds(worlds):
+    """Tensor worlds (:class:`models.LinearWorld`) stacked as modules; bodies kept as a :class:`BodyStack`."""
+    if all(isinstance(w, torch.nn.Module) and not hasattr(w, "envs") for w in worlds):
+        return stack_modules(worlds)
+    return BodyStack(worlds)
 
 
 def _stack_tensor(values) -> torch.Tensor:
@@ -463,9 +522,35 @@ class MemberLinearizedPIRule(_MemberOptimizerRule):
         self.inner.recent = [x.to(self.inner.model.D.device) for x in state["recent"]]
 
 
+class MemberDEPRule(_MemberOptimizerRule):
+    """:class:`train.rules.DEPRule` for stacked members: :class:`pitorch.optim.DEP` with ``members=True``, each
+    member's C from its own window."""
+
+    def __init__(self, rules, controller, param_map):
+        keys = ("kappa", "tau", "time_dist", "bias_rate", "regularization")
+        g0 = _same(rules, lambda r: {k: r.optimizer.param_groups[0][k] for k in keys}, "DEP's settings")
+        for r in rules[1:]:
+            if not torch.equal(r.optimizer.inverse_model, rules[0].optimizer.inverse_model):
+                raise ValueError("the members' DEP rules differ in their inverse model: they cannot be stacked")
+        opt = DEP([param_map[id(p)] for p in rules[0].optimizer.param_groups[0]["params"]],
+                  inverse_model=rules[0].optimizer.inverse_model, check_finite=rules[0].optimizer.check_finite,
+                  members=True, **g0)
+        self.optimizer = opt
+
+    def step(self, s, a, s_next) -> dict:
+        self.optimizer.step(s_next, a)
+        return {}
+
+    def state_dict(self) -> dict:
+        return {"optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+
+
 def stack_setups(setups: list[Setup]) -> Setup:
     """One :class:`Setup` whose world, controller, model and rule run the P members' set-ups at once."""
-    world = stack_modules([su.world for su in setups])
+    world = stack_worlds([su.world for su in setups])
     controller = stack_modules([su.controller for su in setups])
     model = stack_modules([su.model for su in setups])
     param_map = {}
@@ -484,6 +569,8 @@ def stack_setups(setups: list[Setup]) -> Setup:
         rule = MemberTiPIRule(rules, controller, model, param_map)
     elif kind is LinearizedPIRule:
         rule = MemberLinearizedPIRule(rules, controller, model, world, param_map)
+    elif kind is DEPRule:
+        rule = MemberDEPRule(rules, controller, param_map)
     else:
         raise ConfigError(f"populations do not support the {kind.__name__} yet")
     return Setup(world, controller, model, rule, setups[0].generator,
@@ -539,7 +626,7 @@ class PopulationLoop(Loop):
 
     def state_dict(self) -> dict:
         out = super().state_dict()
-        out["generator"] = [g.get_state() for g in self.setup.world.generator]
+        out["generator"] = [su.generator.get_state() for su in self.setup.info["members"]]
         out["trajectories"] = [list(t) for t in self.trajectories]
         out["guards"] = {k: (v.cpu() if isinstance(v, torch.Tensor) else v) for k, v in self.guards.items()}
         return out
@@ -548,7 +635,7 @@ class PopulationLoop(Loop):
         gens = state["generator"]
         state = dict(state, generator=self.setup.generator.get_state())
         super().load_state_dict(state)
-        for g, st in zip(self.setup.world.generator, gens, strict=True):
+        for g, st in zip((su.generator for su in self.setup.info["members"]), gens, strict=True):
             g.set_state(st)
         self.trajectories = [list(t) for t in state["trajectories"]]
         self.trajectory = self.trajectories[0]
@@ -565,6 +652,8 @@ class PopulationLoop(Loop):
         if optimizer is not None and "lr" in optimizer.param_groups[0]:
             lr = optimizer.param_groups[0]["lr"]
             values["controller/lr"] = lr if isinstance(lr, torch.Tensor) else torch.full((self.members,), float(lr))
+        if isinstance(su.world, BodyStack) and hasattr(su.world.worlds[0], "distance"):
+            values["world/distance"] = torch.tensor([float(w.distance.mean()) for w in su.world.worlds])
         freq = dominant_frequencies(self._recent.buf[:self._recent.count], self._recent.count)
         if freq is not None:
             values["sensors/dominant_frequency"] = freq
@@ -600,7 +689,8 @@ class PopulationLoop(Loop):
         for one run): its single-run modules get member k's current state first (:func:`member_slice`)."""
         su, single = self.setup, self.setup.info["members"][k]
         for stacked, one in ((su.world, single.world), (su.controller, single.controller), (su.model, single.model)):
-            member_slice(stacked, one, k)
+            if not isinstance(stacked, BodyStack):   # a member's bodies are its own world already
+                member_slice(stacked, one, k)
         return MemberView(self, k)
 
 

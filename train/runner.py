@@ -192,9 +192,6 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
     if exp.build is None:
         raise ConfigError(f"experiment {exp.name!r} has no training loop (it is computed, not learned): run it "
                           f"without --population/--seeds/--grid")
-    if exp.requires:
-        raise ConfigError(f"populations of the MuJoCo bodies are not supported yet (experiment {exp.name!r}); run "
-                          f"its seeds one by one")
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     base = members[0].cfg
@@ -240,7 +237,11 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
                     if su.figures is not None and idx[j] < FIGURE_MEMBERS:
                         view = loop.member_view(j)
                         for tag, fig in su.figures(view).items():
-                            logger.figure(tag, fig, loop.global_step)
+                            if hasattr(fig, "savefig"):
+                                logger.figure(tag, fig, loop.global_step)
+                            else:   # frames of a rendered body: an animation, as in a single run
+                                from .render import CLIP_EVERY
+                                logger.animation(tag, fig, loop.global_step, fps=1.0 / (CLIP_EVERY * su.world.dt))
                     res = dict(logger.last)
                     norms = [p["controller/normality"] for p in loop.trajectories[j] if "controller/normality" in p]
                     if norms:
@@ -252,6 +253,8 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
                     logger.hparams(hp | {"variant": name or exp.name, "member": m.name}, final)
             finally:
                 loggers.close()
+                if hasattr(stacked.world, "close"):
+                    stacked.world.close()
             loop_seconds += loop.loop_seconds
             env_steps += loop.steps_run * cfg.batch * len(group)
             if status != "done":

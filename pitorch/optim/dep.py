@@ -50,11 +50,12 @@ def dep_matrix(x: torch.Tensor, M: torch.Tensor, tau: int, time_dist: int) -> to
         tau: τ, the window of lags. time_dist: θ ≥ 1, the delay between the correlated velocities.
 
     Returns:
-        C, shape (m, n); zeros while the window is too short (K < 1).
+        C, shape (m, n); zeros while the window is too short (K < 1). A population's window (L, P, B, n) gives
+        one C per member, (P, m, n).
     """
     L = x.shape[0]
     K = min(L - 1 - time_dist, tau) - 2
-    C = torch.zeros(M.shape[0], x.shape[-1], dtype=x.dtype, device=x.device)
+    C = torch.zeros(*x.shape[1:-2], M.shape[0], x.shape[-1], dtype=x.dtype, device=x.device)
     if K < 1:
         return C
     v = x[1:] - x[:-1]                      # v[j] = ẋ at window index j + 1; ẋ_{t−k} = v[L − 2 − k]
@@ -62,6 +63,8 @@ def dep_matrix(x: torch.Tensor, M: torch.Tensor, tau: int, time_dist: int) -> to
     now = v[L - 2 - ks]                     # (K, B, n): ẋ_{t−k}
     past = v[L - 2 - ks - time_dist]        # (K, B, n): ẋ_{t−k−θ}
     mu = now @ M.mT                         # (K, B, m): M ẋ_{t−k}
+    if x.ndim == 4:   # members: (K, P, B, ·)
+        return torch.einsum("kpbi,kpbj->pij", mu, past) / x.shape[-2]
     return torch.einsum("kbi,kbj->ij", mu, past) / x.shape[1]
 
 
@@ -90,6 +93,8 @@ class DEP(Optimizer):
         check_finite: test the sensor batch for NaN/inf at every step (default True: a named ValueError, never a
             silent NaN); one host synchronisation per test on a GPU, so a caller that checks at its own
             boundary, as ``python -m train``'s loop does, passes False.
+        members: C (P, m, n) and h (P, m) are a population's stacks of P independent learners, x is (P, B, n)
+            and the window (L, P, B, n): each member's C comes from its own window.
 
     Example:
         >>> import math, torch
@@ -106,7 +111,10 @@ class DEP(Optimizer):
     """
 
     def __init__(self, params, kappa: float = 10.0, *, tau: int = 20, time_dist: int = 5, bias_rate: float = 2e-5,
-                 inverse_model: torch.Tensor | None = None, regularization: float = 1e-12, check_finite: bool = True):
+                 inverse_model: torch.Tensor | None = None, regularization: float = 1e-12, check_finite: bool = True,
+                 members: bool = False):
+        if not isinstance(members, bool):
+            raise ValueError(f"Invalid members flag: {members!r}")
         kappa = check_hyperparameter(kappa, "kappa", 0.0, low_open=True)
         if isinstance(tau, bool) or not isinstance(tau, int) or tau < 3:
             raise ValueError(f"Invalid tau: {tau!r} (must be an integer >= 3: the sum has tau - 2 terms)")
@@ -122,10 +130,13 @@ class DEP(Optimizer):
         if len(self.param_groups) != 1 or not 1 <= len(self.param_groups[0]["params"]) <= 2:
             raise ValueError("DEP takes one parameter group [C, h] (or [C]) of a DEP controller")
         C = self.param_groups[0]["params"][0]
-        if C.ndim != 2:
-            raise ValueError(f"the first parameter must be the controller matrix C (m, n), got shape {tuple(C.shape)}")
-        m, n = C.shape
-        if len(self.param_groups[0]["params"]) == 2 and tuple(self.param_groups[0]["params"][1].shape) != (m,):
+        self.members = members
+        if C.ndim != 2 + members:
+            raise ValueError(f"the first parameter must be the controller matrix C ({'P, ' if members else ''}m, n), "
+                             f"got shape {tuple(C.shape)}")
+        m, n = C.shape[-2:]
+        if len(self.param_groups[0]["params"]) == 2 and \
+                tuple(self.param_groups[0]["params"][1].shape) != tuple(C.shape[:-1]):
             raise ValueError(f"the second parameter must be the bias h of shape ({m},), got "
                              f"{tuple(self.param_groups[0]['params'][1].shape)}")
         if inverse_model is None:
@@ -150,10 +161,12 @@ class DEP(Optimizer):
         group = self.param_groups[0]
         C = group["params"][0]
         h = group["params"][1] if len(group["params"]) == 2 else None
-        m, n = C.shape
-        if not isinstance(x, torch.Tensor) or x.ndim != 2 or x.shape[-1] != n:
+        m, n = C.shape[-2:]
+        lead = tuple(C.shape[:-2])   # (P,) for a population's stacked members
+        if not isinstance(x, torch.Tensor) or x.ndim != 2 + len(lead) or tuple(x.shape[:-2]) != lead \
+                or x.shape[-1] != n:
             got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
-            raise ValueError(f"x must have shape (B, {n}), got {got}")
+            raise ValueError(f"x must have shape ({', '.join(map(str, lead + ('B', n)))}), got {got}")
         if self.check_finite and not all_finite(x):
             raise ValueError("x must be finite, found NaN or inf in the sensor values")
         state = self.state[C]
@@ -169,6 +182,6 @@ class DEP(Optimizer):
         raw = dep_matrix(window, self.inverse_model, group["tau"], group["time_dist"])
         C.copy_(dep_normalize(raw, self.inverse_model, group["kappa"], group["regularization"]))
         if h is not None and y_prev is not None:
-            y = y_prev.detach().to(h.dtype).reshape(-1, m).mean(0)
+            y = y_prev.detach().to(h.dtype).reshape(*lead, -1, m).mean(-2)
             h.sub_((group["bias_rate"] * y).clamp(-BIAS_CLIP, BIAS_CLIP) + BIAS_DECAY * h)
         return loss

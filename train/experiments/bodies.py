@@ -10,6 +10,7 @@ clip of the final behaviour in TensorBoard.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
@@ -72,6 +73,8 @@ class BodyConfig(TanhConfig):
                                     "variants to run: tipi, dep (differential extrinsic plasticity), linearized (the "
                                     "generic linearized-PI rule), initial (C0 fixed), random (a fixed random C)",
                                     choices=BODY_VARIANTS)
+
+    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = TanhConfig.MEMBER_FIELDS + ("sensor_noise", "noise_color")
 
     def validate(self):
         names = self.variants
