@@ -345,3 +345,27 @@ def test_body_members_equal_their_single_runs(tmp_path):
                                                    "log_every": 10}, seeds=(1, 2))
     assert pop["batches"] == 1
     assert worst <= TOL
+
+
+def test_a_diverging_member_ends_alone(tmp_path):
+    """Members whose sensors pass max_abs_sensor end as failed, with the error; the others start their batch
+    again without them and end with their single runs' numbers; summary.json counts done and failed."""
+    exp = EXPERIMENTS["stationary"]
+    cfg = apply_overrides(exp.config(), {"steps": 150, "max_abs_sensor": 100.0})
+    members = make_members(cfg, seeds=[1, 2], grid={"sigma2": ["1", "1e6"]})
+    summary = run_population(exp, members, tmp_path / "pop", progress=False)
+    assert summary["members_done"] == 2 and set(summary["members_failed"]) == {"sigma2=1e+06,seed=1",
+                                                                               "sigma2=1e+06,seed=2"}
+    assert all("diverging" in why for why in summary["members_failed"].values())
+    assert summary["claims"][0]["members"] == 2
+    for m, row in zip(members, summary["members"], strict=True):
+        own = json.loads((tmp_path / "pop" / m.name / "summary.json").read_text())
+        if m.cfg.sigma2 > 1:
+            assert row["status"] == own["status"] == "failed"
+            continue
+        single = run_experiment(exp, m.cfg, tmp_path / m.name, progress=False)["scalars"]
+        assert row["status"] == "done"
+        for k, v in single.items():
+            assert abs(row["scalars"][k] - v) <= TOL * max(1.0, abs(v)), (m.name, k)
+    assert json.loads((tmp_path / "pop" / "population.json").read_text())["failed"].keys() == \
+        summary["members_failed"].keys()

@@ -172,6 +172,9 @@ def main(argv=None) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+    if summary.get("members_failed") and not summary.get("members_done"):
+        print(f"python -m train: stopped: every member failed ({run_dir / 'summary.json'})", file=sys.stderr)
+        return 1
     if summary["status"] != "done":
         print(f"\ninterrupted at a step boundary; checkpoint and logs are in {run_dir}\n"
               f"  continue with: python -m train --resume {run_dir}")

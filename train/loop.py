@@ -53,7 +53,12 @@ __all__ = ["STOP", "FAULT_ENV", "Setup", "Loop", "World", "ForwardModel", "World
 
 class WorldDivergedError(RuntimeError):
     """The world returned NaN, inf or a sensor value beyond ``max_abs_sensor``: the run stops after
-    checkpointing the last good state."""
+    checkpointing the last good state. ``member`` is the index of the member whose world diverged in a
+    population (None for a single run)."""
+
+    def __init__(self, message: str, member: int | None = None):
+        super().__init__(message)
+        self.member = member
 
 
 
@@ -265,7 +270,7 @@ class Loop:
                     raise WorldDivergedError(
                         f"the world returned {what} sensor value at step {self.global_step + 1}: "
                         f"{where} = {s_next[bad].tolist()} (the last good state is checkpointed in "
-                        f"{checkpoint_path(self.run_dir)})")
+                        f"{checkpoint_path(self.run_dir)})", member=bad[0] if len(bad) == 2 else None)
                 done = getattr(su.world, "done", None)
                 if done is not None and done.any():   # reset copies: no transition to learn from
                     keep = torch.as_tensor(~done, device=s.device)

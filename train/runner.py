@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -12,7 +14,7 @@ import torch
 from .checkpoint import checkpoint_path, save_text_atomic
 from .config import ConfigError, dumps, to_dict
 from .experiments import EXPERIMENTS, Experiment
-from .loop import Loop
+from .loop import Loop, WorldDivergedError
 from .tensorboard import RunLogger
 
 __all__ = ["make_run_dir", "run_experiment", "run_population", "resolve_device"]
@@ -179,6 +181,70 @@ def _claim_lines(table: list[dict], what: str) -> list[str]:
     return lines
 
 
+def _write_population(run_dir: Path, exp: Experiment, members, failed: dict[str, str]) -> None:
+    save_text_atomic(json.dumps({"experiment": exp.name, "members": [
+        {"name": m.name, "overrides": m.overrides} for m in members], "failed": failed}, indent=2, default=str),
+        run_dir / "population.json")
+
+
+def _read_failed(run_dir: Path) -> dict[str, str]:
+    path = run_dir / "population.json"
+    return json.loads(path.read_text()).get("failed", {}) if path.exists() else {}
+
+
+def _run_batch(exp: Experiment, group, indices, name: str, options: dict, state_dir: Path, vdirs, *, resume: bool,
+               progress: bool, device, dtype):
+    """One batched program: the members ``group`` (their indices in the population: ``indices``) for one
+    variant. Returns (status, {index: final scalars}, loop seconds, env steps); raises WorldDivergedError
+    with ``member`` set where a member's world diverged."""
+    from .population import MemberLoggers, PopulationLoop, stack_setups
+
+    setups = []
+    for m in group:
+        su = exp.build(m.cfg, options, torch.Generator().manual_seed(m.cfg.seed))
+        for module in (su.world, su.controller, su.model):
+            module.to(device=device, dtype=dtype)
+        for module in (su.world, su.model):
+            if hasattr(module, "check"):
+                module.check = False
+        setups.append(su)
+    stacked = stack_setups(setups)
+    cfg = group[0].cfg
+    loop = PopulationLoop(stacked, state_dir, cfg, [m.cfg for m in group], progress=progress)
+    purge = None
+    if resume and checkpoint_path(state_dir).exists():
+        loop.resume()
+        purge = loop.global_step + 1
+    loggers = MemberLoggers(RunLogger(d, purge_step=purge) for d in vdirs)
+    results = {}
+    try:
+        status = loop.run(cfg.steps, loggers)
+        for j, (m, logger) in enumerate(zip(group, loggers.loggers, strict=True)):
+            if status != "done":
+                break
+            su = setups[j]
+            if su.figures is not None and indices[j] < FIGURE_MEMBERS:
+                for tag, fig in su.figures(loop.member_view(j)).items():
+                    if hasattr(fig, "savefig"):
+                        logger.figure(tag, fig, loop.global_step)
+                    else:   # frames of a rendered body: an animation, as in a single run
+                        from .render import CLIP_EVERY
+                        logger.animation(tag, fig, loop.global_step, fps=1.0 / (CLIP_EVERY * su.world.dt))
+            res = dict(logger.last)
+            norms = [p["controller/normality"] for p in loop.trajectories[j] if "controller/normality" in p]
+            if norms:
+                res["controller/max_normality"] = max(norms)
+            results[indices[j]] = res
+            final = {k: v for k, v in res.items() if isinstance(v, float)}
+            hp = {k: ",".join(map(str, v)) if isinstance(v, (tuple, list)) else v for k, v in to_dict(m.cfg).items()}
+            logger.hparams(hp | {"variant": name or exp.name, "member": m.name}, final)
+    finally:
+        loggers.close()
+        if hasattr(stacked.world, "close"):
+            stacked.world.close()
+    return status, results, loop.loop_seconds, loop.steps_run * cfg.batch * len(group)
+
+
 def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resume: bool = False,
                    progress: bool = True) -> dict:
     """Run (or resume) the members of a population (:func:`train.population.make_members`) in ``run_dir``:
@@ -186,7 +252,7 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
     ``run_dir/{member}`` (TensorBoard overlays them; the HPARAMS tab lists each member with its grid values),
     ``run_dir/{member}/summary.json`` as a single run's, and ``run_dir/summary.json`` with every member's
     scalars and, per claim, the count of members it holds for and the mean ± std, min, max of its value."""
-    from .population import MemberLoggers, PopulationLoop, groups, stack_setups
+    from .population import groups
 
     exp = EXPERIMENTS[exp] if isinstance(exp, str) else exp
     if exp.build is None:
@@ -195,9 +261,6 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     base = members[0].cfg
-    save_text_atomic(json.dumps({"experiment": exp.name, "members": [
-        {"name": m.name, "overrides": m.overrides} for m in members]}, indent=2, default=str),
-        run_dir / "population.json")
     save_text_atomic(dumps(base), run_dir / "config.json")
     device = resolve_device(base.device)
     dtype = {"float64": torch.float64, "float32": torch.float32}[base.dtype]
@@ -205,58 +268,44 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
     results: list[dict] = [{} for _ in members]
     status, t_start, loop_seconds, env_steps = "done", time.perf_counter(), 0.0, 0
     batches = groups(members)
+    failed: dict[str, str] = dict(_read_failed(run_dir)) if resume else {}
+    _write_population(run_dir, exp, members, failed)
+
+    def vdir(m, name):
+        return run_dir / m.name / name if len(variants) > 1 else run_dir / m.name
+
     for name, options in variants:
         for gi, idx in enumerate(batches):
-            group = [members[k] for k in idx]
-            setups = []
-            for m in group:
-                su = exp.build(m.cfg, options, torch.Generator().manual_seed(m.cfg.seed))
-                for module in (su.world, su.controller, su.model):
-                    module.to(device=device, dtype=dtype)
-                for module in (su.world, su.model):
-                    if hasattr(module, "check"):
-                        module.check = False
-                setups.append(su)
-            stacked = stack_setups(setups)
-            cfg = group[0].cfg
-            state_dir = run_dir / ".batches" / f"{name or exp.name}-{gi}"
-            loop = PopulationLoop(stacked, state_dir, cfg, [m.cfg for m in group], progress=progress)
-            purge = None
-            if resume and checkpoint_path(state_dir).exists():
-                loop.resume()
-                purge = loop.global_step + 1
-            vdirs = [run_dir / m.name / name if len(variants) > 1 else run_dir / m.name for m in group]
-            loggers = MemberLoggers(RunLogger(d, purge_step=purge) for d in vdirs)
-            try:
-                status = loop.run(cfg.steps, loggers)
-                for j, (m, logger) in enumerate(zip(group, loggers.loggers, strict=True)):
-                    if status != "done":
-                        break
-                    view = None
-                    su = setups[j]
-                    if su.figures is not None and idx[j] < FIGURE_MEMBERS:
-                        view = loop.member_view(j)
-                        for tag, fig in su.figures(view).items():
-                            if hasattr(fig, "savefig"):
-                                logger.figure(tag, fig, loop.global_step)
-                            else:   # frames of a rendered body: an animation, as in a single run
-                                from .render import CLIP_EVERY
-                                logger.animation(tag, fig, loop.global_step, fps=1.0 / (CLIP_EVERY * su.world.dt))
-                    res = dict(logger.last)
-                    norms = [p["controller/normality"] for p in loop.trajectories[j] if "controller/normality" in p]
-                    if norms:
-                        res["controller/max_normality"] = max(norms)
-                    results[idx[j]][name] = res
-                    final = {k: v for k, v in res.items() if isinstance(v, float)}
-                    hp = {k: ",".join(map(str, v)) if isinstance(v, (tuple, list)) else v
-                          for k, v in to_dict(m.cfg).items()}
-                    logger.hparams(hp | {"variant": name or exp.name, "member": m.name}, final)
-            finally:
-                loggers.close()
-                if hasattr(stacked.world, "close"):
-                    stacked.world.close()
-            loop_seconds += loop.loop_seconds
-            env_steps += loop.steps_run * cfg.batch * len(group)
+            active = [k for k in idx if members[k].name not in failed]
+            again = resume
+            while active:
+                state_dir = run_dir / ".batches" / f"{name or exp.name}-{gi}"
+                group = [members[k] for k in active]
+                try:
+                    status, res, secs, steps = _run_batch(exp, group, active, name, options, state_dir,
+                                                          [vdir(m, name) for m in group], resume=again,
+                                                          progress=progress, device=device, dtype=dtype)
+                except WorldDivergedError as exc:
+                    if exc.member is None:
+                        raise
+                    bad = active[exc.member]
+                    failed[members[bad].name] = f"{name or exp.name}: {exc}"
+                    _write_population(run_dir, exp, members, failed)
+                    # the others start this batch again without it: a member's numbers do not depend on the others
+                    for k in active:
+                        if k != bad:
+                            shutil.rmtree(vdir(members[k], name), ignore_errors=True)
+                    shutil.rmtree(state_dir, ignore_errors=True)
+                    active.remove(bad)
+                    again = False
+                    print(f"python -m train: member {members[bad].name} failed ({exc}); the other "
+                          f"{len(active)} member(s) of its batch start again without it", file=sys.stderr)
+                    continue
+                for k, r in res.items():
+                    results[k][name] = r
+                loop_seconds += secs
+                env_steps += steps
+                break
             if status != "done":
                 break
         if status != "done":
@@ -275,11 +324,17 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
         one = res.get(variants[0][0], {}) if len(variants) == 1 else \
             {f"{v}/{k}": x for v, r in res.items() for k, x in r.items()}
         flat.append(one)
-    summary["members"] = [{"name": m.name, "overrides": m.overrides, "scalars": sc}
+    summary["members"] = [{"name": m.name, "overrides": m.overrides,
+                           "status": "failed" if m.name in failed else status, "scalars": sc}
+                          | ({"error": failed[m.name]} if m.name in failed else {})
                           for m, sc in zip(members, flat, strict=True)]
-    if status == "done":
+    summary["members_done"] = sum(m.name not in failed for m in members) if status == "done" else 0
+    summary["members_failed"] = {m.name: failed[m.name] for m in members if m.name in failed}
+    done = [k for k, m in enumerate(members) if m.name not in failed]
+    if status == "done" and done:
         per = [{v: r for v, r in res.items()} for res in results]
-        for m, res, sc in zip(members, per, flat, strict=True):
+        for k in done:
+            m, res, sc = members[k], per[k], flat[k]
             claims = exp.claims(m.cfg, res)
             own = {"experiment": exp.name, "status": status, "member": m.name, "config": to_dict(m.cfg),
                    "scalars": sc, "claims": [{"claim": c.claim, "measured": c.measured, "holds": c.holds,
@@ -288,11 +343,19 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
                 own["variants"] = res
             save_text_atomic(json.dumps(own, indent=2, default=str), run_dir / m.name / "summary.json")
             save_text_atomic(dumps(m.cfg), run_dir / m.name / "config.json")
-        table = _claims_table(exp, members, per)
+        table = _claims_table(exp, [members[k] for k in done], [per[k] for k in done])
         summary["claims"] = table
         what = "seeds" if all(set(m.overrides) == {"seed"} for m in members) else "members"
-        print(f"\n{exp.name}: the paper's claims beside the measured values, over {len(members)} {what}")
+        print(f"\n{exp.name}: the paper's claims beside the measured values, over {len(done)} {what}"
+              + (f" ({len(failed)} failed, not counted)" if failed else ""))
         for line in _claim_lines(table, what):
             print(line)
+    for name, why in summary["members_failed"].items():
+        print(f"  failed: {name}: {why}")
+        m = next(m for m in members if m.name == name)
+        (run_dir / m.name).mkdir(parents=True, exist_ok=True)
+        save_text_atomic(json.dumps({"experiment": exp.name, "status": "failed", "member": m.name, "error": why,
+                                     "config": to_dict(m.cfg)}, indent=2, default=str), run_dir / m.name / "summary.json")
+        save_text_atomic(dumps(m.cfg), run_dir / m.name / "config.json")
     save_text_atomic(json.dumps(summary, indent=2, default=str), run_dir / "summary.json")
     return summary
