@@ -599,8 +599,9 @@ class PopulationLoop(Loop):
     (the online PI estimate, the prediction error, the guard counters, the rings behind the spectrum and the
     phase portrait, the trajectory) kept per member, and each member's scalars logged to its own logger."""
 
-    def __init__(self, setup: Setup, run_dir, cfg, member_cfgs, *, progress: bool = True):
+    def __init__(self, setup: Setup, run_dir, cfg, member_cfgs, *, progress: bool = True, on_log=None):
         super().__init__(setup, run_dir, cfg, progress=progress)
+        self.on_log = on_log   # on_log(step, rows): each logging step's scalars of the members (a study reports them)
         P = self.members = setup.controller.members
         n = setup.model.n_sensors
         dtype, device = setup.model.D.dtype, setup.model.D.device
@@ -682,7 +683,8 @@ class PopulationLoop(Loop):
             if C is not None:
                 logger.loggers[k].histogram("controller/C", C[k], self.global_step)
         self.trajectory = self.trajectories[0]
-
+        if self.on_log is not None:
+            self.on_log(self.global_step, [t[-1] for t in self.trajectories])
 
     def member_view(self, k: int) -> MemberView:
         """Member k as its single run's loop, for the member's own ``extra_scalars`` and ``figures`` (written

@@ -17,7 +17,7 @@ from .experiments import EXPERIMENTS, Experiment
 from .loop import Loop, WorldDivergedError
 from .tensorboard import RunLogger
 
-__all__ = ["make_run_dir", "run_experiment", "run_population", "resolve_device"]
+__all__ = ["make_run_dir", "run_experiment", "run_population", "population_summary", "resolve_device"]
 
 
 def make_run_dir(logdir: str | Path, experiment: str, seed) -> Path:
@@ -181,19 +181,22 @@ def _claim_lines(table: list[dict], what: str) -> list[str]:
     return lines
 
 
-def _write_population(run_dir: Path, exp: Experiment, members, failed: dict[str, str]) -> None:
+def _population_file(run_dir: Path, shard: str | None) -> Path:
+    return run_dir / "population.json" if shard is None else run_dir / ".shards" / f"{shard}-population.json"
+
+
+def _write_population(path: Path, exp: Experiment, members, failed: dict[str, str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
     save_text_atomic(json.dumps({"experiment": exp.name, "members": [
-        {"name": m.name, "overrides": m.overrides} for m in members], "failed": failed}, indent=2, default=str),
-        run_dir / "population.json")
+        {"name": m.name, "overrides": m.overrides} for m in members], "failed": failed}, indent=2, default=str), path)
 
 
-def _read_failed(run_dir: Path) -> dict[str, str]:
-    path = run_dir / "population.json"
+def _read_failed(path: Path) -> dict[str, str]:
     return json.loads(path.read_text()).get("failed", {}) if path.exists() else {}
 
 
 def _run_batch(exp: Experiment, group, indices, name: str, options: dict, state_dir: Path, vdirs, *, resume: bool,
-               progress: bool, device, dtype):
+               progress: bool, device, dtype, on_log=None):
     """One batched program: the members ``group`` (their indices in the population: ``indices``) for one
     variant. Returns (status, {index: final scalars}, loop seconds, env steps); raises WorldDivergedError
     with ``member`` set where a member's world diverged."""
@@ -210,7 +213,7 @@ def _run_batch(exp: Experiment, group, indices, name: str, options: dict, state_
         setups.append(su)
     stacked = stack_setups(setups)
     cfg = group[0].cfg
-    loop = PopulationLoop(stacked, state_dir, cfg, [m.cfg for m in group], progress=progress)
+    loop = PopulationLoop(stacked, state_dir, cfg, [m.cfg for m in group], progress=progress, on_log=on_log)
     purge = None
     if resume and checkpoint_path(state_dir).exists():
         loop.resume()
@@ -246,12 +249,17 @@ def _run_batch(exp: Experiment, group, indices, name: str, options: dict, state_
 
 
 def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resume: bool = False,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, shard: str | None = None, on_log=None) -> dict:
     """Run (or resume) the members of a population (:func:`train.population.make_members`) in ``run_dir``:
     each stackable group of members as one batched program (:mod:`train.population`), each member logging to
     ``run_dir/{member}`` (TensorBoard overlays them; the HPARAMS tab lists each member with its grid values),
     ``run_dir/{member}/summary.json`` as a single run's, and ``run_dir/summary.json`` with every member's
-    scalars and, per claim, the count of members it holds for and the mean ± std, min, max of its value."""
+    scalars and, per claim, the count of members it holds for and the mean ± std, min, max of its value.
+
+    ``shard`` names one shard of a study (:mod:`train.study`): its batches' checkpoints and its member list
+    are kept apart from the other shards' (``.batches/{shard}-…``, ``.shards/``), its summary goes to
+    ``.shards/{shard}.json`` (the study writes ``summary.json`` over all shards) and nothing is printed.
+    ``on_log(step, rows)`` is called at every logging step with the members' scalars."""
     from .population import groups
 
     exp = EXPERIMENTS[exp] if isinstance(exp, str) else exp
@@ -261,15 +269,18 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     base = members[0].cfg
-    save_text_atomic(dumps(base), run_dir / "config.json")
+    if shard is None:
+        save_text_atomic(dumps(base), run_dir / "config.json")
     device = resolve_device(base.device)
     dtype = {"float64": torch.float64, "float32": torch.float32}[base.dtype]
     variants = exp.variants(base)
     results: list[dict] = [{} for _ in members]
     status, t_start, loop_seconds, env_steps = "done", time.perf_counter(), 0.0, 0
     batches = groups(members)
-    failed: dict[str, str] = dict(_read_failed(run_dir)) if resume else {}
-    _write_population(run_dir, exp, members, failed)
+    pop_file = _population_file(run_dir, shard)
+    failed: dict[str, str] = dict(_read_failed(pop_file)) if resume else {}
+    _write_population(pop_file, exp, members, failed)
+    prefix = "" if shard is None else f"{shard}-"
 
     def vdir(m, name):
         return run_dir / m.name / name if len(variants) > 1 else run_dir / m.name
@@ -279,18 +290,19 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
             active = [k for k in idx if members[k].name not in failed]
             again = resume
             while active:
-                state_dir = run_dir / ".batches" / f"{name or exp.name}-{gi}"
+                state_dir = run_dir / ".batches" / f"{prefix}{name or exp.name}-{gi}"
                 group = [members[k] for k in active]
                 try:
                     status, res, secs, steps = _run_batch(exp, group, active, name, options, state_dir,
                                                           [vdir(m, name) for m in group], resume=again,
-                                                          progress=progress, device=device, dtype=dtype)
+                                                          progress=progress, device=device, dtype=dtype,
+                                                          on_log=on_log)
                 except WorldDivergedError as exc:
                     if exc.member is None:
                         raise
                     bad = active[exc.member]
                     failed[members[bad].name] = f"{name or exp.name}: {exc}"
-                    _write_population(run_dir, exp, members, failed)
+                    _write_population(pop_file, exp, members, failed)
                     # the others start this batch again without it: a member's numbers do not depend on the others
                     for k in active:
                         if k != bad:
@@ -310,14 +322,34 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
                 break
         if status != "done":
             break
+    summary = population_summary(exp, members, results, failed, status=status, batches=len(batches),
+                                 wall_time=time.perf_counter() - t_start,
+                                 env_steps_per_second=env_steps / loop_seconds if loop_seconds > 0 else None,
+                                 run_dir=run_dir, report=shard is None)
+    if shard is None:
+        save_text_atomic(json.dumps(summary, indent=2, default=str), run_dir / "summary.json")
+    else:
+        summary["results"] = {m.name: r for m, r in zip(members, results, strict=True)}
+        summary["loop_seconds"], summary["env_steps"] = loop_seconds, env_steps
+        save_text_atomic(json.dumps(summary, indent=2, default=str), run_dir / ".shards" / f"{shard}.json")
+    return summary
+
+
+def population_summary(exp: Experiment, members, results: list[dict], failed: dict[str, str], *, status: str,
+                       batches: int, wall_time: float, env_steps_per_second, run_dir: Path,
+                       report: bool = True) -> dict:
+    """The summary of a population (or a study): every member's scalars and status, the members' own
+    ``summary.json``, and per claim the aggregate over the members that ended; printed with ``report``."""
+    base = members[0].cfg
+    variants = exp.variants(base)
     summary = {
         "experiment": exp.name,
         "status": status,
         "population": len(members),
-        "batches": len(batches),
+        "batches": batches,
         "config": to_dict(base),
-        "wall_time": time.perf_counter() - t_start,
-        "env_steps_per_second": env_steps / loop_seconds if loop_seconds > 0 else None,
+        "wall_time": wall_time,
+        "env_steps_per_second": env_steps_per_second,
     }
     flat = []
     for res in results:
@@ -332,9 +364,8 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
     summary["members_failed"] = {m.name: failed[m.name] for m in members if m.name in failed}
     done = [k for k, m in enumerate(members) if m.name not in failed]
     if status == "done" and done:
-        per = [{v: r for v, r in res.items()} for res in results]
         for k in done:
-            m, res, sc = members[k], per[k], flat[k]
+            m, res, sc = members[k], results[k], flat[k]
             claims = exp.claims(m.cfg, res)
             own = {"experiment": exp.name, "status": status, "member": m.name, "config": to_dict(m.cfg),
                    "scalars": sc, "claims": [{"claim": c.claim, "measured": c.measured, "holds": c.holds,
@@ -343,19 +374,20 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
                 own["variants"] = res
             save_text_atomic(json.dumps(own, indent=2, default=str), run_dir / m.name / "summary.json")
             save_text_atomic(dumps(m.cfg), run_dir / m.name / "config.json")
-        table = _claims_table(exp, [members[k] for k in done], [per[k] for k in done])
+        table = _claims_table(exp, [members[k] for k in done], [results[k] for k in done])
         summary["claims"] = table
-        what = "seeds" if all(set(m.overrides) == {"seed"} for m in members) else "members"
-        print(f"\n{exp.name}: the paper's claims beside the measured values, over {len(done)} {what}"
-              + (f" ({len(failed)} failed, not counted)" if failed else ""))
-        for line in _claim_lines(table, what):
-            print(line)
+        if report:
+            what = "seeds" if all(set(m.overrides) == {"seed"} for m in members) else "members"
+            print(f"\n{exp.name}: the paper's claims beside the measured values, over {len(done)} {what}"
+                  + (f" ({len(failed)} failed, not counted)" if failed else ""))
+            for line in _claim_lines(table, what):
+                print(line)
     for name, why in summary["members_failed"].items():
-        print(f"  failed: {name}: {why}")
+        if report:
+            print(f"  failed: {name}: {why}")
         m = next(m for m in members if m.name == name)
         (run_dir / m.name).mkdir(parents=True, exist_ok=True)
-        save_text_atomic(json.dumps({"experiment": exp.name, "status": "failed", "member": m.name, "error": why,
-                                     "config": to_dict(m.cfg)}, indent=2, default=str), run_dir / m.name / "summary.json")
+        own = {"experiment": exp.name, "status": "failed", "member": m.name, "error": why, "config": to_dict(m.cfg)}
+        save_text_atomic(json.dumps(own, indent=2, default=str), run_dir / m.name / "summary.json")
         save_text_atomic(dumps(m.cfg), run_dir / m.name / "config.json")
-    save_text_atomic(json.dumps(summary, indent=2, default=str), run_dir / "summary.json")
     return summary
