@@ -15,7 +15,7 @@ $(VENV)/.installed: $(VENV)/bin/activate pyproject.toml constraints.txt
 	touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.installed
-	$(PIP) -e '.[dev,mujoco]'
+	$(PIP) -e '.[dev,mujoco,ray]'
 	touch $@
 
 train: $(VENV)/.installed

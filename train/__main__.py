@@ -64,6 +64,14 @@ def _parser() -> argparse.ArgumentParser:
                         "that differ only in per-member fields (seed, learning rates, damping, initial values, "
                         "world parameters: MEMBER_FIELDS of the config) run as one batched program; other "
                         "fields split the population into batches run one after another")
+    p.add_argument("--engine", choices=("local", "ray"), default="local",
+                   help="local: the members in this process (default); ray: shards of --shard-size members as Ray "
+                        "Tune trials (needs pip install 'pitorch[ray]'; RAY_ADDRESS or --ray-address for a cluster)")
+    p.add_argument("--shard-size", type=int, default=8, help="members per Ray Tune trial (default 8)")
+    p.add_argument("--cpus-per-trial", type=float, default=1.0, help="CPUs per Ray Tune trial (default 1)")
+    p.add_argument("--gpus-per-trial", type=float, default=0.0, help="GPUs per Ray Tune trial (default 0)")
+    p.add_argument("--ray-address", default=None, help="a Ray cluster's address (default: RAY_ADDRESS, else a local "
+                                                       "Ray instance started and stopped by this command)")
     return p
 
 
@@ -128,6 +136,12 @@ def main(argv=None) -> int:
                 pop = json.loads((run_dir / "population.json").read_text())
                 members = [Member(m["name"], m["overrides"], apply_overrides(cfg, m["overrides"]))
                            for m in pop["members"]]
+                if pop.get("engine") == "ray":
+                    if args.engine != "ray":
+                        return _fail(f"{args.resume!r} is a Ray Tune study: resume it with --engine ray")
+                    args.shard_size = pop["shard_size"]
+            elif args.engine == "ray":
+                return _fail(f"--engine ray resumes a study; {args.resume!r} is a single run")
         else:
             name = args.experiment or DEFAULT
             if name not in EXPERIMENTS:
@@ -143,6 +157,12 @@ def main(argv=None) -> int:
             if exp.preflight is not None:
                 exp.preflight(cfg)
             resolve_device(cfg.device)
+            if args.engine == "ray":
+                from .study import require_ray
+
+                require_ray()
+                if args.population is None and not args.seeds and not args.grid:
+                    return _fail("--engine ray runs a study: give its members with --population, --seeds or --grid")
             if args.population is not None or args.seeds or args.grid:
                 from .population import make_members, parse_grid, parse_seeds
 
@@ -160,7 +180,12 @@ def main(argv=None) -> int:
     print(f"{exp.name}: logging to {run_dir}\n  watch it with: tensorboard --logdir {run_dir.parent}")
     old = {s: signal.signal(s, _handle_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        if members is not None:
+        if members is not None and args.engine == "ray":
+            from .study import run_study
+
+            summary = run_study(exp, members, run_dir, shard_size=args.shard_size, cpus_per_trial=args.cpus_per_trial,
+                                gpus_per_trial=args.gpus_per_trial, address=args.ray_address, resume=bool(args.resume))
+        elif members is not None:
             summary = run_population(exp, members, run_dir, resume=bool(args.resume), progress=not args.no_progress)
         else:
             summary = run_experiment(exp, cfg, run_dir, resume=bool(args.resume), progress=not args.no_progress)

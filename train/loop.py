@@ -31,10 +31,24 @@ CHECKPOINT_SECONDS = 30.0
 """A checkpoint is written after the first step, every ``checkpoint_every`` steps, and at least this often."""
 STOP = threading.Event()
 """Set by the CLI's SIGINT/SIGTERM handler: the loop stops at the next step boundary after a checkpoint."""
+FAULT_ONCE_ENV = "PITORCH_FAULT_ONCE"
+"""With ``PITORCH_FAULT``: a file path; the fault fires only if the file does not exist yet, and creates it
+first, so that a process restarted after the fault (a Ray Tune trial) runs on."""
 FAULT_ENV = "PITORCH_FAULT"
 """Fault injection for tests of interruption and resume: ``PITORCH_FAULT=SIGKILL@k`` (or ``SIGINT@k``,
 ``SIGTERM@k``) makes the process send itself that signal right after loop step k, once its logs are flushed
 (a crash after events past the last checkpoint reached the disk). Deterministic, unlike a timer."""
+
+
+def _fault_armed() -> bool:
+    once = os.environ.get(FAULT_ONCE_ENV)
+    if not once:
+        return True
+    marker = Path(once)
+    if marker.exists():
+        return False
+    marker.touch()
+    return True
 
 
 def _fault_plan() -> tuple[int, int] | None:
@@ -294,7 +308,7 @@ class Loop:
                     logger.flush()      # the logs up to the checkpoint are on disk before it is
                     self.save()
                     last_save = time.perf_counter()
-                if fault is not None and self.global_step == fault[1]:
+                if fault is not None and self.global_step == fault[1] and _fault_armed():
                     logger.flush()
                     os.kill(os.getpid(), fault[0])
         finally:

@@ -1,0 +1,109 @@
+"""Studies on Ray Tune (``--engine ray``): a study of 2 shards x 2 members equals the local population member by
+member; a trial whose worker is SIGKILLed is restarted by Tune and ends with the uninterrupted numbers; a
+resumed study runs only its unfinished shards; without the extra the CLI names it. Each study starts its own
+local Ray instance (2 CPUs, no dashboard, loopback)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = ["--experiment", "sweep", "--seeds", "1:4", "--steps", "200", "--no-progress", "--set", "variants=phi",
+         "--set", "checkpoint_every=100"]
+
+
+def run_train(*args, env_extra=None):
+    env = dict(os.environ, OMP_NUM_THREADS="1", **(env_extra or {}))
+    env.pop("RAY_ADDRESS", None)
+    return subprocess.run([sys.executable, "-m", "train", *args], cwd=ROOT, capture_output=True, text=True,
+                          env=env, timeout=600)
+
+
+def only(path: Path) -> Path:
+    (d,) = [p for p in path.iterdir() if p.is_dir()]
+    return d
+
+
+@pytest.fixture(scope="module")
+def local_population(tmp_path_factory):
+    logdir = tmp_path_factory.mktemp("local")
+    out = run_train(*STUDY, "--logdir", str(logdir))
+    assert out.returncode == 0, out.stderr
+    return only(logdir)
+
+
+def _members(run_dir: Path) -> dict:
+    return {m["name"]: m for m in json.loads((run_dir / "summary.json").read_text())["members"]}
+
+
+def test_study_equals_local_population(local_population, tmp_path):
+    pytest.importorskip("ray")
+    out = run_train(*STUDY, "--engine", "ray", "--shard-size", "2", "--logdir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-3000:]
+    run_dir = only(tmp_path)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["engine"] == "ray" and summary["shards"] == 2 and summary["members_done"] == 4
+    local = _members(local_population)
+    for name, m in _members(run_dir).items():
+        assert m["status"] == "done"
+        for k, v in local[name]["scalars"].items():
+            assert abs(m["scalars"][k] - v) <= 1e-6 * max(1.0, abs(v)), (name, k)
+        # the member's own files, in the local layout (not in Tune's result folders)
+        assert (run_dir / name / "metrics.jsonl").exists() and list((run_dir / name).glob("events.out.tfevents.*"))
+    assert "over 4 seeds" in out.stdout
+
+
+def test_killed_trial_is_restarted_and_ends_with_the_same_numbers(local_population, tmp_path):
+    """One worker is SIGKILLed at loop step 150 (after its checkpoint at 100, PITORCH_FAULT_ONCE: only once);
+    Tune restarts its trial, which resumes from the members' checkpoints: every member's metrics.jsonl equals
+    the uninterrupted local population's, line for line."""
+    pytest.importorskip("ray")
+    marker = tmp_path / "fault-fired"
+    out = run_train(*STUDY, "--engine", "ray", "--shard-size", "2", "--logdir", str(tmp_path / "runs"),
+                    env_extra={"PITORCH_FAULT": "SIGKILL@150", "PITORCH_FAULT_ONCE": str(marker)})
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert marker.exists(), "the fault never fired"
+    run_dir = only(tmp_path / "runs")
+    assert json.loads((run_dir / "summary.json").read_text())["members_done"] == 4
+    for name in _members(run_dir):
+        a = (local_population / name / "metrics.jsonl").read_text()
+        b = (run_dir / name / "metrics.jsonl").read_text()
+        assert a == b, name
+
+
+def test_resumed_study_runs_only_its_unfinished_shards(local_population, tmp_path):
+    pytest.importorskip("ray")
+    out = run_train(*STUDY, "--engine", "ray", "--shard-size", "2", "--logdir", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-3000:]
+    run_dir = only(tmp_path)
+    finished = run_dir / ".shards" / "shard000.json"
+    unfinished = run_dir / ".shards" / "shard001.json"
+    stamp = finished.stat().st_mtime_ns
+    unfinished.unlink()   # as if the study had been stopped before its second trial ended
+    again = run_train("--resume", str(run_dir), "--engine", "ray", "--no-progress")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert finished.stat().st_mtime_ns == stamp and unfinished.exists()
+    local = _members(local_population)
+    for name, m in _members(run_dir).items():
+        assert m["scalars"] == pytest.approx(local[name]["scalars"], rel=1e-6, abs=1e-6), name
+
+
+def test_missing_ray_names_the_extra(tmp_path):
+    fake = tmp_path / "fake"
+    (fake / "ray").mkdir(parents=True)
+    (fake / "ray" / "__init__.py").write_text("raise ImportError('no ray here')\n")
+    env = {"PYTHONPATH": str(fake) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    out = run_train(*STUDY, "--engine", "ray", "--logdir", str(tmp_path / "runs"), env_extra=env)
+    assert out.returncode == 2
+    assert "pip install 'pitorch[ray]'" in " ".join(out.stderr.split())   # the message is wrapped
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+def test_ray_needs_members(tmp_path):
+    pytest.importorskip("ray")
+    out = run_train("--experiment", "sweep", "--engine", "ray", "--logdir", str(tmp_path))
+    assert out.returncode == 2 and "--population, --seeds or --grid" in out.stderr
