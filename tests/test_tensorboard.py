@@ -183,3 +183,34 @@ def test_tensorboard_serves_whole_curves_and_hparams(tmp_path):
                 _check_curves(server, tmp_path, run_dir / variant)
             _check_hparams(server, tmp_path, run_dir)
         _check_hparams(server, tmp_path, other_dir)
+
+
+def test_tensorboard_shows_each_member_of_a_population(tmp_path):
+    """A population of 2 learning rates x 2 seeds: TensorBoard serves each member's variants as runs of their
+    own with whole curves, and the HPARAMS tab lists each member with its grid value, seed, member name and
+    final metrics."""
+    _train(*ARGS, "--grid", "lr=0.5,1", "--seeds", "1:2", "--logdir", str(tmp_path))
+    (pop_dir,) = tmp_path.iterdir()
+    summary = json.loads((pop_dir / "summary.json").read_text())
+    names = [m["name"] for m in summary["members"]]
+    assert names == ["lr=0.5,seed=1", "lr=0.5,seed=2", "lr=1,seed=1", "lr=1,seed=2"]
+    with tensorboard(tmp_path) as server:
+        for name in names:
+            for variant in ("phi", "phi+c"):
+                _check_curves(server, tmp_path, pop_dir / name / variant)
+
+        def all_sessions():
+            got = {s["name"]: (g["hparams"], s) for g in server.session_groups() for s in g["sessions"]}
+            return got if len(got) == 2 * len(names) else None
+
+        sessions = _wait_for(all_sessions) or {}
+        assert len(sessions) == 2 * len(names)
+        for m in summary["members"]:
+            own = json.loads((pop_dir / m["name"] / "summary.json").read_text())
+            for variant in ("phi", "phi+c"):
+                hparams, session = sessions[f"{pop_dir.name}/{m['name']}/{variant}"]
+                assert hparams["member"] == m["name"] and hparams["variant"] == variant
+                assert hparams["lr"] == m["overrides"]["lr"] and hparams["seed"] == m["overrides"]["seed"]
+                metrics = {v["name"]["tag"]: v["value"] for v in session["metricValues"]}
+                want = own["variants"][variant]["controller/angle"]
+                assert metrics["controller/angle"] == pytest.approx(want, rel=1e-6)
