@@ -3,11 +3,58 @@ batch-last affine product ``affine`` that every world, controller and the forwar
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from pitorch.checks import as_matrix, check_finite
 
-__all__ = ["matrix", "scalar", "draw_normal", "gaussian", "affine"]
+__all__ = ["matrix", "scalar", "draw_normal", "gaussian", "affine", "MemberNoise"]
+
+
+class MemberNoise(list):
+    """The generators of a population's members, with each member's standard normals drawn ahead in blocks.
+
+    Torch's CPU sampler fills a float64 tensor in chunks of 16 values, so for sizes that are multiples of 16
+    one draw of N₁ + N₂ + … values from a generator gives exactly the values of the separate draws of N₁, N₂, …
+    (``tests/test_population.py`` checks this). A member's noise can therefore be drawn for many steps at
+    once, one call per member per block instead of one per member per draw, and still be the noise its single
+    run draws, value for value and in the same order. :func:`draw_normal` takes the next values of each
+    member's block; every draw must be a multiple of 16 values (ValueError otherwise: the population then
+    uses a plain list of generators). ``state_dict`` holds the drawn-ahead values, which a checkpoint keeps
+    beside the generators' states.
+    """
+
+    BLOCK = 4096
+    """Values drawn ahead per member and block (a multiple of 16)."""
+
+    def __init__(self, generators, dtype: torch.dtype = torch.float64):
+        super().__init__(generators)
+        self.dtype = dtype
+        self.buf = torch.empty(len(self), 0, dtype=dtype)
+        self.pos = 0
+
+    def take(self, n: int) -> torch.Tensor:
+        """The next ``n`` standard normals of every member, (P, n)."""
+        if n % 16:
+            raise ValueError(f"a member's draw of {n} values is not a multiple of 16: drawing ahead would change its "
+                             f"noise")
+        if self.buf.shape[1] - self.pos < n:
+            left = self.buf[:, self.pos:]
+            size = max(self.BLOCK, n)
+            new = torch.empty(len(self), size, dtype=self.dtype)
+            for row, g in zip(new.unbind(0), self, strict=True):
+                row.normal_(generator=g)
+            self.buf, self.pos = torch.cat([left, new], 1), 0
+        out = self.buf[:, self.pos:self.pos + n]
+        self.pos += n
+        return out
+
+    def state_dict(self) -> dict:
+        return {"ahead": self.buf[:, self.pos:].clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.buf, self.pos = state["ahead"].to(self.dtype).clone(), 0
 
 
 def matrix(x, name: str, shape: tuple[int, int] | None = None, square: bool = False) -> torch.Tensor:
@@ -45,6 +92,11 @@ def draw_normal(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device
     then ``shape[0]`` must be P and member k's normals of shape ``shape[1:]`` come from generator k, drawn
     exactly as a single run with that generator draws them (so member k of a population sees its single
     run's noise)."""
+    if isinstance(generator, MemberNoise) and dtype == generator.dtype:
+        if shape[0] != len(generator):
+            raise ValueError(f"a draw for {len(generator)} members needs shape (P = {len(generator)}, ...), got "
+                             f"{tuple(shape)}")
+        return generator.take(math.prod(shape[1:])).reshape(shape).to(device)
     if isinstance(generator, (list, tuple)):
         if shape[0] != len(generator):
             raise ValueError(f"a draw for {len(generator)} members needs shape (P = {len(generator)}, ...), got "

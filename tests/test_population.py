@@ -369,3 +369,29 @@ def test_a_diverging_member_ends_alone(tmp_path):
             assert abs(row["scalars"][k] - v) <= TOL * max(1.0, abs(v)), (m.name, k)
     assert json.loads((tmp_path / "pop" / "population.json").read_text())["failed"].keys() == \
         summary["members_failed"].keys()
+
+
+@pytest.mark.parametrize("sizes", [(128, 128), (96,) * 7, (16, 32, 4096, 48)])
+def test_member_noise_is_each_single_runs_noise(sizes):
+    """Draws of multiples of 16 values from MemberNoise (drawn ahead in blocks) equal each member's separate
+    draws from its own generator, value for value, across block boundaries and after a state_dict round trip."""
+    from models.tensors import MemberNoise, draw_normal
+
+    P = 3
+    single = [torch.Generator().manual_seed(10 + k) for k in range(P)]
+    noise = MemberNoise([torch.Generator().manual_seed(10 + k) for k in range(P)])
+    noise.BLOCK = 160   # small blocks: many refills
+    for rep in range(3):
+        for n in sizes:
+            got = draw_normal((P, n // 16, 16), torch.float64, torch.device("cpu"), noise)
+            want = torch.stack([torch.randn(n // 16, 16, dtype=torch.float64, generator=g) for g in single])
+            assert torch.equal(got, want), (rep, n)
+        if rep == 1:   # a checkpoint: the generators' states and the values drawn ahead
+            states, ahead = [g.get_state() for g in noise], noise.state_dict()
+            noise = MemberNoise([torch.Generator() for _ in range(P)])
+            noise.BLOCK = 160
+            for g, st in zip(noise, states, strict=True):
+                g.set_state(st)
+            noise.load_state_dict(ahead)
+    with pytest.raises(ValueError, match="multiple of 16"):
+        noise.take(8)

@@ -214,3 +214,20 @@ def test_tensorboard_shows_each_member_of_a_population(tmp_path):
                 metrics = {v["name"]["tag"]: v["value"] for v in session["metricValues"]}
                 want = own["variants"][variant]["controller/angle"]
                 assert metrics["controller/angle"] == pytest.approx(want, rel=1e-6)
+
+
+def test_event_records_are_tensorboards_own_framing(tmp_path):
+    """train.tensorboard.tf_record (CRC-32C in C) writes byte for byte what TensorBoard's RecordWriter writes."""
+    import io
+    import random
+
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    from train.tensorboard import tf_record
+
+    rng = random.Random(0)
+    for n in (0, 1, 7, 64, 333, 4096):
+        data = bytes(rng.randrange(256) for _ in range(n))
+        buf = io.BytesIO()
+        RecordWriter(buf).write(data)
+        assert tf_record(data) == buf.getvalue(), n

@@ -153,11 +153,36 @@ def stack_worlds(worlds):
     return BodyStack(worlds)
 
 
+def _member_noise(setups, world, controller):
+    """A :class:`models.tensors.MemberNoise` for the members' generators, where every draw of the step comes from
+    the world's and the controller's Gaussian noise, in float64 on the CPU, and is a multiple of 16 values
+    (then it gives each member its single run's noise, drawn ahead in blocks); else None."""
+    from models.tensors import MemberNoise
+
+    gens = [su.generator for su in setups]
+    if isinstance(world, BodyStack) or not all(isinstance(g, torch.Generator) and g.device.type == "cpu"
+                                               for g in gens):
+        return None
+    for single in ([su.world for su in setups], [su.controller for su in setups]):
+        if any(m.generator is not g for m, g in zip(single, gens, strict=True)):
+            return None   # a module with a generator of its own
+    sizes = [world.batch * world.n_sensors]
+    if getattr(controller, "D2_cholesky", None) is not None:
+        sizes.append(world.batch * controller.n_motors)
+    dtype = world.D1_cholesky.dtype if hasattr(world, "D1_cholesky") else None
+    if dtype != torch.float64 or any(n % 16 for n in sizes):
+        return None
+    return MemberNoise(gens, dtype)
+
+
 def stack_setups(setups: list[Setup]) -> Setup:
     """One :class:`Setup` whose world, controller, model and rule run the P members' set-ups at once."""
     world = stack_worlds([su.world for su in setups])
     controller = stack_modules([su.controller for su in setups])
     model = stack_modules([su.model for su in setups])
+    noise = _member_noise(setups, world, controller)
+    if noise is not None:
+        world.generator = controller.generator = noise
     param_map = {}
     for su in setups[:1]:
         for name, p in su.controller.named_parameters():
@@ -233,6 +258,9 @@ class PopulationLoop(Loop):
     def state_dict(self) -> dict:
         out = super().state_dict()
         out["generator"] = [su.generator.get_state() for su in self.setup.info["members"]]
+        noise = getattr(self.setup.controller, "generator", None)
+        if hasattr(noise, "state_dict"):   # the members' noise drawn ahead (models.tensors.MemberNoise)
+            out["noise_ahead"] = noise.state_dict()
         out["trajectories"] = [list(t) for t in self.trajectories]
         out["guards"] = {k: (v.cpu() if isinstance(v, torch.Tensor) else v) for k, v in self.guards.items()}
         return out
@@ -243,6 +271,9 @@ class PopulationLoop(Loop):
         super().load_state_dict(state)
         for g, st in zip((su.generator for su in self.setup.info["members"]), gens, strict=True):
             g.set_state(st)
+        noise = getattr(self.setup.controller, "generator", None)
+        if hasattr(noise, "load_state_dict") and "noise_ahead" in state:
+            noise.load_state_dict(state["noise_ahead"])
         self.trajectories = [list(t) for t in state["trajectories"]]
         self.trajectory = self.trajectories[0]
 

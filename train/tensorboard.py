@@ -30,6 +30,7 @@ import json
 import math
 import os
 import socket
+import struct
 import time
 from pathlib import Path
 
@@ -40,6 +41,35 @@ TAGS = ("info/pi_true", "info/pi_model", "info/pi_estimate", "controller/phi", "
 
 
 _FILE_COUNTER = itertools.count()
+
+
+def _crc32c_function():
+    """CRC-32C (Castagnoli) of bytes: google-crc32c's C implementation (a dependency), else TensorBoard's own
+    pure-Python one, which costs about 25 µs for a logging step's record (most of the logger's time)."""
+    try:
+        import google_crc32c
+
+        return google_crc32c.value
+    except ImportError:   # pragma: no cover - the dependency is installed
+        from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import crc32c
+
+        return crc32c
+
+
+_CRC32C = _crc32c_function()
+
+
+def masked_crc32c(data: bytes) -> int:
+    """The TFRecord format's masked CRC: rotate the CRC-32C right by 15 bits and add 0xa282ead8 (mod 2³²)."""
+    crc = _CRC32C(data)
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+def tf_record(data: bytes) -> bytes:
+    """One TFRecord: the length (uint64), its masked CRC, the data, the data's masked CRC (little-endian) — the
+    framing of TensorBoard's event files."""
+    header = struct.pack("<Q", len(data))
+    return header + struct.pack("<I", masked_crc32c(header)) + data + struct.pack("<I", masked_crc32c(data))
 
 
 def _default_bins() -> list[float]:
@@ -56,11 +86,11 @@ _BINS = _default_bins()
 
 
 class EventFile:
-    """A TensorBoard event file written in the calling thread: TensorBoard's own record format
-    (``tensorboard.summary.writer.record_writer.RecordWriter``) and ``Event`` protos, but no writer thread and
-    no queue. ``torch.utils.tensorboard.SummaryWriter`` starts one thread per run directory; a population of
-    hundreds of members, each logging to its own directory, would run hundreds of threads that contend with
-    the training loop for the interpreter at every logging step.
+    """A TensorBoard event file written in the calling thread: TFRecords (:func:`tf_record`, the framing of
+    TensorBoard's ``RecordWriter``, with the CRC in C) of ``Event`` protos, but no writer thread and no queue.
+    ``torch.utils.tensorboard.SummaryWriter`` starts one thread per run directory; a population of hundreds of
+    members, each logging to its own directory, would run hundreds of threads that contend with the training
+    loop for the interpreter at every logging step.
 
     The file is named as TensorBoard names its own (``events.out.tfevents.{time}.{host}.{pid}.{n}``) and starts
     with the version record. With ``purge_step`` (a resumed run) a ``SessionLog.START`` at that step follows,
@@ -70,13 +100,11 @@ class EventFile:
 
     def __init__(self, logdir: str | Path, purge_step: int | None = None):
         from tensorboard.compat.proto.event_pb2 import Event, SessionLog
-        from tensorboard.summary.writer.record_writer import RecordWriter
 
         self._Event = Event
         name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.{next(_FILE_COUNTER)}"
         self.path = Path(logdir) / name
         self._fh = open(self.path, "wb")  # noqa: SIM115 (kept open for the run)
-        self._records = RecordWriter(self._fh)
         self.add_event(Event(wall_time=time.time(), file_version="brain.Event:2"))
         if purge_step is not None:
             self.add_event(Event(wall_time=time.time(), step=int(purge_step), file_version="brain.Event:2"))
@@ -84,7 +112,7 @@ class EventFile:
                                  session_log=SessionLog(status=SessionLog.START)))
 
     def add_event(self, event) -> None:
-        self._records.write(event.SerializeToString())
+        self._fh.write(tf_record(event.SerializeToString()))
 
     def add_summary(self, summary, global_step: int) -> None:
         self.add_event(self._Event(wall_time=time.time(), step=int(global_step), summary=summary))
