@@ -169,12 +169,13 @@ def _claims_table(exp: Experiment, members, results: list[dict]) -> list[dict]:
 def _claim_lines(table: list[dict], what: str) -> list[str]:
     lines = []
     for row in table:
-        if not row["measured"]:
-            lines.append(f"  [not measured] paper: {row['claim']}")
-            continue
         v = row["value"]
         value = f", {row['quantity']} = {v['mean']:.4g} ± {v['std']:.2g} (min {v['min']:.4g}, max {v['max']:.4g})" \
             if row["quantity"] and v.get("n") else ""
+        if not row["measured"]:
+            lines.append(f"  [not measured] paper: {row['claim']}\n        measured: not judged (the comparison it "
+                         f"needs was not run){value}")
+            continue
         note = " (the first member's; the claim's numbers differ between members)" if row["claim_varies"] else ""
         lines.append(f"  [{row['holds']} of {row['measured']}] paper: {row['claim']}{note}\n"
                      f"        measured: holds in {row['holds']} of {row['measured']} {what}{value}")
