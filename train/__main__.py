@@ -9,6 +9,7 @@ Examples::
     python -m train --resume runs/sweep__1__1765650000 --steps 4000
     python -m train --experiment sweep --seeds 1:16               # 16 learners as one batched program
     python -m train --experiment stationary --grid lr=0.01,0.02 --grid damping=0.05,0.1 --seeds 1:4
+    python -m train --experiment swimmer --seeds 1:8 --engine ray --shard-size 4   # Ray Tune trials (pitorch[ray])
 """
 
 from __future__ import annotations
