@@ -31,7 +31,7 @@ class MemberNoise(list):
     def __init__(self, generators, dtype: torch.dtype = torch.float64):
         super().__init__(generators)
         self.dtype = dtype
-        self.buf = torch.empty(len(self), 0, dtype=dtype)
+        self.buf = torch.empty(len(self), 0, dtype=dtype, device=self[0].device)
         self.pos = 0
 
     def take(self, n: int) -> torch.Tensor:
@@ -42,7 +42,7 @@ class MemberNoise(list):
         if self.buf.shape[1] - self.pos < n:
             left = self.buf[:, self.pos:]
             size = max(self.BLOCK, n)
-            new = torch.empty(len(self), size, dtype=self.dtype)
+            new = torch.empty(len(self), size, dtype=self.dtype, device=self[0].device)
             for row, g in zip(new.unbind(0), self, strict=True):
                 row.normal_(generator=g)
             self.buf, self.pos = torch.cat([left, new], 1), 0
@@ -54,7 +54,7 @@ class MemberNoise(list):
         return {"ahead": self.buf[:, self.pos:].clone()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.buf, self.pos = state["ahead"].to(self.dtype).clone(), 0
+        self.buf, self.pos = state["ahead"].to(dtype=self.dtype, device=self[0].device).clone(), 0
 
 
 def matrix(x, name: str, shape: tuple[int, int] | None = None, square: bool = False) -> torch.Tensor:

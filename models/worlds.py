@@ -27,7 +27,7 @@ def _check_batch(batch) -> int:
     return batch
 
 
-def _check_rows(x, name: str, shape: tuple[int, int], dtype: torch.dtype,
+def _check_rows(x, name: str, shape: tuple[int, ...], dtype: torch.dtype,
                 device: torch.device) -> torch.Tensor:
     """A batch tensor of exactly ``shape``, the world's dtype and device, finite."""
     if not isinstance(x, torch.Tensor):
@@ -117,7 +117,8 @@ class LinearWorld(nn.Module):
             self.state = self.sample_noise()
         else:
             if self.check:
-                _check_rows(s, "s", (self.batch, self.n_sensors), self.T.dtype, self.T.device)
+                lead = (self.batch,) if getattr(self, "members", None) is None else (self.members, self.batch)
+                _check_rows(s, "s", (*lead, self.n_sensors), self.T.dtype, self.T.device)
             self.state = torch.empty_like(s.mT, memory_format=torch.contiguous_format).copy_(s.detach().mT).mT
         return self.state
 
@@ -131,8 +132,9 @@ class LinearWorld(nn.Module):
         """
         s = self.state if s is None else s
         if self.check:
-            _check_rows(a, "a", (self.batch, self.n_motors), self.T.dtype, self.T.device)
-            _check_rows(s, "s", (self.batch, self.n_sensors), self.T.dtype, self.T.device)
+            lead = (self.batch,) if getattr(self, "members", None) is None else (self.members, self.batch)
+            _check_rows(a, "a", (*lead, self.n_motors), self.T.dtype, self.T.device)
+            _check_rows(s, "s", (*lead, self.n_sensors), self.T.dtype, self.T.device)
         # (T sᵀ + V aᵀ + ξᵀ)ᵀ, accumulated into the noise draw: batch-last products (see models.tensors.affine)
         s_next = affine(a, self.V, affine(s, self.T, self.sample_noise()))
         self.state = s_next.detach()

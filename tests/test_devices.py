@@ -35,3 +35,30 @@ def test_no_tensor_is_made_on_the_default_device(name, tmp_path):
         logger.close()
         if hasattr(setup.world, "close"):
             setup.world.close()
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_population_makes_no_tensor_on_the_default_device(name, tmp_path):
+    """The same for a population of two members (stacking, the batched rules, the per-member guard and
+    diagnostics, the members' noise), run with torch's default device set to ``meta``."""
+    if name in ("swimmer", "halfcheetah") and importlib.util.find_spec("mujoco") is None:
+        pytest.skip("the optional extra mujoco is not installed")
+    from train.population import MemberLoggers, PopulationLoop, make_members, stack_setups
+
+    exp = EXPERIMENTS[name]
+    overrides = {"steps": 25, "warmup": 5, "log_every": 10, "checkpoint_every": 20, "batch": 16}
+    if name in ("swimmer", "halfcheetah"):
+        overrides |= {"batch": 1, "clip_steps": 0}
+    cfg = apply_overrides(exp.config(), overrides)
+    members = make_members(cfg, seeds=[1, 2])
+    for k, (variant, options) in enumerate(exp.variants(cfg)):
+        setups = [exp.build(m.cfg, options, torch.Generator().manual_seed(m.cfg.seed)) for m in members]
+        stacked = stack_setups(setups)
+        run_dir = tmp_path / f"v{k}"
+        loop = PopulationLoop(stacked, run_dir, cfg, [m.cfg for m in members], progress=False)
+        loggers = MemberLoggers(RunLogger(run_dir / m.name) for m in members)
+        with torch.device("meta"):
+            assert loop.run(25, loggers) == "done", variant
+        loggers.close()
+        if hasattr(stacked.world, "close"):
+            stacked.world.close()

@@ -18,7 +18,7 @@ __all__ = ["MemberStepGuard", "MemberGradientRule", "MemberHebbianRule", "Member
 
 
 def _stack_tensor(values) -> torch.Tensor:
-    return torch.tensor([float(v) for v in values], dtype=torch.float64)
+    return torch.tensor([float(v) for v in values], dtype=torch.float64, device="cpu")
 
 
 # ---- the guard, member by member -----------------------------------------------------------------------------
@@ -55,9 +55,9 @@ class MemberStepGuard:
 
     @torch.no_grad()
     def _check(self, optimizer, args, kwargs) -> None:
-        P = self._R_before.shape[0]
-        zeros = torch.zeros(P, dtype=torch.int64)
-        active = torch.ones(P, dtype=torch.bool) if self.active is None else self.active
+        P, device = self._R_before.shape[0], self._R_before.device
+        zeros = torch.zeros(P, dtype=torch.int64, device=device)
+        active = torch.ones(P, dtype=torch.bool, device=device) if self.active is None else self.active
         pending = active & ~self._acceptable()
         shrunk = zeros.clone()
         if bool(pending.any()):

@@ -180,6 +180,8 @@ def stack_setups(setups: list[Setup]) -> Setup:
     world = stack_worlds([su.world for su in setups])
     controller = stack_modules([su.controller for su in setups])
     model = stack_modules([su.model for su in setups])
+    if hasattr(model, "check"):   # its per-call checks are written for one learner; the loop checks the sensors
+        model.check = False
     noise = _member_noise(setups, world, controller)
     if noise is not None:
         world.generator = controller.generator = noise
@@ -288,9 +290,10 @@ class PopulationLoop(Loop):
         optimizer = getattr(su.rule, "optimizer", None)
         if optimizer is not None and "lr" in optimizer.param_groups[0]:
             lr = optimizer.param_groups[0]["lr"]
-            values["controller/lr"] = lr if isinstance(lr, torch.Tensor) else torch.full((self.members,), float(lr))
+            values["controller/lr"] = lr if isinstance(lr, torch.Tensor) else \
+                torch.full((self.members,), float(lr), device="cpu")
         if isinstance(su.world, BodyStack) and hasattr(su.world.worlds[0], "distance"):
-            values["world/distance"] = torch.tensor([float(w.distance.mean()) for w in su.world.worlds])
+            values["world/distance"] = torch.tensor([float(w.distance.mean()) for w in su.world.worlds], device="cpu")
         freq = dominant_frequencies(self._recent.buf[:self._recent.count], self._recent.count)
         if freq is not None:
             values["sensors/dominant_frequency"] = freq
@@ -310,7 +313,7 @@ class PopulationLoop(Loop):
             bad = [tag for tag, v in row.items() if not math.isfinite(v)]
             if bad:
                 tag = "guard/nonfinite_scalars"
-                counts = self.guards.setdefault(tag, torch.zeros(self.members, dtype=torch.int64))
+                counts = self.guards.setdefault(tag, torch.zeros(self.members, dtype=torch.int64, device="cpu"))
                 counts[k] += len(bad)
                 row = {t: v for t, v in row.items() if t not in bad}
                 row[tag] = float(counts[k])
