@@ -107,3 +107,21 @@ def test_ray_needs_members(tmp_path):
     pytest.importorskip("ray")
     out = run_train("--experiment", "sweep", "--engine", "ray", "--logdir", str(tmp_path))
     assert out.returncode == 2 and "--population, --seeds or --grid" in out.stderr
+
+
+def test_resume_with_other_shards_is_refused(tmp_path):
+    """A finished shard file records its members: resuming with another shard size (or member list) is a
+    ConfigError, raised before any Ray instance starts."""
+    pytest.importorskip("ray")
+    from train.config import ConfigError, apply_overrides
+    from train.experiments import EXPERIMENTS
+    from train.population import make_members
+    from train.study import run_study
+
+    cfg = apply_overrides(EXPERIMENTS["sweep"].config(), {"steps": 20})
+    members = make_members(cfg, seeds=[1, 2, 3, 4])
+    (tmp_path / ".shards").mkdir()
+    (tmp_path / ".shards" / "shard000.json").write_text(json.dumps(
+        {"status": "done", "members": [{"name": "seed=1"}, {"name": "seed=2"}]}))
+    with pytest.raises(ConfigError, match="other members in shard000"):
+        run_study("sweep", members, tmp_path, shard_size=4, resume=True)

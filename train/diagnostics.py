@@ -130,11 +130,12 @@ def diagnostics(world, controller, model, s: torch.Tensor | None = None) -> dict
     return out
 
 
-def _pi_members(R: torch.Tensor, D: torch.Tensor) -> torch.Tensor:
-    """The PI (Eq. 18) of each member's loop, (P,); NaN where it does not exist (spectral radius ≥ 1)."""
+def _pi_members(R: torch.Tensor, D: torch.Tensor, radius: torch.Tensor | None = None) -> torch.Tensor:
+    """The PI (Eq. 18) of each member's loop, (P,); NaN where it does not exist (spectral radius ≥ 1).
+    ``radius``: the members' spectral radii, if already known."""
     out = torch.full(R.shape[:1], float("nan"), dtype=R.dtype, device=R.device)
     ok = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(D).flatten(1).all(1)
-    ok &= pitorch.spectral_radius(torch.nan_to_num(R)) < 1
+    ok &= (pitorch.spectral_radius(torch.nan_to_num(R)) if radius is None else radius) < 1
     idx = ok.nonzero().flatten()
     if idx.numel():
         try:
@@ -145,28 +146,40 @@ def _pi_members(R: torch.Tensor, D: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def _spectrum(R: torch.Tensor):
+    """(finite, spectral radius, eigenvalue of largest modulus) of each member's R, from one eigvals call."""
+    finite = torch.isfinite(R).flatten(1).all(1)
+    R = torch.nan_to_num(R)
+    if R.shape[-1] == 1:
+        top = R[..., 0, 0].to(torch.complex128 if R.dtype == torch.float64 else torch.complex64)
+        return finite, top.abs().to(R.dtype), top
+    lam = torch.linalg.eigvals(R)
+    top = lam.gather(-1, lam.abs().argmax(-1, keepdim=True)).squeeze(-1)
+    return finite, top.abs().to(R.dtype), top
+
+
 @torch.no_grad()
 def member_diagnostics(world, controller, model, s: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """:func:`diagnostics` for a population's stacked world, controller and model: each contract scalar as a
     tensor (P,) of the members' values, NaN where a member's value does not exist."""
     C = effective_gain(controller, s)
     out: dict[str, torch.Tensor] = {}
-    out["info/pi_model"] = _pi_members(model.closed_loop(C), model.D)
-    true_R = None
+    R_model = model.closed_loop(C)
+    spec_model = _spectrum(R_model)
+    out["info/pi_model"] = _pi_members(R_model, model.D, spec_model[1])
+    R, spec = R_model, spec_model
     if all(hasattr(world, k) for k in ("T", "V", "D1")):
-        true_R = world.closed_loop(C)
-        out["info/pi_true"] = _pi_members(true_R, world.noise_covariance(getattr(controller, "D2", None)))
+        R = world.closed_loop(C)
+        spec = _spectrum(R)
+        out["info/pi_true"] = _pi_members(R, world.noise_covariance(getattr(controller, "D2", None)), spec[1])
         out["model/response_error"] = torch.linalg.matrix_norm(model.V - world.V)
         out["model/world_error"] = torch.linalg.matrix_norm(model.T - world.T)
-    R = true_R if true_R is not None else model.closed_loop(C)
-    finite = torch.isfinite(R).flatten(1).all(1)
+    finite, radius, top = spec
     R = torch.nan_to_num(R)
     nan = torch.tensor(float("nan"), dtype=R.dtype, device=R.device)
-    out["controller/spectral_radius"] = torch.where(finite, pitorch.spectral_radius(R), nan)
+    out["controller/spectral_radius"] = torch.where(finite, radius, nan)
     out["controller/normality"] = torch.where(finite, torch.linalg.matrix_norm(R @ R.mT - R.mT @ R), nan)
     if R.shape[-1] >= 2:
-        lam = torch.linalg.eigvals(R)
-        top = lam.gather(-1, lam.abs().argmax(-1, keepdim=True)).squeeze(-1)
         out["controller/phi"] = torch.where(finite, torch.atan2(top.imag, top.real).abs().to(R.dtype), nan)
     if hasattr(controller, "phi") and hasattr(controller, "c"):
         out["controller/angle"] = controller.phi.detach()

@@ -9,6 +9,7 @@ import torch
 import pitorch
 from pitorch.checks import per_member
 from pitorch.info import pi_objective_grad_members
+from pitorch.lyapunov import KRONECKER_MAX_N
 from pitorch.optim import DEP, HebbianPI, MetricGradient, PullbackGradient, TiPI
 
 from .rules import GradientRule, HebbianRule, LinearizedPIRule, TiPIRule, _OptimizerRule
@@ -118,6 +119,14 @@ class _MemberOptimizerRule:
         self.schedule.load_state_dict(state["schedule"])
 
 
+def _schedule_of(rules) -> object:
+    """The members' common learning-rate schedule (their LambdaLR), checked to be the same factor for all."""
+    probe = (0, 1, 2, 10, 100, 1000, 10**4, 10**5)
+    _same(rules, lambda r: None if r.scheduler is None else [r.scheduler.lr_lambdas[0](k) for k in probe],
+          "their learning-rate schedule")
+    return rules[0].scheduler
+
+
 def _bases(rules: list[_OptimizerRule]) -> list[torch.Tensor]:
     """Per param group, the members' base learning rates (before any schedule), (P,)."""
     out = []
@@ -162,7 +171,7 @@ class MemberGradientRule(_MemberOptimizerRule):
                                    rcond=metric.rcond, members=True, check_finite=False)
         else:
             raise ValueError(f"a population's gradient rule supports SGD and PullbackGradient, got {kind.__name__}")
-        super().__init__(opt, _MemberSchedule(opt, rules[0].scheduler, _bases(rules)))
+        super().__init__(opt, _MemberSchedule(opt, _schedule_of(rules), _bases(rules)))
         self.controller, self.model = controller, model
         self.damping = _stack_tensor(r.damping for r in rules).to(model.D)
         g0 = rules[0].guard
@@ -177,7 +186,10 @@ class MemberGradientRule(_MemberOptimizerRule):
         D = self.model.D
         P = R.shape[0]
         finite = all_finite_rows(R)
-        dK, ok = pi_objective_grad_members(torch.nan_to_num(R), D, self.damping)
+        if R.shape[-1] <= KRONECKER_MAX_N:   # the single run's fast path, for all members at once
+            dK, ok = pi_objective_grad_members(torch.nan_to_num(R), D, self.damping)
+        else:   # the single run's general path (Lyapunov solves), member by member below
+            dK, ok = torch.zeros_like(R), torch.zeros_like(finite)
         ok &= finite
         if not bool(ok.all()):   # as a single run: the general path computes the gradient or says it does not exist
             for k in (finite & ~ok).nonzero().flatten().tolist():
@@ -195,10 +207,11 @@ class MemberGradientRule(_MemberOptimizerRule):
             C.grad = grad_C
         else:
             C.backward(grad_C)
-            for p in self.guard.params:
-                if p.grad is not None:
-                    ok &= all_finite_rows(p.grad.reshape(P, -1).unsqueeze(-1))
-                    p.grad = torch.where(per_member(ok, p.grad).to(torch.bool), p.grad, torch.zeros_like(p.grad))
+            grads = [p for p in self.guard.params if p.grad is not None]
+            for p in grads:   # a member steps only if all its gradients are finite (as a single run)
+                ok &= all_finite_rows(p.grad.reshape(P, -1).unsqueeze(-1))
+            for p in grads:
+                p.grad = torch.where(per_member(ok, p.grad).to(torch.bool), p.grad, torch.zeros_like(p.grad))
         return ok
 
     def step(self, s, a, s_next) -> dict[str, torch.Tensor]:
@@ -229,7 +242,7 @@ class MemberHebbianRule(_MemberOptimizerRule):
                         world=(lambda: model.T) if rules[0].optimizer.world is not None else None,
                         backprojection=g0["backprojection"], damping=damping, maximize=g0["maximize"],
                         check_finite=False, members=True)
-        super().__init__(opt, _MemberSchedule(opt, rules[0].scheduler, _bases(rules)))
+        super().__init__(opt, _MemberSchedule(opt, _schedule_of(rules), _bases(rules)))
         guard = rules[0].guard
         self.guard = MemberStepGuard(opt, lambda: model.closed_loop(controller.C), max_radius=guard.max_radius,
                                      max_delta=guard.max_delta, retries=guard.retries)
@@ -250,7 +263,7 @@ class MemberTiPIRule(_MemberOptimizerRule):
         g0 = _same(rules, lambda r: {k: r.optimizer.param_groups[0][k] for k in keys}, "TiPI's settings")
         opt = TiPI([param_map[id(p)] for p in rules[0].optimizer.param_groups[0]["params"]], lr=0.0, model=model,
                    check_finite=rules[0].optimizer.check_finite, members=True, **g0)
-        super().__init__(opt, _MemberSchedule(opt, rules[0].scheduler, _bases(rules)))
+        super().__init__(opt, _MemberSchedule(opt, _schedule_of(rules), _bases(rules)))
 
     def step(self, s, a, s_next) -> dict:
         self.optimizer.step(s)
@@ -272,7 +285,7 @@ class MemberLinearizedPIRule(_MemberOptimizerRule):
         opt = PullbackGradient(_stacked_groups(rules, param_map), lr=0.0,
                                response=lambda: model.A * _mean_gprime(controller, world.state).unsqueeze(-2),
                                regularization=r0.optimizer.metric.regularization, members=True)
-        super().__init__(opt, _MemberSchedule(opt, r0.scheduler, _bases(rules)))
+        super().__init__(opt, _MemberSchedule(opt, _schedule_of(rules), _bases(rules)))
         self.inner = LinearizedPIRule.__new__(LinearizedPIRule)
         self.inner.optimizer, self.inner.scheduler = opt, None
         self.inner.controller, self.inner.model = controller, model

@@ -278,6 +278,8 @@ class PopulationLoop(Loop):
             noise.load_state_dict(state["noise_ahead"])
         self.trajectories = [list(t) for t in state["trajectories"]]
         self.trajectory = self.trajectories[0]
+        device = self.setup.model.D.device   # counters saved on the CPU, added to the rules' outcomes on the device
+        self.guards = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in self.guards.items()}
 
     def _log(self, logger: MemberLoggers) -> None:
         su = self.setup

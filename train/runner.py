@@ -302,13 +302,15 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
                     if exc.member is None:
                         raise
                     bad = active[exc.member]
-                    failed[members[bad].name] = f"{name or exp.name}: {exc}"
-                    _write_population(pop_file, exp, members, failed)
-                    # the others start this batch again without it: a member's numbers do not depend on the others
+                    # the others start this batch again without it (a member's numbers do not depend on the
+                    # others): their logs and the batch's checkpoint go first, then the failure is recorded, so
+                    # that a crash in between resumes a batch that still fits its checkpoint (or has none)
                     for k in active:
                         if k != bad:
                             shutil.rmtree(vdir(members[k], name), ignore_errors=True)
                     shutil.rmtree(state_dir, ignore_errors=True)
+                    failed[members[bad].name] = f"{name or exp.name}: {exc}"
+                    _write_population(pop_file, exp, members, failed)
                     active.remove(bad)
                     again = False
                     print(f"python -m train: member {members[bad].name} failed ({exc}); the other "

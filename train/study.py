@@ -105,8 +105,14 @@ def run_study(exp, members, run_dir: str | Path, *, shard_size: int = 8, cpus_pe
     todo = []
     for k, part in enumerate(parts):
         done_file = run_dir / ".shards" / f"{_shard_name(k)}.json"
-        if resume and done_file.exists() and json.loads(done_file.read_text()).get("status") == "done":
-            continue   # a finished shard of a resumed study: its results are on disk
+        if resume and done_file.exists():
+            done = json.loads(done_file.read_text())
+            if [m["name"] for m in done.get("members", [])] != [m.name for m in part]:
+                raise ConfigError(f"the study in {str(run_dir)!r} had other members in {_shard_name(k)} (another "
+                                  f"--shard-size or member list); resume it with its own, as recorded in "
+                                  f"population.json")
+            if done.get("status") == "done":
+                continue   # a finished shard of a resumed study: its results are on disk
         todo.append({"experiment": exp.name, "base": to_dict(base), "run_dir": str(run_dir), "shard": _shard_name(k),
                      "threads": max(1, int(cpus_per_trial)),
                      "members": [{"name": m.name, "overrides": m.overrides} for m in part]})
@@ -128,9 +134,9 @@ def run_study(exp, members, run_dir: str | Path, *, shard_size: int = 8, cpus_pe
                                                          verbose=verbose,
                                                          failure_config=tune.FailureConfig(max_failures=max_failures)))
             grid = tuner.fit()
-            errors = [str(r.error) for r in grid if r.error is not None]
+            errors = {r.config["shard"]["shard"]: str(r.error) for r in grid if r.error is not None}
         else:
-            errors = []
+            errors = {}
     finally:
         if started:
             ray.shutdown()
@@ -153,11 +159,13 @@ def run_study(exp, members, run_dir: str | Path, *, shard_size: int = 8, cpus_pe
         if statuses[k] != "done":
             for m in part:
                 failed.setdefault(m.name, f"its trial {_shard_name(k)} did not finish: "
-                                          + ("; ".join(errors) if errors else "no result"))
+                                          + errors.get(_shard_name(k), "no result"))
+    # the study is done when every trial ended; members that did not end are counted as failed, with the reason
     summary = population_summary(exp, members, results, failed, status="done", batches=len(groups(members)),
                                  wall_time=time.perf_counter() - t0,
                                  env_steps_per_second=env_steps / loop_seconds if loop_seconds > 0 else None,
                                  run_dir=run_dir)
-    summary["engine"], summary["shards"], summary["trials_status"] = "ray", len(parts), status
+    summary["engine"], summary["shards"] = "ray", len(parts)
+    summary["trials_status"] = status   # "failed" where a trial did not end (its members are in members_failed)
     save_text_atomic(json.dumps(summary, indent=2, default=str), run_dir / "summary.json")
     return summary
