@@ -12,6 +12,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from pitorch.checks import check_int, check_number
+
 __all__ = ["GymWorld", "MissingExtraError", "JointSensors", "joint_sensors", "colored_noise_step", "default_gl"]
 
 
@@ -174,13 +176,10 @@ class GymWorld(nn.Module):
         super().__init__()
         default_gl()
         gym = _gymnasium()
-        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-            raise ValueError(f"batch must be an integer >= 1, got {batch!r}")
-        for name, value, ok in (("noise", noise, noise >= 0), ("noise_rate", noise_rate, 0 < noise_rate <= 1),
-                                ("velocity_scale", velocity_scale, velocity_scale > 0)):
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not ok:
-                want = {"noise": ">= 0", "noise_rate": "in (0, 1]", "velocity_scale": "> 0"}[name]
-                raise ValueError(f"{name} must be a finite number {want}, got {value!r}")
+        batch = check_int(batch, "batch")
+        noise = check_number(noise, "noise", 0.0, low_open=False)
+        noise_rate = check_number(noise_rate, "noise_rate", 0.0, 1.0)
+        velocity_scale = check_number(velocity_scale, "velocity_scale", 0.0)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         kwargs = dict(env_kwargs or {})

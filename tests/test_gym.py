@@ -201,10 +201,12 @@ def test_bad_input():
         models.GymWorld("Swimmer-v5", batch=0)
     with pytest.raises(ValueError, match="sensors must be indices"):
         models.GymWorld("Swimmer-v5", batch=1, sensors=[99])
-    with pytest.raises(ValueError, match="noise_rate must be a finite number in"):
+    with pytest.raises(ValueError, match="noise_rate must be a finite number with 0.0 < noise_rate <= 1.0, got 0.0"):
         models.GymWorld("Swimmer-v5", batch=1, noise_rate=0.0)
-    with pytest.raises(ValueError, match="noise must be a finite number >= 0"):
+    with pytest.raises(ValueError, match="noise must be a finite number with 0.0 <= noise, got -0.1"):
         models.GymWorld("Swimmer-v5", batch=1, noise=-0.1)
+    with pytest.raises(ValueError, match="velocity_scale must be a finite number with 0.0 < velocity_scale"):
+        models.GymWorld("Swimmer-v5", batch=1, velocity_scale=float("nan"))
     with pytest.raises(ValueError, match="cannot be made"):
         models.GymWorld("NoSuchEnv-v0", batch=1)
     world = models.GymWorld("Swimmer-v5", batch=2)
