@@ -154,21 +154,21 @@ class LinearForwardModel(nn.Module):
         if self.check:
             self._check(s=s, a=a, s_next=s_next)
         s, a, s_next = s.detach(), a.detach(), s_next.detach()
-        if self.A.ndim == 3:
-            return self._learn_members(s, a, s_next)
-        B = s.shape[0]
-        # batch-last products throughout (sᵀ, aᵀ are (n, B) / (m, B); see models.tensors.affine)
+        # one body for one learner, (B, ·) batches, and for a population's stacked model, (P, B, ·) batches and a
+        # leading P on every buffer (member k is updated from its own rows only, as its single run would be);
+        # for one learner every product is batch-last (sᵀ, aᵀ are (n, B) / (m, B); see models.tensors.affine)
+        B = s.shape[-2]
         xi = s_next - self._predict(s, a)
         if self.estimator == "rls":
             parts = [a, s] if self.learn_world else [a]
             y = s_next if self.learn_world else s_next - affine(s, self.S)
-            ones = torch.ones(1, B, dtype=s.dtype, device=s.device)
-            Z = torch.cat([*(x.mT for x in parts), ones, y.mT], dim=0)   # (p + n, B): rows x, then y
-            p = Z.shape[0] - self.n_sensors
-            G = Z[:p] @ Z.mT                                             # [xᵀx | xᵀy] in one product
+            ones = torch.ones(*s.shape[:-2], 1, B, dtype=s.dtype, device=s.device)
+            Z = torch.cat([*(x.mT for x in parts), ones, y.mT], dim=-2)   # (…, p + n, B): rows x, then y
+            p = Z.shape[-2] - self.n_sensors
+            G = Z[..., :p, :] @ Z.mT                                      # [xᵀx | xᵀy] in one product
             lam = self.forgetting
-            self.Rxx.mul_(lam).add_(G[:p, :p])
-            self.Rxy.mul_(lam).add_(G[:p, p:])
+            self.Rxx.mul_(lam).add_(G[..., :p, :p])
+            self.Rxy.mul_(lam).add_(G[..., :p, p:])
             lhs = torch.add(self.Rxx, cached_eye(p, s.dtype, s.device), alpha=self.ridge)
             rhs = torch.add(self.Rxy, self.prior, alpha=self.ridge)
             # Rxx + δ1 is symmetric positive definite for δ > 0: no singularity check (and no host sync) needed
@@ -178,41 +178,11 @@ class LinearForwardModel(nn.Module):
             self.A.add_(xi.mT @ a, alpha=self.lr / B)
             if self.learn_world:
                 self.S.add_(xi.mT @ s, alpha=self.lr / B)
-            self.b.add_(xi.mean(0), alpha=self.lr)
+            self.b.add_(xi.mean(-2), alpha=self.lr)
         # D̂ ← (1 − r) D̂ + r (ξᵀξ / B + ν 1), then symmetrized exactly
         r = self.noise_rate
-        D = torch.addmm(self.D, xi.mT, xi, beta=1 - r, alpha=r / B)
-        D.diagonal().add_(r * NOISE_FLOOR)
-        self.D.copy_(D).add_(D.mT).mul_(0.5)
-        self.n_updates.add_(1)
-        return xi
-
-    def _learn_members(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
-        """:meth:`learn` for a population's stacked model: every buffer has a leading member dimension P and
-        the batches are (P, B, ·); member k is updated from its own rows only, as its single run would be."""
-        B = s.shape[-2]
-        xi = s_next - self._predict(s, a)
-        if self.estimator == "rls":
-            parts = [a, s] if self.learn_world else [a]
-            y = s_next if self.learn_world else s_next - s @ self.S.mT
-            ones = torch.ones(s.shape[0], 1, B, dtype=s.dtype, device=s.device)
-            Z = torch.cat([*(x.mT for x in parts), ones, y.mT], dim=-2)   # (P, p + n, B)
-            p = Z.shape[-2] - self.n_sensors
-            G = Z[:, :p] @ Z.mT
-            lam = self.forgetting
-            self.Rxx.mul_(lam).add_(G[:, :p, :p])
-            self.Rxy.mul_(lam).add_(G[:, :p, p:])
-            lhs = torch.add(self.Rxx, cached_eye(p, s.dtype, s.device), alpha=self.ridge)
-            rhs = torch.add(self.Rxy, self.prior, alpha=self.ridge)
-            W = torch.linalg.solve_ex(lhs, rhs)[0] if self.ridge > 0 else torch.linalg.solve(lhs, rhs)
-            self._set_weights(W)
-        else:
-            self.A.add_(xi.mT @ a, alpha=self.lr / B)
-            if self.learn_world:
-                self.S.add_(xi.mT @ s, alpha=self.lr / B)
-            self.b.add_(xi.mean(-2), alpha=self.lr)
-        r = self.noise_rate
-        D = torch.baddbmm(self.D, xi.mT, xi, beta=1 - r, alpha=r / B)
+        product = torch.addmm if xi.ndim == 2 else torch.baddbmm
+        D = product(self.D, xi.mT, xi, beta=1 - r, alpha=r / B)
         D.diagonal(dim1=-2, dim2=-1).add_(r * NOISE_FLOOR)
         self.D.copy_(D).add_(D.mT).mul_(0.5)
         self.n_updates.add_(1)
