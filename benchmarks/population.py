@@ -29,18 +29,8 @@ def _cfg(name: str, steps: int, log_every: int | None = None):
                                                **extra})
 
 
-class _Single:
-    def __init__(self, exp, cfg, seed: int, tmp: str):
-        from train.loop import Loop
-        from train.tensorboard import RunLogger
-
-        cfg = _with_seed(cfg, seed)
-        (variant,) = exp.variants(cfg)
-        su = exp.build(cfg, variant[1], torch.Generator().manual_seed(seed))
-        for m in (su.world, su.model):
-            m.check = False
-        self.loop = Loop(su, tmp, cfg, progress=False)
-        self.logger = RunLogger(tmp)
+class _Timed:
+    """A loop and its logger(s), run on for ``k`` more steps per block; timed by the loop's own ``loop_seconds``."""
 
     def block(self, k: int) -> float:
         before = self.loop.loop_seconds
@@ -51,13 +41,25 @@ class _Single:
         self.logger.close()
 
 
-def _with_seed(cfg, seed):
-    from train.config import apply_overrides
+def _setup(exp, cfg):
+    from train.runner import build_setup
 
-    return apply_overrides(cfg, {"seed": seed})
+    (variant,) = exp.variants(cfg)
+    return build_setup(exp, cfg, variant[1], torch.device(cfg.device), getattr(torch, cfg.dtype))
 
 
-class _Population:
+class _Single(_Timed):
+    def __init__(self, exp, cfg, seed: int, tmp: str):
+        from train.config import apply_overrides
+        from train.loop import Loop
+        from train.tensorboard import RunLogger
+
+        cfg = apply_overrides(cfg, {"seed": seed})
+        self.loop = Loop(_setup(exp, cfg), tmp, cfg, progress=False)
+        self.logger = RunLogger(tmp)
+
+
+class _Population(_Timed):
     def __init__(self, exp, cfg, P: int, tmp: str):
         from pathlib import Path
 
@@ -65,23 +67,9 @@ class _Population:
         from train.tensorboard import RunLogger
 
         members = make_members(cfg, population=P)
-        (variant,) = exp.variants(cfg)
-        setups = []
-        for m in members:
-            su = exp.build(m.cfg, variant[1], torch.Generator().manual_seed(m.cfg.seed))
-            for mod in (su.world, su.model):
-                mod.check = False
-            setups.append(su)
+        setups = [_setup(exp, m.cfg) for m in members]
         self.loop = PopulationLoop(stack_setups(setups), tmp, cfg, [m.cfg for m in members], progress=False)
-        self.loggers = MemberLoggers(RunLogger(Path(tmp) / m.name) for m in members)
-
-    def block(self, k: int) -> float:
-        before = self.loop.loop_seconds
-        self.loop.run(self.loop.global_step + k, self.loggers)
-        return (self.loop.loop_seconds - before) / k
-
-    def close(self):
-        self.loggers.close()
+        self.logger = MemberLoggers(RunLogger(Path(tmp) / m.name) for m in members)
 
 
 def population_section(names=("sweep", "tanh-chain"), sizes=(1, 8, 64, 256), *, steps: int = 100,

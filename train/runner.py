@@ -17,7 +17,7 @@ from .experiments import EXPERIMENTS, Experiment
 from .loop import Loop, WorldDivergedError
 from .tensorboard import RunLogger
 
-__all__ = ["make_run_dir", "run_experiment", "run_population", "population_summary", "resolve_device"]
+__all__ = ["make_run_dir", "run_experiment", "run_population", "population_summary", "resolve_device", "build_setup"]
 
 
 def make_run_dir(logdir: str | Path, experiment: str, seed) -> Path:
@@ -42,12 +42,43 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def _results(loop: Loop, logger: RunLogger) -> dict:
+def _results(logger: RunLogger, trajectory: list[dict]) -> dict:
+    """A run's final scalars: the last value of every logged tag, and the largest normality along the path."""
     res = {k: v for k, v in logger.last.items()}
-    norms = [p["controller/normality"] for p in loop.trajectory if "controller/normality" in p]
+    norms = [p["controller/normality"] for p in trajectory if "controller/normality" in p]
     if norms:
         res["controller/max_normality"] = max(norms)
     return res
+
+
+def build_setup(exp: Experiment, cfg, options: dict, device, dtype):
+    """The Setup of one run (or one member) as ``python -m train`` builds it: the experiment's builder with a
+    generator seeded by ``cfg.seed``, moved to the device and dtype, and the world's and model's per-call checks
+    off (the loop validates what crosses its boundary itself)."""
+    setup = exp.build(cfg, options, torch.Generator().manual_seed(cfg.seed))
+    for module in (setup.world, setup.controller, setup.model):
+        module.to(device=device, dtype=dtype)
+    for module in (setup.world, setup.model):
+        if hasattr(module, "check"):
+            module.check = False
+    return setup
+
+
+def _log_figures(logger: RunLogger, figures: dict, step: int, world) -> None:
+    """End-of-run figures: matplotlib figures as images, frames (T, H, W, 3) of a rendered body
+    (train.render.clip_from_world) as an animation."""
+    for tag, fig in figures.items():
+        if hasattr(fig, "savefig"):
+            logger.figure(tag, fig, step)
+        else:
+            from .render import CLIP_EVERY
+
+            logger.animation(tag, fig, step, fps=1.0 / (CLIP_EVERY * world.dt))
+
+
+def _hparams(cfg) -> dict:
+    """The config as the HPARAMS tab's values (tuples joined with commas)."""
+    return {k: ",".join(map(str, v)) if isinstance(v, (tuple, list)) else v for k, v in to_dict(cfg).items()}
 
 
 def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: bool = False,
@@ -69,13 +100,7 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
             results[name] = exp.run(cfg, vdir, logger)
             logger.close()
             continue
-        generator = torch.Generator().manual_seed(cfg.seed)
-        setup = exp.build(cfg, options, generator)
-        for module in (setup.world, setup.controller, setup.model):
-            module.to(device=device, dtype=dtype)
-        for module in (setup.world, setup.model):   # the loop validates what crosses its boundary itself
-            if hasattr(module, "check"):
-                module.check = False
+        setup = build_setup(exp, cfg, options, device, dtype)
         loop = Loop(setup, vdir, cfg, progress=progress)
         purge = None
         if resume and checkpoint_path(vdir).exists():
@@ -85,17 +110,10 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
         try:
             status = loop.run(cfg.steps, logger)
             if status == "done" and setup.figures is not None:
-                for tag, fig in setup.figures(loop).items():
-                    if hasattr(fig, "savefig"):
-                        logger.figure(tag, fig, loop.global_step)
-                    else:   # frames (T, H, W, 3) of a rendered body (train.render.clip_from_world): an animation
-                        from .render import CLIP_EVERY
-
-                        logger.animation(tag, fig, loop.global_step, fps=1.0 / (CLIP_EVERY * setup.world.dt))
-            results[name] = _results(loop, logger)
+                _log_figures(logger, setup.figures(loop), loop.global_step, setup.world)
+            results[name] = _results(logger, loop.trajectory)
             final = {k: v for k, v in results[name].items() if isinstance(v, float)}
-            hparams = {k: ",".join(map(str, v)) if isinstance(v, (tuple, list)) else v for k, v in to_dict(cfg).items()}
-            logger.hparams(hparams | {"variant": name or exp.name}, final)
+            logger.hparams(_hparams(cfg) | {"variant": name or exp.name}, final)
         finally:
             logger.close()
             if hasattr(setup.world, "close"):
@@ -203,15 +221,7 @@ def _run_batch(exp: Experiment, group, indices, name: str, options: dict, state_
     with ``member`` set where a member's world diverged."""
     from .population import MemberLoggers, PopulationLoop, stack_setups
 
-    setups = []
-    for m in group:
-        su = exp.build(m.cfg, options, torch.Generator().manual_seed(m.cfg.seed))
-        for module in (su.world, su.controller, su.model):
-            module.to(device=device, dtype=dtype)
-        for module in (su.world, su.model):
-            if hasattr(module, "check"):
-                module.check = False
-        setups.append(su)
+    setups = [build_setup(exp, m.cfg, options, device, dtype) for m in group]
     stacked = stack_setups(setups)
     cfg = group[0].cfg
     loop = PopulationLoop(stacked, state_dir, cfg, [m.cfg for m in group], progress=progress, on_log=on_log)
@@ -228,20 +238,11 @@ def _run_batch(exp: Experiment, group, indices, name: str, options: dict, state_
                 break
             su = setups[j]
             if su.figures is not None and indices[j] < FIGURE_MEMBERS:
-                for tag, fig in su.figures(loop.member_view(j)).items():
-                    if hasattr(fig, "savefig"):
-                        logger.figure(tag, fig, loop.global_step)
-                    else:   # frames of a rendered body: an animation, as in a single run
-                        from .render import CLIP_EVERY
-                        logger.animation(tag, fig, loop.global_step, fps=1.0 / (CLIP_EVERY * su.world.dt))
-            res = dict(logger.last)
-            norms = [p["controller/normality"] for p in loop.trajectories[j] if "controller/normality" in p]
-            if norms:
-                res["controller/max_normality"] = max(norms)
+                _log_figures(logger, su.figures(loop.member_view(j)), loop.global_step, su.world)
+            res = _results(logger, loop.trajectories[j])
             results[indices[j]] = res
             final = {k: v for k, v in res.items() if isinstance(v, float)}
-            hp = {k: ",".join(map(str, v)) if isinstance(v, (tuple, list)) else v for k, v in to_dict(m.cfg).items()}
-            logger.hparams(hp | {"variant": name or exp.name, "member": m.name}, final)
+            logger.hparams(_hparams(m.cfg) | {"variant": name or exp.name, "member": m.name}, final)
     finally:
         loggers.close()
         if hasattr(stacked.world, "close"):
