@@ -286,12 +286,9 @@ class MemberLinearizedPIRule(_MemberOptimizerRule):
                                response=lambda: model.A * _mean_gprime(controller, world.state).unsqueeze(-2),
                                regularization=r0.optimizer.metric.regularization, members=True)
         super().__init__(opt, _MemberSchedule(opt, _schedule_of(rules), _bases(rules)))
-        self.inner = LinearizedPIRule.__new__(LinearizedPIRule)
-        self.inner.optimizer, self.inner.scheduler = opt, None
-        self.inner.controller, self.inner.model = controller, model
-        inner = self.inner
-        inner.tau, inner.window, inner.clip_C, inner.clip_h = r0.tau, r0.window, r0.clip_C, r0.clip_h
-        self.inner.recent = []
+        # the single run's rule on the stacked modules steps the members (its schedule is this rule's)
+        self.inner = LinearizedPIRule(opt, controller, model, tau=r0.tau, window=r0.window, clip_C=r0.clip_C,
+                                      clip_h=r0.clip_h)
 
     def step(self, s, a, s_next) -> dict:
         self.inner.step(s, a, s_next)
