@@ -132,11 +132,10 @@ def main(argv=None) -> int:
                 return _fail("--resume continues a population with its own members: --population, --seeds and "
                              "--grid cannot be used with it")
             if (run_dir / "population.json").exists():
-                from .population import Member
+                from .members import members_from_records
 
                 pop = json.loads((run_dir / "population.json").read_text())
-                members = [Member(m["name"], m["overrides"], apply_overrides(cfg, m["overrides"]))
-                           for m in pop["members"]]
+                members = members_from_records(cfg, pop["members"])
                 if pop.get("engine") == "ray":
                     if args.engine != "ray":
                         return _fail(f"{args.resume!r} is a Ray Tune study: resume it with --engine ray")

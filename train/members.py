@@ -9,7 +9,8 @@ from dataclasses import dataclass
 
 from .config import ConfigError, apply_overrides, to_dict
 
-__all__ = ["Member", "parse_seeds", "parse_grid", "make_members", "member_fields", "groups", "BASE_MEMBER_FIELDS"]
+__all__ = ["Member", "parse_seeds", "parse_grid", "make_members", "members_from_records", "member_fields", "groups",
+           "BASE_MEMBER_FIELDS"]
 
 BASE_MEMBER_FIELDS = ("seed",)
 """Config fields that may differ between the members of one batched population in every experiment."""
@@ -94,6 +95,12 @@ def make_members(cfg, *, population: int | None = None, seeds: list[int] | None 
             name = ",".join(f"{k}={_label(v)}" for k, v in overrides.items())
             members.append(Member(name, overrides, mcfg))
     return members
+
+
+def members_from_records(cfg, records: list[dict]) -> list[Member]:
+    """The members recorded as ``{"name", "overrides"}`` (``population.json``, a study's trial config), each with
+    ``cfg`` and its overrides as its config."""
+    return [Member(r["name"], r["overrides"], apply_overrides(cfg, r["overrides"])) for r in records]
 
 
 def member_fields(cfg) -> set[str]:

@@ -55,14 +55,14 @@ def _trainable(config):
     import torch
     from ray import tune
 
-    from .population import Member
+    from .members import members_from_records
     from .runner import run_population
 
     config = config["shard"]
     torch.set_num_threads(max(1, int(config["threads"])))
     exp = EXPERIMENTS[config["experiment"]]
     base = apply_overrides(exp.config(), config["base"])
-    members = [Member(m["name"], m["overrides"], apply_overrides(base, m["overrides"])) for m in config["members"]]
+    members = members_from_records(base, config["members"])
 
     def report(step, rows):
         keys = set().union(*rows) - {"step"}
