@@ -137,12 +137,16 @@ class Loop:
         n = setup.model.n_sensors
         dtype = setup.model.D.dtype
         device = setup.model.D.device
-        self.pi_estimate = OnlineGaussianPI(n, tau=1, decay=cfg.pi_decay, dtype=dtype, device=device)
-        self._phase = Ring(PHASE_STEPS, (n,), dtype, device)
-        self._recent = Ring(SPECTRUM_STEPS, (min(setup.world.batch, 8), n), dtype, device)
+        # a population's stacked set-up (train.population) keeps each of these per member: a leading P
+        self.members = getattr(setup.controller, "members", None)
+        lead = () if self.members is None else (self.members,)
+        self.pi_estimate = OnlineGaussianPI(n, tau=1, decay=cfg.pi_decay, dtype=dtype, device=device,
+                                            members=self.members)
+        self._phase = Ring(PHASE_STEPS, (*lead, n), dtype, device)
+        self._recent = Ring(SPECTRUM_STEPS, (*lead, min(setup.world.batch, 8), n), dtype, device)
         self.trajectory: list[dict[str, float]] = []
         self.guards: dict[str, int] = {}
-        self.err_sum = torch.zeros((), dtype=dtype, device=device)
+        self.err_sum = torch.zeros(lead, dtype=dtype, device=device)
         self.err_count = 0
         self.stop_requested = False
         self.loop_seconds = 0.0

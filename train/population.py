@@ -234,19 +234,8 @@ class PopulationLoop(Loop):
     def __init__(self, setup: Setup, run_dir, cfg, member_cfgs, *, progress: bool = True, on_log=None):
         super().__init__(setup, run_dir, cfg, progress=progress)
         self.on_log = on_log   # on_log(step, rows): each logging step's scalars of the members (a study reports them)
-        P = self.members = setup.controller.members
-        n = setup.model.n_sensors
-        dtype, device = setup.model.D.dtype, setup.model.D.device
-        from pitorch.estimators import OnlineGaussianPI
-
-        from .diagnostics import PHASE_STEPS, SPECTRUM_STEPS, Ring
-
         self.member_cfgs = member_cfgs
-        self.pi_estimate = OnlineGaussianPI(n, tau=1, decay=cfg.pi_decay, dtype=dtype, device=device, members=P)
-        self._phase = Ring(PHASE_STEPS, (P, n), dtype, device)
-        self._recent = Ring(SPECTRUM_STEPS, (P, min(setup.world.batch, 8), n), dtype, device)
-        self.err_sum = torch.zeros(P, dtype=dtype, device=device)
-        self.trajectories: list[list[dict]] = [[] for _ in range(P)]
+        self.trajectories: list[list[dict]] = [[] for _ in range(self.members)]
         self.member_extras = [su.extra_scalars for su in setup.info["members"]]
 
     def _account(self, xi: torch.Tensor) -> None:
