@@ -20,12 +20,15 @@ the stationary PI of Eq. 18 as τ → ∞. The steps 2-5 of the rule are its bac
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+from torch.autograd.graph import increment_version
 from torch.optim import Optimizer
 
 from ..checks import all_finite, check_member_values
 from ..checks import check_hyperparameter as _finite_number
 from ..checks import check_lr as _check_lr
+from .tipi_numpy import constants, numpy_view, small_problem, tipi_step_numpy
 from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZATION, g_prime, tipi_update
 
 __all__ = ["TiPI", "g_prime", "tipi_update", "G_PRIME_OFFSET", "SIGMA_INIT", "SIGMA_REGULARIZATION", "RATE_SCALE"]
@@ -57,6 +60,28 @@ def _model_matrices(model, dtype: torch.dtype, device: torch.device, check_finit
     if len(out) == 2:
         out.append(torch.zeros(out[1].shape[-1], dtype=dtype, device=device))
     return tuple(out)
+
+
+try:   # torch's registries of global optimizer hooks (private names; without them every step takes the wrapper)
+    from torch.optim.optimizer import _global_optimizer_post_hooks, _global_optimizer_pre_hooks
+    _HOOK_STATE = (_global_optimizer_pre_hooks, _global_optimizer_post_hooks)
+except ImportError:  # pragma: no cover
+    _HOOK_STATE = None
+
+
+def _profiler_on() -> bool:
+    return torch.autograd.profiler._is_profiler_enabled
+
+
+def _check_action(a, act: torch.Tensor, shape: tuple[int, ...]) -> None:
+    """``a`` (if given to :meth:`TiPI.step`) must be the noiseless tanh(C s + h) ``act`` of that shape."""
+    if not isinstance(a, torch.Tensor) or tuple(a.shape) != tuple(shape):
+        got = tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__
+        raise ValueError(f"Invalid a: expected a tensor of shape {tuple(shape)}, got {got}")
+    if not torch.allclose(a.detach().to(act), act, rtol=1e-5, atol=1e-5):
+        err = (a.detach().to(act) - act).abs().max().item()
+        raise ValueError(f"Invalid a: it differs from tanh(C s + h) by up to {err:.3g}; pass the "
+                         f"noiseless controller output computed with the current C, h (or omit a)")
 
 
 class TiPI(Optimizer):
@@ -175,6 +200,8 @@ class TiPI(Optimizer):
             raise ValueError("Invalid model: TiPI needs model= (the forward model's A, S, b)")
         self.model = model
         self._model(C)                                   # fail early on a model that does not fit C
+        # the small path's NumPy views (pitorch.optim.tipi_numpy): of the state, the model, C and h, constants
+        self._np_buffers = self._np_model = self._np_params = self._np_const = None
 
     def _model(self, C: torch.Tensor):
         m, n = C.shape[-2:]
@@ -188,46 +215,17 @@ class TiPI(Optimizer):
 
     def reset_buffers(self) -> None:
         """Forget the buffered window (s, a, z, ξ, δs and the step count); the running Σ is kept."""
+        self._np_buffers = None
         for state in self.state.values():
             for key in ("s", "a", "z", "xi", "delta_s", "step"):
                 state.pop(key, None)
 
-    @torch.no_grad()
-    def step(self, s, a=None, closure=None):
-        """One time step with the sensor batch ``s`` (B, n): buffer s, a, z, ξ and, once τ + 1 steps are in,
-        update C and h in place. ``a`` (B, m), if given, is checked against tanh(C s + h)."""
-        loss = None
-        if closure is not None:
-            with torch.enable_grad():
-                loss = closure()
+    def _state(self, C: torch.Tensor, B: int) -> dict:
+        """The state of C with its buffers for B robots (made at the first step; Σ survives reset_buffers)."""
         group = self.param_groups[0]
-        C, h = group["params"]
-        lr, tau = group["lr"], group["tau"]   # lr checked in __init__, as torch.optim does
+        tau = group["tau"]
         m, n = C.shape[-2:]
         lead = tuple(C.shape[:-2])
-        if not isinstance(s, torch.Tensor) or s.ndim != 2 + len(lead) or tuple(s.shape[:-2]) != lead \
-                or s.shape[-1] != n or s.shape[-2] == 0:
-            got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
-            raise ValueError(f"Invalid s: expected a tensor of shape ({', '.join(map(str, lead + ('B', n)))}), "
-                             f"got {got}")
-        # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
-        # world would make every one of them a strided product; one copy here is cheaper)
-        s = s.detach().to(dtype=C.dtype, device=C.device).contiguous()
-        if self.check_finite and not all_finite(s):
-            raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
-        B = s.shape[-2]
-        A, S, b = self._model(C)
-        z = s @ C.mT + (h.unsqueeze(-2) if lead else h)
-        act = torch.tanh(z)
-        if a is not None:
-            if not isinstance(a, torch.Tensor) or tuple(a.shape) != (*lead, B, m):
-                got = tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__
-                raise ValueError(f"Invalid a: expected a tensor of shape ({B}, {m}), got {got}")
-            if not torch.allclose(a.detach().to(act), act, rtol=1e-5, atol=1e-5):
-                err = (a.detach().to(act) - act).abs().max().item()
-                raise ValueError(f"Invalid a: it differs from tanh(C s + h) by up to {err:.3g}; pass the "
-                                 f"noiseless controller output computed with the current C, h (or omit a)")
-
         state = self.state[C]
         if "step" not in state:
             kw = {"dtype": C.dtype, "device": C.device}
@@ -244,6 +242,142 @@ class TiPI(Optimizer):
             raise ValueError(f"Invalid s: the buffers hold tau={state['s'].shape[0]} steps of "
                              f"B={state['s'].shape[-2]} robots, got B={B} with tau={tau}; call reset_buffers() "
                              f"to start a new window")
+        return state
+
+    def _model_arrays(self, C: torch.Tensor):
+        """NumPy views of the model's A, S, b for the small path. A model object's own CPU tensors of C's dtype
+        are viewed without a copy, and the views are kept while the object holds the same tensors (a forward
+        model learns in place); anything else goes through :meth:`_model` at every step."""
+        model = self.model
+        cache = self._np_model
+        if cache is not None:
+            A, S, b = model.A, model.S, model.b
+            if A is cache[0] and S is cache[1] and b is cache[2]:
+                if self.check_finite:
+                    self._check_model_finite(cache[3])
+                return cache[3]
+        parts = None
+        if not isinstance(model, (tuple, list)) and hasattr(model, "A") and hasattr(model, "S") \
+                and hasattr(model, "b"):
+            parts = (model.A, model.S, model.b)
+            m, n = C.shape
+            ok = all(isinstance(x, torch.Tensor) and x.dtype == C.dtype and x.device.type == "cpu"
+                     and not x.requires_grad for x in parts) and tuple(parts[0].shape) == (n, m) \
+                and tuple(parts[1].shape) == (n, n) and tuple(parts[2].shape) == (n,)
+            if not ok:
+                parts = None
+        if parts is None:
+            self._np_model = None
+            return tuple(numpy_view(x) for x in self._model(C))
+        views = tuple(numpy_view(x) for x in parts)
+        self._np_model = (*parts, views)
+        if self.check_finite:
+            self._check_model_finite(views)
+        return views
+
+    @staticmethod
+    def _check_model_finite(views) -> None:
+        for name, x in zip("ASb", views, strict=True):
+            if not np.isfinite(x).all():
+                raise ValueError(f"model {name} must be finite, found NaN or inf")
+
+    def _step_numpy(self, C: torch.Tensor, h: torch.Tensor, s: torch.Tensor, a, group: dict) -> None:
+        """:meth:`step` of one small learner on the CPU (:mod:`pitorch.optim.tipi_numpy`): the same rule in
+        NumPy on views of the same memory. The state's tensors are replaced by private copies once (so that a
+        ``state_dict()`` taken earlier, or an optimizer loaded from it, is not written into) and then updated
+        in place; C and h are updated in place through their views, with their version counters bumped as a
+        torch in-place operation would."""
+        A, S, b = self._model_arrays(C)
+        sn = numpy_view(s)
+        views = self._np_params
+        if views is None or views[0] != C.data_ptr() or views[1] != h.data_ptr():
+            views = self._np_params = (C.data_ptr(), h.data_ptr(), numpy_view(C), numpy_view(h))
+        Cn, hn = views[2], views[3]
+        if a is not None:
+            _check_action(a, torch.from_numpy(np.tanh(sn @ Cn.T + hn)), (s.shape[0], C.shape[0]))
+        buf = self._np_buffers
+        state = self.state[C]
+        if buf is None or state.get("s") is not buf["tensor"] or buf["s"].shape[1] != s.shape[0]:
+            state = self._state(C, s.shape[0])
+            buf = {}
+            for key in ("s", "a", "z", "xi", "delta_s", "Sigma", "step"):
+                arr = numpy_view(state[key]).copy()
+                state[key] = torch.from_numpy(arr)
+                buf[key] = arr
+            buf["tensor"] = state["s"]
+            self._np_buffers = buf
+        const = self._np_const
+        m, n = Cn.shape
+        if const is None or const["key"] != (group["native"], m, n, Cn.dtype):
+            const = self._np_const = constants(group, m, n, Cn.dtype)
+        step = tipi_step_numpy(buf, Cn, hn, A, S, b, sn, group, const)
+        if step is not None:
+            Cn += step[0]
+            hn += step[1]
+            increment_version(C)
+            increment_version(h)
+
+    def state_dict(self) -> dict:
+        self._np_buffers = None          # the next small step copies the buffers before writing into them
+        return super().state_dict()
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self._np_buffers = None
+        super().load_state_dict(state_dict)
+
+    def step(self, s, a=None, closure=None):
+        """One time step with the sensor batch ``s`` (B, n): buffer s, a, z, ξ and, once τ + 1 steps are in,
+        update C and h in place. ``a`` (B, m), if given, is checked against tanh(C s + h).
+
+        Step hooks (``register_step_pre_hook`` / ``register_step_post_hook``, also the global ones) run as
+        for every torch optimizer, and the step is a ``record_function`` range while the profiler runs; with
+        neither, the step skips torch's wrapper, which costs 15 µs, a third of a small step."""
+        if _HOOK_STATE is None or _profiler_on() or self._optimizer_step_pre_hooks \
+                or self._optimizer_step_post_hooks or _HOOK_STATE[0] or _HOOK_STATE[1]:
+            return self._hooked_step(s, a, closure)
+        return self._step(s, a, closure)
+
+    step.hooked = True   # torch.optim.Optimizer wraps a step without this mark in its profiling wrapper
+
+    def _step(self, s, a=None, closure=None):
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        group = self.param_groups[0]
+        C, h = group["params"]
+        m, n = C.shape[-2:]
+        lead = tuple(C.shape[:-2])
+        if not isinstance(s, torch.Tensor) or s.ndim != 2 + len(lead) or tuple(s.shape[:-2]) != lead \
+                or s.shape[-1] != n or s.shape[-2] == 0:
+            got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
+            raise ValueError(f"Invalid s: expected a tensor of shape ({', '.join(map(str, lead + ('B', n)))}), "
+                             f"got {got}")
+        # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
+        # world would make every one of them a strided product; one copy here is cheaper)
+        s = s.detach().to(dtype=C.dtype, device=C.device).contiguous()
+        if self.check_finite and not all_finite(s):
+            raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
+        B = s.shape[-2]
+        if not lead and small_problem(C, B):
+            self._step_numpy(C, h, s, a, group)
+            return loss
+        with torch.no_grad():
+            self._step_torch(C, h, s, a, group, lead, B)
+        return loss
+
+    _hooked_step = Optimizer.profile_hook_step(_step)
+
+    def _step_torch(self, C, h, s, a, group, lead, B) -> None:
+        lr, tau = group["lr"], group["tau"]   # lr checked in __init__, as torch.optim does
+        m = C.shape[-2]
+        self._np_buffers = None          # the torch path replaces the state's tensors
+        A, S, b = self._model(C)
+        z = s @ C.mT + (h.unsqueeze(-2) if lead else h)
+        act = torch.tanh(z)
+        if a is not None:
+            _check_action(a, act, (*lead, B, m))
+        state = self._state(C, B)
         t = int(state["step"])
         if t >= 1:
             xi = s - (state["a"][0] @ A.mT + state["s"][0] @ S.mT + (b.unsqueeze(-2) if lead else b))
@@ -254,7 +388,7 @@ class TiPI(Optimizer):
             state[key] = torch.cat([new.unsqueeze(0), state[key][:-1]])
         state["step"] = state["step"] + 1
         if t + 1 < tau + 1:
-            return loss
+            return
         dC, dh, Sigma, ds = tipi_update(
             C, h, A, S, state["s"], state["a"], state["z"], state["xi"], state["Sigma"], lr=lr,
             sense=group["sense"], damping=group["damping"], native=group["native"], metric=group["metric"],
@@ -264,4 +398,3 @@ class TiPI(Optimizer):
         state["Sigma"], state["delta_s"] = Sigma, ds
         C.add_(dC)
         h.add_(dh)
-        return loss

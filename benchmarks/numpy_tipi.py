@@ -1,0 +1,79 @@
+"""TiPI for one robot in plain NumPy: the comparison for the cost of pitorch's own controller step.
+
+Written the way a user would write the rule from its equations for a single robot (vectors, lists of the last
+τ + 1 steps, ``np.linalg.solve``, ``np.clip``), without pitorch's code: the same rule as
+:class:`pitorch.optim.TiPI` (Martius, Der and Ay 2013; LpzRobots' ``pimax.cpp``; docs/design.md, "TiPI"), so the
+benchmark compares two implementations of one computation, and ``tests/test_tipi.py`` checks that they agree.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["NumpyTiPI"]
+
+
+class NumpyTiPI:
+    """One robot's TiPI controller a = tanh(C s + h), C (m, n), with the defaults of :class:`pitorch.optim.TiPI`.
+
+    ``step(s, A, S, b)`` takes the sensors s_t (n,) and the forward model's current A (n, m), S (n, n), b (n,),
+    updates C and h once τ + 1 steps are buffered, and returns the action a_t = tanh(C s_t + h) computed before
+    the update.
+    """
+
+    def __init__(self, C, h=None, *, lr=0.1, tau=2, sense=1.0, damping=1e-5, native=1.2, metric=True,
+                 cov_rate=0.01, bias_factor=1.0, clip_C=0.015, clip_h=0.05, clip_damp=0.05, clip_delta=0.1):
+        self.C = np.array(C, dtype=np.float64)
+        m, n = self.C.shape
+        self.h = np.zeros(m) if h is None else np.array(h, dtype=np.float64)
+        self.lr, self.tau, self.sense, self.damping, self.native = lr, tau, sense, damping, native
+        self.metric, self.cov_rate, self.bias_factor = metric, cov_rate, bias_factor
+        self.clip_C, self.clip_h, self.clip_damp, self.clip_delta = clip_C, clip_h, clip_damp, clip_delta
+        self.Sigma = 0.01 * np.eye(n)
+        self.s, self.a, self.xi = [], [], []      # newest first: s[l] = s_{t-l}
+
+    def step(self, s, A, S, b):
+        s = np.asarray(s, dtype=np.float64)
+        a = np.tanh(self.C @ s + self.h)
+        xi = s - (A @ self.a[0] + S @ self.s[0] + b) if self.s else np.zeros_like(s)
+        self.s = [s] + self.s[:self.tau]
+        self.a = [a] + self.a[:self.tau]
+        self.xi = [xi] + self.xi[:self.tau]
+        tau = self.tau
+        if len(self.s) < tau + 1:
+            return a
+        g = [1.05 - x ** 2 for x in self.a[:tau]]                  # LpzRobots' g'(z) = 1.05 - tanh(z)^2
+
+        def L(lag, v):                                              # L_{t-lag} = A diag(g') C + S
+            return A @ (g[lag] * (self.C @ v)) + S @ v
+
+        def LT(lag, u):
+            return self.C.T @ (g[lag] * (A.T @ u)) + S.T @ u
+
+        ds = [None] * tau                                           # delta s_{t-l}, l = tau-1 ... 0
+        ds[tau - 1] = self.xi[tau - 1]
+        for lag in range(tau - 2, -1, -1):
+            ds[lag] = L(lag + 1, ds[lag + 1]) + self.xi[lag]
+        ds[0] = np.clip(ds[0], -self.clip_delta, self.clip_delta)
+        self.Sigma = self.Sigma + self.cov_rate * (np.outer(ds[0], ds[0]) - self.Sigma)
+        if self.lr == 0:
+            return a
+        du = [None, np.linalg.solve(self.Sigma + 1e-4 * np.eye(len(s)), ds[0])]
+        for lag in range(2, tau):
+            du.append(LT(lag, du[lag - 1]))
+        rate = self.lr / (100.0 * (tau - 1))
+        dC = np.zeros_like(self.C)
+        dh = np.zeros_like(self.h)
+        for lag in range(1, tau):
+            mu = g[lag] * (A.T @ du[lag])
+            rho = 2.0 * self.sense * (self.C @ ds[lag]) * mu
+            w = 1.0 / g[lag] ** 2 if self.metric else np.ones_like(mu)
+            X = np.outer(w * mu, ds[lag]) - np.outer(w * rho * self.a[lag], self.s[lag])
+            dC += np.clip(rate * X, -self.clip_C, self.clip_C)
+            dh += np.clip(-rate * self.bias_factor * w * rho * self.a[lag], -self.clip_h, self.clip_h)
+        if self.damping:
+            C_native = self.native * np.eye(*self.C.shape)
+            dC += np.clip(self.damping * (C_native - (self.C + dC)) ** 3, -self.clip_damp, self.clip_damp)
+        self.C = self.C + dC
+        self.h = self.h + dh
+        return a

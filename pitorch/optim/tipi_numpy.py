@@ -1,0 +1,135 @@
+"""The TiPI step for one small learner on the CPU, in NumPy: the same formulas as :func:`tipi_update` and
+:meth:`TiPI.step`, for the case that dominates a single robot's loop (one controller, a handful of sensors).
+
+A torch operation on a 2 × 2 tensor costs 1-3 µs of dispatch, a NumPy one 0.3-0.7 µs, and the rule is some
+forty of them per step; so for one body the step is done here, on NumPy views of the same tensors (no copies of
+C, h or the model), and the optimizer's state stays torch tensors that share this memory. :class:`TiPI` takes
+this path by itself where :func:`small_problem` says so; the result agrees with the torch path to rounding
+(a few ulps per step: NumPy's and torch's small matrix products round differently), which
+``tests/test_tipi.py`` checks step by step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_REGULARIZATION
+
+__all__ = ["SMALL_ROWS", "SMALL_DIM", "small_problem", "numpy_view", "tipi_step_numpy"]
+
+SMALL_ROWS = 4
+"""At most this many rows (robots) B: a larger batch stays with torch (and keeps its exact numbers)."""
+SMALL_DIM = 8
+"""At most this many sensors and motors."""
+
+_DTYPES = (torch.float64, torch.float32)
+
+
+def small_problem(C: torch.Tensor, rows: int) -> bool:
+    """Whether a step of one learner with controller ``C`` (m, n) and ``rows`` robots goes through NumPy: C on
+    the CPU, float64 or float32, not a population's stack, n, m ≤ SMALL_DIM and B ≤ SMALL_ROWS."""
+    return (C.device.type == "cpu" and C.ndim == 2 and C.dtype in _DTYPES and rows <= SMALL_ROWS
+            and C.shape[0] <= SMALL_DIM and C.shape[1] <= SMALL_DIM)
+
+
+def numpy_view(x: torch.Tensor) -> np.ndarray:
+    """The NumPy array that shares ``x``'s memory (CPU tensors only; no copy, no autograd)."""
+    return x.detach().numpy()
+
+
+def _clip(x: np.ndarray, r: float) -> np.ndarray:
+    """Each element to [−r, r] (r = inf: unchanged); NaN stays NaN, as with ``torch.clamp``."""
+    if r == float("inf"):
+        return x
+    return np.minimum(np.maximum(x, -r), r)
+
+
+def constants(group: dict, m: int, n: int, dtype) -> dict:
+    """What :func:`tipi_step_numpy` needs besides the state and that changes only with the hyperparameters:
+    λ 1 (n, n), C_native = native · eye(m, n), the LAPACK solver for the dtype; build it again when the group
+    changes (``key`` says from what it was built)."""
+    import scipy.linalg.lapack as lapack
+
+    np_dtype = np.dtype(dtype)
+    return {"key": (group["native"], m, n, np_dtype),
+            "ridge": SIGMA_REGULARIZATION * np.eye(n, dtype=np_dtype),
+            "native": group["native"] * np.eye(m, n, dtype=np_dtype),
+            "gesv": lapack.get_lapack_funcs("gesv", dtype=np_dtype)}
+
+
+def tipi_step_numpy(buf: dict, C: np.ndarray, h: np.ndarray, A: np.ndarray, S: np.ndarray, b: np.ndarray,
+                    s: np.ndarray, group: dict, const: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    r"""One :meth:`TiPI.step` of one learner on NumPy arrays.
+
+    ``buf`` holds the optimizer's state as arrays that the torch state shares: ``s``, ``xi`` (τ, B, n), ``a``,
+    ``z`` (τ, B, m) (lag 0 = now), ``Sigma`` (n, n), ``delta_s`` (B, n) and ``step`` (a 0-d int64 array), all
+    updated in place. C (m, n) and h (m,) are only read; the step comes from them, the model's A (n, m),
+    S (n, n), b (n,), the sensors s (B, n), the hyperparameters of the parameter group ``group`` and their
+    :func:`constants`. Formulas, order and index conventions are those of :func:`pitorch.optim.tipi_update`
+    (docs/design.md, "TiPI", steps 1-6; Martius, Der and Ay 2013; LpzRobots' ``pimax.cpp``).
+
+    Returns:
+        (ΔC, Δh) to add to C and h, or None while the window is filling and with ε_C = 0 (no update).
+    """
+    tau = group["tau"]
+    B = s.shape[0]
+    CT, AT, ST = C.T, A.T, S.T
+    z = s @ CT + h
+    act = np.tanh(z)
+    sb, ab, zb, xib = buf["s"], buf["a"], buf["z"], buf["xi"]
+    t = int(buf["step"])
+    # ξ_t = s_t − (A a_{t−1} + S s_{t−1} + b); 0 before there is a previous step
+    xi = s - (ab[0] @ AT + sb[0] @ ST + b) if t >= 1 else np.zeros_like(s)
+    for x, new in ((sb, s), (ab, act), (zb, z), (xib, xi)):
+        x[1:] = x[:-1]          # the window moves one lag back (an overlapping copy, which NumPy handles)
+        x[0] = new
+    buf["step"] += 1
+    if t + 1 < tau + 1:
+        return None
+    gp = G_PRIME_OFFSET - ab * ab                                   # g′_{t−l}, (τ, B, m)
+    # Step 2: δs_{t−τ} = 0, δs_{t−l} = L_{t−l−1} δs_{t−l−1} + ξ_{t−l}, L v = A (g′ ⊙ C v) + S v
+    ds = [None] * tau
+    prev = ds[tau - 1] = xib[tau - 1]
+    for lag in range(tau - 2, -1, -1):
+        prev = ds[lag] = ((prev @ CT) * gp[lag + 1]) @ AT + prev @ ST + xib[lag]
+    ds0 = ds[0] = _clip(ds[0], group["clip_delta"])
+    # Step 3: Σ ← Σ + ε_Σ (⟨δs_t δs_tᵀ⟩ − Σ)
+    Sigma = buf["Sigma"]
+    Sigma += group["cov_rate"] * (ds0.T @ ds0 / B - Sigma)
+    buf["delta_s"][...] = ds0
+    lr = group["lr"]
+    if lr == 0:
+        return None
+    # Step 4: δu_1 = (Σ + λ1)⁻¹ δs_t (an LU solve, as torch.linalg.solve's), δu_l = L_{t−l}ᵀ δu_{l−1},
+    # Lᵀ u = Cᵀ (g′ ⊙ Aᵀ u) + Sᵀ u
+    *_, x, info = const["gesv"](Sigma + const["ridge"], ds0.T)
+    if info != 0:
+        raise torch.linalg.LinAlgError(f"TiPI: Sigma + {SIGMA_REGULARIZATION:g} * 1 is singular (LAPACK gesv info "
+                                       f"{info}); Sigma = {Sigma.tolist()}")
+    du = [None, x.T]
+    for lag in range(2, tau):
+        u = du[lag - 1]
+        du.append(((u @ A) * gp[lag]) @ C + u @ S)
+    rate = lr / (RATE_SCALE * (tau - 1))
+    rate_B, rate_h = rate / B, -rate * group["bias_factor"]
+    sense2, metric, clip_C, clip_h = 2.0 * group["sense"], group["metric"], group["clip_C"], group["clip_h"]
+    dC = dh = None
+    # Step 5, per lag: μ = g′ ⊙ Aᵀ δu_l, ρ = 2α (C δs_{t−l}) ⊙ μ, the metric m = 1/g′², the clipped means
+    for lag in range(1, tau):
+        g = gp[lag]
+        mu = g * (du[lag] @ A)
+        rho_a = sense2 * (ds[lag] @ CT) * mu * ab[lag]
+        if metric:
+            w = 1.0 / (g * g)
+            mu, rho_a = w * mu, w * rho_a
+        step_C = _clip(rate_B * (mu.T @ ds[lag] - rho_a.T @ sb[lag]), clip_C)
+        step_h = _clip(rate_h * (np.add.reduce(rho_a, 0) / B), clip_h)
+        dC = step_C if dC is None else dC + step_C
+        dh = step_h if dh is None else dh + step_h
+    # Step 6: damping towards C_native = native · eye(m, n), after the learning increments
+    damping = group["damping"]
+    if damping:
+        e = const["native"] - (C + dC)
+        dC = dC + _clip(damping * (e * e * e), group["clip_damp"])
+    return dC, dh
