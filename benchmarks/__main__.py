@@ -19,11 +19,11 @@ from pathlib import Path
 
 import torch
 
-from . import candidates, growth, linalg, loops, population, tanh
+from . import body, candidates, growth, linalg, loops, population, tanh
 from .report import find_row, other_threads, report
 from .timing import machine_facts, ratio
 
-SECTIONS = ("pi", "loop", "tanh", "population", "growth", "candidates")
+SECTIONS = ("pi", "loop", "tanh", "body", "population", "growth", "candidates")
 DEFAULT_OUT = Path(__file__).resolve().parent / "out"
 
 
@@ -58,6 +58,8 @@ class Plan:
     pop_warmup: int = 150
     pop_sparse: int | None = 64   # P of the extra rows with log_every = 100
     pop_bodies: list[int] = field(default_factory=lambda: [1, 8, 32])   # swimmer populations (mujoco extra)
+    body_steps: int = 15000        # the swimmer's default budget (table 3c)
+    body_repeats: int = 3
     notes: list[str] = field(default_factory=list)
 
 
@@ -84,7 +86,8 @@ def make_plan(mode: str) -> Plan:
                     tanh_chain=[(8, 1), (8, 4096)], tanh_swimmer=[1], tanh_steps=40,
                     growth_ns=[2, 8, 32], growth_batches=[1, 64, 1024], growth_max_work=5e6,
                     growth_loop_batches=[1, 64, 4096], cand_ns=[2, 4], cand_B=4096,
-                    pop_sizes=[1, 8, 64], pop_steps=40, pop_warmup=120, pop_bodies=[1, 8],
+                    pop_sizes=[1, 8, 64], pop_steps=40, pop_warmup=120, pop_bodies=[1, 8], body_steps=3000,
+                    body_repeats=2,
                     notes=["quick: smaller batches than the issue's at n >= 4 (n = 16 at B = 256), fewer repeats; "
                            "run without --quick for the numbers the targets are meant for"])
     if mode == "tiny":
@@ -95,6 +98,7 @@ def make_plan(mode: str) -> Plan:
                     tanh_chain=[(3, 2)], tanh_swimmer=[1], tanh_steps=3,
                     growth_ns=[2, 3], growth_batches=[1, 4], growth_max_work=1e9, growth_loop_batches=[1, 4],
                     cand_ns=[2], cand_B=8, pop_sizes=[1, 2], pop_steps=3, pop_warmup=3, pop_sparse=2, pop_bodies=[1, 2],
+                    body_steps=30, body_repeats=1,
                     notes=["tiny: a smoke run; the sizes are far too small for the targets to mean anything"])
     raise ValueError(f"unknown mode {mode!r}")
 
@@ -149,6 +153,8 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
             ("tanh", lambda: tanh.tanh_section(plan.tanh_chain, plan.tanh_swimmer, steps=plan.tanh_steps,
                                                warmup=min(50, 5 * plan.tanh_steps), repeats=plan.repeats,
                                                threads=threads, seed=seed))],
+        "body": [
+            ("body", lambda: body.body_section(steps=plan.body_steps, repeats=plan.body_repeats, seed=seed))],
         "population": [
             ("population", lambda: population.population_section(sizes=plan.pop_sizes, steps=plan.pop_steps,
                                                                  warmup=plan.pop_warmup, repeats=plan.repeats,
@@ -167,7 +173,8 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
                                                               **kw))],
     }
     titles = {"pi": "closed-form PI against the SciPy loop", "loop": "the linear training loop",
-              "tanh": "the tanh loop with TiPI", "population": "populations against sequential single runs",
+              "tanh": "the tanh loop with TiPI", "body": "one body against its bare simulator",
+              "population": "populations against sequential single runs",
               "growth": "growth with n and B",
               "candidates": "prototypes of library fixes"}
     old_threads = torch.get_num_threads()
@@ -239,6 +246,12 @@ def evaluate_targets(res: dict) -> list[dict]:
             add(f"Loop env-steps/s / bare simulation, n={r['n']}, B={big}", r["loop_over_bare"], 0.25, ">=", o_bare)
             add(f"Loop env-steps/s / NumPy loop, n={r['n']}, B={big}", r["loop_over_numpy"], 10.0, ">=", o_np,
                 note=f"ceiling (bare torch simulation / NumPy loop): {r['bare_over_numpy']:.3g}x")
+    if S.get("body", {}).get("ran"):
+        b = S["body"]
+        add("swimmer --batch 1 env-steps/s (summary.json) / bare Swimmer-v5 step rate", b["pitorch_over_bare"], 0.40,
+            ">=", note=f"the plain NumPy TiPI loop: {b['numpy_over_bare']:.3g} (table 3c)")
+        add("TiPI.step / plain NumPy TiPI step, one robot, n = m = 2", b["controller_step"]["pitorch_over_numpy"], 1.0,
+            "<=", note="the controller's own step (table 3c)")
     if "population" in S:
         for name in ("sweep", "tanh-chain"):
             r = find_row(S["population"]["rows"], experiment=name, P=64, log_every=10)

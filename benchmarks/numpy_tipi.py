@@ -77,3 +77,38 @@ class NumpyTiPI:
         self.C = self.C + dC
         self.h = self.h + dh
         return a
+
+
+def numpy_swimmer_loop(env, joints, steps: int, *, lr: float = 0.3, model_lr: float = 0.05, noise: float = 0.1,
+                       noise_rate: float = 0.1, seed: int = 0) -> float:
+    """The whole loop of ``python -m train --experiment swimmer`` (TiPI variant) as a plain NumPy script: joint
+    angles scaled to [-1, 1] plus coloured noise, the TiPI controller, the SGD forward model with S fixed at
+    0.05 * 1, and the body stepped through gymnasium. ``env`` is a made Swimmer-v5, ``joints`` its
+    :class:`models.gym.JointSensors`. Returns the seconds per step."""
+    import time
+
+    rng = np.random.default_rng(seed)
+    body = env.unwrapped
+    m = n = len(joints.names)
+    ctrl = NumpyTiPI(np.eye(m, n), lr=lr, tau=2)
+    A, S, b = np.eye(n, m), 0.05 * np.eye(n), np.zeros(n)
+    low, high = env.action_space.low, env.action_space.high
+    color = np.zeros(n)
+
+    def sense():
+        nonlocal color
+        color = color + np.sqrt(noise_rate) * rng.uniform(-1, 1, n) - noise_rate * color
+        return joints.scale(body.data.qpos[joints.qpos]) + noise * color
+
+    s = sense()
+    a_prev = s_prev = None
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        if s_prev is not None:                              # the model learns from (s_{t-1}, a_{t-1}) -> s_t
+            xi = s - (A @ a_prev + S @ s_prev + b)
+            A += model_lr * np.outer(xi, a_prev)
+            b += model_lr * xi
+        a = ctrl.step(s, A, S, b)
+        env.step((low + (np.clip(a, -1, 1) + 1) * 0.5 * (high - low)).astype(np.float32))
+        s_prev, a_prev, s = s, a, sense()
+    return (time.perf_counter() - t0) / steps

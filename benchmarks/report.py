@@ -171,6 +171,25 @@ def report(res: dict) -> str:
         parts.append(table("3. tanh loop with TiPI (ms per step)",
                            ["world", "n", "m", "B", "world", "loop", "overhead", "ctrl", "TiPI", "world", "model"],
                            rows, note))
+    if "body" in S:
+        b = S["body"]
+        if not b.get("ran"):
+            parts.append(f"3c. one body: skipped ({b.get('skipped_because')})")
+        else:
+            us, rate = b["s_per_step"], b["env_steps_per_s"]
+            rows = [["bare Swimmer-v5 step", _us(us["bare"]), _fmt(rate["bare"], ".4g"), "1"],
+                    ["plain NumPy TiPI loop", _us(us["numpy"]), _fmt(rate["numpy"], ".4g"),
+                     _fmt(b["numpy_over_bare"], ".3f")],
+                    [f"pitorch swimmer ({','.join(b['variants'])})", _us(us["pitorch"]), _fmt(rate["pitorch"], ".4g"),
+                     _fmt(b["pitorch_over_bare"], ".3f")]]
+            rows += [[f"  variant {v} alone", "", "", _fmt(r, ".3f")] for v, r in b["variant_over_bare"].items()]
+            c = b["controller_step"]
+            parts.append(table("3c. one body: env-steps/s against the bare simulator (us per step)",
+                               ["loop", "us/step", "env-steps/s", "/ bare"], rows,
+                               [b["note"], f"controller step alone (one robot, n = m = 2): TiPI.step "
+                                           f"{_us(c['s_per_step']['pitorch'])} us, plain NumPy "
+                                           f"{_us(c['s_per_step']['numpy'])} us, ratio "
+                                           f"{_fmt(c['pitorch_over_numpy'], '.2f')}"]))
     if "population" in S:
         rows = [[r["experiment"], r["P"], r["batch"], r["log_every"], _ms(r["single_s_per_step"]),
                  _ms(r["population_s_per_step"]),

@@ -8,11 +8,13 @@ reproduce a run bit for bit (``None`` uses torch's global generator, reproducibl
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
 from pitorch.checks import check_finite, check_spd
 from pitorch.oscillator import rotation
+from pitorch.small import Views, is_small, numpy_view
 
 from .tensors import affine, gaussian, matrix, scalar
 
@@ -32,6 +34,7 @@ class _Controller(nn.Module):
                  dtype: torch.dtype, device: torch.device):
         super().__init__()
         self.n_sensors, self.n_motors = n_sensors, n_motors
+        self._views = Views()          # NumPy views of C, h for the small path (pitorch.small)
         if generator is not None and not isinstance(generator, torch.Generator) and not _members(generator):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         self.generator = generator
@@ -48,6 +51,13 @@ class _Controller(nn.Module):
         if not isinstance(s, torch.Tensor) or s.ndim < 1 or s.shape[-1] != self.n_sensors:
             shape = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
             raise ValueError(f"s must have shape (B, {self.n_sensors}), got {shape}")
+
+    def _small(self, s) -> bool:
+        """Whether ``forward(s)`` takes the NumPy path: no autograd, s (B, n) a CPU tensor of C's dtype and C
+        small (:func:`pitorch.small.is_small`)."""
+        C = self._parameters["C"]
+        return (isinstance(s, torch.Tensor) and s.ndim == 2 and s.dtype == C.dtype and s.shape[-1] == C.shape[-1]
+                and s.device.type == "cpu" and not torch.is_grad_enabled() and is_small(C, s.shape[0]))
 
     def _noisy(self, a: torch.Tensor) -> torch.Tensor:
         if self.D2_cholesky is None:
@@ -164,6 +174,9 @@ class TanhController(_Controller):
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = tanh(C s + h) (+ θ) for s of shape (B, n); returns (B, m)."""
+        if self._small(s):   # outside autograd, one robot on the CPU: NumPy on views (pitorch.small)
+            C, h = self._views.get(self._parameters["C"], self._parameters["h"])
+            return self._noisy(torch.from_numpy(np.tanh(numpy_view(s) @ C.T + h)))
         return self._noisy(torch.tanh(self.pre_activation(s)))
 
 
@@ -216,6 +229,12 @@ class DEPController(_Controller):
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = tanh(κ q/‖q‖ + h) (+ θ) for s of shape (B, n); returns (B, m)."""
+        if self._small(s):   # outside autograd, one robot on the CPU: NumPy on views (pitorch.small)
+            C, h = self._views.get(self._parameters["C"], self._parameters["h"])
+            q = numpy_view(s) @ C.T
+            norm = np.sqrt(np.add.reduce(q * q, -1, keepdims=True))
+            z = q * (self.kappa / (norm + self.REGULARIZATION)) + h
+            return self._noisy(torch.from_numpy(np.tanh(z)))
         return self._noisy(torch.tanh(self.pre_activation(s)))
 
     def extra_repr(self) -> str:

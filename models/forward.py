@@ -23,12 +23,15 @@ matrices it stays symmetric positive definite (λ_min ≥ min(noise_init, ν), �
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
+from torch.autograd.graph import increment_version
 
 from pitorch.checks import cached_eye, check_finite
 from pitorch.checks import check_int as _positive_int
 from pitorch.checks import check_number as _number
+from pitorch.small import Views, is_small, numpy_view
 
 from .tensors import affine, matrix
 
@@ -88,6 +91,7 @@ class LinearForwardModel(nn.Module):
         self.noise_rate = _number(noise_rate, "noise_rate", 0.0, 1.0)
         self.noise_init = _number(noise_init, "noise_init", 0.0)
         self.check = bool(check)
+        self._views = Views()          # NumPy views of the buffers for the small path (pitorch.small)
         kw = {"dtype": dtype, "device": device}
         A0 = torch.eye(n, m, **kw) if A0 is None else matrix(A0, "A0", (n, m)).to(**kw)
         S0 = torch.zeros(n, n, **kw) if S0 is None else matrix(S0, "S0", (n, n)).to(**kw)
@@ -144,7 +148,6 @@ class LinearForwardModel(nn.Module):
 
     # -- learning ---------------------------------------------------------------------------------------
 
-    @torch.no_grad()
     def learn(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
         """One online update from a batch of transitions (s_t, a_t, s_{t+1}), each (B, n) / (B, m) / (B, n).
 
@@ -153,7 +156,12 @@ class LinearForwardModel(nn.Module):
         """
         if self.check:
             self._check(s=s, a=a, s_next=s_next)
-        s, a, s_next = s.detach(), a.detach(), s_next.detach()
+        if self.estimator == "sgd" and self._small(s, a, s_next):
+            return self._learn_sgd_numpy(s, a, s_next)
+        with torch.no_grad():
+            return self._learn_torch(s.detach(), a.detach(), s_next.detach())
+
+    def _learn_torch(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
         # one body for one learner, (B, ·) batches, and for a population's stacked model, (P, B, ·) batches and a
         # leading P on every buffer (member k is updated from its own rows only, as its single run would be);
         # for one learner every product is batch-last (sᵀ, aᵀ are (n, B) / (m, B); see models.tensors.affine)
@@ -187,6 +195,36 @@ class LinearForwardModel(nn.Module):
         self.D.copy_(D).add_(D.mT).mul_(0.5)
         self.n_updates.add_(1)
         return xi
+
+    def _small(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> bool:
+        """Whether :meth:`learn` takes the NumPy path (:mod:`pitorch.small`): one learner's small CPU batch of
+        the model's dtype."""
+        A = self.A
+        return (s.ndim == 2 and a.ndim == 2 and s_next.ndim == 2 and is_small(A, s.shape[0])
+                and s.dtype == a.dtype == s_next.dtype == A.dtype
+                and s.device.type == a.device.type == s_next.device.type == "cpu")
+
+    def _learn_sgd_numpy(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
+        """:meth:`learn` with the SGD estimator in NumPy, in place on views of the buffers: the same updates in
+        the same order (ξ, then A, S, b, then D̂)."""
+        bufs = self._buffers
+        A, S, b, D, count = self._views.get(bufs["A"], bufs["S"], bufs["b"], bufs["D"], bufs["n_updates"])
+        sn, an, yn = numpy_view(s), numpy_view(a), numpy_view(s_next)
+        B = sn.shape[0]
+        xi = yn - (sn @ S.T + (an @ A.T + b))
+        A += (self.lr / B) * (xi.T @ an)
+        if self.learn_world:
+            S += (self.lr / B) * (xi.T @ sn)
+        b += self.lr * (np.add.reduce(xi, 0) / B)
+        # D̂ ← (1 − r) D̂ + r (ξᵀξ / B + ν 1), then symmetrized exactly
+        r = self.noise_rate
+        Dn = (1 - r) * D + (r / B) * (xi.T @ xi)
+        Dn.flat[::Dn.shape[0] + 1] += r * NOISE_FLOOR
+        D[...] = 0.5 * (Dn + Dn.T)
+        count += 1
+        for k in ("A", "S", "b", "D", "n_updates"):   # as a torch in-place update would (autograd's checks)
+            increment_version(bufs[k])
+        return torch.from_numpy(xi)
 
     def _weights(self) -> torch.Tensor:
         """W = [A S b]ᵀ (S only when ``learn_world``), shape (p, n)."""

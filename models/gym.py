@@ -116,6 +116,12 @@ def colored_noise_step(n: torch.Tensor, rate: float, generator: torch.Generator 
     return n + math.sqrt(rate) * (2 * u - 1) - rate * n
 
 
+def _float64_array(a: torch.Tensor) -> np.ndarray:
+    """``a`` as a float64 NumPy array (a view of a CPU float64 tensor, else a copy)."""
+    a = a.detach()
+    return a.numpy() if a.device.type == "cpu" and a.dtype == torch.float64 else a.cpu().double().numpy()
+
+
 def _accepts(env_id: str, gym, name: str) -> bool:
     """Whether the environment class behind ``env_id`` takes the keyword ``name``."""
     import inspect
@@ -162,7 +168,8 @@ class GymWorld(nn.Module):
             ``render_mode``).
 
     Attributes:
-        done: (B,) bool, the copies reset in the last step. ``info``: the last step's info dict.
+        done: (B,) bool, the copies reset in the last step. ``info``: the info of the last reset (the vector
+            env's dict) or step (a list of the B environments' dicts).
         joints: the :class:`JointSensors` (joint sensing only). ``dt``: simulated seconds per step.
         x_position: (B,) numpy array, the x position of each body's root (``data.xpos[1]``).
         distance: (B,) numpy array, the x distance travelled, summed over steps within episodes.
@@ -260,7 +267,10 @@ class GymWorld(nn.Module):
         if self.joints is None:
             return np.ascontiguousarray(np.asarray(obs, dtype=np.float64)[:, self.sensors].T)
         bodies = self._mujoco_envs()
-        qpos = np.stack([b.data.qpos[self.joints.qpos] for b in bodies], 1)      # (m, B)
+        if len(bodies) == 1:
+            qpos = bodies[0].data.qpos[self.joints.qpos][:, None]              # (m, 1)
+        else:
+            qpos = np.stack([b.data.qpos[self.joints.qpos] for b in bodies], 1)  # (m, B)
         out = self.joints.scale(qpos.T).T
         if self.velocities:
             qvel = np.stack([b.data.qvel[self.joints.qvel] for b in bodies], 1)
@@ -270,10 +280,23 @@ class GymWorld(nn.Module):
     def _sensors(self, obs) -> torch.Tensor:
         """The sensors with the coloured noise, a (B, n) tensor stored batch-last (an (n, B) array in memory)."""
         cols = self._read(obs)
-        clean = torch.as_tensor(cols, dtype=self.state.dtype, device=self.state.device).mT
-        self.clean = clean
         if self.joints is not None:
             self._angles.append(cols[:len(self.joints.names)].T.copy())
+        state = self._buffers["state"]
+        # on the CPU in NumPy: a body's sensors are a handful of numbers, and a torch op costs µs of dispatch
+        if state.device.type == "cpu" and state.dtype in (torch.float32, torch.float64):
+            cols = cols.astype(np.float32 if state.dtype == torch.float32 else np.float64, copy=False)
+            clean = self.__dict__["clean"] = torch.from_numpy(cols).mT
+            if self.noise == 0:
+                return clean
+            color = self._buffers["color"]
+            u = torch.rand(color.shape, dtype=color.dtype, device="cpu", generator=self.generator).numpy()
+            c = color.numpy()
+            # colored_noise_step in place, the same operations in the same order
+            c[...] = c + math.sqrt(self.noise_rate) * (2 * u - 1) - self.noise_rate * c
+            return torch.from_numpy(cols + self.noise * c.T).mT
+        clean = torch.as_tensor(cols, dtype=state.dtype, device=state.device).mT
+        self.clean = clean
         if self.noise == 0:
             return clean
         self.color = colored_noise_step(self.color, self.noise_rate, self.generator)
@@ -284,6 +307,8 @@ class GymWorld(nn.Module):
         bodies = self._mujoco_envs()
         if bodies is None:
             return np.zeros((self.batch, 2))
+        if len(bodies) == 1:
+            return bodies[0].data.xpos[1:2, :2].astype(np.float64)
         return np.stack([b.data.xpos[1, :2] for b in bodies]).astype(np.float64)
 
     def reset(self) -> torch.Tensor:
@@ -299,29 +324,44 @@ class GymWorld(nn.Module):
         self.state = self._sensors(obs)
         return self.state
 
-    def scale_action(self, a: torch.Tensor) -> np.ndarray:
+    def scale_action(self, a: torch.Tensor | np.ndarray) -> np.ndarray:
         """Map a ∈ [−1, 1]^m (clipped) affinely onto [low, high] of the action space."""
-        a = a.detach().cpu().double().numpy().clip(-1.0, 1.0)
+        if isinstance(a, torch.Tensor):
+            a = _float64_array(a)
+        a = np.minimum(np.maximum(a, -1.0), 1.0)
         return (self.low + (a + 1.0) * 0.5 * (self.high - self.low)).astype(np.float32)
 
     def step(self, a: torch.Tensor) -> torch.Tensor:
-        """Step the B environments with motor values a (B, m) in [−1, 1]; returns s_{t+1}, shape (B, n)."""
+        """Step the B environments with motor values a (B, m) in [−1, 1]; returns s_{t+1}, shape (B, n).
+
+        Each environment of the vector env is stepped directly, and one whose episode ends is reset in the same
+        step (what gymnasium's ``AutoresetMode.SAME_STEP`` does), without the vector env's batching of
+        observations and infos: for one body that is a third of the simulator's own step."""
         if not isinstance(a, torch.Tensor) or tuple(a.shape) != (self.batch, self.n_motors):
             shape = tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__
             raise ValueError(f"a must have shape ({self.batch}, {self.n_motors}), got {shape}")
-        if not bool(torch.isfinite(a).all()):
+        motors = _float64_array(a)
+        if not np.isfinite(motors).all():
             raise ValueError("a must be finite, found NaN or inf in the motor values")
-        obs, _, terminated, truncated, info = self.envs.step(self.scale_action(a))
-        self.done = np.asarray(terminated) | np.asarray(truncated)
-        self.info = info
+        action = self.scale_action(motors)
+        done, infos, obs = self.done, [], []
+        for i, env in enumerate(self.envs.envs):
+            o, _, terminated, truncated, info = env.step(action[i])
+            done[i] = terminated or truncated
+            if done[i]:
+                o, info = env.reset()
+            obs.append(o)
+            infos.append(info)
+        self.__dict__["info"] = infos   # plain attributes: nn.Module.__setattr__ costs µs per step
         root = self._root()
-        dx = np.where(self.done, 0.0, root[:, 0] - self.x_position)
-        self.distance += dx
-        self.x_position = root[:, 0].copy()
+        dx = np.where(done, 0.0, root[:, 0] - self.x_position) if done.any() else root[:, 0] - self.x_position
+        np.add(self.distance, dx, out=self.distance)
+        self.x_position[...] = root[:, 0]
         self._dx.append(dx)
         self._path.append(root)
-        self.state = self._sensors(obs)
-        return self.state
+        state = self._sensors(obs if self.joints is None else None)
+        self._buffers["state"] = state   # a new tensor each step (the loop keeps the last one); no Module.__setattr__
+        return state
 
     # -- measures of behaviour ------------------------------------------------------------------------------
 

@@ -45,6 +45,7 @@ from torch import nn
 
 from .checks import check_finite
 from .checks import check_int as _check_int
+from .small import Views, fits, numpy_view
 
 __all__ = ["gaussian_pi", "ksg_pi", "OnlineGaussianPI"]
 
@@ -298,6 +299,7 @@ class OnlineGaussianPI(nn.Module):
         self.register_buffer("history_cov", torch.zeros(tau, *lead, n, n, dtype=dtype, device=device))
         self.register_buffer("mean", torch.zeros(*lead, 2 * n, dtype=dtype, device=device))
         self.register_buffer("cov", torch.zeros(*lead, 2 * n, 2 * n, dtype=dtype, device=device))
+        self._views = Views()          # NumPy views of the buffers for the small path (pitorch.small)
 
     def extra_repr(self) -> str:
         return f"n={self.n}, tau={self.tau}, decay={self.decay}"
@@ -321,12 +323,12 @@ class OnlineGaussianPI(nn.Module):
         self.mean.zero_()
         self.cov.zero_()
 
-    @torch.no_grad()
     def update(self, s: torch.Tensor) -> None:
         """Feed the sensor batch s_t of shape (B, n); B must stay the same between calls (or :meth:`reset`).
         With ``members=P`` the batch is (P, B, n) and each member's moments come from its own B rows."""
         if self.members is not None:
-            return self._update_members(s)
+            with torch.no_grad():
+                return self._update_members(s)
         if not isinstance(s, torch.Tensor) or not s.is_floating_point():
             raise ValueError(f"s must be a floating tensor of shape (B, {self.n}), got "
                              f"{getattr(s, 'dtype', type(s).__name__)}")
@@ -339,7 +341,13 @@ class OnlineGaussianPI(nn.Module):
         elif B != self.batch_size:
             raise ValueError(f"s must keep the batch size of the earlier updates, B = {self.batch_size}, got "
                              f"shape {tuple(s.shape)} (call reset() to start over)")
-        s = s.detach().to(dtype=self.mean.dtype, device=self.mean.device)
+        mean = self._buffers["mean"]
+        if s.dtype == mean.dtype and fits(s, B, self.n) and mean.device.type == "cpu":
+            return self._update_numpy(numpy_view(s))
+        with torch.no_grad():
+            self._update_torch(s.detach().to(dtype=mean.dtype, device=mean.device), B)
+
+    def _update_torch(self, s: torch.Tensor, B: int) -> None:
         slot = self.steps % self.tau
         # s_t centred by its batch mean, batch-last (n, B), and its (1/B) covariance: the s_t-block of the joint
         # covariance now, and the s_{t−τ}-block τ steps from now (kept, not recomputed: half the products)
@@ -358,6 +366,36 @@ class OnlineGaussianPI(nn.Module):
         self.history_mean[slot] = ybar
         self.history_cov[slot] = yy
         self.steps += 1
+
+    def _update_numpy(self, s: np.ndarray) -> None:
+        """:meth:`update` for a small batch on the CPU (:mod:`pitorch.small`): the same moments in NumPy, in place
+        on views of the buffers."""
+        bufs = self._buffers
+        history, hmean, hcov, mean, cov = self._views.get(bufs["history"], bufs["history_mean"], bufs["history_cov"],
+                                                          bufs["mean"], bufs["cov"])
+        B = s.shape[0]
+        steps, tau = self.steps, self.tau
+        slot = steps % tau
+        ybar = np.add.reduce(s, 0) / B
+        yc = s - ybar
+        yy = (yc.T @ yc) / B
+        if steps >= tau:
+            u = steps - tau + 1
+            alpha = 1.0 / u if self.decay == 1.0 else (1.0 - self.decay) / (1.0 - self.decay ** u)
+            n = self.n
+            xy = (history[slot].T @ yc) / B
+            delta = np.concatenate([hmean[slot], ybar]) - mean
+            new = (1.0 - alpha) * cov + ((1.0 - alpha) * alpha) * np.outer(delta, delta)
+            new[:n, :n] += alpha * hcov[slot]
+            new[:n, n:] += alpha * xy
+            new[n:, :n] += alpha * xy.T
+            new[n:, n:] += alpha * yy
+            cov[...] = new
+            mean += alpha * delta
+        history[slot] = yc
+        hmean[slot] = ybar
+        hcov[slot] = yy
+        self.__dict__["steps"] = steps + 1     # a plain int attribute: skip nn.Module.__setattr__ (µs per step)
 
     def _update_members(self, s: torch.Tensor) -> None:
         """:meth:`update` of P independent estimators at once (a population, ``members=P``)."""

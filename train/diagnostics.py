@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 import pitorch
@@ -24,9 +25,17 @@ class Ring:
     def __init__(self, capacity: int, shape: tuple[int, ...], dtype, device):
         self.buf = torch.zeros(capacity, *shape, dtype=dtype, device=device)
         self.count = 0
+        self._view: np.ndarray | None = None     # NumPy view of buf (CPU only), made at the first push_array
 
     def push(self, row: torch.Tensor) -> None:
         self.buf[self.count % self.buf.shape[0]] = row
+        self.count += 1
+
+    def push_array(self, row: np.ndarray) -> None:
+        """:meth:`push` of a NumPy row into a CPU buffer (a small loop's path: no torch dispatch)."""
+        if self._view is None:
+            self._view = self.buf.numpy()
+        self._view[self.count % self._view.shape[0]] = row
         self.count += 1
 
     def value(self) -> torch.Tensor:

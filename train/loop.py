@@ -18,9 +18,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+import numpy as np
 import torch
 
 from pitorch.estimators import OnlineGaussianPI
+from pitorch.small import Views, fits, numpy_view
 
 from .checkpoint import checkpoint_path, load, save_atomic
 from .diagnostics import PHASE_STEPS, SPECTRUM_STEPS, Ring, diagnostics, dominant_frequency
@@ -147,6 +149,7 @@ class Loop:
         self.trajectory: list[dict[str, float]] = []
         self.guards: dict[str, int] = {}
         self.err_sum = torch.zeros(lead, dtype=dtype, device=device)
+        self._views = Views()        # NumPy view of err_sum (small runs)
         self.err_count = 0
         self.stop_requested = False
         self.loop_seconds = 0.0
@@ -243,14 +246,38 @@ class Loop:
         if self.global_step % self.cfg.histogram_every == 0:
             logger.histogram("controller/C", su.controller.C.detach().cpu(), self.global_step)
 
+    def _small(self, s: torch.Tensor) -> bool:
+        """One learner's small batch on the CPU (:mod:`pitorch.small`): the per-step bookkeeping in NumPy. Known
+        after the first call (a run's shapes, dtype and device do not change)."""
+        small = self.__dict__.get("_small_run")
+        if small is None:
+            small = self._small_run = self.members is None and s.ndim == 2 and fits(s, s.shape[0], s.shape[1])
+        return small
+
+    def _sensors_ok(self, s: torch.Tensor, limit: float) -> bool:
+        """Whether every sensor value is finite and within ±limit (NaN fails both comparisons)."""
+        if self._small(s):
+            return bool(np.abs(numpy_view(s)).max() <= limit)
+        lo, hi = torch.aminmax(s.mT if s.mT.is_contiguous() else s)
+        return bool((lo >= -limit) & (hi <= limit))
+
     def _account(self, xi: torch.Tensor) -> None:
         """Add the step's mean squared prediction error to the sums behind ``model/prediction_error``."""
         if xi.shape[0]:
-            self.err_sum += (xi * xi).sum(-1).mean()
+            if self._small(xi):
+                e = numpy_view(xi)
+                self._views.get(self.err_sum)[0][...] += np.add.reduce(e * e, -1).mean()
+            else:
+                self.err_sum += (xi * xi).sum(-1).mean()
             self.err_count += 1
 
     def _push(self, s: torch.Tensor) -> None:
         """Keep the new states for the phase portrait (world 0) and the spectrum (up to 8 worlds)."""
+        if self._small(s):
+            x = numpy_view(s)
+            self._phase.push_array(x[0])
+            self._recent.push_array(x[:self._recent.buf.shape[1]])
+            return
         self._phase.push(s[0].detach())
         self._recent.push(s[:self._recent.buf.shape[1]].detach())
 
@@ -277,8 +304,7 @@ class Loop:
                 with torch.no_grad():
                     a = su.controller(s)
                     s_next = su.world.step(a)
-                lo, hi = torch.aminmax(s_next.mT if s_next.mT.is_contiguous() else s_next)   # NaN: fails below
-                if not bool((lo >= -cfg.max_abs_sensor) & (hi <= cfg.max_abs_sensor)):
+                if not self._sensors_ok(s_next, cfg.max_abs_sensor):
                     bad = tuple((~(s_next.abs() <= cfg.max_abs_sensor)).nonzero()[0].tolist()[:-1])
                     su.world.state = s          # the last good state
                     self.save()

@@ -26,10 +26,13 @@ from one step to the next (its natural oscillations), and the row normalization 
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+from torch.autograd.graph import increment_version
 from torch.optim import Optimizer
 
 from ..checks import all_finite, check_hyperparameter
+from ..small import is_small, numpy_view
 
 __all__ = ["DEP", "dep_matrix", "dep_normalize"]
 
@@ -167,6 +170,9 @@ class DEP(Optimizer):
                 or x.shape[-1] != n:
             got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
             raise ValueError(f"x must have shape ({', '.join(map(str, lead + ('B', n)))}), got {got}")
+        if not lead and is_small(C, x.shape[0]):
+            self._step_numpy(C, h, x, y_prev, group)
+            return loss
         if self.check_finite and not all_finite(x):
             raise ValueError("x must be finite, found NaN or inf in the sensor values")
         state = self.state[C]
@@ -185,3 +191,40 @@ class DEP(Optimizer):
             y = y_prev.detach().to(h.dtype).reshape(*lead, -1, m).mean(-2)
             h.sub_((group["bias_rate"] * y).clamp(-BIAS_CLIP, BIAS_CLIP) + BIAS_DECAY * h)
         return loss
+
+    def _step_numpy(self, C: torch.Tensor, h: torch.Tensor | None, x: torch.Tensor, y_prev, group: dict) -> None:
+        """:meth:`step` of one small learner on the CPU in NumPy (:mod:`pitorch.small`): the same window, the
+        same C (:func:`dep_matrix`, :func:`dep_normalize`) and bias step. The window is a new tensor every step,
+        as on the torch path."""
+        xn = numpy_view(x) if x.dtype == C.dtype else numpy_view(x.detach().to(C.dtype))
+        if self.check_finite and not np.isfinite(xn).all():
+            raise ValueError("x must be finite, found NaN or inf in the sensor values")
+        state = self.state[C]
+        tau, time_dist = group["tau"], group["time_dist"]
+        window = state.get("x")
+        if window is not None and tuple(window.shape[1:]) != xn.shape:
+            raise ValueError(f"x must keep its batch shape {tuple(window.shape[1:])}, got {tuple(xn.shape)}")
+        keep = tau + time_dist
+        w = xn[None].copy() if window is None else np.concatenate([numpy_view(window), xn[None]])[-(keep + 1):]
+        state["x"] = torch.from_numpy(w)
+        L = w.shape[0]
+        if L < time_dist + 3:
+            return
+        M = numpy_view(self.inverse_model)
+        K = min(L - 1 - time_dist, tau) - 2
+        v = w[1:] - w[:-1]                             # v[j] = ẋ at window index j + 1; ẋ_{t−k} = v[L − 2 − k]
+        ks = np.arange(1, K + 1)
+        now, past = v[L - 2 - ks], v[L - 2 - ks - time_dist]
+        B = w.shape[1]
+        raw = (now @ M.T).reshape(-1, M.shape[0]).T @ past.reshape(-1, past.shape[-1]) / B
+        R = raw @ M.T
+        Cn = raw * (group["kappa"] / (np.sqrt(np.add.reduce(R * R, -1, keepdims=True)) + group["regularization"]))
+        numpy_view(C)[...] = Cn
+        increment_version(C)
+        if h is not None and y_prev is not None:
+            y = numpy_view(y_prev.detach().to(h.dtype)).reshape(-1, Cn.shape[0])
+            y = np.add.reduce(y, 0) / y.shape[0]
+            step = np.minimum(np.maximum(group["bias_rate"] * y, -BIAS_CLIP), BIAS_CLIP)
+            hn = numpy_view(h)
+            hn[...] = hn - (step + BIAS_DECAY * hn)
+            increment_version(h)

@@ -28,7 +28,8 @@ from torch.optim import Optimizer
 from ..checks import all_finite, check_member_values
 from ..checks import check_hyperparameter as _finite_number
 from ..checks import check_lr as _check_lr
-from .tipi_numpy import constants, numpy_view, small_problem, tipi_step_numpy
+from ..small import is_small, numpy_view
+from .tipi_numpy import constants, tipi_step_numpy
 from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZATION, g_prime, tipi_update
 
 __all__ = ["TiPI", "g_prime", "tipi_update", "G_PRIME_OFFSET", "SIGMA_INIT", "SIGMA_REGULARIZATION", "RATE_SCALE"]
@@ -281,24 +282,23 @@ class TiPI(Optimizer):
             if not np.isfinite(x).all():
                 raise ValueError(f"model {name} must be finite, found NaN or inf")
 
-    def _step_numpy(self, C: torch.Tensor, h: torch.Tensor, s: torch.Tensor, a, group: dict) -> None:
+    def _step_numpy(self, C: torch.Tensor, h: torch.Tensor, sn: np.ndarray, a, group: dict) -> None:
         """:meth:`step` of one small learner on the CPU (:mod:`pitorch.optim.tipi_numpy`): the same rule in
         NumPy on views of the same memory. The state's tensors are replaced by private copies once (so that a
         ``state_dict()`` taken earlier, or an optimizer loaded from it, is not written into) and then updated
         in place; C and h are updated in place through their views, with their version counters bumped as a
         torch in-place operation would."""
         A, S, b = self._model_arrays(C)
-        sn = numpy_view(s)
         views = self._np_params
         if views is None or views[0] != C.data_ptr() or views[1] != h.data_ptr():
             views = self._np_params = (C.data_ptr(), h.data_ptr(), numpy_view(C), numpy_view(h))
         Cn, hn = views[2], views[3]
         if a is not None:
-            _check_action(a, torch.from_numpy(np.tanh(sn @ Cn.T + hn)), (s.shape[0], C.shape[0]))
+            _check_action(a, torch.from_numpy(np.tanh(sn @ Cn.T + hn)), (sn.shape[0], C.shape[0]))
         buf = self._np_buffers
         state = self.state[C]
-        if buf is None or state.get("s") is not buf["tensor"] or buf["s"].shape[1] != s.shape[0]:
-            state = self._state(C, s.shape[0])
+        if buf is None or state.get("s") is not buf["tensor"] or buf["s"].shape[1] != sn.shape[0]:
+            state = self._state(C, sn.shape[0])
             buf = {}
             for key in ("s", "a", "z", "xi", "delta_s", "Sigma", "step"):
                 arr = numpy_view(state[key]).copy()
@@ -355,13 +355,17 @@ class TiPI(Optimizer):
                              f"got {got}")
         # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
         # world would make every one of them a strided product; one copy here is cheaper)
+        B = s.shape[-2]
+        if not lead and is_small(C, B):
+            sn = numpy_view(s) if s.dtype == C.dtype and s.device.type == "cpu" else \
+                numpy_view(s.detach().to(dtype=C.dtype, device=C.device))
+            if self.check_finite and not np.isfinite(sn).all():
+                raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
+            self._step_numpy(C, h, sn, a, group)
+            return loss
         s = s.detach().to(dtype=C.dtype, device=C.device).contiguous()
         if self.check_finite and not all_finite(s):
             raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
-        B = s.shape[-2]
-        if not lead and small_problem(C, B):
-            self._step_numpy(C, h, s, a, group)
-            return loss
         with torch.no_grad():
             self._step_torch(C, h, s, a, group, lead, B)
         return loss

@@ -4,9 +4,9 @@
 A torch operation on a 2 × 2 tensor costs 1-3 µs of dispatch, a NumPy one 0.3-0.7 µs, and the rule is some
 forty of them per step; so for one body the step is done here, on NumPy views of the same tensors (no copies of
 C, h or the model), and the optimizer's state stays torch tensors that share this memory. :class:`TiPI` takes
-this path by itself where :func:`small_problem` says so; the result agrees with the torch path to rounding
+this path by itself where :func:`pitorch.small.is_small` says so; the result agrees with the torch path to rounding
 (a few ulps per step: NumPy's and torch's small matrix products round differently), which
-``tests/test_tipi.py`` checks step by step.
+``tests/test_small_paths.py`` checks step by step.
 """
 
 from __future__ import annotations
@@ -16,26 +16,7 @@ import torch
 
 from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_REGULARIZATION
 
-__all__ = ["SMALL_ROWS", "SMALL_DIM", "small_problem", "numpy_view", "tipi_step_numpy"]
-
-SMALL_ROWS = 4
-"""At most this many rows (robots) B: a larger batch stays with torch (and keeps its exact numbers)."""
-SMALL_DIM = 8
-"""At most this many sensors and motors."""
-
-_DTYPES = (torch.float64, torch.float32)
-
-
-def small_problem(C: torch.Tensor, rows: int) -> bool:
-    """Whether a step of one learner with controller ``C`` (m, n) and ``rows`` robots goes through NumPy: C on
-    the CPU, float64 or float32, not a population's stack, n, m ≤ SMALL_DIM and B ≤ SMALL_ROWS."""
-    return (C.device.type == "cpu" and C.ndim == 2 and C.dtype in _DTYPES and rows <= SMALL_ROWS
-            and C.shape[0] <= SMALL_DIM and C.shape[1] <= SMALL_DIM)
-
-
-def numpy_view(x: torch.Tensor) -> np.ndarray:
-    """The NumPy array that shares ``x``'s memory (CPU tensors only; no copy, no autograd)."""
-    return x.detach().numpy()
+__all__ = ["constants", "tipi_step_numpy"]
 
 
 def _clip(x: np.ndarray, r: float) -> np.ndarray:

@@ -1,0 +1,71 @@
+"""Small problems on the CPU: where one learner's per-step work runs in NumPy on views of the same tensors.
+
+One robot's loop is made of products of 2 × 2 to 8 × 8 matrices. A torch operation on such a tensor costs 1-3 µs
+of dispatch, a NumPy operation 0.3-0.7 µs, and a step is some hundred of them; so the optimizer
+:class:`pitorch.optim.TiPI`, the controllers, the forward model, :class:`pitorch.OnlineGaussianPI` and the
+training loop compute a small step in NumPy, on arrays that share the tensors' memory (``Tensor.numpy()``: no
+copy). What they keep stays torch tensors, so ``state_dict``, ``.to()`` and every caller see the same numbers.
+The two paths agree to rounding (NumPy's and torch's small matrix products round differently in the last bits);
+``tests/test_small_paths.py`` runs each piece both ways.
+
+A problem is small when it has at most :data:`SMALL_ROWS` rows (robots) and at most :data:`SMALL_DIM` columns,
+lives on the CPU in float64 or float32, and is not a population's stack (those batch their members in torch).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = ["SMALL_ROWS", "SMALL_DIM", "fits", "is_small", "numpy_view", "Views"]
+
+SMALL_ROWS = 4
+"""At most this many rows (robots) B: a larger batch stays with torch (and keeps its exact numbers)."""
+SMALL_DIM = 8
+"""At most this many sensors and motors."""
+
+_DTYPES = (torch.float64, torch.float32)
+
+
+def fits(x: torch.Tensor, rows: int, cols: int) -> bool:
+    """Whether ``rows`` × ``cols`` is small and ``x`` a CPU tensor of float64 or float32 (read at every call, so
+    that a test can move the limits)."""
+    return rows <= SMALL_ROWS and cols <= SMALL_DIM and x.device.type == "cpu" and x.dtype in _DTYPES
+
+
+def is_small(x: torch.Tensor, rows: int) -> bool:
+    """Whether a step on the matrix ``x`` (m, n) (a controller's C, a model's A) with ``rows`` robots goes through
+    NumPy: x on the CPU, float64 or float32, two-dimensional (not a population's stack), m, n ≤ SMALL_DIM and
+    rows ≤ SMALL_ROWS."""
+    return (rows <= SMALL_ROWS and x.ndim == 2 and x.device.type == "cpu" and x.dtype in _DTYPES
+            and x.shape[0] <= SMALL_DIM and x.shape[1] <= SMALL_DIM)
+
+
+def numpy_view(x: torch.Tensor) -> np.ndarray:
+    """The NumPy array that shares ``x``'s memory (a CPU tensor; no copy, outside autograd)."""
+    return x.detach().numpy()
+
+
+class Views:
+    """NumPy views of a few tensors, kept between calls and made again when one of the tensors is replaced or
+    gets new storage (``param.data = ...``, ``Module.to``): one identity and one pointer test per tensor instead
+    of a ``detach().numpy()`` (≈ 1 µs) each time."""
+
+    __slots__ = ("_key", "_arrays")
+
+    def __init__(self):
+        self._key: tuple = ()
+        self._arrays: tuple[np.ndarray, ...] = ()
+
+    def __getstate__(self):           # a copied or unpickled module makes its own views
+        return None
+
+    def __setstate__(self, state) -> None:
+        self.__init__()
+
+    def get(self, *tensors: torch.Tensor) -> tuple[np.ndarray, ...]:
+        key = tuple((id(x), x.data_ptr()) for x in tensors)
+        if key != self._key:
+            self._arrays = tuple(numpy_view(x) for x in tensors)
+            self._key = key
+        return self._arrays
