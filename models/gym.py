@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from pitorch.checks import check_int, check_number
+from pitorch.small import Views
 
 __all__ = ["GymWorld", "MissingExtraError", "JointSensors", "joint_sensors", "colored_noise_step", "default_gl"]
 
@@ -215,6 +216,7 @@ class GymWorld(nn.Module):
         self.register_buffer("state", torch.zeros(self.n_sensors, batch, dtype=torch.float64).mT)
         self.register_buffer("color", torch.zeros(batch, self.n_sensors, dtype=torch.float64))
         self.clean = self.state
+        self._views = Views()          # NumPy view of the noise colour (pitorch.small)
         self.done = np.zeros(batch, dtype=bool)
         self.info: dict = {}
         self.x_position = np.zeros(batch)
@@ -267,11 +269,11 @@ class GymWorld(nn.Module):
         if self.joints is None:
             return np.ascontiguousarray(np.asarray(obs, dtype=np.float64)[:, self.sensors].T)
         bodies = self._mujoco_envs()
-        if len(bodies) == 1:
-            qpos = bodies[0].data.qpos[self.joints.qpos][:, None]              # (m, 1)
-        else:
-            qpos = np.stack([b.data.qpos[self.joints.qpos] for b in bodies], 1)  # (m, B)
-        out = self.joints.scale(qpos.T).T
+        j = self.joints
+        if len(bodies) == 1 and not self.velocities:                           # one body: (m, 1)
+            return ((bodies[0].data.qpos[j.qpos] - j.center) / j.half)[:, None]
+        qpos = np.stack([b.data.qpos[j.qpos] for b in bodies], 1)              # (m, B)
+        out = j.scale(qpos.T).T
         if self.velocities:
             qvel = np.stack([b.data.qvel[self.joints.qvel] for b in bodies], 1)
             out = np.concatenate([out, (qvel.T * self.velocity_scale / self.joints.half).T], 0)
@@ -291,7 +293,7 @@ class GymWorld(nn.Module):
                 return clean
             color = self._buffers["color"]
             u = torch.rand(color.shape, dtype=color.dtype, device="cpu", generator=self.generator).numpy()
-            c = color.numpy()
+            c = self._views.get(color)[0]
             # colored_noise_step in place, the same operations in the same order
             c[...] = c + math.sqrt(self.noise_rate) * (2 * u - 1) - self.noise_rate * c
             return torch.from_numpy(cols + self.noise * c.T).mT

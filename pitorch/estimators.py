@@ -376,25 +376,28 @@ class OnlineGaussianPI(nn.Module):
         B = s.shape[0]
         steps, tau = self.steps, self.tau
         slot = steps % tau
-        ybar = np.add.reduce(s, 0) / B
-        yc = s - ybar
-        yy = (yc.T @ yc) / B
+        one = B == 1      # one trajectory: the batch is its own mean, its centred rows and covariances are 0
+        ybar = s[0] if one else np.add.reduce(s, 0) / B
         if steps >= tau:
             u = steps - tau + 1
             alpha = 1.0 / u if self.decay == 1.0 else (1.0 - self.decay) / (1.0 - self.decay ** u)
-            n = self.n
-            xy = (history[slot].T @ yc) / B
             delta = np.concatenate([hmean[slot], ybar]) - mean
             new = (1.0 - alpha) * cov + ((1.0 - alpha) * alpha) * np.outer(delta, delta)
-            new[:n, :n] += alpha * hcov[slot]
-            new[:n, n:] += alpha * xy
-            new[n:, :n] += alpha * xy.T
-            new[n:, n:] += alpha * yy
+            if not one:   # (for B = 1 these blocks add exact zeros)
+                n = self.n
+                yc = s - ybar
+                xy = (history[slot].T @ yc) / B
+                new[:n, :n] += alpha * hcov[slot]
+                new[:n, n:] += alpha * xy
+                new[n:, :n] += alpha * xy.T
+                new[n:, n:] += alpha * ((yc.T @ yc) / B)
             cov[...] = new
             mean += alpha * delta
-        history[slot] = yc
         hmean[slot] = ybar
-        hcov[slot] = yy
+        if not one:
+            yc = s - ybar
+            history[slot] = yc
+            hcov[slot] = (yc.T @ yc) / B
         self.__dict__["steps"] = steps + 1     # a plain int attribute: skip nn.Module.__setattr__ (µs per step)
 
     def _update_members(self, s: torch.Tensor) -> None:
