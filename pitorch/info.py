@@ -91,7 +91,8 @@ def time_local_pi(R, D, tau: int = 2) -> torch.Tensor:
     dtype = torch.promote_types(R.dtype, D.dtype)
     R, D = R.to(dtype), D.to(dtype)
     # ½ ln|D⁻¹ Σ_τ| = ½ ln|1 + Σ_{1≤k<τ} (L⁻¹R^k L)(L⁻¹R^k L)ᵀ| with D = L Lᵀ: all eigenvalues ≥ 1
-    L = _cholesky(D, "D")
+    L = _cholesky_or(D, ValueError("D is not positive definite (numerically singular); the PI is not finite"),
+                     rounding=False)
     n = R.shape[-1]
     eye = torch.eye(n, dtype=dtype, device=R.device)
     M = torch.zeros(torch.broadcast_shapes(R.shape, D.shape), dtype=dtype, device=R.device)
@@ -104,13 +105,6 @@ def time_local_pi(R, D, tau: int = 2) -> torch.Tensor:
         raise ValueError(f"the time-local PI over tau = {tau} steps overflows for this R (spectral radius "
                          f"{spectral_radius(R).max().item():.4g}): use a smaller tau")
     return _half_log1p(M)
-
-
-def _cholesky(X: torch.Tensor, name: str) -> torch.Tensor:
-    L, info = torch.linalg.cholesky_ex(X)
-    if bool((info != 0).any()):
-        raise ValueError(f"{name} is not positive definite (numerically singular); the PI is not finite")
-    return L
 
 
 def _singular_conditional(tau: int) -> ValueError:
@@ -126,15 +120,20 @@ def _singular_sigma() -> ValueError:
                       "information does not exist")
 
 
-def _cholesky_or(X: torch.Tensor, error: ValueError) -> torch.Tensor:
-    """The Cholesky factor of X, or ``error`` where X is singular to rounding: a factorization that fails, or a
-    pivot whose square falls below 16 n eps times the largest (a rank-deficient X often factors with a pivot
-    at rounding level instead of failing)."""
+def _cholesky_or(X: torch.Tensor, error: ValueError, *, rounding: bool = True) -> torch.Tensor:
+    """The Cholesky factor of X, or ``error`` where X is not positive definite: a factorization that fails, and
+    (``rounding``) a pivot whose square falls below 16 n eps times the largest, which is singular to rounding
+    (a rank-deficient X often factors with a pivot at rounding level instead of failing). Without ``rounding``
+    only a failed factorization counts: for a D that was checked to be positive definite, where a condition
+    number beyond 1 / (16 n eps) (10⁵ in float32) is ill-conditioned but not singular."""
     L, info = torch.linalg.cholesky_ex(X)
-    d = torch.diagonal(L, dim1=-2, dim2=-1).abs()
-    tiny = 16 * X.shape[-1] * torch.finfo(X.dtype).eps
-    if bool((info != 0).any()) or not bool((d.amin(-1) ** 2 > tiny * d.amax(-1) ** 2).all()):
+    if bool((info != 0).any()):
         raise error
+    if rounding:
+        d = torch.diagonal(L, dim1=-2, dim2=-1).abs()
+        tiny = 16 * X.shape[-1] * torch.finfo(X.dtype).eps
+        if not bool((d.amin(-1) ** 2 > tiny * d.amax(-1) ** 2).all()):
+            raise error
     return L
 
 
