@@ -1,0 +1,57 @@
+"""``train.runner.build_setup`` builds with the experiment's builder and then moves the modules with ``.to()``:
+the optimizers made inside the builder must keep optimizing the moved parameters (``nn.Module.to`` keeps each
+Parameter object and swaps its data, and the optimizers make their state lazily, at the first step)."""
+
+import importlib.util
+
+import pytest
+import torch
+
+from train.config import apply_overrides
+from train.experiments import EXPERIMENTS
+from train.loop import Loop
+from train.runner import build_setup
+from train.tensorboard import RunLogger
+
+NAMES = sorted(name for name, exp in EXPERIMENTS.items() if exp.run is None)
+
+
+def _optimizer(rule):
+    opt = getattr(rule, "optimizer", None)
+    return opt if isinstance(opt, torch.optim.Optimizer) else None
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_optimizers_follow_the_parameters_moved_to_float32(name, tmp_path):
+    if name in ("swimmer", "halfcheetah") and importlib.util.find_spec("mujoco") is None:
+        pytest.skip("the optional extra mujoco is not installed")
+    exp = EXPERIMENTS[name]
+    cfg = apply_overrides(exp.config(), {"steps": 30, "warmup": 5, "log_every": 10, "checkpoint_every": 20,
+                                         "dtype": "float32"} | ({"clip_steps": 0} if hasattr(exp.config(), "clip_steps")
+                                                                else {}))
+    checked = 0
+    for k, (variant, options) in enumerate(exp.variants(cfg)):
+        setup = build_setup(exp, cfg, options, "cpu", torch.float32)
+        opt = _optimizer(setup.rule)
+        if opt is None:
+            continue
+        params = {id(p) for p in setup.controller.parameters()}
+        for group in opt.param_groups:
+            for p in group["params"]:
+                assert p.dtype == torch.float32, (variant, p.dtype)
+        before = [p.detach().clone() for g in opt.param_groups for p in g["params"]]
+        run_dir = tmp_path / f"v{k}"
+        logger = RunLogger(run_dir)
+        Loop(setup, run_dir, cfg, progress=False).run(cfg.steps, logger)
+        logger.close()
+        after = [p.detach() for g in opt.param_groups for p in g["params"]]
+        assert any(not torch.equal(a, b) for a, b in zip(after, before, strict=True)), \
+            f"{variant}: the optimizer did not change the parameters it holds"
+        assert all(a.dtype == torch.float32 for a in after)
+        held = {id(p) for g in opt.param_groups for p in g["params"]}
+        assert held & params, f"{variant}: the optimizer holds none of the controller's parameters"
+        if hasattr(setup.world, "close"):
+            setup.world.close()
+        checked += 1
+    if name != "landscape":
+        assert checked, "no variant of this experiment has an optimizer: the test checks nothing"
