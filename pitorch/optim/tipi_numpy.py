@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from torch.autograd.graph import increment_version
 
+from ..small import numpy_view
 from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_REGULARIZATION
 
-__all__ = ["constants", "tipi_step_numpy"]
+__all__ = ["constants", "tipi_step_numpy", "check_action", "SmallSteps"]
 
 
 def _clip(x: np.ndarray, r: float) -> np.ndarray:
@@ -114,3 +116,91 @@ def tipi_step_numpy(buf: dict, C: np.ndarray, h: np.ndarray, A: np.ndarray, S: n
         e = const["native"] - (C + dC)
         dC = dC + _clip(damping * (e * e * e), group["clip_damp"])
     return dC, dh
+
+
+def check_action(a, act: torch.Tensor, shape: tuple[int, ...]) -> None:
+    """``a`` (if given to :meth:`TiPI.step`) must be the noiseless tanh(C s + h) ``act`` of that shape."""
+    if not isinstance(a, torch.Tensor) or tuple(a.shape) != tuple(shape):
+        got = tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__
+        raise ValueError(f"Invalid a: expected a tensor of shape {tuple(shape)}, got {got}")
+    if not torch.allclose(a.detach().to(act), act, rtol=1e-5, atol=1e-5):
+        err = (a.detach().to(act) - act).abs().max().item()
+        raise ValueError(f"Invalid a: it differs from tanh(C s + h) by up to {err:.3g}; pass the "
+                         f"noiseless controller output computed with the current C, h (or omit a)")
+
+
+class SmallSteps:
+    """The small path of :class:`pitorch.optim.TiPI` (its methods, kept here beside the arithmetic): NumPy views
+    of the model, of C and h and of the state, cached between steps, and the step itself."""
+
+    def _model_arrays(self, C: torch.Tensor):
+        """NumPy views of the model's A, S, b for the small path. A model object's own CPU tensors of C's dtype
+        are viewed without a copy, and the views are kept while the object holds the same tensors (a forward
+        model learns in place); anything else goes through :meth:`_model` at every step."""
+        model = self.model
+        cache = self._np_model
+        if cache is not None:
+            A, S, b = model.A, model.S, model.b
+            if A is cache[0] and S is cache[1] and b is cache[2]:
+                if self.check_finite:
+                    self._check_model_finite(cache[3])
+                return cache[3]
+        parts = None
+        if not isinstance(model, (tuple, list)) and hasattr(model, "A") and hasattr(model, "S") \
+                and hasattr(model, "b"):
+            parts = (model.A, model.S, model.b)
+            m, n = C.shape
+            ok = all(isinstance(x, torch.Tensor) and x.dtype == C.dtype and x.device.type == "cpu"
+                     and not x.requires_grad for x in parts) and tuple(parts[0].shape) == (n, m) \
+                and tuple(parts[1].shape) == (n, n) and tuple(parts[2].shape) == (n,)
+            if not ok:
+                parts = None
+        if parts is None:
+            self._np_model = None
+            return tuple(numpy_view(x) for x in self._model(C))
+        views = tuple(numpy_view(x) for x in parts)
+        self._np_model = (*parts, views)
+        if self.check_finite:
+            self._check_model_finite(views)
+        return views
+
+    @staticmethod
+    def _check_model_finite(views) -> None:
+        for name, x in zip("ASb", views, strict=True):
+            if not np.isfinite(x).all():
+                raise ValueError(f"model {name} must be finite, found NaN or inf")
+
+    def _step_numpy(self, C: torch.Tensor, h: torch.Tensor, sn: np.ndarray, a, group: dict) -> None:
+        """:meth:`step` of one small learner on the CPU (:mod:`pitorch.optim.tipi_numpy`): the same rule in
+        NumPy on views of the same memory. The state's tensors are replaced by private copies once (so that a
+        ``state_dict()`` taken earlier, or an optimizer loaded from it, is not written into) and then updated
+        in place; C and h are updated in place through their views, with their version counters bumped as a
+        torch in-place operation would."""
+        A, S, b = self._model_arrays(C)
+        views = self._np_params
+        if views is None or views[0] != C.data_ptr() or views[1] != h.data_ptr():
+            views = self._np_params = (C.data_ptr(), h.data_ptr(), numpy_view(C), numpy_view(h))
+        Cn, hn = views[2], views[3]
+        if a is not None:
+            check_action(a, torch.from_numpy(np.tanh(sn @ Cn.T + hn)), (sn.shape[0], C.shape[0]))
+        buf = self._np_buffers
+        state = self.state[C]
+        if buf is None or state.get("s") is not buf["tensor"] or buf["s"].shape[1] != sn.shape[0]:
+            state = self._state(C, sn.shape[0])
+            buf = {}
+            for key in ("s", "a", "z", "xi", "delta_s", "Sigma", "step"):
+                arr = numpy_view(state[key]).copy()
+                state[key] = torch.from_numpy(arr)
+                buf[key] = arr
+            buf["tensor"] = state["s"]
+            self._np_buffers = buf
+        const = self._np_const
+        m, n = Cn.shape
+        if const is None or const["key"] != (group["native"], m, n, Cn.dtype):
+            const = self._np_const = constants(group, m, n, Cn.dtype)
+        step = tipi_step_numpy(buf, Cn, hn, A, S, b, sn, group, const)
+        if step is not None:
+            Cn += step[0]
+            hn += step[1]
+            increment_version(C)
+            increment_version(h)
