@@ -135,6 +135,39 @@ def _accepts(env_id: str, gym, name: str) -> bool:
         return False
 
 
+class Rows:
+    """Rows of one shape appended once per step (a body's displacements, path, joint angles), kept in one
+    array that doubles when full: a window of the last rows is a slice, not a stack of thousands of arrays at
+    every log step."""
+
+    def __init__(self, shape: tuple[int, ...], rows: np.ndarray | None = None):
+        self.shape = tuple(shape)
+        self._n = 0 if rows is None else len(rows)
+        self._buf = np.zeros((max(1024, 2 * self._n), *self.shape))
+        if rows is not None and self._n:
+            self._buf[:self._n] = rows
+
+    def append(self, row) -> None:
+        if self._n == len(self._buf):
+            self._buf = np.concatenate([self._buf, np.zeros_like(self._buf)])
+        self._buf[self._n] = row
+        self._n += 1
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, index):
+        return self.array()[index]
+
+    def last(self, k: int) -> np.ndarray:
+        """The last k rows (fewer if there are fewer), oldest first: a view."""
+        return self._buf[max(0, self._n - int(k)):self._n]
+
+    def array(self) -> np.ndarray:
+        """All rows, oldest first: a view."""
+        return self._buf[:self._n]
+
+
 class GymWorld(nn.Module):
     r"""A batch of B gymnasium environments (a sync vector env) seen through a sensor selection.
 
@@ -221,9 +254,7 @@ class GymWorld(nn.Module):
         self.info: dict = {}
         self.x_position = np.zeros(batch)
         self.distance = np.zeros(batch)
-        self._dx: list[np.ndarray] = []        # per step: x displacement of each body (0 across a reset)
-        self._path: list[np.ndarray] = []      # per step: (B, 2) root x, y
-        self._angles: list[np.ndarray] = []    # per step: (B, m) scaled joint angles, before the noise
+        self._new_history()
 
     def _setup(self, gym, env_id, sensors, velocities) -> None:
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
@@ -283,7 +314,7 @@ class GymWorld(nn.Module):
         """The sensors with the coloured noise, a (B, n) tensor stored batch-last (an (n, B) array in memory)."""
         cols = self._read(obs)
         if self.joints is not None:
-            self._angles.append(cols[:len(self.joints.names)].T.copy())
+            self._angles.append(cols[:len(self.joints.names)].T)
         state = self._buffers["state"]
         # on the CPU in NumPy: a body's sensors are a handful of numbers, and a torch op costs µs of dispatch
         if state.device.type == "cpu" and state.dtype in (torch.float32, torch.float64):
@@ -321,7 +352,8 @@ class GymWorld(nn.Module):
         root = self._root()
         self.x_position = root[:, 0].copy()
         self.distance = np.zeros(self.batch)
-        self._dx, self._path, self._angles = [], [root], []
+        self._new_history()
+        self._path.append(root)
         self.color = torch.zeros_like(self.color)
         self.state = self._sensors(obs)
         return self.state
@@ -367,6 +399,12 @@ class GymWorld(nn.Module):
 
     # -- measures of behaviour ------------------------------------------------------------------------------
 
+    def _new_history(self) -> None:
+        m = len(self.joints.names) if self.joints is not None else 0
+        self._dx = Rows((self.batch,))           # per step: x displacement of each body (0 across a reset)
+        self._path = Rows((self.batch, 2))       # per step: (B, 2) root x, y
+        self._angles = Rows((self.batch, m))     # per step: (B, m) scaled joint angles, before the noise
+
     @property
     def steps_taken(self) -> int:
         return len(self._dx)
@@ -377,20 +415,20 @@ class GymWorld(nn.Module):
         w = min(int(window), len(self._dx))
         if w < 1:
             return 0.0
-        dx = np.sum(self._dx[-w:], axis=0)
+        dx = self._dx.last(w).sum(0)
         return float(np.mean(np.abs(dx)) / (w * self.dt))
 
     def joint_amplitude(self, window: int) -> float:
         """Standard deviation over the last ``window`` steps of the scaled joint angles (before the noise),
         mean over joints and bodies: 1/√3 ≈ 0.58 for angles spread evenly over the whole range."""
-        if not self._angles:
+        if not len(self._angles):
             return 0.0
-        x = np.stack(self._angles[-max(int(window), 2):])
+        x = self._angles.last(max(int(window), 2))
         return float(x.std(0).mean())
 
     def path(self) -> np.ndarray:
         """(steps + 1, B, 2): the x, y path of each body's root since the reset."""
-        return np.stack(self._path)
+        return self._path.array().copy()
 
     # -- checkpoints: MuJoCo bodies of a sync vector env restore their exact simulator state ----------------
 
@@ -424,15 +462,14 @@ class GymWorld(nn.Module):
         def t(x):
             return torch.from_numpy(np.array(x, copy=True))
 
-        def hist(rows, shape):
-            return t(np.stack(rows)) if rows else torch.zeros((0, *shape), dtype=torch.float64)
+        def hist(rows: Rows):
+            return t(rows.array())
 
-        m = len(self.joints.names) if self.joints is not None else 0
         return {
             "mj_state": None if bodies is None else [t(self._integration_state(b)) for b in bodies],
             "x_position": t(self.x_position), "distance": t(self.distance), "done": t(self.done),
-            "dx": hist(self._dx, (self.batch,)), "path": hist(self._path, (self.batch, 2)),
-            "angles": hist(self._angles, (self.batch, m)), "clean": self.clean.detach().cpu().clone(),
+            "dx": hist(self._dx), "path": hist(self._path), "angles": hist(self._angles),
+            "clean": self.clean.detach().cpu().clone(),
         }
 
     def set_extra_state(self, state) -> None:
@@ -453,9 +490,9 @@ class GymWorld(nn.Module):
         self.x_position = arr(state["x_position"])
         self.distance = arr(state["distance"])
         self.done = arr(state["done"], bool)
-        self._dx = list(arr(state["dx"]))
-        self._path = list(arr(state["path"]))
-        self._angles = list(arr(state["angles"]))
+        self._dx = Rows((self.batch,), arr(state["dx"]))
+        self._path = Rows((self.batch, 2), arr(state["path"]))
+        self._angles = Rows(self._angles.shape, arr(state["angles"]))
         clean = state["clean"].to(dtype=self.state.dtype, device=self.state.device)
         self.clean = clean.mT.contiguous().mT
 

@@ -343,3 +343,23 @@ def test_dep_numpy_path_equals_torch_path(B, tau, time_dist, monkeypatch):
     torch.testing.assert_close(C1, C2, rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(h1, h2, rtol=1e-12, atol=1e-15)
     assert torch.equal(w1, w2)
+
+
+def test_rows_grow_and_window_like_a_list():
+    """models.gym.Rows (a body's per-step history) holds what a list of the rows would, past its first doublings."""
+    from models.gym import Rows
+
+    rng = np.random.default_rng(0)
+    rows, ref = Rows((2, 3)), []
+    for _ in range(2500):
+        x = rng.standard_normal((2, 3))
+        rows.append(x)
+        ref.append(x)
+    assert len(rows) == 2500
+    np.testing.assert_array_equal(rows.array(), np.stack(ref))
+    np.testing.assert_array_equal(rows.last(7), np.stack(ref[-7:]))
+    np.testing.assert_array_equal(rows.last(10**6), np.stack(ref))
+    again = Rows((2, 3), rows.array().copy())
+    again.append(ref[0])
+    np.testing.assert_array_equal(again.array(), np.stack(ref + ref[:1]))
+    assert Rows((4,)).last(3).shape == (0, 4)
