@@ -3,7 +3,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip install --disable-pip-version-check -q -c constraints.txt
 
-.PHONY: train test lint bench clean
+.PHONY: train test lint bench clean mutation
 
 $(VENV)/bin/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,18 @@ test: $(VENV)/.installed-dev
 
 lint: $(VENV)/.installed-dev
 	$(VENV)/bin/ruff check .
+
+# Mutation testing of pitorch/ and models/forward.py against the fast tests ([tool.mutmut] in pyproject.toml,
+# docs/mutation.md). About 30 minutes on 2 cores, at the lowest CPU priority; not part of `make test` or CI.
+# The results stay in mutants/ (git-ignored): `mutmut results`, `mutmut show NAME`.
+$(VENV)/.installed-mutation: $(VENV)/.installed-dev
+	$(PIP) -e '.[dev,mujoco,ray,mutation]'
+	touch $@
+
+mutation: $(VENV)/.installed-mutation
+	nice -n 19 $(VENV)/bin/mutmut run --max-children 2
+	$(VENV)/bin/mutmut export-cicd-stats
+	$(PY) -c "import json; s = json.load(open('mutants/mutmut-cicd-stats.json')); print(s)"
 
 bench: $(VENV)/.installed
 	$(PY) -m benchmarks $(ARGS)

@@ -30,7 +30,8 @@ def _t(x, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
         t = x
     else:
         try:
-            t = torch.as_tensor(x, dtype=torch.float64 if like is None else like.dtype)
+            t = torch.as_tensor(x, dtype=torch.float64 if like is None else like.dtype,
+                                device=None if like is None else like.device)
         except (TypeError, ValueError, RuntimeError) as exc:
             raise ValueError(f"{name} must be a number or a floating tensor, got {x!r}") from exc
     if not bool(torch.isfinite(t).all()):

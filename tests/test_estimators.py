@@ -15,6 +15,7 @@ Tolerances are sampling error, measured over 12 seeds (the fixed seeds below are
 
 import io
 import math
+import re
 
 import numpy as np
 import pytest
@@ -288,7 +289,8 @@ ERRORS = [
 
 
 @pytest.mark.parametrize("fn, args, kwargs, match", ERRORS,
-                         ids=[f"{e[0].__name__}-{i}-{e[3][:30]}" for i, e in enumerate(ERRORS)])
+                         ids=[re.sub(r"\W+", "-", f"{e[0].__name__}-{i}-{e[3][:30]}").strip("-")
+                              for i, e in enumerate(ERRORS)])
 def test_errors(fn, args, kwargs, match):
     with pytest.raises(ValueError, match=match):
         fn(*args, **kwargs)
@@ -366,3 +368,38 @@ def test_online_estimate_with_decay_is_the_beta_weighted_covariance(decay, tau):
     torch.testing.assert_close(est.cov, cov, rtol=1e-10, atol=1e-12)
     mi = 0.5 * (torch.logdet(cov[:n, :n]) + torch.logdet(cov[n:, n:]) - torch.logdet(cov))
     assert est.value().item() == pytest.approx(mi.item(), rel=1e-9)
+
+
+def _beta_weighted_moments(s: torch.Tensor, tau: int, decay: float):
+    """The mean and (biased) covariance of the pairs z = (s_{t−τ}, s_t) of s (T, B, n), the B pairs of update u
+    weighted by β^(U−1−u) (normalized), written out over all pairs at once."""
+    z = torch.cat([s[:-tau], s[tau:]], dim=-1)                  # (U, B, 2n), oldest first
+    U = z.shape[0]
+    w = torch.tensor([decay ** (U - 1 - u) for u in range(U)], dtype=torch.float64)
+    w = w / w.sum()
+    mean = (w[:, None, None] * z).sum(0).mean(0)
+    d = z - mean
+    cov = (w[:, None, None, None] * (d.unsqueeze(-1) * d.unsqueeze(-2))).sum(0).mean(0)
+    return mean, cov
+
+
+@pytest.mark.parametrize("decay,tau", [(0.9, 1), (0.7, 2), (1.0, 1)])
+def test_online_members_are_each_the_beta_weighted_covariance_of_their_own_rows(decay, tau):
+    """members=P: member k's moments are the β^age-weighted mean and covariance of its own (T, B, n) stream
+    (written out directly, as for one estimator), and its value the Gaussian MI of that covariance; the members
+    do not mix (each stream has another scale and drift)."""
+    g = torch.Generator().manual_seed(3 + tau)
+    P, T, B, n = 3, 30, 4, 2
+    s = torch.randn(T, P, B, n, dtype=torch.float64, generator=g).cumsum(0) \
+        * torch.tensor([0.3, 1.0, 2.5], dtype=torch.float64)[:, None, None]
+    est = OnlineGaussianPI(n, tau=tau, decay=decay, members=P)
+    for t in range(T):
+        est.update(s[t])
+    values = est.value()
+    assert values.shape == (P,)
+    for k in range(P):
+        mean, cov = _beta_weighted_moments(s[:, k], tau, decay)
+        torch.testing.assert_close(est.mean[k], mean, rtol=1e-12, atol=1e-12)
+        torch.testing.assert_close(est.cov[k], cov, rtol=1e-10, atol=1e-12)
+        mi = 0.5 * (torch.logdet(cov[:n, :n]) + torch.logdet(cov[n:, n:]) - torch.logdet(cov))
+        assert values[k].item() == pytest.approx(mi.item(), rel=1e-9)

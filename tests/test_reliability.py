@@ -66,7 +66,9 @@ def test_pi_is_finite_or_a_documented_error(case):
         assert not _well_posed(R, D), "a stable, well-conditioned loop was refused"
         return
     assert _finite(pi) and bool((pi >= 0).all()), pi     # a mutual information, >= 0 in floating point too
-    if R.dtype == torch.float64 and pitorch.spectral_radius(R).max() < 0.99:
+    # against the other solver where the problem is well conditioned (with cond D = 1e12 the PI is ~27 nats and the
+    # two solvers agree to ~4e-6 relative only: Hypothesis found such a case)
+    if R.dtype == torch.float64 and _well_posed(R, D):
         ref = pitorch.predictive_information(R, D, tau=tau, method="kronecker") if R.shape[-1] <= 8 else pi
         torch.testing.assert_close(pi, ref, rtol=1e-6, atol=1e-8)
 
@@ -339,3 +341,23 @@ def test_unusable_body_exits_2_before_a_run_directory(env_id, match, capsys, tmp
     err = " ".join(capsys.readouterr().err.split())   # the message is wrapped at 110 columns
     assert f"env_id = '{env_id}' cannot be used" in err and match in err and "Traceback" not in err
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_tiny_pi_is_non_negative_and_exactly_zero_without_dynamics(n, dtype):
+    """R = 0: s_{t+1} is independent of s_t, so the PI is exactly 0 (for every τ). R = 1e-4 X: the PI is
+    ½ ln|1 + D⁻¹ R Σ Rᵀ| = ½ tr(D⁻¹ R D Rᵀ) (1 + O(1e-8)), a first-order expansion computed here in float64;
+    the library must be >= 0 and within 1e-4 relative of it in both precisions (a difference of log-determinants
+    loses it, and can go negative, at this size)."""
+    g = torch.Generator().manual_seed(n)
+    X = torch.randn(n, n, generator=g, dtype=torch.float64)
+    D = torch.eye(n, dtype=torch.float64) + 0.3 * (X @ X.mT) / n
+    for tau in (1, 2):
+        zero = pitorch.predictive_information(torch.zeros(n, n, dtype=dtype), D.to(dtype), tau=tau)
+        assert zero.item() == 0.0
+    R = 1e-4 * X
+    expansion = 0.5 * torch.trace(torch.linalg.solve(D, R @ D @ R.mT)).item()
+    got = pitorch.predictive_information(R.to(dtype), D.to(dtype))
+    assert got.item() >= 0
+    assert got.item() == pytest.approx(expansion, rel=1e-4)

@@ -5,6 +5,7 @@ of the linear time-local PI, the loop it moves, the state_dict round trip, and t
 import copy
 import io
 import math
+import re
 
 import numpy as np
 import pytest
@@ -431,7 +432,10 @@ CONSTRUCTOR_ERRORS = [
 ]
 
 
-@pytest.mark.parametrize(("kwargs", "match"), CONSTRUCTOR_ERRORS, ids=[m for _, m in CONSTRUCTOR_ERRORS])
+# plain ids (letters, digits, '-'): a node id with a backslash or a space cannot be passed back to pytest as it is
+# (mutmut, `pytest 'file::test[id]'`)
+@pytest.mark.parametrize(("kwargs", "match"), CONSTRUCTOR_ERRORS,
+                         ids=[re.sub(r"\W+", "-", m).strip("-") for _, m in CONSTRUCTOR_ERRORS])
 def test_constructor_errors(kwargs, match):
     kwargs = {"model": MODEL, **kwargs}
     with pytest.raises(ValueError, match=match):
