@@ -57,11 +57,8 @@ class Views:
         self._key: tuple = ()
         self._arrays: tuple[np.ndarray, ...] = ()
 
-    def __getstate__(self):           # a copied or unpickled module makes its own views
-        return None
-
-    def __setstate__(self, state) -> None:
-        self.__init__()
+    def __reduce__(self):             # a copied or unpickled module makes its own views
+        return (Views, ())
 
     def get(self, *tensors: torch.Tensor) -> tuple[np.ndarray, ...]:
         key = tuple((id(x), x.data_ptr()) for x in tensors)

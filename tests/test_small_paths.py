@@ -363,3 +363,67 @@ def test_rows_grow_and_window_like_a_list():
     again.append(ref[0])
     np.testing.assert_array_equal(again.array(), np.stack(ref + ref[:1]))
     assert Rows((4,)).last(3).shape == (0, 4)
+
+
+def test_copied_and_unpickled_modules_step_on_their_own_views():
+    """deepcopy and torch.save/load of the modules that cache NumPy views give modules whose small path works and
+    writes into their own tensors, not the original's."""
+    import copy
+    import io
+
+    from models import LinearForwardModel, TanhController
+    from pitorch import OnlineGaussianPI
+
+    s = torch.tensor([[0.3, -0.2]], dtype=torch.float64)
+    ctrl = TanhController(torch.eye(2, dtype=torch.float64))
+    with torch.no_grad():
+        ctrl(s)
+        twin = copy.deepcopy(ctrl)
+        twin.C.add_(1.0)
+        assert not torch.equal(twin(s), ctrl(s))
+    model = LinearForwardModel(2, 2, estimator="sgd")
+    model.learn(s, s, 2 * s)
+    buf = io.BytesIO()
+    torch.save(model, buf)
+    buf.seek(0)
+    loaded = torch.load(buf, weights_only=False)
+    before = model.A.clone()
+    loaded.learn(s, s, 3 * s)
+    assert torch.equal(model.A, before) and not torch.equal(loaded.A, before)
+    est = OnlineGaussianPI(2)
+    est.update(s)
+    other = copy.deepcopy(est)
+    other.update(2 * s)
+    assert est.steps == 1 and other.steps == 2
+
+
+def test_tipi_numpy_path_sees_a_model_tensor_given_new_storage():
+    """A model tensor that keeps its identity but gets new storage (``x.data = ...``, ``share_memory_()``) is read
+    anew, as the torch path reads it."""
+    C = torch.nn.Parameter(torch.eye(2, dtype=torch.float64))
+    h = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))
+
+    class Model:
+        pass
+
+    model = Model()
+    model.A, model.S, model.b = torch.eye(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64), \
+        torch.zeros(2, dtype=torch.float64)
+    opt = TiPI([C, h], lr=1.0, model=model)
+    s = torch.tensor([[0.3, -0.2]], dtype=torch.float64)
+    opt.step(s)
+    model.A.data = 2 * torch.eye(2, dtype=torch.float64)
+    opt.step(0.5 * s)
+    # ξ_t = s_t − (A a_{t−1} + S s_{t−1} + b) with the new A
+    a_prev = torch.tanh(s @ torch.eye(2, dtype=torch.float64))
+    torch.testing.assert_close(opt.state[C]["xi"][0], 0.5 * s - a_prev @ (2 * torch.eye(2, dtype=torch.float64)))
+
+
+def test_tipi_numpy_path_names_a_changed_tau():
+    C = torch.nn.Parameter(torch.eye(2, dtype=torch.float64))
+    h = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))
+    opt = TiPI([C, h], model=(torch.eye(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64)), tau=3)
+    opt.step(torch.zeros(1, 2, dtype=torch.float64))
+    opt.param_groups[0]["tau"] = 2
+    with pytest.raises(ValueError, match="tau=3 steps of B=1 robots, got B=1 with tau=2"):
+        opt.step(torch.zeros(1, 2, dtype=torch.float64))

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 import pitorch
+from pitorch.small import Views
 
 __all__ = ["SPECTRUM_STEPS", "PHASE_STEPS", "Ring", "effective_gain", "diagnostics", "member_diagnostics",
            "dominant_frequency"]
@@ -25,7 +26,7 @@ class Ring:
     def __init__(self, capacity: int, shape: tuple[int, ...], dtype, device):
         self.buf = torch.zeros(capacity, *shape, dtype=dtype, device=device)
         self.count = 0
-        self._view: np.ndarray | None = None     # NumPy view of buf (CPU only), made at the first push_array
+        self._views = Views()     # NumPy view of buf (CPU only) for push_array
 
     def push(self, row: torch.Tensor) -> None:
         self.buf[self.count % self.buf.shape[0]] = row
@@ -33,9 +34,8 @@ class Ring:
 
     def push_array(self, row: np.ndarray) -> None:
         """:meth:`push` of a NumPy row into a CPU buffer (a small loop's path: no torch dispatch)."""
-        if self._view is None:
-            self._view = self.buf.numpy()
-        self._view[self.count % self._view.shape[0]] = row
+        view = self._views.get(self.buf)[0]
+        view[self.count % view.shape[0]] = row
         self.count += 1
 
     def value(self) -> torch.Tensor:

@@ -106,6 +106,9 @@ class TiPI(SmallSteps, Optimizer):
     ``delta_s`` (B, n) and the ``step`` count; all go through ``state_dict()`` / ``load_state_dict()``, so a
     resumed run is bit-identical. :meth:`reset_buffers` forgets the window (at the start of an episode, or to
     change B) and keeps Σ.
+    For one small learner on the CPU (:mod:`pitorch.small`) the step runs in NumPy and updates these buffers in
+    place, as torch's own optimizers do with theirs (a reference kept to ``state[C]["Sigma"]`` follows the
+    steps; clone it for a snapshot); a ``state_dict()`` taken earlier is never written into.
 
     Args:
         params: ``[C, h]`` in this order: the controller matrix (m, n) and bias (m,), e.g.

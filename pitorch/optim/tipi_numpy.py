@@ -81,15 +81,15 @@ def tipi_step_numpy(buf: dict, C: np.ndarray, h: np.ndarray, A: np.ndarray, S: n
     Sigma = buf["Sigma"]
     Sigma += group["cov_rate"] * (ds0.T @ ds0 / B - Sigma)
     buf["delta_s"][...] = ds0
-    lr = group["lr"]
-    if lr == 0:
-        return None
     # Step 4: δu_1 = (Σ + λ1)⁻¹ δs_t (an LU solve, as torch.linalg.solve's), δu_l = L_{t−l}ᵀ δu_{l−1},
     # Lᵀ u = Cᵀ (g′ ⊙ Aᵀ u) + Sᵀ u
     *_, x, info = const["gesv"](Sigma + const["ridge"], ds0.T)
     if info != 0:
         raise torch.linalg.LinAlgError(f"TiPI: Sigma + {SIGMA_REGULARIZATION:g} * 1 is singular (LAPACK gesv info "
                                        f"{info}); Sigma = {Sigma.tolist()}")
+    lr = group["lr"]
+    if lr == 0:                    # after the solve, as on the torch path (a singular Σ + λ1 raises there too)
+        return None
     du = [None, x.T]
     for lag in range(2, tau):
         u = du[lag - 1]
@@ -141,7 +141,8 @@ class SmallSteps:
         cache = self._np_model
         if cache is not None:
             A, S, b = model.A, model.S, model.b
-            if A is cache[0] and S is cache[1] and b is cache[2]:
+            if A is cache[0] and S is cache[1] and b is cache[2] and cache[4] == (A.data_ptr(), S.data_ptr(),
+                                                                                   b.data_ptr()):
                 if self.check_finite:
                     self._check_model_finite(cache[3])
                 return cache[3]
@@ -159,7 +160,7 @@ class SmallSteps:
             self._np_model = None
             return tuple(numpy_view(x) for x in self._model(C))
         views = tuple(numpy_view(x) for x in parts)
-        self._np_model = (*parts, views)
+        self._np_model = (*parts, views, tuple(x.data_ptr() for x in parts))
         if self.check_finite:
             self._check_model_finite(views)
         return views
@@ -185,7 +186,8 @@ class SmallSteps:
             check_action(a, torch.from_numpy(np.tanh(sn @ Cn.T + hn)), (sn.shape[0], C.shape[0]))
         buf = self._np_buffers
         state = self.state[C]
-        if buf is None or state.get("s") is not buf["tensor"] or buf["s"].shape[1] != sn.shape[0]:
+        if buf is None or state.get("s") is not buf["tensor"] or buf["s"].shape[1] != sn.shape[0] \
+                or buf["s"].shape[0] != group["tau"]:
             state = self._state(C, sn.shape[0])
             buf = {}
             for key in ("s", "a", "z", "xi", "delta_s", "Sigma", "step"):

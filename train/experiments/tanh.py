@@ -90,9 +90,7 @@ def _tanh_setup(cfg, variant, g, world, n, m):
     controller = TanhController(C0, D2=_D2(cfg, m), generator=g)
     model = tanh_model(cfg, n, m)
     if variant["rule"] == "tipi":
-        # the loop has checked the sensors it passes (check_finite=False: no second check per step)
-        opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric,
-                   check_finite=False)
+        opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric)
         rule = TiPIRule(opt, scheduler=lr_schedule(cfg, opt))
     elif variant["rule"] == "linearized":
         opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
