@@ -16,6 +16,10 @@ __all__ = ["SPECTRUM_STEPS", "PHASE_STEPS", "Ring", "effective_gain", "diagnosti
 
 SPECTRUM_STEPS = 256
 """Steps of sensor history behind ``sensors/dominant_frequency``."""
+SPECTRUM_DTYPE = torch.float32
+"""The power spectrum behind ``sensors/dominant_frequency`` is computed in float32 (float64 sensors are cast): only
+its argmax is used, a peak that float32's 1e-7 cannot move unless two bins tie to 1e-7, and it halves the cost of
+a population's spectra (64 members × 8 worlds × n sensors × 256 steps at every log step)."""
 PHASE_STEPS = 500
 """Steps of world 0's sensors kept for the phase portrait."""
 
@@ -57,6 +61,7 @@ def dominant_frequency(x: torch.Tensor) -> float | None:
     window, mean removed, summed over sensors and worlds; None for fewer than SPECTRUM_STEPS / 2 steps."""
     if x.shape[0] < SPECTRUM_STEPS // 2:
         return None
+    x = x.to(SPECTRUM_DTYPE) if x.dtype == torch.float64 else x
     x = x - x.mean(0)
     w = torch.hann_window(x.shape[0], periodic=False, dtype=x.dtype, device=x.device)
     power = torch.fft.rfft(x * w[:, None, None], dim=0).abs().pow(2).sum((1, 2))
@@ -75,6 +80,7 @@ def dominant_frequencies(buf: torch.Tensor, count: int) -> torch.Tensor | None:
     if T < SPECTRUM_STEPS // 2:
         return None
     x = buf[:T]
+    x = x.to(SPECTRUM_DTYPE) if x.dtype == torch.float64 else x
     w = torch.hann_window(T, periodic=False, dtype=x.dtype, device=x.device)
     if count > buf.shape[0]:   # the oldest sample sits at count % T: that is where the window starts
         w = torch.roll(w, count % T)
@@ -82,7 +88,7 @@ def dominant_frequencies(buf: torch.Tensor, count: int) -> torch.Tensor | None:
     F = torch.view_as_real(torch.fft.rfft(x, dim=0).contiguous())   # rfft leaves the frequencies innermost
     power = (F * F).sum((2, 3, 4))   # (F, P): a reduction over contiguous memory, several times faster
     k = power[1:].argmax(0) + 1
-    return k.to(x.dtype) / x.shape[0]
+    return k.to(buf.dtype) / x.shape[0]
 
 
 def _dominant_angle(R: torch.Tensor) -> float:
