@@ -302,7 +302,7 @@ class GymWorld(nn.Module):
         bodies = self._mujoco_envs()
         j = self.joints
         if len(bodies) == 1 and not self.velocities:                           # one body: (m, 1)
-            return ((bodies[0].data.qpos[j.qpos] - j.center) / j.half)[:, None]
+            return j.scale(bodies[0].data.qpos[j.qpos])[:, None]
         qpos = np.stack([b.data.qpos[j.qpos] for b in bodies], 1)              # (m, B)
         out = j.scale(qpos.T).T
         if self.velocities:

@@ -378,6 +378,9 @@ class OnlineGaussianPI(nn.Module):
         slot = steps % tau
         one = B == 1      # one trajectory: the batch is its own mean, its centred rows and covariances are 0
         ybar = s[0] if one else np.add.reduce(s, 0) / B
+        if not one:
+            yc = s - ybar
+            yy = (yc.T @ yc) / B
         if steps >= tau:
             u = steps - tau + 1
             alpha = 1.0 / u if self.decay == 1.0 else (1.0 - self.decay) / (1.0 - self.decay ** u)
@@ -385,19 +388,17 @@ class OnlineGaussianPI(nn.Module):
             new = (1.0 - alpha) * cov + ((1.0 - alpha) * alpha) * np.outer(delta, delta)
             if not one:   # (for B = 1 these blocks add exact zeros)
                 n = self.n
-                yc = s - ybar
                 xy = (history[slot].T @ yc) / B
                 new[:n, :n] += alpha * hcov[slot]
                 new[:n, n:] += alpha * xy
                 new[n:, :n] += alpha * xy.T
-                new[n:, n:] += alpha * ((yc.T @ yc) / B)
+                new[n:, n:] += alpha * yy
             cov[...] = new
             mean += alpha * delta
         hmean[slot] = ybar
         if not one:
-            yc = s - ybar
             history[slot] = yc
-            hcov[slot] = (yc.T @ yc) / B
+            hcov[slot] = yy
         self.__dict__["steps"] = steps + 1     # a plain int attribute: skip nn.Module.__setattr__ (µs per step)
 
     def _update_members(self, s: torch.Tensor) -> None:

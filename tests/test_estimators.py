@@ -346,30 +346,6 @@ def test_ksg_equals_its_definition_over_all_pairs(k, tau, seed):
         _ksg_by_definition(x, y, k), abs=1e-12)
 
 
-@pytest.mark.parametrize("decay,tau", [(0.9, 1), (0.7, 2), (0.0, 1)])
-def test_online_estimate_with_decay_is_the_beta_weighted_covariance(decay, tau):
-    """decay = β < 1: the running moments are the mean and covariance of all pairs z = (s_{t−τ}, s_t) seen, each
-    update's B pairs weighted by β^age (normalized weights), and value() is the Gaussian MI of that covariance,
-    ½ ln|C_xx| + ½ ln|C_yy| − ½ ln|C|. Written out directly here, not recursively."""
-    g = torch.Generator().manual_seed(int(10 * decay) + tau)
-    T, B, n = 40, 5, 2
-    s = torch.randn(T, B, n, dtype=torch.float64, generator=g).cumsum(0) * 0.3
-    est = OnlineGaussianPI(n, tau=tau, decay=decay)
-    for t in range(T):
-        est.update(s[t])
-    z = torch.cat([s[:-tau], s[tau:]], dim=-1)                  # (U, B, 2n), oldest first
-    U = z.shape[0]
-    w = torch.tensor([decay ** (U - 1 - u) for u in range(U)], dtype=torch.float64)
-    w = w / w.sum()
-    mean = (w[:, None, None] * z).sum(0).mean(0)
-    d = z - mean
-    cov = (w[:, None, None, None] * (d.unsqueeze(-1) * d.unsqueeze(-2))).sum(0).mean(0)
-    torch.testing.assert_close(est.mean, mean, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(est.cov, cov, rtol=1e-10, atol=1e-12)
-    mi = 0.5 * (torch.logdet(cov[:n, :n]) + torch.logdet(cov[n:, n:]) - torch.logdet(cov))
-    assert est.value().item() == pytest.approx(mi.item(), rel=1e-9)
-
-
 def _beta_weighted_moments(s: torch.Tensor, tau: int, decay: float):
     """The mean and (biased) covariance of the pairs z = (s_{t−τ}, s_t) of s (T, B, n), the B pairs of update u
     weighted by β^(U−1−u) (normalized), written out over all pairs at once."""
@@ -381,6 +357,24 @@ def _beta_weighted_moments(s: torch.Tensor, tau: int, decay: float):
     d = z - mean
     cov = (w[:, None, None, None] * (d.unsqueeze(-1) * d.unsqueeze(-2))).sum(0).mean(0)
     return mean, cov
+
+
+@pytest.mark.parametrize("decay,tau", [(0.9, 1), (0.7, 2), (0.0, 1)])
+def test_online_estimate_with_decay_is_the_beta_weighted_covariance(decay, tau):
+    """decay = β < 1: the running moments are the mean and covariance of all pairs z = (s_{t−τ}, s_t) seen, each
+    update's B pairs weighted by β^age (normalized weights), and value() is the Gaussian MI of that covariance,
+    ½ ln|C_xx| + ½ ln|C_yy| − ½ ln|C|. Written out directly here, not recursively."""
+    g = torch.Generator().manual_seed(int(10 * decay) + tau)
+    T, B, n = 40, 5, 2
+    s = torch.randn(T, B, n, dtype=torch.float64, generator=g).cumsum(0) * 0.3
+    est = OnlineGaussianPI(n, tau=tau, decay=decay)
+    for t in range(T):
+        est.update(s[t])
+    mean, cov = _beta_weighted_moments(s, tau, decay)
+    torch.testing.assert_close(est.mean, mean, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(est.cov, cov, rtol=1e-10, atol=1e-12)
+    mi = 0.5 * (torch.logdet(cov[:n, :n]) + torch.logdet(cov[n:, n:]) - torch.logdet(cov))
+    assert est.value().item() == pytest.approx(mi.item(), rel=1e-9)
 
 
 @pytest.mark.parametrize("decay,tau", [(0.9, 1), (0.7, 2), (1.0, 1)])
