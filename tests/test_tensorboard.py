@@ -11,6 +11,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -19,6 +20,7 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,6 +64,9 @@ class Server:
 
     def scalars(self, run: str, tag: str) -> list:
         return self.get("/data/plugin/scalars/scalars", run=run, tag=tag)
+
+    def histograms(self, run: str, tag: str) -> list:
+        return self.get("/data/plugin/histograms/histograms", run=run, tag=tag)
 
     def session_groups(self) -> list:
         body = {"experimentName": "", "allowedStatuses": ["STATUS_UNKNOWN", "STATUS_SUCCESS", "STATUS_FAILURE",
@@ -214,6 +219,12 @@ def test_tensorboard_shows_each_member_of_a_population(tmp_path):
                 metrics = {v["name"]["tag"]: v["value"] for v in session["metricValues"]}
                 want = own["variants"][variant]["controller/angle"]
                 assert metrics["controller/angle"] == pytest.approx(want, rel=1e-6)
+                # the histograms of C, made for all members at once (train.tensorboard.histogram_protos): one
+                # per histogram step, each counting the member's n x m entries of C
+                run = f"{pop_dir.name}/{m['name']}/{variant}"
+                hist = _wait_for(lambda run=run: server.histograms(run, "controller/C"))
+                assert [h[1] for h in hist] == [0, 100, 200], run
+                assert all(sum(b[2] for b in h[2]) == 4 for h in hist), run
 
 
 def test_event_records_are_tensorboards_own_framing(tmp_path):
@@ -231,3 +242,47 @@ def test_event_records_are_tensorboards_own_framing(tmp_path):
         buf = io.BytesIO()
         RecordWriter(buf).write(data)
         assert tf_record(data) == buf.getvalue(), n
+
+
+HISTOGRAM_CASES = {   # name: rows of values, each row one histogram
+    "normal 2x2 matrices": lambda rng: rng.standard_normal((16, 2, 2)),
+    "tiny values": lambda rng: rng.standard_normal((3, 7)) * 1e-13,
+    "all zero": lambda rng: np.zeros((2, 3)),
+    "the outermost edges": lambda rng: np.array([[1e20, -1e20, 0.0, 5.0]]),
+    "beyond the last edge (not counted)": lambda rng: np.array([[3e20, 1.0], [-3e20, -1.0]]),
+    "wide spread": lambda rng: rng.standard_normal((4, 20)) * 1e5,
+    "values on edges": lambda rng: np.array([[_bins()[0], _bins()[-1], _bins()[700], _bins()[701], -_bins()[-1]]]),
+    "one value, float32": lambda rng: rng.standard_normal((5, 1)).astype(np.float32),
+}
+
+
+def _bins():
+    from train.tensorboard import _BINS
+
+    return _BINS
+
+
+@pytest.mark.parametrize("case", list(HISTOGRAM_CASES))
+def test_histogram_protos_equal_torchs_make_histogram(case):
+    """train.tensorboard.histogram_protos (one bincount for all rows, protos parsed from their wire format)
+    gives, row by row, the proto torch's SummaryWriter.add_histogram(bins="tensorflow") builds."""
+    from torch.utils.tensorboard.summary import make_histogram
+
+    from train.tensorboard import histogram_protos
+
+    values = HISTOGRAM_CASES[case](np.random.default_rng(0))
+    protos = histogram_protos(values)
+    assert len(protos) == values.shape[0]
+    for row, proto in zip(values, protos, strict=True):
+        want = make_histogram(row.astype(float), bins=_bins())
+        assert proto == want
+        assert proto.SerializeToString() == want.SerializeToString()
+
+
+def test_histogram_protos_refuse_empty_rows():
+    from train.tensorboard import histogram_protos
+
+    with pytest.raises(ValueError, match=re.escape("values must have at least one element per row, got shape (3, 0)")):
+        histogram_protos(np.zeros((3, 0)))
+    with pytest.raises(ValueError, match="The histogram is empty"):   # every value beyond the edges
+        histogram_protos(np.array([[1e21]]))

@@ -41,6 +41,7 @@ from .member_rules import (
 )
 from .members import Member, groups, make_members, member_fields, parse_grid, parse_seeds
 from .rules import DEPRule, FixedRule, GradientRule, HebbianRule, LinearizedPIRule, TiPIRule
+from .tensorboard import histogram_protos
 
 __all__ = ["Member", "parse_seeds", "parse_grid", "make_members", "member_fields", "groups", "stack_modules",
            "stack_worlds", "stack_setups", "BodyStack", "PopulationLoop", "MemberStepGuard", "MemberLoggers",
@@ -291,7 +292,8 @@ class PopulationLoop(Loop):
         host = {k: v.detach().cpu().to(torch.float64).tolist() for k, v in values.items()}
         guards = {tag: (v.tolist() if isinstance(v, torch.Tensor) else [v] * self.members)
                   for tag, v in self.guards.items()}
-        C = su.controller.C.detach().cpu() if self.global_step % self.cfg.histogram_every == 0 else None
+        C = histogram_protos(su.controller.C.detach().cpu().numpy()) \
+            if self.global_step % self.cfg.histogram_every == 0 else None
         for k in range(self.members):
             row = {tag: float(v[k]) for tag, v in host.items()}
             row = {tag: v for tag, v in row.items() if not math.isnan(v)}   # e.g. a PI that does not exist
@@ -311,7 +313,7 @@ class PopulationLoop(Loop):
             logger.loggers[k].scalars(self.global_step, row)
             self.trajectories[k].append({"step": self.global_step, **row})
             if C is not None:
-                logger.loggers[k].histogram("controller/C", C[k], self.global_step)
+                logger.loggers[k].histogram("controller/C", None, self.global_step, proto=C[k])
         self.trajectory = self.trajectories[0]
         if self.on_log is not None:
             self.on_log(self.global_step, [t[-1] for t in self.trajectories])

@@ -34,7 +34,7 @@ import struct
 import time
 from pathlib import Path
 
-__all__ = ["RunLogger", "EventFile", "TAGS"]
+__all__ = ["RunLogger", "EventFile", "TAGS", "histogram_protos"]
 
 TAGS = ("info/pi_true", "info/pi_model", "info/pi_estimate", "controller/phi", "controller/spectral_radius",
         "controller/normality", "model/prediction_error", "model/response_error")
@@ -83,6 +83,65 @@ def _default_bins() -> list[float]:
 
 
 _BINS = _default_bins()
+_EDGES = None   # _BINS as a float64 array, made at the first histogram
+
+
+def _packed_doubles(field: int, x) -> bytes:
+    """Protobuf wire format of a packed repeated double field: key, byte length (varint), little-endian doubles."""
+    data = x.astype("<f8").tobytes()
+    n, length = len(data), bytearray()
+    while True:
+        low, n = n & 0x7F, n >> 7
+        length.append(low | 0x80 if n else low)
+        if not n:
+            return bytes([field << 3 | 2]) + bytes(length) + data
+
+
+def histogram_protos(values) -> list:
+    """``HistogramProto`` s of the rows of ``values`` (P, ...): row k's proto equals
+    ``torch.utils.tensorboard.summary.make_histogram(values[k].astype(float), bins=_BINS)`` field by field
+    (what ``SummaryWriter.add_histogram(bins="tensorflow")`` writes).
+
+    Two things make that slow for a population: ``np.histogram`` per row checks and converts the 1,551 edges
+    each time (0.3 ms), and building the proto from Python lists of its ≈1,000 buckets costs 0.6 ms (the
+    protobuf runtime appends the floats one by one): 64 members' histograms took 60 ms at each histogram step.
+    Here the bucket counts of all rows come from one ``searchsorted`` and one ``bincount``, and each proto is
+    parsed from its wire format written with NumPy (fields 1-5: min, max, num, sum, sum_squares as doubles;
+    6, 7: bucket_limit, bucket as packed doubles).
+
+    np.histogram's buckets are [e_i, e_{i+1}), the last one closed; values outside [e_0, e_last] are not
+    counted. The proto keeps the buckets from the one before the first non-empty bucket (an empty bucket at
+    the left edge if there is none) to the last non-empty one, and their right limits."""
+    import numpy as np
+    from tensorboard.compat.proto.summary_pb2 import HistogramProto
+
+    global _EDGES
+    if _EDGES is None:
+        _EDGES = np.asarray(_BINS, dtype=np.float64)
+    edges = _EDGES
+    values = np.asarray(values, dtype=np.float64)
+    rows = values.reshape(values.shape[0], -1) if values.ndim else values.reshape(1, 1)
+    if rows.shape[1] == 0:
+        raise ValueError(f"values must have at least one element per row, got shape {tuple(values.shape)}")
+    nb = len(edges) - 1
+    idx = np.searchsorted(edges, rows, side="right") - 1
+    idx[rows == edges[-1]] = nb - 1                       # the last bucket is closed on the right
+    inside = (idx >= 0) & (idx < nb)
+    flat = (idx + nb * np.arange(rows.shape[0])[:, None])[inside]
+    counts = np.bincount(flat, minlength=rows.shape[0] * nb).reshape(rows.shape[0], nb)
+    protos = []
+    for k in range(rows.shape[0]):
+        row, c = rows[k], counts[k]
+        nonzero = np.flatnonzero(c)
+        if nonzero.size == 0:   # make_histogram's own error for the same input
+            raise ValueError("The histogram is empty, please file a bug report.")
+        start, end = int(nonzero[0]), int(nonzero[-1]) + 1
+        bucket = c[start - 1:end] if start > 0 else np.concatenate([[0], c[:end]])
+        wire = struct.pack("<BdBdBdBdBd", 0x09, row.min(), 0x11, row.max(), 0x19, len(row), 0x21, row.sum(),
+                           0x29, row.dot(row))   # key = field << 3 | 1 (64-bit)
+        wire += _packed_doubles(6, edges[start:end + 1]) + _packed_doubles(7, bucket)
+        protos.append(HistogramProto.FromString(wire))
+    return protos
 
 
 class EventFile:
@@ -171,10 +230,15 @@ class RunLogger:
             self.events.add_summary(Summary(value=summary), global_step=int(step))
         self._fh.write(json.dumps(row) + "\n")
 
-    def histogram(self, tag: str, values, step: int) -> None:
-        from torch.utils.tensorboard.summary import histogram
+    def histogram(self, tag: str, values, step: int, proto=None) -> None:
+        """A histogram of ``values`` (any shape), as ``SummaryWriter.add_histogram(bins="tensorflow")`` writes
+        it; ``proto``: its ``HistogramProto`` already made (:func:`histogram_protos` of many runs at once)."""
+        from tensorboard.compat.proto.summary_pb2 import Summary
 
-        self.events.add_summary(histogram(tag, values, bins=_BINS), global_step=step)
+        if proto is None:
+            values = values.detach().cpu().numpy() if hasattr(values, "detach") else values
+            proto = histogram_protos([values])[0]
+        self.events.add_summary(Summary(value=[Summary.Value(tag=tag, histo=proto)]), global_step=step)
 
     def figure(self, tag: str, fig, step: int) -> None:
         """A matplotlib figure as a PNG image (what ``SummaryWriter.add_figure`` shows); the figure is closed."""
