@@ -293,7 +293,7 @@ def test_ring_keeps_the_last_rows_oldest_first():
 
 
 def test_loop_windows_match_a_plain_record(tmp_path):
-    from train.diagnostics import PHASE_STEPS, SPECTRUM_STEPS
+    from train.diagnostics import PHASE_STEPS, SPECTRUM_DTYPE, SPECTRUM_STEPS
     from train.experiments import StationaryConfig, build_stationary
     from train.loop import Loop
     from train.tensorboard import RunLogger
@@ -314,5 +314,7 @@ def test_loop_windows_match_a_plain_record(tmp_path):
     loop.run(600, logger)
     logger.close()
     assert torch.equal(loop.phase, torch.stack([x[0] for x in seen[-PHASE_STEPS:]]))
-    assert torch.equal(loop.recent, torch.stack([x[:8] for x in seen[-SPECTRUM_STEPS:]]))
+    # the spectrum's window is kept in SPECTRUM_DTYPE (float32): the sensors rounded once
+    assert loop.recent.dtype == SPECTRUM_DTYPE
+    assert torch.equal(loop.recent, torch.stack([x[:8] for x in seen[-SPECTRUM_STEPS:]]).to(SPECTRUM_DTYPE))
     assert math.isfinite(loop.dominant_frequency())

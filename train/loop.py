@@ -25,7 +25,7 @@ from pitorch.estimators import OnlineGaussianPI
 from pitorch.small import Views, fits, numpy_view
 
 from .checkpoint import checkpoint_path, load, save_atomic
-from .diagnostics import PHASE_STEPS, SPECTRUM_STEPS, Ring, diagnostics, dominant_frequency
+from .diagnostics import PHASE_STEPS, SPECTRUM_DTYPE, SPECTRUM_STEPS, Ring, diagnostics, dominant_frequency
 from .rules import Rule
 from .tensorboard import RunLogger
 
@@ -145,7 +145,10 @@ class Loop:
         self.pi_estimate = OnlineGaussianPI(n, tau=1, decay=cfg.pi_decay, dtype=dtype, device=device,
                                             members=self.members)
         self._phase = Ring(PHASE_STEPS, (*lead, n), dtype, device)
-        self._recent = Ring(SPECTRUM_STEPS, (*lead, min(setup.world.batch, 8), n), dtype, device)
+        # the spectrum's window is kept in the spectrum's own precision (SPECTRUM_DTYPE): a float64 window was
+        # converted as a whole at every log step (a population of 64 tanh chains: 786k values each time)
+        recent_dtype = SPECTRUM_DTYPE if dtype == torch.float64 else dtype
+        self._recent = Ring(SPECTRUM_STEPS, (*lead, min(setup.world.batch, 8), n), recent_dtype, device)
         self.trajectory: list[dict[str, float]] = []
         self.guards: dict[str, int] = {}
         self.err_sum = torch.zeros(lead, dtype=dtype, device=device)
