@@ -98,7 +98,7 @@ class LinearForwardModel(nn.Module):
         if b0 is None:
             b0 = torch.zeros(n, **kw)
         else:
-            b0 = torch.as_tensor(b0).to(**kw)
+            b0 = torch.as_tensor(b0, **kw)   # a list of Python floats in the model's dtype, not torch's default
             if tuple(b0.shape) != (n,):
                 raise ValueError(f"b0 must have shape ({n},), got {tuple(b0.shape)}")
             check_finite(b0, "b0")

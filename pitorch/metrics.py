@@ -200,11 +200,16 @@ class Pullback(TwoSided):
 class RightInvariant(TwoSided):
     r"""Amari's right-invariant metric on GL(n): h(X, Y)_W = Tr(W⁻ᵀ Xᵀ Y W⁻¹); grad = ∇ WᵀW (Eq. 72, 73).
 
-    H = 1, G(W) = W⁻¹W⁻ᵀ evaluated at the parameter W itself, so G⁻¹ = WᵀW and no solve is needed.
+    H = 1, G(W) = W⁻¹W⁻ᵀ evaluated at the parameter W itself, so G⁻¹ = WᵀW and no solve is needed. With
+    ``members`` (a population's stack W of shape (P, n, n)) each member k gets ∇_k W_kᵀW_k at its own W_k.
     """
 
-    def gradient(self, egrad, param):
-        if egrad.ndim != 2 or param.shape[0] != param.shape[1]:
+    def gradient(self, egrad, param, members=False):
+        if members:
+            if egrad.ndim != 3 or param.ndim != 3 or param.shape[1] != param.shape[2]:
+                raise ValueError(f"RightInvariant with members needs a stack of square matrices (P, n, n), got "
+                                 f"shape {tuple(param.shape)}")
+        elif egrad.ndim != 2 or param.shape[0] != param.shape[1]:
             raise ValueError(f"RightInvariant needs a square matrix parameter, got shape {tuple(param.shape)}")
         W = param.detach()
         return egrad @ W.mT @ W

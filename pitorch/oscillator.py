@@ -119,7 +119,8 @@ def landscape_maxima(c: float, m: float, taus: list[int], points: int):
     local maxima (Fig. 2): returns (φ grid, {τ: PI(φ)}, {τ: [(φ, PI, "global" | "local"), ...]}).
 
     A grid point is a maximum if it exceeds its left neighbour and is not below its right one; the maxima within
-    1e-9 of the largest are "global"."""
+    1e-9 of the largest are "global". Where no interior grid point is a maximum (a grid too coarse for the peaks,
+    e.g. 3 points at τ = 2) the list for that τ is empty."""
     from .info import predictive_information
 
     phis = torch.linspace(0, math.pi, points, dtype=torch.float64)
@@ -130,7 +131,7 @@ def landscape_maxima(c: float, m: float, taus: list[int], points: int):
         pi = predictive_information(R, D, tau=tau)
         x = pi.tolist()
         peaks = [i for i in range(1, len(x) - 1) if x[i] > x[i - 1] and x[i] >= x[i + 1]]
-        top = max(x[i] for i in peaks)
+        top = max((x[i] for i in peaks), default=None)   # unused when there is no peak
         maxima[tau] = [(phis[i].item(), x[i], "global" if x[i] > top - 1e-9 else "local") for i in peaks]
         curves[tau] = pi
     return phis, curves, maxima
