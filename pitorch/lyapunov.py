@@ -44,8 +44,6 @@ def max_doubling_steps(dtype: torch.dtype) -> int:
 KRONECKER_MAX_N = 8
 """Largest n accepted by the O(n⁶) Kronecker solver."""
 
-_DIVERGED = 1e100
-
 
 BATCH_LAST_MAX_N = 6
 """Up to this n a batched doubling keeps the batch as the last dimension (broadcast multiply and sum instead
@@ -85,7 +83,9 @@ def _doubling(R: torch.Tensor, D: torch.Tensor, steps: int | None = None) -> tup
         if steps is None:
             size = (A * A).sum(dim=(0, 1)).reshape(batch) if batch_last else (A * A).sum(dim=(-2, -1))
             converged = size * size < eps
-            diverged = ~torch.isfinite(size) | (size > _DIVERGED)
+            # diverged: A_j overflowed. An unstable element gets there within a few squarings of any large size;
+            # a stable one far from normal may have huge, yet finite, powers and still converge (Sigma ~ 1e120)
+            diverged = ~torch.isfinite(size)
             if bool((converged | diverged).all()):
                 break
         if j + 1 < limit:
@@ -244,12 +244,14 @@ def _raise_if_unstable(rho: torch.Tensor, ok: torch.Tensor, steps: int | None = 
     idx = tuple(int(i) for i in bad[0]) if bad.numel() else ()
     value = rho[idx].item() if rho.ndim else rho.item()
     if value != value:
-        raise ValueError(f"R must be finite, but its batch element {idx} holds NaN or inf")
+        raise ValueError("R must be finite, but " + (f"its batch element {idx} holds" if idx else "it holds")
+                         + " NaN or inf")
     close = steps is not None and value > 1 - 64 / 2.0 ** steps
     if value < 1 and not close:
         # stable, yet the series did not converge: ‖R^k‖ grows by many orders before it decays (R far from
         # normal) and Σ, or the iteration, overflows this precision
         raise ValueError(f"R has spectral radius {value:.6g} < 1, but its stationary covariance Sigma is not "
                          f"representable in {rho.dtype if S is None else S.dtype} (the powers R^k grow by many "
-                         f"orders of magnitude before they decay: R is far from normal) at batch index {idx}")
+                         f"orders of magnitude before they decay: R is far from normal)"
+                         + (f" at batch index {idx}" if idx else ""))
     raise UnstableDynamicsError(value, idx, doubling_steps=steps)
