@@ -1,0 +1,548 @@
+"""Issue 17: the behaviour of pitorch.oscillator and models.forward that the mutation pass found untested.
+
+References are written out here: the closed forms of Eq. 27-34 and the discrete Lyapunov equation solved in NumPy
+through vec(Σ) = (1 − R ⊗ R)⁻¹ vec(D); the forward model's RLS as the weighted ridge regression it equals and its
+SGD step as the update rule of the module docstring, both in NumPy; error messages in full.
+"""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import pitorch
+import pitorch.info
+from models import LinearForwardModel
+from pitorch import oscillator as osc
+
+F64, F32 = torch.float64, torch.float32
+NU = 1e-9   # models.forward.NOISE_FLOOR, the documented ν
+
+
+def _lyapunov_np(R: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Σ = R Σ Rᵀ + D from the Kronecker form (row-major vec): (1 − R ⊗ R) vec Σ = vec D."""
+    n = R.shape[0]
+    return np.linalg.solve(np.eye(n * n) - np.kron(R, R), D.reshape(-1)).reshape(n, n)
+
+
+def _rot_np(phi: float) -> np.ndarray:
+    return np.array([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
+
+
+def _unstable_message(name: str, rho: float) -> str:
+    return (f"{name} has spectral radius {rho:.10g} >= 1: the linear loop s_t+1 = R s_t + xi has no stationary "
+            f"distribution (Eq. 13, 14), so its covariance and predictive information do not exist")
+
+
+# ======================================= pitorch.oscillator =======================================
+
+# every argument of every closed form, made NaN in turn: the message names that argument
+NAMED = [
+    (osc.anisotropic_noise, (0.3, 2.0), ["m", "sigma2"]),
+    (osc.random_world_sigma_det, (0.5, 0.3, 0.7, 2.0), ["c", "m", "phi", "sigma2"]),
+    (osc.random_world_pi, (0.5, 0.3, 0.7), ["c", "m", "phi"]),
+    (osc.random_world_covariance, (0.5, 0.3, 0.7), ["c", "m", "phi"]),
+    (osc.resonance_pi, (0.3, 0.4, 0.7, 1.1), ["c", "w", "phi", "omega"]),
+]
+
+
+@pytest.mark.parametrize("fn,args,names", NAMED, ids=[f[0].__name__ for f in NAMED])
+def test_non_finite_argument_is_named_in_the_message(fn, args, names):
+    """A NaN in argument k gives exactly "<name of k> must be finite, got nan"."""
+    for k, name in enumerate(names):
+        bad = list(args)
+        bad[k] = float("nan")
+        with pytest.raises(ValueError) as info:
+            fn(*bad)
+        assert str(info.value) == f"{name} must be finite, got nan"
+
+
+def test_non_number_argument_message():
+    with pytest.raises(ValueError) as info:
+        osc.rotation("abc")
+    assert str(info.value) == "phi must be a number or a floating tensor, got 'abc'"
+
+
+def test_python_numbers_take_the_dtype_of_the_first_tensor():
+    """With c (or m) a float32 tensor and every other argument a Python number, each closed form is computed and
+    returned in float32 (the numbers are made like the first tensor), with the closed-form values."""
+    c, m, phi, s2 = 0.8, 0.6, 0.4, 2.0
+    c32, m32 = torch.tensor(c, dtype=F32), torch.tensor(m, dtype=F32)
+    cphi2 = c**2 * math.sin(phi) ** 2 / (1 - c**2) ** 2
+    D = osc.anisotropic_noise(m32, s2)
+    assert D.dtype == F32
+    np.testing.assert_allclose(D.numpy(), np.diag([s2 * (1 - m), s2 * (1 + m)]), rtol=1e-6)
+    det = osc.random_world_sigma_det(c32, m, phi, s2)
+    assert det.dtype == F32
+    assert det.item() == pytest.approx((1 - m**2 / (1 + 4 * cphi2)) * s2**2 / (1 - c**2) ** 2, rel=1e-5)
+    pi = osc.random_world_pi(c32, m, phi)
+    assert pi.dtype == F32
+    mstar2 = m**2 / (1 + 4 * cphi2)
+    assert pi.item() == pytest.approx(-math.log(1 - c**2) + 0.5 * math.log((1 - mstar2) / (1 - m**2)), rel=1e-5)
+    R = c * _rot_np(phi)
+    cov = osc.random_world_covariance(c32, m, phi)
+    assert cov.dtype == F32
+    np.testing.assert_allclose(cov.numpy(), _lyapunov_np(R, np.diag([1 - m, 1 + m])), rtol=1e-4)
+    w, omega = 0.1, 1.0
+    res = osc.resonance_pi(c32, w, phi, omega)
+    assert res.dtype == F32
+    assert res.item() == pytest.approx(-math.log(1 - (c**2 + w**2 + 2 * c * w * math.cos(phi - omega))), rel=1e-5)
+
+
+def test_anisotropic_noise_batched_and_sigma2_boundary():
+    """m of shape (3,) gives (3, 2, 2) = σ² diag(1 − m_k, 1 + m_k); σ² = 0 is refused (σ² > 0)."""
+    m = torch.tensor([-0.5, 0.0, 0.9], dtype=F64)
+    D = osc.anisotropic_noise(m, 3.0)
+    assert D.shape == (3, 2, 2)
+    for k, mk in enumerate(m.tolist()):
+        np.testing.assert_array_equal(D[k].numpy(), np.diag([3.0 * (1 - mk), 3.0 * (1 + mk)]))
+    with pytest.raises(ValueError) as info:
+        osc.anisotropic_noise(0.1, 0.0)
+    assert str(info.value) == "sigma2 must be > 0, got 0.0"
+
+
+@pytest.mark.parametrize("c", [1.0, -1.2])
+def test_unstable_random_world_message_in_full(c):
+    """|c| ≥ 1: UnstableDynamicsError naming R = c U(φ) and |c| as its spectral radius, from all three forms."""
+    msg = _unstable_message("R = c U(phi) (|c| is its spectral radius)", abs(c))
+    for fn in (lambda: osc.random_world_pi(c, 0.1, 0.3), lambda: osc.random_world_sigma_det(c, 0.1, 0.3),
+               lambda: osc.random_world_covariance(c, 0.1, 0.3)):
+        with pytest.raises(pitorch.UnstableDynamicsError) as info:
+            fn()
+        assert str(info.value) == msg
+
+
+@pytest.mark.parametrize("m", [1.0, -1.0, 1.5])
+def test_random_world_pi_refuses_m_outside_the_open_interval(m):
+    with pytest.raises(ValueError) as info:
+        osc.random_world_pi(0.5, m, 0.3)
+    assert str(info.value) == f"m must satisfy |m| < 1, got {m}"
+
+
+@pytest.mark.parametrize("sigma2", [0.5, 2.0, 3.0])
+def test_sigma_det_scales_as_sigma2_squared(sigma2):
+    """|Σ| for D = σ² diag(1 − m, 1 + m) against det of the NumPy Lyapunov solution (σ² ≠ 1: |Σ| ∝ σ⁴)."""
+    c, m, phi = 0.7, 0.4, 1.1
+    Sigma = _lyapunov_np(c * _rot_np(phi), sigma2 * np.diag([1 - m, 1 + m]))
+    assert osc.random_world_sigma_det(c, m, phi, sigma2).item() == pytest.approx(np.linalg.det(Sigma), rel=1e-12)
+
+
+def test_random_world_covariance_batched_over_phi():
+    """φ of shape (3,) gives (3, 2, 2), entry k the Lyapunov solution at φ_k (the printed Maple matrix)."""
+    c, m = 0.8, 0.5
+    phis = [0.2, 1.0, 2.5]
+    cov = osc.random_world_covariance(c, m, torch.tensor(phis, dtype=F64))
+    assert cov.shape == (3, 2, 2)
+    for k, phi in enumerate(phis):
+        np.testing.assert_allclose(cov[k].numpy(), _lyapunov_np(c * _rot_np(phi), np.diag([1 - m, 1 + m])),
+                                   rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("c,w,mu", [(0.5, 0.5, 1.0), (0.7, 0.6, 1.69)])
+def test_resonance_unstable_at_mu_one_and_above(c, w, mu):
+    """μ = (c + w)² at φ = ω: μ = 1 exactly (0.5 + 0.5) is already unstable; the message names R = c U(φ) + w U(ω)
+    and its spectral radius √μ."""
+    with pytest.raises(pitorch.UnstableDynamicsError) as info:
+        osc.resonance_pi(c, w, 0.3, 0.3)
+    assert str(info.value) == _unstable_message("R = c U(phi) + w U(omega)", math.sqrt(mu))
+
+
+# --- landscape_maxima: the documented peak rule on designed curves ------------------------------------------
+
+CURVES = {   # tau: PI over a 10-point grid, designed for the rule "x_i > x_(i-1) and x_i >= x_(i+1), 0 < i < 9"
+    1: [0.0, 3.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 4.0, 0.0],            # peaks next to both ends
+    2: [5.0, 4.0, 6.0, 6.0, 2.0, 10.0 - 1e-9, 1.0, 10.0, 1.0, 3.0],   # a plateau; a peak exactly 1e-9 below the top
+    3: [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0],            # increasing: no interior maximum
+}
+EXPECTED = {   # (grid index, kind), by the rule written out by hand
+    1: [(1, "local"), (8, "global")],
+    2: [(2, "local"), (5, "local"), (7, "global")],   # not 0 (an end), not 3 (does not exceed its left neighbour)
+    3: [],
+}
+
+
+def test_landscape_maxima_applies_the_documented_peak_rule(monkeypatch):
+    """With the PI replaced by designed curves: the interior grid points that exceed their left neighbour and are
+    not below their right one (a plateau counts once, at its left end; the ends never count), "global" only if
+    more than 1e-9 above top − 1e-9, and an empty list where there is no interior maximum."""
+    points, c, m = 10, 0.9, 0.8
+
+    def fake_pi(R, D, tau):
+        phis = torch.linspace(0, math.pi, points, dtype=F64)
+        torch.testing.assert_close(R, c * osc.rotation(phis), rtol=0, atol=0)
+        torch.testing.assert_close(D, torch.diag(torch.tensor([1 - m, 1 + m], dtype=F64)), rtol=0, atol=0)
+        return torch.tensor(CURVES[tau], dtype=F64)
+
+    monkeypatch.setattr(pitorch.info, "predictive_information", fake_pi)
+    phis, curves, maxima = osc.landscape_maxima(c, m, [1, 2, 3], points)
+    for tau, want in EXPECTED.items():
+        assert curves[tau].tolist() == CURVES[tau]
+        got = maxima[tau]
+        assert [(round(phi / (math.pi / (points - 1))), kind) for phi, _, kind in got] == want
+        for (phi, value, _), (i, _) in zip(got, want, strict=True):
+            assert phi == pytest.approx(math.pi * i / (points - 1), rel=1e-15)
+            assert value == CURVES[tau][i]
+
+
+def test_landscape_maxima_coarse_grid_has_no_peak():
+    """Fixed bug: 3 grid points at τ = 2 (c = 0.9, m = 0.8) have no interior maximum (PI(π/2) does not exceed
+    PI(0): the τ = 2 maxima lie off π/2); this used to raise "max() arg is an empty sequence"."""
+    _, curves, maxima = osc.landscape_maxima(0.9, 0.8, [1, 2], 3)
+    x = curves[2].tolist()
+    assert not x[1] > x[0]
+    assert maxima[2] == []
+    ((phi, value, kind),) = maxima[1]
+    assert phi == pytest.approx(math.pi / 2) and kind == "global"
+    assert value == pytest.approx(osc.random_world_pi(0.9, 0.8, math.pi / 2).item(), rel=1e-10)
+
+
+# ======================================= models.forward =======================================
+
+
+def _ridge_np(xs, ys, lam, delta, W0):
+    """W = (Σ_t λ^(T−1−t) X_tᵀ X_t + δ 1)⁻¹ (Σ_t λ^(T−1−t) X_tᵀ Y_t + δ W0): RLS with forgetting, written out."""
+    T, p = len(xs), W0.shape[0]
+    lhs, rhs = delta * np.eye(p), delta * W0
+    for t, (x, y) in enumerate(zip(xs, ys, strict=True)):
+        lhs = lhs + lam ** (T - 1 - t) * x.T @ x
+        rhs = rhs + lam ** (T - 1 - t) * x.T @ y
+    return np.linalg.solve(lhs, rhs)
+
+
+def _noise_np(D, xi, r):
+    """D ← (1 − r) D + r (ξᵀξ / B + ν 1), symmetrized."""
+    Dn = (1 - r) * D + r * (xi.T @ xi / xi.shape[0] + NU * np.eye(D.shape[0]))
+    return 0.5 * (Dn + Dn.T)
+
+
+def _data(g, B, n, m, dtype=F64):
+    s = torch.randn(B, n, dtype=F64, generator=g)
+    a = torch.randn(B, m, dtype=F64, generator=g)
+    M = torch.linspace(-0.5, 0.5, n * (n + m), dtype=F64).reshape(n, n + m)
+    s_next = torch.cat([s, a], 1) @ M.T + 0.3 + 0.1 * torch.randn(B, n, dtype=F64, generator=g)
+    return s.to(dtype), a.to(dtype), s_next.to(dtype)
+
+
+# --- construction -------------------------------------------------------------------------------------------
+
+CTOR = [
+    (dict(n_motors=0), "n_motors must be an integer >= 1, got 0"),
+    (dict(dtype=torch.int64), "dtype must be a floating torch.dtype, got torch.int64"),
+    (dict(dtype="float64"), "dtype must be a floating torch.dtype, got 'float64'"),
+    (dict(ridge=0.0), "ridge must be a finite number with 0.0 < ridge, got 0.0"),
+    (dict(ridge=-1.0), "ridge must be a finite number with 0.0 < ridge, got -1.0"),
+    (dict(noise_rate=1.5), "noise_rate must be a finite number with 0.0 < noise_rate <= 1.0, got 1.5"),
+    (dict(noise_init=0.0), "noise_init must be a finite number with 0.0 < noise_init, got 0.0"),
+    (dict(S0=torch.eye(3, dtype=F64)), "S0 must have shape (2, 2), got (3, 3)"),
+    (dict(b0=[0.0, float("nan")]), "b0 must be finite, found nan at index (1,)"),
+]
+
+
+@pytest.mark.parametrize("kw,msg", CTOR, ids=[next(iter(k)) + str(i) for i, (k, _) in enumerate(CTOR)])
+def test_constructor_refuses_bad_arguments_in_full(kw, msg):
+    kw = {"n_sensors": 2, "n_motors": 2, **kw}
+    with pytest.raises(ValueError) as info:
+        LinearForwardModel(kw.pop("n_sensors"), kw.pop("n_motors"), **kw)
+    assert str(info.value) == msg
+
+
+@pytest.mark.parametrize("dtype", [F64, F32])
+def test_b0_from_python_floats_has_the_models_precision(dtype):
+    """Fixed bug: b0 = [0.1, −0.2] used to go through torch's default dtype (float32) before the model's float64,
+    so b was 0.10000000149…; now b0 is exactly the nearest value of the model's dtype, as A0 and S0 are."""
+    model = LinearForwardModel(2, 2, b0=[0.1, -0.2], A0=[[0.1, 0.0], [0.0, 0.3]], dtype=dtype)
+    want = np.array([0.1, -0.2], dtype=np.float64 if dtype == F64 else np.float32)
+    np.testing.assert_array_equal(model.b.numpy(), want)
+    assert model.b.dtype == dtype
+    np.testing.assert_array_equal(model.prior.numpy()[-1], want)
+    np.testing.assert_array_equal(model.A.numpy(), np.array([[0.1, 0.0], [0.0, 0.3]], dtype=want.dtype))
+
+
+def test_noise_rate_one_is_allowed():
+    """r ∈ (0, 1]: r = 1 replaces D by the last step's ⟨ξ ξᵀ⟩ + ν 1."""
+    model = LinearForwardModel(2, 2, noise_rate=1.0)
+    s, a, s_next = _data(torch.Generator().manual_seed(0), 6, 2, 2)
+    xi = model.learn(s, a, s_next).numpy()
+    np.testing.assert_allclose(model.D.numpy(), xi.T @ xi / 6 + NU * np.eye(2), rtol=1e-13, atol=1e-16)
+
+
+def test_state_follows_the_given_device_and_dtype_not_torchs_defaults():
+    """Built and stepped (RLS and SGD) with torch's default device `meta` and the other default float: every
+    buffer on the CPU in the model's dtype (b0 given as Python floats too), and the same numbers as under the usual
+    defaults. n = 3, m = 5 makes p = 9, a size whose cached identity no other test makes first."""
+    def run(dtype, estimator, batches):
+        model = LinearForwardModel(3, 5, estimator=estimator, dtype=dtype, device="cpu", b0=[0.1, -0.2, 0.3])
+        for batch in batches:
+            model.learn(*batch)
+        return {k: v.clone() for k, v in model.state_dict().items()}
+
+    for dtype in (F32, F64):
+        g = torch.Generator().manual_seed(1)
+        batches = [_data(g, 8, 3, 5, dtype) for _ in range(4)]
+        for estimator in ("rls", "sgd"):
+            previous = torch.get_default_dtype()
+            torch.set_default_dtype(F64 if dtype == F32 else F32)
+            try:
+                with torch.device("meta"):
+                    got = run(dtype, estimator, batches)
+            finally:
+                torch.set_default_dtype(previous)
+            want = run(dtype, estimator, batches)
+            assert sorted(got) == sorted(want)
+            for k, w in want.items():
+                x = got[k]
+                assert x.device.type == "cpu" and x.dtype == w.dtype, (k, x.device, x.dtype)
+                assert x.dtype == (torch.int64 if k == "n_updates" else dtype)
+                torch.testing.assert_close(x, w, rtol=0, atol=0, msg=k)
+
+
+# --- predict, forward, closed_loop ---------------------------------------------------------------------------
+
+
+def _model_np(model):
+    return model.A.numpy(), model.S.numpy(), model.b.numpy()
+
+
+def _some_model(n=3, m=2, **kw):
+    g = torch.Generator().manual_seed(5)
+    return LinearForwardModel(n, m, A0=torch.randn(n, m, dtype=F64, generator=g),
+                              S0=0.3 * torch.randn(n, n, dtype=F64, generator=g),
+                              b0=torch.randn(n, dtype=F64, generator=g), **kw)
+
+
+def test_predict_and_call_match_the_formula_and_keep_the_batch_last_layout():
+    """ŝ = A a + S s + b against NumPy, through predict and through model(s, a); for batch-last inputs (the layout
+    of the package's worlds and controllers, models.tensors.affine) the result is stored batch-last as well."""
+    model = _some_model()
+    A, S, b = _model_np(model)
+    g = torch.Generator().manual_seed(6)
+    s = torch.randn(3, 5, dtype=F64, generator=g).mT      # (5, 3), batch-last
+    a = torch.randn(2, 5, dtype=F64, generator=g).mT
+    want = a.numpy() @ A.T + s.numpy() @ S.T + b
+    for out in (model.predict(s, a), model(s, a)):
+        assert out.shape == (5, 3) and out.mT.is_contiguous()
+        np.testing.assert_allclose(out.numpy(), want, rtol=1e-13, atol=1e-14)
+
+
+def test_predict_and_call_check_a_as_well():
+    model = _some_model()
+    s = torch.zeros(4, 3, dtype=F64)
+    for fn in (model.predict, model):
+        with pytest.raises(ValueError) as info:
+            fn(s, torch.zeros(4, 2, dtype=F32))
+        assert str(info.value) == "a must have the model's dtype torch.float64, got torch.float32"
+        with pytest.raises(ValueError) as info:
+            fn(s, torch.zeros(4, 3, dtype=F64))
+        assert str(info.value) == "a must have shape (B, 2), got (4, 3)"
+
+
+def test_check_messages_for_non_tensors_and_wrong_ndim():
+    model = _some_model()
+    a = torch.zeros(4, 2, dtype=F64)
+    with pytest.raises(ValueError) as info:
+        model.predict([[0.0] * 3] * 4, a)
+    assert str(info.value) == "s must have shape (B, 3), got list"
+    with pytest.raises(ValueError) as info:
+        model.learn(torch.zeros(4, 3, 1, dtype=F64), a, torch.zeros(4, 3, dtype=F64))
+    assert str(info.value) == "s must have shape (B, 3), got (4, 3, 1)"
+
+
+def test_predict_broadcasts_over_leading_dimensions_without_checks():
+    """With check=False the formula broadcasts like torch's matmul: K candidate actions (K, B, m) for the same
+    states (B, n), a (T, B, ·) stack of batches through one model, and one unbatched transition, against NumPy."""
+    model = _some_model(check=False)
+    A, S, b = _model_np(model)
+    g = torch.Generator().manual_seed(7)
+    s = torch.randn(4, 3, dtype=F64, generator=g)
+    a = torch.randn(6, 4, 2, dtype=F64, generator=g)
+    out = model.predict(s, a)
+    assert out.shape == (6, 4, 3)
+    for k in range(6):
+        np.testing.assert_allclose(out[k].numpy(), a[k].numpy() @ A.T + s.numpy() @ S.T + b, rtol=1e-13,
+                                   atol=1e-14)
+    ss = torch.randn(5, 4, 3, dtype=F64, generator=g)
+    out = model.predict(ss, a[:5])
+    assert out.shape == (5, 4, 3)
+    for k in range(5):
+        np.testing.assert_allclose(out[k].numpy(), a[k].numpy() @ A.T + ss[k].numpy() @ S.T + b, rtol=1e-13,
+                                   atol=1e-14)
+    out = model.predict(s[0], a[0, 0])     # one unbatched transition, (n,) and (m,)
+    assert out.shape == (3,)
+    np.testing.assert_allclose(out.numpy(), A @ a[0, 0].numpy() + S @ s[0].numpy() + b, rtol=1e-13, atol=1e-14)
+
+
+def test_closed_loop_takes_a_controller_object():
+    """R̂ = Ŝ + Â C for C a matrix and for an object with a .C attribute (a controller)."""
+    model = _some_model()
+    A, S, _ = _model_np(model)
+    C = torch.tensor([[0.3, -0.1, 0.2], [0.0, 0.5, -0.4]], dtype=F64)
+
+    class Controller:
+        pass
+
+    ctrl = Controller()
+    ctrl.C = C
+    for arg in (C, ctrl):
+        np.testing.assert_allclose(model.closed_loop(arg).numpy(), S + A @ C.numpy(), rtol=1e-14, atol=1e-15)
+
+
+# --- RLS ------------------------------------------------------------------------------------------------------
+
+
+def test_rls_defaults_are_the_documented_ridge_and_forgetting():
+    """The default model (λ = 0.999, δ = 1e-3, r = 0.01, D₀ = 0.01 · 1) after 6 steps of B = 2 against the
+    weighted ridge regression and the noise update written out."""
+    n, m, B = 2, 2, 2
+    model = LinearForwardModel(n, m)
+    g = torch.Generator().manual_seed(2)
+    W0 = np.vstack([np.eye(n, m).T, np.zeros((n, n)), np.zeros((1, n))])
+    xs, ys, D = [], [], 0.01 * np.eye(n)
+    for _ in range(6):
+        s, a, s_next = _data(g, B, n, m)
+        A, S, b = _model_np(model)
+        xi_want = s_next.numpy() - (a.numpy() @ A.T + s.numpy() @ S.T + b)
+        xi = model.learn(s, a, s_next)
+        np.testing.assert_allclose(xi.numpy(), xi_want, rtol=1e-12, atol=1e-13)
+        D = _noise_np(D, xi_want, 0.01)
+        xs.append(np.hstack([a.numpy(), s.numpy(), np.ones((B, 1))]))
+        ys.append(s_next.numpy())
+    W = _ridge_np(xs, ys, 0.999, 1e-3, W0)
+    np.testing.assert_allclose(model.A.numpy(), W[:m].T, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(model.S.numpy(), W[m:m + n].T, rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(model.b.numpy(), W[-1], rtol=1e-9, atol=1e-11)
+    np.testing.assert_allclose(model.D.numpy(), D, rtol=1e-12, atol=1e-15)
+
+
+def test_rls_without_learn_world_regresses_s_next_minus_S0_s():
+    """learn_world=False: x = [a; 1], y = s_next − S0 s (S stays S0), the weighted ridge regression written out."""
+    n, m, B, lam, delta = 2, 2, 3, 0.9, 0.5
+    S0 = np.array([[0.6, -0.3], [0.2, 0.4]])
+    model = LinearForwardModel(n, m, learn_world=False, S0=S0, forgetting=lam, ridge=delta, b0=[0.1, -0.2])
+    W0 = np.vstack([np.eye(n, m).T, [[0.1, -0.2]]])
+    g = torch.Generator().manual_seed(3)
+    xs, ys = [], []
+    for _ in range(8):
+        s, a, s_next = _data(g, B, n, m)
+        model.learn(s, a, s_next)
+        xs.append(np.hstack([a.numpy(), np.ones((B, 1))]))
+        ys.append(s_next.numpy() - s.numpy() @ S0.T)
+    W = _ridge_np(xs, ys, lam, delta, W0)
+    np.testing.assert_array_equal(model.S.numpy(), S0)
+    np.testing.assert_allclose(model.A.numpy(), W[:m].T, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(model.b.numpy(), W[-1], rtol=1e-10, atol=1e-12)
+
+
+# --- SGD ------------------------------------------------------------------------------------------------------
+
+
+def _sgd_np(A, S, b, D, s, a, y, lr, r, learn_world=True):
+    """ξ = y − (A a + S s + b); A += ε ⟨ξ aᵀ⟩, S += ε ⟨ξ sᵀ⟩, b += ε ⟨ξ⟩; then the noise update."""
+    B = s.shape[0]
+    xi = y - (a @ A.T + s @ S.T + b)
+    A = A + lr * xi.T @ a / B
+    if learn_world:
+        S = S + lr * xi.T @ s / B
+    b = b + lr * xi.mean(0)
+    return A, S, b, _noise_np(D, xi, r), xi
+
+
+@pytest.mark.parametrize("B", [3, 4, 7])
+@pytest.mark.parametrize("learn_world", [True, False])
+def test_sgd_step_is_the_documented_update(B, learn_world):
+    """SGD at batch B (3 and 4 on the NumPy small path, 7 on the torch path) against the update written out."""
+    n, m, lr, r = 3, 2, 0.2, 0.3
+    model = _some_model(n, m, estimator="sgd", lr=lr, noise_rate=r, learn_world=learn_world)
+    A, S, b = (x.copy() for x in _model_np(model))
+    D = 0.01 * np.eye(n)
+    g = torch.Generator().manual_seed(B)
+    for _ in range(5):
+        s, a, s_next = _data(g, B, n, m)
+        xi = model.learn(s, a, s_next)
+        A, S, b, D, xi_want = _sgd_np(A, S, b, D, s.numpy(), a.numpy(), s_next.numpy(), lr, r, learn_world)
+        np.testing.assert_allclose(xi.numpy(), xi_want, rtol=1e-12, atol=1e-13)
+    for got, want in zip(_model_np(model), (A, S, b), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(model.D.numpy(), D, rtol=1e-12, atol=1e-15)
+    assert int(model.n_updates) == 5
+
+
+SMALL = [  # (estimator, n, m, B, dtype, takes the NumPy path): one learner's small CPU batch of the model's dtype
+    ("sgd", 2, 2, 1, F64, True),
+    ("sgd", 3, 2, 4, F32, True),
+    ("sgd", 8, 8, 2, F64, True),
+    ("sgd", 2, 2, 5, F64, False),     # B > SMALL_ROWS = 4
+    ("sgd", 9, 2, 1, F64, False),     # n > SMALL_DIM = 8
+    ("rls", 2, 2, 1, F64, False),     # RLS always in torch
+]
+
+
+@pytest.mark.parametrize("estimator,n,m,B,dtype,small", SMALL)
+def test_learn_takes_the_numpy_path_exactly_for_small_sgd_batches(estimator, n, m, B, dtype, small, monkeypatch):
+    """The dispatch rule of LinearForwardModel._small (pitorch.small's limits), observed on the calls of the NumPy
+    step; the error returned is the formula's either way."""
+    calls = []
+    numpy_step = LinearForwardModel._learn_sgd_numpy
+
+    def spy(self, *args):
+        calls.append(args[0].shape)
+        return numpy_step(self, *args)
+
+    monkeypatch.setattr(LinearForwardModel, "_learn_sgd_numpy", spy)
+    model = LinearForwardModel(n, m, estimator=estimator, dtype=dtype)
+    s, a, s_next = _data(torch.Generator().manual_seed(0), B, n, m, dtype)
+    xi = model.learn(s, a, s_next)
+    assert len(calls) == (1 if small else 0)
+    want = s_next.double().numpy() - a.double().numpy() @ np.eye(n, m).T
+    np.testing.assert_allclose(xi.double().numpy(), want, rtol=1e-6 if dtype == F32 else 1e-14, atol=1e-6)
+
+
+# --- a population's stacked model (train.population.stack_modules stacks every buffer) ---------------------------
+
+
+def _stack(members, **kw):
+    """One model whose buffers are the members' stacked along a leading P (what stack_modules makes)."""
+    out = LinearForwardModel(members[0].n_sensors, members[0].n_motors, check=False, **kw)
+    for name in list(out._buffers):
+        setattr(out, name, torch.stack([getattr(mod, name) for mod in members]))
+    return out
+
+
+@pytest.mark.parametrize("estimator", ["rls", "sgd"])
+def test_stacked_model_updates_each_member_from_its_own_rows(estimator):
+    """P = 3 members (different A0, S0, b0) stacked; (P, B, ·) batches: predict, ξ, A, S, b and D of member k are
+    the single-learner formulas written out in NumPy on member k's rows (RLS: the weighted ridge regression; SGD:
+    the update rule)."""
+    P, n, m, B, lam, delta, lr, r = 3, 2, 2, 5, 0.9, 0.2, 0.1, 0.4
+    kw = dict(estimator=estimator, forgetting=lam, ridge=delta, lr=lr, noise_rate=r)
+    g = torch.Generator().manual_seed(11)
+    inits = [(torch.randn(n, m, dtype=F64, generator=g), 0.3 * torch.randn(n, n, dtype=F64, generator=g),
+              torch.randn(n, dtype=F64, generator=g)) for _ in range(P)]
+    members = [LinearForwardModel(n, m, A0=A0, S0=S0, b0=b0, **kw) for A0, S0, b0 in inits]
+    model = _stack(members, **kw)
+    state = [[x.numpy().copy() for x in init] + [0.01 * np.eye(n)] for init in inits]
+    W0 = [np.vstack([A0.numpy().T, S0.numpy().T, b0.numpy()[None]]) for A0, S0, b0 in inits]
+    xs, ys = [[] for _ in range(P)], [[] for _ in range(P)]
+    for _ in range(4):
+        data = [_data(g, B, n, m) for _ in range(P)]
+        s, a, s_next = (torch.stack(parts) for parts in zip(*data, strict=True))
+        pred = model.predict(s, a)
+        xi = model.learn(s, a, s_next)
+        assert pred.shape == xi.shape == (P, B, n)
+        for k in range(P):
+            sk, ak, yk = (x.numpy() for x in data[k])
+            A, S, b, D = state[k]
+            np.testing.assert_allclose(pred[k].numpy(), ak @ A.T + sk @ S.T + b, rtol=1e-12, atol=1e-13)
+            if estimator == "sgd":
+                state[k][:4] = _sgd_np(A, S, b, D, sk, ak, yk, lr, r)[:4]
+            else:
+                xs[k].append(np.hstack([ak, sk, np.ones((B, 1))]))
+                ys[k].append(yk)
+                Wk = _ridge_np(xs[k], ys[k], lam, delta, W0[k])
+                state[k] = [Wk[:m].T, Wk[m:m + n].T, Wk[-1], _noise_np(D, yk - (ak @ A.T + sk @ S.T + b), r)]
+            np.testing.assert_allclose(xi[k].numpy(), yk - (ak @ A.T + sk @ S.T + b), rtol=1e-12, atol=1e-13)
+    for k in range(P):
+        for got, want in zip((model.A[k], model.S[k], model.b[k]), state[k][:3], strict=True):
+            np.testing.assert_allclose(got.numpy(), want, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(model.D[k].numpy(), state[k][3], rtol=1e-12, atol=1e-14)
+    assert model.n_updates.tolist() == [4] * P
