@@ -214,9 +214,13 @@ def test_unstable_dynamics_error_message_and_attributes(args, kwargs, message):
 
 # ---- cached_eye ------------------------------------------------------------------------------------------------
 
-def test_cached_eye_is_an_identity_from_a_cache():
+def test_cached_eye_is_an_identity_from_a_cache(monkeypatch):
     """An identity of the asked size, dtype and device, whatever torch's defaults, and the same tensor again on
-    the next call (sizes no other test asks for, so that the first call makes it here)."""
+    the next call. The cache starts empty (a process that ran other tests, or a fork of one, may hold these
+    keys already), so that the first call makes each identity here."""
+    import pitorch.checks
+
+    monkeypatch.setattr(pitorch.checks, "_EYES", {})
     e = cached_eye(13, F64, "cpu")
     assert e.dtype == F64 and e.device.type == "cpu" and torch.equal(e, torch.eye(13, dtype=F64))
     assert cached_eye(13, F64, torch.device("cpu")) is e
@@ -663,3 +667,27 @@ def test_views_of_another_tensor_on_the_same_storage():
     (b,) = v.get(xt)
     assert b.shape == (3, 2) and np.array_equal(b, np.arange(6.0).reshape(2, 3).T)
     assert v.get() == ()
+
+
+def test_a_direct_solver_asked_for_solves_a_loop_too_slow_for_doubling():
+    """method="kronecker" is the Kronecker solve, not the doubling: at ρ = 1 − 1e-15 the series Eq. 13 does not
+    converge in float64's 51 doubling steps (the doubling raises), while the linear system still has the
+    stationary Σ = D / (1 − r²) (to the ≈ 5 % that rounding of 1 − r² allows)."""
+    r = 1 - 1e-15
+    R, D = r * torch.eye(3, dtype=F64), torch.eye(3, dtype=F64)
+    with pytest.raises(UnstableDynamicsError):
+        lyap.lyapunov(R, D, method="doubling")
+    S = lyap.lyapunov(R, D, method="kronecker")
+    np.testing.assert_allclose(S.numpy(), np.eye(3) / (1 - r * r), rtol=0.1)
+
+
+def test_spectral_radius_names_r_and_reads_the_size_of_the_matrix_not_of_a_batch():
+    """spectral_radius refuses a non-square R naming R; a (2, 1, 3, 3) batch (a batch dimension of size 1 where a
+    2-d R has its column count) is a batch of 3 x 3 matrices, compared with NumPy's eigenvalues."""
+    with pytest.raises(ValueError, match=r"^R must "):
+        spectral_radius(torch.zeros(2, 3, dtype=F64))
+    rng = np.random.default_rng(5)
+    R = rng.standard_normal((2, 1, 3, 3)) * 0.4
+    got = spectral_radius(torch.tensor(R))
+    assert tuple(got.shape) == (2, 1)
+    np.testing.assert_allclose(got.numpy(), np.abs(np.linalg.eigvals(R)).max(-1), rtol=1e-12)

@@ -540,6 +540,9 @@ def test_right_invariant_members_is_each_members_gradient():
     with pytest.raises(ValueError, match=_full("RightInvariant with members needs a stack of square matrices "
                                                "(P, n, n), got shape (2, 2)")):
         RightInvariant().gradient(torch.ones(2, 2, dtype=F64), torch.ones(2, 2, dtype=F64), members=True)
+    with pytest.raises(ValueError, match=_full("RightInvariant with members needs a stack of square matrices "
+                                               "(P, n, n), got shape (2, 2)")):   # a stack of gradients, one W
+        RightInvariant().gradient(torch.ones(3, 2, 2, dtype=F64), torch.ones(2, 2, dtype=F64), members=True)
     p = W.clone()
     metric_gradient_step([p], [e], RightInvariant(), 0.1, maximize=False, members=True)   # MetricGradient's step
     np.testing.assert_allclose(p.numpy(), (W - 0.1 * got).numpy(), rtol=1e-14, atol=1e-14)

@@ -521,3 +521,13 @@ def test_isotropic_pi_errors_name_r_the_spectral_radius_and_the_batch_index():
     with raises_exactly(ValueError, f"1 - R R^T must be positive definite for Eq. 25, but the largest singular "
                                     f"value of R is {smax:.6g} >= 1 (R is not normal; use predictive_information)"):
         pitorch.isotropic_pi(_t(R))
+
+
+def test_pi_objective_grad_solves_its_adjoint_with_the_method_asked_for():
+    """A batched R = r·1 (n = 3) with r = 1 − 1e-15, too close to 1 for the doubling: with method="kronecker"
+    the forward and the adjoint Lyapunov solves are Kronecker solves, and the gradient of PI = −(n/2) ln(1 − r²)
+    (D = 1, τ = 1) is r / (1 − r²) · 1 (to the ≈ 5 % that rounding of 1 − r² allows)."""
+    r = 1 - 1e-15
+    R, D = (r * torch.eye(3, dtype=F64))[None], torch.eye(3, dtype=F64)[None]
+    _, grad = pitorch.pi_objective_grad(R, D, method="kronecker")
+    np.testing.assert_allclose(grad[0].numpy(), np.eye(3) * r / (1 - r * r), rtol=0.1)
