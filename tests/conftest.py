@@ -1,3 +1,5 @@
+import contextlib
+
 import numpy as np
 import pytest
 import torch
@@ -18,6 +20,19 @@ def random_spd(n: int, seed: int, cond: float = 10.0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
     return Q @ np.diag(np.geomspace(1.0, 1.0 / cond, n)) @ Q.T
+
+
+@contextlib.contextmanager
+def foreign_defaults(dtype: torch.dtype):
+    """torch's default dtype set to ``dtype`` and its default device to ``meta`` inside the block (restored after):
+    a tensor made without naming its device or dtype shows, as a meta tensor or the wrong float."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        with torch.device("meta"):
+            yield
+    finally:
+        torch.set_default_dtype(previous)
 
 
 @pytest.fixture

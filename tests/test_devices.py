@@ -8,6 +8,7 @@ import importlib.util
 
 import pytest
 import torch
+from conftest import foreign_defaults
 
 from train.config import apply_overrides
 from train.experiments import EXPERIMENTS
@@ -148,13 +149,8 @@ def test_core_functions_make_no_tensor_on_the_default_device_or_dtype(name, call
     the inputs, not torch's defaults. The reference is the same call under the usual defaults (CPU, float32)."""
     want = call()
     other = torch.float64 if torch.get_default_dtype() == torch.float32 else torch.float32
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(other)
-    try:
-        with torch.device("meta"):
-            got = call()
-    finally:
-        torch.set_default_dtype(previous)
+    with foreign_defaults(other):
+        got = call()
     for w, x in zip(*(out if isinstance(out, tuple) else (out,) for out in (want, got)), strict=True):
         assert x.device == w.device and x.dtype == w.dtype, (x.device, x.dtype, w.dtype)
         torch.testing.assert_close(x, w, rtol=0, atol=0)

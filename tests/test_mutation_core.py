@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import scipy.linalg as sl
 import torch
+from conftest import foreign_defaults
 
 from pitorch import small
 from pitorch.checks import (
@@ -224,13 +225,8 @@ def test_cached_eye_is_an_identity_from_a_cache(monkeypatch):
     e = cached_eye(13, F64, "cpu")
     assert e.dtype == F64 and e.device.type == "cpu" and torch.equal(e, torch.eye(13, dtype=F64))
     assert cached_eye(13, F64, torch.device("cpu")) is e
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(F64)
-    try:
-        with torch.device("meta"):
-            f = cached_eye(11, F32, "cpu")
-    finally:
-        torch.set_default_dtype(previous)
+    with foreign_defaults(F64):
+        f = cached_eye(11, F32, "cpu")
     assert f.dtype == F32 and f.device.type == "cpu" and torch.equal(f, torch.eye(11))
     assert cached_eye(11, F32, "cpu") is f and cached_eye(13, F64, "cpu") is e
 

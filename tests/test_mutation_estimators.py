@@ -11,6 +11,7 @@ import re
 import numpy as np
 import pytest
 import torch
+from conftest import foreign_defaults
 from scipy.special import digamma
 
 from pitorch.estimators import OnlineGaussianPI, gaussian_pi, ksg_pi
@@ -405,13 +406,8 @@ def test_pullback_regularized_ignores_torchs_default_device_and_dtype():
                 Pullback(Vs, regularization=0.1).gradient(es, es, members=True))
 
     want = call()
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(F64)
-    try:
-        with torch.device("meta"):
-            got = call()
-    finally:
-        torch.set_default_dtype(previous)
+    with foreign_defaults(F64):
+        got = call()
     for w, x in zip(want, got, strict=True):
         assert x.device == w.device and x.dtype == w.dtype == F64
         assert torch.equal(x, w)

@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import foreign_defaults
 
 import pitorch
 import pitorch.info
@@ -281,13 +282,8 @@ def test_state_follows_the_given_device_and_dtype_not_torchs_defaults():
         g = torch.Generator().manual_seed(1)
         batches = [_data(g, 8, 3, 5, dtype) for _ in range(4)]
         for estimator in ("rls", "sgd"):
-            previous = torch.get_default_dtype()
-            torch.set_default_dtype(F64 if dtype == F32 else F32)
-            try:
-                with torch.device("meta"):
-                    got = run(dtype, estimator, batches)
-            finally:
-                torch.set_default_dtype(previous)
+            with foreign_defaults(F64 if dtype == F32 else F32):
+                got = run(dtype, estimator, batches)
             want = run(dtype, estimator, batches)
             assert sorted(got) == sorted(want)
             for k, w in want.items():

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 import torch
+from conftest import foreign_defaults
 
 from pitorch import rules
 from pitorch.metrics import Euclidean, Pullback, SingularMetricError
@@ -376,16 +377,11 @@ def test_dep_under_meta_default_device_and_float32_default_dtype():
     xt, yt = [t(x) for x in xs], [t(y) for y in ys]
     C, h = torch.zeros(2, 2, dtype=F64), torch.zeros(2, dtype=F64)
     M = torch.eye(2, dtype=F64)
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(F32)
-    try:
-        with torch.device("meta"):
-            opt = DEP([C, h], kappa=2.0, tau=5, time_dist=2, bias_rate=0.01)
-            for x, y in zip(xt, yt, strict=True):
-                opt.step(x, y)
-            short = dep_matrix(torch.stack(xt[:4]), M, 5, 2)
-    finally:
-        torch.set_default_dtype(previous)
+    with foreign_defaults(F32):
+        opt = DEP([C, h], kappa=2.0, tau=5, time_dist=2, bias_rate=0.01)
+        for x, y in zip(xt, yt, strict=True):
+            opt.step(x, y)
+        short = dep_matrix(torch.stack(xt[:4]), M, 5, 2)
     C_ref, h_ref = np_dep_run(xs, ys, np.eye(2), 2.0, 5, 2, 0.01, [0.0, 0.0])
     np.testing.assert_allclose(C.numpy(), C_ref, rtol=1e-10, atol=1e-13)
     np.testing.assert_allclose(h.numpy(), h_ref, rtol=1e-14)
