@@ -93,7 +93,7 @@ def body_section(*, steps: int = 15000, repeats: int = 3, per_variant: bool = Tr
         return {"ran": False, "skipped_because": why}
     import gymnasium
 
-    from models.gym import NO_TIME_LIMIT, joint_sensors
+    from models.bodies import NO_TIME_LIMIT, joint_sensors
 
     env = gymnasium.make("Swimmer-v5", max_episode_steps=NO_TIME_LIMIT)
     try:

@@ -2,7 +2,7 @@ r"""Section 2: the full linear training loop in env-steps/s, against the bare si
 
 The loop is the ``stationary`` experiment of ``python -m train`` (:func:`train.experiments.build_stationary`):
 LinearWorld (T = 0, V = 1 + 0.3 · strict upper triangle, D1 = σ² 1), LinearController with actuator noise,
-LinearForwardModel (RLS, learn_world=False), GradientRule with PullbackGradient (ascent on
+LinearForwardModel (RLS, learn_world=False), the gradient rule with PullbackGradient (ascent on
 K = I − λ tr Σ of the learned model, with the loop's guard). Four ways to run it, side by side:
 
 * ``loop``: :class:`train.loop.Loop` itself (world, controller, model, rule, plus what the Loop adds every
@@ -51,14 +51,16 @@ def make_config(n: int, batch: int, *, warmup: int = 100):
 
 
 def torch_pieces(cfg, seed: int = 0, *, check: bool = True):
-    """The Setup of :func:`train.experiments.build_stationary` (optionally with the validation off)."""
+    """The Setup of :func:`train.experiments.build_stationary` (optionally with the validation off), stacked as
+    the loop runs it: a population of one, its tensors (1, …)."""
     from train.experiments import build_stationary
+    from train.stacking import stack_setups
 
     setup = build_stationary(cfg, {}, torch.Generator().manual_seed(seed))
     if not check:
         setup.world.check = False
         setup.model.check = False
-    return setup
+    return stack_setups([setup])
 
 
 class _PiecesLoop:
@@ -78,7 +80,7 @@ class _PiecesLoop:
         su.model.learn(s, a, s_next)
         if self.t >= self.warmup:
             for k, v in su.rule.step(s, a, s_next).items():
-                self.guards[k] = self.guards.get(k, 0) + v
+                self.guards[k] = self.guards.get(k, 0) + int(v.sum())
         self.s = s_next
         self.t += 1
 
@@ -350,7 +352,7 @@ def loop_configs(ns=(2, 8), batches=(1, 64, 4096)) -> list[tuple[int, int]]:
 
 
 def rule_agreement(n: int = 3, B: int = 64, seed: int = 0) -> dict:
-    """One rule step of the NumPy loop and of the torch GradientRule from the same state: max |ΔC difference|.
+    """One rule step of the NumPy loop and of the loop's gradient rule from the same state: max |ΔC difference|.
 
     Both start from the same C, Â, b̂, D̂ (the torch model after a few learning steps), so this checks that the
     NumPy reference computes the same step as pitorch (same mathematics, not just the same speed).
@@ -365,15 +367,15 @@ def rule_agreement(n: int = 3, B: int = 64, seed: int = 0) -> dict:
         su.model.learn(s, a, s_next)
         s = s_next
     nl = NumpyLinearLoop(cfg, seed)
-    nl.C = su.controller.C.detach().numpy().copy()
-    nl.A = su.model.A.numpy().copy()
-    nl.S = su.model.S.numpy().copy()
-    nl.b = su.model.b.numpy().copy()
-    nl.D = su.model.D.numpy().copy()
+    nl.C = su.controller.C.detach()[0].numpy().copy()
+    nl.A = su.model.A[0].numpy().copy()
+    nl.S = su.model.S[0].numpy().copy()
+    nl.b = su.model.b[0].numpy().copy()
+    nl.D = su.model.D[0].numpy().copy()
     C0 = nl.C.copy()
     nl.rule()
     su.rule.step(s, a, s)
-    dC_torch = su.controller.C.detach().numpy() - C0
+    dC_torch = su.controller.C.detach()[0].numpy() - C0
     dC_numpy = nl.C - C0
     return {"n": n, "max_abs_diff": float(np.abs(dC_torch - dC_numpy).max()),
             "max_abs_step": float(np.abs(dC_torch).max()), "numpy_guards": dict(nl.guards)}
@@ -402,9 +404,13 @@ def _rule_row(n: int, B: int, learn_steps: int, repeats: int, min_time: float, s
     rule, C = su.rule, su.controller.C
     C0 = C.detach().clone()
     R0 = su.model.closed_loop(C0)
+    damping = float(rule.damping[0])
     nl = NumpyLinearLoop(cfg, seed)
-    nl.C, nl.A = C0.numpy().copy(), su.model.A.numpy().copy()
-    nl.S, nl.b, nl.D = su.model.S.numpy().copy(), su.model.b.numpy().copy(), su.model.D.numpy().copy()
+    nl.C, nl.A = C0[0].numpy().copy(), su.model.A[0].numpy().copy()
+    nl.S, nl.b, nl.D = su.model.S[0].numpy().copy(), su.model.b[0].numpy().copy(), su.model.D[0].numpy().copy()
+
+    def objective():
+        return pitorch.pi_objective(su.model.closed_loop(C), su.model.D, damping=damping, check=False).sum()
     nC0 = nl.C.copy()
 
     def torch_rule():
@@ -414,14 +420,14 @@ def _rule_row(n: int, B: int, learn_steps: int, repeats: int, min_time: float, s
 
     def objective_fwd():
         with torch.no_grad():
-            return rule.objective()
+            return objective()
 
     def objective_fwd_bwd():
         rule.optimizer.zero_grad()
-        (-rule.objective()).backward()
+        (-objective()).backward()
 
-    def objective_grad():   # what GradientRule uses for tau = 1: the hand-written adjoint, no value of K
-        return pitorch.pi_objective_grad(R0, su.model.D, rule.damping, check=False, value=False)
+    def objective_grad():   # what GradientUpdate uses past n = 4: the hand-written adjoint, no value of K
+        return pitorch.pi_objective_grad(R0[0], su.model.D[0], damping, check=False, value=False)
 
     def optimizer_step():   # the optimizer's step with the guard's hooks around it (train.guard.StepGuard)
         with torch.no_grad():

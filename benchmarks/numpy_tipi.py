@@ -84,7 +84,7 @@ def numpy_swimmer_loop(env, joints, steps: int, *, lr: float = 0.3, model_lr: fl
     """The whole loop of ``python -m train --experiment swimmer`` (TiPI variant) as a plain NumPy script: joint
     angles scaled to [-1, 1] plus coloured noise, the TiPI controller, the SGD forward model with S fixed at
     0.05 * 1, and the body stepped through gymnasium. ``env`` is a made Swimmer-v5, ``joints`` its
-    :class:`models.gym.JointSensors`. Returns the seconds per step."""
+    :class:`models.bodies.JointSensors`. Returns the seconds per step."""
     import time
 
     rng = np.random.default_rng(seed)

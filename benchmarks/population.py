@@ -1,8 +1,8 @@
-"""Populations against sequential single runs: env-steps/s of P members run as one batched program
-(:class:`train.population.PopulationLoop`) beside P single runs (:class:`train.loop.Loop`) of the same
-experiment, logging and diagnostics included, both timed by the loops' own ``loop_seconds`` in interleaved
-blocks. A run of P single runs one after another takes P times one single run's time per step (the runs are
-independent), so the ratio is P · t_single / t_population."""
+"""Populations against sequential single runs: env-steps/s of P members run as one batched program beside P
+single runs (each a population of one) of the same experiment, both by :class:`train.loop.Loop`, logging and
+diagnostics included, both timed by the loops' own ``loop_seconds`` in interleaved blocks. A run of P single runs
+one after another takes P times one single run's time per step (the runs are independent), so the ratio is
+P · t_single / t_population."""
 
 from __future__ import annotations
 
@@ -63,13 +63,15 @@ class _Population(_Timed):
     def __init__(self, exp, cfg, P: int, tmp: str):
         from pathlib import Path
 
-        from train.population import MemberLoggers, PopulationLoop, make_members, stack_setups
-        from train.tensorboard import RunLogger
+        from train.loop import Loop
+        from train.members import make_members
+        from train.stacking import stack_setups
+        from train.tensorboard import RunLogger, RunLoggers
 
         members = make_members(cfg, population=P)
         setups = [_setup(exp, m.cfg) for m in members]
-        self.loop = PopulationLoop(stack_setups(setups), tmp, cfg, [m.cfg for m in members], progress=False)
-        self.logger = MemberLoggers(RunLogger(Path(tmp) / m.name) for m in members)
+        self.loop = Loop(stack_setups(setups), tmp, cfg, [m.cfg for m in members], progress=False)
+        self.logger = RunLoggers(RunLogger(Path(tmp) / m.name) for m in members)
 
 
 def population_section(names=("sweep", "tanh-chain"), sizes=(1, 8, 64, 256), *, steps: int = 100,

@@ -148,10 +148,10 @@ def report(res: dict) -> str:
                     for r in S["rule"]["rows"]]
             ag = S.get("rule_agreement", {})
             parts.append(table("2c. one controller update (us; independent of B: one n x n problem)",
-                               ["n", "GradientRule.step", "K fwd", "K fwd+bwd", "dK/dR (loop)", "Pullback step",
+                               ["n", "rule step", "K fwd", "K fwd+bwd", "dK/dR (loop)", "Pullback step",
                                 "guard", "NumPy rule", "NumPy grad", "torch/NumPy"], rows,
                                ["K fwd, K fwd+bwd: pi_objective and autograd (the loop's path for tau > 1); "
-                                "dK/dR (loop): pi_objective_grad(value=False), GradientRule's path for tau = 1",
+                                "dK/dR (loop): pi_objective_grad(value=False), the gradient rule's path past n = 4",
                                 f"same step from the same state: max |dC_torch - dC_numpy| = "
                                 f"{_fmt(ag.get('max_abs_diff'), '.1e')} (|dC| up to "
                                 f"{_fmt(ag.get('max_abs_step'), '.1e')}, n = {ag.get('n')})"]))

@@ -3,9 +3,9 @@
 Imports point one way: ``models`` uses ``pitorch`` and never ``train``.
 """
 
+from .bodies import GymWorld, MissingExtraError
 from .controllers import DEPController, LinearController, RotationController, TanhController
 from .forward import LinearForwardModel
-from .gym import GymWorld, MissingExtraError
 from .worlds import ChainWorld, LinearWorld
 
 __all__ = [

@@ -56,8 +56,14 @@ class _Controller(nn.Module):
         """Whether ``forward(s)`` takes the NumPy path: no autograd, s (B, n) a CPU tensor of C's dtype and C
         small (:func:`pitorch.small.is_small`)."""
         C = self._parameters["C"]
-        return (isinstance(s, torch.Tensor) and s.ndim == 2 and s.dtype == C.dtype and s.shape[-1] == C.shape[-1]
-                and s.device.type == "cpu" and not torch.is_grad_enabled() and is_small(C, s.shape[0]))
+        return (isinstance(s, torch.Tensor) and s.ndim == C.ndim and s.dtype == C.dtype and s.shape[-1] == C.shape[-1]
+                and s.device.type == "cpu" and not torch.is_grad_enabled() and is_small(C, s.shape[-2]))
+
+    def _small_views(self, s):
+        """NumPy views of C, h and s for the small path; one member's (1, …) stack is viewed without its P."""
+        C, h = self._views.get(self._parameters["C"], self._parameters["h"])
+        x = numpy_view(s)
+        return (C[0], h[0], x[0]) if C.ndim == 3 else (C, h, x)
 
     def _noisy(self, a: torch.Tensor) -> torch.Tensor:
         if self.D2_cholesky is None:
@@ -175,8 +181,8 @@ class TanhController(_Controller):
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = tanh(C s + h) (+ θ) for s of shape (B, n); returns (B, m)."""
         if self._small(s):   # outside autograd, one robot on the CPU: NumPy on views (pitorch.small)
-            C, h = self._views.get(self._parameters["C"], self._parameters["h"])
-            return self._noisy(torch.from_numpy(np.tanh(numpy_view(s) @ C.T + h)))
+            C, h, x = self._small_views(s)
+            return self._noisy(torch.from_numpy(np.tanh(x @ C.T + h)).reshape(*s.shape[:-1], C.shape[0]))
         return self._noisy(torch.tanh(self.pre_activation(s)))
 
 
@@ -230,11 +236,11 @@ class DEPController(_Controller):
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = tanh(κ q/‖q‖ + h) (+ θ) for s of shape (B, n); returns (B, m)."""
         if self._small(s):   # outside autograd, one robot on the CPU: NumPy on views (pitorch.small)
-            C, h = self._views.get(self._parameters["C"], self._parameters["h"])
-            q = numpy_view(s) @ C.T
+            C, h, x = self._small_views(s)
+            q = x @ C.T
             norm = np.sqrt(np.add.reduce(q * q, -1, keepdims=True))
             z = q * (self.kappa / (norm + self.REGULARIZATION)) + h
-            return self._noisy(torch.from_numpy(np.tanh(z)))
+            return self._noisy(torch.from_numpy(np.tanh(z)).reshape(*s.shape[:-1], C.shape[0]))
         return self._noisy(torch.tanh(self.pre_activation(s)))
 
     def extra_repr(self) -> str:

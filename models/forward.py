@@ -200,7 +200,7 @@ class LinearForwardModel(nn.Module):
         """Whether :meth:`learn` takes the NumPy path (:mod:`pitorch.small`): one learner's small CPU batch of
         the model's dtype."""
         A = self.A
-        return (s.ndim == 2 and a.ndim == 2 and s_next.ndim == 2 and is_small(A, s.shape[0])
+        return (s.ndim == a.ndim == s_next.ndim == A.ndim and is_small(A, s.shape[-2])
                 and s.dtype == a.dtype == s_next.dtype == A.dtype
                 and s.device.type == a.device.type == s_next.device.type == "cpu")
 
@@ -210,6 +210,9 @@ class LinearForwardModel(nn.Module):
         bufs = self._buffers
         A, S, b, D, count = self._views.get(bufs["A"], bufs["S"], bufs["b"], bufs["D"], bufs["n_updates"])
         sn, an, yn = numpy_view(s), numpy_view(a), numpy_view(s_next)
+        stacked = A.ndim == 3   # one member of a stack: its (1, …) buffers and batches
+        if stacked:
+            A, S, b, D, sn, an, yn = A[0], S[0], b[0], D[0], sn[0], an[0], yn[0]
         B = sn.shape[0]
         xi = yn - (sn @ S.T + (an @ A.T + b))
         A += (self.lr / B) * (xi.T @ an)
@@ -224,7 +227,7 @@ class LinearForwardModel(nn.Module):
         count += 1
         for k in ("A", "S", "b", "D", "n_updates"):   # as a torch in-place update would (autograd's checks)
             increment_version(bufs[k])
-        return torch.from_numpy(xi)
+        return torch.from_numpy(xi)[None] if stacked else torch.from_numpy(xi)
 
     def _weights(self) -> torch.Tensor:
         """W = [A S b]ᵀ (S only when ``learn_world``), shape (p, n)."""
@@ -241,13 +244,16 @@ class LinearForwardModel(nn.Module):
     def _check(self, **tensors: torch.Tensor) -> None:
         s = tensors["s"]
         dims = {"s": self.n_sensors, "a": self.n_motors, "s_next": self.n_sensors}
+        lead = tuple(self.A.shape[:-2])   # the members of a stacked model: (P,)
         for name, x in tensors.items():
-            if not isinstance(x, torch.Tensor) or x.ndim != 2 or x.shape[1] != dims[name]:
+            if not isinstance(x, torch.Tensor) or x.ndim != 2 + len(lead) or tuple(x.shape[:-2]) != lead \
+                    or x.shape[-1] != dims[name]:
                 shape = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
-                raise ValueError(f"{name} must have shape (B, {dims[name]}), got {shape}")
-            if x.shape[0] != s.shape[0]:
-                raise ValueError(f"{name} must have shape ({s.shape[0]}, {dims[name]}) to match s, got "
-                                 f"{tuple(x.shape)}")
+                want = ", ".join(map(str, (*lead, "B", dims[name])))
+                raise ValueError(f"{name} must have shape ({want}), got {shape}")
+            if x.shape[-2] != s.shape[-2]:
+                want = ", ".join(map(str, (*lead, s.shape[-2], dims[name])))
+                raise ValueError(f"{name} must have shape ({want}) to match s, got {tuple(x.shape)}")
             if x.dtype != self.A.dtype:
                 raise ValueError(f"{name} must have the model's dtype {self.A.dtype}, got {x.dtype}")
         for name, x in tensors.items():

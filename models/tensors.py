@@ -88,7 +88,7 @@ def draw_normal(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device
           generator) -> torch.Tensor:
     """Standard normals of ``shape`` on the generator's device, moved to ``device``.
 
-    ``generator`` may also be a list of P generators, one per member of a population (:mod:`train.population`):
+    ``generator`` may also be a list of P generators, one per member of a population (:mod:`train.stacking`):
     then ``shape[0]`` must be P and member k's normals of shape ``shape[1:]`` come from generator k, drawn
     exactly as a single run with that generator draws them (so member k of a population sees its single
     run's noise)."""

@@ -7,7 +7,7 @@ logging: see ``models`` and ``train`` for those.
 
 from . import metrics, optim, oscillator, rules
 from .checks import UnstableDynamicsError, spectral_radius
-from .estimators import OnlineGaussianPI, gaussian_pi, ksg_pi
+from .estimators import gaussian_pi, ksg_pi
 from .info import (
     conditional_covariance,
     isotropic_pi,
@@ -18,6 +18,7 @@ from .info import (
     whitened_operator,
 )
 from .lyapunov import lyapunov
+from .online import OnlineGaussianPI
 from .oscillator import rotation
 
 __all__ = [

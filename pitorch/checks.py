@@ -8,7 +8,7 @@ that name the argument and the value, and cheap finiteness tests for the hot pat
 * numbers and hyperparameters: :func:`check_int`, :func:`check_number`, :func:`check_lr` and
   :func:`check_hyperparameter` (torch.optim's wording, "Invalid learning rate: -1.0"), used by every
   constructor of ``pitorch``, ``models`` and ``train``, once, at the boundary;
-* populations (many independent learners stacked along a leading member dimension, ``train.population``):
+* populations (many independent learners stacked along a leading member dimension, ``train.stacking``):
   :func:`check_member_values` (one hyperparameter value per member) and :func:`per_member` (such a vector
   shaped to broadcast over a stacked parameter);
 * :func:`cached_eye`: identity matrices from a cache, for code that runs every loop step.

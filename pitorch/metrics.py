@@ -15,6 +15,9 @@ Members:
 
 Vector parameters (shape (m,)) are treated as columns, so a Pullback metric also preconditions a bias h.
 All inverses are linear solves.
+
+Leading dimensions are members: a factor stacked (P, …, …) — a Pullback's response V of shape (P, n, m) —
+gives each member k of a stacked parameter (P, m, n) or (P, m) its own gradient H_k⁻¹ ∇_k G_k⁻¹.
 """
 
 from __future__ import annotations
@@ -30,26 +33,28 @@ class SingularMetricError(ValueError):
     """The metric is degenerate at this point (e.g. the response V of a Pullback metric is singular)."""
 
 
-def resolve(x, name: str, members: bool = False) -> torch.Tensor:
-    """A matrix given as a tensor or as a zero-argument callable (e.g. ``lambda: model.V``, read at every step),
-    checked (floating, 2-D, finite) and detached; ValueError naming ``name`` otherwise."""
+def resolve(x, name: str) -> torch.Tensor:
+    """A matrix (n, m), or a stack (P, n, m) of one per member, given as a tensor or as a zero-argument callable
+    (e.g. ``lambda: model.V``, read at every step), checked (floating, finite) and detached; ValueError naming
+    ``name`` otherwise."""
     value = x() if callable(x) else x
     if not isinstance(value, torch.Tensor):
         raise ValueError(f"{name} must be a tensor or a zero-argument callable returning one, got "
                          f"{type(value).__name__}")
     if not value.is_floating_point():
         raise ValueError(f"{name} must have a floating dtype, got {value.dtype}")
-    if value.ndim != 2 + members:
-        what = "a matrix" if not members else "a stack of matrices, one per member"
-        raise ValueError(f"{name} must be {what}, got shape {tuple(value.shape)}")
+    if value.ndim not in (2, 3):
+        raise ValueError(f"{name} must be a matrix, or a stack of matrices (P, ·, ·) one per member, got shape "
+                         f"{tuple(value.shape)}")
     check_finite(value, name)
     return value.detach()
 
 
-def _as_columns(grad: torch.Tensor) -> tuple[torch.Tensor, bool]:
-    if grad.ndim == 1:
+def _as_columns(grad: torch.Tensor, lead: int = 0) -> tuple[torch.Tensor, bool]:
+    """The gradient as (…, rows, columns), a vector (…, m) as one column; ``lead`` leading member dimensions."""
+    if grad.ndim == 1 + lead:
         return grad.unsqueeze(-1), True
-    if grad.ndim != 2:
+    if grad.ndim != 2 + lead:
         raise ValueError(f"matrix metrics act on matrix or vector parameters, got shape {tuple(grad.shape)}")
     return grad, False
 
@@ -57,7 +62,7 @@ def _as_columns(grad: torch.Tensor) -> tuple[torch.Tensor, bool]:
 class Metric:
     """A metric on parameter space; :meth:`gradient` maps ∇f (Euclidean) to grad_g f."""
 
-    def gradient(self, egrad: torch.Tensor, param: torch.Tensor, members: bool = False) -> torch.Tensor:
+    def gradient(self, egrad: torch.Tensor, param: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
 
     def __repr__(self) -> str:
@@ -67,7 +72,7 @@ class Metric:
 class Euclidean(Metric):
     """⟨X, Y⟩ = Tr XᵀY: the gradient is the Euclidean one (the paper's naive rule, Eq. 36, 38)."""
 
-    def gradient(self, egrad, param, members=False):
+    def gradient(self, egrad, param):
         return egrad
 
 
@@ -94,32 +99,28 @@ class TwoSided(Metric):
     def right(self, param):
         return self._factor(self.G, param, "G")
 
-    def gradient(self, egrad, param, members=False):
-        if members:
-            return self._member_gradient(egrad, param)
-        X, vector = _as_columns(egrad)
+    def gradient(self, egrad, param):
         H, G = self.left(param), self.right(param)
+        if H is None and G is None:   # the Euclidean metric, for one learner or a stack of members
+            return egrad
+        lead = max((F.ndim - 2 for F in (H, G) if F is not None), default=0)   # a stacked factor: members
+        X, vector = _as_columns(egrad, lead)
+        rows, cols = X.shape[-2:]
         if H is not None:
-            if H.shape != (X.shape[0], X.shape[0]):
-                raise ValueError(f"H must have shape {(X.shape[0], X.shape[0])} for a parameter of shape "
-                                 f"{tuple(param.shape)}, got {tuple(H.shape)}")
+            if H.shape[-2:] != (rows, rows) or (lead and H.shape[:-2] != X.shape[:-2]):
+                want = (*X.shape[:-2], rows, rows)
+                raise ValueError(f"H must have shape {want} for a parameter of shape {tuple(param.shape)}, got "
+                                 f"{tuple(H.shape)}")
             X = torch.linalg.solve(H.to(X.dtype), X)
         if G is not None:
             if vector:
                 raise ValueError("a right factor G needs a matrix parameter, got a vector")
-            if G.shape != (X.shape[1], X.shape[1]):
-                raise ValueError(f"G must have shape {(X.shape[1], X.shape[1])} for a parameter of shape "
-                                 f"{tuple(param.shape)}, got {tuple(G.shape)}")
+            if G.shape[-2:] != (cols, cols) or (lead and G.shape[:-2] != X.shape[:-2]):
+                want = (*X.shape[:-2], cols, cols)
+                raise ValueError(f"G must have shape {want} for a parameter of shape {tuple(param.shape)}, got "
+                                 f"{tuple(G.shape)}")
             X = torch.linalg.solve(G.to(X.dtype), X.mT).mT  # X G⁻¹ with G symmetric
         return X.squeeze(-1) if vector else X
-
-
-    def _member_gradient(self, egrad, param):
-        """The gradient of each member of a stacked parameter (P, m, n) or (P, m) (vectors as columns)."""
-        if self.H is not None or self.G is not None:
-            raise ValueError(f"{type(self).__name__} with explicit factors H, G has no per-member form; use "
-                             f"Pullback for a population")
-        return egrad
 
 
 class Pullback(TwoSided):
@@ -146,12 +147,19 @@ class Pullback(TwoSided):
         self.response, self.regularization, self.rcond = response, float(regularization), float(rcond)
 
     def left(self, param):
+        """H = VᵀV (+ δ 1), of each member for a stacked V (P, n, m) and parameter (P, m, …)."""
         V = resolve(self.response, "response V")
-        m = param.shape[0]
-        if V.shape[1] != m:
+        m = V.shape[-1]
+        if V.ndim == 3:
+            P = V.shape[0]
+            if param.ndim not in (2, 3) or param.shape[0] != P or param.shape[1] != m:
+                raise ValueError(f"response V of shape {tuple(V.shape)} does not fit a stacked parameter of shape "
+                                 f"{tuple(param.shape)}: V must have shape (P = {param.shape[0]}, n, m = "
+                                 f"{param.shape[1] if param.ndim > 1 else '?'})")
+        elif param.shape[0] != m:
             raise ValueError(f"response V of shape {tuple(V.shape)} does not fit a parameter of shape "
-                             f"{tuple(param.shape)}: V must have {m} columns (one per motor)")
-        if V.shape[0] < V.shape[1] and self.regularization == 0:
+                             f"{tuple(param.shape)}: V must have {param.shape[0]} columns (one per motor)")
+        if V.shape[-2] < m and self.regularization == 0:
             raise SingularMetricError(f"response V of shape {tuple(V.shape)} has fewer sensors than motors: "
                                       f"V^T V is singular; set regularization > 0")
         H = V.mT @ V
@@ -161,37 +169,19 @@ class Pullback(TwoSided):
         # factorization and one host synchronisation (the singular values are computed only for the message)
         L, info = torch.linalg.cholesky_ex(H)
         pivots = torch.diagonal(L, dim1=-2, dim2=-1)
-        if bool((info != 0) | (pivots.amin() <= self.rcond * pivots.amax())):
+        bad = (info != 0) | (pivots.amin(-1) <= self.rcond * pivots.amax(-1))
+        if bool(bad.any()):
+            if V.ndim == 3:
+                k = int(bad.nonzero()[0, 0])
+                raise SingularMetricError(f"response V of member {k} is singular (V^T V has no Cholesky factor "
+                                          f"with pivots above rcond = {self.rcond:g} times the largest); set "
+                                          f"regularization > 0")
             sv = torch.linalg.svdvals(V)
             raise SingularMetricError(f"response V is singular: smallest singular value {sv[-1].item():.3g}, "
                                       f"largest {sv[0].item():.3g} (V^T V has no Cholesky factor with pivots above "
                                       f"rcond = {self.rcond:g} times the largest); set regularization > 0 to use "
                                       f"(V^T V + delta 1)^-1")
         return H
-
-    def _member_gradient(self, egrad, param):
-        """(V_kᵀV_k)⁻¹ ∇_k for each member k of a stacked parameter (P, m, n) or (P, m), V of shape (P, n, m)."""
-        V = resolve(self.response, "response V", members=True)
-        P, m = param.shape[0], param.shape[1]
-        if V.shape[0] != P or V.shape[2] != m:
-            raise ValueError(f"response V of shape {tuple(V.shape)} does not fit a stacked parameter of shape "
-                             f"{tuple(param.shape)}: V must have shape (P = {P}, n, m = {m})")
-        H = V.mT @ V
-        if self.regularization:
-            H = H + self.regularization * torch.eye(m, dtype=H.dtype, device=H.device)
-        else:
-            L, info = torch.linalg.cholesky_ex(H)
-            pivots = torch.diagonal(L, dim1=-2, dim2=-1)
-            bad = (info != 0) | (pivots.amin(-1) <= self.rcond * pivots.amax(-1))
-            if bool(bad.any()):
-                k = int(bad.nonzero()[0, 0])
-                raise SingularMetricError(f"response V of member {k} is singular (V^T V has no Cholesky factor "
-                                          f"with pivots above rcond = {self.rcond:g} times the largest); set "
-                                          f"regularization > 0")
-        vector = egrad.ndim == 2
-        X = egrad.unsqueeze(-1) if vector else egrad
-        X = torch.linalg.solve(H.to(X.dtype), X)
-        return X.squeeze(-1) if vector else X
 
     def __repr__(self):
         return f"Pullback(regularization={self.regularization:g})"
@@ -200,16 +190,13 @@ class Pullback(TwoSided):
 class RightInvariant(TwoSided):
     r"""Amari's right-invariant metric on GL(n): h(X, Y)_W = Tr(W⁻ᵀ Xᵀ Y W⁻¹); grad = ∇ WᵀW (Eq. 72, 73).
 
-    H = 1, G(W) = W⁻¹W⁻ᵀ evaluated at the parameter W itself, so G⁻¹ = WᵀW and no solve is needed. With
-    ``members`` (a population's stack W of shape (P, n, n)) each member k gets ∇_k W_kᵀW_k at its own W_k.
+    H = 1, G(W) = W⁻¹W⁻ᵀ evaluated at the parameter W itself, so G⁻¹ = WᵀW and no solve is needed. A stack W
+    of shape (P, n, n) is P members: each member k gets ∇_k W_kᵀW_k at its own W_k.
     """
 
-    def gradient(self, egrad, param, members=False):
-        if members:
-            if egrad.ndim != 3 or param.ndim != 3 or param.shape[1] != param.shape[2]:
-                raise ValueError(f"RightInvariant with members needs a stack of square matrices (P, n, n), got "
-                                 f"shape {tuple(param.shape)}")
-        elif egrad.ndim != 2 or param.shape[0] != param.shape[1]:
-            raise ValueError(f"RightInvariant needs a square matrix parameter, got shape {tuple(param.shape)}")
+    def gradient(self, egrad, param):
+        if param.ndim not in (2, 3) or egrad.shape != param.shape or param.shape[-1] != param.shape[-2]:
+            raise ValueError(f"RightInvariant needs a square matrix parameter (n, n), or a stack (P, n, n) of P "
+                             f"members, got shape {tuple(param.shape)}")
         W = param.detach()
         return egrad @ W.mT @ W

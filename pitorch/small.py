@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["SMALL_ROWS", "SMALL_DIM", "fits", "is_small", "numpy_view", "Views"]
+__all__ = ["SMALL_ROWS", "SMALL_DIM", "fits", "is_small", "one_learner", "numpy_view", "Views"]
 
 SMALL_ROWS = 4
 """At most this many rows (robots) B: a larger batch stays with torch (and keeps its exact numbers)."""
@@ -35,10 +35,15 @@ def fits(x: torch.Tensor, rows: int, cols: int) -> bool:
 
 def is_small(x: torch.Tensor, rows: int) -> bool:
     """Whether a step on the matrix ``x`` (m, n) (a controller's C, a model's A) with ``rows`` robots goes through
-    NumPy: x on the CPU, float64 or float32, two-dimensional (not a population's stack), m, n ≤ SMALL_DIM and
-    rows ≤ SMALL_ROWS."""
-    return (rows <= SMALL_ROWS and x.ndim == 2 and x.device.type == "cpu" and x.dtype in _DTYPES
-            and x.shape[0] <= SMALL_DIM and x.shape[1] <= SMALL_DIM)
+    NumPy: x one learner (two-dimensional, or one member (1, m, n)) on the CPU, float64 or float32,
+    m, n ≤ SMALL_DIM and rows ≤ SMALL_ROWS."""
+    return (rows <= SMALL_ROWS and one_learner(x) and x.shape[-2] <= SMALL_DIM and x.shape[-1] <= SMALL_DIM)
+
+
+def one_learner(x: torch.Tensor) -> bool:
+    """Whether the stack ``x`` (…, m, n) holds one learner — two-dimensional, or one member (1, m, n) — on the CPU
+    in float64 or float32: where a NumPy implementation can run on views of its memory."""
+    return (x.ndim == 2 or (x.ndim == 3 and x.shape[0] == 1)) and x.device.type == "cpu" and x.dtype in _DTYPES
 
 
 def numpy_view(x: torch.Tensor) -> np.ndarray:

@@ -1,6 +1,7 @@
-"""``train.runner.build_setup`` builds with the experiment's builder and then moves the modules with ``.to()``:
-the optimizers made inside the builder must keep optimizing the moved parameters (``nn.Module.to`` keeps each
-Parameter object and swaps its data, and the optimizers make their state lazily, at the first step)."""
+"""``train.runner.build_setup`` builds with the experiment's builder and then moves the modules with ``.to()``;
+the loop stacks the member and builds its batched rule from the member's optimizer, whose parameters must
+still be the member controller's (``nn.Module.to`` keeps each Parameter object and swaps its data): the loop's
+optimizer then steps the stacked float32 parameters of the controller it runs."""
 
 import importlib.util
 
@@ -32,17 +33,21 @@ def test_optimizers_follow_the_parameters_moved_to_float32(name, tmp_path):
     checked = 0
     for k, (variant, options) in enumerate(exp.variants(cfg)):
         setup = build_setup(exp, cfg, options, "cpu", torch.float32)
-        opt = _optimizer(setup.rule)
-        if opt is None:
+        member_opt = _optimizer(setup.rule)
+        if member_opt is None:
             continue
-        params = {id(p) for p in setup.controller.parameters()}
+        own = {id(p) for p in setup.controller.parameters()}
+        assert all(id(p) in own for g in member_opt.param_groups for p in g["params"]), variant
+        run_dir = tmp_path / f"v{k}"
+        loop = Loop(setup, run_dir, cfg, progress=False)
+        opt = _optimizer(loop.setup.rule)
+        params = {id(p) for p in loop.setup.controller.parameters()}
         for group in opt.param_groups:
             for p in group["params"]:
                 assert p.dtype == torch.float32, (variant, p.dtype)
         before = [p.detach().clone() for g in opt.param_groups for p in g["params"]]
-        run_dir = tmp_path / f"v{k}"
         logger = RunLogger(run_dir)
-        Loop(setup, run_dir, cfg, progress=False).run(cfg.steps, logger)
+        loop.run(cfg.steps, logger)
         logger.close()
         after = [p.detach() for g in opt.param_groups for p in g["params"]]
         assert any(not torch.equal(a, b) for a, b in zip(after, before, strict=True)), \
@@ -50,8 +55,8 @@ def test_optimizers_follow_the_parameters_moved_to_float32(name, tmp_path):
         assert all(a.dtype == torch.float32 for a in after)
         held = {id(p) for g in opt.param_groups for p in g["params"]}
         assert held & params, f"{variant}: the optimizer holds none of the controller's parameters"
-        if hasattr(setup.world, "close"):
-            setup.world.close()
+        if hasattr(loop.setup.world, "close"):
+            loop.setup.world.close()
         checked += 1
     if name != "landscape":
         assert checked, "no variant of this experiment has an optimizer: the test checks nothing"

@@ -13,51 +13,33 @@ from conftest import foreign_defaults
 from train.config import apply_overrides
 from train.experiments import EXPERIMENTS
 from train.loop import Loop
-from train.tensorboard import RunLogger
+from train.members import make_members
+from train.stacking import stack_setups
+from train.tensorboard import RunLogger, RunLoggers
 
 # landscape has no modules and no configured device: its closed-form grid lives on the default device
 NAMES = sorted(name for name, exp in EXPERIMENTS.items() if exp.run is None)
 
 
+@pytest.mark.parametrize("P", [1, 2])
 @pytest.mark.parametrize("name", NAMES)
-def test_no_tensor_is_made_on_the_default_device(name, tmp_path):
+def test_no_tensor_is_made_on_the_default_device(name, P, tmp_path):
+    """A single run (P = 1) and a population of two (stacking, the batched rules, the per-member guard and
+    diagnostics, the members' noise) make every tensor on their own device."""
     if name in ("swimmer", "halfcheetah") and importlib.util.find_spec("mujoco") is None:
         pytest.skip("the optional extra mujoco is not installed")
     exp = EXPERIMENTS[name]
-    overrides = {"steps": 25, "warmup": 5, "log_every": 10, "checkpoint_every": 20}
-    cfg = apply_overrides(exp.config(), overrides | {"batch": 4})
-    for k, (variant, options) in enumerate(exp.variants(cfg)):
-        setup = exp.build(cfg, options, torch.Generator().manual_seed(0))
-        run_dir = tmp_path / f"v{k}"
-        loop = Loop(setup, run_dir, cfg, progress=False)
-        logger = RunLogger(run_dir)
-        with torch.device("meta"):
-            assert loop.run(25, logger) == "done", variant
-        logger.close()
-        if hasattr(setup.world, "close"):
-            setup.world.close()
-
-
-@pytest.mark.parametrize("name", NAMES)
-def test_population_makes_no_tensor_on_the_default_device(name, tmp_path):
-    """The same for a population of two members (stacking, the batched rules, the per-member guard and
-    diagnostics, the members' noise), run with torch's default device set to ``meta``."""
-    if name in ("swimmer", "halfcheetah") and importlib.util.find_spec("mujoco") is None:
-        pytest.skip("the optional extra mujoco is not installed")
-    from train.population import MemberLoggers, PopulationLoop, make_members, stack_setups
-
-    exp = EXPERIMENTS[name]
-    overrides = {"steps": 25, "warmup": 5, "log_every": 10, "checkpoint_every": 20, "batch": 16}
+    overrides = {"steps": 25, "warmup": 5, "log_every": 10, "checkpoint_every": 20, "batch": 4 if P == 1 else 16}
     if name in ("swimmer", "halfcheetah"):
         overrides |= {"batch": 1, "clip_steps": 0}
     cfg = apply_overrides(exp.config(), overrides)
-    members = make_members(cfg, seeds=[1, 2])
+    members = make_members(cfg, seeds=list(range(1, P + 1)))
     for k, (variant, options) in enumerate(exp.variants(cfg)):
         setups = [exp.build(m.cfg, options, torch.Generator().manual_seed(m.cfg.seed)) for m in members]
         stacked = stack_setups(setups)
         run_dir = tmp_path / f"v{k}"
-        loop = PopulationLoop(stacked, run_dir, cfg, [m.cfg for m in members], progress=False)
-        loggers = MemberLoggers(RunLogger(run_dir / m.name) for m in members)
+        loop = Loop(stacked, run_dir, cfg, [m.cfg for m in members], progress=False)
+        loggers = RunLoggers(RunLogger(run_dir / m.name) for m in members)
         with torch.device("meta"):
             assert loop.run(25, loggers) == "done", variant
         loggers.close()
@@ -72,7 +54,7 @@ def _core_calls():
     not, n = 1, 2 (closed forms) and 3 (the general paths), every Lyapunov method."""
     import pitorch
     from pitorch import metrics, oscillator, rules
-    from pitorch.estimators import OnlineGaussianPI
+    from pitorch.online import OnlineGaussianPI
 
     calls = []
     for dtype in (torch.float32, torch.float64):
@@ -108,7 +90,7 @@ def _core_calls():
             calls.append((f"anisotropic-rule-{tag}", lambda R=R, D=D, V=V: rules.anisotropic_rule_corrected(R, D, V)))
             calls.append((f"pullback-{tag}", lambda V=V: metrics.Pullback(V).gradient(V, V)))
             calls.append((f"pullback-members-{tag}", lambda V=V: metrics.Pullback(torch.stack([V, 2 * V])).gradient(
-                torch.stack([V, V]), torch.stack([V, V]), members=True)))
+                torch.stack([V, V]), torch.stack([V, V]))))
             calls.append((f"right-invariant-{tag}", lambda V=V: metrics.RightInvariant().gradient(V, V)))
             s = torch.randn(40, 4, n, generator=g, dtype=torch.float64).cumsum(0).to(dtype)
             calls.append((f"gaussian-pi-{tag}", lambda s=s: pitorch.gaussian_pi(s, tau=2)))

@@ -22,7 +22,8 @@ import pytest
 import torch
 
 import pitorch
-from pitorch.estimators import OnlineGaussianPI, gaussian_pi, ksg_pi
+from pitorch.estimators import gaussian_pi, ksg_pi
+from pitorch.online import OnlineGaussianPI
 
 
 def _rot(phi):

@@ -2,7 +2,6 @@
 the min/max finiteness test, the one-LU pi_objective_grad, the doubling's stopping rule, the loop's ring
 buffers and the batch-last state of worlds and estimators."""
 
-import math
 import tempfile
 
 import numpy as np
@@ -15,8 +14,8 @@ from models import LinearController, LinearForwardModel, LinearWorld
 from models.tensors import affine
 from models.tensors import gaussian as _gaussian
 from pitorch.checks import check_finite
-from pitorch.estimators import OnlineGaussianPI
 from pitorch.lyapunov import _doubling
+from pitorch.online import OnlineGaussianPI
 
 F64 = torch.float64
 
@@ -293,7 +292,7 @@ def test_ring_keeps_the_last_rows_oldest_first():
 
 
 def test_loop_windows_match_a_plain_record(tmp_path):
-    from train.diagnostics import PHASE_STEPS, SPECTRUM_DTYPE, SPECTRUM_STEPS
+    from train.diagnostics import PHASE_STEPS, SPECTRUM_DTYPE, SPECTRUM_STEPS, dominant_frequencies
     from train.experiments import StationaryConfig, build_stationary
     from train.loop import Loop
     from train.tensorboard import RunLogger
@@ -302,19 +301,20 @@ def test_loop_windows_match_a_plain_record(tmp_path):
     setup = build_stationary(cfg, {}, _gen(12))
     loop = Loop(setup, tmp_path, cfg, progress=False)
     seen = []
-    step = setup.world.step
+    step = loop.setup.world.step   # the member's world, stacked: (1, B, n)
 
     def recording(a, s=None):
         out = step(a, s)
         seen.append(out.detach().clone())
         return out
 
-    setup.world.step = recording
+    loop.setup.world.step = recording
     logger = RunLogger(tempfile.mkdtemp(dir=tmp_path))
     loop.run(600, logger)
     logger.close()
-    assert torch.equal(loop.phase, torch.stack([x[0] for x in seen[-PHASE_STEPS:]]))
+    assert torch.equal(loop.phase, torch.stack([x[:, 0] for x in seen[-PHASE_STEPS:]]))
     # the spectrum's window is kept in SPECTRUM_DTYPE (float32): the sensors rounded once
     assert loop.recent.dtype == SPECTRUM_DTYPE
-    assert torch.equal(loop.recent, torch.stack([x[:8] for x in seen[-SPECTRUM_STEPS:]]).to(SPECTRUM_DTYPE))
-    assert math.isfinite(loop.dominant_frequency())
+    assert torch.equal(loop.recent, torch.stack([x[:, :8] for x in seen[-SPECTRUM_STEPS:]]).to(SPECTRUM_DTYPE))
+    freq = dominant_frequencies(loop._recent.buf, loop._recent.count)
+    assert freq.shape == (1,) and 0 < float(freq) <= 0.5

@@ -1,4 +1,5 @@
-"""train.guard.StepGuard: the loop's numerical guard as optimizer step hooks."""
+"""train.guard.StepGuard: the loop's numerical guard as optimizer step hooks, for one learner (a 2-D C) and
+for members (a leading P), each member decided on its own."""
 
 import pytest
 import torch
@@ -12,13 +13,18 @@ def _sgd(C, lr=1.0, **kw):
     return torch.optim.SGD([C], lr=lr, **kw)
 
 
+def _outcome(guard) -> dict:
+    """The guard's counters of one learner as ints, the zeros left out."""
+    return {k: int(v) for k, v in guard.outcome.items() if int(v)}
+
+
 def test_accepts_a_small_step_untouched():
     C = torch.nn.Parameter(0.5 * torch.eye(2, dtype=F64))
     opt = _sgd(C)
     guard = StepGuard(opt, lambda: C, max_delta=0.1)
     C.grad = -0.01 * torch.ones(2, 2, dtype=F64)
     opt.step()
-    assert guard.outcome == {}
+    assert _outcome(guard) == {}
     torch.testing.assert_close(C.detach(), 0.5 * torch.eye(2, dtype=F64) + 0.01, rtol=0, atol=0)
 
 
@@ -29,7 +35,7 @@ def test_shrinks_by_halves_until_acceptable():
     guard = StepGuard(opt, lambda: C, max_delta=0.5)
     C.grad = -0.5 * torch.eye(2, dtype=F64)
     opt.step()
-    assert guard.outcome == {"guard/shrunk": 1}
+    assert _outcome(guard) == {"guard/shrunk": 1}
     # 0.8 + 0.25 = 1.05 (unstable), 0.8 + 0.125 = 0.925: stable and ‖ΔR‖_F = 0.177 <= 0.5
     torch.testing.assert_close(C.detach(), 0.925 * torch.eye(2, dtype=F64), rtol=0, atol=1e-15)
 
@@ -40,7 +46,7 @@ def test_rejects_when_no_halving_is_acceptable():
     guard = StepGuard(opt, lambda: C, max_delta=1e-6, retries=3)
     C.grad = -torch.eye(2, dtype=F64)
     opt.step()
-    assert guard.outcome == {"guard/rejected": 1}
+    assert _outcome(guard) == {"guard/rejected": 1}
     assert torch.equal(C.detach(), 0.8 * torch.eye(2, dtype=F64))
     guard.remove()
     C.grad = -torch.eye(2, dtype=F64)
@@ -58,11 +64,42 @@ def test_refuses_steps_not_proportional_to_the_rate(make, match):
         StepGuard(make(C), lambda: C)
 
 
+def test_members_are_decided_one_by_one():
+    """Three members (P, 2, 2): a small step accepted, a step to spectral radius 1.3 halved twice, an impossible
+    max_delta... is the same for all, so member 2's step is made inactive instead: untouched, not counted."""
+    C0 = torch.stack([0.5 * torch.eye(2, dtype=F64), 0.8 * torch.eye(2, dtype=F64), 0.3 * torch.eye(2, dtype=F64)])
+    C = torch.nn.Parameter(C0.clone())
+    opt = _sgd(C)
+    guard = StepGuard(opt, lambda: C, max_delta=0.5)
+    guard.active = torch.tensor([True, True, False])
+    C.grad = torch.stack([-0.01 * torch.ones(2, 2, dtype=F64), -0.5 * torch.eye(2, dtype=F64),
+                          torch.zeros(2, 2, dtype=F64)])
+    opt.step()
+    assert guard.outcome["guard/shrunk"].tolist() == [0, 1, 0]
+    assert guard.outcome["guard/rejected"].tolist() == [0, 0, 0]
+    torch.testing.assert_close(C[0].detach(), 0.5 * torch.eye(2, dtype=F64) + 0.01, rtol=0, atol=0)
+    torch.testing.assert_close(C[1].detach(), 0.925 * torch.eye(2, dtype=F64), rtol=0, atol=1e-15)
+    assert torch.equal(C[2].detach(), C0[2])
+
+
 def test_guarded_rules_refuse_momentum_at_construction():
-    from models import LinearController, LinearForwardModel
-    from train.rules import GradientRule
+    from models import LinearController
+    from train.rule_specs import GradientRule
 
     ctrl = LinearController(0.3 * torch.eye(2, dtype=F64))
-    model = LinearForwardModel(2, 2)
     with pytest.raises(ValueError, match="proportional to the learning rate"):
-        GradientRule(torch.optim.SGD([ctrl.C], lr=0.1, momentum=0.5), ctrl, model)
+        GradientRule(torch.optim.SGD([ctrl.C], lr=0.1, momentum=0.5))
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"max_radius": 0.0}, "max_radius must be in"), ({"max_delta": 0.0}, "max_delta must be > 0"),
+    ({"retries": -1}, "retries must be an integer"), ({"retries": True}, "retries must be an integer"),
+])
+def test_limits_are_checked_by_the_guard_and_the_rule_records(kw, match):
+    from train.rule_specs import HebbianRule
+
+    C = torch.nn.Parameter(torch.zeros(2, 2, dtype=F64))
+    with pytest.raises(ValueError, match=match):
+        StepGuard(_sgd(C), lambda: C, **kw)
+    with pytest.raises(ValueError, match=match):
+        HebbianRule(_sgd(C), **kw)

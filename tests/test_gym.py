@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import models
-from models.gym import MissingExtraError, colored_noise_step
+from models.bodies import MissingExtraError, colored_noise_step
 
 needs_mujoco = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,
                                   reason="the optional extra mujoco is not installed")

@@ -14,8 +14,9 @@ import torch
 from conftest import foreign_defaults
 from scipy.special import digamma
 
-from pitorch.estimators import OnlineGaussianPI, gaussian_pi, ksg_pi
+from pitorch.estimators import gaussian_pi, ksg_pi
 from pitorch.metrics import Euclidean, Pullback, RightInvariant, SingularMetricError, TwoSided
+from pitorch.online import OnlineGaussianPI
 
 F64, F32 = torch.float64, torch.float32
 
@@ -332,7 +333,8 @@ def test_metric_repr_is_the_class_name():
     ("V", "response V must be a tensor or a zero-argument callable returning one, got str"),
     (lambda: None, "response V must be a tensor or a zero-argument callable returning one, got NoneType"),
     (torch.eye(2, dtype=torch.int64), "response V must have a floating dtype, got torch.int64"),
-    (torch.ones(2, dtype=F64), "response V must be a matrix, got shape (2,)"),
+    (torch.ones(2, dtype=F64), "response V must be a matrix, or a stack of matrices (P, ·, ·) one per member, got "
+                               "shape (2,)"),
     (torch.tensor([[1.0, math.nan], [0.0, 1.0]], dtype=F64), "response V must be finite, found nan at index (0, 1)"),
 ])
 def test_pullback_response_messages(bad, message):
@@ -341,11 +343,11 @@ def test_pullback_response_messages(bad, message):
         Pullback(bad).gradient(torch.ones(2, 2, dtype=F64), torch.zeros(2, 2, dtype=F64))
 
 
-def test_pullback_members_response_must_be_a_stack():
-    with pytest.raises(ValueError, match=_full("response V must be a stack of matrices, one per member, got shape "
-                                               "(2, 2)")):
-        Pullback(torch.eye(2, dtype=F64)).gradient(torch.ones(3, 2, 2, dtype=F64), torch.zeros(3, 2, 2, dtype=F64),
-                                                   members=True)
+def test_pullback_one_response_does_not_fit_a_stacked_parameter():
+    """A 2-D V is one learner's: a stacked (P, m, n) parameter beside it is named, not broadcast."""
+    with pytest.raises(ValueError, match=_full("response V of shape (2, 2) does not fit a parameter of shape "
+                                               "(3, 2, 2): V must have 3 columns (one per motor)")):
+        Pullback(torch.eye(2, dtype=F64)).gradient(torch.ones(3, 2, 2, dtype=F64), torch.zeros(3, 2, 2, dtype=F64))
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -403,7 +405,7 @@ def test_pullback_regularized_ignores_torchs_default_device_and_dtype():
 
     def call():
         return (Pullback(V, regularization=0.1).gradient(e, e),
-                Pullback(Vs, regularization=0.1).gradient(es, es, members=True))
+                Pullback(Vs, regularization=0.1).gradient(es, es))
 
     want = call()
     with foreign_defaults(F64):
@@ -415,15 +417,15 @@ def test_pullback_regularized_ignores_torchs_default_device_and_dtype():
 
 @pytest.mark.parametrize("shape", [(2, 3, 2), (2, 3), (2, 1), (2, 3, 1)])
 def test_pullback_members_is_each_members_solve(shape):
-    """members=True: member k's gradient is (V_kᵀV_k)⁻¹ ∇_k (NumPy solve) with its own V_k (4 sensors, m = shape[1]
-    motors), for matrix parameters (P, m, n) and vector parameters (P, m) (columns), shapes kept; also with
+    """Members (a leading P): member k's gradient is (V_kᵀV_k)⁻¹ ∇_k (NumPy solve) with its own V_k (4 sensors,
+    m = shape[1] motors), for matrix parameters (P, m, n) and vector parameters (P, m) (columns), shapes kept; also with
     δ > 0 ((V_kᵀV_k + δ1)⁻¹), and for a float32 V with a float64 gradient (the result in the gradient's dtype)."""
     P, m = shape[0], shape[1]
     Vs = _rand(P, 4, m, seed=5) + torch.eye(4, m, dtype=F64)
     e = _rand(*shape, seed=6)
     for delta in (0.0, 0.3):
         for V in (Vs, Vs.to(F32)):
-            got = Pullback(V, regularization=delta).gradient(e, e, members=True)
+            got = Pullback(V, regularization=delta).gradient(e, e)
             assert got.shape == e.shape and got.dtype == F64
             for k in range(P):
                 Vk = V[k].double().numpy()
@@ -441,7 +443,7 @@ def test_pullback_members_shape_message():
         with pytest.raises(ValueError, match=_full(
                 f"response V of shape {tuple(V.shape)} does not fit a stacked parameter of shape (2, 3, 4): V must "
                 f"have shape (P = 2, n, m = 3)")):
-            Pullback(V).gradient(e, e, members=True)
+            Pullback(V).gradient(e, e)
 
 
 def test_pullback_members_singular_member_is_named():
@@ -456,9 +458,9 @@ def test_pullback_members_singular_member_is_named():
              (torch.diag(torch.tensor([1.0, 0.5], dtype=F64)), 0.5)]
     for bad, rcond in cases:
         with pytest.raises(SingularMetricError, match=_full(message.format(rcond))):
-            Pullback(torch.stack([good, bad]), rcond=rcond).gradient(e, e, members=True)
+            Pullback(torch.stack([good, bad]), rcond=rcond).gradient(e, e)
     scaled = torch.stack([torch.eye(2, dtype=F64), 100 * torch.eye(2, dtype=F64)])
-    got = Pullback(scaled, rcond=0.05).gradient(e, e, members=True)
+    got = Pullback(scaled, rcond=0.05).gradient(e, e)
     np.testing.assert_allclose(got.numpy(), torch.stack([e[0], e[1] / 1e4]).numpy(), rtol=1e-14, atol=0)
 
 
@@ -493,8 +495,9 @@ def test_two_sided_float32_factors_with_a_float64_gradient():
      "H must have a floating dtype, got torch.int64"),
     (TwoSided(G=lambda p: torch.full((3, 3), math.inf, dtype=F64)), torch.ones(2, 3, dtype=F64),
      "G must be finite, found inf at index (0, 0)"),
-    (TwoSided(G=torch.ones(3, dtype=F64)), torch.ones(2, 3, dtype=F64), "G must be a matrix, got shape (3,)"),
-    (TwoSided(), torch.ones(2, 2, 2, dtype=F64),
+    (TwoSided(G=torch.ones(3, dtype=F64)), torch.ones(2, 3, dtype=F64),
+     "G must be a matrix, or a stack of matrices (P, ·, ·) one per member, got shape (3,)"),
+    (TwoSided(torch.eye(2, dtype=F64)), torch.ones(2, 2, 2, dtype=F64),
      "matrix metrics act on matrix or vector parameters, got shape (2, 2, 2)"),
 ])
 def test_two_sided_messages(metric, egrad, message):
@@ -512,33 +515,45 @@ def test_two_sided_matrix_with_one_column_keeps_its_shape():
 
 
 def test_two_sided_members():
-    """members=True: without factors the gradient is ∇ itself; explicit factors have no per-member form."""
+    """Members (a leading P): without factors the gradient is ∇ itself; stacked factors H (P, m, m), G (P, n, n)
+    give member k H_k⁻¹ ∇_k G_k⁻¹ (NumPy solves); a 2-D factor beside a stacked gradient is refused."""
     e = _rand(3, 2, 2, seed=15)
-    assert TwoSided().gradient(e, e, members=True) is e
-    for metric in (TwoSided(torch.eye(2, dtype=F64)), TwoSided(G=torch.eye(2, dtype=F64))):
-        with pytest.raises(ValueError, match=_full("TwoSided with explicit factors H, G has no per-member form; use "
-                                                   "Pullback for a population")):
-            metric.gradient(e, e, members=True)
+    assert TwoSided().gradient(e, e) is e
+    A = _rand(3, 2, 2, seed=18)
+    H = A @ A.mT + torch.eye(2, dtype=F64)
+    G = A.mT @ A + 2 * torch.eye(2, dtype=F64)
+    got = TwoSided(H, G).gradient(e, e)
+    for k in range(3):
+        want = np.linalg.solve(H[k].numpy(), e[k].numpy()) @ np.linalg.inv(G[k].numpy())
+        np.testing.assert_allclose(got[k].numpy(), want, rtol=1e-12)
+    vec = _rand(3, 2, seed=19)
+    got = TwoSided(H).gradient(vec, vec)
+    for k in range(3):
+        np.testing.assert_allclose(got[k].numpy(), np.linalg.solve(H[k].numpy(), vec[k].numpy()), rtol=1e-12)
+    with pytest.raises(ValueError, match=_full("matrix metrics act on matrix or vector parameters, got shape "
+                                               "(3, 2, 2)")):
+        TwoSided(torch.eye(2, dtype=F64)).gradient(e, e)
+    with pytest.raises(ValueError, match=_full("H must have shape (3, 2, 2) for a parameter of shape (3, 2, 2), got "
+                                               "(2, 2, 2)")):
+        TwoSided(H[:2]).gradient(e, e)
 
 
 def test_right_invariant_members_is_each_members_gradient():
-    """RightInvariant accepts members=True (as MetricGradient(members=True) passes it): member k gets ∇_k W_kᵀW_k
-    at its own W_k; a stack of non-square matrices is refused."""
+    """A stack W (P, n, n) is P members: member k gets ∇_k W_kᵀW_k at its own W_k; a stack of non-square
+    matrices, or a stack of gradients beside one W, is refused."""
     from pitorch.optim.metric_gradient import metric_gradient_step
     W = _rand(3, 2, 2, seed=16) + 2 * torch.eye(2, dtype=F64)
     e = _rand(3, 2, 2, seed=17)
-    got = RightInvariant().gradient(e, W, members=True)
+    got = RightInvariant().gradient(e, W)
     for k in range(3):
         np.testing.assert_allclose(got[k].numpy(), e[k].numpy() @ W[k].numpy().T @ W[k].numpy(), rtol=1e-13)
-    with pytest.raises(ValueError, match=_full("RightInvariant with members needs a stack of square matrices "
-                                               "(P, n, n), got shape (3, 2, 3)")):
-        RightInvariant().gradient(torch.ones(3, 2, 3, dtype=F64), torch.ones(3, 2, 3, dtype=F64), members=True)
-    with pytest.raises(ValueError, match=_full("RightInvariant with members needs a stack of square matrices "
-                                               "(P, n, n), got shape (2, 2)")):
-        RightInvariant().gradient(torch.ones(2, 2, dtype=F64), torch.ones(2, 2, dtype=F64), members=True)
-    with pytest.raises(ValueError, match=_full("RightInvariant with members needs a stack of square matrices "
-                                               "(P, n, n), got shape (2, 2)")):   # a stack of gradients, one W
-        RightInvariant().gradient(torch.ones(3, 2, 2, dtype=F64), torch.ones(2, 2, dtype=F64), members=True)
+    msg = "RightInvariant needs a square matrix parameter (n, n), or a stack (P, n, n) of P members, got shape "
+    with pytest.raises(ValueError, match=_full(msg + "(3, 2, 3)")):
+        RightInvariant().gradient(torch.ones(3, 2, 3, dtype=F64), torch.ones(3, 2, 3, dtype=F64))
+    with pytest.raises(ValueError, match=_full(msg + "(2, 2, 2, 2)")):
+        RightInvariant().gradient(torch.ones(2, 2, 2, 2, dtype=F64), torch.ones(2, 2, 2, 2, dtype=F64))
+    with pytest.raises(ValueError, match=_full(msg + "(2, 2)")):   # a stack of gradients, one W
+        RightInvariant().gradient(torch.ones(3, 2, 2, dtype=F64), torch.ones(2, 2, dtype=F64))
     p = W.clone()
-    metric_gradient_step([p], [e], RightInvariant(), 0.1, maximize=False, members=True)   # MetricGradient's step
+    metric_gradient_step([p], [e], RightInvariant(), 0.1, maximize=False)   # MetricGradient's step
     np.testing.assert_allclose(p.numpy(), (W - 0.1 * got).numpy(), rtol=1e-14, atol=1e-14)

@@ -437,7 +437,7 @@ def _replacing_run(use_small: bool, monkeypatch, steps=36):
     h = torch.nn.Parameter(0.1 * torch.randn(2, dtype=F64, generator=g))
     model = _ModelObject(n=3, m=2)
     model.A = model.A + 0.2 * torch.randn(3, 2, dtype=F64, generator=g)
-    opt = TiPI([C, h], model=model, tau=3, lr=0.5, damping=1e-2)
+    opt = TiPI([C, h], model=model, tau=3, lr=0.5, damping=1e-2, impl="numpy" if use_small else "torch")
     for t in range(steps):
         s = 0.5 * torch.randn(1, 3, dtype=F64, generator=g)
         a = torch.tanh(s @ C.detach().T + h.detach()) if t % 2 else None

@@ -407,20 +407,20 @@ def test_dep_matrix_and_normalize_of_a_population():
 
 
 def test_dep_members_match_each_members_formula():
-    """members=True: C (P, m, n), h (P, m) with P = 3 ≠ m = 2; each member's C and h follow the NumPy reference
+    """Members (a leading P): C (P, m, n), h (P, m) with P = 3 ≠ m = 2; each member's C and h follow the NumPy reference
     on its own window and motor values."""
     P, B, m, n = 3, 2, 2, 3
     xs = list(np.cumsum(0.3 * np.random.default_rng(11).standard_normal((14, P, B, n)), 0))
     ys = list(np.random.default_rng(12).uniform(-1, 1, (14, P, B, m)))
     C, h = torch.zeros(P, m, n, dtype=F64), torch.zeros(P, m, dtype=F64)
-    opt = DEP([C, h], kappa=2.0, tau=6, time_dist=2, bias_rate=0.01, members=True)
-    assert opt.members is True
+    opt = DEP([C, h], kappa=2.0, tau=6, time_dist=2, bias_rate=0.01)
+    assert opt.impl == "torch"
     _dep_run(opt, xs, ys)
     for p in range(P):
         C_ref, h_ref = np_dep_run([x[p] for x in xs], [y[p] for y in ys], np.eye(m, n), 2.0, 6, 2, 0.01, [0, 0])
         np.testing.assert_allclose(C[p].numpy(), C_ref, rtol=1e-10, atol=1e-13)
         np.testing.assert_allclose(h[p].numpy(), h_ref, rtol=1e-13)
-    assert DEP([torch.zeros(2, 2)]).members is False
+    assert DEP([torch.zeros(2, 2)]).impl == "numpy" and DEP([torch.zeros(1, 2, 2)]).impl == "numpy"
 
 
 def _C(*shape):
@@ -428,7 +428,9 @@ def _C(*shape):
 
 
 @pytest.mark.parametrize("params, kwargs, message", [
-    ([_C(2, 2)], {"members": "yes"}, "Invalid members flag: 'yes'"),
+    ([_C(2, 2)], {"impl": "yes"}, "Invalid impl: 'yes' (expected one of 'auto', 'torch', 'numpy')"),
+    ([_C(2, 2, 2)], {"impl": "numpy"}, "Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on "
+                                       "the CPU in float32 or float64; got C of shape (2, 2, 2), torch.float64 on cpu"),
     ([_C(2, 2)], {"tau": 3.5}, "Invalid tau: 3.5 (must be an integer >= 3: the sum has tau - 2 terms)"),
     ([_C(2, 2)], {"time_dist": 1.5}, "Invalid time_dist: 1.5 (must be an integer >= 1)"),
     ([_C(2, 2)], {"regularization": -1.0}, "Invalid regularization: -1.0 (expected a number >= 0.0)"),
@@ -436,8 +438,10 @@ def _C(*shape):
     ([{"params": [_C(2, 2)]}, {"params": [_C(2)]}], {}, "DEP takes one parameter group [C, h] (or [C]) of a DEP "
                                                         "controller"),
     ([_C(2, 2), _C(2), _C(2)], {}, "DEP takes one parameter group [C, h] (or [C]) of a DEP controller"),
-    ([_C(3)], {}, "the first parameter must be the controller matrix C (m, n), got shape (3,)"),
-    ([_C(2, 2)], {"members": True}, "the first parameter must be the controller matrix C (P, m, n), got shape (2, 2)"),
+    ([_C(3)], {}, "the first parameter must be the controller matrix C (m, n), or (P, m, n) for P members, got "
+                  "shape (3,)"),
+    ([_C(2, 2, 2, 2)], {}, "the first parameter must be the controller matrix C (m, n), or (P, m, n) for P members, "
+                           "got shape (2, 2, 2, 2)"),
     ([_C(2, 2), _C(3)], {}, "the second parameter must be the bias h of shape (2,), got (3,)"),
     ([_C(2, 2)], {"inverse_model": [[1.0, 0.0], [0.0, 1.0]]}, "inverse_model must be a tensor of shape (2, 2), got "
                                                               "<class 'list'>"),
@@ -536,16 +540,15 @@ _P2 = [torch.nn.Parameter(torch.zeros(2, 2, dtype=F64))]
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"response": _I2, "members": "yes"}, "Invalid members flag: 'yes'"),
     ({"response": _I2, "check_finite": "no"}, "Invalid check_finite flag: 'no'"),
     ({}, "Invalid response: HebbianPI needs response=V (a tensor or a callable)"),
     ({"response": _I2, "damping": "0.1"}, "Invalid damping: 0.1"),
     ({"response": _I2, "damping": True}, "Invalid damping: True"),
     ({"response": _I2, "damping": float("inf")}, "Invalid damping: inf"),
     ({"response": _I2, "backprojection": 1}, "Invalid backprojection flag: 1"),
-    ({"response": _I2, "members": True, "lr": torch.tensor([0.1, -0.1], dtype=F64)},
+    ({"response": _I2, "lr": torch.tensor([0.1, -0.1], dtype=F64)},
      "Invalid learning rate: every member's value must be finite and >= 0.0, got [0.1, -0.1]"),
-    ({"response": _I2, "members": True, "damping": torch.tensor([-0.5], dtype=F64)},
+    ({"response": _I2, "damping": torch.tensor([-0.5], dtype=F64)},
      "Invalid damping: every member's value must be finite and >= 0.0, got [-0.5]"),
 ])
 def test_hebbian_constructor_errors(kwargs, message):
@@ -571,7 +574,7 @@ def test_hebbian_step_errors(kwargs, s, message):
 
 
 class TestHebbianMembers:
-    """members=True: C (P, m, n), V (P, n, m), T (P, n, n), s (P, B, n), with P = 3, m = 2, n = 3 (tall V:
+    """Members (a leading P): C (P, m, n), V (P, n, m), T (P, n, n), s (P, B, n), with P = 3, m = 2, n = 3 (tall V:
     least squares), B = 6 (halves of 3): each member's step is the NumPy reference on its own values."""
 
     P, m, n, B = 3, 2, 3, 6
@@ -585,7 +588,7 @@ class TestHebbianMembers:
         C = torch.nn.Parameter(t(self.C0))
         opt = HebbianPI([C], lr=lr, response=t(self.V.astype(np.float32) if v_dtype == F32 else self.V, v_dtype),
                         world=t(self.T) if world else None, damping=damping, backprojection=backprojection,
-                        maximize=maximize, members=True)
+                        maximize=maximize)
         s = self.s.astype(np.float32) if s_dtype == F32 else self.s
         opt.step(t(s, s_dtype))
         return C.detach().numpy() - self.C0
@@ -623,7 +626,7 @@ class TestHebbianMembers:
         f = np.float32
         C = torch.nn.Parameter(t(self.C0.astype(f), F32))
         HebbianPI([C], lr=0.1, response=t(self.V.astype(f), F32), world=t(self.T), damping=0.2,
-                  members=True).step(t(self.s.astype(f), F32))
+                  ).step(t(self.s.astype(f), F32))
         assert C.dtype == F32
         for p in range(self.P):
             c0, v, s = (a.astype(f).astype(float) for a in (self.C0[p], self.V[p], self.s[p]))
@@ -633,7 +636,7 @@ class TestHebbianMembers:
     def test_two_samples_suffice_for_damping(self):
         s = self.rng.standard_normal((self.P, 2, self.n))
         C = torch.nn.Parameter(t(self.C0))
-        HebbianPI([C], lr=0.1, response=t(self.V), damping=t([0.2, 0.3, 0.4]), members=True).step(t(s))
+        HebbianPI([C], lr=0.1, response=t(self.V), damping=t([0.2, 0.3, 0.4])).step(t(s))
         for p in range(self.P):
             np.testing.assert_allclose(C[p].detach().numpy() - self.C0[p],
                                        0.1 * np_hebbian(self.C0[p], self.V[p], s[p], [0.2, 0.3, 0.4][p]), rtol=1e-10)
@@ -641,17 +644,17 @@ class TestHebbianMembers:
     def err(self, message, s=None, response=None, world=None, damping=0.0):
         C = torch.nn.Parameter(t(self.C0))
         opt = HebbianPI([C], lr=0.1, response=t(self.V) if response is None else response, world=world,
-                        damping=damping, members=True)
+                        damping=damping)
         with pytest.raises(ValueError, match=full(message)):
             opt.step(t(self.s) if s is None else s)
 
     def test_errors_name_the_argument(self):
         self.err("response V must be a tensor or a zero-argument callable returning one, got str", response="V")
-        self.err("response V must be a stack of matrices, one per member, got shape (3, 2)", response=t(self.V[0]))
+        self.err("response V must have shape (3, 3, 2) for C of shape (3, 2, 3), got (3, 2)", response=t(self.V[0]))
         self.err("response V must have shape (3, 3, 2) for C of shape (3, 2, 3), got (2, 3, 2)",
                  response=t(self.V[:2]))
         self.err("world T must be a tensor or a zero-argument callable returning one, got str", world="T")
-        self.err("world T must be a stack of matrices, one per member, got shape (3, 3)", world=t(self.T[0]))
+        self.err("world T must have shape (3, 3, 3), got (3, 3)", world=t(self.T[0]))
         self.err("world T must have shape (3, 3, 3), got (2, 3, 3)", world=t(self.T[:2]))
         self.err("s must be a tensor of shape (3, B, 3), got list", s=[[0.0]])
         self.err("s must be a tensor of shape (3, B, 3), got (3, 3)", s=torch.zeros(3, 3, dtype=F64))
@@ -718,7 +721,8 @@ def test_pullback_gradient_passes_rcond_on():
 
 
 class TestPullbackMembers:
-    """members=True: a stack of P = 3 parameters (2, 3) with V (P, 3, 2): each member steps by ∓lr_k (V_kᵀV_k)⁻¹ ∇_k
+    """Members (a leading P): a stack of P = 3 parameters (2, 3) with V (P, 3, 2): each member steps by
+    ∓lr_k (V_kᵀV_k)⁻¹ ∇_k
     (NumPy), with one rate per member or one for all, descending or ascending."""
 
     rng = np.random.default_rng(40)
@@ -729,9 +733,9 @@ class TestPullbackMembers:
         p = torch.nn.Parameter(torch.zeros(3, 2, 3, dtype=F64))
         p.grad = t(self.G)
         if cls is PullbackGradient:
-            PullbackGradient([p], lr=lr, response=t(self.V), maximize=maximize, members=True).step()
+            PullbackGradient([p], lr=lr, response=t(self.V), maximize=maximize).step()
         else:
-            MetricGradient([p], lr=lr, metric=Pullback(t(self.V)), maximize=maximize, members=True).step()
+            MetricGradient([p], lr=lr, metric=Pullback(t(self.V)), maximize=maximize).step()
         return p.detach().numpy()
 
     @pytest.mark.parametrize("cls", [PullbackGradient, MetricGradient])
@@ -747,9 +751,8 @@ class TestPullbackMembers:
 
 
 @pytest.mark.parametrize("cls, kwargs, message", [
-    (MetricGradient, {"members": 1}, "Invalid members flag: 1"),
     (MetricGradient, {"maximize": "yes"}, "Invalid maximize flag: 'yes'"),
-    (MetricGradient, {"members": True, "lr": torch.tensor([0.1, -0.2], dtype=F64)},
+    (MetricGradient, {"lr": torch.tensor([0.1, -0.2], dtype=F64)},
      "Invalid learning rate: every member's value must be finite and >= 0.0, got [0.1, -0.2]"),
     (PullbackGradient, {}, "Invalid response: PullbackGradient needs response=V (a tensor or a callable)"),
 ])

@@ -118,6 +118,7 @@ class _Model:
 def path(request, monkeypatch):
     """Run the optimizer on its NumPy path for one small learner, or on the torch path (size limit 0)."""
     monkeypatch.setattr(small_paths, "SMALL_ROWS", 4 if request.param == "small" else 0)
+    monkeypatch.setitem(TiPI.__init__.__kwdefaults__, "impl", "numpy" if request.param == "small" else "torch")
     return request.param
 
 
@@ -163,6 +164,7 @@ def test_tipi_update_and_the_torch_path_make_no_tensor_on_the_default_device(mon
     """Σ + λ 1, C_native, Σ₀, the step counter and a missing b follow C (CPU), not torch's default device
     (``meta`` here): the same numbers as under the usual default."""
     monkeypatch.setattr(small_paths, "SMALL_ROWS", 0)
+    monkeypatch.setitem(TiPI.__init__.__kwdefaults__, "impl", "torch")
     C, h, (A, S, _), sensors = _problem(B=2, T=4)
     s = torch.stack(sensors[:3])
     z = s @ C.T + h
@@ -205,32 +207,40 @@ STACKED = tuple(torch.stack([x, x]) for x in MODEL)
 
 
 @pytest.mark.parametrize(("params", "kwargs", "message"), [
-    (_params(), dict(members=1), "Invalid members flag: 1"),
+    (_params(), dict(impl="fused"), "Invalid impl: 'fused' (expected one of 'auto', 'torch', 'numpy')"),
+    (_params(torch.eye(2, dtype=F64).expand(2, 2, 2).clone()), dict(impl="numpy", model=STACKED),
+     "Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in float32 or float64; "
+     "got C of shape (2, 2, 2), torch.float64 on cpu"),
+    (_params(), dict(lr=torch.tensor([0.1, 0.2], dtype=F64)),
+     "Invalid learning rate: one rate per member needs C of shape (P, m, n) with P = 2, got C of shape (2, 2)"),
     (_params(), dict(check_finite=1), "Invalid check_finite flag: 1"),
     (_params(), dict(bias_factor=-1.0), "Invalid bias_factor: -1.0 (expected a number >= 0.0)"),
     (_params(), dict(model=None), "Invalid model: TiPI needs model= (the forward model's A, S, b)"),
     (_params()[:1], {}, "Invalid params: TiPI needs params=[C, h] (one group, C of shape (m, n) then h of shape "
                         "(m,)), got parameter shapes [[(2, 2)]]"),
     (_params(torch.zeros(0, 2, dtype=F64)), {}, "Invalid params: the first parameter must be the controller matrix "
-                                                "C of shape (m, n), got shape (0, 2) and dtype torch.float64"),
+                                                "C of shape (m, n), or (P, m, n) for P members, got shape (0, 2) "
+                                                "and dtype torch.float64"),
     (_params(torch.zeros(2, 0, dtype=F64)), {}, "Invalid params: the first parameter must be the controller matrix "
-                                                "C of shape (m, n), got shape (2, 0) and dtype torch.float64"),
+                                                "C of shape (m, n), or (P, m, n) for P members, got shape (2, 0) "
+                                                "and dtype torch.float64"),
     (_params(torch.eye(2, dtype=torch.int64)), {}, "Invalid params: the first parameter must be the controller "
-                                                   "matrix C of shape (m, n), got shape (2, 2) and dtype torch.int64"),
+                                                   "matrix C of shape (m, n), or (P, m, n) for P members, got shape "
+                                                   "(2, 2) and dtype torch.int64"),
     (_params(h=torch.zeros(2, dtype=F32)), {}, "Invalid params: the second parameter must be the bias h of shape "
                                                "(2,) with C's dtype torch.float64, got shape (2,) and dtype "
                                                "torch.float32"),
-    (_params(), dict(members=True, model=STACKED), "Invalid params: the first parameter must be the controller "
-                                                   "matrix C of shape (P, m, n), got shape (2, 2) and dtype "
-                                                   "torch.float64"),
-    (_params(torch.zeros(2, 2, 0, dtype=F64)), dict(members=True, model=STACKED),
-     "Invalid params: the first parameter must be the controller matrix C of shape (P, m, n), got shape (2, 2, 0) "
-     "and dtype torch.float64"),
+    (_params(torch.zeros(2, 2, 2, 2, dtype=F64)), dict(model=STACKED),
+     "Invalid params: the first parameter must be the controller matrix C of shape (m, n), or (P, m, n) for P "
+     "members, got shape (2, 2, 2, 2) and dtype torch.float64"),
+    (_params(torch.zeros(2, 2, 0, dtype=F64)), dict(model=STACKED),
+     "Invalid params: the first parameter must be the controller matrix C of shape (m, n), or (P, m, n) for P "
+     "members, got shape (2, 2, 0) and dtype torch.float64"),
     (_params(torch.eye(2, dtype=F64).expand(2, 2, 2).clone(), torch.zeros(2, 3, dtype=F64)),
-     dict(members=True, model=STACKED),
+     dict(model=STACKED),
      "Invalid params: the second parameter must be the bias h of shape (P, 2,) with C's dtype torch.float64, got "
      "shape (2, 3) and dtype torch.float64"),
-    (_params(torch.eye(2, dtype=F64).expand(2, 2, 2).clone()), dict(members=True, model=STACKED,
+    (_params(torch.eye(2, dtype=F64).expand(2, 2, 2).clone()), dict(model=STACKED,
                                                                     lr=torch.tensor([0.1, -1.0], dtype=F64)),
      "Invalid learning rate: every member's value must be finite and >= 0.0, got [0.1, -1.0]"),
 ], ids=lambda x: re.sub(r"\W+", "-", str(x))[:40].strip("-") if isinstance(x, str) else None)
@@ -305,6 +315,7 @@ def test_missing_b_is_made_in_the_controllers_dtype(monkeypatch):
     """A model (A, S) for a float32 controller under a float64 default dtype: b = 0 is float32 like C, so ξ and
     the other buffers stay float32 (torch path, where a float64 b would promote them)."""
     monkeypatch.setattr(small_paths, "SMALL_ROWS", 0)
+    monkeypatch.setitem(TiPI.__init__.__kwdefaults__, "impl", "torch")
     C, h, (A, S, b), sensors = _problem(B=2, T=4)
     previous = torch.get_default_dtype()
     torch.set_default_dtype(F64 if previous == F32 else F32)
@@ -348,9 +359,9 @@ def test_members_equal_the_rule_member_by_member(lr):
     hs = torch.stack([p[1] for p in probs])
     model = tuple(torch.stack([p[2][i] for p in probs]) for i in range(3))
     Cp, hp = torch.nn.Parameter(Cs.clone()), torch.nn.Parameter(hs.clone())
-    opt = TiPI([Cp, hp], model=model, tau=tau, damping=0.01, members=True,
+    opt = TiPI([Cp, hp], model=model, tau=tau, damping=0.01,
                lr=torch.tensor(lrs, dtype=F64) if lr == "per-member" else 2.0)
-    assert opt.members is True
+    assert opt.impl == "torch"
     for t in range(T):
         opt.step(torch.stack([p[3][t] for p in probs]))
         if t == 0:                                           # the buffers as made, before the first update
@@ -449,16 +460,18 @@ def test_action_is_checked_on_the_torch_path_and_compared_in_the_controllers_dty
     _took(opt, path)
 
 
-def test_torch_path_uses_every_hyperparameter():
-    """The torch path (B = 5) with ε_Σ, native, and the clips of ΔC, Δh, the damping and δs_t away from their
+@pytest.mark.parametrize("impl", ["torch", "numpy"])
+def test_every_hyperparameter_is_used_by_each_implementation(impl):
+    """Each implementation (B = 5) with ε_Σ, native, and the clips of ΔC, Δh, the damping and δs_t away from their
     defaults, each clip active: the rule written out with the same values."""
     hyper = dict(lr=40.0, tau=3, sense=0.7, damping=3.0, native=0.8, metric=False, cov_rate=0.3, bias_factor=0.6,
-                 clip_C=0.004, clip_h=0.003, clip_damp=0.002, clip_delta=0.05)
+                 clip_C=0.004, clip_h=0.003, clip_damp=0.002, clip_delta=0.05, impl=impl)
     C, h, model, sensors = _problem(m=2, n=3, B=5, T=6, seed=4)
     Cp, hp, opt = _opt(C, h, model, **hyper)
     for s in sensors:
         opt.step(s)
-    _took(opt, "torch")
+    _took(opt, "small" if impl == "numpy" else "torch")
+    del hyper["impl"]
     rC, rh, rSigma, rxi = ref_run(C, h, model, sensors, **hyper)
     np.testing.assert_allclose(Cp.detach().numpy(), rC, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(hp.detach().numpy(), rh, rtol=1e-12, atol=1e-14)

@@ -1,5 +1,5 @@
 """Populations (``--population``, ``--seeds``, ``--grid``): member k of a batched population gives the numbers of
-the single run with its seed and config; the optimizers' stacked (members=True) steps equal their single steps;
+the single run with its seed and config; the optimizers' stacked (leading P) steps equal their single steps;
 per-member guard decisions; aggregation of the claims; resume after SIGKILL; the CLI's errors."""
 
 import json
@@ -16,8 +16,9 @@ import pitorch
 from pitorch.optim import HebbianPI, MetricGradient, PullbackGradient, TiPI
 from train.config import ConfigError, apply_overrides
 from train.experiments import EXPERIMENTS
-from train.population import groups, make_members, parse_grid, parse_seeds, stack_modules
+from train.members import groups, make_members, parse_grid, parse_seeds
 from train.runner import run_experiment, run_population
+from train.stacking import stack_modules
 
 ROOT = Path(__file__).resolve().parents[1]
 TOL = 1e-6
@@ -140,7 +141,7 @@ def test_pullback_members_equal_single_steps():
         singles.append(C.detach())
     S = _stack(C0)
     S.grad = torch.stack(grads)
-    PullbackGradient([S], lr=torch.tensor(lrs, dtype=torch.float64), response=torch.stack(Vs), members=True).step()
+    PullbackGradient([S], lr=torch.tensor(lrs, dtype=torch.float64), response=torch.stack(Vs)).step()
     for k in range(P):
         torch.testing.assert_close(S[k].detach(), singles[k], rtol=0, atol=1e-14)
 
@@ -148,7 +149,7 @@ def test_pullback_members_equal_single_steps():
 def test_metric_gradient_members_is_sgd_per_member():
     C = torch.nn.Parameter(torch.zeros(2, 2, 2, dtype=torch.float64))
     C.grad = torch.ones(2, 2, 2, dtype=torch.float64)
-    MetricGradient([C], lr=torch.tensor([0.1, 0.3], dtype=torch.float64), members=True).step()
+    MetricGradient([C], lr=torch.tensor([0.1, 0.3], dtype=torch.float64)).step()
     assert torch.equal(C.detach()[0], torch.full((2, 2), -0.1, dtype=torch.float64))
     assert torch.equal(C.detach()[1], torch.full((2, 2), -0.3, dtype=torch.float64))
 
@@ -168,7 +169,7 @@ def test_hebbian_members_equal_single_steps():
         singles.append(C.detach())
     S = _stack(C0)
     HebbianPI([S], lr=torch.tensor(lrs, dtype=torch.float64), response=torch.stack(V),
-              damping=torch.tensor(damp, dtype=torch.float64), members=True).step(torch.stack(s))
+              damping=torch.tensor(damp, dtype=torch.float64)).step(torch.stack(s))
     for k in range(P):
         torch.testing.assert_close(S[k].detach(), singles[k], rtol=0, atol=1e-14)
 
@@ -193,7 +194,7 @@ def test_tipi_members_equal_single_steps():
         singles.append((C.detach(), h.detach(), opt.state[C]["Sigma"]))
     C, h = _stack(C0), torch.nn.Parameter(torch.zeros(P, n, dtype=torch.float64))
     stacked = tuple(torch.stack([m[i] for m in models]) for i in range(3))
-    opt = TiPI([C, h], lr=torch.tensor(lrs, dtype=torch.float64), model=stacked, tau=3, members=True)
+    opt = TiPI([C, h], lr=torch.tensor(lrs, dtype=torch.float64), model=stacked, tau=3)
     for t in range(T):
         opt.step(torch.stack([stream[k][t] for k in range(P)]))
     for k in range(P):
@@ -287,9 +288,18 @@ def test_population_sigkill_resume_is_bit_identical(tmp_path):
 
 
 def test_member_spectra_equal_the_single_spectrum_before_and_after_the_ring_wraps():
-    """dominant_frequencies reads the ring in place (window shifted instead of the samples): it must give
-    dominant_frequency of each member's time-ordered window, before and after the buffer wraps."""
-    from train.diagnostics import SPECTRUM_STEPS, Ring, dominant_frequencies, dominant_frequency
+    """dominant_frequencies reads the ring in place (window shifted instead of the samples): it must give the
+    spectral peak of each member's time-ordered window (NumPy: Hann window, mean removed, |rfft|² summed over
+    worlds and sensors), before and after the buffer wraps."""
+    import numpy as np
+
+    from train.diagnostics import SPECTRUM_STEPS, Ring, dominant_frequencies
+
+    def peak(x):   # x (T, B, n), time-ordered
+        x = x.numpy().astype(np.float32)
+        x = (x - x.mean(0)) * np.hanning(x.shape[0])[:, None, None]
+        power = (np.abs(np.fft.rfft(x, axis=0)) ** 2).sum((1, 2))
+        return (int(power[1:].argmax()) + 1) / x.shape[0]
 
     g = torch.Generator().manual_seed(0)
     ring = Ring(SPECTRUM_STEPS, (5, 3, 2), torch.float64, "cpu")
@@ -304,8 +314,8 @@ def test_member_spectra_equal_the_single_spectrum_before_and_after_the_ring_wrap
             if t + 1 < SPECTRUM_STEPS // 2:
                 assert got is None
                 continue
-            want = [dominant_frequency(ring.value()[:, k]) for k in range(5)]
-            assert got.tolist() == want
+            want = [peak(ring.value()[:, k]) for k in range(5)]
+            assert got.tolist() == pytest.approx(want, rel=1e-6)
             seen += 1
     assert seen == 5
 
@@ -327,7 +337,7 @@ def test_dep_members_equal_single_steps():
         singles.append((C.detach().clone(), h.detach().clone()))
     C = torch.nn.Parameter(torch.zeros(P, n, n, dtype=torch.float64), requires_grad=False)
     h = torch.nn.Parameter(torch.zeros(P, n, dtype=torch.float64), requires_grad=False)
-    opt = DEP([C, h], kappa=2.0, tau=8, time_dist=2, bias_rate=1e-2, members=True)
+    opt = DEP([C, h], kappa=2.0, tau=8, time_dist=2, bias_rate=1e-2)
     for t in range(T):
         opt.step(torch.stack([xs[k][t] for k in range(P)]), torch.stack([ys[k][t] for k in range(P)]))
     for k in range(P):

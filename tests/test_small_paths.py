@@ -37,6 +37,7 @@ class _Model:
 
 def _run(small: bool, monkeypatch, *, n=3, m=2, B=1, tau=2, steps=60, dtype=torch.float64, seed=0, **kw):
     monkeypatch.setattr(small_paths, "SMALL_ROWS", 4 if small else 0)
+    monkeypatch.setitem(TiPI.__init__.__kwdefaults__, "impl", "numpy" if small else "torch")
     gen = torch.Generator().manual_seed(seed)
     C = torch.nn.Parameter(0.8 * torch.eye(m, n, dtype=dtype) + 0.3 * torch.randn(m, n, dtype=dtype, generator=gen))
     h = torch.nn.Parameter(0.1 * torch.randn(m, dtype=dtype, generator=gen))
@@ -196,9 +197,15 @@ def test_tipi_numpy_path_keeps_the_batch_size_check():
 
 def _both(monkeypatch, fn):
     """fn() with the small paths on, then with them off (torch): both results."""
+    from pitorch.optim import DEP
+
     monkeypatch.setattr(small_paths, "SMALL_ROWS", 4)
+    for opt in (TiPI, DEP):   # the optimizers choose their implementation at construction
+        monkeypatch.setitem(opt.__init__.__kwdefaults__, "impl", "numpy")
     first = fn()
     monkeypatch.setattr(small_paths, "SMALL_ROWS", 0)
+    for opt in (TiPI, DEP):
+        monkeypatch.setitem(opt.__init__.__kwdefaults__, "impl", "torch")
     return first, fn()
 
 
@@ -288,12 +295,12 @@ def test_swimmer_run_small_path_equals_torch_path(tmp_path, monkeypatch):
 def test_gym_world_steps_its_bodies_as_gymnasiums_vector_env_does():
     """GymWorld steps each body of its vector env itself (no batching of observations and infos): the sensors
     equal those of gymnasium's SyncVectorEnv (same seeds, same actions) with the coloured noise of
-    :func:`models.gym.colored_noise_step` drawn from an equally seeded generator."""
+    :func:`models.bodies.colored_noise_step` drawn from an equally seeded generator."""
     pytest.importorskip("mujoco")
     import gymnasium as gym
 
     from models import GymWorld
-    from models.gym import NO_TIME_LIMIT, colored_noise_step
+    from models.bodies import NO_TIME_LIMIT, colored_noise_step
 
     world = GymWorld("Swimmer-v5", batch=2, seed=5, noise=0.1, noise_rate=0.3,
                      generator=torch.Generator().manual_seed(11))
@@ -346,8 +353,8 @@ def test_dep_numpy_path_equals_torch_path(B, tau, time_dist, monkeypatch):
 
 
 def test_rows_grow_and_window_like_a_list():
-    """models.gym.Rows (a body's per-step history) holds what a list of the rows would, past its first doublings."""
-    from models.gym import Rows
+    """models.bodies.Rows (a body's per-step history) holds what a list of the rows would, past its first doublings."""
+    from models.bodies import Rows
 
     rng = np.random.default_rng(0)
     rows, ref = Rows((2, 3)), []

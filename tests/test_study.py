@@ -115,7 +115,7 @@ def test_resume_with_other_shards_is_refused(tmp_path):
     pytest.importorskip("ray")
     from train.config import ConfigError, apply_overrides
     from train.experiments import EXPERIMENTS
-    from train.population import make_members
+    from train.members import make_members
     from train.study import run_study
 
     cfg = apply_overrides(EXPERIMENTS["sweep"].config(), {"steps": 20})

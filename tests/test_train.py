@@ -270,14 +270,15 @@ def test_cosine_schedule_counts_loop_steps(name, variant, every, tmp_path):
     loop, logger = Loop(setup, tmp_path, cfg, progress=False), RunLogger(tmp_path)
     assert loop.run(cfg.steps, logger) == "done"
     logger.close()
-    sched = setup.rule.scheduler
-    assert sched is not None
+    sched = loop.setup.rule.schedule
+    assert sched.factor is not None
     updates = len(range(cfg.warmup, cfg.steps, every))
-    assert sched.last_epoch == updates
-    for group, base in zip(setup.rule.optimizer.param_groups, sched.base_lrs, strict=True):
-        assert group["lr"] == pytest.approx(base * cfg.lr_final, rel=1e-12)
+    assert sched.updates == updates
+    for group, base in zip(loop.setup.rule.optimizer.param_groups, sched.bases, strict=True):
+        assert float(group["lr"]) == pytest.approx(float(base) * cfg.lr_final, rel=1e-12)
     lrs = [r["controller/lr"] for r in _metrics(tmp_path)]
-    assert lrs[0] == pytest.approx(sched.base_lrs[0]) and all(a >= b for a, b in zip(lrs[:-1], lrs[1:], strict=True))
+    assert lrs[0] == pytest.approx(float(sched.bases[0]))
+    assert all(a >= b for a, b in zip(lrs[:-1], lrs[1:], strict=True))
 
 
 def test_resume_beyond_the_budget_keeps_the_schedule(tmp_path):

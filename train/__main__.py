@@ -21,6 +21,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+from .checkpoint import CheckpointError
 from .config import ConfigError, apply_overrides, describe, from_dict, load_toml, parse_set
 from .experiments import EXPERIMENTS
 from .loop import STOP, WorldDivergedError
@@ -96,7 +97,7 @@ def _handle_signal(signum, frame):
 
 
 def main(argv=None) -> int:
-    from models.gym import default_gl
+    from models.bodies import default_gl
 
     default_gl()   # before anything imports mujoco: offscreen rendering (the body clips) through EGL
     args = _parser().parse_args(argv)
@@ -164,7 +165,7 @@ def main(argv=None) -> int:
                 if args.population is None and not args.seeds and not args.grid:
                     return _fail("--engine ray runs a study: give its members with --population, --seeds or --grid")
             if args.population is not None or args.seeds or args.grid:
-                from .population import make_members, parse_grid, parse_seeds
+                from .members import make_members, parse_grid, parse_seeds
 
                 if exp.build is None:
                     return _fail(f"--population, --seeds and --grid need an experiment with a training loop; "
@@ -192,7 +193,7 @@ def main(argv=None) -> int:
     except WorldDivergedError as exc:
         print(f"python -m train: stopped: {exc}", file=sys.stderr)
         return 1
-    except ConfigError as exc:
+    except (ConfigError, CheckpointError) as exc:
         return _fail(str(exc))
     finally:
         for s, h in old.items():

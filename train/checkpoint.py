@@ -7,6 +7,7 @@ never a torn file, whenever the writer is killed (SIGKILL included).
 from __future__ import annotations
 
 import os
+import pickle
 import tempfile
 from pathlib import Path
 
@@ -57,5 +58,17 @@ def load(path: str | Path) -> dict:
     """Load a checkpoint written by :func:`save_atomic` (on CPU; the loop moves tensors to its device).
 
     ``weights_only=True``: a checkpoint holds tensors and plain Python values only, so loading one from
-    elsewhere cannot run code."""
-    return torch.load(Path(path), map_location="cpu", weights_only=True)
+    elsewhere cannot run code. A file that is not a whole checkpoint (truncated by a full disk, or another file)
+    raises :class:`CheckpointError` naming it."""
+    path = Path(path)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, ValueError, OSError, pickle.UnpicklingError) as exc:
+        raise CheckpointError(f"{path} is not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or "step" not in state:
+        raise CheckpointError(f"{path} is not a checkpoint of python -m train (no step in it)")
+    return state
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read back (truncated, or not a checkpoint)."""

@@ -3,16 +3,13 @@ buffers of recent sensor states behind the spectrum and the phase portrait."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 
 import pitorch
 from pitorch.small import Views
 
-__all__ = ["SPECTRUM_STEPS", "PHASE_STEPS", "Ring", "effective_gain", "diagnostics", "member_diagnostics",
-           "dominant_frequency"]
+__all__ = ["SPECTRUM_STEPS", "PHASE_STEPS", "Ring", "effective_gain", "diagnostics", "dominant_frequencies"]
 
 SPECTRUM_STEPS = 256
 """Steps of sensor history behind ``sensors/dominant_frequency``."""
@@ -56,22 +53,10 @@ class Ring:
 
 
 
-def dominant_frequency(x: torch.Tensor) -> float | None:
-    """Frequency (cycles per step, in (0, ½]) of the largest peak of the power spectrum of x (T, B, n): Hann
-    window, mean removed, summed over sensors and worlds; None for fewer than SPECTRUM_STEPS / 2 steps."""
-    if x.shape[0] < SPECTRUM_STEPS // 2:
-        return None
-    x = x.to(SPECTRUM_DTYPE) if x.dtype == torch.float64 else x
-    x = x - x.mean(0)
-    w = torch.hann_window(x.shape[0], periodic=False, dtype=x.dtype, device=x.device)
-    power = torch.fft.rfft(x * w[:, None, None], dim=0).abs().pow(2).sum((1, 2))
-    k = int(power[1:].argmax()) + 1
-    return k / x.shape[0]
-
-
 def dominant_frequencies(buf: torch.Tensor, count: int) -> torch.Tensor | None:
-    """:func:`dominant_frequency` of each member of a population at once, from a :class:`Ring`'s buffer
-    (T, P, B, n) after ``count`` pushes, → (P,).
+    """Frequency (cycles per step, in (0, ½]) of the largest peak of each member's sensor power spectrum (Hann
+    window, mean removed, summed over sensors and worlds), from a :class:`Ring`'s buffer (T, P, B, n) after
+    ``count`` pushes, → (P,); None for fewer than SPECTRUM_STEPS / 2 steps.
 
     The buffer is read in place, without putting it in time order first: a circular shift of the samples
     multiplies each Fourier coefficient by a phase, so the power spectrum of the shifted window w_c · buf, with
@@ -89,12 +74,6 @@ def dominant_frequencies(buf: torch.Tensor, count: int) -> torch.Tensor | None:
     power = (F * F).sum((2, 3, 4))   # (F, P): a reduction over contiguous memory, several times faster
     k = power[1:].argmax(0) + 1
     return k.to(buf.dtype) / x.shape[0]
-
-
-def _dominant_angle(R: torch.Tensor) -> float:
-    lam = torch.linalg.eigvals(R)
-    top = lam[lam.abs().argmax()]
-    return abs(math.atan2(top.imag.item(), top.real.item()))
 
 
 def _pi_or_nan(R, D) -> float:
@@ -115,34 +94,6 @@ def effective_gain(controller, s: torch.Tensor | None) -> torch.Tensor:
     if s is not None and hasattr(controller, "derivative"):
         C = controller.derivative(s).mean(-2).unsqueeze(-1) * C   # the mean over the batch (of each member)
     return C
-
-
-@torch.no_grad()
-def diagnostics(world, controller, model, s: torch.Tensor | None = None) -> dict[str, float]:
-    """The contract scalars for the current controller (one host synchronisation point). For a tanh
-    controller the loop is linearized at the current states (batch-mean gain g′)."""
-    C = effective_gain(controller, s)
-    out: dict[str, float] = {}
-    R_model = model.closed_loop(C)
-    out["info/pi_model"] = _pi_or_nan(R_model, model.D)
-    true_R = None
-    if all(hasattr(world, k) for k in ("T", "V", "D1")):
-        true_R = world.closed_loop(C)
-        D2 = getattr(controller, "D2", None)
-        out["info/pi_true"] = _pi_or_nan(true_R, world.noise_covariance(D2))
-        out["model/response_error"] = torch.linalg.matrix_norm(model.V - world.V).item()
-        out["model/world_error"] = torch.linalg.matrix_norm(model.T - world.T).item()
-    R = true_R if true_R is not None else R_model
-    out["controller/spectral_radius"] = pitorch.spectral_radius(R).item()
-    out["controller/normality"] = torch.linalg.matrix_norm(R @ R.mT - R.mT @ R).item()
-    if R.shape[-1] >= 2:
-        out["controller/phi"] = _dominant_angle(R)
-    # a PI that does not exist (the loop, or its linearization, has spectral radius >= 1) is not logged
-    out = {k: v for k, v in out.items() if math.isfinite(v)}
-    if hasattr(controller, "phi") and hasattr(controller, "c"):
-        out["controller/angle"] = controller.phi.item()
-        out["controller/c"] = controller.c.item()
-    return out
 
 
 def _pi_members(R: torch.Tensor, D: torch.Tensor, radius: torch.Tensor | None = None) -> torch.Tensor:
@@ -174,9 +125,10 @@ def _spectrum(R: torch.Tensor):
 
 
 @torch.no_grad()
-def member_diagnostics(world, controller, model, s: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-    """:func:`diagnostics` for a population's stacked world, controller and model: each contract scalar as a
-    tensor (P,) of the members' values, NaN where a member's value does not exist."""
+def diagnostics(world, controller, model, s: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """The contract scalars of the members' stacked world, controller and model, each a tensor (P,) of the
+    members' values, NaN where a member's value does not exist (a PI of a loop with spectral radius ≥ 1). For a
+    tanh controller the loop is linearized at the current states (batch-mean gain g′)."""
     C = effective_gain(controller, s)
     out: dict[str, torch.Tensor] = {}
     R_model = model.closed_loop(C)

@@ -6,6 +6,9 @@ move it by at most ``max_delta`` (‖ΔR̂‖_F). :class:`StepGuard` registers t
 R̂ after it and, if the step is not acceptable, scales it back by halves (up to ``retries`` times) or undoes
 it. Halving the step is the same as halving the learning rate only for steps proportional to it, so the
 guard refuses optimizers with momentum or running moments at construction.
+
+Leading dimensions are members: where R̂ has shape (P, n, n), each member's step is accepted, halved or undone
+on its own, and every parameter carries the same leading P (a 2-D R̂ is one learner).
 """
 
 from __future__ import annotations
@@ -16,10 +19,12 @@ import torch
 
 import pitorch
 
-__all__ = ["StepGuard"]
+__all__ = ["StepGuard", "check_proportional"]
 
 
-def _check_proportional(optimizer) -> None:
+def check_proportional(optimizer) -> None:
+    """Raise ValueError unless every param group's step is proportional to its learning rate (no momentum, no
+    running moments): the condition under which halving a step halves the rate."""
     for k, group in enumerate(optimizer.param_groups):
         momentum = group.get("momentum", 0) or 0
         if momentum != 0 or group.get("nesterov", False):
@@ -31,22 +36,31 @@ def _check_proportional(optimizer) -> None:
                              f"{group['betas']}), as {type(optimizer).__name__} does")
 
 
+def _broadcast(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """A member mask of shape ``lead`` viewed to broadcast over a parameter of shape (*lead, …)."""
+    return mask.reshape(*mask.shape, *([1] * (like.ndim - mask.ndim)))
+
+
 class StepGuard:
-    """Snapshot before each ``optimizer.step``, check after it, shrink or undo (module docstring).
+    """Snapshot before each ``optimizer.step``, check after it, shrink or undo, member by member (module
+    docstring).
 
     Args:
         optimizer: a torch optimizer whose steps are proportional to its learning rate (SGD without momentum,
             :class:`pitorch.optim.MetricGradient`, ``PullbackGradient``, ``HebbianPI``).
-        closed_loop: a zero-argument callable returning R̂ for the current parameters, e.g.
+        closed_loop: a zero-argument callable returning R̂ (…, n, n) for the current parameters, e.g.
             ``lambda: model.closed_loop(controller.C)``.
         max_radius, max_delta, retries: the limits (defaults 0.995, 0.05, 6).
 
-    After each step, ``outcome`` is ``{}`` (accepted), ``{"guard/shrunk": 1}`` or ``{"guard/rejected": 1}``.
+    ``active`` (a bool tensor of R̂'s leading shape, or None for all) marks the members whose step is taken: a
+    member whose gradient does not exist skips its step and is neither shrunk nor rejected. After each step,
+    ``outcome`` holds ``guard/shrunk`` and ``guard/rejected``: int64 tensors of R̂'s leading shape (0-d for one
+    learner), 1 where that member's step was halved or undone.
     """
 
     def __init__(self, optimizer, closed_loop: Callable[[], torch.Tensor], *, max_radius: float = 0.995,
                  max_delta: float = 0.05, retries: int = 6):
-        _check_proportional(optimizer)
+        check_proportional(optimizer)
         if not 0 < max_radius <= 1:
             raise ValueError(f"max_radius must be in (0, 1], got {max_radius!r}")
         if not max_delta > 0:
@@ -56,39 +70,45 @@ class StepGuard:
         self.optimizer, self.closed_loop = optimizer, closed_loop
         self.max_radius, self.max_delta, self.retries = max_radius, max_delta, retries
         self.params = [p for g in optimizer.param_groups for p in g["params"]]
-        self.outcome: dict[str, int] = {}
+        self.active: torch.Tensor | None = None
+        self.outcome: dict[str, torch.Tensor] = {}
         self._before: list[torch.Tensor] = []
         self._R_before: torch.Tensor | None = None
         self._handles = (optimizer.register_step_pre_hook(self._snapshot),
                          optimizer.register_step_post_hook(self._check))
 
     @torch.no_grad()
-    def _acceptable(self) -> bool:
+    def _acceptable(self) -> torch.Tensor:
         R = self.closed_loop()
-        return bool((pitorch.spectral_radius(R) < self.max_radius)
-                    & (torch.linalg.matrix_norm(R - self._R_before) <= self.max_delta))   # one host synchronisation
+        return (pitorch.spectral_radius(R) < self.max_radius) & \
+            (torch.linalg.matrix_norm(R - self._R_before) <= self.max_delta)
 
     @torch.no_grad()
     def _snapshot(self, optimizer, args, kwargs) -> None:
         self._R_before = self.closed_loop().detach().clone()   # closed_loop may return a view of a parameter
         self._before = [p.detach().clone() for p in self.params]
-        self.outcome = {}
 
     @torch.no_grad()
     def _check(self, optimizer, args, kwargs) -> None:
-        if self._acceptable():
-            return
-        delta = [p.detach() - b for p, b in zip(self.params, self._before, strict=True)]
-        for _ in range(self.retries):
-            delta = [0.5 * d for d in delta]
-            for p, b, d in zip(self.params, self._before, delta, strict=True):
-                p.copy_(b + d)
-            if self._acceptable():
-                self.outcome = {"guard/shrunk": 1}
-                return
-        for p, b in zip(self.params, self._before, strict=True):
-            p.copy_(b)
-        self.outcome = {"guard/rejected": 1}
+        lead, device = self._R_before.shape[:-2], self._R_before.device
+        active = torch.ones(lead, dtype=torch.bool, device=device) if self.active is None else self.active
+        pending = active & ~self._acceptable()
+        shrunk = torch.zeros(lead, dtype=torch.bool, device=device)
+        if bool(pending.any()):   # one host synchronisation per check
+            delta = [p.detach() - b for p, b in zip(self.params, self._before, strict=True)]
+            for _ in range(self.retries):
+                for i, (p, b) in enumerate(zip(self.params, self._before, strict=True)):
+                    mask = _broadcast(pending, p)
+                    delta[i] = torch.where(mask, 0.5 * delta[i], delta[i])
+                    p.copy_(torch.where(mask, b + delta[i], p))
+                ok = pending & self._acceptable()
+                shrunk |= ok
+                pending &= ~ok
+                if not bool(pending.any()):
+                    break
+            for p, b in zip(self.params, self._before, strict=True):
+                p.copy_(torch.where(_broadcast(pending, p), b, p))
+        self.outcome = {"guard/shrunk": shrunk.to(torch.int64), "guard/rejected": pending.to(torch.int64)}
 
     def remove(self) -> None:
         """Unregister the hooks."""

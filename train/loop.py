@@ -1,9 +1,13 @@
 """The one training loop: act, step the worlds, learn the forward model, take the controller's PI step, log.
 
-Only the pieces differ between experiments: a world (``reset``, ``step``; optionally the true ``T``, ``V``,
-``D1`` for diagnostics), a controller module, a forward model (``learn``, ``V``, ``T``, ``D``) and a rule
-(:mod:`train.rules`) that updates the controller from the model. The rule never sees the world's true
-matrices; those feed only the ``info/pi_true`` and ``model/*_error`` logs (:mod:`train.diagnostics`).
+It runs P ≥ 1 members at once: every tensor of its set-up carries a leading member dimension P
+(:mod:`train.stacking`; a single run is P = 1), and every per-run quantity — the online PI estimate, the
+prediction error, the guard counters, the rings behind the spectrum and the phase portrait, the trajectory — is
+kept per member, each member's scalars logged to its own logger. Only the pieces differ between experiments: a
+world (``reset``, ``step``; optionally the true ``T``, ``V``, ``D1`` for diagnostics), a controller module, a
+forward model (``learn``, ``V``, ``T``, ``D``) and a rule (:mod:`train.updates`) that updates the controller
+from the model. The rule never sees the world's true matrices; those feed only the ``info/pi_true`` and
+``model/*_error`` logs (:mod:`train.diagnostics`).
 """
 
 from __future__ import annotations
@@ -13,21 +17,19 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 import torch
 
-from pitorch.estimators import OnlineGaussianPI
+from pitorch.online import OnlineGaussianPI
 from pitorch.small import Views, fits, numpy_view
 
 from .checkpoint import checkpoint_path, load, save_atomic
-from .diagnostics import PHASE_STEPS, SPECTRUM_DTYPE, SPECTRUM_STEPS, Ring, diagnostics, dominant_frequency
-from .rules import Rule
-from .tensorboard import RunLogger
+from .diagnostics import PHASE_STEPS, SPECTRUM_DTYPE, SPECTRUM_STEPS, Ring, diagnostics, dominant_frequencies
+from .setup import Setup
+from .stacking import BodyStack, member_view, stack_setups
+from .tensorboard import RunLogger, RunLoggers, histogram_protos
 
 CHECKPOINT_SECONDS = 30.0
 """A checkpoint is written after the first step, every ``checkpoint_every`` steps, and at least this often."""
@@ -64,119 +66,93 @@ def _fault_plan() -> tuple[int, int] | None:
         raise ValueError(f"{FAULT_ENV} must look like SIGKILL@120 (a signal name and a loop step), "
                          f"got {spec!r}") from None
 
-__all__ = ["STOP", "FAULT_ENV", "Setup", "Loop", "World", "ForwardModel", "WorldDivergedError"]
+__all__ = ["STOP", "FAULT_ENV", "Loop", "WorldDivergedError"]
 
 
 class WorldDivergedError(RuntimeError):
     """The world returned NaN, inf or a sensor value beyond ``max_abs_sensor``: the run stops after
-    checkpointing the last good state. ``member`` is the index of the member whose world diverged in a
-    population (None for a single run)."""
+    checkpointing the last good state. ``member`` is the index of the member whose world diverged."""
 
-    def __init__(self, message: str, member: int | None = None):
+    def __init__(self, message: str, member: int):
         super().__init__(message)
         self.member = member
 
 
-
-class World(Protocol):
-    """What the loop needs of a world: a batch of B bodies or linear worlds."""
-
-    batch: int
-    state: torch.Tensor
-
-    def reset(self) -> torch.Tensor: ...
-
-    def step(self, a: torch.Tensor) -> torch.Tensor: ...
-
-    def state_dict(self) -> dict: ...
-
-    def load_state_dict(self, state: dict) -> None: ...
-
-
-class ForwardModel(Protocol):
-    """What the loop needs of a forward model (:class:`models.LinearForwardModel`)."""
-
-    n_sensors: int
-    D: torch.Tensor
-
-    def learn(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor: ...
-
-    def closed_loop(self, C: torch.Tensor) -> torch.Tensor: ...
-
-    def state_dict(self) -> dict: ...
-
-    def load_state_dict(self, state: dict) -> None: ...
-
-
-@dataclass
-class Setup:
-    """The pieces of one run. ``extra_scalars(loop)`` may add experiment-specific scalars at log steps;
-    ``figures(loop)`` may return {tag: matplotlib figure} at the end."""
-
-    world: World
-    controller: torch.nn.Module
-    model: ForwardModel
-    rule: Rule
-    generator: torch.Generator
-    extra_scalars: Callable[[Loop], dict[str, float]] | None = None
-    figures: Callable[[Loop], dict] | None = None
-    info: dict = field(default_factory=dict)
-
-
 class Loop:
-    """Runs a :class:`Setup` for a number of steps with logging and checkpoints in ``run_dir``.
+    """Runs a stacked :class:`train.setup.Setup` of P members for a number of steps, with logging and checkpoints
+    in ``run_dir``.
 
     Args:
-        setup: the pieces.
-        run_dir: where TensorBoard events, ``metrics.jsonl`` and ``checkpoint.pt`` go.
-        cfg: the experiment config (fields of :class:`train.config.BaseConfig` are used).
+        setup: the members' pieces, stacked (:func:`train.stacking.stack_setups`); one member's set-up as its
+            builder made it is stacked here, as a population of one (its own modules keep their initial state:
+            the loop's are ``loop.setup``'s).
+        run_dir: where ``checkpoint.pt`` goes (each member's TensorBoard events go to its own logger).
+        cfg: the experiment config (fields of :class:`train.config.BaseConfig` are used; the members share them).
+        member_cfgs: each member's own config (default: ``cfg`` for a single member), read by its
+            ``extra_scalars`` and ``figures``.
         progress: show a tqdm bar.
+        on_log: ``on_log(step, rows)``, called at every logging step with the members' scalars (a study reports
+            them).
     """
 
-    def __init__(self, setup: Setup, run_dir: str | Path, cfg, *, progress: bool = True):
+    def __init__(self, setup: Setup, run_dir: str | Path, cfg, member_cfgs=None, *, progress: bool = True,
+                 on_log=None):
+        if "members" not in setup.info:   # one member's set-up, as its builder made it: a population of one
+            setup = stack_setups([setup])
         self.setup, self.run_dir, self.cfg, self.progress = setup, Path(run_dir), cfg, progress
+        self.on_log = on_log
         self.global_step = 0
         n = setup.model.n_sensors
         dtype = setup.model.D.dtype
         device = setup.model.D.device
-        # a population's stacked set-up (train.population) keeps each of these per member: a leading P
-        self.members = getattr(setup.controller, "members", None)
-        lead = () if self.members is None else (self.members,)
-        self.pi_estimate = OnlineGaussianPI(n, tau=1, decay=cfg.pi_decay, dtype=dtype, device=device,
-                                            members=self.members)
-        self._phase = Ring(PHASE_STEPS, (*lead, n), dtype, device)
+        P = self.members = setup.controller.members
+        self.member_cfgs = list(member_cfgs) if member_cfgs is not None else [cfg] * P
+        self.member_extras = [su.extra_scalars for su in setup.info["members"]]
+        self.pi_estimate = OnlineGaussianPI(n, tau=1, decay=cfg.pi_decay, dtype=dtype, device=device, members=P)
+        self._phase = Ring(PHASE_STEPS, (P, n), dtype, device)
         # the spectrum's window is kept in the spectrum's own precision (SPECTRUM_DTYPE): a float64 window was
         # converted as a whole at every log step (a population of 64 tanh chains: 786k values each time)
         recent_dtype = SPECTRUM_DTYPE if dtype == torch.float64 else dtype
-        self._recent = Ring(SPECTRUM_STEPS, (*lead, min(setup.world.batch, 8), n), recent_dtype, device)
-        self.trajectory: list[dict[str, float]] = []
-        self.guards: dict[str, int] = {}
-        self.err_sum = torch.zeros(lead, dtype=dtype, device=device)
-        self._views = Views()        # NumPy view of err_sum (small runs)
+        self._recent = Ring(SPECTRUM_STEPS, (P, min(setup.world.batch, 8), n), recent_dtype, device)
+        self.trajectories: list[list[dict]] = [[] for _ in range(P)]
+        self.guards: dict[str, torch.Tensor] = {}
+        self.err_sum = torch.zeros(P, dtype=dtype, device=device)
         self.err_count = 0
+        # one small learner on the CPU (pitorch.small): the per-step bookkeeping in NumPy, chosen once here
+        self._numpy = P == 1 and fits(self.err_sum, setup.world.batch, n)
+        self._views = Views()
         self.stop_requested = False
         self.loop_seconds = 0.0
         self.steps_run = 0
+
+    @property
+    def trajectory(self) -> list[dict]:
+        """The first member's logged rows (a single run's trajectory)."""
+        return self.trajectories[0]
 
     # -- checkpoints ------------------------------------------------------------------------------------
 
     def state_dict(self) -> dict:
         su = self.setup
-        return {
+        out = {
             "step": self.global_step,
             "world": su.world.state_dict(),
             "controller": su.controller.state_dict(),
             "model": su.model.state_dict(),
             "rule": su.rule.state_dict(),
-            "generator": su.generator.get_state(),
+            "generator": [m.generator.get_state() for m in su.info["members"]],
             "pi_estimate": self.pi_estimate.state_dict(),
             "phase": self.phase.cpu(),
             "recent": self.recent.cpu(),   # oldest first, as read back by load_state_dict
-            "trajectory": list(self.trajectory),
-            "guards": dict(self.guards),
+            "trajectories": [list(t) for t in self.trajectories],
+            "guards": {k: v.cpu() for k, v in self.guards.items()},
             "err_sum": self.err_sum.cpu(),
             "err_count": self.err_count,
         }
+        noise = getattr(su.controller, "generator", None)
+        if hasattr(noise, "state_dict"):   # the members' noise drawn ahead (models.tensors.MemberNoise)
+            out["noise_ahead"] = noise.state_dict()
+        return out
 
     def load_state_dict(self, state: dict) -> None:
         su = self.setup
@@ -186,12 +162,17 @@ class Loop:
         su.controller.load_state_dict(state["controller"])
         su.model.load_state_dict(state["model"])
         su.rule.load_state_dict(state["rule"])
-        su.generator.set_state(state["generator"])
+        for m, st in zip(su.info["members"], state["generator"], strict=True):
+            m.generator.set_state(st)
+        noise = getattr(su.controller, "generator", None)
+        if hasattr(noise, "load_state_dict") and "noise_ahead" in state:
+            noise.load_state_dict(state["noise_ahead"])
         self.pi_estimate.load_state_dict(state["pi_estimate"])
         self._phase.load(state["phase"].to(device))
         self._recent.load(state["recent"].to(device))
-        self.trajectory = list(state["trajectory"])
-        self.guards = dict(state["guards"])
+        self.trajectories = [list(t) for t in state["trajectories"]]
+        # counters saved on the CPU, added to the rules' outcomes on the device
+        self.guards = {k: v.to(device) for k, v in state["guards"].items()}
         self.err_sum = state["err_sum"].to(device)
         self.err_count = int(state["err_count"])
 
@@ -203,95 +184,127 @@ class Loop:
 
     @property
     def phase(self) -> torch.Tensor:
-        """The first world's last PHASE_STEPS sensor states, oldest first, shape (≤ PHASE_STEPS, n)."""
+        """Each member's first world's last PHASE_STEPS sensor states, oldest first, (≤ PHASE_STEPS, P, n)."""
         return self._phase.value()
 
     @property
     def recent(self) -> torch.Tensor:
-        """Up to 8 worlds' last SPECTRUM_STEPS states, oldest first, shape (≤ SPECTRUM_STEPS, ≤ 8, n)."""
+        """Up to 8 worlds' last SPECTRUM_STEPS states per member, oldest first, (≤ SPECTRUM_STEPS, P, ≤ 8, n)."""
         return self._recent.value()
-
-    def dominant_frequency(self) -> float | None:
-        """Frequency (cycles per step, in (0, ½]) of the largest peak of the sensors' power spectrum over the
-        last SPECTRUM_STEPS steps (:func:`train.diagnostics.dominant_frequency`)."""
-        return dominant_frequency(self.recent)
 
     # -- the loop ---------------------------------------------------------------------------------------
 
-    def _log(self, logger: RunLogger) -> None:
-        su = self.setup
+    def _log(self, loggers: RunLoggers) -> None:
+        su, P = self.setup, self.members
         values = diagnostics(su.world, su.controller, su.model, su.world.state)
-        freq = self.dominant_frequency()
-        if freq is not None:
-            values["sensors/dominant_frequency"] = freq
-        if hasattr(su.world, "distance"):
-            values["world/distance"] = float(su.world.distance.mean())
-        values["info/pi_estimate"] = self.pi_estimate.value().item()
+        values["info/pi_estimate"] = self.pi_estimate.value()
         if self.err_count:
-            values["model/prediction_error"] = (self.err_sum / self.err_count).item()
+            values["model/prediction_error"] = self.err_sum / self.err_count
         self.err_sum.zero_()
         self.err_count = 0
-        for k, v in self.guards.items():
-            values[k] = float(v)
         optimizer = getattr(su.rule, "optimizer", None)
         if optimizer is not None and "lr" in optimizer.param_groups[0]:   # the next update's rate, as a curve
-            values["controller/lr"] = float(optimizer.param_groups[0]["lr"])
-        if su.extra_scalars is not None:
-            values.update(su.extra_scalars(self))
-        bad = [k for k, v in values.items() if not math.isfinite(v)]
-        if bad:   # e.g. a PI estimate of +inf for an exactly linear sensor relation: never logged as a value
-            self.guards["guard/nonfinite_scalars"] = self.guards.get("guard/nonfinite_scalars", 0) + len(bad)
-            values = {k: v for k, v in values.items() if k not in bad}
-            values["guard/nonfinite_scalars"] = float(self.guards["guard/nonfinite_scalars"])
-        logger.scalars(self.global_step, values)
-        self.trajectory.append({"step": self.global_step, **{k: v for k, v in values.items()
-                                                      if isinstance(v, float) and math.isfinite(v)}})
-        if self.global_step % self.cfg.histogram_every == 0:
-            logger.histogram("controller/C", su.controller.C.detach().cpu(), self.global_step)
-
-    def _small(self, s: torch.Tensor) -> bool:
-        """One learner's small batch on the CPU (:mod:`pitorch.small`): the per-step bookkeeping in NumPy. Known
-        after the first call (a run's shapes, dtype and device do not change)."""
-        small = self.__dict__.get("_small_run")
-        if small is None:
-            small = self._small_run = self.members is None and s.ndim == 2 and fits(s, s.shape[0], s.shape[1])
-        return small
+            lr = optimizer.param_groups[0]["lr"]
+            values["controller/lr"] = lr if isinstance(lr, torch.Tensor) else torch.full((P,), float(lr), device="cpu")
+        if isinstance(su.world, BodyStack) and hasattr(su.world.worlds[0], "distance"):
+            values["world/distance"] = torch.tensor([float(w.distance.mean()) for w in su.world.worlds], device="cpu")
+        freq = dominant_frequencies(self._recent.buf[:self._recent.count], self._recent.count)
+        if freq is not None:
+            values["sensors/dominant_frequency"] = freq
+        host = {k: v.detach().cpu().to(torch.float64).tolist() for k, v in values.items()}
+        guards = {tag: v.tolist() for tag, v in self.guards.items()}
+        C = histogram_protos(su.controller.C.detach().cpu().numpy()) \
+            if self.global_step % self.cfg.histogram_every == 0 else None
+        for k in range(P):
+            row = {tag: float(v[k]) for tag, v in host.items()}
+            row = {tag: v for tag, v in row.items() if not math.isnan(v)}   # e.g. a PI that does not exist
+            for tag, v in guards.items():   # a counter appears once it counts
+                if v[k] > 0:
+                    row[tag] = float(v[k])
+            extra = self.member_extras[k]
+            if extra is not None:
+                row.update({t: float(v) for t, v in extra(member_view(self, k)).items()})
+            bad = [tag for tag, v in row.items() if not math.isfinite(v)]
+            if bad:   # e.g. a PI estimate of +inf for an exactly linear sensor relation: never logged as a value
+                tag = "guard/nonfinite_scalars"
+                counts = self.guards.setdefault(tag, torch.zeros(P, dtype=torch.int64, device=self.err_sum.device))
+                counts[k] += len(bad)
+                row = {t: v for t, v in row.items() if t not in bad}
+                row[tag] = float(counts[k])
+            loggers.loggers[k].scalars(self.global_step, row)
+            self.trajectories[k].append({"step": self.global_step, **row})
+            if C is not None:
+                loggers.loggers[k].histogram("controller/C", None, self.global_step, proto=C[k])
+        if self.on_log is not None:
+            self.on_log(self.global_step, [t[-1] for t in self.trajectories])
 
     def _sensors_ok(self, s: torch.Tensor, limit: float) -> bool:
         """Whether every sensor value is finite and within ±limit (NaN fails both comparisons)."""
-        if self._small(s):
+        if self._numpy:
             return bool(np.abs(numpy_view(s)).max() <= limit)
         lo, hi = torch.aminmax(s.mT if s.mT.is_contiguous() else s)
         return bool((lo >= -limit) & (hi <= limit))
 
+    def _diverged(self, s: torch.Tensor, s_next: torch.Tensor) -> WorldDivergedError:
+        limit = self.cfg.max_abs_sensor
+        k, *bad = (~(s_next.abs() <= limit)).nonzero()[0].tolist()[:-1]
+        self.setup.world.state = s          # the last good state
+        self.save()
+        value = s_next[(k, *bad)]
+        what = "a non-finite" if not bool(torch.isfinite(value).all()) else \
+            f"a diverging (|s| > max_abs_sensor = {limit:g})"
+        where = f"s[{bad[0]}]" if self.members == 1 else f"member {k}'s s[{bad[0]}]"
+        return WorldDivergedError(
+            f"the world returned {what} sensor value at step {self.global_step + 1}: {where} = {value.tolist()} "
+            f"(the last good state is checkpointed in {checkpoint_path(self.run_dir)})", member=k)
+
     def _account(self, xi: torch.Tensor) -> None:
         """Add the step's mean squared prediction error to the sums behind ``model/prediction_error``."""
-        if xi.shape[0]:
-            if self._small(xi):
+        if xi.shape[-2]:
+            if self._numpy and xi.device.type == "cpu":
                 e = numpy_view(xi)
-                self._views.get(self.err_sum)[0][...] += np.add.reduce(e * e, -1).mean()
+                self._views.get(self.err_sum)[0][...] += np.add.reduce(e * e, -1).mean(-1)
             else:
-                self.err_sum += (xi * xi).sum(-1).mean()
+                self.err_sum += (xi * xi).sum(-1).mean(-1)
             self.err_count += 1
 
     def _push(self, s: torch.Tensor) -> None:
         """Keep the new states for the phase portrait (world 0) and the spectrum (up to 8 worlds)."""
-        if self._small(s):
+        if self._numpy:
             x = numpy_view(s)
-            self._phase.push_array(x[0])
-            self._recent.push_array(x[:self._recent.buf.shape[1]])
+            self._phase.push_array(x[:, 0])
+            self._recent.push_array(x[:, :self._recent.buf.shape[2]])
             return
-        self._phase.push(s[0].detach())
-        self._recent.push(s[:self._recent.buf.shape[1]].detach())
+        self._phase.push(s[:, 0].detach())
+        self._recent.push(s[:, :self._recent.buf.shape[2]].detach())
 
-    def run(self, total_steps: int, logger: RunLogger) -> str:
-        """Run until ``total_steps``; returns "done" or "interrupted" (after a checkpoint)."""
+    def _learn(self, s, a, s_next) -> torch.Tensor:
+        """The model's update from the step's transitions; a body that ended its episode was reset (its copies'
+        transition is no transition): one member's bodies learn without it."""
+        done = getattr(self.setup.world, "done", None)
+        if done is not None and done.any():
+            if self.members > 1:
+                k = int(done.any(-1).nonzero()[0, 0])
+                raise RuntimeError(f"member {k}'s body ended its episode (terminated or truncated): a population "
+                                   f"cannot leave one member's transition out of its batched model update; run it "
+                                   f"alone")
+            keep = torch.as_tensor(~done[0], device=s.device)
+            if not bool(keep.any()):
+                return s_next[:, :0]
+            return self.setup.model.learn(s[:, keep], a[:, keep], s_next[:, keep])
+        return self.setup.model.learn(s, a, s_next)
+
+    def run(self, total_steps: int, loggers: RunLoggers) -> str:
+        """Run until ``total_steps``; returns "done" or "interrupted" (after a checkpoint). ``loggers`` has one
+        logger per member (a single :class:`train.tensorboard.RunLogger` stands for a population of one)."""
         from tqdm.auto import tqdm
 
+        if isinstance(loggers, RunLogger):
+            loggers = RunLoggers([loggers])
         su, cfg = self.setup, self.cfg
-        if self.global_step == 0 and not self.trajectory:
+        if self.global_step == 0 and not self.trajectories[0]:
             su.world.reset()
-            self._log(logger)
+            self._log(loggers)
         s = su.world.state
         bar = tqdm(total=total_steps, initial=self.global_step, disable=not self.progress, desc=self.run_dir.name,
                    dynamic_ncols=True, leave=False)
@@ -308,46 +321,31 @@ class Loop:
                     a = su.controller(s)
                     s_next = su.world.step(a)
                 if not self._sensors_ok(s_next, cfg.max_abs_sensor):
-                    bad = tuple((~(s_next.abs() <= cfg.max_abs_sensor)).nonzero()[0].tolist()[:-1])
-                    su.world.state = s          # the last good state
-                    self.save()
-                    what = "a non-finite" if not bool(torch.isfinite(s_next[bad]).all()) else \
-                        f"a diverging (|s| > max_abs_sensor = {cfg.max_abs_sensor:g})"
-                    where = f"s[{bad[0]}]" if len(bad) == 1 else f"member {bad[0]}'s s[{bad[1]}]"
-                    raise WorldDivergedError(
-                        f"the world returned {what} sensor value at step {self.global_step + 1}: "
-                        f"{where} = {s_next[bad].tolist()} (the last good state is checkpointed in "
-                        f"{checkpoint_path(self.run_dir)})", member=bad[0] if len(bad) == 2 else None)
-                done = getattr(su.world, "done", None)
-                if done is not None and done.any():   # reset copies: no transition to learn from
-                    keep = torch.as_tensor(~done, device=s.device)
-                    xi = su.model.learn(s[keep], a[keep], s_next[keep]) if bool(keep.any()) else s_next[:0]
-                else:
-                    xi = su.model.learn(s, a, s_next)
-                self._account(xi)
+                    raise self._diverged(s, s_next)
+                self._account(self._learn(s, a, s_next))
                 self.pi_estimate.update(s_next)
                 if self.global_step >= cfg.warmup and (self.global_step - cfg.warmup) % cfg.update_every == 0:
                     for k, v in su.rule.step(s, a, s_next).items():
-                        self.guards[k] = self.guards.get(k, 0) + v
+                        self.guards[k] = self.guards[k] + v if k in self.guards else v.clone()
                 s = s_next
                 self.global_step += 1
                 self._push(s)
                 if self.global_step % cfg.log_every == 0 or self.global_step == total_steps:
-                    self._log(logger)
+                    self._log(loggers)
                     bar.update(self.global_step - bar.n)
                 due = self.global_step % cfg.checkpoint_every == 0 or self.global_step == 1 or \
                     time.perf_counter() - last_save > CHECKPOINT_SECONDS
                 if due and self.global_step < total_steps:
-                    logger.flush()      # the logs up to the checkpoint are on disk before it is
+                    loggers.flush()      # the logs up to the checkpoint are on disk before it is
                     self.save()
                     last_save = time.perf_counter()
                 if fault is not None and self.global_step == fault[1] and _fault_armed():
-                    logger.flush()
+                    loggers.flush()
                     os.kill(os.getpid(), fault[0])
         finally:
             self.loop_seconds += time.perf_counter() - t0
             self.steps_run += self.global_step - start_step
             bar.close()
-        logger.flush()
+        loggers.flush()
         self.save()
         return status

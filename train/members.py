@@ -1,6 +1,6 @@
 """The members of a population: ``--population``, ``--seeds`` and ``--grid`` parsed into :class:`Member` records
 (name, grid values and seed, full config), and :func:`groups`, which sorts them into the batches that can run as
-one program (:mod:`train.population`)."""
+one program (:mod:`train.stacking`)."""
 
 from __future__ import annotations
 

@@ -43,7 +43,7 @@ def figure(run_dir: str | Path, phase_variant: str | None = None):
     names = [v.name for v in vdirs]
     pick = vdirs[names.index(phase_variant)] if phase_variant in names else \
         vdirs[names.index("tipi")] if "tipi" in names else vdirs[0]
-    phase = load(checkpoint_path(pick))["phase"].numpy()
+    phase = load(checkpoint_path(pick))["phase"][:, 0].numpy()   # (T, P, n): the run is member 0
     axes[2].plot(phase[:, 0], phase[:, 1] if phase.shape[1] > 1 else range(len(phase)), lw=0.6)
     axes[2].set_title(f"{pick.name}: sensors 0 and 1 of world 0, last {len(phase)} steps", fontsize=8)
     axes[2].set_xlabel("s_0")

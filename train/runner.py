@@ -15,7 +15,9 @@ from .checkpoint import checkpoint_path, save_text_atomic
 from .config import ConfigError, dumps, to_dict
 from .experiments import EXPERIMENTS, Experiment
 from .loop import Loop, WorldDivergedError
-from .tensorboard import RunLogger
+from .members import Member, groups
+from .stacking import member_view, stack_setups
+from .tensorboard import RunLogger, RunLoggers
 
 __all__ = ["make_run_dir", "run_experiment", "run_population", "population_summary", "resolve_device", "build_setup"]
 
@@ -66,12 +68,12 @@ def build_setup(exp: Experiment, cfg, options: dict, device, dtype):
 
 def _log_figures(logger: RunLogger, figures: dict, step: int, world) -> None:
     """End-of-run figures: matplotlib figures as images, frames (T, H, W, 3) of a rendered body
-    (train.render.clip_from_world) as an animation."""
+    (models.bodies.render.clip_from_world) as an animation."""
     for tag, fig in figures.items():
         if hasattr(fig, "savefig"):
             logger.figure(tag, fig, step)
         else:
-            from .render import CLIP_EVERY
+            from models.bodies.render import CLIP_EVERY
 
             logger.animation(tag, fig, step, fps=1.0 / (CLIP_EVERY * world.dt))
 
@@ -83,7 +85,11 @@ def _hparams(cfg) -> dict:
 
 def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: bool = False,
                    progress: bool = True) -> dict:
-    """Run (or resume) ``exp`` with ``cfg`` in ``run_dir``; returns the summary (also written as summary.json)."""
+    """Run (or resume) ``exp`` with ``cfg`` in ``run_dir``; returns the summary (also written as summary.json).
+
+    A single run is a population of one: its member is stacked and run by the same program as a population's
+    (:func:`_run_batch`), its events, checkpoint and summary written straight into ``run_dir`` (one
+    sub-directory per variant where the experiment has several)."""
     exp = EXPERIMENTS[exp] if isinstance(exp, str) else exp
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -93,6 +99,7 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
     variants = exp.variants(cfg)
     results, status, t_start = {}, "done", time.perf_counter()
     loop_seconds, env_steps = 0.0, 0
+    member = Member("", {"seed": cfg.seed}, cfg)
     for name, options in variants:
         vdir = run_dir / name if len(variants) > 1 else run_dir
         if exp.run is not None:
@@ -100,26 +107,12 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
             results[name] = exp.run(cfg, vdir, logger)
             logger.close()
             continue
-        setup = build_setup(exp, cfg, options, device, dtype)
-        loop = Loop(setup, vdir, cfg, progress=progress)
-        purge = None
-        if resume and checkpoint_path(vdir).exists():
-            loop.resume()
-            purge = loop.global_step + 1   # events at the checkpoint's step and before it stay
-        logger = RunLogger(vdir, purge_step=purge)
-        try:
-            status = loop.run(cfg.steps, logger)
-            if status == "done" and setup.figures is not None:
-                _log_figures(logger, setup.figures(loop), loop.global_step, setup.world)
-            results[name] = _results(logger, loop.trajectory)
-            final = {k: v for k, v in results[name].items() if isinstance(v, float)}
-            logger.hparams(_hparams(cfg) | {"variant": name or exp.name}, final)
-        finally:
-            logger.close()
-            if hasattr(setup.world, "close"):
-                setup.world.close()
-        loop_seconds += loop.loop_seconds
-        env_steps += loop.steps_run * cfg.batch
+        status, res, secs, steps = _run_batch(exp, [member], [0], name, options, vdir, [vdir], resume=resume,
+                                              progress=progress, device=device, dtype=dtype)
+        if 0 in res:
+            results[name] = res[0]
+        loop_seconds += secs
+        env_steps += steps
         if status != "done":
             break
     summary = {
@@ -219,17 +212,15 @@ def _run_batch(exp: Experiment, group, indices, name: str, options: dict, state_
     """One batched program: the members ``group`` (their indices in the population: ``indices``) for one
     variant. Returns (status, {index: final scalars}, loop seconds, env steps); raises WorldDivergedError
     with ``member`` set where a member's world diverged."""
-    from .population import MemberLoggers, PopulationLoop, stack_setups
-
     setups = [build_setup(exp, m.cfg, options, device, dtype) for m in group]
     stacked = stack_setups(setups)
     cfg = group[0].cfg
-    loop = PopulationLoop(stacked, state_dir, cfg, [m.cfg for m in group], progress=progress, on_log=on_log)
+    loop = Loop(stacked, state_dir, cfg, [m.cfg for m in group], progress=progress, on_log=on_log)
     purge = None
     if resume and checkpoint_path(state_dir).exists():
         loop.resume()
-        purge = loop.global_step + 1
-    loggers = MemberLoggers(RunLogger(d, purge_step=purge) for d in vdirs)
+        purge = loop.global_step + 1   # events at the checkpoint's step and before it stay
+    loggers = RunLoggers(RunLogger(d, purge_step=purge) for d in vdirs)
     results = {}
     try:
         status = loop.run(cfg.steps, loggers)
@@ -238,11 +229,12 @@ def _run_batch(exp: Experiment, group, indices, name: str, options: dict, state_
                 break
             su = setups[j]
             if su.figures is not None and indices[j] < FIGURE_MEMBERS:
-                _log_figures(logger, su.figures(loop.member_view(j)), loop.global_step, su.world)
+                _log_figures(logger, su.figures(member_view(loop, j)), loop.global_step, su.world)
             res = _results(logger, loop.trajectories[j])
             results[indices[j]] = res
             final = {k: v for k, v in res.items() if isinstance(v, float)}
-            logger.hparams(_hparams(m.cfg) | {"variant": name or exp.name, "member": m.name}, final)
+            tags = {"variant": name or exp.name} | ({"member": m.name} if m.name else {})
+            logger.hparams(_hparams(m.cfg) | tags, final)
     finally:
         loggers.close()
         if hasattr(stacked.world, "close"):
@@ -252,8 +244,8 @@ def _run_batch(exp: Experiment, group, indices, name: str, options: dict, state_
 
 def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resume: bool = False,
                    progress: bool = True, shard: str | None = None, on_log=None) -> dict:
-    """Run (or resume) the members of a population (:func:`train.population.make_members`) in ``run_dir``:
-    each stackable group of members as one batched program (:mod:`train.population`), each member logging to
+    """Run (or resume) the members of a population (:func:`train.members.make_members`) in ``run_dir``:
+    each stackable group of members as one batched program (:mod:`train.stacking`), each member logging to
     ``run_dir/{member}`` (TensorBoard overlays them; the HPARAMS tab lists each member with its grid values),
     ``run_dir/{member}/summary.json`` as a single run's, and ``run_dir/summary.json`` with every member's
     scalars and, per claim, the count of members it holds for and the mean ± std, min, max of its value.
@@ -262,8 +254,6 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
     are kept apart from the other shards' (``.batches/{shard}-…``, ``.shards/``), its summary goes to
     ``.shards/{shard}.json`` (the study writes ``summary.json`` over all shards) and nothing is printed.
     ``on_log(step, rows)`` is called at every logging step with the members' scalars."""
-    from .population import groups
-
     exp = EXPERIMENTS[exp] if isinstance(exp, str) else exp
     if exp.build is None:
         raise ConfigError(f"experiment {exp.name!r} has no training loop (it is computed, not learned): run it "

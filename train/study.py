@@ -84,7 +84,7 @@ def run_study(exp, members, run_dir: str | Path, *, shard_size: int = 8, cpus_pe
     summary (also ``run_dir/summary.json``), in the format of a local population's."""
     from .checkpoint import save_text_atomic
     from .config import dumps
-    from .population import groups
+    from .members import groups
     from .runner import population_summary
 
     ray, tune = require_ray()

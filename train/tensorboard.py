@@ -34,7 +34,7 @@ import struct
 import time
 from pathlib import Path
 
-__all__ = ["RunLogger", "EventFile", "TAGS", "histogram_protos"]
+__all__ = ["RunLogger", "RunLoggers", "EventFile", "TAGS", "histogram_protos"]
 
 TAGS = ("info/pi_true", "info/pi_model", "info/pi_estimate", "controller/phi", "controller/spectral_radius",
         "controller/normality", "model/prediction_error", "model/response_error")
@@ -310,3 +310,18 @@ class RunLogger:
         self.flush()
         self._fh.close()
         self.events.close()
+
+
+class RunLoggers:
+    """One :class:`RunLogger` per member of a loop, flushed and closed together."""
+
+    def __init__(self, loggers):
+        self.loggers = list(loggers)
+
+    def flush(self) -> None:
+        for lg in self.loggers:
+            lg.flush()
+
+    def close(self) -> None:
+        for lg in self.loggers:
+            lg.close()

@@ -32,9 +32,12 @@ from torch.autograd.graph import increment_version
 from torch.optim import Optimizer
 
 from ..checks import all_finite, check_hyperparameter
-from ..small import is_small, numpy_view
+from ..small import SMALL_DIM, numpy_view, one_learner
 
-__all__ = ["DEP", "dep_matrix", "dep_normalize"]
+IMPLS = ("auto", "torch", "numpy")
+"""The implementations of :class:`DEP` (its ``impl`` argument)."""
+
+__all__ = ["DEP", "IMPLS", "dep_matrix", "dep_normalize"]
 
 BIAS_CLIP = 0.05
 """The bias step is clipped elementwise to ±0.05 (depRL)."""
@@ -96,8 +99,13 @@ class DEP(Optimizer):
         check_finite: test the sensor batch for NaN/inf at every step (default True: a named ValueError, never a
             silent NaN); one host synchronisation per test on a GPU, so a caller that checks at its own
             boundary, as ``python -m train``'s loop does, passes False.
-        members: C (P, m, n) and h (P, m) are a population's stacks of P independent learners, x is (P, B, n)
-            and the window (L, P, B, n): each member's C comes from its own window.
+        impl: ``"auto"`` (default), ``"torch"`` or ``"numpy"``, chosen once here: NumPy on views of the same
+            memory for one learner on the CPU with m, n ≤ :data:`pitorch.small.SMALL_DIM` (a step of a few
+            tiny products costs a third of torch's there), torch for anything else; ``"auto"`` takes NumPy
+            wherever it can run. Both give the same window and C to rounding.
+
+    Leading dimensions are members: C (P, m, n) and h (P, m) are P independent learners, x is (P, B, n) and the
+    window (L, P, B, n): each member's C comes from its own window.
 
     Example:
         >>> import math, torch
@@ -115,9 +123,9 @@ class DEP(Optimizer):
 
     def __init__(self, params, kappa: float = 10.0, *, tau: int = 20, time_dist: int = 5, bias_rate: float = 2e-5,
                  inverse_model: torch.Tensor | None = None, regularization: float = 1e-12, check_finite: bool = True,
-                 members: bool = False):
-        if not isinstance(members, bool):
-            raise ValueError(f"Invalid members flag: {members!r}")
+                 impl: str = "auto"):
+        if impl not in IMPLS:
+            raise ValueError(f"Invalid impl: {impl!r} (expected one of {', '.join(map(repr, IMPLS))})")
         kappa = check_hyperparameter(kappa, "kappa", 0.0, low_open=True)
         if isinstance(tau, bool) or not isinstance(tau, int) or tau < 3:
             raise ValueError(f"Invalid tau: {tau!r} (must be an integer >= 3: the sum has tau - 2 terms)")
@@ -133,10 +141,9 @@ class DEP(Optimizer):
         if len(self.param_groups) != 1 or not 1 <= len(self.param_groups[0]["params"]) <= 2:
             raise ValueError("DEP takes one parameter group [C, h] (or [C]) of a DEP controller")
         C = self.param_groups[0]["params"][0]
-        self.members = members
-        if C.ndim != 2 + members:
-            raise ValueError(f"the first parameter must be the controller matrix C ({'P, ' if members else ''}m, n), "
-                             f"got shape {tuple(C.shape)}")
+        if C.ndim not in (2, 3):
+            raise ValueError(f"the first parameter must be the controller matrix C (m, n), or (P, m, n) for P "
+                             f"members, got shape {tuple(C.shape)}")
         m, n = C.shape[-2:]
         if len(self.param_groups[0]["params"]) == 2 and \
                 tuple(self.param_groups[0]["params"][1].shape) != tuple(C.shape[:-1]):
@@ -148,6 +155,11 @@ class DEP(Optimizer):
             got = tuple(inverse_model.shape) if isinstance(inverse_model, torch.Tensor) else type(inverse_model)
             raise ValueError(f"inverse_model must be a tensor of shape ({m}, {n}), got {got}")
         self.inverse_model = inverse_model.detach().to(dtype=C.dtype, device=C.device)
+        if impl == "numpy" and not one_learner(C):
+            raise ValueError(f"Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in "
+                             f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
+        self.impl = impl if impl != "auto" else \
+            ("numpy" if one_learner(C) and max(m, n) <= SMALL_DIM else "torch")
 
     @property
     def window(self) -> torch.Tensor | None:
@@ -170,7 +182,7 @@ class DEP(Optimizer):
                 or x.shape[-1] != n:
             got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
             raise ValueError(f"x must have shape ({', '.join(map(str, lead + ('B', n)))}), got {got}")
-        if not lead and is_small(C, x.shape[0]):
+        if self.impl == "numpy":
             self._step_numpy(C, h, x, y_prev, group)
             return loss
         if self.check_finite and not all_finite(x):
@@ -215,7 +227,7 @@ class DEP(Optimizer):
         v = w[1:] - w[:-1]                             # v[j] = ẋ at window index j + 1; ẋ_{t−k} = v[L − 2 − k]
         ks = np.arange(1, K + 1)
         now, past = v[L - 2 - ks], v[L - 2 - ks - time_dist]
-        B = w.shape[1]
+        B = w.shape[-2]
         raw = (now @ M.T).reshape(-1, M.shape[0]).T @ past.reshape(-1, past.shape[-1]) / B
         R = raw @ M.T
         Cn = raw * (group["kappa"] / (np.sqrt(np.add.reduce(R * R, -1, keepdims=True)) + group["regularization"]))

@@ -73,17 +73,15 @@ class HebbianPI(Optimizer):
     """
 
     def __init__(self, params, lr: float = 1e-3, response=None, world=None, *, backprojection: bool = True,
-                 damping: float = 0.0, maximize: bool = True, check_finite: bool = True, members: bool = False):
-        if not isinstance(members, bool):
-            raise ValueError(f"Invalid members flag: {members!r}")
-        tensor = members and isinstance(lr, torch.Tensor) and lr.ndim == 1
+                 damping: float = 0.0, maximize: bool = True, check_finite: bool = True):
+        tensor = isinstance(lr, torch.Tensor) and lr.ndim == 1
         lr = check_member_values(lr, "learning rate") if tensor else _check_lr(lr)
         if not isinstance(check_finite, bool):
             raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
         self.check_finite = check_finite
         if response is None:
             raise ValueError("Invalid response: HebbianPI needs response=V (a tensor or a callable)")
-        if members and isinstance(damping, torch.Tensor):
+        if isinstance(damping, torch.Tensor) and damping.ndim == 1:
             damping = check_member_values(damping, "damping")
         elif isinstance(damping, bool) or not isinstance(damping, (int, float)) or not 0 <= damping < float("inf"):
             raise ValueError(f"Invalid damping: {damping}")
@@ -93,8 +91,7 @@ class HebbianPI(Optimizer):
             raise ValueError(f"Invalid backprojection flag: {backprojection!r}")
         if not isinstance(maximize, bool):
             raise ValueError(f"Invalid maximize flag: {maximize!r}")
-        super().__init__(params, dict(lr=lr, damping=damping, backprojection=backprojection,
-                                      maximize=maximize, members=members))
+        super().__init__(params, dict(lr=lr, damping=damping, backprojection=backprojection, maximize=maximize))
         self.response, self.world = response, world
 
     def direction(self, C: torch.Tensor, s: torch.Tensor, backprojection: bool, damping: float) -> torch.Tensor:
@@ -131,14 +128,14 @@ class HebbianPI(Optimizer):
     def _member_direction(self, C, s, backprojection, damping):
         """:meth:`direction` for a population: C (P, m, n), s (P, B, n), the response V (P, n, m) and the world
         T (P, n, n) stacked per member, ``damping`` a number or one value per member (P,)."""
-        V = resolve(self.response, "response V", members=True).to(C.dtype)
+        V = resolve(self.response, "response V").to(C.dtype)
         P, m, n = C.shape
         if V.shape != (P, n, m):
             raise ValueError(f"response V must have shape {(P, n, m)} for C of shape {(P, m, n)}, got "
                              f"{tuple(V.shape)}")
         R = V @ C
         if self.world is not None:
-            T = resolve(self.world, "world T", members=True).to(C.dtype)
+            T = resolve(self.world, "world T").to(C.dtype)
             if T.shape != (P, n, n):
                 raise ValueError(f"world T must have shape {(P, n, n)}, got {tuple(T.shape)}")
             R = R + T
@@ -169,9 +166,9 @@ class HebbianPI(Optimizer):
         for group in self.param_groups:
             lr = group["lr"]   # checked in __init__, as torch.optim does
             for C in group["params"]:
-                if C.ndim != 2 + group.get("members", False):
-                    raise ValueError(f"HebbianPI updates a controller matrix C of shape (m, n) (a stack (P, m, n) "
-                                     f"with members=True), got {tuple(C.shape)}")
+                if C.ndim not in (2, 3):
+                    raise ValueError(f"HebbianPI updates a controller matrix C of shape (m, n), or a stack "
+                                     f"(P, m, n) of P members, got {tuple(C.shape)}")
                 d = self.direction(C, s, group["backprojection"], group["damping"])
                 if isinstance(lr, torch.Tensor):
                     C.add_(d * per_member(lr if group["maximize"] else -lr, C))

@@ -13,16 +13,17 @@ __all__ = ["MetricGradient", "PullbackGradient", "metric_gradient_step"]
 
 
 def metric_gradient_step(params: list[torch.Tensor], grads: list[torch.Tensor], metric: Metric, lr,
-                         maximize: bool, check_finite: bool = True, members: bool = False) -> None:
+                         maximize: bool, check_finite: bool = True) -> None:
     r"""p ← p ∓ lr · grad_g f(p) for each parameter, grad_g = metric.gradient(∇f, p) (Eq. 66).
 
-    With ``members`` each parameter is a population's stack (P, …) of independent members, the metric acts
-    on each member with its own factors, and ``lr`` may be a tensor (P,) of one rate per member."""
+    Leading dimensions are members: a parameter stacked (P, …) holds P independent learners, the metric acts
+    on each with its own factors (a stacked response V, for :class:`pitorch.metrics.Pullback`), and ``lr``
+    may be a tensor (P,) of one rate per member."""
     for p, g in zip(params, grads, strict=True):
         if check_finite and not all_finite(g):
             raise ValueError(f"the gradient of a parameter of shape {tuple(p.shape)} is not finite "
                              f"(NaN or inf): refusing to step")
-        d = (metric.gradient(g, p, members=True) if members else metric.gradient(g, p)).to(p.dtype)
+        d = metric.gradient(g, p).to(p.dtype)
         if isinstance(lr, torch.Tensor):
             p.add_(d * per_member(lr if maximize else -lr, p))
         else:
@@ -45,8 +46,9 @@ class MetricGradient(Optimizer):
     ``-pitorch.pi_objective(...)`` or set ``maximize=True``.
 
     Args:
-        params: iterable of parameters or parameter groups (matrices; vectors are treated as columns).
-        lr: learning rate ε ≥ 0 (default 1e-2).
+        params: iterable of parameters or parameter groups (matrices; vectors are treated as columns), or their
+            stacks (P, …) of P members.
+        lr: learning rate ε ≥ 0 (default 1e-2), or a tensor (P,) of one rate per member.
         metric: a :class:`pitorch.metrics.Metric` (default Euclidean). One metric per optimizer; it is
             not part of the state dict (it may hold a callable such as ``lambda: model.V``).
         maximize: ascend instead of descend (default False).
@@ -68,10 +70,8 @@ class MetricGradient(Optimizer):
     """
 
     def __init__(self, params, lr: float = 1e-2, metric: Metric | None = None, *, maximize: bool = False,
-                 check_finite: bool = True, members: bool = False):
-        if not isinstance(members, bool):
-            raise ValueError(f"Invalid members flag: {members!r}")
-        lr = check_member_values(lr, "learning rate") if members and isinstance(lr, torch.Tensor) and lr.ndim == 1 \
+                 check_finite: bool = True):
+        lr = check_member_values(lr, "learning rate") if isinstance(lr, torch.Tensor) and lr.ndim == 1 \
             else _check_lr(lr)
         if not isinstance(check_finite, bool):
             raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
@@ -80,7 +80,7 @@ class MetricGradient(Optimizer):
             raise ValueError(f"Invalid metric: {metric!r} (expected a pitorch.metrics.Metric)")
         if not isinstance(maximize, bool):
             raise ValueError(f"Invalid maximize flag: {maximize!r}")
-        super().__init__(params, dict(lr=lr, maximize=maximize, check_finite=check_finite, members=members))
+        super().__init__(params, dict(lr=lr, maximize=maximize, check_finite=check_finite))
         self.metric = metric
 
     @torch.no_grad()
@@ -94,7 +94,7 @@ class MetricGradient(Optimizer):
             params = [p for p in group["params"] if p.grad is not None]
             grads = [p.grad for p in params]
             metric_gradient_step(params, grads, self.metric, group["lr"], group["maximize"],   # lr: see __init__
-                                 group.get("check_finite", True), group.get("members", False))
+                                 group.get("check_finite", True))
         return loss
 
 
@@ -110,10 +110,11 @@ class PullbackGradient(MetricGradient):
     than motors uses the least-squares form (VᵀV)⁻¹.
 
     Args:
-        params: the controller matrix C (shape (m, n)) — or C and h of a tanh controller.
-        lr: learning rate ε.
-        response: V (n × m) or a zero-argument callable returning the current V, e.g. ``lambda: model.V``
-            for a learned forward model (evaluated at every step).
+        params: the controller matrix C (shape (m, n)) — or C and h of a tanh controller; or their stacks
+            (P, m, n), (P, m) of P members.
+        lr: learning rate ε, or a tensor (P,) of one rate per member.
+        response: V (n × m), or a stack (P, n, m) of each member's, or a zero-argument callable returning the
+            current V, e.g. ``lambda: model.V`` for a learned forward model (evaluated at every step).
         regularization: δ ≥ 0 to use (VᵀV + δ 1)⁻¹; with δ = 0 a singular V raises
             :class:`pitorch.metrics.SingularMetricError` (a ValueError).
         rcond: relative singular-value threshold for "singular" (default 1e-10).
@@ -139,8 +140,8 @@ class PullbackGradient(MetricGradient):
     """
 
     def __init__(self, params, lr: float = 1e-2, response=None, *, regularization: float = 0.0,
-                 rcond: float = 1e-10, maximize: bool = False, check_finite: bool = True, members: bool = False):
+                 rcond: float = 1e-10, maximize: bool = False, check_finite: bool = True):
         if response is None:
             raise ValueError("Invalid response: PullbackGradient needs response=V (a tensor or a callable)")
         super().__init__(params, lr, Pullback(response, regularization, rcond), maximize=maximize,
-                         check_finite=check_finite, members=members)
+                         check_finite=check_finite)

@@ -27,11 +27,15 @@ from torch.optim import Optimizer
 from ..checks import all_finite, check_member_values
 from ..checks import check_hyperparameter as _finite_number
 from ..checks import check_lr as _check_lr
-from ..small import is_small, numpy_view
+from ..small import SMALL_DIM, numpy_view, one_learner
 from .tipi_numpy import SmallSteps, check_action
 from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZATION, g_prime, tipi_update
 
-__all__ = ["TiPI", "g_prime", "tipi_update", "G_PRIME_OFFSET", "SIGMA_INIT", "SIGMA_REGULARIZATION", "RATE_SCALE"]
+IMPLS = ("auto", "torch", "numpy")
+"""The implementations of :class:`TiPI` (its ``impl`` argument)."""
+
+__all__ = ["TiPI", "IMPLS", "g_prime", "tipi_update", "G_PRIME_OFFSET", "SIGMA_INIT", "SIGMA_REGULARIZATION",
+           "RATE_SCALE"]
 
 def _model_matrices(model, dtype: torch.dtype, device: torch.device, check_finite: bool = True):
     """(A, S, b) of the forward model: attributes A/V, S/T, b, or a zero-argument callable, or a tuple."""
@@ -60,17 +64,6 @@ def _model_matrices(model, dtype: torch.dtype, device: torch.device, check_finit
     if len(out) == 2:
         out.append(torch.zeros(out[1].shape[-1], dtype=dtype, device=device))
     return tuple(out)
-
-
-try:   # torch's registries of global optimizer hooks (private names; without them every step takes the wrapper)
-    from torch.optim.optimizer import _global_optimizer_post_hooks, _global_optimizer_pre_hooks
-    _HOOK_STATE = (_global_optimizer_pre_hooks, _global_optimizer_post_hooks)
-except ImportError:  # pragma: no cover
-    _HOOK_STATE = None
-
-
-def _profiler_on() -> bool:
-    return torch.autograd.profiler._is_profiler_enabled
 
 
 class TiPI(SmallSteps, Optimizer):
@@ -106,9 +99,18 @@ class TiPI(SmallSteps, Optimizer):
     ``delta_s`` (B, n) and the ``step`` count; all go through ``state_dict()`` / ``load_state_dict()``, so a
     resumed run is bit-identical. :meth:`reset_buffers` forgets the window (at the start of an episode, or to
     change B) and keeps Σ.
-    For one small learner on the CPU (:mod:`pitorch.small`) the step runs in NumPy and updates these buffers in
-    place, as torch's own optimizers do with theirs (a reference kept to ``state[C]["Sigma"]`` follows the
-    steps; clone it for a snapshot); a ``state_dict()`` taken earlier is never written into.
+    **Members.** Leading dimensions are members: ``C`` (P, m, n) and ``h`` (P, m) are P independent learners,
+    ``s`` is (P, B, n), the model's A, S, b carry the same leading P, ``lr`` may be a tensor (P,) of one ε_C
+    per member, and every buffer gets the leading P.
+
+    **Implementations.** ``impl`` is chosen once, in the constructor, as torch.optim chooses its
+    ``foreach``/``fused`` variants: ``"torch"`` (any members, any device) or ``"numpy"``, the same rule in NumPy
+    on views of the same memory for one learner (a 2-D C, or P = 1) on the CPU with m, n ≤
+    :data:`pitorch.small.SMALL_DIM`, where a step is some hundred products of tiny matrices and NumPy's call
+    costs a third of torch's (:mod:`pitorch.optim.tipi_numpy`). ``"auto"`` (the default) takes NumPy wherever it
+    can run. Both update the buffers in place, as torch's own optimizers do with theirs (a reference kept to
+    ``state[C]["Sigma"]`` follows the steps; clone it for a snapshot); a ``state_dict()`` taken earlier is never
+    written into. They agree to rounding (``tests/pitorch/optim/test_tipi.py``).
 
     Args:
         params: ``[C, h]`` in this order: the controller matrix (m, n) and bias (m,), e.g.
@@ -129,9 +131,7 @@ class TiPI(SmallSteps, Optimizer):
         check_finite: test the sensor batch and the model for NaN/inf at every step (default True: a named
             ValueError, never a silent NaN); one host synchronisation per test on a GPU, so a caller that checks
             at its own boundary, as ``python -m train``'s loop does, passes False.
-        members: ``C`` (P, m, n) and ``h`` (P, m) are a population's stacks of P independent learners, ``s`` is
-            (P, B, n), the model's A, S, b are stacked the same way, and ``lr`` may be a tensor (P,) of one ε_C
-            per member; every buffer gets the leading P.
+        impl: ``"auto"`` (default), ``"torch"`` or ``"numpy"`` (above).
 
     Example (four robots in the linear world s' = tanh(C s + h) + 0.05 s + noise, the model exact):
         >>> import torch
@@ -152,11 +152,10 @@ class TiPI(SmallSteps, Optimizer):
     def __init__(self, params, lr: float = 0.1, *, model=None, tau: int = 2, sense: float = 1.0,
                  damping: float = 1e-5, native: float = 1.2, metric: bool = True, cov_rate: float = 0.01,
                  bias_factor: float = 1.0, clip_C: float = 0.015, clip_h: float = 0.05, clip_damp: float = 0.05,
-                 clip_delta: float = 0.1, check_finite: bool = True, members: bool = False):
-        if not isinstance(members, bool):
-            raise ValueError(f"Invalid members flag: {members!r}")
-        self.members = members
-        lr = check_member_values(lr, "learning rate") if members and isinstance(lr, torch.Tensor) and lr.ndim == 1 \
+                 clip_delta: float = 0.1, check_finite: bool = True, impl: str = "auto"):
+        if impl not in IMPLS:
+            raise ValueError(f"Invalid impl: {impl!r} (expected one of {', '.join(map(repr, IMPLS))})")
+        lr = check_member_values(lr, "learning rate") if isinstance(lr, torch.Tensor) and lr.ndim == 1 \
             else _check_lr(lr)
         if not isinstance(check_finite, bool):
             raise ValueError(f"Invalid check_finite flag: {check_finite!r}")
@@ -180,19 +179,27 @@ class TiPI(SmallSteps, Optimizer):
             raise ValueError(f"Invalid params: TiPI needs params=[C, h] (one group, C of shape (m, n) then h of "
                              f"shape (m,)), got parameter shapes {shapes}")
         C, h = self.param_groups[0]["params"]
-        lead = "P, " if members else ""
-        if C.ndim != 2 + members or not C.is_floating_point() or C.shape[-2] == 0 or C.shape[-1] == 0:
+        if C.ndim not in (2, 3) or not C.is_floating_point() or C.shape[-2] == 0 or C.shape[-1] == 0:
             raise ValueError(f"Invalid params: the first parameter must be the controller matrix C of shape "
-                             f"({lead}m, n), got shape {tuple(C.shape)} and dtype {C.dtype}")
+                             f"(m, n), or (P, m, n) for P members, got shape {tuple(C.shape)} and dtype {C.dtype}")
+        lead = "P, " if C.ndim == 3 else ""
         if tuple(h.shape) != tuple(C.shape[:-1]) or h.dtype != C.dtype or h.device != C.device:
             raise ValueError(f"Invalid params: the second parameter must be the bias h of shape ({lead}"
                              f"{C.shape[-2]},) with C's dtype {C.dtype}, got shape {tuple(h.shape)} and dtype "
                              f"{h.dtype}")
+        if isinstance(lr, torch.Tensor) and (C.ndim != 3 or lr.shape[0] != C.shape[0]):
+            raise ValueError(f"Invalid learning rate: one rate per member needs C of shape (P, m, n) with P = "
+                             f"{lr.shape[0]}, got C of shape {tuple(C.shape)}")
         if model is None:
             raise ValueError("Invalid model: TiPI needs model= (the forward model's A, S, b)")
         self.model = model
         self._model(C)                                   # fail early on a model that does not fit C
-        # the small path's NumPy views (pitorch.optim.tipi_numpy): of the state, the model, C and h, constants
+        numpy_ok = one_learner(C) and (not isinstance(lr, torch.Tensor) or lr.numel() == 1)
+        if impl == "numpy" and not numpy_ok:
+            raise ValueError(f"Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in "
+                             f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
+        self.impl = impl if impl != "auto" else ("numpy" if numpy_ok and max(C.shape[-2:]) <= SMALL_DIM else "torch")
+        # the NumPy implementation's views (pitorch.optim.tipi_numpy): of the state, the model, C and h, constants
         self._np_buffers = self._np_model = self._np_params = self._np_const = None
 
     def _model(self, C: torch.Tensor):
@@ -245,20 +252,9 @@ class TiPI(SmallSteps, Optimizer):
         super().load_state_dict(state_dict)
 
     def step(self, s, a=None, closure=None):
-        """One time step with the sensor batch ``s`` (B, n): buffer s, a, z, ξ and, once τ + 1 steps are in,
-        update C and h in place. ``a`` (B, m), if given, is checked against tanh(C s + h).
-
-        Step hooks (``register_step_pre_hook`` / ``register_step_post_hook``, also the global ones) run as
-        for every torch optimizer, and the step is a ``record_function`` range while the profiler runs; with
-        neither, the step skips torch's wrapper, which costs 15 µs, a third of a small step."""
-        if _HOOK_STATE is None or _profiler_on() or self._optimizer_step_pre_hooks \
-                or self._optimizer_step_post_hooks or _HOOK_STATE[0] or _HOOK_STATE[1]:
-            return self._hooked_step(s, a, closure)
-        return self._step(s, a, closure)
-
-    step.hooked = True   # torch.optim.Optimizer wraps a step without this mark in its profiling wrapper
-
-    def _step(self, s, a=None, closure=None):
+        """One time step with the sensor batch ``s`` (B, n), or (P, B, n) for members: buffer s, a, z, ξ and,
+        once τ + 1 steps are in, update C and h in place. ``a`` of the same leading shape, if given, is checked
+        against tanh(C s + h)."""
         loss = None
         if closure is not None:
             with torch.enable_grad():
@@ -272,24 +268,22 @@ class TiPI(SmallSteps, Optimizer):
             got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
             raise ValueError(f"Invalid s: expected a tensor of shape ({', '.join(map(str, lead + ('B', n)))}), "
                              f"got {got}")
-        # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
-        # world would make every one of them a strided product; one copy here is cheaper)
         B = s.shape[-2]
-        if not lead and is_small(C, B):
+        if self.impl == "numpy":
             sn = numpy_view(s) if s.dtype == C.dtype and s.device.type == "cpu" else \
                 numpy_view(s.detach().to(dtype=C.dtype, device=C.device))
             if self.check_finite and not np.isfinite(sn).all():
                 raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
-            self._step_numpy(C, h, sn, a, group)
+            self._step_numpy(C, h, sn.reshape(B, n), a, group)
             return loss
+        # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
+        # world would make every one of them a strided product; one copy here is cheaper)
         s = s.detach().to(dtype=C.dtype, device=C.device).contiguous()
         if self.check_finite and not all_finite(s):
             raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
         with torch.no_grad():
             self._step_torch(C, h, s, a, group, lead, B)
         return loss
-
-    _hooked_step = Optimizer.profile_hook_step(_step)
 
     def _step_torch(self, C, h, s, a, group, lead, B) -> None:
         lr, tau = group["lr"], group["tau"]   # lr checked in __init__, as torch.optim does

@@ -88,6 +88,8 @@ def tipi_step_numpy(buf: dict, C: np.ndarray, h: np.ndarray, A: np.ndarray, S: n
         raise torch.linalg.LinAlgError(f"TiPI: Sigma + {SIGMA_REGULARIZATION:g} * 1 is singular (LAPACK gesv info "
                                        f"{info}); Sigma = {Sigma.tolist()}")
     lr = group["lr"]
+    if isinstance(lr, torch.Tensor):   # one member's rate (1,) of a schedule over members
+        lr = float(lr)
     if lr == 0:                    # after the solve, as on the torch path (a singular Σ + λ1 raises there too)
         return None
     du = [None, x.T]
@@ -147,19 +149,21 @@ class SmallSteps:
                     self._check_model_finite(cache[3])
                 return cache[3]
         parts = None
+        m, n = C.shape[-2:]
+        lead = tuple(C.shape[:-2])   # () or (1,): one learner
         if not isinstance(model, (tuple, list)) and hasattr(model, "A") and hasattr(model, "S") \
                 and hasattr(model, "b"):
             parts = (model.A, model.S, model.b)
-            m, n = C.shape
             ok = all(isinstance(x, torch.Tensor) and x.dtype == C.dtype and x.device.type == "cpu"
-                     and not x.requires_grad for x in parts) and tuple(parts[0].shape) == (n, m) \
-                and tuple(parts[1].shape) == (n, n) and tuple(parts[2].shape) == (n,)
+                     and not x.requires_grad for x in parts) and tuple(parts[0].shape) == (*lead, n, m) \
+                and tuple(parts[1].shape) == (*lead, n, n) and tuple(parts[2].shape) == (*lead, n)
             if not ok:
                 parts = None
+        shapes = ((n, m), (n, n), (n,))
         if parts is None:
             self._np_model = None
-            return tuple(numpy_view(x) for x in self._model(C))
-        views = tuple(numpy_view(x) for x in parts)
+            return tuple(numpy_view(x).reshape(shape) for x, shape in zip(self._model(C), shapes, strict=True))
+        views = tuple(numpy_view(x).reshape(shape) for x, shape in zip(parts, shapes, strict=True))
         self._np_model = (*parts, views, tuple(x.data_ptr() for x in parts))
         if self.check_finite:
             self._check_model_finite(views)
@@ -178,12 +182,17 @@ class SmallSteps:
         in place; C and h are updated in place through their views, with their version counters bumped as a
         torch in-place operation would."""
         A, S, b = self._model_arrays(C)
+        m, n = C.shape[-2:]
+        lead = C.ndim - 2   # 0, or 1 for one stacked member
         views = self._np_params
         if views is None or views[0] != C.data_ptr() or views[1] != h.data_ptr():
-            views = self._np_params = (C.data_ptr(), h.data_ptr(), numpy_view(C), numpy_view(h))
+            views = self._np_params = (C.data_ptr(), h.data_ptr(), numpy_view(C).reshape(m, n),
+                                       numpy_view(h).reshape(m))
         Cn, hn = views[2], views[3]
         if a is not None:
-            check_action(a, torch.from_numpy(np.tanh(sn @ Cn.T + hn)), (sn.shape[0], C.shape[0]))
+            B = sn.shape[0]
+            check_action(a, torch.from_numpy(np.tanh(sn @ Cn.T + hn)).reshape(*C.shape[:-2], B, m),
+                         (*C.shape[:-2], B, m))
         buf = self._np_buffers
         state = self.state[C]
         if buf is None or state.get("s") is not buf["tensor"] or buf["s"].shape[1] != sn.shape[0] \
@@ -192,12 +201,15 @@ class SmallSteps:
             buf = {}
             for key in ("s", "a", "z", "xi", "delta_s", "Sigma", "step"):
                 arr = numpy_view(state[key]).copy()
-                state[key] = torch.from_numpy(arr)
+                state[key] = torch.from_numpy(arr)   # the state keeps its leading member dimension
+                if lead and key in ("s", "a", "z", "xi"):
+                    arr = arr.reshape(arr.shape[0], *arr.shape[2:])
+                elif lead and key in ("delta_s", "Sigma"):
+                    arr = arr.reshape(arr.shape[1:])
                 buf[key] = arr
             buf["tensor"] = state["s"]
             self._np_buffers = buf
         const = self._np_const
-        m, n = Cn.shape
         if const is None or const["key"] != (group["native"], m, n, Cn.dtype):
             const = self._np_const = constants(group, m, n, Cn.dtype)
         step = tipi_step_numpy(buf, Cn, hn, A, S, b, sn, group, const)

@@ -1,7 +1,7 @@
 """The named experiments of ``python -m train``: each reproduces a claim of the paper.
 
 An :class:`Experiment` has a config dataclass, a ``build(cfg, variant, generator)`` that returns the
-:class:`train.loop.Setup` of one run, its variants (run side by side in sub-directories, so TensorBoard
+:class:`train.setup.Setup` of one run, its variants (run side by side in sub-directories, so TensorBoard
 overlays them), and a ``claims(cfg, results)`` that sets the paper's claim beside the measured value.
 
 One module per family: ``rotation`` (sweep, resonance), ``matrix`` (consistency, hebbian, stationary),
@@ -10,8 +10,8 @@ One module per family: ``rotation`` (sweep, resonance), ``matrix`` (consistency,
 
 from __future__ import annotations
 
-from .bodies import HalfCheetahConfig, SwimmerConfig, _body_variants, build_body, claims_body, preflight_body
-from .common import Claim, Experiment, _choose, lr_schedule
+from .bodies import HalfCheetahConfig, SwimmerConfig, body_variants, build_body, claims_body, preflight_body
+from .common import Claim, Experiment, choose_variants
 from .landscape import LandscapeConfig, claims_landscape, run_landscape
 from .matrix import (
     ConsistencyConfig,
@@ -27,26 +27,26 @@ from .matrix import (
 from .rotation import (
     ResonanceConfig,
     SweepConfig,
-    _rotation_variants,
     build_resonance,
     build_sweep,
     claims_resonance,
     claims_sweep,
+    rotation_variants,
 )
-from .tanh import ChainConfig, _tanh_variants, build_chain, claims_chain
+from .tanh import ChainConfig, build_chain, claims_chain, tanh_variants
 
-__all__ = ["Experiment", "EXPERIMENTS", "Claim", "lr_schedule"]
+__all__ = ["Experiment", "EXPERIMENTS", "Claim"]
 
 
 EXPERIMENTS: dict[str, Experiment] = {
     e.name: e for e in [
         Experiment("sweep", "frequency sweep: random world, anisotropic noise, phi -> pi/2 (period 4)",
-                   SweepConfig, build_sweep, claims_sweep, _rotation_variants),
+                   SweepConfig, build_sweep, claims_sweep, rotation_variants),
         Experiment("resonance", "oscillator world T = w U(omega): phi locks onto omega; with c learned, "
-                   "incomplete resonance", ResonanceConfig, build_resonance, claims_resonance, _rotation_variants),
+                   "incomplete resonance", ResonanceConfig, build_resonance, claims_resonance, rotation_variants),
         Experiment("consistency", "non-normal V: the naive rule beside the pull-back rule (normality, PI)",
                    ConsistencyConfig, build_consistency, claims_consistency,
-                   lambda cfg: _choose(cfg, ("naive", "pullback"))),
+                   lambda cfg: choose_variants(cfg, ("naive", "pullback"))),
         Experiment("hebbian", "the local Hebbian rule (Eq. 52, 53) with backprojection driving the loop",
                    HebbianConfig, build_hebbian, claims_hebbian),
         Experiment("landscape", "the PI over tau steps as a function of phi (Fig. 2), maxima printed",
@@ -54,12 +54,12 @@ EXPERIMENTS: dict[str, Experiment] = {
         Experiment("stationary", "the damped full-matrix rule converging to R R^T = gamma 1 (Eq. 39, 40)",
                    StationaryConfig, build_stationary, claims_stationary),
         Experiment("tanh-chain", "tanh controller + learned model + TiPI on the ChainWorld ring (vs linearized "
-                   "PI rule, initial and random controllers)", ChainConfig, build_chain, claims_chain, _tanh_variants),
+                   "PI rule, initial and random controllers)", ChainConfig, build_chain, claims_chain, tanh_variants),
         Experiment("swimmer", "TiPI and DEP organize MuJoCo Swimmer-v5 from its joint angles, no reward (needs "
-                   "the mujoco extra)", SwimmerConfig, build_body, claims_body, _body_variants,
+                   "the mujoco extra)", SwimmerConfig, build_body, claims_body, body_variants,
                    requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco")), preflight=preflight_body),
         Experiment("halfcheetah", "TiPI and DEP organize MuJoCo HalfCheetah-v5 from its joint angles, no reward "
-                   "(needs the mujoco extra)", HalfCheetahConfig, build_body, claims_body, _body_variants,
+                   "(needs the mujoco extra)", HalfCheetahConfig, build_body, claims_body, body_variants,
                    requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco")), preflight=preflight_body),
     ]
 }

@@ -19,10 +19,10 @@ from pitorch.optim import DEP
 
 from .. import plots
 from ..config import ConfigError, doc
-from ..loop import Setup
-from ..rules import DEPRule
-from .common import _D2, Claim, _choose, _dtype, _num
-from .tanh import TanhConfig, _tanh_claims, _tanh_setup, tanh_model
+from ..rule_specs import DEPRule
+from ..setup import Setup
+from .common import Claim, actuator_D2, as_number, choose_variants, config_dtype
+from .tanh import TanhConfig, tanh_claims, tanh_model, tanh_setup
 
 __all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "build_body", "claims_body", "preflight_body",
            "SPEED_TARGET"]
@@ -108,8 +108,8 @@ def preflight_body(cfg) -> None:
         raise ConfigError(f"env_id = {cfg.env_id!r} cannot be used: {exc}") from None
 
 
-def _body_variants(cfg):
-    return _choose(cfg, BODY_VARIANTS)
+def body_variants(cfg):
+    return choose_variants(cfg, BODY_VARIANTS)
 
 
 def _make_world(cfg, g) -> GymWorld:
@@ -126,14 +126,14 @@ def build_body(cfg, variant, g):
     world = _make_world(cfg, g)
     n, m = world.n_sensors, world.n_motors
     if variant["rule"] == "dep":
-        controller = DEPController(torch.zeros(m, n, dtype=_dtype(cfg)), kappa=cfg.dep_kappa, D2=_D2(cfg, m),
-                                   generator=g)
+        controller = DEPController(torch.zeros(m, n, dtype=config_dtype(cfg)), kappa=cfg.dep_kappa,
+                                   D2=actuator_D2(cfg, m), generator=g)
         model = tanh_model(cfg, n, m)
         # the loop has checked the sensors it passes (check_finite=False: no second synchronisation)
         rule = DEPRule(DEP([controller.C, controller.h], kappa=cfg.dep_kappa, tau=cfg.dep_tau, check_finite=False,
                            time_dist=cfg.dep_time_dist, bias_rate=cfg.dep_bias_rate))
     else:
-        controller, model, rule = _tanh_setup(cfg, variant, g, world, n, m)
+        controller, model, rule = tanh_setup(cfg, variant, g, world, n, m)
     window = _window(cfg)
 
     def extra(loop):
@@ -144,7 +144,7 @@ def build_body(cfg, variant, g):
                "figures/paths": plots.paths(world, f"{cfg.env_id}, {variant['rule']}: root paths over "
                                                     f"{world.steps_taken} steps")}
         if cfg.clip_steps > 0:
-            from ..render import RenderError, clip_from_world
+            from models.bodies.render import RenderError, clip_from_world
 
             try:
                 out["world/clip"] = clip_from_world(world, controller, cfg.clip_steps)
@@ -159,7 +159,7 @@ def build_body(cfg, variant, g):
 
 def claims_body(cfg, results):
     out = []
-    speeds = {v: _num(r.get("world/speed")) for v, r in results.items()}
+    speeds = {v: as_number(r.get("world/speed")) for v, r in results.items()}
     window_s = _window(cfg)
     for rule, name in (("tipi", "TiPI"), ("dep", "DEP")):
         if rule not in results:
@@ -171,5 +171,5 @@ def claims_body(cfg, results):
         holds = None if missing else (v >= SPEED_TARGET and all(v > speeds[b] for b in ("initial", "random")))
         out.append(Claim(f"{name} makes {cfg.env_id} locomote with no reward: world/speed >= {SPEED_TARGET} m/s, "
                          f"above the initial and the random controller", measured, holds, v, f"{rule} world/speed"))
-    return out + _tanh_claims(cfg, results, distance=True)
+    return out + tanh_claims(cfg, results, distance=True)
 

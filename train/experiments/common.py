@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -13,6 +12,7 @@ from models import (
 )
 
 from ..config import ConfigError
+from ..schedule import cosine_factor
 
 
 @dataclass
@@ -60,53 +60,37 @@ class Experiment:
                                   f"pip install 'pitorch[{extra}]'") from None
 
 
-def _dtype(cfg) -> torch.dtype:
+def config_dtype(cfg) -> torch.dtype:
     return {"float64": torch.float64, "float32": torch.float32}[cfg.dtype]
 
 
-def _model(cfg, n: int, m: int, *, learn_world: bool = True, device=None) -> LinearForwardModel:
+def linear_model(cfg, n: int, m: int, *, learn_world: bool = True, device=None) -> LinearForwardModel:
+    """The linear experiments' forward model of a config (its estimator, forgetting, rates, dtype)."""
     return LinearForwardModel(n, m, estimator=cfg.estimator, forgetting=cfg.forgetting, lr=cfg.model_lr,
-                              noise_rate=cfg.noise_rate, learn_world=learn_world, dtype=_dtype(cfg), device=device)
+                              noise_rate=cfg.noise_rate, learn_world=learn_world, dtype=config_dtype(cfg),
+                              device=device)
 
 
-def lr_schedule(cfg, optimizer):
-    """The controller's learning-rate schedule (``cfg.lr_schedule``), or None for a constant rate.
-
-    The cosine runs from lr to ``lr_final`` · lr over the *loop steps* after the warm-up,
-    ``schedule_steps`` (or ``steps``) − ``warmup`` of them. The scheduler is stepped once per controller
-    update, i.e. every ``update_every`` loop steps, so its k-th step stands for loop step k · update_every:
-    after the last update of the run the rate is exactly ``lr_final`` · lr, whatever ``update_every``."""
-    if cfg.lr_schedule != "cosine":
-        return None
-    total = max((cfg.schedule_steps or cfg.steps) - cfg.warmup, 1)
-    final, every = cfg.lr_final, cfg.update_every
-
-    def factor(updates: int) -> float:
-        t = min(updates * every, total)
-        return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t / total))
-
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+def rule_options(cfg) -> dict:
+    """The guard settings and the learning-rate schedule of a config, as keyword arguments of a guarded rule
+    record (:mod:`train.rule_specs`)."""
+    return {"max_delta": cfg.max_delta, "schedule": cosine_factor(cfg)}
 
 
-def _rule_options(cfg, optimizer) -> dict:
-    """The guard settings and the learning-rate schedule of a config, as keyword arguments of a guarded rule."""
-    return {"max_delta": cfg.max_delta, "scheduler": lr_schedule(cfg, optimizer)}
-
-
-def _D2(cfg, m: int):
-    return cfg.actuator_noise * torch.eye(m, dtype=_dtype(cfg)) if cfg.actuator_noise > 0 else None
+def actuator_D2(cfg, m: int):
+    return cfg.actuator_noise * torch.eye(m, dtype=config_dtype(cfg)) if cfg.actuator_noise > 0 else None
 
 
 
 
-def _phase_only(loop):
+def phase_portrait_only(loop):
     from .. import plots
 
     return {"figures/phase_portrait": plots.phase_portrait(loop)}
 
 
 
-def _choose(cfg, allowed):
+def choose_variants(cfg, allowed):
     names = list(cfg.variants)
     if not names or any(v not in allowed for v in names):
         raise ConfigError(f"variants must be a comma-separated subset of {', '.join(allowed)}, got "
@@ -116,7 +100,7 @@ def _choose(cfg, allowed):
 
 
 
-def _num(x) -> float:
+def as_number(x) -> float:
     try:
         return float(x)
     except (TypeError, ValueError):

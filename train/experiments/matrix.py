@@ -16,9 +16,9 @@ from models import (
 from pitorch.optim import HebbianPI, PullbackGradient
 
 from ..config import BaseConfig, doc
-from ..loop import Setup
-from ..rules import GradientRule, HebbianRule
-from .common import _D2, Claim, _dtype, _model, _phase_only, _rule_options
+from ..rule_specs import GradientRule, HebbianRule
+from ..setup import Setup
+from .common import Claim, actuator_D2, config_dtype, linear_model, phase_portrait_only, rule_options
 
 V_NON_NORMAL = [[1.0, 0.5, 0.0], [0.0, 1.2, 0.3], [0.2, 0.0, 0.8]]
 
@@ -49,12 +49,12 @@ def _R0(r0, dtype):
 
 def _non_normal_loop(cfg, g):
     """The world T = 0 with the non-normal V, the linear controller with R0 = V C0 normal, the model learning V̂."""
-    dtype = _dtype(cfg)
+    dtype = config_dtype(cfg)
     V = torch.tensor(V_NON_NORMAL, dtype=dtype)
     world = LinearWorld(torch.zeros(3, 3, dtype=dtype), V, torch.eye(3, dtype=dtype), batch=cfg.batch,
                         generator=g)
-    controller = LinearController(torch.linalg.solve(V, _R0(cfg.r0, dtype)), D2=_D2(cfg, 3), generator=g)
-    return world, controller, _model(cfg, 3, 3, learn_world=False)
+    controller = LinearController(torch.linalg.solve(V, _R0(cfg.r0, dtype)), D2=actuator_D2(cfg, 3), generator=g)
+    return world, controller, linear_model(cfg, 3, 3, learn_world=False)
 
 
 def build_consistency(cfg, variant, g):
@@ -64,9 +64,9 @@ def build_consistency(cfg, variant, g):
                                check_finite=False)   # GradientRule checks the gradient itself
     else:
         opt = torch.optim.SGD([controller.C], lr=cfg.lr)
-    rule = GradientRule(opt, controller, model, damping=cfg.damping, **_rule_options(cfg, opt))
+    rule = GradientRule(opt, damping=cfg.damping, **rule_options(cfg))
     return Setup(world, controller, model, rule, g,
-                 figures=_phase_only)
+                 figures=phase_portrait_only)
 
 
 def claims_consistency(cfg, results):
@@ -105,7 +105,7 @@ def build_hebbian(cfg, variant, g):
     # the loop has checked the sensor batch it passes (check_finite=False: no second synchronisation)
     opt = HebbianPI([controller.C], lr=cfg.lr, response=lambda: model.V, world=lambda: model.T, check_finite=False,
                     damping=cfg.damping)
-    rule = HebbianRule(opt, controller, model, **_rule_options(cfg, opt))
+    rule = HebbianRule(opt, **rule_options(cfg))
 
     def extra(loop):
         R = world.closed_loop(controller.C.detach())
@@ -114,7 +114,7 @@ def build_hebbian(cfg, variant, g):
         return {"controller/fixed_point_error": torch.linalg.matrix_norm(R @ R.mT - target).item()}
 
     return Setup(world, controller, model, rule, g, extra_scalars=extra,
-                 figures=_phase_only)
+                 figures=phase_portrait_only)
 
 
 def claims_hebbian(cfg, results):
@@ -149,17 +149,17 @@ class StationaryConfig(BaseConfig):
 
 
 def build_stationary(cfg, variant, g):
-    dtype = _dtype(cfg)
+    dtype = config_dtype(cfg)
     n = cfg.n
     V = torch.eye(n, dtype=dtype) + 0.3 * torch.triu(torch.ones(n, n, dtype=dtype), 1)
     world = LinearWorld(torch.zeros(n, n, dtype=dtype), V, cfg.sigma2 * torch.eye(n, dtype=dtype),
                         batch=cfg.batch, generator=g)
-    controller = LinearController(torch.linalg.solve(V, cfg.r0 * torch.eye(n, dtype=dtype)), D2=_D2(cfg, n),
+    controller = LinearController(torch.linalg.solve(V, cfg.r0 * torch.eye(n, dtype=dtype)), D2=actuator_D2(cfg, n),
                                   generator=g)
-    model = _model(cfg, n, n, learn_world=False)
+    model = linear_model(cfg, n, n, learn_world=False)
     opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V,
                            check_finite=False)   # GradientRule checks the gradient itself
-    rule = GradientRule(opt, controller, model, damping=cfg.damping, **_rule_options(cfg, opt))
+    rule = GradientRule(opt, damping=cfg.damping, **rule_options(cfg))
 
     def extra(loop):
         R = world.closed_loop(controller.C.detach())
@@ -168,7 +168,7 @@ def build_stationary(cfg, variant, g):
         return {"controller/fixed_point_error": torch.linalg.matrix_norm(R @ R.mT - target).item()}
 
     return Setup(world, controller, model, rule, g, extra_scalars=extra,
-                 figures=_phase_only)
+                 figures=phase_portrait_only)
 
 
 def claims_stationary(cfg, results):

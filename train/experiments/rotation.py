@@ -16,9 +16,9 @@ from models import (
 
 from .. import plots
 from ..config import BaseConfig, ConfigError, doc
-from ..loop import Setup
-from ..rules import GradientRule
-from .common import _D2, Claim, _choose, _dtype, _model, _rule_options
+from ..rule_specs import GradientRule
+from ..setup import Setup
+from .common import Claim, actuator_D2, choose_variants, config_dtype, linear_model, rule_options
 
 # ---- sweep -----------------------------------------------------------------------------------------------
 
@@ -47,23 +47,23 @@ class SweepConfig(RotationConfig):
     actuator_noise: float = doc(0.2, "actuator noise variance (makes V and T identifiable)", lambda x: x >= 0)
 
 
-def _rotation_variants(cfg):
-    return [(v, {"learn_c": v == "phi+c"}) for v, _ in _choose(cfg, ("phi", "phi+c"))]
+def rotation_variants(cfg):
+    return [(v, {"learn_c": v == "phi+c"}) for v, _ in choose_variants(cfg, ("phi", "phi+c"))]
 
 
 def _build_rotation(cfg, variant, g, world, title: str, mark: float) -> Setup:
     """The rotation-controller set-up shared by sweep and resonance: C = c U(φ) learning φ (and c), SGD on the
     model's PI, the landscape figure with the learning trajectory."""
-    dtype = _dtype(cfg)
+    dtype = config_dtype(cfg)
     learn_c = variant["learn_c"]
     controller = RotationController(torch.tensor(cfg.c, dtype=dtype), torch.tensor(cfg.phi0, dtype=dtype),
-                                    learn_c=learn_c, learn_phi=True, D2=_D2(cfg, 2), generator=g)
-    model = _model(cfg, 2, 2)
+                                    learn_c=learn_c, learn_phi=True, D2=actuator_D2(cfg, 2), generator=g)
+    model = linear_model(cfg, 2, 2)
     groups = [{"params": [controller.phi], "lr": cfg.lr}]
     if learn_c:
         groups.append({"params": [controller.c], "lr": cfg.lr_c})
     opt = torch.optim.SGD(groups, lr=cfg.lr)
-    rule = GradientRule(opt, controller, model, damping=cfg.damping if learn_c else 0.0, **_rule_options(cfg, opt))
+    rule = GradientRule(opt, damping=cfg.damping if learn_c else 0.0, **rule_options(cfg))
 
     def figures(loop):
         return {"figures/landscape": plots.landscape_trajectory(loop, world.T, lambda: controller.c.item(), title,
@@ -75,7 +75,7 @@ def _build_rotation(cfg, variant, g, world, title: str, mark: float) -> Setup:
 
 
 def build_sweep(cfg, variant, g):
-    world = LinearWorld.random(2, m=cfg.m, sigma2=cfg.sigma2, batch=cfg.batch, generator=g).to(_dtype(cfg))
+    world = LinearWorld.random(2, m=cfg.m, sigma2=cfg.sigma2, batch=cfg.batch, generator=g).to(config_dtype(cfg))
     return _build_rotation(cfg, variant, g, world, "frequency sweep (random world)", math.pi / 2)
 
 
@@ -119,7 +119,7 @@ class ResonanceConfig(RotationConfig):
 
 def build_resonance(cfg, variant, g):
     world = LinearWorld.oscillator(cfg.w, cfg.omega, m=cfg.m, sigma2=cfg.sigma2, batch=cfg.batch, generator=g)
-    return _build_rotation(cfg, variant, g, world.to(_dtype(cfg)), "resonance (oscillator world)", cfg.omega)
+    return _build_rotation(cfg, variant, g, world.to(config_dtype(cfg)), "resonance (oscillator world)", cfg.omega)
 
 
 def claims_resonance(cfg, results):

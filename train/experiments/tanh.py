@@ -16,9 +16,11 @@ from models import (
 from pitorch.optim import PullbackGradient, TiPI
 
 from ..config import BaseConfig, doc
-from ..loop import Setup
-from ..rules import FixedRule, LinearizedPIRule, TiPIRule
-from .common import _D2, Claim, _choose, _dtype, _num, _phase_only, lr_schedule
+from ..rule_specs import FixedRule, LinearizedPIRule, TiPIRule
+from ..schedule import cosine_factor
+from ..setup import Setup
+from ..updates import mean_gprime
+from .common import Claim, actuator_D2, as_number, choose_variants, config_dtype, phase_portrait_only
 
 # ---- nonlinear loops: tanh controllers, TiPI ---------------------------------------------------------------
 
@@ -67,58 +69,53 @@ class ChainConfig(TanhConfig):
 
 
 
-def _tanh_variants(cfg):
-    return _choose(cfg, ("tipi", "linearized", "initial", "random"))
+def tanh_variants(cfg):
+    return choose_variants(cfg, ("tipi", "linearized", "initial", "random"))
 
 
 def tanh_model(cfg, n: int, m: int) -> LinearForwardModel:
     """The forward model of the tanh experiments: RLS, or TiPI's SGD with ``model_sgd``; S learned or fixed at
     ``model_s0`` · 1 (``learn_world``)."""
-    dtype = _dtype(cfg)
+    dtype = config_dtype(cfg)
     return LinearForwardModel(n, m, estimator="sgd" if cfg.model_sgd else cfg.estimator, forgetting=cfg.forgetting,
                               learn_world=cfg.learn_world, S0=cfg.model_s0 * torch.eye(n, dtype=dtype),
                               lr=cfg.model_lr, noise_rate=cfg.noise_rate, dtype=dtype)
 
 
-def _tanh_setup(cfg, variant, g, world, n, m):
-    dtype = _dtype(cfg)
+def tanh_setup(cfg, variant, g, world, n, m):
+    dtype = config_dtype(cfg)
     if variant["rule"] == "random":
         gen = torch.Generator().manual_seed(cfg.seed + 1000)
         C0 = cfg.random_gain / math.sqrt(n) * torch.randn(m, n, dtype=dtype, generator=gen)
     else:
         C0 = cfg.c0 * torch.eye(m, n, dtype=dtype)
-    controller = TanhController(C0, D2=_D2(cfg, m), generator=g)
+    controller = TanhController(C0, D2=actuator_D2(cfg, m), generator=g)
     model = tanh_model(cfg, n, m)
     if variant["rule"] == "tipi":
         opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric)
-        rule = TiPIRule(opt, scheduler=lr_schedule(cfg, opt))
+        rule = TiPIRule(opt, schedule=cosine_factor(cfg))
     elif variant["rule"] == "linearized":
         opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
-                               response=lambda: model.A * _mean_gprime(controller, world.state).unsqueeze(-2),
+                               response=lambda: model.A * mean_gprime(controller, world.state).unsqueeze(-2),
                                regularization=1e-3)
-        rule = LinearizedPIRule(opt, controller, model, tau=cfg.tau, scheduler=lr_schedule(cfg, opt))
+        rule = LinearizedPIRule(opt, tau=cfg.tau, schedule=cosine_factor(cfg))
     else:
         rule = FixedRule()
     return controller, model, rule
 
 
-def _mean_gprime(controller, s):
-    with torch.no_grad():
-        return controller.derivative(s.to(controller.C.dtype)).mean(-2)   # per member in a population
-
-
 def build_chain(cfg, variant, g):
     world = ChainWorld(cfg.n, batch=cfg.batch, generator=g, inertia=cfg.inertia, coupling=cfg.coupling,
                        noise=cfg.noise)
-    controller, model, rule = _tanh_setup(cfg, variant, g, world, cfg.n, cfg.n)
+    controller, model, rule = tanh_setup(cfg, variant, g, world, cfg.n, cfg.n)
     return Setup(world, controller, model, rule, g,
-                 figures=_phase_only)
+                 figures=phase_portrait_only)
 
 
 
-def _tanh_claims(cfg, results, distance: bool):
+def tanh_claims(cfg, results, distance: bool):
     out = []
-    results = {v: {k: _num(x) for k, x in r.items()} for v, r in results.items()}
+    results = {v: {k: as_number(x) for k, x in r.items()} for v, r in results.items()}
     keys = ["info/pi_estimate", "sensors/dominant_frequency"] + (["world/distance"] if distance else [])
     table = {v: {k: results[v].get(k) for k in keys} for v in results}
     fmt = "; ".join(f"{v}: " + ", ".join(f"{k.split('/')[-1]} = {x:.4g}" if x is not None else f"{k}: -"
@@ -145,6 +142,6 @@ def _tanh_claims(cfg, results, distance: bool):
 
 
 def claims_chain(cfg, results):
-    return _tanh_claims(cfg, results, distance=False)
+    return tanh_claims(cfg, results, distance=False)
 
 

@@ -1,7 +1,7 @@
 """GymWorld: gymnasium environments (MuJoCo bodies among them) as batched worlds of the sensorimotor loop.
 
 The optional extra ``mujoco`` (``pip install 'pitorch[mujoco]'``, i.e. ``gymnasium[mujoco]``) provides them;
-without it, constructing a GymWorld raises :class:`MissingExtraError` naming the extra.
+without it, constructing a GymWorld raises :class:`models.bodies.MissingExtraError` naming the extra.
 """
 
 from __future__ import annotations
@@ -15,157 +15,19 @@ from torch import nn
 from pitorch.checks import check_int, check_number
 from pitorch.small import Views
 
-__all__ = ["GymWorld", "MissingExtraError", "JointSensors", "joint_sensors", "colored_noise_step", "default_gl"]
+from .environment import NO_TIME_LIMIT, MissingExtraError, accepts, default_gl, gymnasium_module
+from .joints import joint_sensors
+from .measures import Rows, joint_amplitude, speed
+from .noise import colored_noise_step
+from .state import integration_state, mujoco_envs, set_integration_state
 
-
-class MissingExtraError(ImportError):
-    """An optional dependency is missing; the message names the pip extra that installs it."""
-
-
-def default_gl() -> None:
-    """On Linux without a display, make MuJoCo render offscreen through EGL unless MUJOCO_GL says otherwise.
-
-    MuJoCo reads ``MUJOCO_GL`` once, when it is first imported; its default (GLFW) needs a display. Called before
-    the first import of mujoco (by :class:`GymWorld` and ``python -m train.render``); does nothing after it."""
-    import os
-    import sys
-
-    if "mujoco" in sys.modules or "MUJOCO_GL" in os.environ or os.environ.get("DISPLAY"):
-        return
-    if sys.platform.startswith("linux"):
-        os.environ["MUJOCO_GL"] = "egl"
-
-
-def _gymnasium():
-    try:
-        import gymnasium
-    except ImportError as exc:
-        raise MissingExtraError(
-            "GymWorld needs gymnasium (and MuJoCo for MuJoCo bodies): install the optional extra with "
-            "pip install 'pitorch[mujoco]'  (it installs gymnasium[mujoco])") from exc
-    return gymnasium
-
-
-NO_TIME_LIMIT = 2**62
-"""``max_episode_steps`` that stands for "never": a body is not reset by gymnasium's time limit during a run."""
-
-
-class JointSensors:
-    """Where the actuated joints of a MuJoCo model live and how their angles are scaled (:func:`joint_sensors`).
-
-    Attributes (numpy arrays, one entry per actuator): ``names`` (joint names), ``qpos`` (indices into
-    ``data.qpos``), ``qvel`` (indices into ``data.qvel``), ``low``, ``high`` (the joint ranges,
-    ``jnt_range``). ``scale(q)`` maps angles q ∈ [low, high] affinely onto [−1, 1].
-    """
-
-    def __init__(self, names, qpos, qvel, low, high):
-        self.names, self.qpos, self.qvel = list(names), np.asarray(qpos), np.asarray(qvel)
-        self.low, self.high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
-        self.center, self.half = 0.5 * (self.low + self.high), 0.5 * (self.high - self.low)
-
-    def scale(self, q: np.ndarray) -> np.ndarray:
-        return (q - self.center) / self.half
-
-
-def joint_sensors(model, env_id: str = "this body") -> JointSensors:
-    """The joints that ``model``'s actuators drive, read from the MuJoCo model itself: ``actuator_trnid`` names
-    each actuator's joint, ``jnt_qposadr`` / ``jnt_dofadr`` its place in qpos / qvel, ``jnt_range`` its limits.
-
-    Raises:
-        ValueError: the body has no actuators, an actuator drives something other than a hinge joint (a
-            tendon, a site, a slide or ball joint), or a driven joint has no range (``limited`` off).
-    """
-    import mujoco
-
-    if model.nu == 0:
-        raise ValueError(f"{env_id} has no actuators: joint-angle sensors need hinge actuators")
-    names, qpos, qvel, low, high = [], [], [], [], []
-    for a in range(model.nu):
-        aname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
-        if int(model.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT):
-            raise ValueError(f"actuator {aname!r} of {env_id} does not drive a joint (transmission type "
-                             f"{mujoco.mjtTrn(int(model.actuator_trntype[a])).name}): joint-angle sensors need "
-                             f"hinge actuators; pass sensors='observation' or observation indices instead")
-        j = int(model.actuator_trnid[a, 0])
-        jname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
-        if int(model.jnt_type[j]) != int(mujoco.mjtJoint.mjJNT_HINGE):
-            raise ValueError(f"actuator {aname!r} of {env_id} drives joint {jname!r}, a "
-                             f"{mujoco.mjtJoint(int(model.jnt_type[j])).name} joint, not a hinge: joint-angle "
-                             f"sensors need hinge actuators")
-        lo, hi = (float(x) for x in model.jnt_range[j])
-        if not bool(model.jnt_limited[j]) or not hi > lo:
-            raise ValueError(f"joint {jname!r} of {env_id} (driven by actuator {aname!r}) has no joint range "
-                             f"(limited={bool(model.jnt_limited[j])}, range=[{lo:g}, {hi:g}]): the angle cannot "
-                             f"be scaled to [-1, 1]")
-        names.append(jname)
-        qpos.append(int(model.jnt_qposadr[j]))
-        qvel.append(int(model.jnt_dofadr[j]))
-        low.append(lo)
-        high.append(hi)
-    return JointSensors(names, qpos, qvel, low, high)
-
-
-def colored_noise_step(n: torch.Tensor, rate: float, generator: torch.Generator | None = None) -> torch.Tensor:
-    r"""One step of coloured uniform noise (LpzRobots' ``ColorUniformNoise``): n ← n + √r · U(−1, 1) − r · n.
-
-    An AR(1) process with lag-k autocorrelation (1 − r)^k and stationary variance 1 / (3 (2 − r)) (r = 1:
-    white uniform noise of variance 1/3). The uniforms are drawn on the generator's device in n's dtype, in
-    n's (B, n) order.
-    """
-    u = torch.rand(n.shape, dtype=n.dtype, device=generator.device if generator is not None else n.device,
-                   generator=generator).to(n.device)
-    return n + math.sqrt(rate) * (2 * u - 1) - rate * n
+__all__ = ["GymWorld"]
 
 
 def _float64_array(a: torch.Tensor) -> np.ndarray:
     """``a`` as a float64 NumPy array (a view of a CPU float64 tensor, else a copy)."""
     a = a.detach()
     return a.numpy() if a.device.type == "cpu" and a.dtype == torch.float64 else a.cpu().double().numpy()
-
-
-def _accepts(env_id: str, gym, name: str) -> bool:
-    """Whether the environment class behind ``env_id`` takes the keyword ``name``."""
-    import inspect
-
-    try:
-        entry = gym.spec(env_id).entry_point
-        cls = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
-        return name in inspect.signature(cls).parameters
-    except Exception:   # noqa: BLE001 (an unusual registration: do not guess)
-        return False
-
-
-class Rows:
-    """Rows of one shape appended once per step (a body's displacements, path, joint angles), kept in one
-    array that doubles when full: a window of the last rows is a slice, not a stack of thousands of arrays at
-    every log step."""
-
-    def __init__(self, shape: tuple[int, ...], rows: np.ndarray | None = None):
-        self.shape = tuple(shape)
-        self._n = 0 if rows is None else len(rows)
-        self._buf = np.zeros((max(1024, 2 * self._n), *self.shape))
-        if rows is not None and self._n:
-            self._buf[:self._n] = rows
-
-    def append(self, row) -> None:
-        if self._n == len(self._buf):
-            self._buf = np.concatenate([self._buf, np.zeros_like(self._buf)])
-        self._buf[self._n] = row
-        self._n += 1
-
-    def __len__(self) -> int:
-        return self._n
-
-    def __getitem__(self, index):
-        return self.array()[index]
-
-    def last(self, k: int) -> np.ndarray:
-        """The last k rows (fewer if there are fewer), oldest first: a view."""
-        return self._buf[max(0, self._n - int(k)):self._n]
-
-    def array(self) -> np.ndarray:
-        """All rows, oldest first: a view."""
-        return self._buf[:self._n]
 
 
 class GymWorld(nn.Module):
@@ -216,7 +78,7 @@ class GymWorld(nn.Module):
                  env_kwargs: dict | None = None):
         super().__init__()
         default_gl()
-        gym = _gymnasium()
+        gym = gymnasium_module()
         batch = check_int(batch, "batch")
         noise = check_number(noise, "noise", 0.0, low_open=False)
         noise_rate = check_number(noise_rate, "noise_rate", 0.0, 1.0)
@@ -225,7 +87,7 @@ class GymWorld(nn.Module):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         kwargs = dict(env_kwargs or {})
         kwargs.setdefault("max_episode_steps", NO_TIME_LIMIT)
-        if "terminate_when_unhealthy" not in kwargs and _accepts(env_id, gym, "terminate_when_unhealthy"):
+        if "terminate_when_unhealthy" not in kwargs and accepts(env_id, gym, "terminate_when_unhealthy"):
             kwargs["terminate_when_unhealthy"] = False
         try:
             self.envs = gym.make_vec(env_id, num_envs=batch, vectorization_mode="sync",
@@ -262,7 +124,7 @@ class GymWorld(nn.Module):
         if not isinstance(obs_space, Box) or not isinstance(act_space, Box):
             raise ValueError(f"GymWorld needs Box observation and action spaces; {env_id} has "
                              f"{type(obs_space).__name__} and {type(act_space).__name__}")
-        bodies = self._mujoco_envs()
+        bodies = self.mujoco_envs()
         if sensors is None:
             sensors = "joints" if bodies is not None else "observation"
         n_obs = obs_space.shape[0]
@@ -299,7 +161,7 @@ class GymWorld(nn.Module):
         """The sensors before the noise, an (n, B) array."""
         if self.joints is None:
             return np.ascontiguousarray(np.asarray(obs, dtype=np.float64)[:, self.sensors].T)
-        bodies = self._mujoco_envs()
+        bodies = self.mujoco_envs()
         j = self.joints
         if len(bodies) == 1 and not self.velocities:                           # one body: (m, 1)
             return j.scale(bodies[0].data.qpos[j.qpos])[:, None]
@@ -337,7 +199,7 @@ class GymWorld(nn.Module):
 
     def _root(self) -> np.ndarray:
         """(B, 2): x, y of each body's root (the first body after the world), or zeros."""
-        bodies = self._mujoco_envs()
+        bodies = self.mujoco_envs()
         if bodies is None:
             return np.zeros((self.batch, 2))
         if len(bodies) == 1:
@@ -410,21 +272,14 @@ class GymWorld(nn.Module):
         return len(self._dx)
 
     def speed(self, window: int) -> float:
-        """|Δx| over the last ``window`` steps divided by their simulated seconds, mean over bodies (m/s).
-        Locomotion without a reward has no preferred direction, hence the absolute value per body."""
-        w = min(int(window), len(self._dx))
-        if w < 1:
-            return 0.0
-        dx = self._dx.last(w).sum(0)
-        return float(np.mean(np.abs(dx)) / (w * self.dt))
+        """|Δx| over the last ``window`` steps per simulated second, mean over bodies (m/s):
+        :func:`models.bodies.measures.speed`."""
+        return speed(self._dx, window, self.dt)
 
     def joint_amplitude(self, window: int) -> float:
-        """Standard deviation over the last ``window`` steps of the scaled joint angles (before the noise),
-        mean over joints and bodies: 1/√3 ≈ 0.58 for angles spread evenly over the whole range."""
-        if not len(self._angles):
-            return 0.0
-        x = self._angles.last(max(int(window), 2))
-        return float(x.std(0).mean())
+        """Standard deviation of the scaled joint angles over the last ``window`` steps:
+        :func:`models.bodies.measures.joint_amplitude`."""
+        return joint_amplitude(self._angles, window)
 
     def path(self) -> np.ndarray:
         """(steps + 1, B, 2): the x, y path of each body's root since the reset."""
@@ -432,32 +287,17 @@ class GymWorld(nn.Module):
 
     # -- checkpoints: MuJoCo bodies of a sync vector env restore their exact simulator state ----------------
 
-    def _mujoco_envs(self):
-        """The B MuJoCo environments behind the vector env (None for other environments), found once: they
-        are read on every step (sensors, root positions)."""
+    def mujoco_envs(self):
+        """The B MuJoCo environments behind the vector env (None for other environments), found once: they are
+        read on every step (sensors, root positions)."""
         if not hasattr(self, "_bodies"):
-            envs = getattr(self.envs, "envs", None)
-            ok = envs is not None and all(hasattr(e.unwrapped, "set_state") and hasattr(e.unwrapped, "data")
-                                          for e in envs)
-            self._bodies = [e.unwrapped for e in envs] if ok else None
+            self._bodies = mujoco_envs(self.envs)
         return self._bodies
-
-    @staticmethod
-    def _integration_state(body):
-        """MuJoCo's full integration state (time, qpos, qvel, act, the solver's warm start, controls, …):
-        what bit-identical continuation needs — qpos and qvel alone leave the constraint solver's warm start
-        behind, and the next step then differs in the last bits."""
-        import mujoco
-
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        state = np.empty(mujoco.mj_stateSize(body.model, spec), dtype=np.float64)
-        mujoco.mj_getState(body.model, body.data, state, spec)
-        return state
 
     def get_extra_state(self):
         """Tensors and plain Python values only, so that a checkpoint loads with ``torch.load(...,
         weights_only=True)`` (torch's default since 2.6: opening someone else's checkpoint runs no code)."""
-        bodies = self._mujoco_envs()
+        bodies = self.mujoco_envs()
 
         def t(x):
             return torch.from_numpy(np.array(x, copy=True))
@@ -466,7 +306,7 @@ class GymWorld(nn.Module):
             return t(rows.array())
 
         return {
-            "mj_state": None if bodies is None else [t(self._integration_state(b)) for b in bodies],
+            "mj_state": None if bodies is None else [t(integration_state(b)) for b in bodies],
             "x_position": t(self.x_position), "distance": t(self.distance), "done": t(self.done),
             "dx": hist(self._dx), "path": hist(self._path), "angles": hist(self._angles),
             "clean": self.clean.detach().cpu().clone(),
@@ -480,13 +320,10 @@ class GymWorld(nn.Module):
             return (x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)).astype(dtype, copy=True)
 
         self.envs.reset(seed=self.seed)
-        bodies = self._mujoco_envs()
+        bodies = self.mujoco_envs()
         if bodies is not None and state.get("mj_state") is not None:
-            import mujoco
-
             for b, full in zip(bodies, state["mj_state"], strict=True):
-                mujoco.mj_setState(b.model, b.data, arr(full), mujoco.mjtState.mjSTATE_INTEGRATION)
-                mujoco.mj_forward(b.model, b.data)
+                set_integration_state(b, arr(full))
         self.x_position = arr(state["x_position"])
         self.distance = arr(state["distance"])
         self.done = arr(state["done"], bool)

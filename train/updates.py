@@ -1,0 +1,299 @@
+"""The loop's controller updates: ``step(s_t, a_t, s_{t+1})`` once per loop step, for P ≥ 1 members at once.
+
+Each class is built by :func:`train.stacking.stack_setups` from the P members' records
+(:mod:`train.rule_specs`) and the stacked controller and model, whose tensors carry a leading member
+dimension P (a single run is P = 1). Learning rates and dampings are (P,) tensors, one per member; the guard
+(:class:`train.guard.StepGuard`) accepts, shrinks or rejects each member's step on its own; ``step`` returns the
+guard's counters as (P,) tensors.
+
+* :class:`GradientUpdate` — gradient ascent on K = I − λ tr Σ of each member's model loop (Eq. 37): SGD (the
+  naive rule, Eq. 36, 38) or the pull-back rule (Eq. 43, 44);
+* :class:`HebbianUpdate` — the local rule (Eq. 52, 53);
+* :class:`TiPIUpdate`, :class:`DEPUpdate` — the nonlinear rules (docs/design.md);
+* :class:`LinearizedPIUpdate` — the time-local PI of the linearized tanh loop by autograd;
+* :class:`NoUpdate` — no learning (the baselines).
+"""
+
+from __future__ import annotations
+
+import torch
+
+import pitorch
+from pitorch.checks import per_member
+from pitorch.info import pi_objective_grad_members
+from pitorch.lyapunov import KRONECKER_MAX_N
+from pitorch.optim import DEP, HebbianPI, MetricGradient, PullbackGradient, TiPI
+
+from .guard import StepGuard
+from .schedule import Schedule, same_factor
+
+__all__ = ["GradientUpdate", "HebbianUpdate", "TiPIUpdate", "DEPUpdate", "LinearizedPIUpdate", "NoUpdate",
+           "all_finite_rows", "linearized_loop", "mean_gprime"]
+
+
+def _per_member(values, like: torch.Tensor) -> torch.Tensor:
+    return torch.tensor([float(v) for v in values], dtype=torch.float64, device="cpu").to(like)
+
+
+def _same(specs, get, what: str):
+    values = [get(r) for r in specs]
+    if any(v != values[0] for v in values[1:]):
+        raise ValueError(f"the members' rules differ in {what} ({values}): such members cannot be stacked")
+    return values[0]
+
+
+def _groups(specs, param_map) -> list[dict]:
+    """The members' param groups with their parameters replaced by the stacked ones (rates set by the
+    schedule)."""
+    return [{"params": [param_map[id(p)] for p in group["params"]], "lr": 0.0}
+            for group in specs[0].optimizer.param_groups]
+
+
+def _schedule(optimizer, specs) -> Schedule:
+    """The members' schedule: per param group, their base rates (before any schedule) as a (P,) tensor."""
+    bases = []
+    for g in range(len(specs[0].optimizer.param_groups)):
+        bases.append(torch.tensor([float(r.optimizer.param_groups[g].get("initial_lr",
+                                                                         r.optimizer.param_groups[g]["lr"]))
+                                   for r in specs], dtype=torch.float64))
+    return Schedule(optimizer, same_factor([r.schedule for r in specs]), bases)
+
+
+def all_finite_rows(x: torch.Tensor) -> torch.Tensor:
+    """(P,): whether member k's block x[k] is finite."""
+    return torch.isfinite(x).flatten(1).all(1)
+
+
+class _OptimizerUpdate:
+    """An optimizer and its schedule, saved and restored together."""
+
+    def __init__(self, optimizer, schedule: Schedule | None):
+        self.optimizer, self.schedule = optimizer, schedule
+
+    def state_dict(self) -> dict:
+        out = {"optimizer": self.optimizer.state_dict()}
+        if self.schedule is not None:
+            out["schedule"] = self.schedule.state_dict()
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.schedule is not None:
+            self.schedule.load_state_dict(state["schedule"])
+
+
+def _guard(optimizer, controller, model, spec) -> StepGuard:
+    return StepGuard(optimizer, lambda: model.closed_loop(controller.C), max_radius=spec.max_radius,
+                     max_delta=spec.max_delta, retries=spec.retries)
+
+
+class GradientUpdate(_OptimizerUpdate):
+    """K = I − λ_k tr Σ of each member's model loop R̂ = T̂ + V̂ C, its exact gradient by the hand-written adjoint
+    (:func:`pitorch.pi_objective_grad`, no autograd graph through the Lyapunov solve), ∂K/∂C = V̂ᵀ ∂K/∂R
+    (Eq. 61) and through C(p) by autograd (c and φ of a rotation controller), stepped by SGD
+    (:class:`pitorch.optim.MetricGradient`, Euclidean) or the pull-back rule with one rate per member, under
+    the guard. The PI grows without bound towards spectral radius 1, so undamped ascent meets the guard instead
+    of NaN. A member whose model loop has no stationary state skips its step (``guard/unstable_model``)."""
+
+    def __init__(self, specs, controller, model, world, param_map):
+        kind = _same(specs, lambda r: type(r.optimizer), "the optimizer")
+        params = _groups(specs, param_map)
+        if kind is torch.optim.SGD:
+            opt = MetricGradient(params, lr=0.0, check_finite=False)
+        else:
+            metric = specs[0].optimizer.metric
+            opt = PullbackGradient(params, lr=0.0, response=lambda: model.V, regularization=metric.regularization,
+                                   rcond=metric.rcond, check_finite=False)
+        super().__init__(opt, _schedule(opt, specs))
+        self.controller, self.model = controller, model
+        self.damping = _per_member((r.damping for r in specs), model.D)
+        self.guard = _guard(opt, controller, model, specs[0])
+
+    def _gradient(self) -> torch.Tensor:
+        """Set each member's gradient of −K; returns the mask (P,) of members that can step."""
+        self.optimizer.zero_grad()
+        C = self.controller.C
+        R = self.model.closed_loop(C.detach())
+        D = self.model.D
+        P = R.shape[0]
+        finite = all_finite_rows(R)
+        if R.shape[-1] <= KRONECKER_MAX_N:   # one batched LU of 1 − R ⊗ R for all members
+            dK, ok = pi_objective_grad_members(torch.nan_to_num(R), D, self.damping)
+        else:   # Lyapunov solves, member by member below
+            dK, ok = torch.zeros_like(R), torch.zeros_like(finite)
+        ok &= finite
+        if not bool(ok.all()):   # the general path computes the gradient or says that it does not exist
+            for k in (finite & ~ok).nonzero().flatten().tolist():
+                try:
+                    dK[k] = pitorch.pi_objective_grad(R[k], D[k], float(self.damping[k]), check=False,
+                                                      value=False)[1]
+                    ok[k] = True
+                except (pitorch.UnstableDynamicsError, ValueError):
+                    pass
+        dK = torch.where(per_member(ok, dK).to(torch.bool), dK, torch.zeros_like(dK))
+        grad_C = -(self.model.V.mT @ dK)
+        ok &= all_finite_rows(grad_C)
+        grad_C = torch.where(per_member(ok, grad_C).to(torch.bool), grad_C, torch.zeros_like(grad_C))
+        if C.is_leaf and C.requires_grad:   # a LinearController's C: set the gradient, no autograd
+            C.grad = grad_C
+        else:
+            C.backward(grad_C)
+            grads = [p for p in self.guard.params if p.grad is not None]
+            for p in grads:   # a member steps only if all its gradients are finite
+                ok &= all_finite_rows(p.grad.reshape(P, -1).unsqueeze(-1))
+            for p in grads:
+                p.grad = torch.where(per_member(ok, p.grad).to(torch.bool), p.grad, torch.zeros_like(p.grad))
+        return ok
+
+    def step(self, s, a, s_next) -> dict[str, torch.Tensor]:
+        ok = self._gradient()
+        self.guard.active = ok
+        self.optimizer.step()
+        self.schedule.step()
+        return dict(self.guard.outcome) | {"guard/unstable_model": (~ok).to(torch.int64)}
+
+
+class HebbianUpdate(_OptimizerUpdate):
+    """:class:`pitorch.optim.HebbianPI` with one rate and one damping per member, each member's own V̂, T̂ and
+    sensor batch s_{t+1}, under the guard."""
+
+    def __init__(self, specs, controller, model, world, param_map):
+        g0 = specs[0].optimizer.param_groups[0]
+        _same(specs, lambda r: (r.optimizer.param_groups[0]["backprojection"], r.optimizer.param_groups[0]["maximize"],
+                                r.optimizer.world is not None), "backprojection, maximize or the world model")
+        damping = _per_member((r.optimizer.param_groups[0]["damping"] for r in specs), model.D)
+        opt = HebbianPI(_groups(specs, param_map), lr=0.0, response=lambda: model.V,
+                        world=(lambda: model.T) if specs[0].optimizer.world is not None else None,
+                        backprojection=g0["backprojection"], damping=damping, maximize=g0["maximize"],
+                        check_finite=False)
+        super().__init__(opt, _schedule(opt, specs))
+        self.guard = _guard(opt, controller, model, specs[0])
+
+    def step(self, s, a, s_next) -> dict[str, torch.Tensor]:
+        self.optimizer.step(s_next)
+        self.schedule.step()
+        return dict(self.guard.outcome)
+
+
+_TIPI_KEYS = ("tau", "sense", "damping", "native", "metric", "cov_rate", "bias_factor", "clip_C", "clip_h",
+              "clip_damp", "clip_delta")
+
+
+class TiPIUpdate(_OptimizerUpdate):
+    """:class:`pitorch.optim.TiPI` over the members, one ε_C per member, each member's own model, window and
+    Σ, fed the sensor batch s_t the controller acted on."""
+
+    def __init__(self, specs, controller, model, world, param_map):
+        g0 = _same(specs, lambda r: {k: r.optimizer.param_groups[0][k] for k in _TIPI_KEYS}, "TiPI's settings")
+        opt = TiPI([param_map[id(p)] for p in specs[0].optimizer.param_groups[0]["params"]], lr=0.0, model=model,
+                   check_finite=specs[0].optimizer.check_finite, **g0)
+        super().__init__(opt, _schedule(opt, specs))
+
+    def step(self, s, a, s_next) -> dict:
+        self.optimizer.step(s)
+        self.schedule.step()
+        return {}
+
+
+def mean_gprime(controller, s: torch.Tensor) -> torch.Tensor:
+    """⟨g′(C s + h)⟩ over each member's batch, (P, m)."""
+    with torch.no_grad():
+        return controller.derivative(s.to(controller.C.dtype)).mean(-2)
+
+
+def linearized_loop(controller, model, s: torch.Tensor) -> torch.Tensor:
+    r"""R_b = Â diag(g′(z_b)) C + Ŝ at each member's states s (P, N, n), z = C s + h, g′ = 1 − tanh²:
+    (P, N, n, n).
+
+    The tanh loop's linear response at each state (the nonlinear counterpart of Eq. 10), differentiable in
+    the controller's C and h."""
+    C, h, A, S = controller.C, controller.h, model.A, model.S
+    z = s @ C.mT + h.unsqueeze(-2)
+    gp = 1 - torch.tanh(z) ** 2
+    return S.unsqueeze(-3) + (A.unsqueeze(-3) * gp.unsqueeze(-2)) @ C.unsqueeze(-3)
+
+
+class LinearizedPIUpdate(_OptimizerUpdate):
+    r"""The generic alternative to TiPI from the linear machinery: ascent on the mean over recent states of the
+    time-local PI of the loop linearized at each state, ½ ln|Σ_{τ|0}(R_b, D̂)| − ½ ln|D̂|
+    (:func:`pitorch.time_local_pi`), R_b from :func:`linearized_loop`, differentiated by autograd in C and h,
+    stepped with :class:`pitorch.optim.PullbackGradient` whose response is the effective motor response
+    Â diag(⟨g′⟩) (its (VᵀV)⁻¹ is TiPI's 1/g′² metric when Â = 1). The sum over the members has each member's
+    gradient in its own block.
+
+    The stationary PI (Eq. 18) would not do: it does not exist where the linearization is unstable, which is
+    exactly where a bounded tanh loop oscillates. For the same reason there is no stability guard: the
+    time-local PI exists for every R; the steps are clipped elementwise like TiPI's instead (±``clip_C`` for C,
+    ±``clip_h`` for h), so that the comparison with TiPI is one of directions.
+    """
+
+    def __init__(self, specs, controller, model, world, param_map):
+        r0 = specs[0]
+        _same(specs, lambda r: (r.tau, r.window, r.clip_C, r.clip_h, r.optimizer.metric.regularization),
+              "tau, window, clips or regularization")
+        opt = PullbackGradient(_groups(specs, param_map), lr=0.0,
+                               response=lambda: model.A * mean_gprime(controller, world.state).unsqueeze(-2),
+                               regularization=r0.optimizer.metric.regularization)
+        super().__init__(opt, _schedule(opt, specs))
+        self.controller, self.model = controller, model
+        self.tau, self.window, self.clip_C, self.clip_h = r0.tau, r0.window, r0.clip_C, r0.clip_h
+        self.recent: list[torch.Tensor] = []
+
+    def step(self, s, a, s_next) -> dict:
+        self.recent = (self.recent + [s.detach()])[-self.window:]
+        states = torch.cat(self.recent, -2)
+        C, h = self.controller.C, self.controller.h
+        before = C.detach().clone(), h.detach().clone()
+        self.optimizer.zero_grad()
+        R = linearized_loop(self.controller, self.model, states)
+        (-pitorch.time_local_pi(R, self.model.D.unsqueeze(-3), self.tau).mean(-1).sum()).backward()
+        self.optimizer.step()
+        with torch.no_grad():
+            C.copy_(before[0] + (C - before[0]).clamp(-self.clip_C, self.clip_C))
+            h.copy_(before[1] + (h - before[1]).clamp(-self.clip_h, self.clip_h))
+        self.schedule.step()
+        return {}
+
+    def state_dict(self) -> dict:
+        return super().state_dict() | {"recent": [x.cpu() for x in self.recent]}
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        self.recent = [x.to(self.model.D.device) for x in state["recent"]]
+
+
+_DEP_KEYS = ("kappa", "tau", "time_dist", "bias_rate", "regularization")
+
+
+class DEPUpdate(_OptimizerUpdate):
+    """:class:`pitorch.optim.DEP` over the members, each member's C from its own window."""
+
+    def __init__(self, specs, controller, model, world, param_map):
+        g0 = _same(specs, lambda r: {k: r.optimizer.param_groups[0][k] for k in _DEP_KEYS}, "DEP's settings")
+        for r in specs[1:]:
+            if not torch.equal(r.optimizer.inverse_model, specs[0].optimizer.inverse_model):
+                raise ValueError("the members' DEP rules differ in their inverse model: they cannot be stacked")
+        opt = DEP([param_map[id(p)] for p in specs[0].optimizer.param_groups[0]["params"]],
+                  inverse_model=specs[0].optimizer.inverse_model, check_finite=specs[0].optimizer.check_finite,
+                  **g0)
+        super().__init__(opt, None)
+
+    def step(self, s, a, s_next) -> dict:
+        self.optimizer.step(s_next, a)
+        return {}
+
+
+class NoUpdate:
+    """No learning: the baselines (the initial controller, a fixed random controller)."""
+
+    def __init__(self, specs=None, controller=None, model=None, world=None, param_map=None):
+        pass
+
+    def step(self, s, a, s_next) -> dict:
+        return {}
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        pass
