@@ -12,9 +12,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from pitorch import small
 from pitorch.checks import check_finite, check_spd
 from pitorch.oscillator import rotation
-from pitorch.small import Views, is_small, numpy_view
+from pitorch.small import SMALL_DIM, Views, numpy_view, one_learner
 
 from .tensors import affine, gaussian, matrix, scalar
 
@@ -52,12 +53,31 @@ class _Controller(nn.Module):
             shape = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
             raise ValueError(f"s must have shape (B, {self.n_sensors}), got {shape}")
 
+    impl = "torch"
+    """How ``forward`` computes outside autograd: ``"numpy"`` (one small learner on the CPU, :mod:`pitorch.small`)
+    or ``"torch"``, chosen by :meth:`resolve_impl`."""
+
+    def resolve_impl(self) -> None:
+        """Choose, once, how ``forward`` computes outside autograd: ``"numpy"`` on views of C and h for one learner
+        (C of shape (m, n), or one member (1, m, n)) on the CPU with m, n ≤ :data:`pitorch.small.SMALL_DIM`,
+        ``"torch"`` otherwise. Called at construction, after ``.to()`` and when members are stacked."""
+        C, h = self._parameters.get("C"), self._parameters.get("h")
+        numpy = C is not None and h is not None and one_learner(C) and max(C.shape[-2:]) <= SMALL_DIM
+        self.__dict__["impl"] = "numpy" if numpy else "torch"
+
+    def _apply(self, fn, *args, **kwargs):
+        out = super()._apply(fn, *args, **kwargs)
+        self.resolve_impl()   # .to(), .double(), .cuda(): the tensors may have moved
+        return out
+
     def _small(self, s) -> bool:
-        """Whether ``forward(s)`` takes the NumPy path: no autograd, s (B, n) a CPU tensor of C's dtype and C
-        small (:func:`pitorch.small.is_small`)."""
+        """Whether ``forward(s)`` takes the NumPy path: the NumPy implementation chosen, no autograd, and s a small
+        CPU batch (at most :data:`pitorch.small.SMALL_ROWS` rows) of C's dtype and shape."""
+        if self.impl != "numpy" or not isinstance(s, torch.Tensor) or torch.is_grad_enabled():
+            return False
         C = self._parameters["C"]
-        return (isinstance(s, torch.Tensor) and s.ndim == C.ndim and s.dtype == C.dtype and s.shape[-1] == C.shape[-1]
-                and s.device.type == "cpu" and not torch.is_grad_enabled() and is_small(C, s.shape[-2]))
+        return (s.ndim == C.ndim and s.dtype == C.dtype and s.shape[-1] == C.shape[-1] and s.device.type == "cpu"
+                and s.shape[-2] <= small.SMALL_ROWS)
 
     def _small_views(self, s):
         """NumPy views of C, h and s for the small path; one member's (1, …) stack is viewed without its P."""
@@ -168,6 +188,7 @@ class TanhController(_Controller):
             h = h.detach().clone().to(dtype=C.dtype, device=C.device)
         self.C = nn.Parameter(C.detach().clone())
         self.h = nn.Parameter(h)
+        self.resolve_impl()
 
     def pre_activation(self, s: torch.Tensor) -> torch.Tensor:
         """z = C s + h, shape (B, m)."""
@@ -214,6 +235,7 @@ class DEPController(_Controller):
             matrix(torch.as_tensor(h, dtype=C.dtype).reshape(1, -1), "h", (1, m))[0]
         self.C = nn.Parameter(C.detach().clone(), requires_grad=False)
         self.h = nn.Parameter(h.detach().clone().to(device=C.device), requires_grad=False)
+        self.resolve_impl()
 
     def pre_activation(self, s: torch.Tensor) -> torch.Tensor:
         """z = κ q / (‖q‖ + δ) + h with q = C s, shape (B, m)."""

@@ -28,10 +28,11 @@ import torch
 from torch import nn
 from torch.autograd.graph import increment_version
 
+from pitorch import small
 from pitorch.checks import cached_eye, check_finite
 from pitorch.checks import check_int as _positive_int
 from pitorch.checks import check_number as _number
-from pitorch.small import Views, is_small, numpy_view
+from pitorch.small import SMALL_DIM, Views, numpy_view, one_learner
 
 from .tensors import affine, matrix
 
@@ -112,6 +113,25 @@ class LinearForwardModel(nn.Module):
             self.register_buffer("Rxx", torch.zeros(p, p, **kw))
             self.register_buffer("Rxy", torch.zeros(p, n, **kw))
             self.register_buffer("prior", self._weights().clone())
+        self.resolve_impl()
+
+    impl = "torch"
+    """How :meth:`learn` computes: ``"numpy"`` (the SGD estimator of one small learner on the CPU,
+    :mod:`pitorch.small`) or ``"torch"``, chosen by :meth:`resolve_impl`."""
+
+    def resolve_impl(self) -> None:
+        """Choose, once, how :meth:`learn` computes: ``"numpy"`` on views of the buffers for the SGD estimator of
+        one learner (A of shape (n, m), or one member (1, n, m)) on the CPU with n, m ≤
+        :data:`pitorch.small.SMALL_DIM`, ``"torch"`` otherwise (RLS, populations, other devices). Called at
+        construction, after ``.to()`` and when members are stacked."""
+        A = self._buffers["A"]
+        numpy = self.estimator == "sgd" and one_learner(A) and max(A.shape[-2:]) <= SMALL_DIM
+        self.__dict__["impl"] = "numpy" if numpy else "torch"
+
+    def _apply(self, fn, *args, **kwargs):
+        out = super()._apply(fn, *args, **kwargs)
+        self.resolve_impl()   # .to(), .double(), .cuda(): the buffers may have moved
+        return out
 
     # -- the model --------------------------------------------------------------------------------------
 
@@ -156,7 +176,7 @@ class LinearForwardModel(nn.Module):
         """
         if self.check:
             self._check(s=s, a=a, s_next=s_next)
-        if self.estimator == "sgd" and self._small(s, a, s_next):
+        if self.impl == "numpy" and self._small(s, a, s_next):
             return self._learn_sgd_numpy(s, a, s_next)
         with torch.no_grad():
             return self._learn_torch(s.detach(), a.detach(), s_next.detach())
@@ -197,10 +217,10 @@ class LinearForwardModel(nn.Module):
         return xi
 
     def _small(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> bool:
-        """Whether :meth:`learn` takes the NumPy path (:mod:`pitorch.small`): one learner's small CPU batch of
-        the model's dtype."""
+        """Whether this batch suits the NumPy implementation: at most :data:`pitorch.small.SMALL_ROWS` rows on the
+        CPU, of the model's dtype and shape."""
         A = self.A
-        return (s.ndim == a.ndim == s_next.ndim == A.ndim and is_small(A, s.shape[-2])
+        return (s.ndim == a.ndim == s_next.ndim == A.ndim and s.shape[-2] <= small.SMALL_ROWS
                 and s.dtype == a.dtype == s_next.dtype == A.dtype
                 and s.device.type == a.device.type == s_next.device.type == "cpu")
 

@@ -17,7 +17,7 @@ class MemberNoise(list):
 
     Torch's CPU sampler fills a float64 tensor in chunks of 16 values, so for sizes that are multiples of 16
     one draw of N₁ + N₂ + … values from a generator gives exactly the values of the separate draws of N₁, N₂, …
-    (``tests/test_population.py`` checks this). A member's noise can therefore be drawn for many steps at
+    (``tests/train/test_population.py`` checks this). A member's noise can therefore be drawn for many steps at
     once, one call per member per block instead of one per member per draw, and still be the noise its single
     run draws, value for value and in the same order. :func:`draw_normal` takes the next values of each
     member's block; every draw must be a multiple of 16 values (ValueError otherwise: the population then

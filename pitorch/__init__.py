@@ -6,7 +6,6 @@ logging: see ``models`` and ``train`` for those.
 """
 
 from . import metrics, optim, oscillator, rules
-from .checks import UnstableDynamicsError, spectral_radius
 from .estimators import gaussian_pi, ksg_pi
 from .info import (
     conditional_covariance,
@@ -20,6 +19,7 @@ from .info import (
 from .lyapunov import lyapunov
 from .online import OnlineGaussianPI
 from .oscillator import rotation
+from .stability import UnstableDynamicsError, spectral_radius
 
 __all__ = [
     "OnlineGaussianPI",

@@ -4,13 +4,12 @@ that name the argument and the value, and cheap finiteness tests for the hot pat
 * shapes and dtypes: :func:`as_matrix`, :func:`common_dtype`;
 * values: :func:`check_finite` (and the one-synchronisation test :func:`all_finite` behind it),
   :func:`check_spd` (symmetric positive definite), :func:`check_psd` (symmetric positive semi-definite);
-* dynamics: :func:`spectral_radius`, :class:`UnstableDynamicsError`;
 * numbers and hyperparameters: :func:`check_int`, :func:`check_number`, :func:`check_lr` and
   :func:`check_hyperparameter` (torch.optim's wording, "Invalid learning rate: -1.0"), used by every
   constructor of ``pitorch``, ``models`` and ``train``, once, at the boundary;
-* populations (many independent learners stacked along a leading member dimension, ``train.stacking``):
-  :func:`check_member_values` (one hyperparameter value per member) and :func:`per_member` (such a vector
-  shaped to broadcast over a stacked parameter);
+
+(The stability of a loop, :func:`pitorch.stability.spectral_radius` and :class:`pitorch.UnstableDynamicsError`, and
+the helpers for per-member values of stacked learners, :mod:`pitorch.members`, have modules of their own.)
 * :func:`cached_eye`: identity matrices from a cache, for code that runs every loop step.
 """
 
@@ -20,9 +19,8 @@ import math
 
 import torch
 
-__all__ = ["UnstableDynamicsError", "as_matrix", "all_finite", "cached_eye", "check_finite", "check_spd", "check_psd",
-           "common_dtype", "spectral_radius", "check_int", "check_number", "check_lr", "check_hyperparameter",
-           "check_member_values", "per_member"]
+__all__ = ["as_matrix", "all_finite", "cached_eye", "check_finite", "check_spd", "check_psd", "common_dtype",
+           "check_int", "check_number", "check_lr", "check_hyperparameter"]
 
 
 def check_int(value, name: str, minimum: int = 1) -> int:
@@ -55,25 +53,6 @@ def check_lr(lr) -> float:
     return lr
 
 
-def check_member_values(x, name: str, low: float = 0.0) -> torch.Tensor:
-    """A 1-D floating tensor of one finite value ≥ ``low`` per population member (e.g. each member's learning
-    rate), in torch.optim's wording ("Invalid learning rate: …")."""
-    if not isinstance(x, torch.Tensor) or x.ndim != 1 or x.numel() == 0 or not x.is_floating_point():
-        raise ValueError(f"Invalid {name}: expected a number, or a 1-D floating tensor with one value per member, "
-                         f"got {x!r}")
-    if not bool(torch.isfinite(x).all()) or bool((x < low).any()):
-        raise ValueError(f"Invalid {name}: every member's value must be finite and >= {low}, got {x.tolist()}")
-    return x
-
-
-def per_member(x, like: torch.Tensor):
-    """``x`` unchanged if it is a number; a per-member vector (P,) viewed as (P, 1, …, 1) to broadcast over a
-    stacked tensor ``like`` of shape (P, …), in ``like``'s dtype and device."""
-    if not isinstance(x, torch.Tensor):
-        return x
-    return x.to(dtype=like.dtype, device=like.device).reshape(-1, *([1] * (like.ndim - 1)))
-
-
 def check_hyperparameter(x, name: str, low: float = -math.inf, *, allow_inf: bool = False,
                          low_open: bool = False) -> float:
     """An optimizer's number ≥ ``low`` (> with ``low_open``), in torch.optim's wording: "Invalid {name}: …"."""
@@ -83,31 +62,6 @@ def check_hyperparameter(x, name: str, low: float = -math.inf, *, allow_inf: boo
         bound = "" if low == -math.inf else f" (expected a number {'>' if low_open else '>='} {low})"
         raise ValueError(f"Invalid {name}: {x!r}{bound}")
     return float(x)
-
-
-class UnstableDynamicsError(ValueError):
-    """The closed-loop operator R has spectral radius ≥ 1: no stationary distribution, so no PI.
-
-    Attributes:
-        spectral_radius: the largest spectral radius found (a float).
-        index: the batch index (a tuple) of the first offending element, ``()`` when unbatched.
-    """
-
-    def __init__(self, spectral_radius: float, index: tuple = (), name: str = "R",
-                 doubling_steps: int | None = None):
-        self.spectral_radius = float(spectral_radius)
-        self.index = tuple(index)
-        where = f" at batch index {self.index}" if self.index else ""
-        if self.spectral_radius >= 1 or doubling_steps is None:
-            bound = ">= 1"
-        else:
-            bound = (f"(within rounding of 1: the series Eq. 13 did not converge in {doubling_steps} "
-                     f"doubling steps, i.e. 2^{doubling_steps} terms)")
-        super().__init__(
-            f"{name} has spectral radius {self.spectral_radius:.10g} {bound}{where}: the linear loop "
-            f"s_t+1 = R s_t + xi has no stationary distribution (Eq. 13, 14), so its covariance and "
-            f"predictive information do not exist"
-        )
 
 
 def as_matrix(x, name: str, *, square: bool = True, min_dim: int = 2) -> torch.Tensor:
@@ -220,23 +174,3 @@ def check_spd(D: torch.Tensor, name: str = "D") -> None:
                              f"{lam.max().item():.3g}){where}")
         raise ValueError(f"{name} must be positive definite, but its smallest eigenvalue is "
                          f"{lam.min().item():.6g}{where}")
-
-
-def spectral_radius(R: torch.Tensor) -> torch.Tensor:
-    """Spectral radius max |λ_i(R)| of each matrix in a batch (..., n, n) → (...). Not differentiable."""
-    R = as_matrix(R, "R")
-    R = R.detach()
-    if R.shape[-1] == 1:
-        return R[..., 0, 0].abs()
-    if R.shape[-1] == 2 and math.prod(R.shape[:-2]) > 8:
-        # closed form for 2x2: λ = tr/2 ± sqrt(tr²/4 − det), exact and far cheaper than LAPACK per matrix for a
-        # batch; for a few matrices the one LAPACK call costs less than the dozen elementwise operations
-        tr = R[..., 0, 0] + R[..., 1, 1]
-        det = R[..., 0, 0] * R[..., 1, 1] - R[..., 0, 1] * R[..., 1, 0]
-        disc = tr * tr / 4 - det
-        real = disc >= 0
-        sq = disc.abs().sqrt()
-        rho_real = torch.maximum((tr / 2 + sq).abs(), (tr / 2 - sq).abs())
-        rho_cplx = det.clamp_min(0).sqrt()  # complex pair: |λ|² = det
-        return torch.where(real, rho_real, rho_cplx)
-    return torch.linalg.eigvals(R).abs().amax(dim=-1)

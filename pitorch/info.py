@@ -22,17 +22,10 @@ from __future__ import annotations
 
 import torch
 
-from .checks import (
-    as_matrix,
-    cached_eye,
-    check_finite,
-    check_int,
-    check_member_values,
-    check_spd,
-    per_member,
-    spectral_radius,
-)
+from .checks import as_matrix, cached_eye, check_finite, check_int, check_spd
 from .lyapunov import KRONECKER_MAX_N, lyapunov
+from .members import check_member_values, per_member
+from .stability import spectral_radius
 
 
 def _check_tau(tau) -> int:
@@ -381,7 +374,8 @@ def isotropic_pi(R) -> torch.Tensor:
         UnstableDynamicsError: spectral radius ≥ 1.
         ValueError: 1 − R Rᵀ not positive definite although ρ(R) < 1 (R non-normal with ‖R‖₂ ≥ 1).
     """
-    from .checks import UnstableDynamicsError, check_finite, spectral_radius
+    from .checks import check_finite
+    from .stability import UnstableDynamicsError, spectral_radius
 
     R = as_matrix(R, "R")
     check_finite(R, "R")

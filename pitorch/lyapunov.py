@@ -29,7 +29,8 @@ import math
 
 import torch
 
-from .checks import UnstableDynamicsError, as_matrix, check_finite, check_psd, common_dtype, spectral_radius
+from .checks import as_matrix, check_finite, check_psd, common_dtype
+from .stability import UnstableDynamicsError, spectral_radius
 
 __all__ = ["lyapunov", "max_doubling_steps", "KRONECKER_MAX_N"]
 

@@ -17,7 +17,7 @@ import math
 
 import torch
 
-from .checks import UnstableDynamicsError
+from .stability import UnstableDynamicsError
 
 __all__ = ["rotation", "anisotropic_noise", "random_world_pi", "random_world_sigma_det", "landscape_maxima",
            "random_world_covariance", "resonance_pi"]

@@ -6,7 +6,7 @@ of dispatch, a NumPy operation 0.3-0.7 µs, and a step is some hundred of them; 
 training loop compute a small step in NumPy, on arrays that share the tensors' memory (``Tensor.numpy()``: no
 copy). What they keep stays torch tensors, so ``state_dict``, ``.to()`` and every caller see the same numbers.
 The two paths agree to rounding (NumPy's and torch's small matrix products round differently in the last bits);
-``tests/test_small_paths.py`` runs each piece both ways.
+``tests/pitorch/test_numpy_implementations.py`` runs each piece both ways.
 
 A problem is small when it has at most :data:`SMALL_ROWS` rows (robots) and at most :data:`SMALL_DIM` columns,
 lives on the CPU in float64 or float32, and is not a population's stack (those batch their members in torch).
@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["SMALL_ROWS", "SMALL_DIM", "fits", "is_small", "one_learner", "numpy_view", "Views"]
+__all__ = ["SMALL_ROWS", "SMALL_DIM", "fits", "one_learner", "numpy_view", "Views"]
 
 SMALL_ROWS = 4
 """At most this many rows (robots) B: a larger batch stays with torch (and keeps its exact numbers)."""
@@ -31,13 +31,6 @@ def fits(x: torch.Tensor, rows: int, cols: int) -> bool:
     """Whether ``rows`` × ``cols`` is small and ``x`` a CPU tensor of float64 or float32 (read at every call, so
     that a test can move the limits)."""
     return rows <= SMALL_ROWS and cols <= SMALL_DIM and x.device.type == "cpu" and x.dtype in _DTYPES
-
-
-def is_small(x: torch.Tensor, rows: int) -> bool:
-    """Whether a step on the matrix ``x`` (m, n) (a controller's C, a model's A) with ``rows`` robots goes through
-    NumPy: x one learner (two-dimensional, or one member (1, m, n)) on the CPU, float64 or float32,
-    m, n ≤ SMALL_DIM and rows ≤ SMALL_ROWS."""
-    return (rows <= SMALL_ROWS and one_learner(x) and x.shape[-2] <= SMALL_DIM and x.shape[-1] <= SMALL_DIM)
 
 
 def one_learner(x: torch.Tensor) -> bool:

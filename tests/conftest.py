@@ -1,8 +1,42 @@
 import contextlib
+import math
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+
+from pitorch.oscillator import rotation
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # several test processes share the cores (make test: pytest -n 2): one intra-op thread each, and the same for
+    # the `python -m train` processes the tests start (torch's threads stall tiny operations on a busy machine)
+    torch.set_num_threads(1)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+ROOT = Path(__file__).resolve().parents[1]
+"""The repository's root (where ``python -m train`` runs from)."""
+F64 = torch.float64
+
+V_NON_NORMAL = torch.tensor([[1.0, 0.5, 0.0], [0.0, 1.2, 0.3], [0.2, 0.0, 0.8]], dtype=F64)
+
+
+def normal_matrix(n: int, seed: int, radius: float = 0.7) -> torch.Tensor:
+    """A random normal matrix (orthogonal similarity of 2x2 rotation blocks and reals) of spectral radius ≤ radius."""
+    g = torch.Generator().manual_seed(seed)
+    Q, _ = torch.linalg.qr(torch.randn(n, n, dtype=F64, generator=g))
+    B = torch.zeros(n, n, dtype=F64)
+    i = 0
+    while i < n:
+        r = radius * (0.3 + 0.7 * torch.rand(1, dtype=F64, generator=g).item())
+        if i + 1 < n:
+            B[i:i + 2, i:i + 2] = r * rotation(torch.rand(1, dtype=F64, generator=g)[0] * math.pi)
+            i += 2
+        else:
+            B[i, i] = r
+            i += 1
+    return Q @ B @ Q.T
 
 
 def random_stable(n: int, rho: float, seed: int, normal: bool = False) -> np.ndarray:

@@ -80,6 +80,8 @@ def stack_modules(modules: list[torch.nn.Module]) -> torch.nn.Module:
     if "generator" in first.__dict__:
         out.generator = [mod.generator for mod in modules]
     out.members = len(modules)
+    if hasattr(out, "resolve_impl"):   # the implementation is chosen anew for the stack (one member or many)
+        out.resolve_impl()
     return out
 
 

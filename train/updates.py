@@ -19,9 +19,9 @@ from __future__ import annotations
 import torch
 
 import pitorch
-from pitorch.checks import per_member
 from pitorch.info import pi_objective_grad_members
 from pitorch.lyapunov import KRONECKER_MAX_N
+from pitorch.members import per_member
 from pitorch.optim import DEP, HebbianPI, MetricGradient, PullbackGradient, TiPI
 
 from .guard import StepGuard

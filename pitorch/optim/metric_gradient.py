@@ -5,8 +5,9 @@ from __future__ import annotations
 import torch
 from torch.optim import Optimizer
 
-from ..checks import all_finite, check_member_values, per_member
+from ..checks import all_finite
 from ..checks import check_lr as _check_lr
+from ..members import check_member_values, per_member
 from ..metrics import Euclidean, Metric, Pullback
 
 __all__ = ["MetricGradient", "PullbackGradient", "metric_gradient_step"]

@@ -24,9 +24,10 @@ import numpy as np
 import torch
 from torch.optim import Optimizer
 
-from ..checks import all_finite, check_member_values
+from ..checks import all_finite
 from ..checks import check_hyperparameter as _finite_number
 from ..checks import check_lr as _check_lr
+from ..members import check_member_values
 from ..small import SMALL_DIM, numpy_view, one_learner
 from .tipi_numpy import SmallSteps, check_action
 from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZATION, g_prime, tipi_update

@@ -4,9 +4,9 @@
 A torch operation on a 2 × 2 tensor costs 1-3 µs of dispatch, a NumPy one 0.3-0.7 µs, and the rule is some
 forty of them per step; so for one body the step is done here, on NumPy views of the same tensors (no copies of
 C, h or the model), and the optimizer's state stays torch tensors that share this memory. :class:`TiPI` takes
-this path by itself where :func:`pitorch.small.is_small` says so; the result agrees with the torch path to rounding
-(a few ulps per step: NumPy's and torch's small matrix products round differently), which
-``tests/test_small_paths.py`` checks step by step.
+this path where it was chosen (``impl="numpy"``, or ``"auto"`` for one learner on the CPU); the result agrees
+with the torch path to rounding (a few ulps per step: NumPy's and torch's small matrix products round
+differently), which the tests check step by step.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ import math
 
 import torch
 
-from ..checks import per_member
+from ..members import per_member
 
 __all__ = ["tipi_update", "g_prime", "G_PRIME_OFFSET", "SIGMA_INIT", "SIGMA_REGULARIZATION", "RATE_SCALE"]
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 STUDY = ["--experiment", "sweep", "--seeds", "1:4", "--steps", "200", "--no-progress", "--set", "variants=phi",
          "--set", "checkpoint_every=100"]
 

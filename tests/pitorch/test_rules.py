@@ -4,30 +4,13 @@ import math
 
 import pytest
 import torch
+from conftest import V_NON_NORMAL, normal_matrix
 
 import pitorch
 from pitorch import oscillator as osc
 from pitorch import rules
 
 F64 = torch.float64
-V_NON_NORMAL = torch.tensor([[1.0, 0.5, 0.0], [0.0, 1.2, 0.3], [0.2, 0.0, 0.8]], dtype=F64)
-
-
-def normal_matrix(n: int, seed: int, radius: float = 0.7) -> torch.Tensor:
-    """A random normal matrix (orthogonal similarity of 2x2 rotation blocks and reals) of spectral radius ≤ radius."""
-    g = torch.Generator().manual_seed(seed)
-    Q, _ = torch.linalg.qr(torch.randn(n, n, dtype=F64, generator=g))
-    B = torch.zeros(n, n, dtype=F64)
-    i = 0
-    while i < n:
-        r = radius * (0.3 + 0.7 * torch.rand(1, dtype=F64, generator=g).item())
-        if i + 1 < n:
-            B[i:i + 2, i:i + 2] = r * osc.rotation(torch.rand(1, dtype=F64, generator=g)[0] * math.pi)
-            i += 2
-        else:
-            B[i, i] = r
-            i += 1
-    return Q @ B @ Q.T
 
 
 def _commutator(R):

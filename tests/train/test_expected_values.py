@@ -1,9 +1,9 @@
 """Refactoring changes no number: every linear experiment and tanh-chain, default config and seed at a small
-budget, gives exactly the summary scalars recorded in ``tests/data/expected_summaries.json``.
+budget, gives exactly the summary scalars recorded in ``tests/train/data/expected_summaries.json``.
 
 The table was recorded from main before the layout work of issue 15 (and agreed, for every scalar the two have in
 common, with the main of the session before, which had no ``controller/lr`` curve). Re-record it only for a change
-that is meant to change the numbers, and say so in the commit: ``python tests/test_expected_values.py --record``.
+that is meant to change the numbers, and say so in the commit: ``python tests/train/test_expected_values.py --record``.
 """
 
 import json

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--experiment", "sweep", "--steps", "200", "--batch", "8", "--no-progress", "--set", "warmup=10",
         "--set", "checkpoint_every=50", "--set", "log_every=10"]
 

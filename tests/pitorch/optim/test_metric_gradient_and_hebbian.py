@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from test_rules import V_NON_NORMAL, normal_matrix
+from conftest import V_NON_NORMAL, normal_matrix
 
 import pitorch
 from pitorch import oscillator as osc

@@ -17,7 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from train.experiments import EXPERIMENTS
 from train.tensorboard import TAGS
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--steps", "40", "--batch", "4", "--no-progress", "--set", "warmup=5", "--set", "histogram_every=10",
         "--set", "checkpoint_every=20"]
 

@@ -16,7 +16,6 @@ from conftest import foreign_defaults
 
 from pitorch import small
 from pitorch.checks import (
-    UnstableDynamicsError,
     all_finite,
     as_matrix,
     cached_eye,
@@ -24,14 +23,13 @@ from pitorch.checks import (
     check_hyperparameter,
     check_int,
     check_lr,
-    check_member_values,
     check_number,
     check_psd,
     check_spd,
     common_dtype,
-    per_member,
-    spectral_radius,
 )
+from pitorch.members import check_member_values, per_member
+from pitorch.stability import UnstableDynamicsError, spectral_radius
 
 lyap = importlib.import_module("pitorch.lyapunov")   # the module (pitorch.lyapunov is the function)
 

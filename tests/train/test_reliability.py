@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 import pitorch
 from pitorch.optim import HebbianPI, PullbackGradient
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOCUMENTED = (pitorch.UnstableDynamicsError, ValueError)
 
 

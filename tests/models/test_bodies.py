@@ -227,7 +227,7 @@ def test_body_resume_is_bit_identical(variant, tmp_path):
     import subprocess
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     args = [sys.executable, "-m", "train", "--experiment", "swimmer", "--steps", "60", "--batch", "2", "--no-progress",
             "--set", f"variants={variant}", "--set", "warmup=5", "--set", "log_every=5", "--set", "checkpoint_every=20",
             "--set", "clip_steps=0"]
@@ -257,7 +257,7 @@ def test_render_writes_an_animation_of_a_moving_body(tmp_path):
     import imageio.v3 as iio
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     subprocess.run([sys.executable, "-m", "train", "--experiment", "swimmer", "--steps", "120", "--no-progress",
                     "--set", "variants=random", "--set", "random_gain=3", "--set", "clip_steps=20",
@@ -288,7 +288,7 @@ def test_tipi_swims_at_the_default_budget(tmp_path):
     import subprocess
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     subprocess.run([sys.executable, "-m", "train", "--experiment", "swimmer", "--seed", "3", "--no-progress",
                     "--set", "variants=tipi,initial,random", "--set", "clip_steps=0", "--logdir", str(tmp_path)],
                    cwd=root, env=dict(os.environ, OMP_NUM_THREADS="1"), check=True, capture_output=True)

@@ -35,22 +35,50 @@ def test_fits_is_the_documented_size_limit(rows, cols, expected):
                                   lambda: torch.zeros(2, 2, dtype=torch.complex128),
                                   lambda: torch.zeros(2, 2, dtype=torch.float64, device="meta")],
                          ids=["float16", "bfloat16", "int64", "complex128", "meta-device"])
-def test_fits_and_is_small_refuse_other_dtypes_and_devices(make):
+def test_fits_and_one_learner_refuse_other_dtypes_and_devices(make):
     """Only CPU float64/float32 tensors take the NumPy path (the module docstring); a meta-device tensor stands
     in for a non-CPU device (it has no storage, so NumPy could not view it)."""
     x = make()
     assert small.fits(x, 1, 2) is False
-    assert small.is_small(x, 1) is False
+    assert small.one_learner(x) is False
 
 
-@pytest.mark.parametrize("shape, rows, expected", [((8, 8), 4, True), ((2, 3), 1, True), ((8, 8), 5, False),
-                                                   ((9, 2), 1, False), ((2, 9), 1, False), ((9, 9), 1, False),
-                                                   ((2, 3, 3), 1, False), ((3,), 1, False)])
-def test_is_small_is_the_documented_size_limit(shape, rows, expected):
-    """is_small() against its docstring, written out: a 2-d matrix with m, n <= 8 and rows <= 4, at and one past
-    each limit, each axis on its own (a (9, 2) matrix is too tall even though its second axis is small)."""
+@pytest.mark.parametrize("shape, expected", [((8, 8), True), ((2, 3), True), ((1, 2, 3), True), ((2, 3, 3), False),
+                                             ((3,), False), ((1, 1, 2, 2), False)])
+def test_one_learner_is_a_matrix_or_a_stack_of_one(shape, expected):
+    """one_learner() against its docstring: a 2-d matrix, or a stack (1, m, n) of one member; not a stack of
+    several members, a vector, or a deeper stack."""
     for dtype in (torch.float64, torch.float32):
-        assert small.is_small(torch.zeros(shape, dtype=dtype), rows) is expected
+        assert small.one_learner(torch.zeros(shape, dtype=dtype)) is expected
+
+
+@pytest.mark.parametrize("make, impl", [
+    (lambda: __import__("models").TanhController(torch.eye(2, dtype=torch.float64)), "numpy"),
+    (lambda: __import__("models").TanhController(torch.eye(9, dtype=torch.float64)), "torch"),
+    (lambda: __import__("models").TanhController(torch.eye(2, dtype=torch.float64)).float(), "numpy"),
+    (lambda: __import__("models").TanhController(torch.eye(2, dtype=torch.float64)).to("meta"), "torch"),
+    (lambda: __import__("models").DEPController(torch.zeros(2, 3, dtype=torch.float64)), "numpy"),
+    (lambda: __import__("models").LinearController(torch.eye(2, dtype=torch.float64)), "torch"),
+    (lambda: __import__("models").LinearForwardModel(2, 2, estimator="sgd"), "numpy"),
+    (lambda: __import__("models").LinearForwardModel(2, 2, estimator="rls"), "torch"),
+    (lambda: __import__("models").LinearForwardModel(9, 2, estimator="sgd"), "torch"),
+    (lambda: __import__("models").LinearForwardModel(2, 2, estimator="sgd").to("meta"), "torch"),
+])
+def test_modules_choose_their_implementation_once_at_construction_and_after_a_move(make, impl):
+    """The controllers' forward and the SGD model's learn choose NumPy for one small learner on the CPU, at
+    construction and again after .to() (meta stands in for another device); a tanh controller without a small C,
+    a linear controller and RLS stay with torch."""
+    assert make().impl == impl
+
+
+def test_stacking_chooses_the_implementation_anew():
+    """A member's NumPy choice is made again for its stack: one member stays NumPy, several members go to torch."""
+    from models import TanhController
+    from train.stacking import stack_modules
+
+    one = [TanhController(torch.eye(2, dtype=torch.float64))]
+    assert stack_modules(one).impl == "numpy"
+    assert stack_modules(one * 3).impl == "torch"
 
 
 def test_views_are_numpy_views_cached_per_tensor_and_storage():
@@ -112,8 +140,8 @@ def _tipi_buffers(P, tau, B, m, n, seed):
 def test_tipi_update_of_stacked_members_equals_each_member_alone(tau):
     """tipi_update on P stacked members (C of shape (P, m, n)), with one ε_C per member (one of them 0), against
     P separate single-learner calls with that member's float ε_C (the single-learner path is itself checked
-    against the literal rule in tests/test_tipi.py). ε_C = 0 must switch the member's whole update off, damping
-    included; a float ε_C for the stack must equal the same ε_C per member."""
+    against the literal rule in tests/pitorch/optim/test_tipi.py). ε_C = 0 must switch the member's whole update
+    off, damping included; a float ε_C for the stack must equal the same ε_C per member."""
     from pitorch.optim.tipi import tipi_update
     P, B, m, n = 3, 2, 2, 3
     bufs = _tipi_buffers(P, tau, B, m, n, seed=tau)
@@ -332,7 +360,7 @@ def test_time_local_pi_mixes_dtypes_broadcasts_and_accepts_an_ill_conditioned_d(
 def test_online_gaussian_pi_members_equal_independent_estimators(tau, decay):
     """OnlineGaussianPI(members=P) against P separate OnlineGaussianPI, each fed its member's rows (the single
     estimator is itself checked against the batch estimate and the β^age-weighted covariance in
-    tests/test_estimators.py): the same moments and values, for a float32 input converted to the module's
+    tests/pitorch/test_estimators.py): the same moments and values, for a float32 input converted to the module's
     float64, before and after a state_dict round trip into a fresh estimator (whose history starts empty)."""
     from pitorch import OnlineGaussianPI
     P, B, n, T = 3, 5, 2, 14
@@ -460,8 +488,8 @@ def _replacing_run(use_small: bool, monkeypatch, steps=36):
 
 def test_small_path_follows_replaced_model_tensors_parameters_and_native(monkeypatch):
     """The small (NumPy) path against the torch path (pitorch.optim.tipi_update, checked against the literal rule
-    in tests/test_tipi.py) on a run in which the model's A, S, b are replaced by new tensors, C and h get new
-    storage, and the group's native changes: the cached NumPy views and constants must follow each change, so
+    in tests/pitorch/optim/test_tipi.py) on a run in which the model's A, S, b are replaced by new tensors, C and h
+    get new storage, and the group's native changes: the cached NumPy views and constants must follow each change, so
     the two runs agree to rounding."""
     C1, h1, S1 = _replacing_run(True, monkeypatch)
     C2, h2, S2 = _replacing_run(False, monkeypatch)

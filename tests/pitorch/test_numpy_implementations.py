@@ -17,7 +17,7 @@ import torch
 import pitorch.small as small_paths
 from pitorch.optim import TiPI
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from benchmarks.numpy_tipi import NumpyTiPI  # noqa: E402
 
 STATE_KEYS = ("s", "a", "z", "xi", "Sigma", "delta_s")

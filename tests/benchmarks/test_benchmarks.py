@@ -16,7 +16,7 @@ import pytest
 from benchmarks import __main__ as bench
 from benchmarks import linalg, loops
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _finite(x) -> bool:
