@@ -15,7 +15,7 @@ from torch import nn
 from pitorch import small
 from pitorch.checks import check_finite, check_spd
 from pitorch.oscillator import rotation
-from pitorch.small import SMALL_DIM, Views, numpy_view, one_learner
+from pitorch.small import Views, numpy_view, one_learner
 
 from .tensors import affine, gaussian, matrix, scalar
 
@@ -62,7 +62,7 @@ class _Controller(nn.Module):
         (C of shape (m, n), or one member (1, m, n)) on the CPU with m, n ≤ :data:`pitorch.small.SMALL_DIM`,
         ``"torch"`` otherwise. Called at construction, after ``.to()`` and when members are stacked."""
         C, h = self._parameters.get("C"), self._parameters.get("h")
-        numpy = C is not None and h is not None and one_learner(C) and max(C.shape[-2:]) <= SMALL_DIM
+        numpy = C is not None and h is not None and one_learner(C) and max(C.shape[-2:]) <= small.SMALL_DIM
         self.__dict__["impl"] = "numpy" if numpy else "torch"
 
     def _apply(self, fn, *args, **kwargs):

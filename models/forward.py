@@ -32,7 +32,7 @@ from pitorch import small
 from pitorch.checks import cached_eye, check_finite
 from pitorch.checks import check_int as _positive_int
 from pitorch.checks import check_number as _number
-from pitorch.small import SMALL_DIM, Views, numpy_view, one_learner
+from pitorch.small import Views, numpy_view, one_learner
 
 from .tensors import affine, matrix
 
@@ -125,7 +125,7 @@ class LinearForwardModel(nn.Module):
         :data:`pitorch.small.SMALL_DIM`, ``"torch"`` otherwise (RLS, populations, other devices). Called at
         construction, after ``.to()`` and when members are stacked."""
         A = self._buffers["A"]
-        numpy = self.estimator == "sgd" and one_learner(A) and max(A.shape[-2:]) <= SMALL_DIM
+        numpy = self.estimator == "sgd" and one_learner(A) and max(A.shape[-2:]) <= small.SMALL_DIM
         self.__dict__["impl"] = "numpy" if numpy else "torch"
 
     def _apply(self, fn, *args, **kwargs):

@@ -31,8 +31,9 @@ import torch
 from torch.autograd.graph import increment_version
 from torch.optim import Optimizer
 
+from .. import small
 from ..checks import all_finite, check_hyperparameter
-from ..small import SMALL_DIM, numpy_view, one_learner
+from ..small import numpy_view, one_learner
 
 IMPLS = ("auto", "torch", "numpy")
 """The implementations of :class:`DEP` (its ``impl`` argument)."""
@@ -159,7 +160,7 @@ class DEP(Optimizer):
             raise ValueError(f"Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in "
                              f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
         self.impl = impl if impl != "auto" else \
-            ("numpy" if one_learner(C) and max(m, n) <= SMALL_DIM else "torch")
+            ("numpy" if one_learner(C) and max(m, n) <= small.SMALL_DIM else "torch")
 
     @property
     def window(self) -> torch.Tensor | None:

@@ -24,11 +24,12 @@ import numpy as np
 import torch
 from torch.optim import Optimizer
 
+from .. import small
 from ..checks import all_finite
 from ..checks import check_hyperparameter as _finite_number
 from ..checks import check_lr as _check_lr
 from ..members import check_member_values
-from ..small import SMALL_DIM, numpy_view, one_learner
+from ..small import numpy_view, one_learner
 from .tipi_numpy import SmallSteps, check_action
 from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZATION, g_prime, tipi_update
 
@@ -199,7 +200,8 @@ class TiPI(SmallSteps, Optimizer):
         if impl == "numpy" and not numpy_ok:
             raise ValueError(f"Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in "
                              f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
-        self.impl = impl if impl != "auto" else ("numpy" if numpy_ok and max(C.shape[-2:]) <= SMALL_DIM else "torch")
+        fits = numpy_ok and max(C.shape[-2:]) <= small.SMALL_DIM
+        self.impl = impl if impl != "auto" else ("numpy" if fits else "torch")
         # the NumPy implementation's views (pitorch.optim.tipi_numpy): of the state, the model, C and h, constants
         self._np_buffers = self._np_model = self._np_params = self._np_const = None
 
