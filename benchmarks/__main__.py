@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from . import body, candidates, growth, linalg, loops, population, tanh
+from . import body, candidates, growth, linalg, loops, population, rule_timing, tanh
 from .report import find_row, other_threads, report
 from .timing import machine_facts, ratio
 
@@ -147,8 +147,8 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
             ("loop", lambda: loops.linear_loop(plan.loop_configs, steps=plan.loop_steps, warmup=plan.loop_warmup,
                                                repeats=plan.repeats, threads=threads, seed=seed)),
             ("loop_threads", loop_threads),
-            ("rule", lambda: loops.rule_breakdown(ns_loop, seed=seed, threads=threads, **kw)),
-            ("rule_agreement", lambda: loops.rule_agreement(n=max(ns_loop), seed=seed))],
+            ("rule", lambda: rule_timing.rule_breakdown(ns_loop, seed=seed, threads=threads, **kw)),
+            ("rule_agreement", lambda: rule_timing.rule_agreement(n=max(ns_loop), seed=seed))],
         "tanh": [
             ("tanh", lambda: tanh.tanh_section(plan.tanh_chain, plan.tanh_swimmer, steps=plan.tanh_steps,
                                                warmup=min(50, 5 * plan.tanh_steps), repeats=plan.repeats,

@@ -25,7 +25,7 @@ import torch
 from pitorch.online import OnlineGaussianPI
 from pitorch.small import Views, fits, numpy_view
 
-from .checkpoint import checkpoint_path, load, save_atomic
+from .checkpoint import CheckpointError, checkpoint_path, load, save_atomic
 from .diagnostics import PHASE_STEPS, SPECTRUM_DTYPE, SPECTRUM_STEPS, Ring, diagnostics, dominant_frequencies
 from .setup import Setup
 from .stacking import BodyStack, member_view, stack_setups
@@ -155,6 +155,10 @@ class Loop:
         return out
 
     def load_state_dict(self, state: dict) -> None:
+        if "trajectories" not in state or not isinstance(state.get("generator"), list):
+            raise CheckpointError("the checkpoint was written by a pitorch whose single run was a program of its own "
+                                  "(before one program for P >= 1): this version cannot resume it; start the run "
+                                  "again")
         su = self.setup
         device = su.model.D.device
         self.global_step = int(state["step"])

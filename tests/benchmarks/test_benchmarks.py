@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from benchmarks import __main__ as bench
-from benchmarks import linalg, loops
+from benchmarks import linalg
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -107,8 +107,10 @@ def test_tiny_tanh_growth_candidates(tiny):
 
 
 def test_numpy_rule_step_equals_torch_rule_step():
-    """The NumPy reference loop takes the same controller step as GradientRule + PullbackGradient."""
-    res = loops.rule_agreement(n=3, B=16)
+    """The NumPy reference loop takes the same controller step as the loop's gradient rule with PullbackGradient."""
+    from benchmarks import rule_timing
+
+    res = rule_timing.rule_agreement(n=3, B=16)
     assert res["max_abs_step"] > 0
     assert res["max_abs_diff"] < 1e-10 * max(1.0, res["max_abs_step"])
 

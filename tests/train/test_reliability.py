@@ -361,24 +361,3 @@ def test_tiny_pi_is_non_negative_and_exactly_zero_without_dynamics(n, dtype):
     got = pitorch.predictive_information(R.to(dtype), D.to(dtype))
     assert got.item() >= 0
     assert got.item() == pytest.approx(expansion, rel=1e-4)
-
-
-def test_truncated_checkpoint_is_named_not_a_traceback(tmp_path, capsys):
-    """A checkpoint cut short (a full disk, a copy that stopped) makes `--resume` and `python -m train.render`
-    exit 2 naming the file, not raise from inside torch.load."""
-    from train.__main__ import main
-    from train.checkpoint import CheckpointError, load
-
-    logdir = tmp_path / "runs"
-    assert main(["--experiment", "sweep", "--steps", "30", "--set", "variants=phi", "--no-progress",
-                 "--logdir", str(logdir)]) == 0
-    (run_dir,) = logdir.iterdir()
-    ckpt = run_dir / "checkpoint.pt"
-    data = ckpt.read_bytes()
-    ckpt.write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointError, match="is not a readable checkpoint"):
-        load(ckpt)
-    capsys.readouterr()
-    assert main(["--resume", str(run_dir), "--steps", "60", "--no-progress"]) == 2
-    err = " ".join(capsys.readouterr().err.split())   # the CLI wraps its message
-    assert "checkpoint.pt is not a readable checkpoint" in err and "Traceback" not in err

@@ -1,0 +1,45 @@
+"""Checkpoints that cannot be resumed are named, not a traceback: a file cut short, and a checkpoint of the format
+from before a single run was a population of one."""
+
+import pytest
+import torch
+
+
+def test_truncated_checkpoint_is_named_not_a_traceback(tmp_path, capsys):
+    """A checkpoint cut short (a full disk, a copy that stopped) makes `--resume` and `python -m train.render`
+    exit 2 naming the file, not raise from inside torch.load."""
+    from train.__main__ import main
+    from train.checkpoint import CheckpointError, load
+
+    logdir = tmp_path / "runs"
+    assert main(["--experiment", "sweep", "--steps", "30", "--set", "variants=phi", "--no-progress",
+                 "--logdir", str(logdir)]) == 0
+    (run_dir,) = logdir.iterdir()
+    ckpt = run_dir / "checkpoint.pt"
+    data = ckpt.read_bytes()
+    ckpt.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="is not a readable checkpoint"):
+        load(ckpt)
+    capsys.readouterr()
+    assert main(["--resume", str(run_dir), "--steps", "60", "--no-progress"]) == 2
+    err = " ".join(capsys.readouterr().err.split())   # the CLI wraps its message
+    assert "checkpoint.pt is not a readable checkpoint" in err and "Traceback" not in err
+
+
+def test_a_checkpoint_of_the_old_single_run_format_is_named(tmp_path):
+    """A checkpoint written before the single run became a population of one (one generator state, one trajectory)
+    is refused with a named error, not a KeyError from inside the loop."""
+    from train.checkpoint import CheckpointError
+    from train.config import apply_overrides
+    from train.experiments import EXPERIMENTS
+    from train.loop import Loop
+
+    exp = EXPERIMENTS["sweep"]
+    cfg = apply_overrides(exp.config(), {"steps": 10, "variants": "phi"})
+    ((_, options),) = exp.variants(cfg)
+    loop = Loop(exp.build(cfg, options, torch.Generator().manual_seed(1)), tmp_path, cfg, progress=False)
+    old = loop.state_dict()
+    old["generator"] = old["generator"][0]
+    old["trajectory"] = old.pop("trajectories")[0]
+    with pytest.raises(CheckpointError, match="cannot resume it; start the run again"):
+        loop.load_state_dict(old)
