@@ -7,6 +7,7 @@ import torch
 from tipi_references import F64, Model, make_opt, problem, ref_run, took
 
 import pitorch.small as small_paths
+from pitorch.optim import TiPI
 
 
 @pytest.fixture(params=["small", "torch"])
@@ -93,3 +94,29 @@ def test_small_path_follows_new_storage_of_c_or_h_alone(which):
     rC, rh, _, _ = ref_run(C, h, model, sensors, lr=2.0, damping=0.01)
     np.testing.assert_allclose(Cp.detach().numpy(), rC, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(hp.detach().numpy(), rh, rtol=1e-12, atol=1e-14)
+
+
+def test_one_member_with_a_rate_per_member_takes_the_numpy_implementation():
+    """A stack of one member (1, m, n) with its rate as a (1,) tensor (what the loop's schedule sets) runs in NumPy
+    and steps as the torch implementation with the same tensor rate and as one learner with the float rate."""
+    g = torch.Generator().manual_seed(3)
+    C0 = torch.eye(2, dtype=F64) + 0.2 * torch.randn(2, 2, dtype=F64, generator=g)
+    A, S, b = torch.eye(2, dtype=F64), 0.05 * torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64)
+    sensors = [0.5 * torch.randn(1, 1, 2, dtype=F64, generator=g) for _ in range(8)]
+    out = {}
+    for impl in ("numpy", "torch"):
+        C = torch.nn.Parameter(C0[None].clone())
+        h = torch.nn.Parameter(torch.zeros(1, 2, dtype=F64))
+        opt = TiPI([C, h], lr=0.0, model=(A[None], S[None], b[None]), impl=impl)
+        opt.param_groups[0]["lr"] = torch.tensor([0.5], dtype=F64)
+        for s in sensors:
+            opt.step(s)
+        out[impl] = C.detach()[0].clone()
+    C1 = torch.nn.Parameter(C0.clone())
+    h1 = torch.nn.Parameter(torch.zeros(2, dtype=F64))
+    one = TiPI([C1, h1], lr=0.5, model=(A, S, b), impl="numpy")
+    for s in sensors:
+        one.step(s[0])
+    assert not torch.equal(out["numpy"], C0), "the rate must move C"
+    torch.testing.assert_close(out["numpy"], out["torch"], rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(out["numpy"], C1.detach(), rtol=0, atol=0)
