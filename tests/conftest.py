@@ -76,3 +76,13 @@ def gen():
 
 # Small matrices are fastest single-threaded, and OpenMP spin-waits badly on a loaded 2-core machine.
 torch.set_num_threads(1)
+
+
+@pytest.fixture(params=["small", "torch"])
+def path(request, monkeypatch):
+    """Run an optimizer on its NumPy path for one small learner, or on the torch path (size limits 0)."""
+    import pitorch.small as small_paths
+
+    monkeypatch.setattr(small_paths, "SMALL_ROWS", 4 if request.param == "small" else 0)
+    monkeypatch.setattr(small_paths, "SMALL_DIM", 8 if request.param == "small" else 0)
+    return request.param

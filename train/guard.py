@@ -19,7 +19,7 @@ import torch
 
 import pitorch
 
-__all__ = ["StepGuard", "check_proportional"]
+__all__ = ["StepGuard", "check_proportional", "check_limits"]
 
 
 def check_proportional(optimizer) -> None:
@@ -34,6 +34,16 @@ def check_proportional(optimizer) -> None:
             raise ValueError(f"the guard scales a step back by halves, which is valid only for steps proportional "
                              f"to the learning rate; param group {k} keeps running moments (betas = "
                              f"{group['betas']}), as {type(optimizer).__name__} does")
+
+
+def check_limits(max_radius: float, max_delta: float, retries: int) -> None:
+    """The guard's limits: a spectral radius in (0, 1], a step size > 0, an integer number of halvings >= 0."""
+    if not 0 < max_radius <= 1:
+        raise ValueError(f"max_radius must be in (0, 1], got {max_radius!r}")
+    if not max_delta > 0:
+        raise ValueError(f"max_delta must be > 0, got {max_delta!r}")
+    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+        raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
 
 
 def _broadcast(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -61,12 +71,7 @@ class StepGuard:
     def __init__(self, optimizer, closed_loop: Callable[[], torch.Tensor], *, max_radius: float = 0.995,
                  max_delta: float = 0.05, retries: int = 6):
         check_proportional(optimizer)
-        if not 0 < max_radius <= 1:
-            raise ValueError(f"max_radius must be in (0, 1], got {max_radius!r}")
-        if not max_delta > 0:
-            raise ValueError(f"max_delta must be > 0, got {max_delta!r}")
-        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
-            raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+        check_limits(max_radius, max_delta, retries)
         self.optimizer, self.closed_loop = optimizer, closed_loop
         self.max_radius, self.max_delta, self.retries = max_radius, max_delta, retries
         self.params = [p for g in optimizer.param_groups for p in g["params"]]

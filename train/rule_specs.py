@@ -14,19 +14,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .guard import check_proportional
+from .guard import check_limits, check_proportional
 
-__all__ = ["GradientRule", "HebbianRule", "TiPIRule", "DEPRule", "LinearizedPIRule", "FixedRule", "check_limits"]
-
-
-def check_limits(max_radius: float, max_delta: float, retries: int) -> None:
-    """The guard's limits, checked as :class:`train.guard.StepGuard` checks them."""
-    if not 0 < max_radius <= 1:
-        raise ValueError(f"max_radius must be in (0, 1], got {max_radius!r}")
-    if not max_delta > 0:
-        raise ValueError(f"max_delta must be > 0, got {max_delta!r}")
-    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
-        raise ValueError(f"retries must be an integer >= 0, got {retries!r}")
+__all__ = ["GradientRule", "HebbianRule", "TiPIRule", "DEPRule", "LinearizedPIRule", "FixedRule"]
 
 
 @dataclass

@@ -6,17 +6,7 @@ import pytest
 import torch
 from tipi_references import F64, Model, make_opt, problem, ref_run, took
 
-import pitorch.small as small_paths
 from pitorch.optim import TiPI
-
-
-@pytest.fixture(params=["small", "torch"])
-def path(request, monkeypatch):
-    """Run the optimizer on its NumPy path for one small learner, or on the torch path (size limit 0)."""
-    monkeypatch.setattr(small_paths, "SMALL_ROWS", 4 if request.param == "small" else 0)
-    monkeypatch.setattr(small_paths, "SMALL_DIM", 8 if request.param == "small" else 0)
-    return request.param
-
 
 # -- the small path's views of the model, C and h ---------------------------------------------------------------------
 

@@ -13,15 +13,6 @@ from pitorch.optim import TiPI
 from pitorch.optim.tipi import tipi_update
 from pitorch.optim.tipi_update import _check_buffer
 
-
-@pytest.fixture(params=["small", "torch"])
-def path(request, monkeypatch):
-    """Run the optimizer on its NumPy path for one small learner, or on the torch path (size limit 0)."""
-    monkeypatch.setattr(small_paths, "SMALL_ROWS", 4 if request.param == "small" else 0)
-    monkeypatch.setattr(small_paths, "SMALL_DIM", 8 if request.param == "small" else 0)
-    return request.param
-
-
 # -- tipi_update ----------------------------------------------------------------------------------------------
 
 def test_tipi_update_takes_gp_in_place_of_the_tanh_of_z():
