@@ -13,8 +13,17 @@ the B worlds are samples of the same loop. Two online estimators:
 
   W = [A S b]ᵀ, solved with ``torch.linalg.solve``. The ridge δ pulls W towards its initial value W₀, so the
   solution exists from the first step and stays bounded when the excitation dies out.
-* ``"sgd"``: the gradient step of LpzRobots / TiPI, averaged over the batch:
+* ``"sgd"``: the gradient step of TiPI, averaged over the batch:
   A += ε ⟨ξ aᵀ⟩, S += ε ⟨ξ sᵀ⟩, b += ε ⟨ξ⟩, with the prediction error ξ = s_{t+1} − ŝ_{t+1}.
+* ``"lpz"``: LpzRobots' model step (its Sox and PiMax controllers): the same gradient with every step clipped
+  to ±0.1 (:data:`LPZ_CLIP`), weak cubic damping d towards the native A_native = A₀, b and S damped towards 0,
+  and the "cause-aware" action ŷ = a + c_a A⁺ ξ in place of a:
+
+  .. math::
+      A \mathrel{+}= \operatorname{clip}(\epsilon \langle \xi \hat y^\top\rangle), \quad
+      A \mathrel{+}= \operatorname{clip}(d\,(A_\text{native} - A)^{\circ 3}), \quad
+      b \mathrel{+}= \operatorname{clip}(\epsilon \langle\xi\rangle - d\, b), \quad
+      S \mathrel{+}= \operatorname{clip}(\epsilon \langle \xi s^\top\rangle - 10\, d\, S).
 
 The noise covariance D is the exponentially weighted mean of ξ ξᵀ over the batch,
 D ← (1 − r) D + r (⟨ξ ξᵀ⟩ + ν 1), D₀ = ``noise_init`` · 1; as a convex combination of positive definite
@@ -41,6 +50,12 @@ __all__ = ["LinearForwardModel"]
 NOISE_FLOOR = 1e-9
 """ν: the floor added to each ⟨ξ ξᵀ⟩ so that the estimate D stays positive definite."""
 
+LPZ_CLIP = 0.1
+"""The clip radius of every step of the ``"lpz"`` estimator (LpzRobots' model step)."""
+
+ESTIMATORS = ("rls", "sgd", "lpz")
+"""The estimators of :class:`LinearForwardModel`."""
+
 
 class LinearForwardModel(nn.Module):
     r"""ŝ_{t+1} = A a_t + S s_t + b, learned online from (s_t, a_t, s_{t+1}) (Eq. 8; ξ and D as in Eq. 9).
@@ -48,10 +63,14 @@ class LinearForwardModel(nn.Module):
     Args:
         n_sensors: n.
         n_motors: m.
-        estimator: ``"rls"`` (exponentially weighted least squares, default) or ``"sgd"`` (see the module).
+        estimator: ``"rls"`` (exponentially weighted least squares, default), ``"sgd"`` or ``"lpz"`` (see the
+            module).
         forgetting: λ ∈ (0, 1] of RLS (an effective memory of 1 / (1 − λ) steps); unused by SGD.
         learn_world: learn S (the model of T); with False S stays at ``S0``.
-        lr: ε > 0 of SGD; unused by RLS.
+        lr: ε > 0 of SGD and of the lpz step; unused by RLS.
+        damping: d ≥ 0 of the lpz step (default 1e-5, LpzRobots').
+        cause_aware: c_a ≥ 0 of the lpz step's ŷ = a + c_a A⁺ ξ (default 0; LpzRobots' Sox takes 0.01 with S
+            learned).
         ridge: δ > 0 of RLS, the weight of the pull towards the initial (A0, S0, b0).
         noise_rate: r ∈ (0, 1], the weight of each step's ⟨ξ ξᵀ⟩ in D.
         noise_init: D₀ = noise_init · 1 (> 0).
@@ -75,13 +94,14 @@ class LinearForwardModel(nn.Module):
 
     def __init__(self, n_sensors: int, n_motors: int, *, estimator: str = "rls", forgetting: float = 0.999,
                  learn_world: bool = True, lr: float = 0.05, ridge: float = 1e-3, noise_rate: float = 0.01,
-                 noise_init: float = 0.01, A0=None, S0=None, b0=None, check: bool = True,
+                 noise_init: float = 0.01, damping: float = 1e-5, cause_aware: float = 0.0, A0=None, S0=None,
+                 b0=None, check: bool = True,
                  dtype: torch.dtype = torch.float64, device: torch.device | str | None = None):
         super().__init__()
         n = self.n_sensors = _positive_int(n_sensors, "n_sensors")
         m = self.n_motors = _positive_int(n_motors, "n_motors")
-        if estimator not in ("rls", "sgd"):
-            raise ValueError(f"estimator must be 'rls' or 'sgd', got {estimator!r}")
+        if estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be 'rls', 'sgd' or 'lpz', got {estimator!r}")
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
         self.estimator = estimator
@@ -91,6 +111,8 @@ class LinearForwardModel(nn.Module):
         self.ridge = _number(ridge, "ridge", 0.0)
         self.noise_rate = _number(noise_rate, "noise_rate", 0.0, 1.0)
         self.noise_init = _number(noise_init, "noise_init", 0.0)
+        self.damping = _number(damping, "damping", 0.0, low_open=False)
+        self.cause_aware = _number(cause_aware, "cause_aware", 0.0, low_open=False)
         self.check = bool(check)
         self._views = Views()          # NumPy views of the buffers for the small path (pitorch.small)
         kw = {"dtype": dtype, "device": device}
@@ -113,6 +135,8 @@ class LinearForwardModel(nn.Module):
             self.register_buffer("Rxx", torch.zeros(p, p, **kw))
             self.register_buffer("Rxy", torch.zeros(p, n, **kw))
             self.register_buffer("prior", self._weights().clone())
+        if estimator == "lpz":
+            self.register_buffer("A_native", A0.detach().clone())
         self.resolve_impl()
 
     impl = "torch"
@@ -202,6 +226,8 @@ class LinearForwardModel(nn.Module):
             # Rxx + δ1 is symmetric positive definite for δ > 0: no singularity check (and no host sync) needed
             W = torch.linalg.solve_ex(lhs, rhs)[0] if self.ridge > 0 else torch.linalg.solve(lhs, rhs)
             self._set_weights(W)
+        elif self.estimator == "lpz":
+            self._learn_lpz(s, a, xi)
         else:
             self.A.add_(xi.mT @ a, alpha=self.lr / B)
             if self.learn_world:
@@ -215,6 +241,16 @@ class LinearForwardModel(nn.Module):
         self.D.copy_(D).add_(D.mT).mul_(0.5)
         self.n_updates.add_(1)
         return xi
+
+    def _learn_lpz(self, s: torch.Tensor, a: torch.Tensor, xi: torch.Tensor) -> None:
+        """The ``"lpz"`` step (module docstring), batch means before the clips."""
+        B, c, d, eps = s.shape[-2], LPZ_CLIP, self.damping, self.lr
+        y = a if self.cause_aware == 0 else a + self.cause_aware * (xi @ torch.linalg.pinv(self.A).mT)
+        self.A.add_((xi.mT @ y).mul_(eps / B).clamp_(-c, c))
+        self.A.add_((d * (self.A_native - self.A) ** 3).clamp_(-c, c))
+        self.b.add_((eps * xi.mean(-2) - d * self.b).clamp_(-c, c))
+        if self.learn_world:
+            self.S.add_(((xi.mT @ s).mul_(eps / B) - 10 * d * self.S).clamp_(-c, c))
 
     def _small(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> bool:
         """Whether this batch suits the NumPy implementation: at most :data:`pitorch.small.SMALL_ROWS` rows on the

@@ -21,7 +21,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-from .checkpoint import CheckpointError
+from .checkpoint import CheckpointError, experiment_of
 from .config import ConfigError, apply_overrides, describe, from_dict, load_toml, parse_set
 from .experiments import EXPERIMENTS
 from .loop import STOP, WorldDivergedError
@@ -117,10 +117,10 @@ def main(argv=None) -> int:
             run_dir = Path(args.resume)
             if not (run_dir / "config.json").exists():
                 return _fail(f"--resume {args.resume!r} is not a run directory (no config.json in it)")
-            name = run_dir.name.split("__")[0]
+            name = experiment_of(run_dir)
             if name not in EXPERIMENTS:
-                return _fail(f"cannot tell the experiment of {args.resume!r}; run directories are named "
-                             f"{{experiment}}__{{seed}}__{{timestamp}} with experiment one of {', '.join(EXPERIMENTS)}")
+                return _fail(f"cannot tell the experiment of {args.resume!r}: it has no run.json naming one of "
+                             f"{', '.join(EXPERIMENTS)}, and its name is not {{experiment}}__{{seed}}__{{timestamp}}")
             exp = EXPERIMENTS[name]
             cfg = from_dict(exp.config, json.loads((run_dir / "config.json").read_text()))
             if "steps" in cli and cli["steps"] != cfg.steps:

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["CHECKPOINT_NAME", "save_atomic", "load", "checkpoint_path"]
+__all__ = ["CHECKPOINT_NAME", "RUN_FILE", "save_atomic", "save_text_atomic", "load", "checkpoint_path",
+           "write_run_file", "experiment_of"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
@@ -72,3 +73,31 @@ def load(path: str | Path) -> dict:
 
 class CheckpointError(ValueError):
     """A checkpoint file that cannot be read back (truncated, or not a checkpoint)."""
+
+
+RUN_FILE = "run.json"
+"""Written into every run directory when the run starts: ``{"experiment": name}``, so that a run directory can be
+resumed or rendered under any name (a copy, a renamed folder)."""
+
+
+def write_run_file(run_dir: str | Path, experiment: str) -> None:
+    import json
+
+    save_text_atomic(json.dumps({"experiment": experiment}), Path(run_dir) / RUN_FILE)
+
+
+def experiment_of(run_dir: str | Path) -> str | None:
+    """The experiment a run directory was made by: from its ``run.json``, else from the ``"experiment"`` of its
+    ``population.json`` or ``summary.json`` (runs of earlier versions), else from its name
+    (``{experiment}__{seed}__{timestamp}``); None where none of these tells."""
+    import json
+
+    run_dir = Path(run_dir)
+    for name in (RUN_FILE, "population.json", "summary.json"):
+        try:
+            value = json.loads((run_dir / name).read_text()).get("experiment")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if isinstance(value, str):
+            return value
+    return run_dir.name.split("__")[0] or None

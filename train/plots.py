@@ -8,7 +8,7 @@ import torch
 
 import pitorch
 
-__all__ = ["pyplot", "phase_portrait", "landscape_trajectory", "landscape_curves", "paths"]
+__all__ = ["pyplot", "phase_portrait", "landscape_trajectory", "landscape_curves", "paths", "cells"]
 
 _PLT = None
 
@@ -104,6 +104,28 @@ def paths(world, title: str):
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def cells(world, title: str):
+    """The 1 m cells behind ``world/coverage``: every cell a body's root visited, one colour per body (x against
+    y; a planar runner's cells lie on a line)."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    ground = world.root.ground
+    for b, visited in enumerate(world.visited_cells()):
+        if not len(visited):
+            continue
+        x = visited[:, 0] + 0.5
+        y = visited[:, 1] + 0.5 if len(ground) == 2 else 0.5 * (b + 1) * (x * 0 + 1)
+        ax.scatter(x, y, marker="s", s=30, alpha=0.6, label=f"body {b}: {len(visited)} cells")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x cell (m)")
+    ax.set_ylabel("y cell (m)" if len(ground) == 2 else "body")
+    if world.batch <= 8:
+        ax.legend(fontsize=7, loc="best")
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
     return fig

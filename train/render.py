@@ -54,7 +54,7 @@ def main(argv=None) -> int:
         return _fail(f"--size must look like 320x240, got {args.size!r}")
     from models.bodies.render import RenderError, body_copy, render_body, write_animation
 
-    from .checkpoint import CheckpointError, checkpoint_path, load
+    from .checkpoint import CheckpointError, checkpoint_path, experiment_of, load
     from .config import ConfigError, from_dict
     from .experiments import EXPERIMENTS
     from .stacking import member_slice, stack_setups
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
     run_dir = path if (path / "config.json").exists() else path.parent
     if not (run_dir / "config.json").exists():
         return _fail(f"{args.run_dir!r} is not a run directory (no config.json in it or above it)")
-    name = run_dir.name.split("__")[0]
+    name = experiment_of(run_dir)
     exp = EXPERIMENTS.get(name)
     if exp is None or exp.build is None:
         return _fail(f"cannot tell a body experiment from {run_dir.name!r} (run directories are named "

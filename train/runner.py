@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import checkpoint_path, save_text_atomic
+from .checkpoint import checkpoint_path, save_text_atomic, write_run_file
 from .config import ConfigError, dumps, to_dict
 from .experiments import EXPERIMENTS, Experiment
 from .loop import Loop, WorldDivergedError
@@ -94,6 +94,7 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     save_text_atomic(dumps(cfg), run_dir / "config.json")   # on resume: the new steps (and schedule_steps)
+    write_run_file(run_dir, exp.name)
     device = resolve_device(cfg.device)
     dtype = {"float64": torch.float64, "float32": torch.float32}[cfg.dtype]
     variants = exp.variants(cfg)
@@ -263,6 +264,7 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
     base = members[0].cfg
     if shard is None:
         save_text_atomic(dumps(base), run_dir / "config.json")
+        write_run_file(run_dir, exp.name)
     device = resolve_device(base.device)
     dtype = {"float64": torch.float64, "float32": torch.float32}[base.dtype]
     variants = exp.variants(base)

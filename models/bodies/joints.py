@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["JointSensors", "joint_sensors"]
+__all__ = ["JointSensors", "joint_sensors", "RootFreedom", "root_freedom"]
 
 
 class JointSensors:
@@ -61,3 +61,48 @@ def joint_sensors(model, env_id: str = "this body") -> JointSensors:
         low.append(lo)
         high.append(hi)
     return JointSensors(names, qpos, qvel, low, high)
+
+
+class RootFreedom:
+    """How a MuJoCo body's root (the first body after the world) can move, read from its joints
+    (:func:`root_freedom`).
+
+    Attributes:
+        ground: the world axes (0: x, 1: y) along which the root travels over the ground: (0, 1) for a free
+            root or slides along x and y (Ant, Swimmer), (0,) for a planar runner in the x-z plane
+            (HalfCheetah, Hopper), () for a fixed base. The cells of ``world/coverage`` are counted over them.
+        tilts: whether the root can turn its up-axis away from the vertical (a free or ball joint, a hinge about
+            a horizontal axis): only then is ``world/upright`` a measure.
+    """
+
+    def __init__(self, ground: tuple[int, ...], tilts: bool):
+        self.ground, self.tilts = tuple(ground), bool(tilts)
+
+    def __repr__(self) -> str:
+        return f"RootFreedom(ground={self.ground}, tilts={self.tilts})"
+
+
+def root_freedom(model) -> RootFreedom:
+    """The :class:`RootFreedom` of ``model``'s body 1 from the types and axes of its joints (``body_jntadr``,
+    ``body_jntnum``, ``jnt_type``, ``jnt_axis``; a root's joint axes are in its own frame, which the bodies of
+    gymnasium start aligned with the world's)."""
+    import mujoco
+
+    if model.nbody < 2:
+        return RootFreedom((), False)
+    ground: set[int] = set()
+    tilts = False
+    start, count = int(model.body_jntadr[1]), int(model.body_jntnum[1])
+    for j in range(start, start + max(count, 0)):
+        kind = int(model.jnt_type[j])
+        axis = np.abs(np.asarray(model.jnt_axis[j], dtype=np.float64))
+        if kind == int(mujoco.mjtJoint.mjJNT_FREE):
+            ground |= {0, 1}
+            tilts = True
+        elif kind == int(mujoco.mjtJoint.mjJNT_BALL):
+            tilts = True
+        elif kind == int(mujoco.mjtJoint.mjJNT_SLIDE):
+            ground |= {i for i in (0, 1) if axis[i] > 1e-6}
+        elif kind == int(mujoco.mjtJoint.mjJNT_HINGE) and (axis[0] > 1e-6 or axis[1] > 1e-6):
+            tilts = True
+    return RootFreedom(tuple(sorted(ground)), tilts)

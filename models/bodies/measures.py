@@ -1,15 +1,20 @@
-"""A body's per-step history and the measures of behaviour read from it: speed, joint amplitude, the path.
+"""A body's per-step history and the measures of behaviour read from it: speed, joint amplitude, coverage,
+upright, the path.
 
 :class:`Rows` keeps rows appended once per step in one growing array, so that the window of the last rows behind
 a measure is a slice. The measures are plain functions of those rows; :class:`models.bodies.GymWorld` keeps three
-of them (the root's x displacements, its x, y path, the scaled joint angles) and calls these.
+of them (the root's x displacements, its x, y path, the scaled joint angles, the height of its up-axis) and calls
+these.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["Rows", "speed", "joint_amplitude"]
+__all__ = ["Rows", "speed", "joint_amplitude", "coverage", "visited_cells", "upright", "CELL"]
+
+CELL = 1.0
+"""m: the side of the cells that ``coverage`` counts (METRA's ``MjNumUniqueCoords``)."""
 
 
 class Rows:
@@ -63,3 +68,31 @@ def joint_amplitude(angles: Rows, window: int) -> float:
         return 0.0
     x = angles.last(max(int(window), 2))
     return float(x.std(0).mean())
+
+
+def visited_cells(path: np.ndarray, ground: tuple[int, ...]) -> list[np.ndarray]:
+    """Per body, the distinct cells (⌊x / CELL⌋, ⌊y / CELL⌋) its root visited, from the path (steps, B, 2), over
+    the ``ground`` axes only (x alone for a planar runner): a list of B integer arrays (cells, len(ground))."""
+    if not ground or not len(path):
+        return [np.zeros((0, len(ground)), dtype=np.int64) for _ in range(path.shape[1])]
+    cells = np.floor(path[:, :, list(ground)] / CELL).astype(np.int64)
+    return [np.unique(cells[:, b], axis=0) for b in range(cells.shape[1])]
+
+
+def coverage(path: np.ndarray, ground: tuple[int, ...]) -> float:
+    """The number of distinct 1 m cells the root visited over the whole path (steps, B, 2), mean over bodies:
+    METRA's coverage (Park et al. 2024, ``MjNumUniqueCoords``; also LSD's, DADS' and DIAYN's measure), over the
+    (x, y) cells for a body that travels over the ground, over x alone for a planar runner (``ground``).
+    0 for a fixed base."""
+    if not ground:
+        return 0.0
+    return float(np.mean([len(c) for c in visited_cells(path, ground)]))
+
+
+def upright(up: Rows) -> float:
+    """The fraction of steps with the torso's up-axis above the horizontal (its z component, ``xmat[2, 2]``, > 0),
+    mean over bodies, from the per-step z components (steps, B): 1 for a body that never fell over, 0 for a
+    cheetah that has lain on its back since the first step."""
+    if not len(up):
+        return 0.0
+    return float((up.array() > 0).mean())

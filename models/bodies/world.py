@@ -16,8 +16,8 @@ from pitorch.checks import check_int, check_number
 from pitorch.small import Views
 
 from .environment import NO_TIME_LIMIT, MissingExtraError, accepts, default_gl, gymnasium_module
-from .joints import joint_sensors
-from .measures import Rows, joint_amplitude, speed
+from .joints import RootFreedom, joint_sensors, root_freedom
+from .measures import Rows, coverage, joint_amplitude, speed, upright, visited_cells
 from .noise import colored_noise_step
 from .state import integration_state, mujoco_envs, set_integration_state
 
@@ -67,6 +67,8 @@ class GymWorld(nn.Module):
         done: (B,) bool, the copies reset in the last step. ``info``: the info of the last reset (the vector
             env's dict) or step (a list of the B environments' dicts).
         joints: the :class:`JointSensors` (joint sensing only). ``dt``: simulated seconds per step.
+        root: the :class:`models.bodies.joints.RootFreedom` of a MuJoCo body (the ground axes of its coverage,
+            whether it can tilt), read from its root joints.
         x_position: (B,) numpy array, the x position of each body's root (``data.xpos[1]``).
         distance: (B,) numpy array, the x distance travelled, summed over steps within episodes.
         clean: (B, n) the last sensors before the noise.
@@ -125,6 +127,7 @@ class GymWorld(nn.Module):
             raise ValueError(f"GymWorld needs Box observation and action spaces; {env_id} has "
                              f"{type(obs_space).__name__} and {type(act_space).__name__}")
         bodies = self.mujoco_envs()
+        self.root = root_freedom(bodies[0].model) if bodies is not None else RootFreedom((), False)
         if sensors is None:
             sensors = "joints" if bodies is not None else "observation"
         n_obs = obs_space.shape[0]
@@ -206,6 +209,13 @@ class GymWorld(nn.Module):
             return bodies[0].data.xpos[1:2, :2].astype(np.float64)
         return np.stack([b.data.xpos[1, :2] for b in bodies]).astype(np.float64)
 
+    def _up(self) -> np.ndarray:
+        """(B,): the z component of each body's root up-axis (``data.xmat[1]``'s last entry), or ones."""
+        bodies = self.mujoco_envs()
+        if bodies is None:
+            return np.ones(self.batch)
+        return np.array([b.data.xmat[1, 8] for b in bodies], dtype=np.float64)
+
     def reset(self) -> torch.Tensor:
         """Reset all B environments (seeds seed … seed + B − 1) and return the sensors, shape (B, n)."""
         obs, info = self.envs.reset(seed=self.seed)
@@ -216,6 +226,7 @@ class GymWorld(nn.Module):
         self.distance = np.zeros(self.batch)
         self._new_history()
         self._path.append(root)
+        self._up_z.append(self._up())
         self.color = torch.zeros_like(self.color)
         self.state = self._sensors(obs)
         return self.state
@@ -255,6 +266,7 @@ class GymWorld(nn.Module):
         self.x_position[...] = root[:, 0]
         self._dx.append(dx)
         self._path.append(root)
+        self._up_z.append(self._up())
         state = self._sensors(obs if self.joints is None else None)
         self._buffers["state"] = state   # a new tensor each step (the loop keeps the last one); no Module.__setattr__
         return state
@@ -266,6 +278,7 @@ class GymWorld(nn.Module):
         self._dx = Rows((self.batch,))           # per step: x displacement of each body (0 across a reset)
         self._path = Rows((self.batch, 2))       # per step: (B, 2) root x, y
         self._angles = Rows((self.batch, m))     # per step: (B, m) scaled joint angles, before the noise
+        self._up_z = Rows((self.batch,))         # per step: (B,) z component of the root's up-axis
 
     @property
     def steps_taken(self) -> int:
@@ -280,6 +293,20 @@ class GymWorld(nn.Module):
         """Standard deviation of the scaled joint angles over the last ``window`` steps:
         :func:`models.bodies.measures.joint_amplitude`."""
         return joint_amplitude(self._angles, window)
+
+    def coverage(self) -> float:
+        """Distinct 1 m cells visited by the roots over the run (x, y; x alone for a planar runner), mean over
+        bodies: :func:`models.bodies.measures.coverage` (0 for a body without a root that travels)."""
+        return coverage(self._path.array(), self.root.ground)
+
+    def visited_cells(self) -> list[np.ndarray]:
+        """Per body, the cells behind :meth:`coverage` (:func:`models.bodies.measures.visited_cells`)."""
+        return visited_cells(self._path.array(), self.root.ground)
+
+    def upright(self) -> float:
+        """The fraction of the run's steps with the root's up-axis above the horizontal, mean over bodies
+        (:func:`models.bodies.measures.upright`); meaningful where ``root.tilts``."""
+        return upright(self._up_z)
 
     def path(self) -> np.ndarray:
         """(steps + 1, B, 2): the x, y path of each body's root since the reset."""
@@ -308,7 +335,7 @@ class GymWorld(nn.Module):
         return {
             "mj_state": None if bodies is None else [t(integration_state(b)) for b in bodies],
             "x_position": t(self.x_position), "distance": t(self.distance), "done": t(self.done),
-            "dx": hist(self._dx), "path": hist(self._path), "angles": hist(self._angles),
+            "dx": hist(self._dx), "path": hist(self._path), "angles": hist(self._angles), "up": hist(self._up_z),
             "clean": self.clean.detach().cpu().clone(),
         }
 
@@ -330,6 +357,8 @@ class GymWorld(nn.Module):
         self._dx = Rows((self.batch,), arr(state["dx"]))
         self._path = Rows((self.batch, 2), arr(state["path"]))
         self._angles = Rows(self._angles.shape, arr(state["angles"]))
+        # a checkpoint of an earlier version has no up-axis history: upright then counts the steps from here on
+        self._up_z = Rows((self.batch,), arr(state["up"]) if "up" in state else None)
         clean = state["clean"].to(dtype=self.state.dtype, device=self.state.device)
         self.clean = clean.mT.contiguous().mT
 

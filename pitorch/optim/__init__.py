@@ -6,7 +6,9 @@
 * :class:`HebbianPI` — the local stochastic rule from sensor values only (Eq. 52, 53);
 * :class:`TiPI` — the time-local PI rule for tanh controllers with a learned forward model (Martius, Der, Ay 2013);
 * :class:`DEP` — differential extrinsic plasticity (Der & Martius 2015), no gradient: C from the time-delayed
-  correlation of sensor velocities.
+  correlation of sensor velocities;
+* :class:`Sox` — homeokinesis (Der & Martius 2012): descent on the time-loop error of a tanh loop with a learned
+  forward model.
 
 The naive rule is plain SGD on the negated objective, through R = T + V C:
 
@@ -24,7 +26,8 @@ True
 from .dep import DEP, dep_matrix, dep_normalize
 from .hebbian import HebbianPI
 from .metric_gradient import MetricGradient, PullbackGradient
+from .sox import Sox, sox_direction
 from .tipi import TiPI, tipi_update
 
-__all__ = ["DEP", "dep_matrix", "dep_normalize", "HebbianPI", "MetricGradient", "PullbackGradient", "TiPI",
-           "tipi_update"]
+__all__ = ["DEP", "dep_matrix", "dep_normalize", "HebbianPI", "MetricGradient", "PullbackGradient", "Sox",
+           "sox_direction", "TiPI", "tipi_update"]

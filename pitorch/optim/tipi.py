@@ -36,11 +36,12 @@ from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZ
 IMPLS = ("auto", "torch", "numpy")
 """The implementations of :class:`TiPI` (its ``impl`` argument)."""
 
-__all__ = ["TiPI", "IMPLS", "g_prime", "tipi_update", "G_PRIME_OFFSET", "SIGMA_INIT", "SIGMA_REGULARIZATION",
-           "RATE_SCALE"]
+__all__ = ["TiPI", "IMPLS", "model_matrices", "g_prime", "tipi_update", "G_PRIME_OFFSET", "SIGMA_INIT",
+           "SIGMA_REGULARIZATION", "RATE_SCALE"]
 
-def _model_matrices(model, dtype: torch.dtype, device: torch.device, check_finite: bool = True):
-    """(A, S, b) of the forward model: attributes A/V, S/T, b, or a zero-argument callable, or a tuple."""
+def model_matrices(model, dtype: torch.dtype, device: torch.device, check_finite: bool = True):
+    """(A, S, b) of the forward model (read by TiPI and Sox): attributes A/V, S/T, b, or a zero-argument callable,
+    or a tuple."""
     if isinstance(model, (tuple, list)):
         parts = tuple(model)
     elif (hasattr(model, "A") or hasattr(model, "V")) and (hasattr(model, "S") or hasattr(model, "T")):
@@ -208,7 +209,7 @@ class TiPI(SmallSteps, Optimizer):
     def _model(self, C: torch.Tensor):
         m, n = C.shape[-2:]
         lead = tuple(C.shape[:-2])
-        A, S, b = _model_matrices(self.model, C.dtype, C.device, self.check_finite)
+        A, S, b = model_matrices(self.model, C.dtype, C.device, self.check_finite)
         for name, x, shape in (("A", A, (*lead, n, m)), ("S", S, (*lead, n, n)), ("b", b, (*lead, n))):
             if tuple(x.shape) != shape:
                 raise ValueError(f"model {name} must have shape {shape} for C of shape {tuple(C.shape)}, got "

@@ -157,7 +157,7 @@ BAD = {
                              "generator must be a torch.Generator or None, got str"),
     # forward model
     "fm_estimator": (lambda: LinearForwardModel(2, 2, estimator="kalman"),
-                     "estimator must be 'rls' or 'sgd', got 'kalman'"),
+                     "estimator must be 'rls', 'sgd' or 'lpz', got 'kalman'"),
     "fm_n_sensors": (lambda: LinearForwardModel(0, 2), "n_sensors must be an integer >= 1, got 0"),
     "fm_forgetting": (lambda: LinearForwardModel(2, 2, forgetting=1.5),
                       "forgetting must be a finite number with 0.0 < forgetting <= 1.0, got 1.5"),

@@ -43,3 +43,29 @@ def test_a_checkpoint_of_the_old_single_run_format_is_named(tmp_path):
     old["trajectory"] = old.pop("trajectories")[0]
     with pytest.raises(CheckpointError, match="cannot resume it; start the run again"):
         loop.load_state_dict(old)
+
+
+def test_a_run_directory_resumes_under_another_name(tmp_path, capsys):
+    """A run directory copied under another name resumes: its run.json names the experiment (before, the
+    directory's name had to); without run.json, summary.json's does."""
+    import json
+    import shutil
+
+    from train.__main__ import main
+
+    logdir = tmp_path / "runs"
+    assert main(["--experiment", "sweep", "--steps", "30", "--set", "variants=phi", "--no-progress",
+                 "--logdir", str(logdir)]) == 0
+    (run_dir,) = logdir.iterdir()
+    assert json.loads((run_dir / "run.json").read_text()) == {"experiment": "sweep"}
+    copy = tmp_path / "my-favourite-run"
+    shutil.copytree(run_dir, copy)
+    assert main(["--resume", str(copy), "--steps", "60", "--no-progress"]) == 0
+    assert json.loads((copy / "summary.json").read_text())["config"]["steps"] == 60
+    (copy / "run.json").unlink()
+    assert main(["--resume", str(copy), "--steps", "70", "--no-progress"]) == 0
+    (copy / "run.json").unlink()
+    (copy / "summary.json").unlink()
+    capsys.readouterr()
+    assert main(["--resume", str(copy), "--steps", "80", "--no-progress"]) == 2
+    assert "cannot tell the experiment" in capsys.readouterr().err

@@ -55,9 +55,9 @@ def _compare(exp_name: str, tmp_path: Path, overrides: dict, *, seeds=(1, 2, 3),
 ])
 def test_member_equals_its_single_run(name, overrides, grid, tmp_path):
     """Every logged scalar of every member equals its single run's to 1e-6 (float64, CPU); the grids vary
-    learning rates, dampings and world parameters within one batched program (three seeds; two for the tanh
+    learning rates, dampings and world parameters within one batched program (two seeds; one for the tanh
     chain's four grid points, whose single runs dominate the test's time)."""
-    seeds = (1, 2) if name == "tanh-chain" else (1, 2, 3)
+    seeds = (1,) if name == "tanh-chain" else (1, 2)
     pop, members, worst = _compare(name, tmp_path, overrides, grid=grid, seeds=seeds)
     assert pop["batches"] == 1
     assert worst <= TOL

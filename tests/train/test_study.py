@@ -40,11 +40,23 @@ def _members(run_dir: Path) -> dict:
     return {m["name"]: m for m in json.loads((run_dir / "summary.json").read_text())["members"]}
 
 
-def test_study_equals_local_population(local_population, tmp_path):
+@pytest.fixture(scope="module")
+def killed_study(local_population, tmp_path_factory):
+    """A study of 2 shards x 2 members, one of whose workers is SIGKILLed at loop step 150 (after its checkpoint at
+    100; PITORCH_FAULT_ONCE: only once): Tune restarts the trial, which resumes from the members' checkpoints.
+    One Ray study serves the three tests below (each start of a local Ray instance costs half a minute of CPU)."""
     pytest.importorskip("ray")
-    out = run_train(*STUDY, "--engine", "ray", "--shard-size", "2", "--logdir", str(tmp_path))
+    tmp = tmp_path_factory.mktemp("study")
+    marker = tmp / "fault-fired"
+    out = run_train(*STUDY, "--engine", "ray", "--shard-size", "2", "--logdir", str(tmp / "runs"),
+                    env_extra={"PITORCH_FAULT": "SIGKILL@150", "PITORCH_FAULT_ONCE": str(marker)})
     assert out.returncode == 0, out.stderr[-3000:]
-    run_dir = only(tmp_path)
+    assert marker.exists(), "the fault never fired"
+    return only(tmp / "runs"), out
+
+
+def test_study_equals_local_population(local_population, killed_study):
+    run_dir, out = killed_study
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["engine"] == "ray" and summary["shards"] == 2 and summary["members_done"] == 4
     local = _members(local_population)
@@ -57,29 +69,21 @@ def test_study_equals_local_population(local_population, tmp_path):
     assert "over 4 seeds" in out.stdout
 
 
-def test_killed_trial_is_restarted_and_ends_with_the_same_numbers(local_population, tmp_path):
-    """One worker is SIGKILLed at loop step 150 (after its checkpoint at 100, PITORCH_FAULT_ONCE: only once);
-    Tune restarts its trial, which resumes from the members' checkpoints: every member's metrics.jsonl equals
-    the uninterrupted local population's, line for line."""
-    pytest.importorskip("ray")
-    marker = tmp_path / "fault-fired"
-    out = run_train(*STUDY, "--engine", "ray", "--shard-size", "2", "--logdir", str(tmp_path / "runs"),
-                    env_extra={"PITORCH_FAULT": "SIGKILL@150", "PITORCH_FAULT_ONCE": str(marker)})
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert marker.exists(), "the fault never fired"
-    run_dir = only(tmp_path / "runs")
-    assert json.loads((run_dir / "summary.json").read_text())["members_done"] == 4
+def test_killed_trial_is_restarted_and_ends_with_the_same_numbers(local_population, killed_study):
+    """Every member's metrics.jsonl of the study whose worker was killed equals the uninterrupted local
+    population's, line for line."""
+    run_dir, _ = killed_study
     for name in _members(run_dir):
         a = (local_population / name / "metrics.jsonl").read_text()
         b = (run_dir / name / "metrics.jsonl").read_text()
         assert a == b, name
 
 
-def test_resumed_study_runs_only_its_unfinished_shards(local_population, tmp_path):
-    pytest.importorskip("ray")
-    out = run_train(*STUDY, "--engine", "ray", "--shard-size", "2", "--logdir", str(tmp_path))
-    assert out.returncode == 0, out.stderr[-3000:]
-    run_dir = only(tmp_path)
+def test_resumed_study_runs_only_its_unfinished_shards(local_population, killed_study, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "study"
+    shutil.copytree(killed_study[0], run_dir)
     finished = run_dir / ".shards" / "shard000.json"
     unfinished = run_dir / ".shards" / "shard001.json"
     stamp = finished.stat().st_mtime_ns

@@ -1,0 +1,106 @@
+r"""Random actions: the field's floor for reward-free behaviour, as a controller of the loop.
+
+A body driven by random actions is what self-organized behaviour has to beat: its speed, its coverage of the
+ground and how long it stays on its feet are the floor of a rule's claims (docs/design.md, "Floors"). Two
+processes, both in the tanh controllers' range [−1, 1] (a world maps them affinely onto its actuators' range):
+
+* ``"uniform"``: i.i.d. a ~ U(−1, 1)^m at every step, independently for every body;
+* ``"colored"``: the coloured uniform noise of LpzRobots' ``ColorUniformNoise``, n ← n + √r U(−1, 1) − r n
+  (the process of the sensor noise, :func:`models.bodies.noise.colored_noise_step`), scaled by √(2 − r) so that
+  its stationary variance is the uniform actions' 1/3, and clipped to [−1, 1]:
+
+  .. math::
+      a_t = \operatorname{clip}_{[-1, 1]}\big(\sqrt{2 - r}\; n_t\big), \qquad
+      \operatorname{Var} n = \frac{1}{3 (2 - r)}.
+
+  With r = 0.1 the lag-k autocorrelation is 0.9^k: a correlation time of about ten steps, the slow, smooth
+  random motions that move a body further than white noise does.
+
+The actions ignore the sensors: the controller's C is a zero matrix (its linear response), so that the loop's
+diagnostics (the spectral radius of the model's loop, the histograms of C) read what is true of it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from pitorch.checks import check_int, check_number
+
+__all__ = ["RandomActions", "PROCESSES", "draw_uniform"]
+
+PROCESSES = ("uniform", "colored")
+"""The random processes of :class:`RandomActions`."""
+
+
+def draw_uniform(shape: tuple[int, ...], dtype: torch.dtype, generator) -> torch.Tensor:
+    """U(0, 1) values of ``shape`` on the generator's device. With a list of P member generators (a stacked
+    population, :mod:`train.stacking`) ``shape[0]`` is P and member k's values come from generator k, drawn as
+    its single run draws them (``uniform_`` is what ``torch.rand`` does, in place)."""
+    if isinstance(generator, (list, tuple)):
+        if shape[0] != len(generator):
+            raise ValueError(f"a draw for {len(generator)} members needs shape (P = {len(generator)}, ...), got "
+                             f"{tuple(shape)}")
+        out = torch.empty(shape, dtype=dtype, device=generator[0].device)
+        for view, g in zip(out.unbind(0), generator, strict=True):
+            view.uniform_(generator=g)
+        return out
+    if generator is None:
+        return torch.rand(*shape, dtype=dtype)
+    return torch.rand(*shape, dtype=dtype, device=generator.device, generator=generator)
+
+
+class RandomActions(nn.Module):
+    r"""Random motor values a ∈ [−1, 1]^m for B bodies, whatever the sensors (module docstring).
+
+    Args:
+        n_sensors: n (the sensors it is given and ignores).
+        n_motors: m.
+        batch: B, the bodies it drives (the coloured process keeps one state per body).
+        process: ``"uniform"`` or ``"colored"``.
+        rate: r ∈ (0, 1] of the coloured process (1: white; LpzRobots' default colour is 0.1).
+        generator: source of the draws (a seeded ``torch.Generator`` reproduces them).
+        dtype: of the actions (default float64).
+
+    Example:
+        >>> import torch
+        >>> ctrl = RandomActions(3, 2, batch=4, process="colored", generator=torch.Generator().manual_seed(0))
+        >>> a = ctrl(torch.zeros(4, 3, dtype=torch.float64))
+        >>> a.shape, bool(a.abs().max() <= 1)
+        (torch.Size([4, 2]), True)
+    """
+
+    def __init__(self, n_sensors: int, n_motors: int, batch: int = 1, *, process: str = "uniform",
+                 rate: float = 0.1, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64):
+        super().__init__()
+        self.n_sensors, self.n_motors = check_int(n_sensors, "n_sensors"), check_int(n_motors, "n_motors")
+        self.batch = check_int(batch, "batch")
+        if process not in PROCESSES:
+            raise ValueError(f"process must be one of {PROCESSES}, got {process!r}")
+        self.process = process
+        self.rate = check_number(rate, "rate", 0.0, 1.0)
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+        self.generator = generator
+        self.C = nn.Parameter(torch.zeros(self.n_motors, self.n_sensors, dtype=dtype), requires_grad=False)
+        self.register_buffer("color", torch.zeros(self.batch, self.n_motors, dtype=dtype))
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        """The next random actions for sensors s of shape (B, n) (a population's (P, B, n)); returns (B, m)."""
+        if not isinstance(s, torch.Tensor) or s.ndim < 2 or s.shape[-1] != self.n_sensors or \
+                s.shape[-2] != self.batch:
+            shape = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
+            raise ValueError(f"s must have shape (B = {self.batch}, {self.n_sensors}), got {shape}")
+        color = self.color
+        u = draw_uniform(tuple(color.shape), color.dtype, self.generator).to(color.device)
+        if self.process == "uniform":
+            return (2 * u - 1).to(s.dtype)
+        r = self.rate
+        color.add_(math.sqrt(r) * (2 * u - 1) - r * color)
+        return (math.sqrt(2 - r) * color).clamp(-1.0, 1.0).to(s.dtype)
+
+    def extra_repr(self) -> str:
+        return (f"n_sensors={self.n_sensors}, n_motors={self.n_motors}, batch={self.batch}, "
+                f"process={self.process!r}, rate={self.rate}")
