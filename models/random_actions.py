@@ -7,7 +7,8 @@ processes, both in the tanh controllers' range [−1, 1] (a world maps them affi
 * ``"uniform"``: i.i.d. a ~ U(−1, 1)^m at every step, independently for every body;
 * ``"colored"``: the coloured uniform noise of LpzRobots' ``ColorUniformNoise``, n ← n + √r U(−1, 1) − r n
   (the process of the sensor noise, :func:`models.bodies.noise.colored_noise_step`), scaled by √(2 − r) so that
-  its stationary variance is the uniform actions' 1/3, and clipped to [−1, 1]:
+  its stationary variance is the uniform actions' 1/3, and clipped to [−1, 1] (the scaled process is nearly
+  Gaussian: about 8 % of its steps lie beyond ±1 and are clipped, which leaves a variance of about 0.29):
 
   .. math::
       a_t = \operatorname{clip}_{[-1, 1]}\big(\sqrt{2 - r}\; n_t\big), \qquad

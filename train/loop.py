@@ -121,6 +121,8 @@ class Loop:
         # one small learner on the CPU (pitorch.small): the per-step bookkeeping in NumPy, chosen once here
         self._numpy = P == 1 and fits(self.err_sum, setup.world.batch, n)
         self._views = Views()
+        # a rule that learns from the model before the model learns the step (Sox, LpzRobots' order), chosen once
+        self._rule_first = bool(getattr(setup.rule, "before_model", False))
         self.stop_requested = False
         self.loop_seconds = 0.0
         self.steps_run = 0
@@ -298,6 +300,10 @@ class Loop:
             return self.setup.model.learn(s[:, keep], a[:, keep], s_next[:, keep])
         return self.setup.model.learn(s, a, s_next)
 
+    def _rule_step(self, s, a, s_next) -> None:
+        for k, v in self.setup.rule.step(s, a, s_next).items():
+            self.guards[k] = self.guards[k] + v if k in self.guards else v.clone()
+
     def run(self, total_steps: int, loggers: RunLoggers) -> str:
         """Run until ``total_steps``; returns "done" or "interrupted" (after a checkpoint). ``loggers`` has one
         logger per member (a single :class:`train.tensorboard.RunLogger` stands for a population of one)."""
@@ -326,11 +332,13 @@ class Loop:
                     s_next = su.world.step(a)
                 if not self._sensors_ok(s_next, cfg.max_abs_sensor):
                     raise self._diverged(s, s_next)
+                learns = self.global_step >= cfg.warmup and (self.global_step - cfg.warmup) % cfg.update_every == 0
+                if learns and self._rule_first:
+                    self._rule_step(s, a, s_next)
                 self._account(self._learn(s, a, s_next))
                 self.pi_estimate.update(s_next)
-                if self.global_step >= cfg.warmup and (self.global_step - cfg.warmup) % cfg.update_every == 0:
-                    for k, v in su.rule.step(s, a, s_next).items():
-                        self.guards[k] = self.guards[k] + v if k in self.guards else v.clone()
+                if learns and not self._rule_first:
+                    self._rule_step(s, a, s_next)
                 s = s_next
                 self.global_step += 1
                 self._push(s)

@@ -16,7 +16,7 @@ import torch
 
 from .guard import check_limits, check_proportional
 
-__all__ = ["GradientRule", "HebbianRule", "TiPIRule", "DEPRule", "LinearizedPIRule", "FixedRule"]
+__all__ = ["GradientRule", "HebbianRule", "TiPIRule", "DEPRule", "SoxRule", "LinearizedPIRule", "FixedRule"]
 
 
 @dataclass
@@ -77,6 +77,15 @@ class DEPRule:
     step: no learning rate to schedule, no guard."""
 
     optimizer: torch.optim.Optimizer
+
+
+@dataclass
+class SoxRule:
+    """Homeokinesis (:class:`pitorch.optim.Sox`) driving a tanh controller: fed the transition (s_t, a_t,
+    s_{t+1}) before the forward model learns it. Sox clips its own steps: no guard."""
+
+    optimizer: torch.optim.Optimizer
+    schedule: Callable[[int], float] | None = None
 
 
 @dataclass

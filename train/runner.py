@@ -132,6 +132,8 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
     if distance:
         summary["distance"] = distance[variants[0][0]] if len(variants) == 1 else distance
     if status == "done":
+        if exp.summarize is not None:
+            summary.update(exp.summarize(cfg, results))
         claims = exp.claims(cfg, results)
         summary["claims"] = [{"claim": c.claim, "measured": c.measured, "holds": c.holds, "status": c.status}
                              for c in claims]
@@ -368,6 +370,8 @@ def population_summary(exp: Experiment, members, results: list[dict], failed: di
                                               "status": c.status, "value": c.value} for c in claims]}
             if len(variants) > 1:
                 own["variants"] = res
+            if exp.summarize is not None:
+                own.update(exp.summarize(m.cfg, res))
             save_text_atomic(json.dumps(own, indent=2, default=str), run_dir / m.name / "summary.json")
             save_text_atomic(dumps(m.cfg), run_dir / m.name / "config.json")
         table = _claims_table(exp, [members[k] for k in done], [results[k] for k in done])

@@ -30,6 +30,7 @@ UPDATES = {
     rule_specs.HebbianRule: updates.HebbianUpdate,
     rule_specs.TiPIRule: updates.TiPIUpdate,
     rule_specs.DEPRule: updates.DEPUpdate,
+    rule_specs.SoxRule: updates.SoxUpdate,
     rule_specs.LinearizedPIRule: updates.LinearizedPIUpdate,
     rule_specs.FixedRule: updates.NoUpdate,
 }

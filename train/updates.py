@@ -9,7 +9,7 @@ guard's counters as (P,) tensors.
 * :class:`GradientUpdate` — gradient ascent on K = I − λ tr Σ of each member's model loop (Eq. 37): SGD (the
   naive rule, Eq. 36, 38) or the pull-back rule (Eq. 43, 44);
 * :class:`HebbianUpdate` — the local rule (Eq. 52, 53);
-* :class:`TiPIUpdate`, :class:`DEPUpdate` — the nonlinear rules (docs/design.md);
+* :class:`TiPIUpdate`, :class:`DEPUpdate`, :class:`SoxUpdate` — the nonlinear rules (docs/design.md);
 * :class:`LinearizedPIUpdate` — the time-local PI of the linearized tanh loop by autograd;
 * :class:`NoUpdate` — no learning (the baselines).
 """
@@ -22,12 +22,12 @@ import pitorch
 from pitorch.info import pi_objective_grad_members
 from pitorch.lyapunov import KRONECKER_MAX_N
 from pitorch.members import per_member
-from pitorch.optim import DEP, HebbianPI, MetricGradient, PullbackGradient, TiPI
+from pitorch.optim import DEP, HebbianPI, MetricGradient, PullbackGradient, Sox, TiPI
 
 from .guard import StepGuard
 from .schedule import Schedule, same_factor
 
-__all__ = ["GradientUpdate", "HebbianUpdate", "TiPIUpdate", "DEPUpdate", "LinearizedPIUpdate", "NoUpdate",
+__all__ = ["GradientUpdate", "HebbianUpdate", "TiPIUpdate", "DEPUpdate", "SoxUpdate", "LinearizedPIUpdate", "NoUpdate",
            "all_finite_rows", "linearized_loop", "mean_gprime"]
 
 
@@ -191,6 +191,28 @@ class TiPIUpdate(_OptimizerUpdate):
 
     def step(self, s, a, s_next) -> dict:
         self.optimizer.step(s)
+        self.schedule.step()
+        return {}
+
+
+_SOX_KEYS = ("sense", "damping", "native", "log_error", "clip")
+
+
+class SoxUpdate(_OptimizerUpdate):
+    """:class:`pitorch.optim.Sox` over the members, one ε_C per member, each member's own model, fed the
+    transition (s_t, a_t, s_{t+1}) *before* the model learns it (``before_model``: LpzRobots' order, ξ and the
+    loop's Jacobian are the model's before its update)."""
+
+    before_model = True
+
+    def __init__(self, specs, controller, model, world, param_map):
+        g0 = _same(specs, lambda r: {k: r.optimizer.param_groups[0][k] for k in _SOX_KEYS}, "Sox's settings")
+        opt = Sox([param_map[id(p)] for p in specs[0].optimizer.param_groups[0]["params"]], lr=0.0, model=model,
+                  check_finite=specs[0].optimizer.check_finite, **g0)
+        super().__init__(opt, _schedule(opt, specs))
+
+    def step(self, s, a, s_next) -> dict:
+        self.optimizer.step(s, a, s_next)
         self.schedule.step()
         return {}
 

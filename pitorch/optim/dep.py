@@ -8,8 +8,8 @@ no learning rate: at every step it *recomputes* C from the time-delayed correlat
 .. math::
     C_t = \sum_{k=1}^{K} M\,\dot x_{t-k}\;\dot x_{t-k-\theta}^\top, \qquad K = \min(t - \theta,\ \tau) - 2,
 
-averaged over the batch of bodies, then normalizes each row i to κ / ‖(C Mᵀ)_i‖ (the "independent"
-normalization of the paper's maintained implementation, martius-lab/depRL), and moves the bias against the
+averaged over the batch of bodies, then normalizes each row i to κ / ‖(C Mᵀ)_i‖ (each motor neuron on its own,
+as LpzRobots' ``dep.cpp`` normalizes; see below on depRL), and moves the bias against the
 last motor values, h ← h − clip(r_b ⟨y_{t−1}⟩, ±0.05) − 0.001 h. The sum runs over the τ − 2 lags before the
 newest velocity (the newest, ẋ_t, is the immediate response to y_{t−1} and is left out, as in depRL). For
 angle sensors of torque or position joints M = +1: a motor value moves its own joint angle the same way.
@@ -18,6 +18,15 @@ angle sensors of torque or position joints M = +1: a motor value moves its own j
 Why it organizes behaviour: a body that moves a little makes ẋ_{t−θ} predict ẋ_t; C then feeds each joint's
 past velocity back into the motors, which amplifies the modes in which the body itself carries the motion
 from one step to the next (its natural oscillations), and the row normalization keeps the loop at the edge.
+
+Row, not column. martius-lab/depRL, the maintained implementation of DEP-RL, calls its normalization
+"independent" and computes the row factors f_i = κ / ‖(C Mᵀ)_i‖ as here, but applies them with
+``einsum("ijk,ik->ijk", C, f)``: entry (j, k) of C is multiplied by f_k, the factor of row *k*, so column k is
+scaled by row k's factor. That is an index slip: it needs n = m (the einsum fails otherwise), and it agrees with the
+row normalization only where all rows have the same norm. pitorch scales rows, C̃_{jk} = f_j C_{jk}, as LpzRobots'
+``dep.cpp`` does ("individual normalization for each motor neuron"); ``tests/pitorch/optim/test_dep_normalization.py``
+runs depRL's indexing beside it and shows where the two part. An independent run of depRL's code on the same
+sensor streams agrees with this module to 6e-8 in everything but this one step.
 
 * :func:`dep_matrix` — C from a window of sensor values (a plain function, the formula above);
 * :func:`dep_normalize` — the row normalization;

@@ -282,19 +282,23 @@ def test_render_writes_an_animation_of_a_moving_body(tmp_path):
 @needs_mujoco
 @pytest.mark.slow
 def test_tipi_swims_at_the_default_budget(tmp_path):
-    """The swimmer's default set-up, seed 3 (the slowest of the README's three): TiPI swims at >= 0.05 m/s over
-    the last fifth of the run, faster than the initial and the random controller, and the claim says so."""
+    """The swimmer's default set-up, seed 3 (the slowest of the README's three): TiPI swims at >= 3 x the floor's
+    speed (the best of uniform and coloured random actions and a fixed random C) over the last fifth of the run,
+    and the claim says so."""
     import os
     import subprocess
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[2]
     subprocess.run([sys.executable, "-m", "train", "--experiment", "swimmer", "--seed", "3", "--no-progress",
-                    "--set", "variants=tipi,initial,random", "--set", "clip_steps=0", "--logdir", str(tmp_path)],
-                   cwd=root, env=dict(os.environ, OMP_NUM_THREADS="1"), check=True, capture_output=True)
+                    "--set", "variants=tipi,uniform,colored,random", "--set", "clip_steps=0", "--logdir",
+                    str(tmp_path)], cwd=root, env=dict(os.environ, OMP_NUM_THREADS="1"), check=True,
+                   capture_output=True)
     (run_dir,) = tmp_path.iterdir()
     summary = json.loads((run_dir / "summary.json").read_text())
     speed = {v: r["world/speed"] for v, r in summary["variants"].items()}
-    assert speed["tipi"] >= 0.05 and speed["tipi"] > max(speed["initial"], speed["random"]), speed
-    (claim,) = [c for c in summary["claims"] if c["claim"].startswith("TiPI makes")]
+    floor = max(speed[v] for v in ("uniform", "colored", "random"))
+    assert speed["tipi"] >= 3 * floor and summary["floor"]["world/speed"]["value"] == floor, speed
+    assert summary["to_floor"]["tipi"]["world/speed"] == speed["tipi"] / floor
+    (claim,) = [c for c in summary["claims"] if c["claim"].startswith("TiPI moves faster than random actions")]
     assert claim["holds"] is True and claim["status"] == "ok"

@@ -45,13 +45,16 @@ def variant_dirs(run_dir: Path) -> list[Path]:
     return subs or [run_dir]
 
 
-BODIES = ("swimmer", "halfcheetah")
+BODIES = ("swimmer", "halfcheetah", "hopper", "ant")
+# every variant on two bodies; on the others a rule and a floor (each variant of a body costs a second or two)
+BODY_VARIANTS = {"hopper": "sox,uniform", "ant": "dep,colored"}
 
 
 @pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n != "landscape"])
 def test_each_experiment_end_to_end(name, tmp_path):
     out = run_train("--experiment", name, "--logdir", str(tmp_path), *TINY,
-                    *(["--set", "clip_steps=8"] if name in BODIES else []))
+                    *(["--set", "clip_steps=8"] if name in BODIES else []),
+                    *(["--set", f"variants={BODY_VARIANTS[name]}"] if name in BODY_VARIANTS else []))
     run_dir = only_run_dir(tmp_path)
     assert run_dir.name.startswith(f"{name}__1__")
     assert f"tensorboard --logdir {tmp_path}" in out.stdout
@@ -80,6 +83,12 @@ def test_each_experiment_end_to_end(name, tmp_path):
             tags = event_tags(vdir)
             assert {"world/speed", "world/joint_amplitude", "world/distance"} <= set(tags["scalars"]), vdir
             assert {"figures/paths", "world/clip"} <= set(tags["images"]), vdir
+            assert {"world/coverage", "world/upright"} & set(tags["scalars"]), vdir   # what the root allows
+            assert "figures/cells" in tags["images"], vdir
+        # the floor and every variant's ratio to it (a run of one variant has no floor to compare with)
+        assert set(summary["floor"]) <= {"world/speed", "world/coverage", "world/upright"}
+        assert summary["floor"]["world/speed"]["variant"] in ("uniform", "colored", "random")
+        assert all(v in summary["variants"] for v in summary["to_floor"])
     for tag in ("controller/spectral_radius",) + (("info/pi_true", "info/pi_model") if name not in BODIES else ()):
         key = tag if tag in summary["scalars"] else next(k for k in summary["scalars"] if k.endswith("/" + tag))
         assert math.isfinite(float(summary["scalars"][key]))

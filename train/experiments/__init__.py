@@ -10,7 +10,17 @@ One module per family: ``rotation`` (sweep, resonance), ``matrix`` (consistency,
 
 from __future__ import annotations
 
-from .bodies import HalfCheetahConfig, SwimmerConfig, body_variants, build_body, claims_body, preflight_body
+from .bodies import (
+    AntConfig,
+    HalfCheetahConfig,
+    HopperConfig,
+    SwimmerConfig,
+    body_variants,
+    build_body,
+    claims_body,
+    floor_report,
+    preflight_body,
+)
 from .common import Claim, Experiment, choose_variants
 from .landscape import LandscapeConfig, claims_landscape, run_landscape
 from .matrix import (
@@ -55,11 +65,13 @@ EXPERIMENTS: dict[str, Experiment] = {
                    StationaryConfig, build_stationary, claims_stationary),
         Experiment("tanh-chain", "tanh controller + learned model + TiPI on the ChainWorld ring (vs linearized "
                    "PI rule, initial and random controllers)", ChainConfig, build_chain, claims_chain, tanh_variants),
-        Experiment("swimmer", "TiPI and DEP organize MuJoCo Swimmer-v5 from its joint angles, no reward (needs "
-                   "the mujoco extra)", SwimmerConfig, build_body, claims_body, body_variants,
-                   requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco")), preflight=preflight_body),
-        Experiment("halfcheetah", "TiPI and DEP organize MuJoCo HalfCheetah-v5 from its joint angles, no reward "
-                   "(needs the mujoco extra)", HalfCheetahConfig, build_body, claims_body, body_variants,
-                   requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco")), preflight=preflight_body),
+        *(Experiment(name, f"TiPI, DEP and Sox organize MuJoCo {body} from its joint angles, no reward, against "
+                     f"random actions (needs the mujoco extra)", config, build_body, claims_body, body_variants,
+                     requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco")), preflight=preflight_body,
+                     summarize=floor_report)
+          for name, body, config in (("swimmer", "Swimmer-v5", SwimmerConfig),
+                                     ("halfcheetah", "HalfCheetah-v5", HalfCheetahConfig),
+                                     ("hopper", "Hopper-v5 (no termination)", HopperConfig),
+                                     ("ant", "Ant-v5 (no termination)", AntConfig))),
     ]
 }

@@ -1,10 +1,15 @@
-"""MuJoCo bodies through gymnasium: TiPI and DEP organize a body's behaviour with no reward (docs/design.md, "Bodies").
+"""MuJoCo bodies through gymnasium: TiPI, DEP and Sox organize a body's behaviour with no reward, judged against
+the field's floor, random actions (docs/design.md, "Bodies" and "Floors").
 
 Sensors are the actuated joints' angles scaled by their ranges, with coloured noise (:class:`models.GymWorld`);
 the controller, the forward model and the running estimates persist over the whole run, and no body is reset by
 a time limit. Behaviour is measured without a preferred direction: ``world/speed`` (|Δx| per simulated second
-over the last fifth of the run), ``world/joint_amplitude``; the run ends with a top view of the paths and a
-clip of the final behaviour in TensorBoard.
+over the last fifth of the run), ``world/coverage`` (METRA's distinct 1 m cells of the root over the run; x alone
+for a planar runner), ``world/upright`` (the fraction of steps on its feet, for a body that can tilt) and
+``world/joint_amplitude``. The floor of each measure is the best of the three random baselines: ``uniform``
+(i.i.d. uniform actions), ``colored`` (coloured random actions) and ``random`` (a fixed random C); a rule's claims
+compare it with that floor. The run ends with a top view of the paths, the visited cells and a clip of the final
+behaviour in TensorBoard.
 """
 
 from __future__ import annotations
@@ -15,22 +20,27 @@ from typing import ClassVar
 import torch
 
 from models import DEPController, GymWorld
+from models.random_actions import RandomActions
 from pitorch.optim import DEP
 
 from .. import plots
 from ..config import ConfigError, doc
-from ..rule_specs import DEPRule
+from ..rule_specs import DEPRule, FixedRule
 from ..setup import Setup
 from .common import Claim, actuator_D2, as_number, choose_variants, config_dtype
 from .tanh import TanhConfig, tanh_claims, tanh_model, tanh_setup
 
-__all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "build_body", "claims_body", "preflight_body",
-           "SPEED_TARGET"]
+__all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "HopperConfig", "AntConfig", "build_body",
+           "claims_body", "floor_report", "preflight_body", "BODY_VARIANTS", "FLOORS", "RULES", "MEASURES"]
 
-SPEED_TARGET = 0.05
-"""m/s: the speed at which a body is said to locomote (the claims of the body experiments)."""
-
-BODY_VARIANTS = ("tipi", "dep", "linearized", "initial", "random")
+RULES = ("tipi", "dep", "sox", "linearized")
+"""The variants that learn."""
+FLOORS = ("uniform", "colored", "random")
+"""The random baselines whose best is the floor of each measure."""
+BODY_VARIANTS = RULES + ("initial",) + FLOORS
+MEASURES = ("world/speed", "world/coverage", "world/upright")
+"""The measures of behaviour judged against the floor (upright: the larger, the better, as the others)."""
+_NAMES = {"tipi": "TiPI", "dep": "DEP", "sox": "Sox", "linearized": "the linearized-PI rule"}
 
 
 @dataclass
@@ -69,12 +79,26 @@ class BodyConfig(TanhConfig):
     dep_bias_rate: float = doc(2e-5, "DEP's bias rate", lambda x: x >= 0)
     clip_steps: int = doc(150, "steps of the final behaviour rendered into TensorBoard (world/clip; 0: none)",
                           lambda x: x >= 0)
-    variants: tuple[str, ...] = doc(("tipi", "dep", "initial", "random"),
-                                    "variants to run: tipi, dep (differential extrinsic plasticity), linearized (the "
-                                    "generic linearized-PI rule), initial (C0 fixed), random (a fixed random C)",
+    sox_log_error: bool = doc(True, "Sox descends the logarithmic time-loop error ln E (steps weighted "
+                                    "0.1 / (E + 0.001)): with the plain error the joints of torque bodies freeze "
+                                    "at their limits")
+    floor_color: float = doc(0.1, "rate r of the colored floor's random actions (LpzRobots' ColorUniformNoise; "
+                                  "1: white)", lambda x: 0 < x <= 1)
+    target_speed: float = doc(2.0, "claim: a rule's world/speed is at least this many times the floor's",
+                              lambda x: x > 0)
+    target_coverage: float = doc(1.0, "claim: a rule's world/coverage is at least this many times the floor's",
+                                 lambda x: x > 0)
+    target_upright: float = doc(0.8, "claim: a rule's world/upright is at least this (bodies that can tilt)",
+                                lambda x: 0 <= x <= 1)
+    variants: tuple[str, ...] = doc(("tipi", "dep", "sox", "initial", "uniform", "colored", "random"),
+                                    "variants to run: tipi, dep (differential extrinsic plasticity), sox "
+                                    "(homeokinesis), linearized (the generic linearized-PI rule), initial (C0 "
+                                    "fixed), and the floors: uniform (i.i.d. uniform random actions), colored "
+                                    "(coloured random actions), random (a fixed random C)",
                                     choices=BODY_VARIANTS)
 
-    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = TanhConfig.MEMBER_FIELDS + ("sensor_noise", "noise_color")
+    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = TanhConfig.MEMBER_FIELDS + ("sensor_noise", "noise_color",
+                                                                           "floor_color")
 
     def validate(self):
         names = self.variants
@@ -91,12 +115,35 @@ class BodyConfig(TanhConfig):
 class SwimmerConfig(BodyConfig):
     """Swimmer-v5: three segments in a viscous fluid, two torque-driven hinge joints."""
 
+    target_speed: float = doc(3.0, "claim: a rule's world/speed is at least this many times the floor's",
+                              lambda x: x > 0)
+
 
 @dataclass
 class HalfCheetahConfig(BodyConfig):
     """HalfCheetah-v5: a planar runner with six torque-driven hinge joints."""
 
     env_id: str = doc("HalfCheetah-v5", "gymnasium id of a MuJoCo body with hinge actuators")
+    target_upright: float = doc(0.9, "claim: a rule's world/upright is at least this (on its feet, not on its "
+                                     "back)", lambda x: 0 <= x <= 1)
+
+
+@dataclass
+class HopperConfig(BodyConfig):
+    """Hopper-v5 without its health termination: a planar one-legged hopper, three torque-driven hinges."""
+
+    env_id: str = doc("Hopper-v5", "gymnasium id of a MuJoCo body with hinge actuators")
+    target_speed: float = doc(3.0, "claim: a rule's world/speed is at least this many times the floor's",
+                              lambda x: x > 0)
+
+
+@dataclass
+class AntConfig(BodyConfig):
+    """Ant-v5 without its health termination: a quadruped with eight torque-driven hinges and a free torso."""
+
+    env_id: str = doc("Ant-v5", "gymnasium id of a MuJoCo body with hinge actuators")
+    target_coverage: float = doc(2.0, "claim: a rule's world/coverage is at least this many times the floor's",
+                                 lambda x: x > 0)
 
 
 def preflight_body(cfg) -> None:
@@ -125,29 +172,46 @@ def _window(cfg) -> int:
 def build_body(cfg, variant, g):
     world = _make_world(cfg, g)
     n, m = world.n_sensors, world.n_motors
-    if variant["rule"] == "dep":
+    rule_name = variant["rule"]
+    clip_controller = None
+    if rule_name == "dep":
         controller = DEPController(torch.zeros(m, n, dtype=config_dtype(cfg)), kappa=cfg.dep_kappa,
                                    D2=actuator_D2(cfg, m), generator=g)
         model = tanh_model(cfg, n, m)
         # the loop has checked the sensors it passes (check_finite=False: no second synchronisation)
         rule = DEPRule(DEP([controller.C, controller.h], kappa=cfg.dep_kappa, tau=cfg.dep_tau, check_finite=False,
                            time_dist=cfg.dep_time_dist, bias_rate=cfg.dep_bias_rate))
+    elif rule_name in ("uniform", "colored"):
+        def random_actions(batch, generator):
+            return RandomActions(n, m, batch, process=rule_name, rate=cfg.floor_color, generator=generator,
+                                 dtype=config_dtype(cfg))
+
+        controller, model, rule = random_actions(cfg.batch, g), tanh_model(cfg, n, m), FixedRule()
+        # the clip drives one copy of body 0 with its own draws (the run's generator is left alone)
+        clip_controller = random_actions(1, torch.Generator().manual_seed(cfg.seed + 11))
     else:
         controller, model, rule = tanh_setup(cfg, variant, g, world, n, m)
     window = _window(cfg)
 
     def extra(loop):
-        return {"world/speed": world.speed(window), "world/joint_amplitude": world.joint_amplitude(window)}
+        out = {"world/speed": world.speed(window), "world/joint_amplitude": world.joint_amplitude(window)}
+        if world.root.ground:
+            out["world/coverage"] = world.coverage()
+        if world.root.tilts:
+            out["world/upright"] = world.upright()
+        return out
 
     def figures(loop):
+        title = f"{cfg.env_id}, {rule_name}"
         out = {"figures/phase_portrait": plots.phase_portrait(loop),
-               "figures/paths": plots.paths(world, f"{cfg.env_id}, {variant['rule']}: root paths over "
-                                                    f"{world.steps_taken} steps")}
+               "figures/paths": plots.paths(world, f"{title}: root paths over {world.steps_taken} steps")}
+        if world.root.ground:
+            out["figures/cells"] = plots.cells(world, f"{title}: {world.coverage():g} cells of 1 m visited")
         if cfg.clip_steps > 0:
             from models.bodies.render import RenderError, clip_from_world
 
             try:
-                out["world/clip"] = clip_from_world(world, controller, cfg.clip_steps)
+                out["world/clip"] = clip_from_world(world, clip_controller or controller, cfg.clip_steps)
             except RenderError as exc:
                 import sys
 
@@ -157,19 +221,62 @@ def build_body(cfg, variant, g):
     return Setup(world, controller, model, rule, g, extra_scalars=extra, figures=figures)
 
 
-def claims_body(cfg, results):
-    out = []
-    speeds = {v: as_number(r.get("world/speed")) for v, r in results.items()}
-    window_s = _window(cfg)
-    for rule, name in (("tipi", "TiPI"), ("dep", "DEP")):
-        if rule not in results:
+def floor_report(cfg, results) -> dict:
+    """The floor of each measure (the best of the random baselines that ran, and which it was) and every
+    variant's ratio to it, for summary.json: ``{"floor": {measure: {"value", "variant"}}, "to_floor": {variant:
+    {measure: ratio}}}``; empty where no floor ran."""
+    floors = [v for v in FLOORS if v in results]
+    if not floors:
+        return {}
+    floor, ratios = {}, {}
+    for tag in MEASURES:
+        values = {v: as_number(results[v].get(tag)) for v in floors if tag in results[v]}
+        if not values:
             continue
-        missing = [v for v in ("initial", "random") if v not in results]
-        v = speeds[rule]
-        measured = ", ".join(f"{k} {x:.4f}" for k, x in speeds.items()) + \
-            f" m/s (|dx| over the last {window_s} steps)" + (f"; not run: {', '.join(missing)}" if missing else "")
-        holds = None if missing else (v >= SPEED_TARGET and all(v > speeds[b] for b in ("initial", "random")))
-        out.append(Claim(f"{name} makes {cfg.env_id} locomote with no reward: world/speed >= {SPEED_TARGET} m/s, "
-                         f"above the initial and the random controller", measured, holds, v, f"{rule} world/speed"))
-    return out + tanh_claims(cfg, results, distance=True)
+        best = max(values, key=values.get)
+        floor[tag] = {"value": values[best], "variant": best}
+        for v, r in results.items():
+            if tag in r and values[best] > 0:
+                ratios.setdefault(v, {})[tag] = as_number(r[tag]) / values[best]
+    return {"floor": floor, "to_floor": ratios}
 
+
+def _claim_lines(cfg, results, rule: str, report: dict) -> list[Claim]:
+    name, r = _NAMES[rule], results[rule]
+    floor = report.get("floor", {})
+    missing = [v for v in FLOORS if v not in results]
+    note = f"; floor over {', '.join(v for v in FLOORS if v in results)} (not run: {', '.join(missing)})" \
+        if missing else ""
+    out = []
+    for tag, target, unit, what in (("world/speed", cfg.target_speed, "m/s", "moves faster than"),
+                                    ("world/coverage", cfg.target_coverage, "cells", "covers more ground than")):
+        if tag not in r:
+            continue
+        value = as_number(r[tag])
+        if tag not in floor:
+            out.append(Claim(f"{name} {what} random actions on {cfg.env_id}: {tag} >= {target:g} x the floor",
+                             f"{rule} {value:.4g} {unit}; no floor run", None, None, f"{rule} {tag} / floor"))
+            continue
+        best = floor[tag]
+        ratio = value / best["value"] if best["value"] > 0 else float("inf")
+        out.append(Claim(f"{name} {what} random actions on {cfg.env_id}: {tag} >= {target:g} x the floor (the "
+                         f"best of the random baselines)",
+                         f"{rule} {value:.4g} {unit}, floor {best['value']:.4g} ({best['variant']}): {ratio:.3g} x"
+                         + note, ratio >= target and ratio > 1, ratio, f"{rule} {tag} / floor"))
+    if "world/upright" in r:
+        value = as_number(r["world/upright"])
+        floors = ", ".join(f"{v} {as_number(results[v].get('world/upright')):.2f}" for v in FLOORS
+                           if v in results and "world/upright" in results[v])
+        out.append(Claim(f"{name} keeps {cfg.env_id} on its feet: world/upright >= {cfg.target_upright:g}",
+                         f"{rule} {value:.3f}" + (f" (floors: {floors})" if floors else ""),
+                         value >= cfg.target_upright, value, f"{rule} world/upright"))
+    return out
+
+
+def claims_body(cfg, results):
+    report = floor_report(cfg, results)
+    out = []
+    for rule in RULES:
+        if rule in results:
+            out.extend(_claim_lines(cfg, results, rule, report))
+    return out + tanh_claims(cfg, results, distance=True)

@@ -47,6 +47,7 @@ class Experiment:
     run: Callable | None = None   # a custom runner (no loop), e.g. the landscape
     requires: tuple = ()          # (module, pip extra) pairs checked before a run starts
     preflight: Callable | None = None   # preflight(cfg): raise ConfigError before any run directory exists
+    summarize: Callable | None = None   # summarize(cfg, results) -> dict: more keys of summary.json (a body's floor)
 
     def check_requirements(self) -> None:
         import importlib

@@ -13,16 +13,18 @@ from models import (
     LinearForwardModel,
     TanhController,
 )
-from pitorch.optim import PullbackGradient, TiPI
+from pitorch.optim import PullbackGradient, Sox, TiPI
 
 from ..config import BaseConfig, doc
-from ..rule_specs import FixedRule, LinearizedPIRule, TiPIRule
+from ..rule_specs import FixedRule, LinearizedPIRule, SoxRule, TiPIRule
 from ..schedule import cosine_factor
 from ..setup import Setup
 from ..updates import mean_gprime
 from .common import Claim, actuator_D2, as_number, choose_variants, config_dtype, phase_portrait_only
 
 # ---- nonlinear loops: tanh controllers, TiPI ---------------------------------------------------------------
+
+TANH_VARIANTS = ("tipi", "sox", "linearized", "initial", "random")
 
 @dataclass
 class TanhConfig(BaseConfig):
@@ -36,6 +38,13 @@ class TanhConfig(BaseConfig):
     lr: float = doc(0.1, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1)))", lambda x: x >= 0)
     tau: int = doc(2, "TiPI's window tau >= 2", lambda x: x >= 2)
     metric: bool = doc(True, "TiPI's 1/g'^2 metric")
+    sox_lr: float = doc(0.1, "Sox's epsilon_C (LpzRobots' epsC)", lambda x: x >= 0)
+    sox_model_lr: float = doc(0.1, "Sox's epsilon_A, the rate of its forward model (LpzRobots' model step, "
+                                   "estimator lpz)", lambda x: x > 0)
+    sox_log_error: bool = doc(False, "Sox descends the logarithmic time-loop error ln E (steps weighted "
+                                     "0.1 / (E + 0.001)) instead of E")
+    sox_extended: bool = doc(True, "Sox's extended model: S learned (and the cause-aware action, c_a = 0.01), as "
+                                   "in LpzRobots' Sox; false: S fixed at model_s0 * 1")
     lin_lr: float = doc(0.001, "learning rate of the linearized time-local PI rule (PullbackGradient; its steps "
                                "are clipped like TiPI's)", lambda x: x > 0)
     model_sgd: bool = doc(False, "learn the forward model with TiPI's SGD (A += eps xi a^T) instead of RLS")
@@ -48,11 +57,11 @@ class TanhConfig(BaseConfig):
     forgetting: float = doc(0.99, "RLS forgetting factor (a short memory: the loop changes as it organizes)",
                             lambda x: 0 < x <= 1)
     actuator_noise: float = doc(0.0, "actuator noise variance", lambda x: x >= 0)
-    variants: tuple[str, ...] = doc(("tipi", "linearized", "initial", "random"),
-                                    "variants to run: tipi, linearized (the generic alternative), initial (C0 "
-                                    "fixed), random (a fixed random C)",
-                                    choices=("tipi", "linearized", "initial", "random"))
-    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = ("c0", "random_gain", "lr", "lin_lr", "model_s0")
+    variants: tuple[str, ...] = doc(("tipi", "sox", "linearized", "initial", "random"),
+                                    "variants to run: tipi, sox (homeokinesis), linearized (the generic "
+                                    "alternative), initial (C0 fixed), random (a fixed random C)",
+                                    choices=TANH_VARIANTS)
+    MEMBER_FIELDS: ClassVar[tuple[str, ...]] = ("c0", "random_gain", "lr", "sox_lr", "lin_lr", "model_s0")
 
 
 @dataclass
@@ -70,7 +79,7 @@ class ChainConfig(TanhConfig):
 
 
 def tanh_variants(cfg):
-    return choose_variants(cfg, ("tipi", "linearized", "initial", "random"))
+    return choose_variants(cfg, TANH_VARIANTS)
 
 
 def tanh_model(cfg, n: int, m: int) -> LinearForwardModel:
@@ -82,6 +91,15 @@ def tanh_model(cfg, n: int, m: int) -> LinearForwardModel:
                               lr=cfg.model_lr, noise_rate=cfg.noise_rate, dtype=dtype)
 
 
+def sox_model(cfg, n: int, m: int) -> LinearForwardModel:
+    """Sox's forward model: LpzRobots' clipped step (estimator ``"lpz"``, rate ``sox_model_lr``), S learned with
+    the cause-aware action in the extended model (``sox_extended``), else fixed at ``model_s0`` · 1."""
+    dtype = config_dtype(cfg)
+    return LinearForwardModel(n, m, estimator="lpz", learn_world=cfg.sox_extended,
+                              S0=cfg.model_s0 * torch.eye(n, dtype=dtype), lr=cfg.sox_model_lr,
+                              cause_aware=0.01 if cfg.sox_extended else 0.0, noise_rate=cfg.noise_rate, dtype=dtype)
+
+
 def tanh_setup(cfg, variant, g, world, n, m):
     dtype = config_dtype(cfg)
     if variant["rule"] == "random":
@@ -90,8 +108,13 @@ def tanh_setup(cfg, variant, g, world, n, m):
     else:
         C0 = cfg.c0 * torch.eye(m, n, dtype=dtype)
     controller = TanhController(C0, D2=actuator_D2(cfg, m), generator=g)
-    model = tanh_model(cfg, n, m)
-    if variant["rule"] == "tipi":
+    model = sox_model(cfg, n, m) if variant["rule"] == "sox" else tanh_model(cfg, n, m)
+    if variant["rule"] == "sox":
+        # the loop has checked the sensors it passes (check_finite=False: no second synchronisation)
+        opt = Sox([controller.C, controller.h], lr=cfg.sox_lr, model=model, log_error=cfg.sox_log_error,
+                  check_finite=False)
+        rule = SoxRule(opt, schedule=cosine_factor(cfg))
+    elif variant["rule"] == "tipi":
         opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric)
         rule = TiPIRule(opt, schedule=cosine_factor(cfg))
     elif variant["rule"] == "linearized":
@@ -129,6 +152,14 @@ def tanh_claims(cfg, results, distance: bool):
                          fmt + (f" (not run: {', '.join(missing)})" if missing else ""),
                          None if missing else all(tipi > x for x in others.values()), tipi,
                          "tipi pi_estimate"))
+    if "sox" in results:
+        sox = results["sox"].get("info/pi_estimate", float("nan"))
+        initial = results.get("initial", {}).get("info/pi_estimate")
+        out.append(Claim("homeokinesis (Sox, Der & Martius 2012) organizes the loop as well: descending the "
+                         "time-loop error raises the PI above the initial controller's",
+                         f"pi_estimate: sox {sox:.4g}" + (f", initial {initial:.4g}" if initial is not None
+                                                          else " (initial not run)"),
+                         None if initial is None else sox > initial, sox, "sox pi_estimate"))
     if "linearized" in results:
         lin = results["linearized"].get("info/pi_estimate", float("nan"))
         tipi = results.get("tipi", {}).get("info/pi_estimate")
