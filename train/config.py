@@ -52,8 +52,8 @@ class BaseConfig:
     log_every: int = doc(10, "log scalars every k steps (the only host synchronisation of the loop)", _positive)
     histogram_every: int = doc(100, "log histograms of C every k steps", _positive)
     checkpoint_every: int = doc(250, "write a checkpoint every k steps (and at the end)", _positive)
-    estimator: str = doc("rls", "forward-model estimator: rls (recursive least squares) or sgd",
-                         choices=("rls", "sgd"))
+    estimator: str = doc("rls", "forward-model estimator: rls (recursive least squares), sgd, or lpz (LpzRobots' "
+                                "clipped and damped SGD step)", choices=("rls", "sgd", "lpz"))
     forgetting: float = doc(0.999, "RLS forgetting factor in (0, 1]: a memory of about 1/(1-f) steps",
                             lambda x: 0 < x <= 1)
     noise_rate: float = doc(0.005, "rate of the forward model's running noise covariance D-hat "
@@ -67,7 +67,7 @@ class BaseConfig:
                           lambda x: 0 <= x <= 1)
     max_delta: float = doc(0.05, "guard: largest accepted change ||dR||_F of the model loop per step",
                            lambda x: x > 0)
-    model_lr: float = doc(0.05, "learning rate of the sgd forward-model estimator", _positive)
+    model_lr: float = doc(0.05, "learning rate of the sgd and lpz forward-model estimators", _positive)
     actuator_noise: float = doc(0.1, "variance of the actuator noise D2 = v 1 (it also makes V and T "
                                      "identifiable: with a = C s alone they are not)", _nonneg)
     pi_decay: float = doc(0.99, "decay of the online Gaussian PI estimate of the sensor stream (info/pi_estimate)",

@@ -1,4 +1,7 @@
-"""The one training loop: act, step the worlds, learn the forward model, take the controller's PI step, log.
+"""The one training loop: act, step the worlds, learn the forward model and take the controller's step, log.
+
+Within a step the rule steps after the model has learned the transition, or before it where the rule reads the
+model as it was (``rule.before_model``: Sox, and TiPI in LpzRobots' order), read once when the loop is built.
 
 It runs P ≥ 1 members at once: every tensor of its set-up carries a leading member dimension P
 (:mod:`train.stacking`; a single run is P = 1), and every per-run quantity — the online PI estimate, the

@@ -64,10 +64,12 @@ class HebbianRule(_Guarded):
 @dataclass
 class TiPIRule:
     """The TiPI rule (Martius, Der, Ay 2013) driving a tanh controller: :class:`pitorch.optim.TiPI`, fed the
-    sensor batch s_t the controller acted on. TiPI clips its own steps: no guard."""
+    sensor batch s_t the controller acted on. TiPI clips its own steps: no guard. ``before_model``: step before
+    the forward model learns the step's transition (LpzRobots' ``pimax.cpp`` order) instead of after it."""
 
     optimizer: torch.optim.Optimizer
     schedule: Callable[[int], float] | None = None
+    before_model: bool = False
 
 
 @dataclass

@@ -181,13 +181,15 @@ _TIPI_KEYS = ("tau", "sense", "damping", "native", "metric", "cov_rate", "bias_f
 
 class TiPIUpdate(_OptimizerUpdate):
     """:class:`pitorch.optim.TiPI` over the members, one ε_C per member, each member's own model, window and
-    Σ, fed the sensor batch s_t the controller acted on."""
+    Σ, fed the sensor batch s_t the controller acted on; before or after the model learns (the records'
+    ``before_model``)."""
 
     def __init__(self, specs, controller, model, world, param_map):
         g0 = _same(specs, lambda r: {k: r.optimizer.param_groups[0][k] for k in _TIPI_KEYS}, "TiPI's settings")
         opt = TiPI([param_map[id(p)] for p in specs[0].optimizer.param_groups[0]["params"]], lr=0.0, model=model,
                    check_finite=specs[0].optimizer.check_finite, **g0)
         super().__init__(opt, _schedule(opt, specs))
+        self.before_model = _same(specs, lambda r: r.before_model, "the order of the rule and the model")
 
     def step(self, s, a, s_next) -> dict:
         self.optimizer.step(s)

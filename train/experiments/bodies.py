@@ -67,8 +67,8 @@ class BodyConfig(TanhConfig):
                                 lambda x: x >= 0)
     lr: float = doc(0.3, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1))); LpzRobots' default is 0.1, "
                          "which organizes the swimmer too, but later (>= 20000 steps)", lambda x: x >= 0)
-    model_sgd: bool = doc(True, "learn the forward model with TiPI's SGD (A += eps xi a^T, LpzRobots' PiMax) "
-                                "instead of RLS")
+    model_sgd: bool = doc(True, "learn the forward model with plain SGD (A += eps xi a^T); false: the "
+                                "estimator field's (lpz is LpzRobots' PiMax step, clipped and damped)")
     learn_world: bool = doc(False, "learn S too; false (PiMax's model): S stays at model_s0 * 1, so that the "
                                    "body's own integration of torques is left to the linear response A")
     model_s0: float = doc(0.05, "initial (or, without learn_world, fixed) S = model_s0 * 1")

@@ -38,6 +38,8 @@ class TanhConfig(BaseConfig):
     lr: float = doc(0.1, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1)))", lambda x: x >= 0)
     tau: int = doc(2, "TiPI's window tau >= 2", lambda x: x >= 2)
     metric: bool = doc(True, "TiPI's 1/g'^2 metric")
+    tipi_before_model: bool = doc(False, "TiPI steps before the forward model learns the step's transition "
+                                         "(LpzRobots' pimax.cpp order) instead of after it")
     sox_lr: float = doc(0.1, "Sox's epsilon_C (LpzRobots' epsC)", lambda x: x >= 0)
     sox_model_lr: float = doc(0.1, "Sox's epsilon_A, the rate of its forward model (LpzRobots' model step, "
                                    "estimator lpz)", lambda x: x > 0)
@@ -116,7 +118,7 @@ def tanh_setup(cfg, variant, g, world, n, m):
         rule = SoxRule(opt, schedule=cosine_factor(cfg))
     elif variant["rule"] == "tipi":
         opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric)
-        rule = TiPIRule(opt, schedule=cosine_factor(cfg))
+        rule = TiPIRule(opt, schedule=cosine_factor(cfg), before_model=cfg.tipi_before_model)
     elif variant["rule"] == "linearized":
         opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
                                response=lambda: model.A * mean_gprime(controller, world.state).unsqueeze(-2),
