@@ -376,6 +376,9 @@ def population_summary(exp: Experiment, members, results: list[dict], failed: di
             save_text_atomic(dumps(m.cfg), run_dir / m.name / "config.json")
         table = _claims_table(exp, [members[k] for k in done], [results[k] for k in done])
         summary["claims"] = table
+        # every scalar over the members that ended: mean, standard deviation, min and max (the tables of a seed study)
+        summary["over_members"] = {key: _aggregate([flat[k].get(key) for k in done])
+                                   for key in sorted({key for k in done for key in flat[k]})}
         if report:
             what = "seeds" if all(set(m.overrides) == {"seed"} for m in members) else "members"
             print(f"\n{exp.name}: the paper's claims beside the measured values, over {len(done)} {what}"

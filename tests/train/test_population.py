@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -112,6 +113,11 @@ def test_summary_aggregates_claims(tmp_path):
     assert row["value"]["std"] == pytest.approx(std, abs=1e-12)
     assert row["value"]["min"] == pytest.approx(min(dev)) and row["value"]["max"] == pytest.approx(max(dev))
     assert row["holds"] == sum(d < 0.1 for d in dev) and row["members"] == 4
+    # every scalar over the members, for tables over seeds (numpy's mean and sample standard deviation)
+    agg = on_disk["over_members"]["controller/angle"]
+    assert agg["n"] == 4 and agg["mean"] == pytest.approx(float(np.mean(phis)), abs=1e-12)
+    assert agg["std"] == pytest.approx(float(np.std(phis, ddof=1)), abs=1e-12)
+    assert set(on_disk["over_members"]) == set(summary["members"][0]["scalars"])
     for m in members:   # each member's own directory: events, its summary and config
         d = tmp_path / "pop" / m.name
         assert (d / "metrics.jsonl").exists() and list(d.glob("events.out.tfevents.*"))
