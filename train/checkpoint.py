@@ -23,12 +23,22 @@ def checkpoint_path(run_dir: str | Path) -> Path:
     return Path(run_dir) / CHECKPOINT_NAME
 
 
+def _umask_mode() -> int:
+    """The mode a plain ``open`` gives a new file (0o666 less the umask): a temporary file of ``mkstemp`` is 0o600,
+    and the run's files should be as readable as its TensorBoard events."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def save_atomic(obj, path: str | Path) -> None:
-    """torch.save ``obj`` to ``path`` atomically (temporary file + fsync + os.replace)."""
+    """torch.save ``obj`` to ``path`` atomically (temporary file + fsync + os.replace), with the mode a plain
+    ``open`` would give it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _umask_mode())
         with os.fdopen(fd, "wb") as fh:
             torch.save(obj, fh)
             fh.flush()
@@ -48,6 +58,7 @@ def save_atomic(obj, path: str | Path) -> None:
 def save_text_atomic(text: str, path: str | Path) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, _umask_mode())
     with os.fdopen(fd, "w") as fh:
         fh.write(text)
         fh.flush()

@@ -153,6 +153,9 @@ class Loop:
             "guards": {k: v.cpu() for k, v in self.guards.items()},
             "err_sum": self.err_sum.cpu(),
             "err_count": self.err_count,
+            # the loop's own time and steps so far, so that a resumed run's env_steps_per_second is the whole run's
+            "loop_seconds": self.loop_seconds,
+            "steps_run": self.steps_run,
         }
         noise = getattr(su.controller, "generator", None)
         if hasattr(noise, "state_dict"):   # the members' noise drawn ahead (models.tensors.MemberNoise)
@@ -184,6 +187,8 @@ class Loop:
         self.guards = {k: v.to(device) for k, v in state["guards"].items()}
         self.err_sum = state["err_sum"].to(device)
         self.err_count = int(state["err_count"])
+        self.loop_seconds = float(state.get("loop_seconds", 0.0))
+        self.steps_run = int(state.get("steps_run", 0))
 
     def save(self) -> None:
         save_atomic(self.state_dict(), checkpoint_path(self.run_dir))

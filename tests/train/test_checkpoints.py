@@ -69,3 +69,44 @@ def test_a_run_directory_resumes_under_another_name(tmp_path, capsys):
     capsys.readouterr()
     assert main(["--resume", str(copy), "--steps", "80", "--no-progress"]) == 2
     assert "cannot tell the experiment" in capsys.readouterr().err
+
+
+def test_run_files_have_the_mode_of_a_plain_open(tmp_path):
+    """config.json, summary.json and checkpoint.pt are written through temporary files (mode 0600 from
+    mkstemp): they get the mode a plain open gives (0666 less the umask), as the TensorBoard events do."""
+    import os
+
+    from train.checkpoint import save_atomic, save_text_atomic
+
+    old = os.umask(0o022)
+    try:
+        save_text_atomic("{}", tmp_path / "summary.json")
+        save_atomic({"step": 1}, tmp_path / "checkpoint.pt")
+        with open(tmp_path / "plain", "w") as fh:
+            fh.write("x")
+    finally:
+        os.umask(old)
+    want = (tmp_path / "plain").stat().st_mode & 0o777
+    assert want == 0o644
+    for name in ("summary.json", "checkpoint.pt"):
+        assert (tmp_path / name).stat().st_mode & 0o777 == want, name
+
+
+def test_resuming_a_finished_run_keeps_its_timing(tmp_path):
+    """`--resume` of a finished, intact run runs no step: env_steps_per_second stays the run's (the loop's time
+    and steps are checkpointed) and wall_time is the sum over the invocations, not the last one alone."""
+    import json
+
+    from train.__main__ import main
+
+    logdir = tmp_path / "runs"
+    assert main(["--experiment", "sweep", "--steps", "40", "--set", "variants=phi", "--no-progress",
+                 "--logdir", str(logdir)]) == 0
+    (run_dir,) = logdir.iterdir()
+    first = json.loads((run_dir / "summary.json").read_text())
+    assert first["env_steps_per_second"] > 0
+    assert main(["--resume", str(run_dir), "--no-progress"]) == 0
+    again = json.loads((run_dir / "summary.json").read_text())
+    assert again["env_steps_per_second"] == pytest.approx(first["env_steps_per_second"], rel=1e-3)
+    assert again["wall_time"] > first["wall_time"]
+    assert again["scalars"] == first["scalars"]
