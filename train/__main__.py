@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import textwrap
@@ -36,8 +37,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--list", action="store_true", help="list the experiments and their config fields, then exit")
+    p = _Parser(prog="python -m train", description=plain_text(__doc__),
+                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--list", nargs="?", const="", default=None, metavar="EXPERIMENT",
+                   help="list the experiments, then exit; with an experiment (--list swimmer, or --list --experiment "
+                        "swimmer) its config fields")
     p.add_argument("--experiment", default=None, help=f"experiment name (default {DEFAULT}; see --list)")
     p.add_argument("--steps", type=int, default=None, help="total loop steps")
     p.add_argument("--seed", type=int, default=None, help="seed")
@@ -83,17 +87,29 @@ def _fail(message: str) -> int:
     return 2
 
 
-def _print_list() -> None:
-    for name, exp in EXPERIMENTS.items():
-        print(f"{name:12s} {exp.summary}")
-    print("\nconfig fields (set with --set key=value or in a --config TOML file):")
-    for name, exp in EXPERIMENTS.items():
-        print(f"\n{name}:")
-        print("\n".join(describe(exp.config)))
+def _print_list(name: str | None) -> int:
+    """The experiments, one line each; with ``name`` that experiment's config fields instead."""
+    if not name:
+        for key, exp in EXPERIMENTS.items():
+            print(f"{key:12s} {exp.summary}")
+        print("\nan experiment's config fields: python -m train --list EXPERIMENT (set them with --set key=value "
+              "or in a --config TOML file)")
+        return 0
+    if name not in EXPERIMENTS:
+        return _fail(f"unknown experiment {name!r}; valid experiments: {', '.join(EXPERIMENTS)}")
+    exp = EXPERIMENTS[name]
+    print(f"{name}: {exp.summary}\n\nconfig fields (set with --set key=value or in a --config TOML file):")
+    print("\n".join(describe(exp.config)))
+    return 0
 
 
 def _handle_signal(signum, frame):
     STOP.set()
+
+
+def plain_text(doc: str) -> str:
+    """A module docstring as a terminal shows it: without reST's ``literal`` quotes and ``Examples::`` colons."""
+    return doc.replace("``", "").replace("::\n", ":\n")
 
 
 def main(argv=None) -> int:
@@ -101,9 +117,8 @@ def main(argv=None) -> int:
 
     default_gl()   # before anything imports mujoco: offscreen rendering (the body clips) through EGL
     args = _parser().parse_args(argv)
-    if args.list:
-        _print_list()
-        return 0
+    if args.list is not None:
+        return _print_list(args.list or args.experiment)
     if args.threads < 1:
         return _fail(f"--threads must be >= 1, got {args.threads}")
     import torch
@@ -212,4 +227,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except BrokenPipeError:   # `python -m train --list | head`: the reader left; no traceback for it
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        sys.exit(0)

@@ -180,8 +180,14 @@ def test_list_and_help():
     out = run_train("--list").stdout
     for name in EXPERIMENTS:
         assert name in out
-    assert "omega" in out and "damping" in out
-    assert "--resume" in run_train("--help").stdout
+    assert len(out.splitlines()) == len(EXPERIMENTS) + 2          # one line each, and how to see the fields
+    one = run_train("--list", "resonance").stdout
+    assert "omega" in one and "damping" in one and "env_id" not in one
+    assert run_train("--list", "--experiment", "resonance").stdout == one
+    bad = run_train("--list", "nope", check=False)
+    assert bad.returncode == 2 and "unknown experiment 'nope'" in bad.stderr
+    help_text = run_train("--help").stdout
+    assert "--resume" in help_text and "``" not in help_text and "Examples::" not in help_text
 
 
 BAD = {
