@@ -10,6 +10,7 @@ Examples::
 
     python -m train.render runs/swimmer__1__1765650000                 # the tipi variant, 300 steps
     python -m train.render runs/swimmer__1__1765650000/dep --steps 600 --out dep.gif
+    python -m train.render runs/halfcheetah__pop4__1765650000/seed=2/dep     # a population's member
 """
 
 from __future__ import annotations
@@ -81,26 +82,32 @@ def main(argv=None) -> int:
         variant = "tipi" if "tipi" in variants else next(iter(variants))
     if variant not in variants:
         return _fail(f"variant {variant!r} was not run; the run has {', '.join(variants)}")
-    vdir = run_dir / variant if len(variants) > 1 else run_dir
-    if not checkpoint_path(vdir).exists():
-        return _fail(f"no checkpoint in {vdir}")
+    # a single run's checkpoint holds its member stacked (a population of one); a population member's is its
+    # batch's, under the population's .batches/, with the member at its place in the batch
+    configs, k, ckpt = [cfg], 0, checkpoint_path(run_dir / variant if len(variants) > 1 else run_dir)
+    if (run_dir.parent / "population.json").exists():
+        found = _batch_of(run_dir, variant, exp)
+        if found is None:
+            return _fail(f"{run_dir.name!r} is not a member of the population in {str(run_dir.parent)!r}")
+        configs, k, ckpt = found
+    if not ckpt.exists():
+        return _fail(f"no checkpoint at {ckpt}")
     try:
-        state = load(checkpoint_path(vdir))
+        state = load(ckpt)
     except CheckpointError as exc:
         return _fail(str(exc))
-    setup = exp.build(cfg, variants[variant], torch.Generator().manual_seed(cfg.seed))
-    if not hasattr(setup.world, "mujoco_envs"):
+    setups = [exp.build(c, variants[variant], torch.Generator().manual_seed(c.seed)) for c in configs]
+    if not hasattr(setups[k].world, "mujoco_envs"):
         return _fail(f"experiment {name!r} has no MuJoCo body to render")
-    # the checkpoint is the loop's: the run's member stacked (a population of one); member 0 is the run
-    stacked = stack_setups([setup])
-    world, controller = stacked.world.worlds[0], setup.controller
+    stacked = stack_setups(setups)
+    world, controller = stacked.world.worlds[k], setups[k].controller
     try:
         stacked.world.load_state_dict(state["world"])   # set_extra_state resets the envs, restores the bodies
         stacked.controller.load_state_dict(state["controller"])
-        member_slice(stacked.controller, controller, 0)
+        member_slice(stacked.controller, controller, k)
         one = body_copy(world)
     finally:
-        world.close()
+        stacked.world.close()
     try:
         frames = render_body(one, controller, args.steps, every=args.every, width=width, height=height,
                              progress=True)
@@ -112,6 +119,27 @@ def main(argv=None) -> int:
     print(f"{out}: {len(frames)} frames of {variant or name} at step {state['step']} "
           f"({args.steps} steps, {args.steps * one.dt:.1f} simulated s)")
     return 0
+
+
+def _batch_of(member_dir: Path, variant: str, exp):
+    """For a population member's directory: the configs of the members of its batch, the member's place in it,
+    and the batch's checkpoint (the batches as :func:`train.runner.run_population` formed them)."""
+    from .checkpoint import checkpoint_path
+    from .config import from_dict
+    from .members import groups, members_from_records
+
+    pop_dir = member_dir.parent
+    pop = json.loads((pop_dir / "population.json").read_text())
+    base = from_dict(exp.config, json.loads((pop_dir / "config.json").read_text()))
+    members = members_from_records(base, pop["members"])
+    failed = pop.get("failed", {})
+    for gi, idx in enumerate(groups(members)):
+        active = [j for j in idx if members[j].name not in failed]
+        names = [members[j].name for j in active]
+        if member_dir.name in names:
+            batch = pop_dir / ".batches" / f"{variant or exp.name}-{gi}"
+            return [members[j].cfg for j in active], names.index(member_dir.name), checkpoint_path(batch)
+    return None
 
 
 if __name__ == "__main__":
