@@ -1,6 +1,6 @@
-"""The loop's order within a step: a rule that reads the model before it learns the transition (Sox; TiPI with
-``tipi_before_model``, LpzRobots' order) steps before ``model.learn``, every other rule after it; the rule's
-order is read once, when the loop is built."""
+"""The loop's order within a step: a rule that reads the model before it learns the transition (Sox; TiPI unless
+``tipi_before_model=false``: LpzRobots' order) steps before ``model.learn``, every other rule after it; the
+rule's order is read once, when the loop is built."""
 
 import pytest
 import torch
@@ -40,8 +40,8 @@ def _order(variant: str, tmp_path, **overrides) -> list[str]:
 
 @pytest.mark.parametrize("variant,overrides,first", [
     ("sox", {}, "rule"),
-    ("tipi", {"tipi_before_model": True}, "rule"),
-    ("tipi", {}, "model"),
+    ("tipi", {}, "rule"),                            # pimax.cpp's order, the default
+    ("tipi", {"tipi_before_model": False}, "model"),
     ("linearized", {}, "model"),
 ])
 def test_rule_and_model_order(variant, overrides, first, tmp_path):

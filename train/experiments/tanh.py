@@ -38,8 +38,8 @@ class TanhConfig(BaseConfig):
     lr: float = doc(0.1, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1)))", lambda x: x >= 0)
     tau: int = doc(2, "TiPI's window tau >= 2", lambda x: x >= 2)
     metric: bool = doc(True, "TiPI's 1/g'^2 metric")
-    tipi_before_model: bool = doc(False, "TiPI steps before the forward model learns the step's transition "
-                                         "(LpzRobots' pimax.cpp order) instead of after it")
+    tipi_before_model: bool = doc(True, "TiPI steps before the forward model learns the step's transition, with "
+                                        "the model's xi and A of before (LpzRobots' pimax.cpp order); false: after")
     sox_lr: float = doc(0.1, "Sox's epsilon_C (LpzRobots' epsC)", lambda x: x >= 0)
     sox_model_lr: float = doc(0.1, "Sox's epsilon_A, the rate of its forward model (LpzRobots' model step, "
                                    "estimator lpz)", lambda x: x > 0)
