@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 __all__ = ["CHECKPOINT_NAME", "RUN_FILE", "save_atomic", "save_text_atomic", "load", "checkpoint_path",
-           "write_run_file", "experiment_of"]
+           "write_run_file", "experiment_of", "earlier_wall_time"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
@@ -112,3 +112,17 @@ def experiment_of(run_dir: str | Path) -> str | None:
         if isinstance(value, str):
             return value
     return run_dir.name.split("__")[0] or None
+
+
+def earlier_wall_time(run_dir: str | Path, resume: bool) -> float:
+    """On resume, the wall time of the invocations before (their summary.json's ``wall_time``; 0 for a run that
+    was interrupted before it wrote one): a summary's ``wall_time`` is the sum over the invocations that made it."""
+    import json
+
+    if not resume:
+        return 0.0
+    try:
+        value = json.loads((Path(run_dir) / "summary.json").read_text()).get("wall_time")
+    except (OSError, ValueError, AttributeError):
+        return 0.0
+    return float(value) if isinstance(value, (int, float)) else 0.0

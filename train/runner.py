@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 
-from .checkpoint import checkpoint_path, save_text_atomic, write_run_file
+from .checkpoint import checkpoint_path, earlier_wall_time, save_text_atomic, write_run_file
 from .config import ConfigError, dumps, to_dict
 from .experiments import EXPERIMENTS, Experiment
 from .loop import Loop, WorldDivergedError
@@ -120,7 +120,7 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
         "experiment": exp.name,
         "status": status,
         "config": to_dict(cfg),
-        "wall_time": _earlier_wall_time(run_dir, resume) + time.perf_counter() - t_start,
+        "wall_time": earlier_wall_time(run_dir, resume) + time.perf_counter() - t_start,
         "env_steps_per_second": env_steps / loop_seconds if loop_seconds > 0 else None,
     }
     if len(variants) == 1:
@@ -142,18 +142,6 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
             print(c.line())
     save_text_atomic(json.dumps(summary, indent=2, default=str), run_dir / "summary.json")
     return summary
-
-
-def _earlier_wall_time(run_dir: Path, resume: bool) -> float:
-    """On resume, the wall time of the invocations before (their summary.json's ``wall_time``; 0 for a run that
-    was interrupted before it wrote one): a summary's ``wall_time`` is the sum over the invocations that made it."""
-    if not resume:
-        return 0.0
-    try:
-        value = json.loads((run_dir / "summary.json").read_text()).get("wall_time")
-    except (OSError, ValueError, AttributeError):
-        return 0.0
-    return float(value) if isinstance(value, (int, float)) else 0.0
 
 
 FIGURE_MEMBERS = 8
@@ -333,7 +321,7 @@ def run_population(exp: Experiment | str, members, run_dir: str | Path, *, resum
         if status != "done":
             break
     summary = population_summary(exp, members, results, failed, status=status, batches=len(batches),
-                                 wall_time=_earlier_wall_time(run_dir, resume and shard is None)
+                                 wall_time=earlier_wall_time(run_dir, resume and shard is None)
                                  + time.perf_counter() - t_start,
                                  env_steps_per_second=env_steps / loop_seconds if loop_seconds > 0 else None,
                                  run_dir=run_dir, report=shard is None)

@@ -46,8 +46,9 @@ def variant_dirs(run_dir: Path) -> list[Path]:
 
 
 BODIES = ("swimmer", "halfcheetah", "hopper", "ant")
-# every variant on two bodies; on the others a rule and a floor (each variant of a body costs a second or two)
-BODY_VARIANTS = {"hopper": "sox,uniform", "ant": "dep,colored"}
+# every kind of variant on some body, a rule and a floor on each (each variant of a body costs seconds)
+BODY_VARIANTS = {"swimmer": "tipi,sox,colored,random", "halfcheetah": "dep,initial,uniform", "hopper": "sox,uniform",
+                 "ant": "dep,colored"}
 
 
 @pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n != "landscape"])
@@ -181,13 +182,20 @@ def test_list_and_help():
     for name in EXPERIMENTS:
         assert name in out
     assert len(out.splitlines()) == len(EXPERIMENTS) + 2          # one line each, and how to see the fields
-    one = run_train("--list", "resonance").stdout
-    assert "omega" in one and "damping" in one and "env_id" not in one
-    assert run_train("--list", "--experiment", "resonance").stdout == one
-    bad = run_train("--list", "nope", check=False)
-    assert bad.returncode == 2 and "unknown experiment 'nope'" in bad.stderr
     help_text = run_train("--help").stdout
     assert "--resume" in help_text and "``" not in help_text and "Examples::" not in help_text
+
+
+def test_list_one_experiment(capsys):
+    from train.__main__ import main
+
+    assert main(["--list", "resonance"]) == 0
+    one = capsys.readouterr().out
+    assert "omega" in one and "damping" in one and "env_id" not in one
+    assert main(["--list", "--experiment", "resonance"]) == 0
+    assert capsys.readouterr().out == one
+    assert main(["--list", "nope"]) == 2
+    assert "unknown experiment 'nope'" in capsys.readouterr().err
 
 
 BAD = {

@@ -2,9 +2,13 @@
 .batches/ and renders what the member's own single run renders."""
 
 import importlib.util
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,
                                 reason="the optional extra mujoco is not installed")
@@ -13,25 +17,28 @@ RUN = ["--experiment", "swimmer", "--steps", "60", "--no-progress", "--set", "va
        "--set", "random_gain=3", "--set", "clip_steps=0"]
 
 
-def test_a_population_member_renders_as_its_single_run(tmp_path, capsys):
+def _run(module: str, *args) -> subprocess.CompletedProcess:
+    # a process of its own: rendering needs a fresh OpenGL context (a test before may have tried a broken backend)
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, capture_output=True, text=True,
+                          env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300)
+
+
+def test_a_population_member_renders_as_its_single_run(tmp_path):
     import imageio.v3 as iio
 
-    from train.__main__ import main
-    from train.render import main as render
-
-    assert main([*RUN, "--seeds", "1:2", "--logdir", str(tmp_path / "pop")]) == 0
-    assert main([*RUN, "--seed", "2", "--logdir", str(tmp_path / "single")]) == 0
+    for out in (_run("train", *RUN, "--seeds", "1:2", "--logdir", str(tmp_path / "pop")),
+                _run("train", *RUN, "--seed", "2", "--logdir", str(tmp_path / "single"))):
+        assert out.returncode == 0, out.stderr[-2000:]
     (pop,) = (tmp_path / "pop").iterdir()
     (single,) = (tmp_path / "single").iterdir()
     args = ["--steps", "24", "--every", "4", "--size", "96x72"]
-    assert render([str(pop / "seed=2"), *args, "--out", str(tmp_path / "member.gif")]) == 0
-    assert render([str(single), *args, "--out", str(tmp_path / "single.gif")]) == 0
-    member, alone = iio.imread(tmp_path / "member.gif", index=None), iio.imread(tmp_path / "single.gif", index=None)
-    assert member.shape == alone.shape == (6, 72, 96, 3)
-    assert np.abs(member.astype(float) - alone.astype(float)).mean() < 1.0
-    assert render([str(pop / "seed=1"), *args, "--out", str(tmp_path / "other.gif")]) == 0   # another member
-    other = iio.imread(tmp_path / "other.gif", index=None)
-    assert np.abs(other.astype(float) - alone.astype(float)).mean() > 1.0
-    capsys.readouterr()
-    assert render([str(tmp_path / "pop" / pop.name / "seed=2"), *args, "--variant", "tipi"]) == 2
-    assert "variant 'tipi' was not run" in capsys.readouterr().err
+    frames = {}
+    for name, path in (("member", pop / "seed=2"), ("single", single), ("other", pop / "seed=1")):
+        out = _run("train.render", str(path), *args, "--out", str(tmp_path / f"{name}.gif"))
+        assert out.returncode == 0, out.stderr[-2000:]
+        frames[name] = iio.imread(tmp_path / f"{name}.gif", index=None).astype(float)
+    assert frames["member"].shape == frames["single"].shape == (6, 72, 96, 3)
+    assert np.abs(frames["member"] - frames["single"]).mean() < 1.0
+    assert np.abs(frames["other"] - frames["single"]).mean() > 1.0   # another member renders another body
+    bad = _run("train.render", str(pop / "seed=2"), *args, "--variant", "tipi")
+    assert bad.returncode == 2 and "variant 'tipi' was not run" in bad.stderr
