@@ -28,6 +28,18 @@ def run_train(*args, check=True, env_extra=None, **kw):
                           env=env, check=check, timeout=600, **kw)
 
 
+def run_main(capsys, *args):
+    """``python -m train`` in this process (no interpreter start-up and imports, seconds per run): its exit status
+    must be 0; returns its captured output (``.out``, ``.err``)."""
+    from train.__main__ import main
+
+    capsys.readouterr()
+    code = main(list(args))
+    out = capsys.readouterr()
+    assert code == 0, out.err[-3000:]
+    return out
+
+
 def only_run_dir(logdir: Path) -> Path:
     dirs = [p for p in logdir.iterdir() if p.is_dir()]
     assert len(dirs) == 1, dirs
@@ -52,14 +64,14 @@ BODY_VARIANTS = {"swimmer": "tipi,sox,colored,random", "halfcheetah": "dep,initi
 
 
 @pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n != "landscape"])
-def test_each_experiment_end_to_end(name, tmp_path):
-    out = run_train("--experiment", name, "--logdir", str(tmp_path), *TINY,
-                    *(["--set", "clip_steps=8"] if name in BODIES else []),
-                    *(["--set", f"variants={BODY_VARIANTS[name]}"] if name in BODY_VARIANTS else []))
+def test_each_experiment_end_to_end(name, tmp_path, capsys):
+    out = run_main(capsys, "--experiment", name, "--logdir", str(tmp_path), *TINY,
+                   *(["--set", "clip_steps=8"] if name in BODIES else []),
+                   *(["--set", f"variants={BODY_VARIANTS[name]}"] if name in BODY_VARIANTS else []))
     run_dir = only_run_dir(tmp_path)
     assert run_dir.name.startswith(f"{name}__1__")
-    assert f"tensorboard --logdir {tmp_path}" in out.stdout
-    assert "paper:" in out.stdout and "measured:" in out.stdout
+    assert f"tensorboard --logdir {tmp_path}" in out.out
+    assert "paper:" in out.out and "measured:" in out.out
     config = json.loads((run_dir / "config.json").read_text())
     assert config["steps"] == 40 and config["batch"] == 4
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -122,16 +134,21 @@ RESUME = ["--experiment", "sweep", "--no-progress", "--set", "variants=phi", "--
           "--set", "checkpoint_every=25", "--set", "log_every=5", "--set", "warmup=10"]
 
 
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The uninterrupted run both interruption tests compare with."""
+    ref_dir = tmp_path_factory.mktemp("ref")
+    run_train(*RESUME, "--steps", "600", "--logdir", str(ref_dir))
+    return only_run_dir(ref_dir)
+
+
 @pytest.mark.parametrize("sig,at", [(signal.SIGINT, 137), (signal.SIGKILL, 262)])
-def test_interrupted_and_resumed_equals_uninterrupted(sig, at, tmp_path):
+def test_interrupted_and_resumed_equals_uninterrupted(sig, at, tmp_path, uninterrupted):
     """Stop a run mid-way (SIGINT: a clean stop after a checkpoint; SIGKILL: a crash after logs past the last
     checkpoint reached the disk), resume it, and get exactly the logged values and final parameters of an
     uninterrupted run. The signal comes at a loop step (``PITORCH_FAULT``), not after a timer, so the run is
     interrupted on any machine, however fast."""
-    steps = "600"
-    ref_dir = tmp_path / "ref"
-    run_train(*RESUME, "--steps", steps, "--logdir", str(ref_dir))
-    ref = only_run_dir(ref_dir)
+    steps, ref = "600", uninterrupted
 
     logdir = tmp_path / "cut"
     cut_run = run_train(*RESUME, "--steps", steps, "--logdir", str(logdir), check=False,
@@ -158,11 +175,11 @@ def test_interrupted_and_resumed_equals_uninterrupted(sig, at, tmp_path):
     assert sa == sb
 
 
-def test_same_seed_same_run_other_seed_other_run(tmp_path):
+def test_same_seed_same_run_other_seed_other_run(tmp_path, capsys):
     args = ["--experiment", "consistency", "--set", "variants=pullback", *TINY]
-    run_train(*args, "--logdir", str(tmp_path / "a"))
-    run_train(*args, "--logdir", str(tmp_path / "b"))
-    run_train(*args, "--seed", "2", "--logdir", str(tmp_path / "c"))
+    run_main(capsys, *args, "--logdir", str(tmp_path / "a"))
+    run_main(capsys, *args, "--logdir", str(tmp_path / "b"))
+    run_main(capsys, *args, "--seed", "2", "--logdir", str(tmp_path / "c"))
     a, b, c = (_metrics(only_run_dir(tmp_path / x)) for x in "abc")
     assert a == b
     assert a != c
@@ -323,19 +340,20 @@ def test_resume_beyond_the_budget_keeps_the_schedule(tmp_path):
         " ".join(run_train("--help").stdout.split())
 
 
-def test_a_claim_whose_comparison_did_not_run_is_not_measured(tmp_path):
+def test_a_claim_whose_comparison_did_not_run_is_not_measured(tmp_path, capsys):
     """`--set variants=tipi` runs no baseline: the TiPI claim prints [not measured] (never [ok]) and says so in
     summary.json; with the baselines run, the same claim is decided."""
-    out = run_train("--experiment", "tanh-chain", "--set", "variants=tipi", *TINY, "--logdir", str(tmp_path / "a"))
-    assert "[not measured] paper: TiPI raises" in out.stdout and "[ok]" not in out.stdout
+    out = run_main(capsys, "--experiment", "tanh-chain", "--set", "variants=tipi", *TINY, "--logdir",
+                   str(tmp_path / "a"))
+    assert "[not measured] paper: TiPI raises" in out.out and "[ok]" not in out.out
     (claim,) = json.loads((only_run_dir(tmp_path / "a") / "summary.json").read_text())["claims"]
     assert claim["holds"] is None and claim["status"] == "not measured" and "not run: initial, random" in \
         claim["measured"]
-    out = run_train("--experiment", "tanh-chain", "--set", "variants=tipi,initial,random", *TINY,
-                    "--logdir", str(tmp_path / "b"))
+    out = run_main(capsys, "--experiment", "tanh-chain", "--set", "variants=tipi,initial,random", *TINY,
+                   "--logdir", str(tmp_path / "b"))
     (claim,) = json.loads((only_run_dir(tmp_path / "b") / "summary.json").read_text())["claims"]
     assert claim["holds"] in (True, False) and claim["status"] in ("ok", "NOT MET")
-    assert "[not measured]" not in out.stdout
+    assert "[not measured]" not in out.out
 
 
 def test_tuple_fields_from_set_toml_and_config_json(tmp_path):

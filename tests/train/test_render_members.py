@@ -26,9 +26,10 @@ def _run(module: str, *args) -> subprocess.CompletedProcess:
 def test_a_population_member_renders_as_its_single_run(tmp_path):
     import imageio.v3 as iio
 
-    for out in (_run("train", *RUN, "--seeds", "1:2", "--logdir", str(tmp_path / "pop")),
-                _run("train", *RUN, "--seed", "2", "--logdir", str(tmp_path / "single"))):
-        assert out.returncode == 0, out.stderr[-2000:]
+    from train.__main__ import main
+
+    assert main([*RUN, "--seeds", "1:2", "--logdir", str(tmp_path / "pop")]) == 0   # training needs no GL
+    assert main([*RUN, "--seed", "2", "--logdir", str(tmp_path / "single")]) == 0
     (pop,) = (tmp_path / "pop").iterdir()
     (single,) = (tmp_path / "single").iterdir()
     args = ["--steps", "24", "--every", "4", "--size", "96x72"]
