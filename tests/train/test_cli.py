@@ -65,13 +65,15 @@ BODY_VARIANTS = {"swimmer": "tipi,sox,colored,random", "halfcheetah": "dep,initi
 
 @pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n != "landscape"])
 def test_each_experiment_end_to_end(name, tmp_path, capsys):
-    out = run_main(capsys, "--experiment", name, "--logdir", str(tmp_path), *TINY,
-                   *(["--set", "clip_steps=8"] if name in BODIES else []),
-                   *(["--set", f"variants={BODY_VARIANTS[name]}"] if name in BODY_VARIANTS else []))
+    args = ["--experiment", name, "--logdir", str(tmp_path), *TINY]
+    if name in BODIES:   # a process of its own: the clip needs a fresh OpenGL context
+        out = run_train(*args, "--set", "clip_steps=8", "--set", f"variants={BODY_VARIANTS[name]}").stdout
+    else:
+        out = run_main(capsys, *args).out
     run_dir = only_run_dir(tmp_path)
     assert run_dir.name.startswith(f"{name}__1__")
-    assert f"tensorboard --logdir {tmp_path}" in out.out
-    assert "paper:" in out.out and "measured:" in out.out
+    assert f"tensorboard --logdir {tmp_path}" in out
+    assert "paper:" in out and "measured:" in out
     config = json.loads((run_dir / "config.json").read_text())
     assert config["steps"] == 40 and config["batch"] == 4
     summary = json.loads((run_dir / "summary.json").read_text())
