@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 import pitorch
@@ -110,20 +111,26 @@ def paths(world, title: str):
 
 
 def cells(world, title: str):
-    """The 1 m cells behind ``world/coverage``: every cell a body's root visited, one colour per body (x against
-    y; a planar runner's cells lie on a line)."""
+    """The 1 m cells behind ``world/coverage``: every cell a body's root visited, one colour per body; x against y
+    for a body that travels in the plane, one row of x cells per body for a planar runner."""
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
-    ground = world.root.ground
-    for b, visited in enumerate(world.visited_cells()):
-        if not len(visited):
+    planar = len(world.root.ground) == 1
+    visited = world.visited_cells()
+    fig, ax = plt.subplots(figsize=(6.0, 1.4 + 0.35 * len(visited)) if planar else (4.5, 4.5))
+    for b, cells_b in enumerate(visited):
+        if not len(cells_b):
             continue
-        x = visited[:, 0] + 0.5
-        y = visited[:, 1] + 0.5 if len(ground) == 2 else 0.5 * (b + 1) * (x * 0 + 1)
-        ax.scatter(x, y, marker="s", s=30, alpha=0.6, label=f"body {b}: {len(visited)} cells")
-    ax.set_aspect("equal", adjustable="datalim")
+        x = cells_b[:, 0] + 0.5
+        y = np.full(len(x), float(b)) if planar else cells_b[:, 1] + 0.5
+        ax.scatter(x, y, marker="s", s=30, alpha=0.6, label=f"body {b}: {len(cells_b)} cells")
     ax.set_xlabel("x cell (m)")
-    ax.set_ylabel("y cell (m)" if len(ground) == 2 else "body")
+    if planar:
+        ax.set_yticks(range(len(visited)))
+        ax.set_ylabel("body")
+        ax.set_ylim(-0.7, len(visited) - 0.3)
+    else:
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_ylabel("y cell (m)")
     if world.batch <= 8:
         ax.legend(fontsize=7, loc="best")
     ax.set_title(title, fontsize=9)
