@@ -86,3 +86,10 @@ def path(request, monkeypatch):
     monkeypatch.setattr(small_paths, "SMALL_ROWS", 4 if request.param == "small" else 0)
     monkeypatch.setattr(small_paths, "SMALL_DIM", 8 if request.param == "small" else 0)
     return request.param
+
+
+def pytest_collection_modifyitems(config, items):
+    """The slow tests first, each group in its collected order: under pytest-xdist's load scheduling (``make test``:
+    ``-n 2``) the long tests then start early and the short ones fill the gaps, instead of one long test at the end
+    keeping a core busy while the other idles."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -218,6 +218,7 @@ def test_bad_input():
     world.close()
 
 
+@pytest.mark.slow
 @needs_mujoco
 @pytest.mark.parametrize("variant", ["tipi", "dep"])
 def test_body_resume_is_bit_identical(variant, tmp_path):
@@ -246,6 +247,7 @@ def test_body_resume_is_bit_identical(variant, tmp_path):
     assert "world/speed" in a[-1] and "world/joint_amplitude" in a[-1]
 
 
+@pytest.mark.slow
 @needs_mujoco
 def test_render_writes_an_animation_of_a_moving_body(tmp_path):
     """`python -m train.render RUN_DIR` drives the body with the run's final controller and writes a GIF whose

@@ -144,6 +144,7 @@ def uninterrupted(tmp_path_factory):
     return only_run_dir(ref_dir)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig,at", [(signal.SIGINT, 137), (signal.SIGKILL, 262)])
 def test_interrupted_and_resumed_equals_uninterrupted(sig, at, tmp_path, uninterrupted):
     """Stop a run mid-way (SIGINT: a clean stop after a checkpoint; SIGKILL: a crash after logs past the last

@@ -54,6 +54,7 @@ def _compare(exp_name: str, tmp_path: Path, overrides: dict, *, seeds=(1, 2, 3),
     ("hebbian", {"steps": 300, "batch": 64}, {"damping": ["0.3", "0.5"]}),
     ("tanh-chain", {"steps": 200}, {"inertia": ["0.4", "0.5"], "lr": ["0.1", "0.3"]}),
 ])
+@pytest.mark.slow
 def test_member_equals_its_single_run(name, overrides, grid, tmp_path):
     """Every logged scalar of every member equals its single run's to 1e-6 (float64, CPU); the grids vary
     learning rates, dampings and world parameters within one batched program (two seeds; one for the tanh
@@ -172,6 +173,7 @@ def test_cli_errors(args, message, tmp_path):
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_population_sigkill_resume_is_bit_identical(tmp_path):
     """SIGKILL at loop step 130 of a population (after its checkpoint at step 100 and events past it), then
     --resume: every member's metrics.jsonl equals that of an uninterrupted population run, line for line."""

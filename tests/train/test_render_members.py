@@ -23,6 +23,7 @@ def _run(module: str, *args) -> subprocess.CompletedProcess:
                           env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300)
 
 
+@pytest.mark.slow
 def test_a_population_member_renders_as_its_single_run(tmp_path):
     import imageio.v3 as iio
 

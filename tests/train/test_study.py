@@ -55,6 +55,7 @@ def killed_study(local_population, tmp_path_factory):
     return only(tmp / "runs"), out
 
 
+@pytest.mark.slow
 def test_study_equals_local_population(local_population, killed_study):
     run_dir, out = killed_study
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -69,6 +70,7 @@ def test_study_equals_local_population(local_population, killed_study):
     assert "over 4 seeds" in out.stdout
 
 
+@pytest.mark.slow
 def test_killed_trial_is_restarted_and_ends_with_the_same_numbers(local_population, killed_study):
     """Every member's metrics.jsonl of the study whose worker was killed equals the uninterrupted local
     population's, line for line."""
@@ -79,6 +81,7 @@ def test_killed_trial_is_restarted_and_ends_with_the_same_numbers(local_populati
         assert a == b, name
 
 
+@pytest.mark.slow
 def test_resumed_study_runs_only_its_unfinished_shards(local_population, killed_study, tmp_path):
     import shutil
 

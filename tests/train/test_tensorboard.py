@@ -165,6 +165,7 @@ def _check_hparams(server: Server, logdir: Path, run_dir: Path) -> None:
         assert session["hparams"]["variant"] == variant
 
 
+@pytest.mark.slow
 def test_tensorboard_serves_whole_curves_and_hparams(tmp_path):
     """A fresh run, and one killed after events past its checkpoint were written, then resumed: TensorBoard
     serves every point of every curve, and the HPARAMS tab lists each variant with its final metrics."""
@@ -190,6 +191,7 @@ def test_tensorboard_serves_whole_curves_and_hparams(tmp_path):
         _check_hparams(server, tmp_path, other_dir)
 
 
+@pytest.mark.slow
 def test_tensorboard_shows_each_member_of_a_population(tmp_path):
     """A population of 2 learning rates x 2 seeds: TensorBoard serves each member's variants as runs of their
     own with whole curves, and the HPARAMS tab lists each member with its grid value, seed, member name and
