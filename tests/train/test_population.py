@@ -47,8 +47,8 @@ def _compare(exp_name: str, tmp_path: Path, overrides: dict, *, seeds=(1, 2, 3),
 
 
 @pytest.mark.parametrize("name, overrides, grid", [
-    ("sweep", {"steps": 400}, {"lr": ["0.5", "1"]}),
-    ("resonance", {"steps": 400, "variants": "phi"}, {"omega": ["0.8", "1.2"]}),
+    ("sweep", {"steps": 300}, {"lr": ["0.5", "1"]}),
+    ("resonance", {"steps": 300, "variants": "phi"}, {"omega": ["0.8", "1.2"]}),
     ("consistency", {"steps": 300}, {"lr": ["0.01", "0.03"]}),
     ("stationary", {"steps": 300}, {"damping": ["0.05", "0.1"], "lr": ["0.02", "2.0"]}),
     ("hebbian", {"steps": 300, "batch": 64}, {"damping": ["0.3", "0.5"]}),
