@@ -30,27 +30,12 @@ from torch import nn
 
 from pitorch.checks import check_int, check_number
 
-__all__ = ["RandomActions", "PROCESSES", "draw_uniform"]
+from .tensors import draw_uniform
+
+__all__ = ["RandomActions", "PROCESSES"]
 
 PROCESSES = ("uniform", "colored")
 """The random processes of :class:`RandomActions`."""
-
-
-def draw_uniform(shape: tuple[int, ...], dtype: torch.dtype, generator) -> torch.Tensor:
-    """U(0, 1) values of ``shape`` on the generator's device. With a list of P member generators (a stacked
-    population, :mod:`train.stacking`) ``shape[0]`` is P and member k's values come from generator k, drawn as
-    its single run draws them (``uniform_`` is what ``torch.rand`` does, in place)."""
-    if isinstance(generator, (list, tuple)):
-        if shape[0] != len(generator):
-            raise ValueError(f"a draw for {len(generator)} members needs shape (P = {len(generator)}, ...), got "
-                             f"{tuple(shape)}")
-        out = torch.empty(shape, dtype=dtype, device=generator[0].device)
-        for view, g in zip(out.unbind(0), generator, strict=True):
-            view.uniform_(generator=g)
-        return out
-    if generator is None:
-        return torch.rand(*shape, dtype=dtype)
-    return torch.rand(*shape, dtype=dtype, device=generator.device, generator=generator)
 
 
 class RandomActions(nn.Module):

@@ -9,7 +9,7 @@ import torch
 
 from pitorch.checks import as_matrix, check_finite
 
-__all__ = ["matrix", "scalar", "draw_normal", "gaussian", "affine", "MemberNoise"]
+__all__ = ["matrix", "scalar", "draw_normal", "draw_uniform", "gaussian", "affine", "MemberNoise"]
 
 
 class MemberNoise(list):
@@ -97,17 +97,32 @@ def draw_normal(shape: tuple[int, ...], dtype: torch.dtype, device: torch.device
             raise ValueError(f"a draw for {len(generator)} members needs shape (P = {len(generator)}, ...), got "
                              f"{tuple(shape)}")
         return generator.take(math.prod(shape[1:])).reshape(shape).to(device)
-    if isinstance(generator, (list, tuple)):
-        if shape[0] != len(generator):
-            raise ValueError(f"a draw for {len(generator)} members needs shape (P = {len(generator)}, ...), got "
-                             f"{tuple(shape)}")
-        out = torch.empty(shape, dtype=dtype, device=generator[0].device)
-        for view, g in zip(out.unbind(0), generator, strict=True):   # normal_ is what randn does, in place
-            view.normal_(generator=g)
-        return out.to(device)
+    if isinstance(generator, (list, tuple)):   # normal_ is what randn does, in place
+        return _member_draw(shape, dtype, generator, torch.Tensor.normal_).to(device)
     if generator is None:
         return torch.randn(*shape, dtype=dtype, device=device)
     return torch.randn(*shape, dtype=dtype, device=generator.device, generator=generator).to(device)
+
+
+def draw_uniform(shape: tuple[int, ...], dtype: torch.dtype, generator) -> torch.Tensor:
+    """U(0, 1) values of ``shape`` on the generator's device; with a list of P member generators member k's
+    values come from generator k, drawn as its single run draws them (as :func:`draw_normal`)."""
+    if isinstance(generator, (list, tuple)):   # uniform_ is what rand does, in place
+        return _member_draw(shape, dtype, generator, torch.Tensor.uniform_)
+    if generator is None:
+        return torch.rand(*shape, dtype=dtype)
+    return torch.rand(*shape, dtype=dtype, device=generator.device, generator=generator)
+
+
+def _member_draw(shape: tuple[int, ...], dtype: torch.dtype, generators, fill) -> torch.Tensor:
+    """``shape`` = (P, …) filled member by member: ``fill(view, generator=g)`` with member k's generator."""
+    if shape[0] != len(generators):
+        raise ValueError(f"a draw for {len(generators)} members needs shape (P = {len(generators)}, ...), got "
+                         f"{tuple(shape)}")
+    out = torch.empty(shape, dtype=dtype, device=generators[0].device)
+    for view, g in zip(out.unbind(0), generators, strict=True):
+        fill(view, generator=g)
+    return out
 
 
 def gaussian(shape: tuple[int, ...], factor: torch.Tensor, generator) -> torch.Tensor:

@@ -175,6 +175,15 @@ class HebbianUpdate(_OptimizerUpdate):
         return dict(self.guard.outcome)
 
 
+def _model_rule(kind, keys, specs, model, param_map):
+    """The members' TiPI or Sox as one optimizer over the stacked C, h and model (their settings ``keys`` must
+    agree; the rates come per member from the schedule), and that schedule."""
+    g0 = _same(specs, lambda r: {k: r.optimizer.param_groups[0][k] for k in keys}, f"{kind.__name__}'s settings")
+    opt = kind([param_map[id(p)] for p in specs[0].optimizer.param_groups[0]["params"]], lr=0.0, model=model,
+               check_finite=specs[0].optimizer.check_finite, **g0)
+    return opt, _schedule(opt, specs)
+
+
 _TIPI_KEYS = ("tau", "sense", "damping", "native", "metric", "cov_rate", "bias_factor", "clip_C", "clip_h",
               "clip_damp", "clip_delta")
 
@@ -185,10 +194,7 @@ class TiPIUpdate(_OptimizerUpdate):
     ``before_model``)."""
 
     def __init__(self, specs, controller, model, world, param_map):
-        g0 = _same(specs, lambda r: {k: r.optimizer.param_groups[0][k] for k in _TIPI_KEYS}, "TiPI's settings")
-        opt = TiPI([param_map[id(p)] for p in specs[0].optimizer.param_groups[0]["params"]], lr=0.0, model=model,
-                   check_finite=specs[0].optimizer.check_finite, **g0)
-        super().__init__(opt, _schedule(opt, specs))
+        super().__init__(*_model_rule(TiPI, _TIPI_KEYS, specs, model, param_map))
         self.before_model = _same(specs, lambda r: r.before_model, "the order of the rule and the model")
 
     def step(self, s, a, s_next) -> dict:
@@ -208,10 +214,7 @@ class SoxUpdate(_OptimizerUpdate):
     before_model = True
 
     def __init__(self, specs, controller, model, world, param_map):
-        g0 = _same(specs, lambda r: {k: r.optimizer.param_groups[0][k] for k in _SOX_KEYS}, "Sox's settings")
-        opt = Sox([param_map[id(p)] for p in specs[0].optimizer.param_groups[0]["params"]], lr=0.0, model=model,
-                  check_finite=specs[0].optimizer.check_finite, **g0)
-        super().__init__(opt, _schedule(opt, specs))
+        super().__init__(*_model_rule(Sox, _SOX_KEYS, specs, model, param_map))
 
     def step(self, s, a, s_next) -> dict:
         self.optimizer.step(s, a, s_next)

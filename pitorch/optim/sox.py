@@ -49,7 +49,7 @@ from torch.optim import Optimizer
 from ..checks import all_finite, check_lr
 from ..checks import check_hyperparameter as _number
 from ..members import check_member_values, per_member
-from .tipi import model_matrices
+from .tipi import model_fitting
 
 __all__ = ["Sox", "sox_direction", "loop_pinv_solves", "RIDGE"]
 
@@ -174,17 +174,7 @@ class Sox(Optimizer):
         if model is None:
             raise ValueError("Invalid model: Sox needs model= (the forward model's A, S, b)")
         self.model, self.check_finite = model, check_finite
-        self._model(C)   # fail early on a model that does not fit C
-
-    def _model(self, C: torch.Tensor):
-        m, n = C.shape[-2:]
-        lead = tuple(C.shape[:-2])
-        A, S, b = model_matrices(self.model, C.dtype, C.device, self.check_finite)
-        for name, x, shape in (("A", A, (*lead, n, m)), ("S", S, (*lead, n, n)), ("b", b, (*lead, n))):
-            if tuple(x.shape) != shape:
-                raise ValueError(f"model {name} must have shape {shape} for C of shape {tuple(C.shape)}, got "
-                                 f"{tuple(x.shape)}")
-        return A, S, b
+        model_fitting(model, C, check_finite)   # fail early on a model that does not fit C
 
     def _batch(self, name: str, t, C: torch.Tensor, width: int) -> torch.Tensor:
         lead = tuple(C.shape[:-2])
@@ -214,7 +204,7 @@ class Sox(Optimizer):
         if x.shape[-2] != y.shape[-2] or x.shape[-2] != x_next.shape[-2]:
             raise ValueError(f"Invalid batch: x, y and x_next must have the same number of rows, got "
                              f"{x.shape[-2]}, {y.shape[-2]} and {x_next.shape[-2]}")
-        A, S, b = self._model(C)
+        A, S, b = model_fitting(self.model, C, self.check_finite)
         dC, dh, E = sox_direction(C, h, A, S, b, x, y, x_next, group["sense"])
         w = 0.1 / (E + 0.001) if group["log_error"] else torch.ones_like(E)
         lr = per_member(group["lr"], C)

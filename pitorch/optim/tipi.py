@@ -36,7 +36,7 @@ from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZ
 IMPLS = ("auto", "torch", "numpy")
 """The implementations of :class:`TiPI` (its ``impl`` argument)."""
 
-__all__ = ["TiPI", "IMPLS", "model_matrices", "g_prime", "tipi_update", "G_PRIME_OFFSET", "SIGMA_INIT",
+__all__ = ["TiPI", "IMPLS", "model_matrices", "model_fitting", "g_prime", "tipi_update", "G_PRIME_OFFSET", "SIGMA_INIT",
            "SIGMA_REGULARIZATION", "RATE_SCALE"]
 
 def model_matrices(model, dtype: torch.dtype, device: torch.device, check_finite: bool = True):
@@ -67,6 +67,20 @@ def model_matrices(model, dtype: torch.dtype, device: torch.device, check_finite
     if len(out) == 2:
         out.append(torch.zeros(out[1].shape[-1], dtype=dtype, device=device))
     return tuple(out)
+
+
+def model_fitting(model, C: torch.Tensor, check_finite: bool = True):
+    """(A, S, b) of the forward model (:func:`model_matrices`) in C's dtype and device, checked to fit the
+    controller C (m, n), or (P, m, n) for members: A (…, n, m), S (…, n, n), b (…, n); ValueError naming the
+    matrix otherwise."""
+    m, n = C.shape[-2:]
+    lead = tuple(C.shape[:-2])
+    A, S, b = model_matrices(model, C.dtype, C.device, check_finite)
+    for name, x, shape in (("A", A, (*lead, n, m)), ("S", S, (*lead, n, n)), ("b", b, (*lead, n))):
+        if tuple(x.shape) != shape:
+            raise ValueError(f"model {name} must have shape {shape} for C of shape {tuple(C.shape)}, got "
+                             f"{tuple(x.shape)}")
+    return A, S, b
 
 
 class TiPI(SmallSteps, Optimizer):
@@ -207,14 +221,7 @@ class TiPI(SmallSteps, Optimizer):
         self._np_buffers = self._np_model = self._np_params = self._np_const = None
 
     def _model(self, C: torch.Tensor):
-        m, n = C.shape[-2:]
-        lead = tuple(C.shape[:-2])
-        A, S, b = model_matrices(self.model, C.dtype, C.device, self.check_finite)
-        for name, x, shape in (("A", A, (*lead, n, m)), ("S", S, (*lead, n, n)), ("b", b, (*lead, n))):
-            if tuple(x.shape) != shape:
-                raise ValueError(f"model {name} must have shape {shape} for C of shape {tuple(C.shape)}, got "
-                                 f"{tuple(x.shape)}")
-        return A, S, b
+        return model_fitting(self.model, C, self.check_finite)
 
     def reset_buffers(self) -> None:
         """Forget the buffered window (s, a, z, ξ, δs and the step count); the running Σ is kept."""
