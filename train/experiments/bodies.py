@@ -258,7 +258,7 @@ def _claim_lines(cfg, results, rule: str, report: dict) -> list[Claim]:
                              f"{rule} {value:.4g} {unit}; no floor run", None, None, f"{rule} {tag} / floor"))
             continue
         best = floor[tag]
-        ratio = value / best["value"] if best["value"] > 0 else float("inf")
+        ratio = report["to_floor"].get(rule, {}).get(tag, float("inf"))   # no ratio to a floor of 0
         out.append(Claim(f"{name} {what} random actions on {cfg.env_id}: {tag} >= {target:g} x the floor (the "
                          f"best of the random baselines)",
                          f"{rule} {value:.4g} {unit}, floor {best['value']:.4g} ({best['variant']}): {ratio:.3g} x"
