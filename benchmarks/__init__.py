@@ -14,6 +14,8 @@ Absolute times on shared machines are noise; ratios measured in the same run, in
 5. :mod:`benchmarks.candidates` — prototypes of library fixes, measured beside the code they would replace.
 6. :mod:`benchmarks.body` — one MuJoCo body against its bare simulator and a plain NumPy TiPI loop (table 3c).
 7. :mod:`benchmarks.population` — P members as one batched program against P single runs (table 3b).
+8. :mod:`benchmarks.bodies` — TiPI populations of MuJoCo bodies against the raw physics of the same bodies
+   (plain ``mj_step``, pitorch's physics on 1 and all threads, ``mujoco.rollout``), with a figure (table 3d).
 
 ``python -m benchmarks --help`` lists the options; ``--quick`` is a short run, ``--tiny`` a smoke run.
 """

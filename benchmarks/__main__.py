@@ -19,11 +19,11 @@ from pathlib import Path
 
 import torch
 
-from . import body, candidates, growth, linalg, loops, population, rule_timing, tanh
+from . import bodies, body, candidates, growth, linalg, loops, population, rule_timing, tanh
 from .report import find_row, other_threads, report
 from .timing import machine_facts, ratio
 
-SECTIONS = ("pi", "loop", "tanh", "body", "population", "growth", "candidates")
+SECTIONS = ("pi", "loop", "tanh", "body", "bodies", "population", "growth", "candidates")
 DEFAULT_OUT = Path(__file__).resolve().parent / "out"
 
 
@@ -60,6 +60,9 @@ class Plan:
     pop_bodies: list[int] = field(default_factory=lambda: [1, 8, 32])   # swimmer populations (mujoco extra)
     body_steps: int = 15000        # the swimmer's default budget (table 3c)
     body_repeats: int = 3
+    bodies_plan: tuple = (("Swimmer-v5", (1, 8, 64, 256)), ("HalfCheetah-v5", (64,)))   # table 3d
+    bodies_steps: int = 200
+    bodies_warmup: int = 100
     notes: list[str] = field(default_factory=list)
 
 
@@ -87,7 +90,7 @@ def make_plan(mode: str) -> Plan:
                     growth_ns=[2, 8, 32], growth_batches=[1, 64, 1024], growth_max_work=5e6,
                     growth_loop_batches=[1, 64, 4096], cand_ns=[2, 4], cand_B=4096,
                     pop_sizes=[1, 8, 64], pop_steps=40, pop_warmup=120, pop_bodies=[1, 8], body_steps=3000,
-                    body_repeats=2,
+                    body_repeats=2, bodies_plan=(("Swimmer-v5", (1, 8, 64)),), bodies_steps=100, bodies_warmup=50,
                     notes=["quick: smaller batches than the issue's at n >= 4 (n = 16 at B = 256), fewer repeats; "
                            "run without --quick for the numbers the targets are meant for"])
     if mode == "tiny":
@@ -98,7 +101,8 @@ def make_plan(mode: str) -> Plan:
                     tanh_chain=[(3, 2)], tanh_swimmer=[1], tanh_steps=3,
                     growth_ns=[2, 3], growth_batches=[1, 4], growth_max_work=1e9, growth_loop_batches=[1, 4],
                     cand_ns=[2], cand_B=8, pop_sizes=[1, 2], pop_steps=3, pop_warmup=3, pop_sparse=2, pop_bodies=[1, 2],
-                    body_steps=30, body_repeats=1,
+                    body_steps=30, body_repeats=1, bodies_plan=(("Swimmer-v5", (1, 2)),), bodies_steps=3,
+                    bodies_warmup=3,
                     notes=["tiny: a smoke run; the sizes are far too small for the targets to mean anything"])
     raise ValueError(f"unknown mode {mode!r}")
 
@@ -130,6 +134,14 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
         return growth.loop_growth(ns_loop, plan.growth_loop_batches, steps=plan.loop_steps, warmup=plan.loop_warmup,
                                   repeats=plan.repeats, threads=threads, seed=seed, known=known)
 
+    def bodies_figure():
+        if out is None or not S.get("bodies", {}).get("ran"):
+            return None
+        out.mkdir(parents=True, exist_ok=True)
+        bodies.bodies_figure(S["bodies"], out / "bodies.png")
+        res["bodies_figure"] = str(out / "bodies.png")
+        return None
+
     def figure():
         if out is None:
             return None
@@ -155,6 +167,10 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
                                                threads=threads, seed=seed))],
         "body": [
             ("body", lambda: body.body_section(steps=plan.body_steps, repeats=plan.body_repeats, seed=seed))],
+        "bodies": [
+            ("bodies", lambda: bodies.bodies_section(plan.bodies_plan, steps=plan.bodies_steps,
+                                                     warmup=plan.bodies_warmup, repeats=plan.repeats, seed=seed)),
+            ("bodies_figure", bodies_figure)],
         "population": [
             ("population", lambda: population.population_section(sizes=plan.pop_sizes, steps=plan.pop_steps,
                                                                  warmup=plan.pop_warmup, repeats=plan.repeats,
@@ -174,6 +190,7 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
     }
     titles = {"pi": "closed-form PI against the SciPy loop", "loop": "the linear training loop",
               "tanh": "the tanh loop with TiPI", "body": "one body against its bare simulator",
+              "bodies": "populations of bodies against their raw physics",
               "population": "populations against sequential single runs",
               "growth": "growth with n and B",
               "candidates": "prototypes of library fixes"}
@@ -187,7 +204,7 @@ def run_sections(plan: Plan, sections=SECTIONS, *, threads: int = 1, out: Path |
             for key, fn in steps[sec]:
                 try:
                     value = fn()
-                    if value is not None and key != "growth_figure":
+                    if value is not None and key not in ("growth_figure", "bodies_figure"):
                         S[key] = value
                 except Exception as exc:  # noqa: BLE001 (recorded and printed; the other measurements go on)
                     res["errors"][key] = f"{type(exc).__name__}: {exc}"
@@ -248,10 +265,32 @@ def evaluate_targets(res: dict) -> list[dict]:
                 note=f"ceiling (bare torch simulation / NumPy loop): {r['bare_over_numpy']:.3g}x")
     if S.get("body", {}).get("ran"):
         b = S["body"]
-        add("swimmer --batch 1 env-steps/s (summary.json) / bare Swimmer-v5 step rate", b["pitorch_over_bare"], 0.40,
-            ">=", note=f"the plain NumPy TiPI loop: {b['numpy_over_bare']:.3g} (table 3c)")
         add("TiPI.step / plain NumPy TiPI step, one robot, n = m = 2", b["controller_step"]["pitorch_over_numpy"], 1.0,
             "<=", note="the controller's own step (table 3c)")
+    if S.get("bodies", {}).get("ran"):
+        rows = S["bodies"]["rows"]
+
+        def row(P, th, env_id="Swimmer-v5"):
+            return find_row(rows, env_id=env_id, P=P, physics_threads=th)
+
+        r = row(64, 1)
+        if r is not None:
+            add("64 swimmers (TiPI population) / the one-thread raw physics floor, physics_threads=1",
+                r["over_floor"], 0.5, ">=", note="table 3d")
+        r1, r2 = row(64, 1), row(64, 2)
+        if r1 is not None and r2 is not None:
+            add("64 swimmers: env-steps/s with 2 physics threads / with 1", ratio(r2["env_steps_per_s"],
+                                                                            r1["env_steps_per_s"]), 1.0, ">=",
+                note="table 3d")
+        r64, r256 = row(64, 1), row(256, 1)
+        if r64 is not None and r256 is not None:
+            add("256 swimmers: us per body-step / that of 64", ratio(r256["us_per_body_step"],
+                                                                     r64["us_per_body_step"]), 1.0, "<=",
+                note="table 3d, physics_threads=1")
+        r = row(1, 1)
+        if r is not None and r.get("over_bare_gymnasium") is not None:
+            add("one swimmer (P = 1) env-steps/s / bare gymnasium Swimmer-v5 step rate", r["over_bare_gymnasium"],
+                0.15, ">=", note="table 3d; the loop with logging, TiPI, the model")
     if "population" in S:
         for name in ("sweep", "tanh-chain"):
             r = find_row(S["population"]["rows"], experiment=name, P=64, log_every=10)

@@ -14,22 +14,22 @@ import torch
 from .timing import ratio
 
 
-def _cfg(name: str, steps: int, log_every: int | None = None):
+def bench_config(name: str, steps: int, log_every: int | None = None, **overrides):
     from train.config import apply_overrides
     from train.experiments import EXPERIMENTS
 
     exp = EXPERIMENTS[name]
-    variant = {"sweep": "phi", "tanh-chain": "tipi", "swimmer": "tipi"}[name]
+    variant = {"sweep": "phi", "tanh-chain": "tipi", "swimmer": "tipi", "halfcheetah": "tipi"}[name]
     # checkpoints off the timed path (written only at the end of a block, as in a long run), the experiment's
     # own log_every unless given (10 for the linear and tanh experiments, 100 for the bodies)
-    extra = {"clip_steps": 0} if name == "swimmer" else {}
+    extra = {"clip_steps": 0} if name in ("swimmer", "halfcheetah") else {}
     if log_every is not None:
         extra |= {"log_every": log_every, "histogram_every": 10 * log_every}
     return exp, apply_overrides(exp.config(), {"steps": steps, "variants": variant, "checkpoint_every": 10**9,
-                                               **extra})
+                                               **extra, **overrides})
 
 
-class _Timed:
+class Timed:
     """A loop and its logger(s), run on for ``k`` more steps per block; timed by the loop's own ``loop_seconds``."""
 
     def block(self, k: int) -> float:
@@ -48,7 +48,7 @@ def _setup(exp, cfg):
     return build_setup(exp, cfg, variant[1], torch.device(cfg.device), getattr(torch, cfg.dtype))
 
 
-class _Single(_Timed):
+class _Single(Timed):
     def __init__(self, exp, cfg, seed: int, tmp: str):
         from train.config import apply_overrides
         from train.loop import Loop
@@ -59,7 +59,7 @@ class _Single(_Timed):
         self.logger = RunLogger(tmp)
 
 
-class _Population(_Timed):
+class TimedPopulation(Timed):
     def __init__(self, exp, cfg, P: int, tmp: str):
         from pathlib import Path
 
@@ -94,12 +94,12 @@ def population_section(names=("sweep", "tanh-chain"), sizes=(1, 8, 64, 256), *, 
         except ImportError:
             pass
     for name, Ps, log_every in plan:
-        exp, cfg = _cfg(name, 10**9, log_every)
+        exp, cfg = bench_config(name, 10**9, log_every)
         with tempfile.TemporaryDirectory(prefix="bench-pop-") as tmp:
             single = _Single(exp, cfg, seed, tempfile.mkdtemp(dir=tmp))
             single.block(warmup)
             for P in Ps:
-                pop = _Population(exp, cfg, P, tempfile.mkdtemp(dir=tmp))
+                pop = TimedPopulation(exp, cfg, P, tempfile.mkdtemp(dir=tmp))
                 pop.block(warmup)
                 t_single, t_pop = [], []
                 for _ in range(repeats):   # interleaved blocks: the two see the same machine state

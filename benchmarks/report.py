@@ -190,6 +190,21 @@ def report(res: dict) -> str:
                                            f"{_us(c['s_per_step']['pitorch'])} us, plain NumPy "
                                            f"{_us(c['s_per_step']['numpy'])} us, ratio "
                                            f"{_fmt(c['pitorch_over_numpy'], '.2f')}"]))
+    if "bodies" in S:
+        b = S["bodies"]
+        if not b.get("ran"):
+            parts.append(f"3d. bodies: skipped ({b.get('skipped_because')})")
+        else:
+            rows = [[r["env_id"], r["P"], r["physics_threads"], _fmt(r["env_steps_per_s"], ".4g"),
+                     _fmt(r["us_per_body_step"], ".1f"), _fmt(r["floor_us_per_body_step"], ".1f"),
+                     _fmt(r["over_floor"], ".2f"), _fmt(r.get("over_bare_gymnasium"), ".2f")] for r in b["rows"]]
+            notes = [b["note"]]
+            for ph in b["physics"]:
+                notes.append(f"raw physics of {ph['bodies']} {ph['env_id']} bodies, us per body-step: " + ", ".join(
+                    f"{k} {_fmt(v, '.1f')}" for k, v in ph["us_per_body_step"].items()))
+            parts.append(table("3d. bodies: TiPI populations against the raw physics of the same bodies",
+                               ["body", "P", "threads", "env-steps/s", "us/body-step", "floor us", "/ floor",
+                                "/ bare gym"], rows, notes))
     if "population" in S:
         rows = [[r["experiment"], r["P"], r["batch"], r["log_every"], _ms(r["single_s_per_step"]),
                  _ms(r["population_s_per_step"]),

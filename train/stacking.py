@@ -18,6 +18,8 @@ import copy
 
 import torch
 
+from models.bodies.stack import BodyStack
+
 from . import rule_specs, updates
 from .config import ConfigError
 from .setup import Setup
@@ -86,57 +88,9 @@ def stack_modules(modules: list[torch.nn.Module]) -> torch.nn.Module:
     return out
 
 
-class BodyStack:
-    """The members' own bodies (:class:`models.GymWorld`, each with its environments, seed and noise generator)
-    behind one world interface with a leading member dimension: ``step(a)`` with a (P, B, m) steps member k's
-    bodies with a[k] and returns the stacked sensors (P, B, n). The physics is per body anyway (a vector env
-    steps its bodies one by one too); what the population batches is the controller, the model and the rule.
-    A member's measures of behaviour (speed, paths, the clip) are its own world's."""
-
-    def __init__(self, worlds):
-        self.worlds = list(worlds)
-        first = self.worlds[0]
-        self.members = len(self.worlds)
-        self.batch, self.n_sensors, self.n_motors = first.batch, first.n_sensors, first.n_motors
-        self.dt = getattr(first, "dt", None)
-
-    @property
-    def state(self) -> torch.Tensor:
-        return torch.stack([w.state for w in self.worlds])
-
-    @state.setter
-    def state(self, value: torch.Tensor) -> None:
-        for w, v in zip(self.worlds, value, strict=True):
-            w.state = v
-
-    @property
-    def done(self):
-        """(P, B) NumPy bools: which bodies ended their episode at the last step (and were reset), or None."""
-        import numpy as np
-
-        done = [w.done for w in self.worlds]
-        return np.stack(done) if any(d.any() for d in done) else None
-
-    def reset(self) -> torch.Tensor:
-        return torch.stack([w.reset() for w in self.worlds])
-
-    def step(self, a: torch.Tensor) -> torch.Tensor:
-        return torch.stack([w.step(ak) for w, ak in zip(self.worlds, a.unbind(0), strict=True)])
-
-    def state_dict(self) -> dict:
-        return {"members": [w.state_dict() for w in self.worlds]}
-
-    def load_state_dict(self, state: dict) -> None:
-        for w, st in zip(self.worlds, state["members"], strict=True):
-            w.load_state_dict(st)
-
-    def close(self) -> None:
-        for w in self.worlds:
-            w.close()
-
-
 def stack_worlds(worlds):
-    """Tensor worlds (:class:`models.LinearWorld`) stacked as modules; bodies kept as a :class:`BodyStack`."""
+    """Tensor worlds (:class:`models.LinearWorld`) stacked as modules; worlds of bodies as a
+    :class:`models.bodies.stack.BodyStack` (one physics call and one set of NumPy operations for all members)."""
     if all(isinstance(w, torch.nn.Module) and not hasattr(w, "envs") for w in worlds):
         return stack_modules(worlds)
     return BodyStack(worlds)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["Rows", "speed", "joint_amplitude", "coverage", "visited_cells", "upright", "CELL"]
+__all__ = ["Rows", "MemberRows", "speed", "joint_amplitude", "coverage", "visited_cells", "upright", "CELL"]
 
 CELL = 1.0
 """m: the side of the cells that ``coverage`` counts (METRA's ``MjNumUniqueCoords``)."""
@@ -48,6 +48,30 @@ class Rows:
     def array(self) -> np.ndarray:
         """All rows, oldest first: a view."""
         return self._buf[:self._n]
+
+
+class MemberRows:
+    """Member k's rows of :class:`Rows` whose rows carry a leading member dimension (P, ...): what a world of a
+    :class:`models.bodies.stack.BodyStack` reads its measures from. Views; the shared rows grow underneath."""
+
+    def __init__(self, rows: Rows, k: int):
+        self.rows, self.k = rows, int(k)
+        self.shape = rows.shape[1:]
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, index):
+        return self.array()[index]
+
+    def append(self, row) -> None:
+        raise TypeError("a member's rows are appended by its BodyStack, for all members at once")
+
+    def last(self, k: int) -> np.ndarray:
+        return self.rows.last(k)[:, self.k]
+
+    def array(self) -> np.ndarray:
+        return self.rows.array()[:, self.k]
 
 
 def speed(dx: Rows, window: int, dt: float) -> float:

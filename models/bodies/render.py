@@ -112,7 +112,7 @@ def body_copy(world, batch_index: int = 0):
     mujoco.mj_setState(dst.model, dst.data, integration_state(src), mujoco.mjtState.mjSTATE_INTEGRATION)
     recenter(dst.model, dst.data)
     mujoco.mj_forward(dst.model, dst.data)
-    copy.state = copy._sensors(None)
+    copy.sense_again()
     return copy
 
 

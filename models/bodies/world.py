@@ -6,19 +6,16 @@ without it, constructing a GymWorld raises :class:`models.bodies.MissingExtraErr
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import torch
 from torch import nn
 
 from pitorch.checks import check_int, check_number
-from pitorch.small import Views
 
 from .environment import NO_TIME_LIMIT, MissingExtraError, accepts, default_gl, gymnasium_module
 from .joints import RootFreedom, joint_sensors, root_freedom
 from .measures import Rows, coverage, joint_amplitude, speed, upright, visited_cells
-from .noise import colored_noise_step
+from .physics import Physics, never, termination, time_limit
 from .state import integration_state, mujoco_envs, set_integration_state
 
 __all__ = ["GymWorld"]
@@ -41,7 +38,16 @@ class GymWorld(nn.Module):
     (:func:`joint_sensors`), so any body with hinge actuators works without an index table; ``velocities``
     adds the joint velocities times ``velocity_scale`` seconds over the half range (the fraction of the half
     range crossed in that time). Coloured sensor noise of strength σ (``noise``) and rate r (``noise_rate``)
-    is added on top: s ← s + σ n with n ← n + √r U(−1, 1) − r n per step (:func:`colored_noise_step`).
+    is added on top: s ← s + σ n with n ← n + √r U(−1, 1) − r n per step
+    (:func:`models.bodies.noise.colored_noise_step`).
+
+    Physics. A MuJoCo body of gymnasium's v5 classes is advanced by :class:`models.bodies.physics.Physics`:
+    ``data.ctrl`` and ``mj_step`` × frame_skip on the body's own ``MjData``, without gymnasium's ``step`` (the
+    observation, the reward, the info), so that its positions are those of ``env.step`` bit for bit at the cost
+    of the simulator alone; ``physics_threads`` > 1 steps the bodies on a thread pool (same numbers). Its episode
+    ends as gymnasium's would (:func:`models.bodies.physics.termination`, the ``TimeLimit``), and it is reset
+    through ``env.reset``. Any other environment is stepped with its own ``env.step`` (chosen once, here). A body
+    that MuJoCo finds unstable (it warns and resets it) gets NaN sensors for that step, which ends its run.
 
     Continuity. By default no body is reset by gymnasium's time limit during a run (``max_episode_steps``
     "never"), and a body class with a health termination (``terminate_when_unhealthy``, e.g. Ant, Hopper)
@@ -62,10 +68,14 @@ class GymWorld(nn.Module):
         generator: source of the sensor noise (a seeded ``torch.Generator`` reproduces it).
         env_kwargs: passed to the environment (e.g. ``max_episode_steps``, ``xml_file``,
             ``render_mode``).
+        physics_threads: threads that step the MuJoCo bodies (1: a plain loop; the results do not depend on it).
 
     Attributes:
         done: (B,) bool, the copies reset in the last step. ``info``: the info of the last reset (the vector
-            env's dict) or step (a list of the B environments' dicts).
+            env's dict) or step (a list of the B environments' dicts: their step's info where ``env.step`` steps
+            them, else the reset's info for a body reset in the step and an empty dict for the others).
+        physics: the :class:`models.bodies.physics.Physics` of the B bodies, or None where ``env.step`` steps
+            them.
         joints: the :class:`JointSensors` (joint sensing only). ``dt``: simulated seconds per step.
         root: the :class:`models.bodies.joints.RootFreedom` of a MuJoCo body (the ground axes of its coverage,
             whether it can tilt), read from its root joints.
@@ -77,7 +87,7 @@ class GymWorld(nn.Module):
     def __init__(self, env_id: str, batch: int = 1, *, seed: int = 0, sensors: str | list[int] | None = None,
                  velocities: bool = False, velocity_scale: float = 0.1, noise: float = 0.0,
                  noise_rate: float = 0.1, generator: torch.Generator | None = None,
-                 env_kwargs: dict | None = None):
+                 env_kwargs: dict | None = None, physics_threads: int = 1):
         super().__init__()
         default_gl()
         gym = gymnasium_module()
@@ -85,6 +95,7 @@ class GymWorld(nn.Module):
         noise = check_number(noise, "noise", 0.0, low_open=False)
         noise_rate = check_number(noise_rate, "noise_rate", 0.0, 1.0)
         velocity_scale = check_number(velocity_scale, "velocity_scale", 0.0)
+        physics_threads = check_int(physics_threads, "physics_threads")
         if generator is not None and not isinstance(generator, torch.Generator):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         kwargs = dict(env_kwargs or {})
@@ -102,6 +113,7 @@ class GymWorld(nn.Module):
             raise ValueError(f"env_id {env_id!r} cannot be made: {exc}") from exc
         try:
             self._setup(gym, env_id, sensors, velocities)
+            self._choose_physics(physics_threads)
         except BaseException:
             self.envs.close()
             raise
@@ -113,7 +125,6 @@ class GymWorld(nn.Module):
         self.register_buffer("state", torch.zeros(self.n_sensors, batch, dtype=torch.float64).mT)
         self.register_buffer("color", torch.zeros(batch, self.n_sensors, dtype=torch.float64))
         self.clean = self.state
-        self._views = Views()          # NumPy view of the noise colour (pitorch.small)
         self.done = np.zeros(batch, dtype=bool)
         self.info: dict = {}
         self.x_position = np.zeros(batch)
@@ -158,78 +169,55 @@ class GymWorld(nn.Module):
             raise ValueError(f"the action space of {env_id} must be bounded, got low={self.low}, high={self.high}")
         self.dt = float(getattr(bodies[0], "dt", 1.0)) if bodies is not None else 1.0
 
-    # -- sensing --------------------------------------------------------------------------------------------
-
-    def _read(self, obs) -> np.ndarray:
-        """The sensors before the noise, an (n, B) array."""
-        if self.joints is None:
-            return np.ascontiguousarray(np.asarray(obs, dtype=np.float64)[:, self.sensors].T)
+    def _choose_physics(self, threads: int) -> None:
+        """Step the bodies with :class:`Physics` where every one's termination is known, else with ``env.step``."""
         bodies = self.mujoco_envs()
-        j = self.joints
-        if len(bodies) == 1 and not self.velocities:                           # one body: (m, 1)
-            return j.scale(bodies[0].data.qpos[j.qpos])[:, None]
-        qpos = np.stack([b.data.qpos[j.qpos] for b in bodies], 1)              # (m, B)
-        out = j.scale(qpos.T).T
-        if self.velocities:
-            qvel = np.stack([b.data.qvel[self.joints.qvel] for b in bodies], 1)
-            out = np.concatenate([out, (qvel.T * self.velocity_scale / self.joints.half).T], 0)
-        return np.ascontiguousarray(out)
-
-    def _sensors(self, obs) -> torch.Tensor:
-        """The sensors with the coloured noise, a (B, n) tensor stored batch-last (an (n, B) array in memory)."""
-        cols = self._read(obs)
-        if self.joints is not None:
-            self._angles.append(cols[:len(self.joints.names)].T)
-        state = self._buffers["state"]
-        # on the CPU in NumPy: a body's sensors are a handful of numbers, and a torch op costs µs of dispatch
-        if state.device.type == "cpu" and state.dtype in (torch.float32, torch.float64):
-            cols = cols.astype(np.float32 if state.dtype == torch.float32 else np.float64, copy=False)
-            clean = self.__dict__["clean"] = torch.from_numpy(cols).mT
-            if self.noise == 0:
-                return clean
-            color = self._buffers["color"]
-            u = torch.rand(color.shape, dtype=color.dtype, device="cpu", generator=self.generator).numpy()
-            c = self._views.get(color)[0]
-            # colored_noise_step in place, the same operations in the same order
-            c[...] = c + math.sqrt(self.noise_rate) * (2 * u - 1) - self.noise_rate * c
-            return torch.from_numpy(cols + self.noise * c.T).mT
-        clean = torch.as_tensor(cols, dtype=state.dtype, device=state.device).mT
-        self.clean = clean
-        if self.noise == 0:
-            return clean
-        self.color = colored_noise_step(self.color, self.noise_rate, self.generator)
-        return torch.add(clean.mT, self.color.mT, alpha=self.noise).mT
-
-    def _root(self) -> np.ndarray:
-        """(B, 2): x, y of each body's root (the first body after the world), or zeros."""
-        bodies = self.mujoco_envs()
-        if bodies is None:
-            return np.zeros((self.batch, 2))
-        if len(bodies) == 1:
-            return bodies[0].data.xpos[1:2, :2].astype(np.float64)
-        return np.stack([b.data.xpos[1, :2] for b in bodies]).astype(np.float64)
-
-    def _up(self) -> np.ndarray:
-        """(B,): the z component of each body's root up-axis (``data.xmat[1]``'s last entry), or ones."""
-        bodies = self.mujoco_envs()
-        if bodies is None:
-            return np.ones(self.batch)
-        return np.array([b.data.xmat[1, 8] for b in bodies], dtype=np.float64)
+        ends = [termination(b) for b in bodies] if bodies is not None else [None]
+        self.physics = None
+        if any(e is None for e in ends):
+            return
+        self.physics = Physics(bodies, threads)
+        self._ends = ends if any(e is not never for e in ends) else []   # []: no body can terminate
+        limits = [time_limit(env) for env in self.envs.envs]
+        self._limits = np.array([NO_TIME_LIMIT if x is None else x for x in limits], dtype=np.int64)
+        self._elapsed = np.zeros(len(bodies), dtype=np.int64)
 
     def reset(self) -> torch.Tensor:
         """Reset all B environments (seeds seed … seed + B − 1) and return the sensors, shape (B, n)."""
+        return self._solo().reset()[0]
+
+    def reset_environments(self):
+        """The environments' part of :meth:`reset` (a :class:`models.bodies.stack.BodyStack` senses after it):
+        the vector env reset with the world's seeds, fresh histories and noise colour; the B observations."""
         obs, info = self.envs.reset(seed=self.seed)
         self.info = info
+        self.__dict__["_stack"] = None             # the arrays below are new: a stack adopts them again
         self.done = np.zeros(self.batch, dtype=bool)
-        root = self._root()
-        self.x_position = root[:, 0].copy()
+        if self.physics is not None:
+            self._elapsed = np.zeros(self.batch, dtype=np.int64)
+        self.x_position = np.zeros(self.batch)
         self.distance = np.zeros(self.batch)
         self._new_history()
-        self._path.append(root)
-        self._up_z.append(self._up())
         self.color = torch.zeros_like(self.color)
-        self.state = self._sensors(obs)
-        return self.state
+        return list(obs)
+
+    def observation(self, i: int) -> np.ndarray:
+        """Body i's observation vector as its ``env.step`` computes it (``mj_rnePostConstraint`` first: the
+        contact forces that some observations include)."""
+        import mujoco
+
+        body = self.mujoco_envs()[i]
+        mujoco.mj_rnePostConstraint(body.model, body.data)
+        return body._get_obs()
+
+    def _solo(self):
+        """The stack of this world alone, which steps it (made again when another stack has adopted the world)."""
+        from .stack import BodyStack
+
+        stack = self.__dict__.get("_stack")
+        if stack is None or stack.members != 1:
+            stack = BodyStack([self])
+        return stack
 
     def scale_action(self, a: torch.Tensor | np.ndarray) -> np.ndarray:
         """Map a ∈ [−1, 1]^m (clipped) affinely onto [low, high] of the action space."""
@@ -241,35 +229,31 @@ class GymWorld(nn.Module):
     def step(self, a: torch.Tensor) -> torch.Tensor:
         """Step the B environments with motor values a (B, m) in [−1, 1]; returns s_{t+1}, shape (B, n).
 
-        Each environment of the vector env is stepped directly, and one whose episode ends is reset in the same
-        step (what gymnasium's ``AutoresetMode.SAME_STEP`` does), without the vector env's batching of
-        observations and infos: for one body that is a third of the simulator's own step."""
+        MuJoCo bodies go through :attr:`physics` (no gymnasium ``step``); other environments are stepped with
+        their own ``env.step``. A body whose episode ends is reset in the same step (what gymnasium's
+        ``AutoresetMode.SAME_STEP`` does). The step is that of the stack of this world alone
+        (:class:`models.bodies.stack.BodyStack`), the program that steps a population of worlds too."""
         if not isinstance(a, torch.Tensor) or tuple(a.shape) != (self.batch, self.n_motors):
             shape = tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__
             raise ValueError(f"a must have shape ({self.batch}, {self.n_motors}), got {shape}")
+        return self._solo().step(a[None])[0]
+
+    def sense_again(self) -> torch.Tensor:
+        """The sensors of the bodies' current simulator state, with a new noise draw (after the state was set from
+        outside, e.g. a copy of another body); also stored as :attr:`state`."""
+        return self._solo().sense_again()[0]
+
+    def prepare_action(self, a: torch.Tensor, rows: int | None = None) -> np.ndarray:
+        """The checked motor values a (B, m) as the actuators' controls (B, m) (:meth:`scale_action`); ``rows``
+        other than B checks a (rows, m), the bodies of several worlds of this kind at once."""
+        rows = self.batch if rows is None else rows
+        if not isinstance(a, torch.Tensor) or tuple(a.shape) != (rows, self.n_motors):
+            shape = tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__
+            raise ValueError(f"a must have shape ({rows}, {self.n_motors}), got {shape}")
         motors = _float64_array(a)
         if not np.isfinite(motors).all():
             raise ValueError("a must be finite, found NaN or inf in the motor values")
-        action = self.scale_action(motors)
-        done, infos, obs = self.done, [], []
-        for i, env in enumerate(self.envs.envs):
-            o, _, terminated, truncated, info = env.step(action[i])
-            done[i] = terminated or truncated
-            if done[i]:
-                o, info = env.reset()
-            obs.append(o)
-            infos.append(info)
-        self.__dict__["info"] = infos   # plain attributes: nn.Module.__setattr__ costs µs per step
-        root = self._root()
-        dx = np.where(done, 0.0, root[:, 0] - self.x_position) if done.any() else root[:, 0] - self.x_position
-        np.add(self.distance, dx, out=self.distance)
-        self.x_position[...] = root[:, 0]
-        self._dx.append(dx)
-        self._path.append(root)
-        self._up_z.append(self._up())
-        state = self._sensors(obs if self.joints is None else None)
-        self._buffers["state"] = state   # a new tensor each step (the loop keeps the last one); no Module.__setattr__
-        return state
+        return self.scale_action(motors)
 
     # -- measures of behaviour ------------------------------------------------------------------------------
 
@@ -335,6 +319,7 @@ class GymWorld(nn.Module):
         return {
             "mj_state": None if bodies is None else [t(integration_state(b)) for b in bodies],
             "x_position": t(self.x_position), "distance": t(self.distance), "done": t(self.done),
+            "elapsed": None if self.physics is None else t(self._elapsed),
             "dx": hist(self._dx), "path": hist(self._path), "angles": hist(self._angles), "up": hist(self._up_z),
             "clean": self.clean.detach().cpu().clone(),
         }
@@ -347,6 +332,7 @@ class GymWorld(nn.Module):
             return (x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)).astype(dtype, copy=True)
 
         self.envs.reset(seed=self.seed)
+        self.__dict__["_stack"] = None             # the arrays below are new: a stack adopts them again
         bodies = self.mujoco_envs()
         if bodies is not None and state.get("mj_state") is not None:
             for b, full in zip(bodies, state["mj_state"], strict=True):
@@ -354,6 +340,8 @@ class GymWorld(nn.Module):
         self.x_position = arr(state["x_position"])
         self.distance = arr(state["distance"])
         self.done = arr(state["done"], bool)
+        if self.physics is not None and state.get("elapsed") is not None:
+            self._elapsed = arr(state["elapsed"], np.int64)
         self._dx = Rows((self.batch,), arr(state["dx"]))
         self._path = Rows((self.batch, 2), arr(state["path"]))
         self._angles = Rows(self._angles.shape, arr(state["angles"]))
@@ -363,6 +351,8 @@ class GymWorld(nn.Module):
         self.clean = clean.mT.contiguous().mT
 
     def close(self) -> None:
+        if self.physics is not None:
+            self.physics.close()
         self.envs.close()
 
     def extra_repr(self) -> str:

@@ -81,7 +81,7 @@ def test_joint_sensors_are_the_actuated_angles_scaled_by_the_joint_ranges(env_id
                            (lambda lo, hi: lo + 0.25 * (hi - lo), -0.5)):
             for _, adr, lo, hi in joints:
                 body.data.qpos[adr] = q_of(lo, hi)
-            s = world._sensors(None)
+            s = world.sense_again()
             assert s[0].tolist() == pytest.approx([want] * len(joints), abs=1e-12)
     finally:
         world.close()

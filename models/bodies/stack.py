@@ -1,0 +1,294 @@
+"""BodyStack: the step of P worlds of bodies (:class:`models.GymWorld`, P ≥ 1) as one program over their P·B bodies.
+
+A world of B bodies is a stack of one: :meth:`models.GymWorld.step` is :meth:`BodyStack.step` of the stack of
+that world, and a population of bodies is the stack of its members' worlds. Per step:
+
+1. the motor values a (P, B, m) become the actuators' controls (one affine map for all bodies);
+2. the physics advances all P·B bodies in one call (:class:`models.bodies.physics.Physics`, on the worlds'
+   ``physics_threads``), or, for an environment whose termination pitorch does not know, each body is stepped
+   with its ``env.step``;
+3. episodes end as gymnasium ends them, and an ended body is reset through ``env.reset``;
+4. the measures' history (x displacements, root path, up-axis, joint angles) and the sensors with their coloured
+   noise are computed for all bodies at once, on (P, B, ...) arrays.
+
+Each world keeps its own identity: its environments, seed, noise generator (member k draws its noise from its
+own generator, in the order and the shapes of its own run) and its measures, which read member views of the
+stack's arrays (:class:`models.bodies.measures.MemberRows`). The stack "adopts" its worlds when it is made,
+reset or loaded: their per-body arrays become views of the stack's, so that one NumPy operation updates every
+member. Member k's numbers are those of its world stepped alone (``tests/train/test_population.py``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from .measures import MemberRows, Rows
+from .noise import colored_noise_step
+from .physics import Physics
+
+__all__ = ["BodyStack"]
+
+_NO_INFO: list = []
+
+
+class BodyStack:
+    """P worlds of bodies (:class:`models.GymWorld`, all of one kind: the same environment, sensors and batch B)
+    behind one world interface with a leading member dimension: ``step(a)`` with a (P, B, m) returns the sensors
+    (P, B, n), ``reset()`` resets every world with its own seed.
+
+    Attributes:
+        worlds: the P worlds. ``members``: P. ``batch``, ``n_sensors``, ``n_motors``, ``dt``: the worlds'.
+        done: (P, B) bools, the bodies whose episode ended in the last step (they were reset).
+        physics: the :class:`models.bodies.physics.Physics` of all P·B bodies, or None where the bodies are
+            stepped with ``env.step``.
+    """
+
+    def __init__(self, worlds):
+        self.worlds = list(worlds)
+        first = self.worlds[0]
+        for k, w in enumerate(self.worlds[1:], 1):
+            if (w.env_id, w.batch, w.n_sensors, w.n_motors, w.sensors, w.velocities) != \
+                    (first.env_id, first.batch, first.n_sensors, first.n_motors, first.sensors, first.velocities):
+                raise ValueError(f"world {k} of a BodyStack differs from world 0 in its environment, batch or "
+                                 f"sensors: such worlds cannot be stepped as one")
+        self.members = len(self.worlds)
+        self.batch, self.n_sensors, self.n_motors = first.batch, first.n_sensors, first.n_motors
+        self.dt = first.dt
+        self.bodies = [b for w in self.worlds for b in w.mujoco_envs()] if first.mujoco_envs() is not None else None
+        if all(w.physics is not None for w in self.worlds):
+            self.physics = first.physics if self.members == 1 else Physics(self.bodies, first.physics.threads)
+        else:
+            self.physics = None
+        P = self.members
+        if self.bodies is not None:                   # views of the simulator's own arrays, made once
+            data = [b.data for b in self.bodies]
+            self._qpos, self._qvel = [d.qpos for d in data], [d.qvel for d in data]
+            self._xpos, self._xmat = [d.xpos[1] for d in data], [d.xmat[1] for d in data]
+        if self.physics is not None:
+            self._limits = np.stack([w._limits for w in self.worlds])
+            self._ends = [(k, i, end) for k, w in enumerate(self.worlds) for i, end in enumerate(w._ends)]
+            self._may_end = bool(self._ends) or bool((self._limits < np.iinfo(np.int64).max // 2).any())
+        noise = np.array([w.noise for w in self.worlds], dtype=np.float64)
+        rate = np.array([w.noise_rate for w in self.worlds], dtype=np.float64)
+        self._noisy = np.flatnonzero(noise != 0)
+        self._sigma = noise.reshape(P, 1, 1)
+        self._rate = rate.reshape(P, 1, 1)
+        self._sqrt_rate = np.array([math.sqrt(r) for r in rate]).reshape(P, 1, 1)
+        self._coef: dict = {}
+        self._adopt()
+
+    # -- the worlds' arrays as views of the stack's ----------------------------------------------------------
+
+    def _adopt(self) -> None:
+        """Make the worlds' per-body arrays views of (P, B, ...) arrays of the stack (values copied in)."""
+        ws = self.worlds
+        for name in ("x_position", "distance", "done") + (("_elapsed",) if self.physics is not None else ()):
+            shared = np.stack([getattr(w, name) for w in ws])
+            setattr(self, name, shared)
+            for w, row in zip(ws, shared, strict=True):
+                w.__dict__[name] = row
+        self.color = torch.stack([w._buffers["color"] for w in ws])
+        for w, c in zip(ws, self.color.unbind(0), strict=True):
+            w._buffers["color"] = c
+        for name in ("_dx", "_path", "_angles", "_up_z"):
+            rows = [getattr(w, name) for w in ws]
+            shared = Rows((self.members, *rows[0].shape), np.stack([r.array() for r in rows], 1))
+            setattr(self, name, shared)
+            for k, w in enumerate(ws):
+                w.__dict__[name] = MemberRows(shared, k)
+        for w in ws:
+            w.__dict__["_stack"] = self
+
+    def _owns_its_worlds(self) -> bool:
+        return all(w.__dict__.get("_stack") is self for w in self.worlds)
+
+    # -- stepping ---------------------------------------------------------------------------------------------
+
+    @property
+    def state(self) -> torch.Tensor:
+        return torch.stack([w.state for w in self.worlds])
+
+    @state.setter
+    def state(self, value: torch.Tensor) -> None:
+        for w, v in zip(self.worlds, value, strict=True):
+            w.state = v
+
+    def reset(self) -> torch.Tensor:
+        """Reset every world's environments (world k with its own seeds) and return the sensors (P, B, n)."""
+        obs = [o for w in self.worlds for o in w.reset_environments()]
+        self._adopt()
+        return self._observe(obs if self.worlds[0].joints is None else None, None)
+
+    def step(self, a: torch.Tensor) -> torch.Tensor:
+        """Step the P·B bodies with motor values a (P, B, m) in [−1, 1]; returns s_{t+1}, shape (P, B, n)."""
+        P, B, m = self.members, self.batch, self.n_motors
+        if not isinstance(a, torch.Tensor) or tuple(a.shape) != (P, B, m):
+            shape = tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__
+            raise ValueError(f"a must have shape ({P}, {B}, {m}), got {shape}")
+        if not self._owns_its_worlds():
+            self._adopt()                             # a world was stepped on its own in between
+        controls = self.worlds[0].prepare_action(a.reshape(P * B, m), P * B)
+        if self.physics is None:
+            return self._observe(self._env_steps(controls), None)
+        unstable = self.physics.step(controls)
+        obs = self._ends_and_resets() if self._may_end or self.worlds[0].joints is None else None
+        return self._observe(obs, unstable.reshape(P, B))
+
+    def _env_steps(self, controls: np.ndarray):
+        """Each body stepped with its own ``env.step`` (and reset when its episode ends): the observations."""
+        obs = []
+        for k, w in enumerate(self.worlds):
+            infos = []
+            for i, env in enumerate(w.envs.envs):
+                o, _, terminated, truncated, info = env.step(controls[k * self.batch + i])
+                self.done[k, i] = terminated or truncated
+                if self.done[k, i]:
+                    o, info = env.reset()
+                obs.append(o)
+                infos.append(info)
+            w.__dict__["info"] = infos
+        return obs
+
+    def _ends_and_resets(self):
+        """After the physics: the episodes that end (gymnasium's termination and time limit), their resets through
+        ``env.reset``, and the observations where the sensors are the observation vector."""
+        done = self.done
+        if self._may_end:
+            self._elapsed += 1
+            np.greater_equal(self._elapsed, self._limits, out=done)
+            for k, i, end in self._ends:
+                if end(self.worlds[k].mujoco_envs()[i]):
+                    done[k, i] = True
+        need_obs = self.worlds[0].joints is None
+        obs = [] if need_obs else None
+        for k, w in enumerate(self.worlds):
+            infos = _NO_INFO
+            if done[k].any():
+                infos = [{} for _ in range(self.batch)]
+                for i in np.flatnonzero(done[k]):
+                    _, infos[i] = w.envs.envs[i].reset()
+                    self._elapsed[k, i] = 0
+            w.__dict__["info"] = infos
+            if need_obs:
+                obs.extend(w.observation(i) for i in range(self.batch))
+        return obs
+
+    # -- sensing and the measures' history --------------------------------------------------------------------
+
+    def _observe(self, obs, unstable: np.ndarray | None) -> torch.Tensor:
+        """The step's bookkeeping for all bodies: x displacements, path, up-axis, joint angles, then the sensors."""
+        P, B = self.members, self.batch
+        if self.bodies is None:
+            root, up = np.zeros((P, B, 2)), np.ones((P, B))
+        else:
+            root = np.stack(self._xpos)[:, :2].reshape(P, B, 2)
+            up = np.stack(self._xmat)[:, 8].reshape(P, B)
+        x = root[:, :, 0]
+        if self._dx_pending():
+            dx = x - self.x_position
+            if self.done.any():
+                dx[self.done] = 0.0
+            np.add(self.distance, dx, out=self.distance)
+            self._dx.append(dx)
+        self.x_position[...] = x
+        self._path.append(root)
+        self._up_z.append(up)
+        return self._sense(obs, unstable)
+
+    def _dx_pending(self) -> bool:
+        """Whether the path has a row already (a step, not the reset's first row)."""
+        return len(self._path) > 0
+
+    def _read(self, obs) -> np.ndarray:
+        """The sensors before the noise, a (P, B, n) float64 array."""
+        w = self.worlds[0]
+        P, B = self.members, self.batch
+        if w.joints is None:
+            return np.asarray(obs, dtype=np.float64)[:, w.sensors].reshape(P, B, -1)
+        j = w.joints
+        out = j.scale(np.stack(self._qpos)[:, j.qpos])
+        if w.velocities:
+            qvel = np.stack(self._qvel)[:, j.qvel]
+            out = np.concatenate([out, qvel * w.velocity_scale / j.half], 1)
+        return out.reshape(P, B, -1)
+
+    def _sense(self, obs, unstable: np.ndarray | None) -> torch.Tensor:
+        """The sensors with each member's coloured noise, (P, B, n); NaN for the bodies found ``unstable``. Member k
+        draws U(0, 1) of shape (B, n) from its own generator, only where its noise is on, as its run alone does."""
+        cols = self._read(obs)
+        w0 = self.worlds[0]
+        if w0.joints is not None:
+            self._angles.append(cols[:, :, :len(w0.joints.names)])
+        if unstable is not None and unstable.any():
+            cols[unstable] = np.nan
+        state, color = w0._buffers["state"], self.color
+        if state.device.type == "cpu" and state.dtype in (torch.float32, torch.float64) and \
+                color.device.type == "cpu":
+            cols = cols.astype(np.float32 if state.dtype == torch.float32 else np.float64, copy=False)
+            clean = torch.from_numpy(cols)
+            out = clean
+            if len(self._noisy):
+                u = torch.empty(color.shape, dtype=color.dtype, device="cpu")
+                for k in self._noisy:
+                    torch.rand(color.shape[1:], dtype=color.dtype, device="cpu", generator=self.worlds[k].generator,
+                               out=u[k])
+                c, un = color.numpy(), u.numpy()
+                sqrt_rate, rate, sigma = self._coefficients(c.dtype)
+                if len(self._noisy) == self.members:
+                    # colored_noise_step in place for all members, the same operations in the same order
+                    c[...] = c + sqrt_rate * (2 * un - 1) - rate * c
+                    out = torch.from_numpy(cols + sigma * c)
+                else:
+                    idx = self._noisy
+                    c[idx] = c[idx] + sqrt_rate[idx] * (2 * un[idx] - 1) - rate[idx] * c[idx]
+                    noisy = cols.astype(np.result_type(cols, c), copy=True)
+                    noisy[idx] = cols[idx] + sigma[idx] * c[idx]
+                    out = torch.from_numpy(noisy)
+        else:                                         # a world moved to another device or dtype: torch ops
+            clean = torch.as_tensor(cols, dtype=state.dtype, device=state.device)
+            outs = []
+            for k, w in enumerate(self.worlds):
+                if w.noise == 0:
+                    outs.append(clean[k])
+                    continue
+                self.color[k] = colored_noise_step(self.color[k], w.noise_rate, w.generator)
+                outs.append(torch.add(clean[k], self.color[k], alpha=w.noise))
+            out = torch.stack(outs)
+        for w, s, cl in zip(self.worlds, out.unbind(0), clean.unbind(0), strict=True):
+            w._buffers["state"] = s                  # plain dict writes: nn.Module.__setattr__ costs µs
+            w.__dict__["clean"] = cl
+        return out
+
+    def _coefficients(self, dtype) -> tuple[np.ndarray, ...]:
+        """√r, r and σ per member, (P, 1, 1) in the noise colour's dtype: what a Python float becomes in a NumPy
+        operation with an array of that dtype, so that float32 colours round as a single world's do."""
+        key = np.dtype(dtype)
+        if key not in self._coef:
+            self._coef[key] = tuple(x.astype(key) for x in (self._sqrt_rate, self._rate, self._sigma))
+        return self._coef[key]
+
+    def sense_again(self) -> torch.Tensor:
+        """The sensors of the bodies' current simulator state (a new noise draw), without stepping them."""
+        if not self._owns_its_worlds():
+            self._adopt()
+        return self._sense(None if self.worlds[0].joints is not None else
+                           [w.observation(i) for w in self.worlds for i in range(self.batch)], None)
+
+    # -- checkpoints ------------------------------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        return {"members": [w.state_dict() for w in self.worlds]}
+
+    def load_state_dict(self, state: dict) -> None:
+        for w, st in zip(self.worlds, state["members"], strict=True):
+            w.load_state_dict(st)
+        self._adopt()
+
+    def close(self) -> None:
+        if self.physics is not None:
+            self.physics.close()
+        for w in self.worlds:
+            w.close()
