@@ -9,7 +9,10 @@ Measured side by side, in interleaved blocks, for each body and P:
   solver's warm start from one call to the next, so it is timed here but not used);
 * **a TiPI population** of P bodies (one body per member, as a seed study runs them), through
   :class:`train.loop.Loop` with logging, at ``physics_threads`` 1 and 2: env-steps/s (body-steps per second of
-  the loop's own clock) and its ratio to the one-thread floor's rate.
+  the loop's own clock) and its ratio to the rate of **its own physics**: the controls that the population
+  applied in a block are recorded, with the bodies' states at its start, and replayed on copies of the bodies by a
+  plain one-thread loop of ``mj_step`` (the same bodies, states and controls: exactly the physics the loop did;
+  a TiPI swimmer that swings to its joint limits costs MuJoCo more per step than one under random controls).
 
 A single body (P = 1) is also compared with the bare ``gymnasium.make("Swimmer-v5").step`` rate, the baseline of
 the earlier table "one body".
@@ -132,6 +135,48 @@ def raw_physics(env_id: str, n: int, *, steps: int = 200, repeats: int = 3, seed
                                                                  for k, v in samples.items()}}
 
 
+class Replay:
+    """The physics of a population's block, recorded (the bodies' integration states at its start and the
+    controls of every step) and replayed by a plain one-thread ``mj_step`` loop on copies of the bodies."""
+
+    def __init__(self, stack):
+        self.stack, self.controls = stack, []
+        self._step = stack.physics.step
+
+    def __enter__(self):
+        from models.bodies.state import integration_state
+
+        self.states = [integration_state(b) for b in self.stack.bodies]
+        self.controls = []
+
+        def recording(ctrl):
+            self.controls.append(np.array(ctrl, copy=True))
+            return self._step(ctrl)
+
+        self.stack.physics.step = recording
+        return self
+
+    def __exit__(self, *exc):
+        del self.stack.physics.step                   # the instance attribute: the class's method again
+
+    def plain(self) -> float:
+        """s per body-step of the recorded block, replayed."""
+        import mujoco
+
+        bodies = self.stack.bodies
+        datas = [mujoco.MjData(b.model) for b in bodies]
+        for b, d, st in zip(bodies, datas, self.states, strict=True):
+            mujoco.mj_setState(b.model, d, st, mujoco.mjtState.mjSTATE_INTEGRATION)
+        pairs = [(b.model, d, int(b.frame_skip)) for b, d in zip(bodies, datas, strict=True)]
+        step = mujoco.mj_step
+        t0 = time.perf_counter()
+        for c in self.controls:
+            for (m, d, skip), u in zip(pairs, c, strict=True):
+                d.ctrl[:] = u
+                step(m, d, skip)
+        return (time.perf_counter() - t0) / (len(self.controls) * len(pairs))
+
+
 def _bare_gymnasium(steps: int, seed: int) -> float:
     """s per step of ``gymnasium.make("Swimmer-v5").step`` with uniform random actions."""
     (env,) = _bodies("Swimmer-v5", 1, seed)
@@ -163,17 +208,19 @@ def bodies_section(plan=(("Swimmer-v5", (1, 8, 64, 256)), ("HalfCheetah-v5", (64
                     exp, cfg = bench_config(name, 10**9, None, physics_threads=th)
                     pops[th] = TimedPopulation(exp, cfg, P, tempfile.mkdtemp(dir=tmp))
                     pops[th].block(warmup)
-                raw = RawPhysics(env_id, P, max(steps // 2, 1), seed)
                 floor, bare, t = [], [], {th: [] for th in threads}
                 try:
                     for _ in range(repeats):       # interleaved: every way sees the same machine state
-                        floor.append(raw.plain())
                         for th in threads:
-                            t[th].append(pops[th].block(steps) / P)
+                            if th == threads[0]:
+                                with Replay(pops[th].loop.setup.world) as replay:
+                                    t[th].append(pops[th].block(steps) / P)
+                                floor.append(replay.plain())
+                            else:
+                                t[th].append(pops[th].block(steps) / P)
                         if P == 1 and env_id == "Swimmer-v5":
                             bare.append(_bare_gymnasium(max(steps, 200), seed))
                 finally:
-                    raw.close()
                     for pop in pops.values():
                         pop.close()
             f = statistics.median(floor)
@@ -187,9 +234,9 @@ def bodies_section(plan=(("Swimmer-v5", (1, 8, 64, 256)), ("HalfCheetah-v5", (64
                 rows.append(row)
         physics.append(raw_physics(env_id, max(sizes), steps=max(steps // 2, 1), repeats=repeats, seed=seed))
     return {"ran": True, "rows": rows, "physics": physics, "steps": steps, "repeats": repeats,
-            "note": "TiPI populations (one body per member, logging every 100 steps) in interleaved blocks with the "
-                    "raw physics of as many bodies under uniform random controls; over_floor = env-steps/s over "
-                    "the one-thread plain mj_step loop's body-steps/s"}
+            "note": "TiPI populations (one body per member, logging every 100 steps) in interleaved blocks; floor: "
+                    "the physics of the physics_threads=1 population's own block (its states and controls) replayed "
+                    "by a plain one-thread mj_step loop; over_floor = env-steps/s over the floor's body-steps/s"}
 
 
 def bodies_figure(section: dict, path) -> None:
@@ -209,7 +256,7 @@ def bodies_figure(section: dict, path) -> None:
         rs = sorted((r for r in section["rows"] if r["env_id"] == env_id and r["physics_threads"] == 1),
                     key=lambda r: r["P"])
         ax.plot([r["P"] for r in rs], [1e6 / r["floor_us_per_body_step"] for r in rs], "k--", lw=1,
-                label=f"{env_id} raw physics, one thread (the floor)")
+                label=f"{env_id} its own physics replayed, one thread (the floor)")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("P (bodies, one per member)")

@@ -55,11 +55,14 @@ def _trainable(config):
     import torch
     from ray import tune
 
+    from models.bodies.physics import limit_threads
+
     from .members import members_from_records
     from .runner import run_population
 
     config = config["shard"]
     torch.set_num_threads(max(1, int(config["threads"])))
+    limit_threads(config["threads"])       # a shard's bodies take at most the trial's CPUs for their physics
     exp = EXPERIMENTS[config["experiment"]]
     base = apply_overrides(exp.config(), config["base"])
     members = members_from_records(base, config["members"])

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["Rows", "MemberRows", "speed", "joint_amplitude", "coverage", "visited_cells", "upright", "CELL"]
+__all__ = ["Rows", "MemberRows", "CellCounter", "speed", "joint_amplitude", "coverage", "visited_cells", "upright", "CELL"]
 
 CELL = 1.0
 """m: the side of the cells that ``coverage`` counts (METRA's ``MjNumUniqueCoords``)."""
@@ -111,6 +111,36 @@ def coverage(path: np.ndarray, ground: tuple[int, ...]) -> float:
     if not ground:
         return 0.0
     return float(np.mean([len(c) for c in visited_cells(path, ground)]))
+
+
+class CellCounter:
+    """:func:`coverage` kept up to date as the path grows: each call folds in only the path's rows since the last
+    one (a log step at step T costs O(new rows), not O(T log T) over the whole path), and gives the same number.
+
+    Cells are encoded as one int64 each (⌊x⌋ · 2³² + ⌊y⌋, exact for |cells| < 2³¹) and kept per body as a sorted
+    array of the distinct codes."""
+
+    def __init__(self, ground: tuple[int, ...]):
+        self.ground = tuple(ground)
+        self._rows = None
+        self._seen: list[np.ndarray] = []
+        self._done = 0
+
+    def count(self, path) -> float:
+        """The coverage of ``path`` (a :class:`Rows` or :class:`MemberRows` of (B, 2) rows): mean distinct cells."""
+        if not self.ground:
+            return 0.0
+        if path is not self._rows or len(path) < self._done:     # another history (a reset, a loaded checkpoint)
+            self._rows, self._done, self._seen = path, 0, []
+        new = path.array()[self._done:]
+        if len(new):
+            cells = np.floor(new[:, :, list(self.ground)] / CELL).astype(np.int64)
+            code = cells[..., 0] * (1 << 32) + (cells[..., 1] if len(self.ground) > 1 else 0)
+            if not self._seen:
+                self._seen = [np.zeros(0, dtype=np.int64) for _ in range(code.shape[1])]
+            self._seen = [np.union1d(seen, code[:, b]) for b, seen in enumerate(self._seen)]
+            self._done = len(path)
+        return float(np.mean([len(s) for s in self._seen])) if self._seen else 0.0
 
 
 def upright(up: Rows) -> float:

@@ -23,9 +23,12 @@ loop's check of the sensors ends that body's run (a population drops only that m
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
-__all__ = ["Physics", "termination", "never", "time_limit", "UNSTABLE_WARNINGS"]
+__all__ = ["Physics", "termination", "never", "time_limit", "UNSTABLE_WARNINGS", "auto_threads", "limit_threads",
+           "BODIES_PER_THREAD"]
 
 # the classes of gymnasium's v5 bodies, by how their ``step`` decides ``terminated``
 _NEVER = ("SwimmerEnv", "HalfCheetahEnv", "ReacherEnv", "PusherEnv", "HumanoidStandupEnv")
@@ -80,6 +83,28 @@ UNSTABLE_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC")
 """MuJoCo's warnings of a diverging simulation (it resets the body when it raises them)."""
 
 
+BODIES_PER_THREAD = 32
+"""``threads=0`` (auto) gives one physics thread per this many bodies: measured on two cores (``python -m
+benchmarks --sections bodies``), 2 threads are 1.3× faster than 1 for 64 swimmers, 1.4× for 256, but slower for 8
+(the pool's hand-off costs more than half of 4 bodies' physics)."""
+
+_cap: int | None = None
+
+
+def limit_threads(n: int | None) -> None:
+    """Cap the threads that ``threads=0`` (auto) may take in this process (None: the machine's CPUs). A Ray Tune
+    trial calls it with its ``--cpus-per-trial``."""
+    global _cap
+    _cap = None if n is None else max(1, int(n))
+
+
+def auto_threads(bodies: int) -> int:
+    """The physics threads of ``threads=0`` for this many bodies: one per :data:`BODIES_PER_THREAD`, at least
+    one, at most the CPUs (or the cap of :func:`limit_threads`)."""
+    cap = _cap if _cap is not None else (os.cpu_count() or 1)
+    return max(1, min(cap, bodies // BODIES_PER_THREAD))
+
+
 class Physics:
     """Advance MuJoCo bodies, each a ``(model, data)`` pair with its ``frame_skip``, by one control step.
 
@@ -89,7 +114,7 @@ class Physics:
     Args:
         bodies: the unwrapped gymnasium MuJoCo environments (``.model``, ``.data``, ``.frame_skip``).
         threads: the number of threads that step them (1: a plain loop in this thread; never more than there are
-            bodies). Results do not depend on it.
+            bodies; 0: :func:`auto_threads`). Results do not depend on it.
     """
 
     def __init__(self, bodies, threads: int = 1):
@@ -99,7 +124,8 @@ class Physics:
         self.datas = [b.data for b in bodies]
         self.skips = [int(b.frame_skip) for b in bodies]
         self._dt = [float(m.opt.timestep) for m in self.models]
-        self.threads = max(1, int(threads))        # as asked: a stack of worlds builds its physics with it
+        self.requested = int(threads)              # as asked: a stack of worlds builds its physics with it
+        self.threads = auto_threads(len(self.datas)) if self.requested == 0 else max(1, self.requested)
         chunks = min(self.threads, len(self.datas))
         self._warn = [int(getattr(mujoco.mjtWarning, w)) for w in UNSTABLE_WARNINGS]
         self._mj_step = mujoco.mj_step

@@ -59,7 +59,7 @@ class BodyStack:
         self.dt = first.dt
         self.bodies = [b for w in self.worlds for b in w.mujoco_envs()] if first.mujoco_envs() is not None else None
         if all(w.physics is not None for w in self.worlds):
-            self.physics = first.physics if self.members == 1 else Physics(self.bodies, first.physics.threads)
+            self.physics = first.physics if self.members == 1 else Physics(self.bodies, first.physics.requested)
         else:
             self.physics = None
         P = self.members

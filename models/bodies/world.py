@@ -14,7 +14,7 @@ from pitorch.checks import check_int, check_number
 
 from .environment import NO_TIME_LIMIT, MissingExtraError, accepts, default_gl, gymnasium_module
 from .joints import RootFreedom, joint_sensors, root_freedom
-from .measures import Rows, coverage, joint_amplitude, speed, upright, visited_cells
+from .measures import CellCounter, Rows, joint_amplitude, speed, upright, visited_cells
 from .physics import Physics, never, termination, time_limit
 from .state import integration_state, mujoco_envs, set_integration_state
 
@@ -68,7 +68,8 @@ class GymWorld(nn.Module):
         generator: source of the sensor noise (a seeded ``torch.Generator`` reproduces it).
         env_kwargs: passed to the environment (e.g. ``max_episode_steps``, ``xml_file``,
             ``render_mode``).
-        physics_threads: threads that step the MuJoCo bodies (1: a plain loop; the results do not depend on it).
+        physics_threads: threads that step the MuJoCo bodies (1: a plain loop; 0: one per 32 bodies, see
+            :func:`models.bodies.physics.auto_threads`; the results do not depend on it).
 
     Attributes:
         done: (B,) bool, the copies reset in the last step. ``info``: the info of the last reset (the vector
@@ -87,7 +88,7 @@ class GymWorld(nn.Module):
     def __init__(self, env_id: str, batch: int = 1, *, seed: int = 0, sensors: str | list[int] | None = None,
                  velocities: bool = False, velocity_scale: float = 0.1, noise: float = 0.0,
                  noise_rate: float = 0.1, generator: torch.Generator | None = None,
-                 env_kwargs: dict | None = None, physics_threads: int = 1):
+                 env_kwargs: dict | None = None, physics_threads: int = 0):
         super().__init__()
         default_gl()
         gym = gymnasium_module()
@@ -95,7 +96,7 @@ class GymWorld(nn.Module):
         noise = check_number(noise, "noise", 0.0, low_open=False)
         noise_rate = check_number(noise_rate, "noise_rate", 0.0, 1.0)
         velocity_scale = check_number(velocity_scale, "velocity_scale", 0.0)
-        physics_threads = check_int(physics_threads, "physics_threads")
+        physics_threads = check_int(physics_threads, "physics_threads", 0)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
         kwargs = dict(env_kwargs or {})
@@ -280,8 +281,11 @@ class GymWorld(nn.Module):
 
     def coverage(self) -> float:
         """Distinct 1 m cells visited by the roots over the run (x, y; x alone for a planar runner), mean over
-        bodies: :func:`models.bodies.measures.coverage` (0 for a body without a root that travels)."""
-        return coverage(self._path.array(), self.root.ground)
+        bodies: :func:`models.bodies.measures.coverage` (0 for a body without a root that travels), counted
+        incrementally (:class:`models.bodies.measures.CellCounter`)."""
+        if "_cells" not in self.__dict__:
+            self.__dict__["_cells"] = CellCounter(self.root.ground)
+        return self.__dict__["_cells"].count(self._path)
 
     def visited_cells(self) -> list[np.ndarray]:
         """Per body, the cells behind :meth:`coverage` (:func:`models.bodies.measures.visited_cells`)."""

@@ -208,3 +208,70 @@ def test_the_time_limit_counter_survives_a_checkpoint():
     assert all(torch.equal(x, y) for x, y in zip(got, ref[30:], strict=True))
     for w in (whole, first, second):
         w.close()
+
+
+def test_auto_threads_take_one_thread_per_32_bodies_up_to_the_cap():
+    from models.bodies.physics import BODIES_PER_THREAD, auto_threads, limit_threads
+
+    assert BODIES_PER_THREAD == 32
+    try:
+        limit_threads(4)
+        assert [auto_threads(n) for n in (1, 31, 32, 64, 100, 1000)] == [1, 1, 1, 2, 3, 4]
+        limit_threads(1)
+        assert auto_threads(1000) == 1
+    finally:
+        limit_threads(None)
+    world = GymWorld("Swimmer-v5", batch=2)
+    assert world.physics.requested == 0 and world.physics.threads == 1
+    world.close()
+    with pytest.raises(ValueError, match="physics_threads must be an integer >= 0, got -1"):
+        GymWorld("Swimmer-v5", physics_threads=-1)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_stack_of_worlds_equals_each_world_stepped_alone(threads):
+    """Three members, one of them without noise and one with another noise rate (the stack's masked noise path),
+    two bodies each: stepped as one BodyStack (one physics call), each member's sensors, measures and noise colour
+    equal those of its world stepped alone, bit for bit."""
+    from models.bodies.stack import BodyStack
+
+    def worlds():
+        kinds = [(0.1, 0.1), (0.0, 0.1), (0.2, 0.5)]
+        return [GymWorld("Swimmer-v5", batch=2, seed=10 * k, noise=sigma, noise_rate=rate,
+                         generator=torch.Generator().manual_seed(k), physics_threads=threads)
+                for k, (sigma, rate) in enumerate(kinds)]
+
+    motors = _motors(150, 6, 2, seed=3).reshape(150, 3, 2, 2)
+    stacked = BodyStack(worlds())
+    states = [stacked.reset()]
+    states += [stacked.step(a) for a in motors]
+    alone = worlds()
+    try:
+        for k, w in enumerate(alone):
+            mine = [w.reset()] + [w.step(a[k]) for a in motors]
+            assert all(torch.equal(x[k], y) for x, y in zip(states, mine, strict=True)), k
+            other = stacked.worlds[k]
+            assert torch.equal(other.color, w.color)
+            assert other.speed(50) == w.speed(50) and other.coverage() == w.coverage()
+            np.testing.assert_array_equal(other.path(), w.path())
+            assert other.joint_amplitude(50) == w.joint_amplitude(50) and other.upright() == w.upright()
+    finally:
+        stacked.close()
+        for w in alone:
+            w.close()
+
+
+@pytest.mark.parametrize("ground", [(0,), (0, 1)])
+def test_cell_counter_equals_coverage_of_the_whole_path(ground):
+    """The incremental count equals METRA's count over the whole path at every log step, across a new history."""
+    from models.bodies.measures import CellCounter, Rows, coverage
+
+    rng = np.random.default_rng(0)
+    counter = CellCounter(ground)
+    for _ in range(2):                              # a second history (a reset) starts the count again
+        rows = Rows((3, 2))
+        for t in range(400):
+            rows.append(np.cumsum(rng.normal(0, 0.3, (t + 1, 3, 2)), 0)[-1] - 40.0 * (t % 7 == 0))
+            if t % 37 == 0 or t == 399:
+                assert counter.count(rows) == coverage(rows.array(), ground), t
+    assert CellCounter(()).count(rows) == 0.0

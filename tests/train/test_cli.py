@@ -119,9 +119,10 @@ def test_landscape_experiment(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name,target", [("sweep", math.pi / 2), ("resonance", 1.2)])
+@pytest.mark.parametrize("name,target", [("resonance", 1.2)])
 def test_claims_at_default_budget(name, target, tmp_path):
-    """sweep: φ → π/2 and resonance: φ → ω = 1.2, within 0.1 rad, with the learned model, default budget."""
+    """resonance: φ → ω = 1.2 within 0.1 rad, with the learned model, default budget (the sweep's φ → π/2 is
+    checked at its default budget by tests/train/test_population.py, on its members and single runs)."""
     run_train("--experiment", name, "--logdir", str(tmp_path), "--no-progress", "--set", "variants=phi")
     summary = json.loads((only_run_dir(tmp_path) / "summary.json").read_text())
     assert abs(summary["scalars"]["controller/angle"] - target) < 0.1

@@ -75,9 +75,15 @@ def test_resonance_learning_c_agrees_until_the_guard_decides_at_every_step(tmp_p
 
 @pytest.mark.slow
 def test_sweep_default_budget_members_equal_single_runs(tmp_path):
-    """At the default budget (the rounding differences have the whole run to grow), two seeds."""
-    _, _, worst = _compare("sweep", tmp_path, {"variants": "phi"}, seeds=(1, 2))
+    """At the default budget (the rounding differences have the whole run to grow), two seeds; and the sweep's
+    claim at its default budget, for each member and its single run: φ → π/2 within 0.1 rad, every claim holds."""
+    pop, _, worst = _compare("sweep", tmp_path, {"variants": "phi"}, seeds=(1, 2))
     assert worst <= TOL
+    for row in pop["members"]:
+        assert abs(row["scalars"]["controller/angle"] - math.pi / 2) < 0.1
+    single = json.loads(next((tmp_path).glob("single-*/summary.json")).read_text())
+    assert abs(single["scalars"]["controller/angle"] - math.pi / 2) < 0.1
+    assert all(c["holds"] for c in single["claims"]) and single["claims"]
 
 
 def test_structural_fields_split_into_batches(tmp_path):

@@ -77,8 +77,9 @@ class BodyConfig(TanhConfig):
     dep_tau: int = doc(20, "DEP's window of lags (>= 3)", lambda x: x >= 3)
     dep_time_dist: int = doc(8, "DEP's theta: the delay between the correlated sensor velocities", lambda x: x >= 1)
     dep_bias_rate: float = doc(2e-5, "DEP's bias rate", lambda x: x >= 0)
-    physics_threads: int = doc(1, "threads that step the bodies' physics (MuJoCo's mj_step on a thread pool; the "
-                                  "numbers do not depend on it)", lambda x: x >= 1)
+    physics_threads: int = doc(0, "threads that step the bodies' physics (MuJoCo's mj_step on a thread pool; 0: one "
+                                  "per 32 bodies of the run, at most the CPUs; the numbers do not depend on it)",
+                               lambda x: x >= 0)
     clip_steps: int = doc(150, "steps of the final behaviour rendered into TensorBoard (world/clip; 0: none)",
                           lambda x: x >= 0)
     sox_log_error: bool = doc(True, "Sox descends the logarithmic time-loop error ln E (steps weighted "
