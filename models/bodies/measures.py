@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["Rows", "MemberRows", "CellCounter", "speed", "joint_amplitude", "coverage", "visited_cells", "upright", "CELL"]
+__all__ = ["Rows", "MemberRows", "CellCounter", "speed", "joint_amplitude", "coverage", "visited_cells", "upright",
+           "CELL"]
 
 CELL = 1.0
 """m: the side of the cells that ``coverage`` counts (METRA's ``MjNumUniqueCoords``)."""

@@ -16,9 +16,11 @@ pitorch does not know that (an environment class outside the table of gymnasium'
 chooses once, at construction).
 
 Instability. MuJoCo does not return NaN from a diverging simulation: it warns (``mjWARN_BADQPOS``,
-``mjWARN_BADQVEL``, ``mjWARN_BADQACC``) and resets the body to its initial pose. :meth:`Physics.step` reports
-the bodies whose warning counters moved in the step, and the world turns their sensors into NaN, so that the
-loop's check of the sensors ends that body's run (a population drops only that member).
+``mjWARN_BADQVEL``, ``mjWARN_BADQACC``) and resets the body to its initial pose (time 0). :meth:`Physics.step`
+reports the bodies so reset in the step: those whose time did not advance, and, in the first control step after
+t = 0 (where the time cannot tell), those whose warning counters, set to 0 before that step, are no longer 0. The
+world turns their sensors into NaN, so that the loop's check of the sensors ends that body's run (a population
+drops only that member).
 """
 
 from __future__ import annotations
@@ -98,10 +100,18 @@ def limit_threads(n: int | None) -> None:
     _cap = None if n is None else max(1, int(n))
 
 
+def _usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask, which containers and ``taskset`` narrow)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:            # not on Linux
+        return os.cpu_count() or 1
+
+
 def auto_threads(bodies: int) -> int:
     """The physics threads of ``threads=0`` for this many bodies: one per :data:`BODIES_PER_THREAD`, at least
     one, at most the CPUs (or the cap of :func:`limit_threads`)."""
-    cap = _cap if _cap is not None else (os.cpu_count() or 1)
+    cap = _cap if _cap is not None else _usable_cpus()
     return max(1, min(cap, bodies // BODIES_PER_THREAD))
 
 
@@ -113,8 +123,12 @@ class Physics:
 
     Args:
         bodies: the unwrapped gymnasium MuJoCo environments (``.model``, ``.data``, ``.frame_skip``).
-        threads: the number of threads that step them (1: a plain loop in this thread; never more than there are
-            bodies; 0: :func:`auto_threads`). Results do not depend on it.
+        threads: the number of threads asked for (1: a plain loop in this thread; 0: :func:`auto_threads`); the
+            pool never has more threads than there are bodies. Results do not depend on it.
+
+    Attributes:
+        requested: ``threads`` as given (a stack of worlds builds its physics with it). ``threads``: the resolved
+            number (``auto_threads`` for 0), before the cap by the number of bodies.
     """
 
     def __init__(self, bodies, threads: int = 1):
@@ -137,22 +151,22 @@ class Physics:
     def __len__(self) -> int:
         return len(self.datas)
 
-    def _warnings(self, i: int) -> int:
-        return int(self.datas[i].warning.number[self._warn].sum())
-
     def _run(self, idx: range, ctrl: np.ndarray) -> None:
         """Step the bodies ``idx``. A MuJoCo reset inside ``mj_step`` sets the time back to 0, so a body whose time
         did not advance by at least half a substep was found unstable; in the first control step after t = 0
-        (where that cannot be told from the time) the warning counters decide (reading them costs µs)."""
-        step, models, datas, skips, bad, dts = self._mj_step, self.models, self.datas, self.skips, self._bad, self._dt
+        (where that cannot be told from the time) the warning counters decide: they are set to 0 before the
+        step (a reset zeroes them and counts the new warning, so only a zero start tells a second reset)."""
+        step, models, datas, skips, bad, dts, warn = (self._mj_step, self.models, self.datas, self.skips, self._bad,
+                                                     self._dt, self._warn)
         for i in idx:
             d = datas[i]
             t0 = d.time
             early = t0 < skips[i] * dts[i]
-            before = self._warnings(i) if early else 0
+            if early:
+                d.warning.number[warn] = 0
             d.ctrl[:] = ctrl[i]
             step(models[i], d, skips[i])
-            bad[i] = d.time < t0 + 0.5 * dts[i] or (early and self._warnings(i) != before)
+            bad[i] = d.time < t0 + 0.5 * dts[i] or (early and bool(d.warning.number[warn].any()))
 
     def step(self, ctrl: np.ndarray) -> np.ndarray:
         """Set the controls (N, nu) and advance every body by its frame_skip; the (N,) bools of unstable bodies."""
@@ -163,7 +177,11 @@ class Physics:
                 from concurrent.futures import ThreadPoolExecutor
 
                 self._pool = ThreadPoolExecutor(len(self._chunks), thread_name_prefix="pitorch-physics")
-            for f in [self._pool.submit(self._run, idx, ctrl) for idx in self._chunks]:
+            from concurrent.futures import wait
+
+            futures = [self._pool.submit(self._run, idx, ctrl) for idx in self._chunks]
+            wait(futures)                 # every chunk has finished its mj_step before an error is raised
+            for f in futures:
                 f.result()
         return self._bad
 

@@ -15,7 +15,8 @@ Each world keeps its own identity: its environments, seed, noise generator (memb
 own generator, in the order and the shapes of its own run) and its measures, which read member views of the
 stack's arrays (:class:`models.bodies.measures.MemberRows`). The stack "adopts" its worlds when it is made,
 reset or loaded: their per-body arrays become views of the stack's, so that one NumPy operation updates every
-member. Member k's numbers are those of its world stepped alone (``tests/train/test_population.py``).
+member. Member k's numbers are those of its world stepped alone (``tests/models/test_physics.py``,
+``tests/train/test_population.py``).
 """
 
 from __future__ import annotations
@@ -31,7 +32,14 @@ from .physics import Physics
 
 __all__ = ["BodyStack"]
 
-_NO_INFO: list = []
+
+
+def _kind(w) -> tuple:
+    """What the worlds of one stack must share: the stack reads world 0's sensors, ranges and time step."""
+    j = w.joints
+    return (w.env_id, w.batch, w.n_sensors, w.n_motors, w.sensors, w.velocities, w.velocity_scale, w.dt,
+            tuple(w.low), tuple(w.high), None if j is None else (tuple(j.qpos), tuple(j.qvel), tuple(j.low),
+                                                                 tuple(j.high)))
 
 
 class BodyStack:
@@ -50,10 +58,9 @@ class BodyStack:
         self.worlds = list(worlds)
         first = self.worlds[0]
         for k, w in enumerate(self.worlds[1:], 1):
-            if (w.env_id, w.batch, w.n_sensors, w.n_motors, w.sensors, w.velocities) != \
-                    (first.env_id, first.batch, first.n_sensors, first.n_motors, first.sensors, first.velocities):
-                raise ValueError(f"world {k} of a BodyStack differs from world 0 in its environment, batch or "
-                                 f"sensors: such worlds cannot be stepped as one")
+            if _kind(w) != _kind(first):
+                raise ValueError(f"world {k} of a BodyStack differs from world 0 in its environment, batch, "
+                                 f"sensors, action ranges or time step: such worlds cannot be stepped as one")
         self.members = len(self.worlds)
         self.batch, self.n_sensors, self.n_motors = first.batch, first.n_sensors, first.n_motors
         self.dt = first.dt
@@ -85,6 +92,10 @@ class BodyStack:
     def _adopt(self) -> None:
         """Make the worlds' per-body arrays views of (P, B, ...) arrays of the stack (values copied in)."""
         ws = self.worlds
+        lengths = {len(w._path) for w in ws}
+        if len(lengths) > 1:
+            raise ValueError(f"the worlds of this BodyStack have histories of {sorted(lengths)} rows: one of them was "
+                             f"stepped or reset on its own; step and reset the stack, not its worlds")
         for name in ("x_position", "distance", "done") + (("_elapsed",) if self.physics is not None else ()):
             shared = np.stack([getattr(w, name) for w in ws])
             setattr(self, name, shared)
@@ -129,13 +140,14 @@ class BodyStack:
             shape = tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__
             raise ValueError(f"a must have shape ({P}, {B}, {m}), got {shape}")
         if not self._owns_its_worlds():
-            self._adopt()                             # a world was stepped on its own in between
+            self._adopt()                             # a world was moved (.to) or taken by another stack
         controls = self.worlds[0].prepare_action(a.reshape(P * B, m), P * B)
         if self.physics is None:
             return self._observe(self._env_steps(controls), None)
         unstable = self.physics.step(controls)
+        unstable = unstable.reshape(P, B)
         obs = self._ends_and_resets() if self._may_end or self.worlds[0].joints is None else None
-        return self._observe(obs, unstable.reshape(P, B))
+        return self._observe(obs, unstable)
 
     def _env_steps(self, controls: np.ndarray):
         """Each body stepped with its own ``env.step`` (and reset when its episode ends): the observations."""
@@ -165,15 +177,15 @@ class BodyStack:
         need_obs = self.worlds[0].joints is None
         obs = [] if need_obs else None
         for k, w in enumerate(self.worlds):
-            infos = _NO_INFO
+            reset_obs = {}
             if done[k].any():
                 infos = [{} for _ in range(self.batch)]
                 for i in np.flatnonzero(done[k]):
-                    _, infos[i] = w.envs.envs[i].reset()
+                    reset_obs[i], infos[i] = w.envs.envs[i].reset()
                     self._elapsed[k, i] = 0
-            w.__dict__["info"] = infos
-            if need_obs:
-                obs.extend(w.observation(i) for i in range(self.batch))
+                w.__dict__["info"] = infos
+            if need_obs:   # a body reset in the step senses gymnasium's reset observation (AutoresetMode.SAME_STEP)
+                obs.extend(reset_obs[i] if i in reset_obs else w.observation(i) for i in range(self.batch))
         return obs
 
     # -- sensing and the measures' history --------------------------------------------------------------------
@@ -191,6 +203,8 @@ class BodyStack:
             dx = x - self.x_position
             if self.done.any():
                 dx[self.done] = 0.0
+            if unstable is not None and unstable.any():
+                dx[unstable] = 0.0                    # MuJoCo put the body back at its start: no travel
             np.add(self.distance, dx, out=self.distance)
             self._dx.append(dx)
         self.x_position[...] = x
@@ -215,12 +229,12 @@ class BodyStack:
             out = np.concatenate([out, qvel * w.velocity_scale / j.half], 1)
         return out.reshape(P, B, -1)
 
-    def _sense(self, obs, unstable: np.ndarray | None) -> torch.Tensor:
+    def _sense(self, obs, unstable: np.ndarray | None, record: bool = True) -> torch.Tensor:
         """The sensors with each member's coloured noise, (P, B, n); NaN for the bodies found ``unstable``. Member k
         draws U(0, 1) of shape (B, n) from its own generator, only where its noise is on, as its run alone does."""
         cols = self._read(obs)
         w0 = self.worlds[0]
-        if w0.joints is not None:
+        if w0.joints is not None and record:
             self._angles.append(cols[:, :, :len(w0.joints.names)])
         if unstable is not None and unstable.any():
             cols[unstable] = np.nan
@@ -275,7 +289,7 @@ class BodyStack:
         if not self._owns_its_worlds():
             self._adopt()
         return self._sense(None if self.worlds[0].joints is not None else
-                           [w.observation(i) for w in self.worlds for i in range(self.batch)], None)
+                           [w.observation(i) for w in self.worlds for i in range(self.batch)], None, record=False)
 
     # -- checkpoints ------------------------------------------------------------------------------------------
 

@@ -73,8 +73,9 @@ class GymWorld(nn.Module):
 
     Attributes:
         done: (B,) bool, the copies reset in the last step. ``info``: the info of the last reset (the vector
-            env's dict) or step (a list of the B environments' dicts: their step's info where ``env.step`` steps
-            them, else the reset's info for a body reset in the step and an empty dict for the others).
+            env's dict) or step (a list of the B environments' dicts): where ``env.step`` steps the bodies, every
+            step's; else that of the last step in which a body ended its episode (the reset's info for the bodies
+            reset then, empty dicts for the others).
         physics: the :class:`models.bodies.physics.Physics` of the B bodies, or None where ``env.step`` steps
             them.
         joints: the :class:`JointSensors` (joint sensing only). ``dt``: simulated seconds per step.
@@ -121,7 +122,9 @@ class GymWorld(nn.Module):
         self.env_id, self.batch, self.seed = env_id, batch, int(seed)
         self.velocities, self.velocity_scale = bool(velocities), float(velocity_scale)
         self.noise, self.noise_rate, self.generator = float(noise), float(noise_rate), generator
-        # batch-last in memory, like every state _sensors returns (see models.tensors.affine): a resumed run then
+        # batch-last in memory (see models.tensors.affine); after a step the state is a row of the stack's (P, B, n)
+        # output, and the loop reads the stack's state, so a resumed run computes with the layouts of an
+        # uninterrupted one
         # computes with the same layouts, hence the same rounding, as an uninterrupted one
         self.register_buffer("state", torch.zeros(self.n_sensors, batch, dtype=torch.float64).mT)
         self.register_buffer("color", torch.zeros(batch, self.n_sensors, dtype=torch.float64))
@@ -210,6 +213,11 @@ class GymWorld(nn.Module):
         body = self.mujoco_envs()[i]
         mujoco.mj_rnePostConstraint(body.model, body.data)
         return body._get_obs()
+
+    def _apply(self, fn, recurse=True):
+        """``Module.to`` and friends replace the buffers: the stack that stepped this world adopts them again."""
+        self.__dict__["_stack"] = None
+        return super()._apply(fn, recurse)
 
     def _solo(self):
         """The stack of this world alone, which steps it (made again when another stack has adopted the world)."""
@@ -324,6 +332,8 @@ class GymWorld(nn.Module):
             "mj_state": None if bodies is None else [t(integration_state(b)) for b in bodies],
             "x_position": t(self.x_position), "distance": t(self.distance), "done": t(self.done),
             "elapsed": None if self.physics is None else t(self._elapsed),
+            # the bodies' reset-noise generators: a body reset after a resume draws what it would have drawn
+            "reset_rng": None if bodies is None else [b.np_random.bit_generator.state for b in bodies],
             "dx": hist(self._dx), "path": hist(self._path), "angles": hist(self._angles), "up": hist(self._up_z),
             "clean": self.clean.detach().cpu().clone(),
         }
@@ -344,8 +354,12 @@ class GymWorld(nn.Module):
         self.x_position = arr(state["x_position"])
         self.distance = arr(state["distance"])
         self.done = arr(state["done"], bool)
-        if self.physics is not None and state.get("elapsed") is not None:
-            self._elapsed = arr(state["elapsed"], np.int64)
+        if self.physics is not None:
+            self._elapsed = arr(state["elapsed"], np.int64) if state.get("elapsed") is not None else \
+                np.zeros(self.batch, dtype=np.int64)   # a checkpoint of an earlier version: counted from here
+        if bodies is not None and state.get("reset_rng") is not None:
+            for b, rng in zip(bodies, state["reset_rng"], strict=True):
+                b.np_random.bit_generator.state = rng
         self._dx = Rows((self.batch,), arr(state["dx"]))
         self._path = Rows((self.batch, 2), arr(state["path"]))
         self._angles = Rows(self._angles.shape, arr(state["angles"]))

@@ -96,17 +96,24 @@ def test_threads_give_the_numbers_of_one_thread():
     assert torch.equal(out[0], out[1])
 
 
-def test_observation_sensors_equal_env_step_observations():
-    """With the observation as sensors (Ant-v5's includes the contact forces that ``mj_rnePostConstraint``
-    computes), the world's sensors are gymnasium's observations of the same steps."""
-    world = GymWorld("Ant-v5", batch=1, seed=3, sensors="observation")
-    env = gymnasium.make("Ant-v5", max_episode_steps=2**62, terminate_when_unhealthy=False)
+@pytest.mark.parametrize("env_id", ["Ant-v5", "HumanoidStandup-v5"])
+def test_observation_sensors_equal_env_step_observations(env_id):
+    """With the observation as sensors (these include the contact forces that ``mj_rnePostConstraint``
+    computes; HumanoidStandup lies on the ground, in contact, when it is reset), the world's sensors are
+    gymnasium's observations of the same steps, and after a time-limit reset gymnasium's reset observation
+    (``AutoresetMode.SAME_STEP``)."""
+    kw = {"max_episode_steps": 25} | ({"terminate_when_unhealthy": False} if env_id == "Ant-v5" else {})
+    world = GymWorld(env_id, batch=1, seed=3, sensors="observation", env_kwargs={"max_episode_steps": 25})
+    env = gymnasium.make(env_id, **kw)
     env.reset(seed=3)
     world.reset()
     try:
         for a in _motors(60, 1, world.n_motors, seed=4):
-            obs, *_ = env.step(world.scale_action(a[0].numpy()))
+            obs, _, terminated, truncated, _ = env.step(world.scale_action(a[0].numpy()))
+            if terminated or truncated:
+                obs, _ = env.reset()
             s = world.step(a)
+            assert bool(world.done[0]) == (terminated or truncated)
             np.testing.assert_array_equal(s[0].numpy(), obs)
     finally:
         world.close()
@@ -168,6 +175,10 @@ def test_an_unstable_body_is_found_and_only_it(early):
         body.data.qvel[:] = 1e11                   # beyond MuJoCo's mjWARN_BADQVEL threshold (1e10)
         s = world.step(motors[20])
         assert torch.isnan(s[1]).all() and torch.isfinite(s[[0, 2]]).all()
+        assert world._dx[-1][1] == 0.0 and world._dx[-1][0] != 0.0   # no travel counted for the reset body
+        body.data.qvel[:] = 1e11                   # again, right after MuJoCo's reset (time < one control step)
+        s = world.step(motors[20])
+        assert torch.isnan(s[1]).all() and torch.isfinite(s[[0, 2]]).all()
         s = world.step(motors[20])                 # MuJoCo has reset it: it is stable again
         assert torch.isfinite(s).all()
     finally:
@@ -185,10 +196,11 @@ def test_physics_rejects_nothing_it_cannot_step_and_clamps_threads():
 
 
 def test_the_time_limit_counter_survives_a_checkpoint():
-    """A body with a time limit of 50 steps, checkpointed at step 30 and resumed in a new world, is reset at step
-    50 as the uninterrupted one is, with the same positions."""
+    """A body with a time limit of 20 steps, checkpointed at step 30 and resumed in a new world, is reset at steps
+    39, 59 and 79 as the uninterrupted one is, with the same sensors: the step counter and the bodies' reset-noise
+    generators are in the checkpoint."""
     motors = _motors(80, 1, 2, seed=7)
-    kw = {"max_episode_steps": 50}
+    kw = {"max_episode_steps": 20}
     whole = GymWorld("Swimmer-v5", seed=1, env_kwargs=kw)
     whole.reset()
     ref = [whole.step(a) for a in motors]
@@ -196,7 +208,12 @@ def test_the_time_limit_counter_survives_a_checkpoint():
     first.reset()
     for a in motors[:30]:
         first.step(a)
-    state = first.state_dict()
+    import io
+
+    buf = io.BytesIO()
+    torch.save(first.state_dict(), buf)            # as a checkpoint is: loadable with weights_only=True
+    buf.seek(0)
+    state = torch.load(buf, weights_only=True)
     second = GymWorld("Swimmer-v5", seed=1, env_kwargs=kw)
     second.load_state_dict(state)
     got, ends = [], []
@@ -204,7 +221,7 @@ def test_the_time_limit_counter_survives_a_checkpoint():
         got.append(second.step(a))
         if second.done[0]:
             ends.append(t)
-    assert ends == [49]
+    assert ends == [39, 59, 79]
     assert all(torch.equal(x, y) for x, y in zip(got, ref[30:], strict=True))
     for w in (whole, first, second):
         w.close()
@@ -275,3 +292,34 @@ def test_cell_counter_equals_coverage_of_the_whole_path(ground):
             if t % 37 == 0 or t == 399:
                 assert counter.count(rows) == coverage(rows.array(), ground), t
     assert CellCounter(()).count(rows) == 0.0
+
+
+def test_a_world_of_a_stack_stepped_alone_is_refused_with_a_reason():
+    from models.bodies.stack import BodyStack
+
+    worlds = [GymWorld("Swimmer-v5", seed=k) for k in range(2)]
+    stack = BodyStack(worlds)
+    stack.reset()
+    a = torch.zeros(2, 1, 2, dtype=F64)
+    stack.step(a)
+    worlds[1].step(a[1])                           # takes world 1 out of the stack
+    with pytest.raises(ValueError, match="stepped or reset on its own; step and reset the stack"):
+        stack.step(a)
+    stack.close()
+
+
+def test_a_world_moved_to_float32_keeps_stepping_its_own_arrays():
+    """``Module.float()`` after some steps replaces the buffers: the world's stack adopts them again, so the noise
+    colour the checkpoint saves is the one the steps update."""
+    world = GymWorld("Swimmer-v5", seed=0, noise=0.1, generator=torch.Generator().manual_seed(0))
+    world.reset()
+    a = torch.zeros(1, 2, dtype=F64)
+    for _ in range(3):
+        world.step(a)
+    world.float()
+    before = world.color.clone()
+    s = world.step(a.float())
+    assert s.dtype == torch.float32 and world.color.dtype == torch.float32
+    assert not torch.equal(world.color, before)
+    assert torch.equal(world.state_dict()["color"], world.color)
+    world.close()
