@@ -246,22 +246,23 @@ def bodies_figure(section: dict, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for env_id in sorted({r["env_id"] for r in section["rows"]}):
-        for th in sorted({r["physics_threads"] for r in section["rows"]}):
+    fig, ax = plt.subplots(figsize=(7.0, 4.6))
+    for env_id, color in zip(sorted({r["env_id"] for r in section["rows"]}), ("tab:red", "tab:blue", "tab:green"),
+                             strict=False):
+        for th, style in zip(sorted({r["physics_threads"] for r in section["rows"]}), ("o-", "s:"), strict=False):
             rs = sorted((r for r in section["rows"] if r["env_id"] == env_id and r["physics_threads"] == th),
                         key=lambda r: r["P"])
-            ax.plot([r["P"] for r in rs], [r["env_steps_per_s"] for r in rs], "o-",
+            ax.plot([r["P"] for r in rs], [r["env_steps_per_s"] for r in rs], style, color=color,
                     label=f"{env_id} TiPI population, physics_threads={th}")
         rs = sorted((r for r in section["rows"] if r["env_id"] == env_id and r["physics_threads"] == 1),
                     key=lambda r: r["P"])
-        ax.plot([r["P"] for r in rs], [1e6 / r["floor_us_per_body_step"] for r in rs], "k--", lw=1,
-                label=f"{env_id} its own physics replayed, one thread (the floor)")
+        ax.plot([r["P"] for r in rs], [1e6 / r["floor_us_per_body_step"] for r in rs], "x--", color=color, lw=1,
+                label=f"{env_id}: its own physics replayed, one thread (the floor)")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("P (bodies, one per member)")
     ax.set_ylabel("env-steps/s")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="lower right")
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
