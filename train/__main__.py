@@ -103,6 +103,16 @@ def _print_list(name: str | None) -> int:
     return 0
 
 
+def _finished(run_dir: Path, steps: int) -> bool:
+    """Whether ``run_dir`` ended its run ("done" in its summary.json) at ``steps`` steps or more."""
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return False
+    done = summary.get("status") == "done"
+    return done and int(summary.get("steps") or summary.get("config", {}).get("steps") or 0) >= steps > 0
+
+
 def _handle_signal(signum, frame):
     STOP.set()
 
@@ -158,6 +168,10 @@ def main(argv=None) -> int:
                     args.shard_size = pop["shard_size"]
             elif args.engine == "ray":
                 return _fail(f"--engine ray resumes a study; {args.resume!r} is a single run")
+            if args.engine != "ray" and _finished(run_dir, cfg.steps):   # a study checks its shards itself
+                print(f"{run_dir} is finished ({cfg.steps} steps): nothing to resume, nothing changed (its "
+                      f"summary: {run_dir / 'summary.json'}; give a larger --steps to run on)")
+                return 0
         else:
             name = args.experiment or DEFAULT
             if name not in EXPERIMENTS:

@@ -92,21 +92,19 @@ def test_run_files_have_the_mode_of_a_plain_open(tmp_path):
         assert (tmp_path / name).stat().st_mode & 0o777 == want, name
 
 
-def test_resuming_a_finished_run_keeps_its_timing(tmp_path):
-    """`--resume` of a finished, intact run runs no step: env_steps_per_second stays the run's (the loop's time
-    and steps are checkpointed) and wall_time is the sum over the invocations, not the last one alone."""
-    import json
-
+def test_resuming_a_finished_run_says_so_and_changes_nothing(tmp_path, capsys):
+    """`--resume` of a finished, intact run runs no step and writes nothing: every file of the run directory keeps
+    its bytes and its modification time, and the command says that the run is finished (exit status 0)."""
     from train.__main__ import main
 
     logdir = tmp_path / "runs"
     assert main(["--experiment", "sweep", "--steps", "40", "--set", "variants=phi", "--no-progress",
                  "--logdir", str(logdir)]) == 0
     (run_dir,) = logdir.iterdir()
-    first = json.loads((run_dir / "summary.json").read_text())
-    assert first["env_steps_per_second"] > 0
+    before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in run_dir.rglob("*") if p.is_file()}
+    capsys.readouterr()
     assert main(["--resume", str(run_dir), "--no-progress"]) == 0
-    again = json.loads((run_dir / "summary.json").read_text())
-    assert again["env_steps_per_second"] == pytest.approx(first["env_steps_per_second"], rel=1e-3)
-    assert again["wall_time"] > first["wall_time"]
-    assert again["scalars"] == first["scalars"]
+    out = capsys.readouterr().out
+    assert "is finished (40 steps): nothing to resume, nothing changed" in out
+    after = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in run_dir.rglob("*") if p.is_file()}
+    assert after == before
