@@ -109,10 +109,10 @@ def test_each_experiment_end_to_end(name, tmp_path, capsys):
         assert math.isfinite(float(summary["scalars"][key]))
 
 
-def test_landscape_experiment(tmp_path):
-    out = run_train("--experiment", "landscape", "--logdir", str(tmp_path), "--no-progress")
+def test_landscape_experiment(tmp_path, capsys):
+    out = run_main(capsys, "--experiment", "landscape", "--logdir", str(tmp_path), "--no-progress")
     run_dir = only_run_dir(tmp_path)
-    assert "tau = 4: global max" in out.stdout
+    assert "tau = 4: global max" in out.out
     summary = json.loads((run_dir / "summary.json").read_text())
     assert all(c["holds"] for c in summary["claims"]) and len(summary["claims"]) == 4
     assert "figures/landscape" in event_tags(run_dir)["images"]
@@ -120,10 +120,10 @@ def test_landscape_experiment(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name,target", [("resonance", 1.2)])
-def test_claims_at_default_budget(name, target, tmp_path):
+def test_claims_at_default_budget(name, target, tmp_path, capsys):
     """resonance: φ → ω = 1.2 within 0.1 rad, with the learned model, default budget (the sweep's φ → π/2 is
     checked at its default budget by tests/train/test_population.py, on its members and single runs)."""
-    run_train("--experiment", name, "--logdir", str(tmp_path), "--no-progress", "--set", "variants=phi")
+    run_main(capsys, "--experiment", name, "--logdir", str(tmp_path), "--no-progress", "--set", "variants=phi")
     summary = json.loads((only_run_dir(tmp_path) / "summary.json").read_text())
     assert abs(summary["scalars"]["controller/angle"] - target) < 0.1
     assert all(c["holds"] for c in summary["claims"])
@@ -189,11 +189,11 @@ def test_same_seed_same_run_other_seed_other_run(tmp_path, capsys):
     assert a != c
 
 
-def test_config_file_and_set(tmp_path):
+def test_config_file_and_set(tmp_path, capsys):
     toml = tmp_path / "cfg.toml"
     toml.write_text("omega = 0.8\nbatch = 4\n[extra]\nlr = 0.25\n")
-    run_train("--experiment", "resonance", "--config", str(toml), "--set", "variants=phi", "--steps", "20",
-              "--no-progress", "--logdir", str(tmp_path / "runs"))
+    run_main(capsys, "--experiment", "resonance", "--config", str(toml), "--set", "variants=phi", "--steps", "20",
+             "--no-progress", "--logdir", str(tmp_path / "runs"))
     config = json.loads((only_run_dir(tmp_path / "runs") / "config.json").read_text())
     assert config["omega"] == 0.8 and config["lr"] == 0.25 and config["batch"] == 4 and config["steps"] == 20
 
@@ -279,11 +279,11 @@ def test_run_dirs_are_unique(tmp_path):
 
 
 @pytest.mark.slow
-def test_tanh_chain_pi_estimate_rises(tmp_path):
+def test_tanh_chain_pi_estimate_rises(tmp_path, capsys):
     """TiPI on the ChainWorld at its default budget: the sampled PI of the sensor stream rises during the run
     and ends above that of the initial controller held fixed."""
-    run_train("--experiment", "tanh-chain", "--logdir", str(tmp_path), "--no-progress",
-              "--set", "variants=tipi,initial,random")   # both baselines: the claim is measured, not "not measured"
+    run_main(capsys, "--experiment", "tanh-chain", "--logdir", str(tmp_path), "--no-progress",
+             "--set", "variants=tipi,initial,random")   # both baselines: the claim is measured, not "not measured"
     run_dir = only_run_dir(tmp_path)
     rows = _metrics(run_dir / "tipi")
     early = next(r["info/pi_estimate"] for r in rows if r["step"] >= 300)
@@ -294,17 +294,18 @@ def test_tanh_chain_pi_estimate_rises(tmp_path):
     assert all(c["holds"] for c in summary["claims"])
 
 
-def test_swimmer_summary_has_distance(tmp_path):
+def test_swimmer_summary_has_distance(tmp_path, capsys):
     pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
-    run_train("--experiment", "swimmer", "--logdir", str(tmp_path), *TINY, "--set", "variants=tipi,random",
-              "--set", "clip_steps=0")
+    run_main(capsys, "--experiment", "swimmer", "--logdir", str(tmp_path), *TINY, "--set", "variants=tipi,random",
+             "--set", "clip_steps=0")   # no clip: no OpenGL context in this process
     summary = json.loads((only_run_dir(tmp_path) / "summary.json").read_text())
     assert set(summary["distance"]) == {"tipi", "random"}
     assert all(math.isfinite(float(x)) for x in summary["distance"].values())
 
 
-def test_report_figure(tmp_path):
-    run_train("--experiment", "tanh-chain", "--logdir", str(tmp_path / "runs"), *TINY, "--set", "variants=tipi,initial")
+def test_report_figure(tmp_path, capsys):
+    run_main(capsys, "--experiment", "tanh-chain", "--logdir", str(tmp_path / "runs"), *TINY, "--set",
+             "variants=tipi,initial")
     run_dir = only_run_dir(tmp_path / "runs")
     out = subprocess.run([sys.executable, "-m", "train.report", str(run_dir), "--out", str(tmp_path / "r.png")],
                          cwd=ROOT, capture_output=True, text=True, check=True)
@@ -344,23 +345,28 @@ def test_cosine_schedule_counts_loop_steps(name, variant, every, tmp_path):
     assert all(a >= b for a, b in zip(lrs[:-1], lrs[1:], strict=True))
 
 
-def test_resume_beyond_the_budget_keeps_the_schedule(tmp_path):
+def test_resume_beyond_the_budget_keeps_the_schedule(tmp_path, capsys):
     """`--resume RUN --steps N` with N past the budget: the cosine ends where it was planned to, and the extra
     steps run at lr_final · lr (stated in --help)."""
     args = ["--experiment", "sweep", "--set", "variants=phi", "--steps", "60", "--batch", "4", "--no-progress",
             "--set", "warmup=10", "--set", "log_every=10", "--logdir", str(tmp_path)]
-    run_train(*args)
+    run_main(capsys, *args)
     run_dir = only_run_dir(tmp_path)
     lr_end = _metrics(run_dir)[-1]["controller/lr"]
-    run_train("--resume", str(run_dir), "--steps", "100", "--no-progress")
+    run_main(capsys, "--resume", str(run_dir), "--steps", "100", "--no-progress")
     config = json.loads((run_dir / "config.json").read_text())
     assert config["steps"] == 100 and config["schedule_steps"] == 60
     rows = _metrics(run_dir)
     assert rows[-1]["step"] == 100
     assert {r["controller/lr"] for r in rows if r["step"] >= 60} == {lr_end}
     assert lr_end == pytest.approx(1.0 * 0.05)   # SweepConfig: lr = 1, lr_final = 0.05
-    assert "--steps beyond the run's budget keeps the learning-rate schedule" in \
-        " ".join(run_train("--help").stdout.split())
+    from train.__main__ import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["--help"])
+    assert stop.value.code == 0
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert "--steps beyond the run's budget keeps the learning-rate schedule" in help_text
 
 
 def test_a_claim_whose_comparison_did_not_run_is_not_measured(tmp_path, capsys):

@@ -34,6 +34,13 @@ def _train(*args, env=None, check=True):
                           env=env, check=check, timeout=300)
 
 
+def _train_here(*args) -> None:
+    """``python -m train`` in this process (no interpreter start-up and imports): status 0 or the test fails."""
+    from train.__main__ import main
+
+    assert main(list(args)) == 0
+
+
 def _free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -170,16 +177,15 @@ def test_tensorboard_serves_whole_curves_and_hparams(tmp_path):
     """A fresh run, and one killed after events past its checkpoint were written, then resumed: TensorBoard
     serves every point of every curve, and the HPARAMS tab lists each variant with its final metrics."""
     fresh, cut, other = tmp_path / "fresh", tmp_path / "cut", tmp_path / "other"
-    _train(*ARGS, "--logdir", str(fresh))
+    _train_here(*ARGS, "--logdir", str(fresh))
     # a run of another experiment under the same logdir: its own metrics (and hparams) appear in the table too
-    _train("--experiment", "consistency", "--steps", "60", "--batch", "4", "--no-progress", "--set", "warmup=5",
-           "--logdir", str(other))
+    _train_here("--experiment", "consistency", "--steps", "60", "--batch", "4", "--no-progress", "--set",
+                "warmup=5", "--logdir", str(other))
     killed = _train(*ARGS, "--logdir", str(cut), env={"PITORCH_FAULT": "SIGKILL@175"}, check=False)
     assert killed.returncode == -9, killed.stderr
     (cut_dir,) = cut.iterdir()
     assert max(r["step"] for r in _rows(cut_dir / "phi")) == 170   # events past the checkpoint at step 150
-    resumed = _train("--resume", str(cut_dir), "--no-progress")
-    assert "Traceback" not in resumed.stderr
+    _train_here("--resume", str(cut_dir), "--no-progress")
     (fresh_dir,) = fresh.iterdir()
     assert _rows(fresh_dir / "phi") == _rows(cut_dir / "phi")
     (other_dir,) = other.iterdir()
@@ -196,7 +202,7 @@ def test_tensorboard_shows_each_member_of_a_population(tmp_path):
     """A population of 2 learning rates x 2 seeds: TensorBoard serves each member's variants as runs of their
     own with whole curves, and the HPARAMS tab lists each member with its grid value, seed, member name and
     final metrics."""
-    _train(*ARGS, "--grid", "lr=0.5,1", "--seeds", "1:2", "--logdir", str(tmp_path))
+    _train_here(*ARGS, "--grid", "lr=0.5,1", "--seeds", "1:2", "--logdir", str(tmp_path))
     (pop_dir,) = tmp_path.iterdir()
     summary = json.loads((pop_dir / "summary.json").read_text())
     names = [m["name"] for m in summary["members"]]
