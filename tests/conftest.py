@@ -17,6 +17,16 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
 
 ROOT = Path(__file__).resolve().parents[1]
 """The repository's root (where ``python -m train`` runs from)."""
+
+
+def run_train(*args, check=True, env_extra=None, **kw):
+    """``python -m train ARGS`` as a process of its own, from the repository's root (one torch thread)."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, OMP_NUM_THREADS="1", **(env_extra or {}))
+    return subprocess.run([sys.executable, "-m", "train", *args], cwd=ROOT, capture_output=True, text=True,
+                          env=env, check=check, timeout=600, **kw)
 F64 = torch.float64
 
 V_NON_NORMAL = torch.tensor([[1.0, 0.5, 0.0], [0.0, 1.2, 0.3], [0.2, 0.0, 0.8]], dtype=F64)
