@@ -5,7 +5,9 @@
 * :mod:`.noise` — coloured sensor noise;
 * :mod:`.measures` — a body's per-step history and the measures of behaviour read from it;
 * :mod:`.state` — MuJoCo's integration state, for exact checkpoints;
-* :mod:`.world` — :class:`GymWorld`, the batched world;
+* :mod:`.physics` — the bodies advanced by ``mj_step`` without gymnasium's step, on a thread pool;
+* :mod:`.stack` — :class:`BodyStack`, the one step of P ≥ 1 worlds on (P, B, ...) arrays;
+* :mod:`.world` — :class:`GymWorld`, the batched world (its step is its stack of one);
 * :mod:`.render` — offscreen rendering of a body driven by a controller (clips, animations).
 """
 
@@ -13,7 +15,9 @@ from .environment import NO_TIME_LIMIT, MissingExtraError, default_gl
 from .joints import JointSensors, joint_sensors
 from .measures import Rows, joint_amplitude, speed
 from .noise import colored_noise_step
+from .physics import Physics
+from .stack import BodyStack
 from .world import GymWorld
 
-__all__ = ["GymWorld", "MissingExtraError", "JointSensors", "joint_sensors", "colored_noise_step", "default_gl",
-           "NO_TIME_LIMIT", "Rows", "speed", "joint_amplitude"]
+__all__ = ["GymWorld", "BodyStack", "Physics", "MissingExtraError", "JointSensors", "joint_sensors",
+           "colored_noise_step", "default_gl", "NO_TIME_LIMIT", "Rows", "speed", "joint_amplitude"]
