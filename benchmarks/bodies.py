@@ -30,7 +30,7 @@ import numpy as np
 from .population import TimedPopulation, bench_config
 from .timing import ratio
 
-__all__ = ["bodies_section", "raw_physics", "bodies_figure"]
+__all__ = ["bodies_section", "raw_physics", "bodies_figure", "plain_seconds"]
 
 _EXPERIMENT = {"Swimmer-v5": "swimmer", "HalfCheetah-v5": "halfcheetah"}
 
@@ -44,6 +44,20 @@ def _bodies(env_id: str, n: int, seed: int):
     for i, e in enumerate(envs):
         e.reset(seed=seed + i)
     return envs
+
+
+def plain_seconds(bodies, controls) -> float:
+    """s per body-step of a plain one-thread loop ``data.ctrl[:] = u; mj_step(model, data, frame_skip)`` over
+    ``bodies`` ((model, data, frame_skip) triples) for each step's controls (N, nu) in ``controls``."""
+    import mujoco
+
+    step = mujoco.mj_step
+    t0 = time.perf_counter()
+    for c in controls:
+        for (m, d, skip), u in zip(bodies, c, strict=True):
+            d.ctrl[:] = u
+            step(m, d, skip)
+    return (time.perf_counter() - t0) / (len(controls) * len(bodies))
 
 
 class RawPhysics:
@@ -78,15 +92,7 @@ class RawPhysics:
         return out
 
     def plain(self) -> float:
-        import mujoco
-
-        step, m, skip = mujoco.mj_step, self.model, self.skip
-        t0 = time.perf_counter()
-        for c in self.controls:
-            for d, u in zip(self.datas, c, strict=True):
-                d.ctrl[:] = u
-                step(m, d, skip)
-        return (time.perf_counter() - t0) / (len(self.controls) * self.n)
+        return plain_seconds([(self.model, d, self.skip) for d in self.datas], self.controls)
 
     def pitorch(self, threads: int) -> float:
         physics = self.physics[threads]
@@ -167,14 +173,8 @@ class Replay:
         datas = [mujoco.MjData(b.model) for b in bodies]
         for b, d, st in zip(bodies, datas, self.states, strict=True):
             mujoco.mj_setState(b.model, d, st, mujoco.mjtState.mjSTATE_INTEGRATION)
-        pairs = [(b.model, d, int(b.frame_skip)) for b, d in zip(bodies, datas, strict=True)]
-        step = mujoco.mj_step
-        t0 = time.perf_counter()
-        for c in self.controls:
-            for (m, d, skip), u in zip(pairs, c, strict=True):
-                d.ctrl[:] = u
-                step(m, d, skip)
-        return (time.perf_counter() - t0) / (len(self.controls) * len(pairs))
+        return plain_seconds([(b.model, d, int(b.frame_skip)) for b, d in zip(bodies, datas, strict=True)],
+                             self.controls)
 
 
 def _bare_gymnasium(steps: int, seed: int) -> float:

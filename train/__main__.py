@@ -109,8 +109,7 @@ def _finished(run_dir: Path, steps: int) -> bool:
         summary = json.loads((run_dir / "summary.json").read_text())
     except (OSError, ValueError):
         return False
-    done = summary.get("status") == "done"
-    return done and int(summary.get("steps") or summary.get("config", {}).get("steps") or 0) >= steps > 0
+    return summary.get("status") == "done" and int(summary.get("config", {}).get("steps") or 0) >= steps > 0
 
 
 def _handle_signal(signum, frame):

@@ -26,6 +26,7 @@ drops only that member).
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor, wait
 
 import numpy as np
 
@@ -174,11 +175,7 @@ class Physics:
             self._run(self._chunks[0], ctrl)
         else:
             if self._pool is None:
-                from concurrent.futures import ThreadPoolExecutor
-
                 self._pool = ThreadPoolExecutor(len(self._chunks), thread_name_prefix="pitorch-physics")
-            from concurrent.futures import wait
-
             futures = [self._pool.submit(self._run, idx, ctrl) for idx in self._chunks]
             wait(futures)                 # every chunk has finished its mj_step before an error is raised
             for f in futures:

@@ -26,12 +26,12 @@ import math
 import numpy as np
 import torch
 
+from .environment import NO_TIME_LIMIT
 from .measures import MemberRows, Rows
 from .noise import colored_noise_step
 from .physics import Physics
 
 __all__ = ["BodyStack"]
-
 
 
 def _kind(w) -> tuple:
@@ -77,7 +77,7 @@ class BodyStack:
         if self.physics is not None:
             self._limits = np.stack([w._limits for w in self.worlds])
             self._ends = [(k, i, end) for k, w in enumerate(self.worlds) for i, end in enumerate(w._ends)]
-            self._may_end = bool(self._ends) or bool((self._limits < np.iinfo(np.int64).max // 2).any())
+            self._may_end = bool(self._ends) or bool((self._limits < NO_TIME_LIMIT).any())
         noise = np.array([w.noise for w in self.worlds], dtype=np.float64)
         rate = np.array([w.noise_rate for w in self.worlds], dtype=np.float64)
         self._noisy = np.flatnonzero(noise != 0)
@@ -199,7 +199,7 @@ class BodyStack:
             root = np.stack(self._xpos)[:, :2].reshape(P, B, 2)
             up = np.stack(self._xmat)[:, 8].reshape(P, B)
         x = root[:, :, 0]
-        if self._dx_pending():
+        if len(self._path):                           # a step (the reset's first row has no displacement)
             dx = x - self.x_position
             if self.done.any():
                 dx[self.done] = 0.0
@@ -211,10 +211,6 @@ class BodyStack:
         self._path.append(root)
         self._up_z.append(up)
         return self._sense(obs, unstable)
-
-    def _dx_pending(self) -> bool:
-        """Whether the path has a row already (a step, not the reset's first row)."""
-        return len(self._path) > 0
 
     def _read(self, obs) -> np.ndarray:
         """The sensors before the noise, a (P, B, n) float64 array."""

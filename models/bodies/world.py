@@ -125,14 +125,10 @@ class GymWorld(nn.Module):
         # batch-last in memory (see models.tensors.affine); after a step the state is a row of the stack's (P, B, n)
         # output, and the loop reads the stack's state, so a resumed run computes with the layouts of an
         # uninterrupted one
-        # computes with the same layouts, hence the same rounding, as an uninterrupted one
         self.register_buffer("state", torch.zeros(self.n_sensors, batch, dtype=torch.float64).mT)
         self.register_buffer("color", torch.zeros(batch, self.n_sensors, dtype=torch.float64))
         self.clean = self.state
-        self.done = np.zeros(batch, dtype=bool)
         self.info: dict = {}
-        self.x_position = np.zeros(batch)
-        self.distance = np.zeros(batch)
         self._new_history()
 
     def _setup(self, gym, env_id, sensors, velocities) -> None:
@@ -184,7 +180,6 @@ class GymWorld(nn.Module):
         self._ends = ends if any(e is not never for e in ends) else []   # []: no body can terminate
         limits = [time_limit(env) for env in self.envs.envs]
         self._limits = np.array([NO_TIME_LIMIT if x is None else x for x in limits], dtype=np.int64)
-        self._elapsed = np.zeros(len(bodies), dtype=np.int64)
 
     def reset(self) -> torch.Tensor:
         """Reset all B environments (seeds seed … seed + B − 1) and return the sensors, shape (B, n)."""
@@ -196,11 +191,6 @@ class GymWorld(nn.Module):
         obs, info = self.envs.reset(seed=self.seed)
         self.info = info
         self.__dict__["_stack"] = None             # the arrays below are new: a stack adopts them again
-        self.done = np.zeros(self.batch, dtype=bool)
-        if self.physics is not None:
-            self._elapsed = np.zeros(self.batch, dtype=np.int64)
-        self.x_position = np.zeros(self.batch)
-        self.distance = np.zeros(self.batch)
         self._new_history()
         self.color = torch.zeros_like(self.color)
         return list(obs)
@@ -267,6 +257,13 @@ class GymWorld(nn.Module):
     # -- measures of behaviour ------------------------------------------------------------------------------
 
     def _new_history(self) -> None:
+        """Fresh per-body arrays: the episode ends, the time-limit counters, the root's x, the distance, and the
+        measures' per-step rows."""
+        self.done = np.zeros(self.batch, dtype=bool)
+        if self.physics is not None:
+            self._elapsed = np.zeros(self.batch, dtype=np.int64)   # steps into each body's episode
+        self.x_position = np.zeros(self.batch)
+        self.distance = np.zeros(self.batch)
         m = len(self.joints.names) if self.joints is not None else 0
         self._dx = Rows((self.batch,))           # per step: x displacement of each body (0 across a reset)
         self._path = Rows((self.batch, 2))       # per step: (B, 2) root x, y

@@ -4,14 +4,12 @@ per-member guard decisions; aggregation of the claims; resume after SIGKILL; the
 
 import json
 import math
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from conftest import run_train as conftest_run_train
 
 from train.config import ConfigError, apply_overrides
 from train.experiments import EXPERIMENTS
@@ -19,7 +17,6 @@ from train.members import groups, make_members, parse_grid, parse_seeds
 from train.runner import run_experiment, run_population
 from train.stacking import stack_modules
 
-ROOT = Path(__file__).resolve().parents[2]
 TOL = 1e-6
 
 
@@ -160,9 +157,8 @@ def test_parse_seeds_and_grid():
 
 
 def run_train(*args, env_extra=None):
-    env = dict(os.environ, OMP_NUM_THREADS="1", **(env_extra or {}))
-    return subprocess.run([sys.executable, "-m", "train", *args], cwd=ROOT, capture_output=True, text=True,
-                          env=env, timeout=600)
+    """``python -m train`` as a process; the tests read its exit status themselves."""
+    return conftest_run_train(*args, check=False, env_extra=env_extra)
 
 
 @pytest.mark.parametrize("args, message", [

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import random_spd, random_stable
+from conftest import random_spd, random_stable, run_train
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -160,12 +160,6 @@ def test_estimators_reject_nonfinite_samples():
 
 
 # ---- the loop ---------------------------------------------------------------------------------------------
-
-def run_train(*args, check=True):
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "train", *args], cwd=ROOT, capture_output=True, text=True,
-                          env=env, check=check, timeout=600)
-
 
 def test_undamped_stationary_stays_finite_under_the_guard(tmp_path):
     """`stationary --set damping=0`: the PI grows towards the stability boundary; the guard keeps every
