@@ -22,7 +22,7 @@ import sys
 import textwrap
 from pathlib import Path
 
-from .checkpoint import CheckpointError, experiment_of
+from .checkpoint import CheckpointError, experiment_of, read_summary
 from .config import ConfigError, apply_overrides, describe, from_dict, load_toml, parse_set
 from .experiments import EXPERIMENTS
 from .loop import STOP, WorldDivergedError
@@ -105,10 +105,7 @@ def _print_list(name: str | None) -> int:
 
 def _finished(run_dir: Path, steps: int) -> bool:
     """Whether ``run_dir`` ended its run ("done" in its summary.json) at ``steps`` steps or more."""
-    try:
-        summary = json.loads((run_dir / "summary.json").read_text())
-    except (OSError, ValueError):
-        return False
+    summary = read_summary(run_dir)
     return summary.get("status") == "done" and int(summary.get("config", {}).get("steps") or 0) >= steps > 0
 
 

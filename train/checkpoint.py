@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 __all__ = ["CHECKPOINT_NAME", "RUN_FILE", "save_atomic", "save_text_atomic", "load", "checkpoint_path",
-           "write_run_file", "experiment_of", "earlier_wall_time"]
+           "write_run_file", "experiment_of", "read_summary", "earlier_wall_time"]
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
@@ -114,15 +114,19 @@ def experiment_of(run_dir: str | Path) -> str | None:
     return run_dir.name.split("__")[0] or None
 
 
+def read_summary(run_dir: str | Path) -> dict:
+    """The run directory's summary.json, or {} where it has none or none that parses as a JSON object."""
+    import json
+
+    try:
+        summary = json.loads((Path(run_dir) / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return summary if isinstance(summary, dict) else {}
+
+
 def earlier_wall_time(run_dir: str | Path, resume: bool) -> float:
     """On resume, the wall time of the invocations before (their summary.json's ``wall_time``; 0 for a run that
     was interrupted before it wrote one): a summary's ``wall_time`` is the sum over the invocations that made it."""
-    import json
-
-    if not resume:
-        return 0.0
-    try:
-        value = json.loads((Path(run_dir) / "summary.json").read_text()).get("wall_time")
-    except (OSError, ValueError, AttributeError):
-        return 0.0
+    value = read_summary(run_dir).get("wall_time") if resume else None
     return float(value) if isinstance(value, (int, float)) else 0.0
