@@ -37,8 +37,7 @@ _EXPERIMENT = {"Swimmer-v5": "swimmer", "HalfCheetah-v5": "halfcheetah"}
 
 def _bodies(env_id: str, n: int, seed: int):
     import gymnasium
-
-    from models.bodies import NO_TIME_LIMIT
+    from pitorch.models.bodies import NO_TIME_LIMIT
 
     envs = [gymnasium.make(env_id, max_episode_steps=NO_TIME_LIMIT) for _ in range(n)]
     for i, e in enumerate(envs):
@@ -66,8 +65,7 @@ class RawPhysics:
     def __init__(self, env_id: str, n: int, steps: int, seed: int = 0):
         import mujoco
         from mujoco import rollout
-
-        from models.bodies.physics import Physics
+        from pitorch.models.bodies.physics import Physics
 
         self.envs = _bodies(env_id, n, seed)
         bodies = [e.unwrapped for e in self.envs]
@@ -150,7 +148,7 @@ class Replay:
         self._step = stack.physics.step
 
     def __enter__(self):
-        from models.bodies.state import integration_state
+        from pitorch.models.bodies.state import integration_state
 
         self.states = [integration_state(b) for b in self.stack.bodies]
         self.controls = []

@@ -39,9 +39,9 @@ def _bare(env, steps: int) -> float:
 
 
 def _pitorch(steps: int, variants: tuple[str, ...] | None) -> dict:
-    from train.config import apply_overrides
-    from train.experiments import EXPERIMENTS
-    from train.runner import run_experiment
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.runner import run_experiment
 
     exp = EXPERIMENTS["swimmer"]
     overrides = {"steps": steps, "clip_steps": 0}
@@ -92,8 +92,7 @@ def body_section(*, steps: int = 15000, repeats: int = 3, per_variant: bool = Tr
     if not ok:
         return {"ran": False, "skipped_because": why}
     import gymnasium
-
-    from models.bodies import NO_TIME_LIMIT, joint_sensors
+    from pitorch.models.bodies import NO_TIME_LIMIT, joint_sensors
 
     env = gymnasium.make("Swimmer-v5", max_episode_steps=NO_TIME_LIMIT)
     try:

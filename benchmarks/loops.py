@@ -40,7 +40,7 @@ NOISE_FLOOR = 1e-9  # models.forward.NOISE_FLOOR
 
 def make_config(n: int, batch: int, *, warmup: int = 100):
     """The stationary experiment's config for a timing run: constant learning rate, no logging in between."""
-    from train.experiments import StationaryConfig
+    from pitorch.train.experiments import StationaryConfig
 
     big = 10**9
     return StationaryConfig(n=n, batch=batch, steps=big, warmup=warmup, log_every=big, checkpoint_every=big,
@@ -50,8 +50,8 @@ def make_config(n: int, batch: int, *, warmup: int = 100):
 def torch_pieces(cfg, seed: int = 0, *, check: bool = True):
     """The Setup of :func:`train.experiments.build_stationary` (optionally with the validation off), stacked as
     the loop runs it: a population of one, its tensors (1, …)."""
-    from train.experiments import build_stationary
-    from train.stacking import stack_setups
+    from pitorch.train.experiments import build_stationary
+    from pitorch.train.stacking import stack_setups
 
     setup = build_stationary(cfg, {}, torch.Generator().manual_seed(seed))
     if not check:
@@ -198,8 +198,8 @@ class _LoopRunner:
     """train.loop.Loop, run on for ``k`` more steps per block; timed by the Loop's own ``loop_seconds``."""
 
     def __init__(self, cfg, seed: int, tmp: str):
-        from train.loop import Loop
-        from train.tensorboard import RunLogger
+        from pitorch.train.loop import Loop
+        from pitorch.train.tensorboard import RunLogger
 
         self.logger = RunLogger(tmp)
         # as train.runner builds it: the Loop validates each s_{t+1} itself, the world's and model's checks are off

@@ -15,8 +15,8 @@ from .timing import ratio
 
 
 def bench_config(name: str, steps: int, log_every: int | None = None, **overrides):
-    from train.config import apply_overrides
-    from train.experiments import EXPERIMENTS
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.experiments import EXPERIMENTS
 
     exp = EXPERIMENTS[name]
     variant = {"sweep": "phi", "tanh-chain": "tipi", "swimmer": "tipi", "halfcheetah": "tipi"}[name]
@@ -42,7 +42,7 @@ class Timed:
 
 
 def _setup(exp, cfg):
-    from train.runner import build_setup
+    from pitorch.train.runner import build_setup
 
     (variant,) = exp.variants(cfg)
     return build_setup(exp, cfg, variant[1], torch.device(cfg.device), getattr(torch, cfg.dtype))
@@ -50,9 +50,9 @@ def _setup(exp, cfg):
 
 class _Single(Timed):
     def __init__(self, exp, cfg, seed: int, tmp: str):
-        from train.config import apply_overrides
-        from train.loop import Loop
-        from train.tensorboard import RunLogger
+        from pitorch.train.config import apply_overrides
+        from pitorch.train.loop import Loop
+        from pitorch.train.tensorboard import RunLogger
 
         cfg = apply_overrides(cfg, {"seed": seed})
         self.loop = Loop(_setup(exp, cfg), tmp, cfg, progress=False)
@@ -63,10 +63,10 @@ class TimedPopulation(Timed):
     def __init__(self, exp, cfg, P: int, tmp: str):
         from pathlib import Path
 
-        from train.loop import Loop
-        from train.members import make_members
-        from train.stacking import stack_setups
-        from train.tensorboard import RunLogger, RunLoggers
+        from pitorch.train.loop import Loop
+        from pitorch.train.members import make_members
+        from pitorch.train.stacking import stack_setups
+        from pitorch.train.tensorboard import RunLogger, RunLoggers
 
         members = make_members(cfg, population=P)
         setups = [_setup(exp, m.cfg) for m in members]

@@ -43,7 +43,8 @@ def mujoco_available() -> tuple[bool, str]:
 
 class _TanhPieces:
     def __init__(self, n: int, m: int, seed: int):
-        from models import LinearForwardModel, TanhController
+        from pitorch.models import LinearForwardModel, TanhController
+
         from pitorch.optim import TiPI
 
         dtype = torch.float64
@@ -107,7 +108,7 @@ def _run(pieces: _TanhPieces, world_step, s0: torch.Tensor, steps: int, warmup: 
 
 def chain_loop(n: int, B: int, *, steps: int = 200, warmup: int = 50, repeats: int = 5, seed: int = 0) -> dict:
     """TiPI on ChainWorld(n) with B robots (sensors = motors = n)."""
-    from models import ChainWorld
+    from pitorch.models import ChainWorld
 
     world = ChainWorld(n, batch=B, generator=torch.Generator().manual_seed(seed))
     pieces = _TanhPieces(n, n, seed)

@@ -22,11 +22,11 @@ import sys
 import textwrap
 from pathlib import Path
 
-from .checkpoint import CheckpointError, experiment_of, read_summary
-from .config import ConfigError, apply_overrides, describe, from_dict, load_toml, parse_set
-from .experiments import EXPERIMENTS
-from .loop import STOP, WorldDivergedError
-from .runner import make_run_dir, resolve_device, run_experiment, run_population
+from pitorch.train.checkpoint import CheckpointError, experiment_of, read_summary
+from pitorch.train.config import ConfigError, apply_overrides, describe, from_dict, load_toml, parse_set
+from pitorch.train.experiments import EXPERIMENTS
+from pitorch.train.loop import STOP, WorldDivergedError
+from pitorch.train.runner import make_run_dir, resolve_device, run_experiment, run_population
 
 DEFAULT = "sweep"
 
@@ -119,7 +119,7 @@ def plain_text(doc: str) -> str:
 
 
 def main(argv=None) -> int:
-    from models.bodies import default_gl
+    from pitorch.models.bodies import default_gl
 
     default_gl()   # before anything imports mujoco: offscreen rendering (the body clips) through EGL
     args = _parser().parse_args(argv)
@@ -154,7 +154,7 @@ def main(argv=None) -> int:
                 return _fail("--resume continues a population with its own members: --population, --seeds and "
                              "--grid cannot be used with it")
             if (run_dir / "population.json").exists():
-                from .members import members_from_records
+                from pitorch.train.members import members_from_records
 
                 pop = json.loads((run_dir / "population.json").read_text())
                 members = members_from_records(cfg, pop["members"])
@@ -184,13 +184,13 @@ def main(argv=None) -> int:
                 exp.preflight(cfg)
             resolve_device(cfg.device)
             if args.engine == "ray":
-                from .study import require_ray
+                from pitorch.train.study import require_ray
 
                 require_ray()
                 if args.population is None and not args.seeds and not args.grid:
                     return _fail("--engine ray runs a study: give its members with --population, --seeds or --grid")
             if args.population is not None or args.seeds or args.grid:
-                from .members import make_members, parse_grid, parse_seeds
+                from pitorch.train.members import make_members, parse_grid, parse_seeds
 
                 if exp.build is None:
                     return _fail(f"--population, --seeds and --grid need an experiment with a training loop; "
@@ -207,7 +207,7 @@ def main(argv=None) -> int:
     old = {s: signal.signal(s, _handle_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         if members is not None and args.engine == "ray":
-            from .study import run_study
+            from pitorch.train.study import run_study
 
             summary = run_study(exp, members, run_dir, shard_size=args.shard_size, cpus_per_trial=args.cpus_per_trial,
                                 gpus_per_trial=args.gpus_per_trial, address=args.ray_address, resume=bool(args.resume))
@@ -236,9 +236,15 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def cli() -> None:
+    """The ``pitorch-train`` command (and ``python -m train``, ``python -m pitorch.train``): :func:`main` with its
+    exit status."""
     try:
         sys.exit(main())
     except BrokenPipeError:   # `python -m train --list | head`: the reader left; no traceback for it
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         sys.exit(0)
+
+
+if __name__ == "__main__":
+    cli()

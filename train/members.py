@@ -7,7 +7,7 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass
 
-from .config import ConfigError, apply_overrides, to_dict
+from pitorch.train.config import ConfigError, apply_overrides, to_dict
 
 __all__ = ["Member", "parse_seeds", "parse_grid", "make_members", "members_from_records", "member_fields", "groups",
            "BASE_MEMBER_FIELDS"]

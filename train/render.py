@@ -43,7 +43,7 @@ def _fail(message: str) -> int:
 
 
 def main(argv=None) -> int:
-    from models.bodies import default_gl
+    from pitorch.models.bodies import default_gl
 
     default_gl()
     args = _parser().parse_args(argv)
@@ -53,12 +53,11 @@ def main(argv=None) -> int:
         width, height = (int(x) for x in args.size.lower().split("x"))
     except ValueError:
         return _fail(f"--size must look like 320x240, got {args.size!r}")
-    from models.bodies.render import RenderError, body_copy, render_body, write_animation
-
-    from .checkpoint import CheckpointError, checkpoint_path, experiment_of, load
-    from .config import ConfigError, from_dict
-    from .experiments import EXPERIMENTS
-    from .stacking import member_slice, stack_setups
+    from pitorch.models.bodies.render import RenderError, body_copy, render_body, write_animation
+    from pitorch.train.checkpoint import CheckpointError, checkpoint_path, experiment_of, load
+    from pitorch.train.config import ConfigError, from_dict
+    from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.stacking import member_slice, stack_setups
 
     path = Path(args.run_dir)
     run_dir = path if (path / "config.json").exists() else path.parent
@@ -124,9 +123,9 @@ def main(argv=None) -> int:
 def _batch_of(member_dir: Path, variant: str, exp):
     """For a population member's directory: the configs of the members of its batch, the member's place in it,
     and the batch's checkpoint (the batches as :func:`train.runner.run_population` formed them)."""
-    from .checkpoint import checkpoint_path
-    from .config import from_dict
-    from .members import groups, members_from_records
+    from pitorch.train.checkpoint import checkpoint_path
+    from pitorch.train.config import from_dict
+    from pitorch.train.members import groups, members_from_records
 
     pop_dir = member_dir.parent
     pop = json.loads((pop_dir / "population.json").read_text())

@@ -13,7 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from .checkpoint import checkpoint_path, load
+from pitorch.train.checkpoint import checkpoint_path, load
 
 
 def _rows(vdir: Path) -> list[dict]:
@@ -21,7 +21,7 @@ def _rows(vdir: Path) -> list[dict]:
 
 
 def figure(run_dir: str | Path, phase_variant: str | None = None):
-    from .plots import pyplot
+    from pitorch.train.plots import pyplot
 
     plt = pyplot()
     run_dir = Path(run_dir)

@@ -10,14 +10,13 @@ import time
 from pathlib import Path
 
 import torch
-
-from .checkpoint import checkpoint_path, earlier_wall_time, save_text_atomic, write_run_file
-from .config import ConfigError, dumps, to_dict
-from .experiments import EXPERIMENTS, Experiment
-from .loop import Loop, WorldDivergedError
-from .members import Member, groups
-from .stacking import member_view, stack_setups
-from .tensorboard import RunLogger, RunLoggers
+from pitorch.train.checkpoint import checkpoint_path, earlier_wall_time, save_text_atomic, write_run_file
+from pitorch.train.config import ConfigError, dumps, to_dict
+from pitorch.train.experiments import EXPERIMENTS, Experiment
+from pitorch.train.loop import Loop, WorldDivergedError
+from pitorch.train.members import Member, groups
+from pitorch.train.stacking import member_view, stack_setups
+from pitorch.train.tensorboard import RunLogger, RunLoggers
 
 __all__ = ["make_run_dir", "run_experiment", "run_population", "population_summary", "resolve_device", "build_setup"]
 
@@ -73,7 +72,7 @@ def _log_figures(logger: RunLogger, figures: dict, step: int, world) -> None:
         if hasattr(fig, "savefig"):
             logger.figure(tag, fig, step)
         else:
-            from models.bodies.render import CLIP_EVERY
+            from pitorch.models.bodies.render import CLIP_EVERY
 
             logger.animation(tag, fig, step, fps=1.0 / (CLIP_EVERY * world.dt))
 

@@ -17,12 +17,10 @@ from __future__ import annotations
 import copy
 
 import torch
-
-from models.bodies.stack import BodyStack
-
-from . import rule_specs, updates
-from .config import ConfigError
-from .setup import Setup
+from pitorch.models.bodies.stack import BodyStack
+from pitorch.train import rule_specs, updates
+from pitorch.train.config import ConfigError
+from pitorch.train.setup import Setup
 
 __all__ = ["stack_modules", "stack_worlds", "stack_setups", "BodyStack", "MemberView", "member_view", "member_slice",
            "UPDATES"]
@@ -100,7 +98,7 @@ def _member_noise(setups, world, controller):
     """A :class:`models.tensors.MemberNoise` for the members' generators, where every draw of the step comes from
     the world's and the controller's Gaussian noise, in float64 on the CPU, and is a multiple of 16 values
     (then it gives each member its single run's noise, drawn ahead in blocks); else None."""
-    from models.tensors import MemberNoise
+    from pitorch.models.tensors import MemberNoise
 
     gens = [su.generator for su in setups]
     if isinstance(world, BodyStack) or not all(isinstance(g, torch.Generator) and g.device.type == "cpu"

@@ -18,8 +18,8 @@ import os
 import time
 from pathlib import Path
 
-from .config import ConfigError, apply_overrides, to_dict
-from .experiments import EXPERIMENTS
+from pitorch.train.config import ConfigError, apply_overrides, to_dict
+from pitorch.train.experiments import EXPERIMENTS
 
 __all__ = ["require_ray", "run_study", "shards"]
 
@@ -53,12 +53,10 @@ def _trainable(config):
     """One Tune trial: the members of one shard as one population, resumed from their checkpoints if a
     previous attempt of this trial left any; reports the members' mean scalars at every logging step."""
     import torch
+    from pitorch.models.bodies.physics import limit_threads
+    from pitorch.train.members import members_from_records
+    from pitorch.train.runner import run_population
     from ray import tune
-
-    from models.bodies.physics import limit_threads
-
-    from .members import members_from_records
-    from .runner import run_population
 
     config = config["shard"]
     torch.set_num_threads(max(1, int(config["threads"])))
@@ -85,10 +83,10 @@ def run_study(exp, members, run_dir: str | Path, *, shard_size: int = 8, cpus_pe
               max_failures: int = MAX_FAILURES, verbose: int = 1) -> dict:
     """Run the members as Ray Tune trials of ``shard_size`` members each (module docstring); returns the study's
     summary (also ``run_dir/summary.json``), in the format of a local population's."""
-    from .checkpoint import save_text_atomic
-    from .config import dumps
-    from .members import groups
-    from .runner import population_summary
+    from pitorch.train.checkpoint import save_text_atomic
+    from pitorch.train.config import dumps
+    from pitorch.train.members import groups
+    from pitorch.train.runner import population_summary
 
     ray, tune = require_ray()
     exp = EXPERIMENTS[exp] if isinstance(exp, str) else exp

@@ -9,9 +9,9 @@ import sys
 import numpy as np
 import pytest
 import torch
+from pitorch.models.bodies import MissingExtraError, colored_noise_step
 
-import models
-from models.bodies import MissingExtraError, colored_noise_step
+from pitorch import models
 
 needs_mujoco = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,
                                   reason="the optional extra mujoco is not installed")

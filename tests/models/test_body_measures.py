@@ -6,8 +6,7 @@ import importlib.util
 import numpy as np
 import pytest
 import torch
-
-from models.bodies.measures import Rows, coverage, upright, visited_cells
+from pitorch.models.bodies.measures import Rows, coverage, upright, visited_cells
 
 needs_mujoco = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,
                                   reason="the optional extra mujoco is not installed")
@@ -46,7 +45,7 @@ def test_upright_is_the_fraction_of_steps_with_the_up_axis_above_the_horizontal(
     ("Ant-v5", (0, 1), True),            # a free joint
 ])
 def test_root_freedom_is_read_from_the_root_joints(env_id, ground, tilts):
-    from models import GymWorld
+    from pitorch.models import GymWorld
 
     world = GymWorld(env_id, batch=1)
     try:
@@ -59,7 +58,7 @@ def test_root_freedom_is_read_from_the_root_joints(env_id, ground, tilts):
 def test_a_cheetah_turned_on_its_back_is_not_upright_and_its_cells_are_counted():
     """HalfCheetah put on its back (rooty = π) and moved to x = 3.5 m: the up-axis points down from then on, and
     the cells along x are the start's and 3's; the measures survive a checkpoint."""
-    from models import GymWorld
+    from pitorch.models import GymWorld
 
     world = GymWorld("HalfCheetah-v5", batch=1, seed=0)
     try:

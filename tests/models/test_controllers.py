@@ -5,8 +5,7 @@ import math
 import pytest
 import torch
 from model_references import F64, gen
-
-from models import (
+from pitorch.models import (
     ChainWorld,
     LinearController,
     LinearWorld,

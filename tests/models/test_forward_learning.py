@@ -3,8 +3,7 @@
 import pytest
 import torch
 from model_references import F64, V_SKEW, gen
-
-from models import (
+from pitorch.models import (
     LinearForwardModel,
     LinearWorld,
 )

@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 import torch
-
-from models import LinearForwardModel
+from pitorch.models import LinearForwardModel
 
 F64 = torch.float64
 
@@ -47,7 +46,7 @@ def test_lpz_step_equals_its_equations(learn_world, ca, eps):
 def test_lpz_members_equal_their_single_models():
     g = torch.Generator().manual_seed(2)
     singles = [LinearForwardModel(2, 2, estimator="lpz", cause_aware=0.01) for _ in range(3)]
-    from train.stacking import stack_modules
+    from pitorch.train.stacking import stack_modules
 
     stacked = stack_modules([LinearForwardModel(2, 2, estimator="lpz", cause_aware=0.01) for _ in range(3)])
     for _ in range(5):

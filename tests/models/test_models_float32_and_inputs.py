@@ -3,8 +3,7 @@
 import pytest
 import torch
 from model_references import F64, V_SKEW, gen
-
-from models import (
+from pitorch.models import (
     ChainWorld,
     LinearController,
     LinearForwardModel,
@@ -197,7 +196,7 @@ def test_rls_forgetting_is_a_weighted_ridge_regression(forgetting):
     """RLS with forgetting λ after T steps equals the ridge regression that weights step t's transitions by
     λ^(T−t) and pulls towards the initial weights W0 with weight δ: W = (Σ λ^age x xᵀ + δ1)⁻¹ (Σ λ^age x yᵀ + δ W0),
     x = [a; s; 1], y = s_next — written out here from the stacked data, not recursively."""
-    from models import LinearForwardModel
+    from pitorch.models import LinearForwardModel
 
     g = torch.Generator().manual_seed(3)
     T, B, n, m = 30, 3, 2, 2
@@ -227,7 +226,7 @@ def test_rls_forgetting_is_a_weighted_ridge_regression(forgetting):
 def test_rls_forgetting_tracks_a_world_whose_response_switches():
     """V switches from V1 to V2 at step 300: with forgetting 0.95 (a memory of ~20 steps) V-hat is within 0.02 of
     V2 by step 400; without forgetting it is the least-squares blend of all 400 steps, three quarters V1."""
-    from models import LinearForwardModel
+    from pitorch.models import LinearForwardModel
 
     V1 = torch.tensor([[1.0, 0.3], [0.0, 0.8]], dtype=torch.float64)
     V2 = torch.tensor([[0.4, -0.5], [0.6, 1.2]], dtype=torch.float64)

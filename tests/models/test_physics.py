@@ -8,9 +8,8 @@ import torch
 pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
 
 import gymnasium  # noqa: E402
-
-from models import GymWorld  # noqa: E402
-from models.bodies.physics import Physics, never, termination, time_limit  # noqa: E402
+from pitorch.models import GymWorld  # noqa: E402
+from pitorch.models.bodies.physics import Physics, never, termination, time_limit  # noqa: E402
 
 F64 = torch.float64
 
@@ -228,7 +227,7 @@ def test_the_time_limit_counter_survives_a_checkpoint():
 
 
 def test_auto_threads_take_one_thread_per_32_bodies_up_to_the_cap():
-    from models.bodies.physics import BODIES_PER_THREAD, auto_threads, limit_threads
+    from pitorch.models.bodies.physics import BODIES_PER_THREAD, auto_threads, limit_threads
 
     assert BODIES_PER_THREAD == 32
     try:
@@ -250,7 +249,7 @@ def test_a_stack_of_worlds_equals_each_world_stepped_alone(threads):
     """Three members, one of them without noise and one with another noise rate (the stack's masked noise path),
     two bodies each: stepped as one BodyStack (one physics call), each member's sensors, measures and noise colour
     equal those of its world stepped alone, bit for bit."""
-    from models.bodies.stack import BodyStack
+    from pitorch.models.bodies.stack import BodyStack
 
     def worlds():
         kinds = [(0.1, 0.1), (0.0, 0.1), (0.2, 0.5)]
@@ -281,7 +280,7 @@ def test_a_stack_of_worlds_equals_each_world_stepped_alone(threads):
 @pytest.mark.parametrize("ground", [(0,), (0, 1)])
 def test_cell_counter_equals_coverage_of_the_whole_path(ground):
     """The incremental count equals METRA's count over the whole path at every log step, across a new history."""
-    from models.bodies.measures import CellCounter, Rows, coverage
+    from pitorch.models.bodies.measures import CellCounter, Rows, coverage
 
     rng = np.random.default_rng(0)
     counter = CellCounter(ground)
@@ -295,7 +294,7 @@ def test_cell_counter_equals_coverage_of_the_whole_path(ground):
 
 
 def test_a_world_of_a_stack_stepped_alone_is_refused_with_a_reason():
-    from models.bodies.stack import BodyStack
+    from pitorch.models.bodies.stack import BodyStack
 
     worlds = [GymWorld("Swimmer-v5", seed=k) for k in range(2)]
     stack = BodyStack(worlds)

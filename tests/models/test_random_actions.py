@@ -4,8 +4,7 @@ closed forms (variance, autocorrelation, range), seeded draws, members as their 
 import numpy as np
 import pytest
 import torch
-
-from models.random_actions import RandomActions
+from pitorch.models.random_actions import RandomActions
 
 F64 = torch.float64
 
@@ -49,7 +48,7 @@ def test_white_colored_noise_is_uniform():
 
 
 def test_seeded_draws_reproduce_and_members_draw_as_their_single_runs():
-    from train.stacking import stack_modules
+    from pitorch.train.stacking import stack_modules
 
     np.testing.assert_array_equal(_actions("colored", steps=30, seed=3), _actions("colored", steps=30, seed=3))
     gens = [torch.Generator().manual_seed(k) for k in (5, 6)]

@@ -6,15 +6,15 @@ import math
 import pytest
 import torch
 from model_references import F64, V_SKEW, gen
-
-import pitorch
-from models import (
+from pitorch.models import (
     ChainWorld,
     LinearController,
     LinearWorld,
     RotationController,
     TanhController,
 )
+
+import pitorch
 from pitorch.oscillator import anisotropic_noise, rotation
 
 # -- the closed loop's stationary covariance is the Lyapunov solution (Eq. 9, 10, 14) --------------------

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import scipy.linalg
 import torch
+from pitorch.models import LinearController, LinearForwardModel, LinearWorld
+from pitorch.models.tensors import affine
+from pitorch.models.tensors import gaussian as _gaussian
 
 import pitorch
-from models import LinearController, LinearForwardModel, LinearWorld
-from models.tensors import affine
-from models.tensors import gaussian as _gaussian
 from pitorch.checks import check_finite
 from pitorch.lyapunov import _doubling
 from pitorch.online import OnlineGaussianPI
@@ -274,7 +274,7 @@ def test_spectral_radius_paths_agree():
 # ---- the loop's ring buffers ------------------------------------------------------------------------------------
 
 def test_ring_keeps_the_last_rows_oldest_first():
-    from train.diagnostics import Ring as _Ring
+    from pitorch.train.diagnostics import Ring as _Ring
 
     ring = _Ring(5, (2,), F64, "cpu")
     rows = [torch.full((2,), float(k), dtype=F64) for k in range(13)]
@@ -292,10 +292,10 @@ def test_ring_keeps_the_last_rows_oldest_first():
 
 
 def test_loop_windows_match_a_plain_record(tmp_path):
-    from train.diagnostics import PHASE_STEPS, SPECTRUM_DTYPE, SPECTRUM_STEPS, dominant_frequencies
-    from train.experiments import StationaryConfig, build_stationary
-    from train.loop import Loop
-    from train.tensorboard import RunLogger
+    from pitorch.train.diagnostics import PHASE_STEPS, SPECTRUM_DTYPE, SPECTRUM_STEPS, dominant_frequencies
+    from pitorch.train.experiments import StationaryConfig, build_stationary
+    from pitorch.train.loop import Loop
+    from pitorch.train.tensorboard import RunLogger
 
     cfg = StationaryConfig(n=2, batch=64, steps=600, warmup=50, log_every=1000, checkpoint_every=1000)
     setup = build_stationary(cfg, {}, _gen(12))

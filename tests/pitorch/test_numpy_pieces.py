@@ -24,7 +24,7 @@ def _both(monkeypatch, fn):
 
 @pytest.mark.parametrize("B", [1, 3])
 def test_tanh_and_dep_controllers_numpy_path_equal_torch_path(B, monkeypatch):
-    from models import DEPController, TanhController
+    from pitorch.models import DEPController, TanhController
 
     gen = torch.Generator().manual_seed(B)
     C = torch.randn(2, 3, dtype=torch.float64, generator=gen)
@@ -41,7 +41,7 @@ def test_tanh_and_dep_controllers_numpy_path_equal_torch_path(B, monkeypatch):
 
 @pytest.mark.parametrize("learn_world", [False, True])
 def test_forward_model_sgd_numpy_path_equals_torch_path(learn_world, monkeypatch):
-    from models import LinearForwardModel
+    from pitorch.models import LinearForwardModel
 
     def run():
         gen = torch.Generator().manual_seed(7)
@@ -88,9 +88,9 @@ def test_swimmer_run_small_path_equals_torch_path(tmp_path, monkeypatch):
     """A whole TiPI run on Swimmer-v5 (one body) with every small path on, and with all of them off: the same
     summary to 1e-6 (the paths differ by ulps per step, and a chaotic body amplifies them only slowly)."""
     pytest.importorskip("mujoco")
-    from train.config import apply_overrides
-    from train.experiments import EXPERIMENTS
-    from train.runner import run_experiment
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.runner import run_experiment
 
     exp = EXPERIMENTS["swimmer"]
     cfg = apply_overrides(exp.config(), {"steps": 300, "variants": "tipi", "clip_steps": 0, "lr": 1.0})
@@ -111,9 +111,8 @@ def test_gym_world_steps_its_bodies_as_gymnasiums_vector_env_does():
     :func:`models.bodies.colored_noise_step` drawn from an equally seeded generator."""
     pytest.importorskip("mujoco")
     import gymnasium as gym
-
-    from models import GymWorld
-    from models.bodies import NO_TIME_LIMIT, colored_noise_step
+    from pitorch.models import GymWorld
+    from pitorch.models.bodies import NO_TIME_LIMIT, colored_noise_step
 
     world = GymWorld("Swimmer-v5", batch=2, seed=5, noise=0.1, noise_rate=0.3,
                      generator=torch.Generator().manual_seed(11))
@@ -141,7 +140,8 @@ def test_gym_world_steps_its_bodies_as_gymnasiums_vector_env_does():
 
 @pytest.mark.parametrize("B,tau,time_dist", [(1, 20, 8), (3, 5, 2)])
 def test_dep_numpy_path_equals_torch_path(B, tau, time_dist, monkeypatch):
-    from models import DEPController
+    from pitorch.models import DEPController
+
     from pitorch.optim import DEP
 
     def run():
@@ -167,7 +167,7 @@ def test_dep_numpy_path_equals_torch_path(B, tau, time_dist, monkeypatch):
 
 def test_rows_grow_and_window_like_a_list():
     """models.bodies.Rows (a body's per-step history) holds what a list of the rows would, past its first doublings."""
-    from models.bodies import Rows
+    from pitorch.models.bodies import Rows
 
     rng = np.random.default_rng(0)
     rows, ref = Rows((2, 3)), []
@@ -191,7 +191,8 @@ def test_copied_and_unpickled_modules_step_on_their_own_views():
     import copy
     import io
 
-    from models import LinearForwardModel, TanhController
+    from pitorch.models import LinearForwardModel, TanhController
+
     from pitorch import OnlineGaussianPI
 
     s = torch.tensor([[0.3, -0.2]], dtype=torch.float64)

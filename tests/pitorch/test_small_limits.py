@@ -66,8 +66,8 @@ def test_modules_choose_their_implementation_once_at_construction_and_after_a_mo
 
 def test_stacking_chooses_the_implementation_anew():
     """A member's NumPy choice is made again for its stack: one member stays NumPy, several members go to torch."""
-    from models import TanhController
-    from train.stacking import stack_modules
+    from pitorch.models import TanhController
+    from pitorch.train.stacking import stack_modules
 
     one = [TanhController(torch.eye(2, dtype=torch.float64))]
     assert stack_modules(one).impl == "numpy"

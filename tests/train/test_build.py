@@ -7,12 +7,11 @@ import importlib.util
 
 import pytest
 import torch
-
-from train.config import apply_overrides
-from train.experiments import EXPERIMENTS
-from train.loop import Loop
-from train.runner import build_setup
-from train.tensorboard import RunLogger
+from pitorch.train.config import apply_overrides
+from pitorch.train.experiments import EXPERIMENTS
+from pitorch.train.loop import Loop
+from pitorch.train.runner import build_setup
+from pitorch.train.tensorboard import RunLogger
 
 NAMES = sorted(name for name, exp in EXPERIMENTS.items() if exp.run is None)
 

@@ -8,8 +8,8 @@ import torch
 def test_truncated_checkpoint_is_named_not_a_traceback(tmp_path, capsys):
     """A checkpoint cut short (a full disk, a copy that stopped) makes `--resume` and `python -m train.render`
     exit 2 naming the file, not raise from inside torch.load."""
-    from train.__main__ import main
-    from train.checkpoint import CheckpointError, load
+    from pitorch.train.__main__ import main
+    from pitorch.train.checkpoint import CheckpointError, load
 
     logdir = tmp_path / "runs"
     assert main(["--experiment", "sweep", "--steps", "30", "--set", "variants=phi", "--no-progress",
@@ -29,10 +29,10 @@ def test_truncated_checkpoint_is_named_not_a_traceback(tmp_path, capsys):
 def test_a_checkpoint_of_the_old_single_run_format_is_named(tmp_path):
     """A checkpoint written before the single run became a population of one (one generator state, one trajectory)
     is refused with a named error, not a KeyError from inside the loop."""
-    from train.checkpoint import CheckpointError
-    from train.config import apply_overrides
-    from train.experiments import EXPERIMENTS
-    from train.loop import Loop
+    from pitorch.train.checkpoint import CheckpointError
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.loop import Loop
 
     exp = EXPERIMENTS["sweep"]
     cfg = apply_overrides(exp.config(), {"steps": 10, "variants": "phi"})
@@ -51,7 +51,7 @@ def test_a_run_directory_resumes_under_another_name(tmp_path, capsys):
     import json
     import shutil
 
-    from train.__main__ import main
+    from pitorch.train.__main__ import main
 
     logdir = tmp_path / "runs"
     assert main(["--experiment", "sweep", "--steps", "30", "--set", "variants=phi", "--no-progress",
@@ -76,7 +76,7 @@ def test_run_files_have_the_mode_of_a_plain_open(tmp_path):
     mkstemp): they get the mode a plain open gives (0666 less the umask), as the TensorBoard events do."""
     import os
 
-    from train.checkpoint import save_atomic, save_text_atomic
+    from pitorch.train.checkpoint import save_atomic, save_text_atomic
 
     old = os.umask(0o022)
     try:
@@ -95,7 +95,7 @@ def test_run_files_have_the_mode_of_a_plain_open(tmp_path):
 def test_resuming_a_finished_run_says_so_and_changes_nothing(tmp_path, capsys):
     """`--resume` of a finished, intact run runs no step and writes nothing: every file of the run directory keeps
     its bytes and its modification time, and the command says that the run is finished (exit status 0)."""
-    from train.__main__ import main
+    from pitorch.train.__main__ import main
 
     logdir = tmp_path / "runs"
     assert main(["--experiment", "sweep", "--steps", "40", "--set", "variants=phi", "--no-progress",

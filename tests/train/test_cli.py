@@ -12,10 +12,9 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import run_train
+from pitorch.train.experiments import EXPERIMENTS
+from pitorch.train.tensorboard import TAGS
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-from train.experiments import EXPERIMENTS
-from train.tensorboard import TAGS
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--steps", "40", "--batch", "4", "--no-progress", "--set", "warmup=5", "--set", "histogram_every=10",
@@ -25,7 +24,7 @@ TINY = ["--steps", "40", "--batch", "4", "--no-progress", "--set", "warmup=5", "
 def run_main(capsys, *args):
     """``python -m train`` in this process (no interpreter start-up and imports, seconds per run): its exit status
     must be 0; returns its captured output (``.out``, ``.err``)."""
-    from train.__main__ import main
+    from pitorch.train.__main__ import main
 
     capsys.readouterr()
     code = main(list(args))
@@ -202,7 +201,7 @@ def test_list_and_help():
 
 
 def test_list_one_experiment(capsys):
-    from train.__main__ import main
+    from pitorch.train.__main__ import main
 
     assert main(["--list", "resonance"]) == 0
     one = capsys.readouterr().out
@@ -214,7 +213,7 @@ def test_list_one_experiment(capsys):
 
 
 def test_run_dirs_are_unique(tmp_path):
-    from train.runner import make_run_dir
+    from pitorch.train.runner import make_run_dir
 
     a = make_run_dir(tmp_path, "sweep", 1)
     b = make_run_dir(tmp_path, "sweep", 1)
@@ -265,9 +264,9 @@ SCHEDULED = [("sweep", "phi"), ("consistency", "pullback"), ("hebbian", None), (
 def test_cosine_schedule_counts_loop_steps(name, variant, every, tmp_path):
     """With update_every = k the scheduler steps once per update, yet it spans the run's loop steps: the rate
     after the last update is lr · lr_final (it once ended near 0.5 lr for k > 1), for every rule, TiPI too."""
-    from train.config import apply_overrides
-    from train.loop import Loop
-    from train.tensorboard import RunLogger
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.loop import Loop
+    from pitorch.train.tensorboard import RunLogger
 
     exp = EXPERIMENTS[name]
     sets = {"steps": 103, "warmup": 10, "update_every": every, "lr_schedule": "cosine", "lr_final": 0.05,
@@ -304,7 +303,7 @@ def test_resume_beyond_the_budget_keeps_the_schedule(tmp_path, capsys):
     assert rows[-1]["step"] == 100
     assert {r["controller/lr"] for r in rows if r["step"] >= 60} == {lr_end}
     assert lr_end == pytest.approx(1.0 * 0.05)   # SweepConfig: lr = 1, lr_final = 0.05
-    from train.__main__ import main
+    from pitorch.train.__main__ import main
 
     with pytest.raises(SystemExit) as stop:
         main(["--help"])
@@ -332,7 +331,7 @@ def test_a_claim_whose_comparison_did_not_run_is_not_measured(tmp_path, capsys):
 def test_tuple_fields_from_set_toml_and_config_json(tmp_path):
     """variants and taus are tuple fields: a comma-separated --set, a TOML list and config.json's JSON list all
     give the same tuple; an unknown or repeated variant is a ConfigError naming the valid ones."""
-    from train.config import ConfigError, apply_overrides, dumps, from_dict, load_toml
+    from pitorch.train.config import ConfigError, apply_overrides, dumps, from_dict, load_toml
 
     exp = EXPERIMENTS["tanh-chain"]
     a = apply_overrides(exp.config(), {"variants": "tipi, random"})

@@ -25,7 +25,7 @@ BAD = {
 def test_bad_cli_exits_2(name, tmp_path, capsys):
     """In this process (an error path ends before any run starts): the status is 2, the message names the value,
     nothing is written, and no exception escapes ``main`` (argparse's own errors end in SystemExit(2))."""
-    from train.__main__ import main
+    from pitorch.train.__main__ import main
 
     args, message = BAD[name]
     if name == "no cuda":

@@ -8,13 +8,12 @@ import importlib.util
 
 import pytest
 import torch
-
-from train.config import apply_overrides
-from train.experiments import EXPERIMENTS
-from train.loop import Loop
-from train.members import make_members
-from train.stacking import stack_setups
-from train.tensorboard import RunLogger, RunLoggers
+from pitorch.train.config import apply_overrides
+from pitorch.train.experiments import EXPERIMENTS
+from pitorch.train.loop import Loop
+from pitorch.train.members import make_members
+from pitorch.train.stacking import stack_setups
+from pitorch.train.tensorboard import RunLogger, RunLoggers
 
 # landscape has no modules and no configured device: its closed-form grid lives on the default device
 NAMES = sorted(name for name, exp in EXPERIMENTS.items() if exp.run is None)

@@ -18,9 +18,9 @@ EXPECTED = json.loads(DATA.read_text())
 
 
 def _summary(name: str, steps: int, run_dir) -> dict:
-    from train.config import apply_overrides
-    from train.experiments import EXPERIMENTS
-    from train.runner import run_experiment
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.runner import run_experiment
 
     exp = EXPERIMENTS[name]
     cfg = apply_overrides(exp.config(), {"steps": steps})

@@ -3,8 +3,7 @@ for members (a leading P), each member decided on its own."""
 
 import pytest
 import torch
-
-from train.guard import StepGuard
+from pitorch.train.guard import StepGuard
 
 F64 = torch.float64
 
@@ -83,8 +82,8 @@ def test_members_are_decided_one_by_one():
 
 
 def test_guarded_rules_refuse_momentum_at_construction():
-    from models import LinearController
-    from train.rule_specs import GradientRule
+    from pitorch.models import LinearController
+    from pitorch.train.rule_specs import GradientRule
 
     ctrl = LinearController(0.3 * torch.eye(2, dtype=F64))
     with pytest.raises(ValueError, match="proportional to the learning rate"):
@@ -96,7 +95,7 @@ def test_guarded_rules_refuse_momentum_at_construction():
     ({"retries": -1}, "retries must be an integer"), ({"retries": True}, "retries must be an integer"),
 ])
 def test_limits_are_checked_by_the_guard_and_the_rule_records(kw, match):
-    from train.rule_specs import HebbianRule
+    from pitorch.train.rule_specs import HebbianRule
 
     C = torch.nn.Parameter(torch.zeros(2, 2, dtype=F64))
     with pytest.raises(ValueError, match=match):

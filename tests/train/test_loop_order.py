@@ -4,11 +4,10 @@ rule's order is read once, when the loop is built."""
 
 import pytest
 import torch
-
-from train.config import apply_overrides
-from train.experiments import EXPERIMENTS
-from train.loop import Loop
-from train.tensorboard import RunLogger
+from pitorch.train.config import apply_overrides
+from pitorch.train.experiments import EXPERIMENTS
+from pitorch.train.loop import Loop
+from pitorch.train.tensorboard import RunLogger
 
 
 def _order(variant: str, tmp_path, **overrides) -> list[str]:

@@ -10,12 +10,11 @@ import numpy as np
 import pytest
 import torch
 from conftest import run_train as conftest_run_train
-
-from train.config import ConfigError, apply_overrides
-from train.experiments import EXPERIMENTS
-from train.members import groups, make_members, parse_grid, parse_seeds
-from train.runner import run_experiment, run_population
-from train.stacking import stack_modules
+from pitorch.train.config import ConfigError, apply_overrides
+from pitorch.train.experiments import EXPERIMENTS
+from pitorch.train.members import groups, make_members, parse_grid, parse_seeds
+from pitorch.train.runner import run_experiment, run_population
+from pitorch.train.stacking import stack_modules
 
 TOL = 1e-6
 
@@ -130,7 +129,7 @@ def test_summary_aggregates_claims(tmp_path):
 
 
 def test_stack_modules_refuses_structural_differences():
-    from models import LinearForwardModel
+    from pitorch.models import LinearForwardModel
 
     with pytest.raises(ValueError, match="forgetting"):
         stack_modules([LinearForwardModel(2, 2, forgetting=0.99), LinearForwardModel(2, 2, forgetting=0.9)])
@@ -205,8 +204,7 @@ def test_member_spectra_equal_the_single_spectrum_before_and_after_the_ring_wrap
     spectral peak of each member's time-ordered window (NumPy: Hann window, mean removed, |rfft|² summed over
     worlds and sensors), before and after the buffer wraps."""
     import numpy as np
-
-    from train.diagnostics import SPECTRUM_STEPS, Ring, dominant_frequencies
+    from pitorch.train.diagnostics import SPECTRUM_STEPS, Ring, dominant_frequencies
 
     def peak(x):   # x (T, B, n), time-ordered
         x = x.numpy().astype(np.float32)
@@ -273,7 +271,7 @@ def test_a_diverging_member_ends_alone(tmp_path):
 def test_member_noise_is_each_single_runs_noise(sizes):
     """Draws of multiples of 16 values from MemberNoise (drawn ahead in blocks) equal each member's separate
     draws from its own generator, value for value, across block boundaries and after a state_dict round trip."""
-    from models.tensors import MemberNoise, draw_normal
+    from pitorch.models.tensors import MemberNoise, draw_normal
 
     P = 3
     single = [torch.Generator().manual_seed(10 + k) for k in range(P)]

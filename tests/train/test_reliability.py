@@ -203,11 +203,11 @@ class _NaNWorld(torch.nn.Module):
 
 
 def test_diverging_world_stops_with_step_and_values_after_a_checkpoint(tmp_path):
-    from train.checkpoint import load
-    from train.config import apply_overrides
-    from train.experiments import EXPERIMENTS
-    from train.loop import Loop, WorldDivergedError
-    from train.tensorboard import RunLogger
+    from pitorch.train.checkpoint import load
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.loop import Loop, WorldDivergedError
+    from pitorch.train.tensorboard import RunLogger
 
     exp = EXPERIMENTS["consistency"]
     cfg = apply_overrides(exp.config(), {"steps": 100, "batch": 4, "warmup": 5})
@@ -223,7 +223,7 @@ def test_diverging_world_stops_with_step_and_values_after_a_checkpoint(tmp_path)
 
 
 def test_missing_extra_exits_2_naming_it(monkeypatch, capsys, tmp_path):
-    from train.__main__ import main
+    from pitorch.train.__main__ import main
 
     monkeypatch.setitem(sys.modules, "mujoco", None)
     assert main(["--experiment", "swimmer", "--logdir", str(tmp_path)]) == 2
@@ -247,7 +247,7 @@ def test_sigterm_stops_cleanly_after_a_checkpoint(tmp_path):
     assert json.loads((run_dir / "summary.json").read_text())["status"] == "interrupted"
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["step"] == 180   # stopped right after the signal, far from the end
-    from train.checkpoint import load
+    from pitorch.train.checkpoint import load
 
     assert load(run_dir / "checkpoint.pt")["step"] == 180
 
@@ -329,7 +329,7 @@ def test_hebbian_damping_on_one_trajectory_is_nearly_unbiased():
 @pytest.mark.parametrize("env_id,match", [("NoSuchBody-v0", "cannot be made"), ("Reacher-v5", "has no joint range"),
                                           ("InvertedPendulum-v5", "not a hinge")])
 def test_unusable_body_exits_2_before_a_run_directory(env_id, match, capsys, tmp_path):
-    from train.__main__ import main
+    from pitorch.train.__main__ import main
 
     assert main(["--experiment", "halfcheetah", "--set", f"env_id={env_id}", "--logdir", str(tmp_path)]) == 2
     err = " ".join(capsys.readouterr().err.split())   # the message is wrapped at 110 columns

@@ -120,10 +120,10 @@ def test_resume_with_other_shards_is_refused(tmp_path):
     """A finished shard file records its members: resuming with another shard size (or member list) is a
     ConfigError, raised before any Ray instance starts."""
     pytest.importorskip("ray")
-    from train.config import ConfigError, apply_overrides
-    from train.experiments import EXPERIMENTS
-    from train.members import make_members
-    from train.study import run_study
+    from pitorch.train.config import ConfigError, apply_overrides
+    from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.members import make_members
+    from pitorch.train.study import run_study
 
     cfg = apply_overrides(EXPERIMENTS["sweep"].config(), {"steps": 20})
     members = make_members(cfg, seeds=[1, 2, 3, 4])

@@ -36,7 +36,7 @@ def _train(*args, env=None, check=True):
 
 def _train_here(*args) -> None:
     """``python -m train`` in this process (no interpreter start-up and imports): status 0 or the test fails."""
-    from train.__main__ import main
+    from pitorch.train.__main__ import main
 
     assert main(list(args)) == 0
 
@@ -240,9 +240,8 @@ def test_event_records_are_tensorboards_own_framing(tmp_path):
     import io
     import random
 
+    from pitorch.train.tensorboard import tf_record
     from tensorboard.summary.writer.record_writer import RecordWriter
-
-    from train.tensorboard import tf_record
 
     rng = random.Random(0)
     for n in (0, 1, 7, 64, 333, 4096):
@@ -265,7 +264,7 @@ HISTOGRAM_CASES = {   # name: rows of values, each row one histogram
 
 
 def _bins():
-    from train.tensorboard import _BINS
+    from pitorch.train.tensorboard import _BINS
 
     return _BINS
 
@@ -274,9 +273,8 @@ def _bins():
 def test_histogram_protos_equal_torchs_make_histogram(case):
     """train.tensorboard.histogram_protos (one bincount for all rows, protos parsed from their wire format)
     gives, row by row, the proto torch's SummaryWriter.add_histogram(bins="tensorflow") builds."""
+    from pitorch.train.tensorboard import histogram_protos
     from torch.utils.tensorboard.summary import make_histogram
-
-    from train.tensorboard import histogram_protos
 
     values = HISTOGRAM_CASES[case](np.random.default_rng(0))
     protos = histogram_protos(values)
@@ -288,7 +286,7 @@ def test_histogram_protos_equal_torchs_make_histogram(case):
 
 
 def test_histogram_protos_refuse_empty_rows():
-    from train.tensorboard import histogram_protos
+    from pitorch.train.tensorboard import histogram_protos
 
     with pytest.raises(ValueError, match=re.escape("values must have at least one element per row, got shape (3, 0)")):
         histogram_protos(np.zeros((3, 0)))

@@ -10,7 +10,7 @@ One module per family: ``rotation`` (sweep, resonance), ``matrix`` (consistency,
 
 from __future__ import annotations
 
-from .bodies import (
+from pitorch.train.experiments.bodies import (
     AntConfig,
     HalfCheetahConfig,
     HopperConfig,
@@ -21,9 +21,9 @@ from .bodies import (
     floor_report,
     preflight_body,
 )
-from .common import Claim, Experiment, choose_variants
-from .landscape import LandscapeConfig, claims_landscape, run_landscape
-from .matrix import (
+from pitorch.train.experiments.common import Claim, Experiment, choose_variants
+from pitorch.train.experiments.landscape import LandscapeConfig, claims_landscape, run_landscape
+from pitorch.train.experiments.matrix import (
     ConsistencyConfig,
     HebbianConfig,
     StationaryConfig,
@@ -34,7 +34,7 @@ from .matrix import (
     claims_hebbian,
     claims_stationary,
 )
-from .rotation import (
+from pitorch.train.experiments.rotation import (
     ResonanceConfig,
     SweepConfig,
     build_resonance,
@@ -43,7 +43,7 @@ from .rotation import (
     claims_sweep,
     rotation_variants,
 )
-from .tanh import ChainConfig, build_chain, claims_chain, tanh_variants
+from pitorch.train.experiments.tanh import ChainConfig, build_chain, claims_chain, tanh_variants
 
 __all__ = ["Experiment", "EXPERIMENTS", "Claim"]
 

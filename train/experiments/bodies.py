@@ -18,17 +18,16 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
+from pitorch.models import DEPController, GymWorld
+from pitorch.models.random_actions import RandomActions
+from pitorch.train import plots
+from pitorch.train.config import ConfigError, doc
+from pitorch.train.experiments.common import Claim, actuator_D2, as_number, choose_variants, config_dtype
+from pitorch.train.experiments.tanh import TanhConfig, tanh_claims, tanh_model, tanh_setup
+from pitorch.train.rule_specs import DEPRule, FixedRule
+from pitorch.train.setup import Setup
 
-from models import DEPController, GymWorld
-from models.random_actions import RandomActions
 from pitorch.optim import DEP
-
-from .. import plots
-from ..config import ConfigError, doc
-from ..rule_specs import DEPRule, FixedRule
-from ..setup import Setup
-from .common import Claim, actuator_D2, as_number, choose_variants, config_dtype
-from .tanh import TanhConfig, tanh_claims, tanh_model, tanh_setup
 
 __all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "HopperConfig", "AntConfig", "build_body",
            "claims_body", "floor_report", "preflight_body", "BODY_VARIANTS", "FLOORS", "RULES", "MEASURES"]
@@ -212,7 +211,7 @@ def build_body(cfg, variant, g):
         if world.root.ground:
             out["figures/cells"] = plots.cells(world, f"{title}: {world.coverage():g} cells of 1 m visited")
         if cfg.clip_steps > 0:
-            from models.bodies.render import RenderError, clip_from_world
+            from pitorch.models.bodies.render import RenderError, clip_from_world
 
             try:
                 out["world/clip"] = clip_from_world(world, clip_controller or controller, cfg.clip_steps)

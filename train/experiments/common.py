@@ -6,13 +6,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
-
-from models import (
+from pitorch.models import (
     LinearForwardModel,
 )
-
-from ..config import ConfigError
-from ..schedule import cosine_factor
+from pitorch.train.config import ConfigError
+from pitorch.train.schedule import cosine_factor
 
 
 @dataclass
@@ -85,7 +83,7 @@ def actuator_D2(cfg, m: int):
 
 
 def phase_portrait_only(loop):
-    from .. import plots
+    from pitorch.train import plots
 
     return {"figures/phase_portrait": plots.phase_portrait(loop)}
 

@@ -8,17 +8,23 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
-
-from models import (
+from pitorch.models import (
     LinearController,
     LinearWorld,
 )
-from pitorch.optim import HebbianPI, PullbackGradient
+from pitorch.train.config import BaseConfig, doc
+from pitorch.train.experiments.common import (
+    Claim,
+    actuator_D2,
+    config_dtype,
+    linear_model,
+    phase_portrait_only,
+    rule_options,
+)
+from pitorch.train.rule_specs import GradientRule, HebbianRule
+from pitorch.train.setup import Setup
 
-from ..config import BaseConfig, doc
-from ..rule_specs import GradientRule, HebbianRule
-from ..setup import Setup
-from .common import Claim, actuator_D2, config_dtype, linear_model, phase_portrait_only, rule_options
+from pitorch.optim import HebbianPI, PullbackGradient
 
 V_NON_NORMAL = [[1.0, 0.5, 0.0], [0.0, 1.2, 0.3], [0.2, 0.0, 0.8]]
 

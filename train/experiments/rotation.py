@@ -8,17 +8,22 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
-
-from models import (
+from pitorch.models import (
     LinearWorld,
     RotationController,
 )
-
-from .. import plots
-from ..config import BaseConfig, ConfigError, doc
-from ..rule_specs import GradientRule
-from ..setup import Setup
-from .common import Claim, actuator_D2, choose_variants, config_dtype, linear_model, rule_options
+from pitorch.train import plots
+from pitorch.train.config import BaseConfig, ConfigError, doc
+from pitorch.train.experiments.common import (
+    Claim,
+    actuator_D2,
+    choose_variants,
+    config_dtype,
+    linear_model,
+    rule_options,
+)
+from pitorch.train.rule_specs import GradientRule
+from pitorch.train.setup import Setup
 
 # ---- sweep -----------------------------------------------------------------------------------------------
 

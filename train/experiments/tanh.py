@@ -7,20 +7,26 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
-
-from models import (
+from pitorch.models import (
     ChainWorld,
     LinearForwardModel,
     TanhController,
 )
-from pitorch.optim import PullbackGradient, Sox, TiPI
+from pitorch.train.config import BaseConfig, doc
+from pitorch.train.experiments.common import (
+    Claim,
+    actuator_D2,
+    as_number,
+    choose_variants,
+    config_dtype,
+    phase_portrait_only,
+)
+from pitorch.train.rule_specs import FixedRule, LinearizedPIRule, SoxRule, TiPIRule
+from pitorch.train.schedule import cosine_factor
+from pitorch.train.setup import Setup
+from pitorch.train.updates import mean_gprime
 
-from ..config import BaseConfig, doc
-from ..rule_specs import FixedRule, LinearizedPIRule, SoxRule, TiPIRule
-from ..schedule import cosine_factor
-from ..setup import Setup
-from ..updates import mean_gprime
-from .common import Claim, actuator_D2, as_number, choose_variants, config_dtype, phase_portrait_only
+from pitorch.optim import PullbackGradient, Sox, TiPI
 
 # ---- nonlinear loops: tanh controllers, TiPI ---------------------------------------------------------------
 

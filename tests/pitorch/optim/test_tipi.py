@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from pitorch.models.forward import LinearForwardModel
 from tipi_problem import A0, C0, F64, H0, S0, SIGMA0, make_buffers, make_opt, sensor_sequence
 
-from models.forward import LinearForwardModel
 from pitorch.optim.tipi import TiPI, tipi_update
 
 # -- a literal re-implementation of the published rule (docs/design.md), one robot, explicit loops --------
