@@ -2,7 +2,7 @@
 
 Written the way a user would write the rule from its equations for a single robot (vectors, lists of the last
 τ + 1 steps, ``np.linalg.solve``, ``np.clip``), without pitorch's code: the same rule as
-:class:`pitorch.optim.TiPI` (Martius, Der and Ay 2013; LpzRobots' ``pimax.cpp``; docs/design.md, "TiPI"), so the
+:class:`pitorch.optim.TiPI` (Martius, Der and Ay 2013; LpzRobots' ``pimax.cpp``; docs/rules.md, "TiPI"), so the
 benchmark compares two implementations of one computation, and ``tests/pitorch/optim/test_tipi.py`` checks that
 they agree.
 """

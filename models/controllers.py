@@ -162,7 +162,7 @@ class RotationController(_Controller):
 
 
 class TanhController(_Controller):
-    r"""The nonlinear controller a = g(C s + h) + θ with g = tanh (Martius, Der, Ay 2013; docs/design.md).
+    r"""The nonlinear controller a = g(C s + h) + θ with g = tanh (Martius, Der, Ay 2013; docs/rules.md).
 
     Linearized at z = C s + h it is a linear controller with gain diag(g′(z)) C, so the loop's linear
     response is L = V diag(g′(z)) C + T (the tanh analogue of Eq. 10).

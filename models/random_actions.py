@@ -1,7 +1,7 @@
 r"""Random actions: the field's floor for reward-free behaviour, as a controller of the loop.
 
 A body driven by random actions is what self-organized behaviour has to beat: its speed, its coverage of the
-ground and how long it stays on its feet are the floor of a rule's claims (docs/design.md, "Floors"). Two
+ground and how long it stays on its feet are the floor of a rule's claims (docs/bodies.md, "Floors"). Two
 processes, both in the tanh controllers' range [−1, 1] (a world maps them affinely onto its actuators' range):
 
 * ``"uniform"``: i.i.d. a ~ U(−1, 1)^m at every step, independently for every body;

@@ -86,8 +86,8 @@ def random_world_pi(c, m, phi) -> torch.Tensor:
 def random_world_covariance(c, m, phi) -> torch.Tensor:
     r"""Σ of the random world with σ² = 1, as the paper prints it (the matrix before Eq. 29; "Maple").
 
-    Kept as printed so that it can be tested against the Lyapunov solution: see the README (Notes on the
-    paper) for what that test found: it is right as printed.
+    Kept as printed so that it can be tested against the Lyapunov solution: see docs/numerics.md ("Notes on the
+    paper") for what that test found: it is right as printed.
     """
     c = _t(c, "c")
     m, phi = _t(m, "m", c), _t(phi, "phi", c)

@@ -99,7 +99,7 @@ def anisotropic_rule(R, D, V) -> torch.Tensor:
     r"""Eq. 49 as printed: V⁻¹ (1 − R̂R̂ᵀ)⁻¹ R̂ with R̂ = Σ⁻¹ R Σ, the paper's approximation for any R and D.
 
     The derivation before Eq. 49 gives Σ^{−½} (1 − WWᵀ)⁻¹ W Σ^{½}, which equals (1 − R̂Rᵀ)⁻¹ R̂ = D⁻¹ R Σ, not
-    (1 − R̂R̂ᵀ)⁻¹ R̂: see :func:`anisotropic_rule_corrected` and the README (Notes on the paper). Both drop
+    (1 − R̂R̂ᵀ)⁻¹ R̂: see :func:`anisotropic_rule_corrected` and docs/numerics.md ("Notes on the paper"). Both drop
     the dependence of Σ on R; the exact gradient is autograd through :func:`pitorch.pi_objective`.
     """
     R = as_matrix(R, "R")

@@ -7,6 +7,7 @@ from pathlib import Path
 from conftest import ROOT
 
 PACKAGES = ("pitorch", "models", "train", "benchmarks")
+INSTALLED_AS = {"models": "pitorch.models", "train": "pitorch.train"}   # package-dir in pyproject.toml
 MAX_LINES = 400
 
 
@@ -14,7 +15,8 @@ def _modules() -> dict[str, Path]:
     out = {}
     for pkg in PACKAGES:
         for f in (ROOT / pkg).rglob("*.py"):
-            name = ".".join(f.relative_to(ROOT).with_suffix("").parts)
+            parts = f.relative_to(ROOT).with_suffix("").parts
+            name = ".".join((INSTALLED_AS.get(parts[0], parts[0]), *parts[1:]))
             out[name.removesuffix(".__init__")] = f
     return out
 
@@ -43,8 +45,14 @@ def test_imports_point_one_way_without_a_circle():
     modules = _modules()
     graph = {name: {m for m, _ in _imports(name, path, modules) if m in modules and m != name}
              for name, path in modules.items()}
-    rank = {"pitorch": 0, "models": 1, "train": 2, "benchmarks": 3}
-    upward = [(a, b) for a, deps in graph.items() for b in deps if rank[b.split(".")[0]] > rank[a.split(".")[0]]]
+    rank = {"pitorch": 0, "pitorch.models": 1, "pitorch.train": 2, "benchmarks": 3}
+
+    def layer(module):
+        return rank[next(p for p in sorted(rank, key=len, reverse=True) if f"{module}.".startswith(f"{p}."))]
+
+    assert sum(layer(m) == 1 for m in modules) > 10 and sum(layer(m) == 2 for m in modules) > 10
+    assert any(layer(a) == 2 and layer(b) == 1 for a, deps in graph.items() for b in deps)   # the edges are seen
+    upward = [(a, b) for a, deps in graph.items() for b in deps if layer(b) > layer(a)]
     assert not upward, f"imports against the layering train -> models -> pitorch: {upward}"
     state: dict[str, int] = {}
 

@@ -203,7 +203,7 @@ def main(argv=None) -> int:
                 run_dir = make_run_dir(args.logdir, name, cfg.seed)
     except ConfigError as exc:
         return _fail(str(exc))
-    print(f"{exp.name}: logging to {run_dir}\n  watch it with: tensorboard --logdir {run_dir.parent}")
+    print(f"{exp.name}: logging to {run_dir}\n  watch it with: {tensorboard_command()} --logdir {run_dir.parent}")
     old = {s: signal.signal(s, _handle_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         if members is not None and args.engine == "ray":
@@ -232,8 +232,21 @@ def main(argv=None) -> int:
         return 130
     print(f"\nsummary: {run_dir / 'summary.json'}  ({summary['wall_time']:.1f} s, "
           f"{summary['env_steps_per_second'] or 0:.0f} env-steps/s)\n"
-          f"  tensorboard --logdir {run_dir.parent}")
+          f"  {tensorboard_command()} --logdir {run_dir.parent}")
     return 0
+
+
+def tensorboard_command() -> str:
+    """How to start TensorBoard from here: the ``tensorboard`` beside this Python (a virtual environment's, which
+    need not be on PATH), relative to the working directory where it lies below it; plain ``tensorboard``
+    otherwise."""
+    beside = Path(sys.executable).with_name("tensorboard")
+    if not beside.exists():
+        return "tensorboard"
+    try:
+        return str(beside.relative_to(Path.cwd()))
+    except ValueError:
+        return str(beside)
 
 
 def cli() -> None:

@@ -1,4 +1,4 @@
-"""The contract scalars of a loop step (README, "TensorBoard tags"), computed at log steps only, and the ring
+"""The contract scalars of a loop step (docs/tensorboard.md), computed at log steps only, and the ring
 buffers of recent sensor states behind the spectrum and the phase portrait."""
 
 from __future__ import annotations

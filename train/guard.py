@@ -1,4 +1,4 @@
-"""The loop's numerical guard, as torch optimizer step hooks (see the README's Reliability section).
+"""The loop's numerical guard, as torch optimizer step hooks (docs/reliability.md).
 
 A controller step must keep the *model's* loop R̂ = T̂ + V̂ C stable (spectral radius < ``max_radius``) and
 move it by at most ``max_delta`` (‖ΔR̂‖_F). :class:`StepGuard` registers two hooks on the optimizer:

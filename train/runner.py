@@ -13,6 +13,7 @@ import torch
 from pitorch.train.checkpoint import checkpoint_path, earlier_wall_time, save_text_atomic, write_run_file
 from pitorch.train.config import ConfigError, dumps, to_dict
 from pitorch.train.experiments import EXPERIMENTS, Experiment
+from pitorch.train.hparams import experiment_summary, session_values
 from pitorch.train.loop import Loop, WorldDivergedError
 from pitorch.train.members import Member, groups
 from pitorch.train.stacking import member_view, stack_setups
@@ -75,11 +76,6 @@ def _log_figures(logger: RunLogger, figures: dict, step: int, world) -> None:
             from pitorch.models.bodies.render import CLIP_EVERY
 
             logger.animation(tag, fig, step, fps=1.0 / (CLIP_EVERY * world.dt))
-
-
-def _hparams(cfg) -> dict:
-    """The config as the HPARAMS tab's values (tuples joined with commas)."""
-    return {k: ",".join(map(str, v)) if isinstance(v, (tuple, list)) else v for k, v in to_dict(cfg).items()}
 
 
 def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: bool = False,
@@ -235,8 +231,8 @@ def _run_batch(exp: Experiment, group, indices, name: str, options: dict, state_
             res = _results(logger, loop.trajectories[j])
             results[indices[j]] = res
             final = {k: v for k, v in res.items() if isinstance(v, float)}
-            tags = {"variant": name or exp.name} | ({"member": m.name} if m.name else {})
-            logger.hparams(_hparams(m.cfg) | tags, final)
+            logger.hparams(session_values(exp.name, m.cfg, name or exp.name, m.name, m.overrides), final,
+                           experiment_summary())
     finally:
         loggers.close()
         if hasattr(stacked.world, "close"):

@@ -274,19 +274,18 @@ class RunLogger:
 
         self.events.add_summary(text_summary(tag, text), global_step=step)
 
-    def hparams(self, hparams: dict, metrics: dict) -> None:
+    def hparams(self, hparams: dict, metrics: dict, experiment=None) -> None:
         """The HPARAMS tab's entry for this run: its hyperparameters and, as its metrics, its curves.
 
-        Only the session summaries of the hparams plugin (session start with the hyperparameters, session end)
-        are written, into this run's own event file, and no experiment summary: TensorBoard then builds the
-        table from every session under the logdir, with the union of their hyperparameters and of their scalar
-        tags as metrics, whose values are the last points of each run's own curves. (An experiment summary per
-        run would list only that run's metrics, and TensorBoard shows the first one it finds, so runs of other
-        experiments, or variants with other guard counters, would lose columns.) ``SummaryWriter.add_hparams``
-        would also write each metric again as a scalar at step 0: in the run directory that is a step going
-        backwards, and TensorBoard then drops every earlier point of the curve (one point per chart); in a
-        sub-directory it adds a second, one-point run beside every real one. A final metric that has no curve
-        (``controller/max_normality``) is written once, as a scalar at the run's last step.
+        The session summaries of the hparams plugin (session start with the hyperparameters, session end) go into
+        this run's own event file, after ``experiment``, the experiment summary that declares the table's
+        columns (:func:`pitorch.train.hparams.experiment_summary`: the same for every run, so that whichever one
+        TensorBoard finds first, runs of other experiments keep their columns). Each metric's value is the last
+        point of the run's own curve. ``SummaryWriter.add_hparams`` would also write each metric again as a
+        scalar at step 0: in the run directory that is a step going backwards, and TensorBoard then drops every
+        earlier point of the curve (one point per chart); in a sub-directory it adds a second, one-point run
+        beside every real one. A final metric that has no curve (``controller/max_normality``) is written once,
+        as a scalar at the run's last step.
         """
         from torch.utils.tensorboard.summary import hparams as hparams_summaries
 
@@ -299,7 +298,7 @@ class RunLogger:
                 value = Summary.Value(tag=k, simple_value=float(metrics[k]))
                 self.events.add_summary(Summary(value=[value]), global_step=self.last_step)
         _, session_start, session_end = hparams_summaries(clean, names)
-        for summary in (session_start, session_end):
+        for summary in (*(() if experiment is None else (experiment,)), session_start, session_end):
             self.events.add_summary(summary, global_step=self.last_step)
 
     def flush(self) -> None:

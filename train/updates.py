@@ -9,7 +9,7 @@ guard's counters as (P,) tensors.
 * :class:`GradientUpdate` — gradient ascent on K = I − λ tr Σ of each member's model loop (Eq. 37): SGD (the
   naive rule, Eq. 36, 38) or the pull-back rule (Eq. 43, 44);
 * :class:`HebbianUpdate` — the local rule (Eq. 52, 53);
-* :class:`TiPIUpdate`, :class:`DEPUpdate`, :class:`SoxUpdate` — the nonlinear rules (docs/design.md);
+* :class:`TiPIUpdate`, :class:`DEPUpdate`, :class:`SoxUpdate` — the nonlinear rules (docs/rules.md);
 * :class:`LinearizedPIUpdate` — the time-local PI of the linearized tanh loop by autograd;
 * :class:`NoUpdate` — no learning (the baselines).
 """

@@ -33,7 +33,7 @@ class GymWorld(nn.Module):
     ``step(a)`` takes motor values a ∈ [−1, 1]^m (a tanh controller's range), maps them affinely onto the
     action space's bounds, steps all B environments and returns the sensors s_{t+1}, shape (B, n).
 
-    Sensing (docs/design.md, "Bodies"). For a MuJoCo body the default sensors are the angles of the joints
+    Sensing (docs/bodies.md, "How a body is sensed"). For a MuJoCo body the default sensors are the angles of the joints
     that the actuators drive, scaled to [−1, 1] by each joint's range, both read from the MuJoCo model
     (:func:`joint_sensors`), so any body with hinge actuators works without an index table; ``velocities``
     adds the joint velocities times ``velocity_scale`` seconds over the half range (the fraction of the half

@@ -124,7 +124,9 @@ class PullbackGradient(MetricGradient):
             silent NaN); one host synchronisation per test on a GPU, so a caller that checks at its own
             boundary, as ``python -m train``'s loop does, passes False.
 
-    Example (the paper's consistent rule, ascent on K = I − λ tr Σ):
+    Examples:
+        The paper's consistent rule, ascent on K = I − λ tr Σ:
+
         >>> import torch, pitorch
         >>> V = torch.tensor([[1.0, 0.5], [0.0, 1.2]], dtype=torch.float64)
         >>> C = torch.nn.Parameter(torch.linalg.solve(V, 0.3 * torch.eye(2, dtype=torch.float64)))

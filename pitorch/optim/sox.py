@@ -128,7 +128,9 @@ class Sox(Optimizer):
     Leading dimensions are members: C (P, m, n) and x (P, B, n) are P independent learners, each with its own
     model (A (P, n, m), ...).
 
-    Example (one robot; the world is the model's own prediction plus noise):
+    Examples:
+        One robot; the world is the model's own prediction plus noise:
+
         >>> import torch
         >>> C = torch.nn.Parameter(torch.eye(2, dtype=torch.float64))
         >>> h = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))

@@ -1,6 +1,6 @@
 r"""TiPI: maximization of the time-local predictive information of a tanh loop (Martius, Der, Ay 2013).
 
-The nonlinear rule of docs/design.md ("TiPI"), as published by Martius, Der and Ay (2013, PLoS ONE,
+The nonlinear rule of docs/rules.md ("TiPI"), as published by Martius, Der and Ay (2013, PLoS ONE,
 "Information driven self-organization of complex robotic behaviors") and implemented in LpzRobots' PiMax
 controller. The controller is a = g(C s + h) with g = tanh; a forward model ŝ_{t+1} = A a_t + S s_t + b
 (A plays V, S plays T of the linear theory) linearizes the loop around the recent past,
@@ -92,7 +92,7 @@ class TiPI(SmallSteps, Optimizer):
         \delta u_1 = (\Sigma + 10^{-4} \mathbb 1)^{-1} \delta s_t,
 
     gradient ascent on ½ ln|Σ_δs| of the loop linearized by the forward model, L = A diag(g′) C + S: in full
-    in :func:`tipi_update` and docs/design.md ("TiPI", steps 1-6). Step 7 (learning the forward model)
+    in :func:`tipi_update` and docs/rules.md ("TiPI", steps 1-6). Step 7 (learning the forward model)
     is not part of this optimizer: the model learns itself elsewhere (e.g. ``LinearForwardModel.learn``), and
     the optimizer reads its current A, S, b at every step. For LpzRobots' order, call ``step`` before the
     model's update.
@@ -150,7 +150,9 @@ class TiPI(SmallSteps, Optimizer):
             at its own boundary, as ``python -m train``'s loop does, passes False.
         impl: ``"auto"`` (default), ``"torch"`` or ``"numpy"`` (above).
 
-    Example (four robots in the linear world s' = tanh(C s + h) + 0.05 s + noise, the model exact):
+    Examples:
+        Four robots in the linear world s' = tanh(C s + h) + 0.05 s + noise, the model exact:
+
         >>> import torch
         >>> C = torch.nn.Parameter(0.5 * torch.eye(2, dtype=torch.float64))
         >>> h = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))

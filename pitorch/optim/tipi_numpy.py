@@ -50,7 +50,7 @@ def tipi_step_numpy(buf: dict, C: np.ndarray, h: np.ndarray, A: np.ndarray, S: n
     updated in place. C (m, n) and h (m,) are only read; the step comes from them, the model's A (n, m),
     S (n, n), b (n,), the sensors s (B, n), the hyperparameters of the parameter group ``group`` and their
     :func:`constants`. Formulas, order and index conventions are those of :func:`pitorch.optim.tipi_update`
-    (docs/design.md, "TiPI", steps 1-6; Martius, Der and Ay 2013; LpzRobots' ``pimax.cpp``).
+    (docs/rules.md, "TiPI", steps 1-6; Martius, Der and Ay 2013; LpzRobots' ``pimax.cpp``).
 
     Returns:
         (ΔC, Δh) to add to C and h, or None while the window is filling and with ε_C = 0 (no update).

@@ -1,5 +1,5 @@
 """One step of the TiPI rule as a plain function (:func:`tipi_update`), with its constants, for the optimizer
-:class:`pitorch.optim.TiPI` (Martius, Der, Ay 2013; LpzRobots' ``pimax.cpp``; docs/design.md, "TiPI")."""
+:class:`pitorch.optim.TiPI` (Martius, Der, Ay 2013; LpzRobots' ``pimax.cpp``; docs/rules.md, "TiPI")."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
                 sense: float = 1.0, damping: float = 1e-5, native: float = 1.2, metric: bool = True,
                 cov_rate: float = 0.01, bias_factor: float = 1.0, clip_C: float = 0.015, clip_h: float = 0.05,
                 clip_damp: float = 0.05, clip_delta: float = 0.1, gp: torch.Tensor | None = None):
-    r"""One step of the TiPI rule (docs/design.md, "TiPI", steps 1-6): returns (ΔC, Δh, new Σ, δs_t).
+    r"""One step of the TiPI rule (docs/rules.md, "TiPI", steps 1-6): returns (ΔC, Δh, new Σ, δs_t).
 
     The buffers are indexed by the lag: ``s[l]`` is s_{t−l}, for l = 0 … τ−1, and τ is their length. With
     g′ = 1.05 − tanh²(z), L_{t−l} = A diag(g′(z_{t−l})) C + S and ⟨·⟩ the mean over the batch of B robots:
@@ -101,7 +101,9 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
     Returns:
         ΔC (m, n) and Δh (m,) to add to C and h, the updated Σ (n, n), and the clipped δs_t (B, n).
 
-    Example (one robot, τ = 2):
+    Examples:
+        One robot, τ = 2:
+
         >>> import torch
         >>> C, h, A, S = torch.eye(2), torch.zeros(2), torch.eye(2), 0.05 * torch.eye(2)
         >>> s = torch.tensor([[[0.2, -0.1]], [[0.1, 0.3]]])        # s_t, s_{t−1}

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pitorch.train.hparams import HEADLINE
 
 ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--experiment", "sweep", "--steps", "200", "--batch", "8", "--no-progress", "--set", "warmup=10",
@@ -149,8 +150,9 @@ def _check_hparams(server: Server, logdir: Path, run_dir: Path) -> None:
     summary = json.loads((run_dir / "summary.json").read_text())
     variants = summary["variants"]
     names = {v: (run_dir / v).relative_to(logdir).as_posix() for v in variants}
-    wanted = {v: {k: x for k, x in final.items() if isinstance(x, float) and math.isfinite(x)}
+    wanted = {v: {k: x for k, x in final.items() if isinstance(x, float) and math.isfinite(x) and k in HEADLINE}
               for v, final in variants.items()}
+    assert all(wanted.values()), "a variant with no headline metric"
 
     def metrics_of(session):
         return {m["name"]["tag"]: m["value"] for m in session["metricValues"]}
@@ -170,6 +172,21 @@ def _check_hparams(server: Server, logdir: Path, run_dir: Path) -> None:
         for tag, want in wanted[variant].items():
             assert metrics[tag] == pytest.approx(want, rel=1e-6, abs=1e-30), tag
         assert session["hparams"]["variant"] == variant
+        assert session["hparams"]["experiment"] == summary["experiment"]
+        assert "batch" not in session["hparams"] and "lr" in session["hparams"]   # what tells runs apart only
+    _check_default_columns(server)
+
+
+def _check_default_columns(server: Server) -> None:
+    """The columns the HPARAMS table shows before anything is ticked (TensorBoard's dashboard: the first five
+    hyperparameters, those marked as differing first, and the first five metrics) are the variant, the seed,
+    the experiment and the headline metrics."""
+    experiment = server.post("/data/plugin/hparams/experiment", {"experimentName": ""})
+    infos = sorted(experiment["hparamInfos"], key=lambda h: not h.get("differs", False))   # a stable sort
+    shown = [h["name"] for h in infos[:5]]
+    assert {"experiment", "variant", "seed"} <= set(shown), shown
+    metrics = [m["name"]["tag"] for m in experiment["metricInfos"][:5]]
+    assert metrics[:2] == ["world/speed", "info/pi_estimate"] and "controller/phi" in metrics, metrics
 
 
 @pytest.mark.slow
@@ -225,8 +242,8 @@ def test_tensorboard_shows_each_member_of_a_population(tmp_path):
                 assert hparams["member"] == m["name"] and hparams["variant"] == variant
                 assert hparams["lr"] == m["overrides"]["lr"] and hparams["seed"] == m["overrides"]["seed"]
                 metrics = {v["name"]["tag"]: v["value"] for v in session["metricValues"]}
-                want = own["variants"][variant]["controller/angle"]
-                assert metrics["controller/angle"] == pytest.approx(want, rel=1e-6)
+                want = own["variants"][variant]["controller/phi"]
+                assert metrics["controller/phi"] == pytest.approx(want, rel=1e-6)
                 # the histograms of C, made for all members at once (train.tensorboard.histogram_protos): one
                 # per histogram step, each counting the member's n x m entries of C
                 run = f"{pop_dir.name}/{m['name']}/{variant}"

@@ -1,5 +1,5 @@
 """MuJoCo bodies through gymnasium: TiPI, DEP and Sox organize a body's behaviour with no reward, judged against
-the field's floor, random actions (docs/design.md, "Bodies" and "Floors").
+the field's floor, random actions (docs/bodies.md, "How a body is sensed" and "Floors").
 
 Sensors are the actuated joints' angles scaled by their ranges, with coloured noise (:class:`models.GymWorld`);
 the controller, the forward model and the running estimates persist over the whole run, and no body is reset by
