@@ -78,6 +78,17 @@ def _log_figures(logger: RunLogger, figures: dict, step: int, world) -> None:
             logger.animation(tag, fig, step, fps=1.0 / (CLIP_EVERY * world.dt))
 
 
+def variant_names(exp: Experiment, results: dict) -> dict:
+    """A run's results by variant, as summary.json keys them: an experiment without variants has one, named
+    after the experiment, so that every summary has the same scheme, ``variants[variant][tag]``."""
+    return {(v or exp.name): r for v, r in results.items()}
+
+
+def flat_scalars(named: dict) -> dict:
+    """summary.json's ``scalars``: every variant's final values as ``"{variant}/{tag}"``, for one variant or many."""
+    return {f"{v}/{k}": x for v, r in named.items() for k, x in r.items()}
+
+
 def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: bool = False,
                    progress: bool = True) -> dict:
     """Run (or resume) ``exp`` with ``cfg`` in ``run_dir``; returns the summary (also written as summary.json).
@@ -118,14 +129,12 @@ def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: b
         "wall_time": earlier_wall_time(run_dir, resume) + time.perf_counter() - t_start,
         "env_steps_per_second": env_steps / loop_seconds if loop_seconds > 0 else None,
     }
-    if len(variants) == 1:
-        summary["scalars"] = results.get(variants[0][0], {})
-    else:
-        summary["scalars"] = {f"{v}/{k}": x for v, r in results.items() for k, x in r.items()}
-        summary["variants"] = results
-    distance = {v: r["world/distance"] for v, r in results.items() if "world/distance" in r}
+    named = variant_names(exp, results)
+    summary["scalars"] = flat_scalars(named)
+    summary["variants"] = named
+    distance = {v: r["world/distance"] for v, r in named.items() if "world/distance" in r}
     if distance:
-        summary["distance"] = distance[variants[0][0]] if len(variants) == 1 else distance
+        summary["distance"] = distance
     if status == "done":
         if exp.summarize is not None:
             summary.update(exp.summarize(cfg, results))
@@ -335,7 +344,6 @@ def population_summary(exp: Experiment, members, results: list[dict], failed: di
     """The summary of a population (or a study): every member's scalars and status, the members' own
     ``summary.json``, and per claim the aggregate over the members that ended; printed with ``report``."""
     base = members[0].cfg
-    variants = exp.variants(base)
     summary = {
         "experiment": exp.name,
         "status": status,
@@ -345,11 +353,7 @@ def population_summary(exp: Experiment, members, results: list[dict], failed: di
         "wall_time": wall_time,
         "env_steps_per_second": env_steps_per_second,
     }
-    flat = []
-    for res in results:
-        one = res.get(variants[0][0], {}) if len(variants) == 1 else \
-            {f"{v}/{k}": x for v, r in res.items() for k, x in r.items()}
-        flat.append(one)
+    flat = [flat_scalars(variant_names(exp, res)) for res in results]
     summary["members"] = [{"name": m.name, "overrides": m.overrides,
                            "status": "failed" if m.name in failed else status, "scalars": sc}
                           | ({"error": failed[m.name]} if m.name in failed else {})
@@ -364,8 +368,7 @@ def population_summary(exp: Experiment, members, results: list[dict], failed: di
             own = {"experiment": exp.name, "status": status, "member": m.name, "config": to_dict(m.cfg),
                    "scalars": sc, "claims": [{"claim": c.claim, "measured": c.measured, "holds": c.holds,
                                               "status": c.status, "value": c.value} for c in claims]}
-            if len(variants) > 1:
-                own["variants"] = res
+            own["variants"] = variant_names(exp, res)
             if exp.summarize is not None:
                 own.update(exp.summarize(m.cfg, res))
             save_text_atomic(json.dumps(own, indent=2, default=str), run_dir / m.name / "summary.json")

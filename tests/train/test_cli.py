@@ -98,8 +98,9 @@ def test_each_experiment_end_to_end(name, tmp_path, capsys):
         assert summary["floor"]["world/speed"]["variant"] in ("uniform", "colored", "random")
         assert all(v in summary["variants"] for v in summary["to_floor"])
     for tag in ("controller/spectral_radius",) + (("info/pi_true", "info/pi_model") if name not in BODIES else ()):
-        key = tag if tag in summary["scalars"] else next(k for k in summary["scalars"] if k.endswith("/" + tag))
-        assert math.isfinite(float(summary["scalars"][key]))
+        for variant, final in summary["variants"].items():   # one scheme for one variant or many
+            assert summary["scalars"][f"{variant}/{tag}"] == final[tag]
+            assert math.isfinite(float(final[tag]))
 
 
 def test_landscape_experiment(tmp_path, capsys):
@@ -118,7 +119,7 @@ def test_claims_at_default_budget(name, target, tmp_path, capsys):
     checked at its default budget by tests/train/test_population.py, on its members and single runs)."""
     run_main(capsys, "--experiment", name, "--logdir", str(tmp_path), "--no-progress", "--set", "variants=phi")
     summary = json.loads((only_run_dir(tmp_path) / "summary.json").read_text())
-    assert abs(summary["scalars"]["controller/angle"] - target) < 0.1
+    assert abs(summary["variants"]["phi"]["controller/angle"] - target) < 0.1
     assert all(c["holds"] for c in summary["claims"])
 
 

@@ -76,9 +76,9 @@ def test_sweep_default_budget_members_equal_single_runs(tmp_path):
     pop, _, worst = _compare("sweep", tmp_path, {"variants": "phi"}, seeds=(1, 2))
     assert worst <= TOL
     for row in pop["members"]:
-        assert abs(row["scalars"]["controller/angle"] - math.pi / 2) < 0.1
+        assert abs(row["scalars"]["phi/controller/angle"] - math.pi / 2) < 0.1
     single = json.loads(next((tmp_path).glob("single-*/summary.json")).read_text())
-    assert abs(single["scalars"]["controller/angle"] - math.pi / 2) < 0.1
+    assert abs(single["variants"]["phi"]["controller/angle"] - math.pi / 2) < 0.1
     assert all(c["holds"] for c in single["claims"]) and single["claims"]
 
 
@@ -95,8 +95,9 @@ def test_guard_decides_member_by_member(tmp_path):
     pop, members, _ = _compare("stationary", tmp_path, {"steps": 200}, seeds=(1,), grid={"lr": ["0.02", "2.0"]})
     by = {m.name: row["scalars"] for m, row in zip(members, pop["members"], strict=True)}
     small, large = by["lr=0.02,seed=1"], by["lr=2,seed=1"]
-    assert small.get("guard/shrunk", 0) + small.get("guard/rejected", 0) == 0
-    assert large.get("guard/shrunk", 0) + large.get("guard/rejected", 0) > 0
+    assert all(k.startswith("stationary/") for k in (*small, *large))
+    assert small.get("stationary/guard/shrunk", 0) + small.get("stationary/guard/rejected", 0) == 0
+    assert large.get("stationary/guard/shrunk", 0) + large.get("stationary/guard/rejected", 0) > 0
 
 
 def test_summary_aggregates_claims(tmp_path):
@@ -107,7 +108,7 @@ def test_summary_aggregates_claims(tmp_path):
     on_disk = json.loads((tmp_path / "pop" / "summary.json").read_text())
     assert on_disk["population"] == 4 and len(on_disk["members"]) == 4
     (row,) = on_disk["claims"]
-    phis = [m["scalars"]["controller/angle"] for m in summary["members"]]
+    phis = [m["scalars"]["phi/controller/angle"] for m in summary["members"]]
     dev = [abs(p - math.pi / 2) for p in phis]
     mean = sum(dev) / 4
     std = math.sqrt(sum((d - mean) ** 2 for d in dev) / 3)
@@ -117,7 +118,7 @@ def test_summary_aggregates_claims(tmp_path):
     assert row["value"]["min"] == pytest.approx(min(dev)) and row["value"]["max"] == pytest.approx(max(dev))
     assert row["holds"] == sum(d < 0.1 for d in dev) and row["members"] == 4
     # every scalar over the members, for tables over seeds (numpy's mean and sample standard deviation)
-    agg = on_disk["over_members"]["controller/angle"]
+    agg = on_disk["over_members"]["phi/controller/angle"]
     assert agg["n"] == 4 and agg["mean"] == pytest.approx(float(np.mean(phis)), abs=1e-12)
     assert agg["std"] == pytest.approx(float(np.std(phis, ddof=1)), abs=1e-12)
     assert set(on_disk["over_members"]) == set(summary["members"][0]["scalars"])
