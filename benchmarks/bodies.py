@@ -37,6 +37,7 @@ _EXPERIMENT = {"Swimmer-v5": "swimmer", "HalfCheetah-v5": "halfcheetah"}
 
 def _bodies(env_id: str, n: int, seed: int):
     import gymnasium
+
     from pitorch.models.bodies import NO_TIME_LIMIT
 
     envs = [gymnasium.make(env_id, max_episode_steps=NO_TIME_LIMIT) for _ in range(n)]
@@ -65,6 +66,7 @@ class RawPhysics:
     def __init__(self, env_id: str, n: int, steps: int, seed: int = 0):
         import mujoco
         from mujoco import rollout
+
         from pitorch.models.bodies.physics import Physics
 
         self.envs = _bodies(env_id, n, seed)

@@ -92,6 +92,7 @@ def body_section(*, steps: int = 15000, repeats: int = 3, per_variant: bool = Tr
     if not ok:
         return {"ran": False, "skipped_because": why}
     import gymnasium
+
     from pitorch.models.bodies import NO_TIME_LIMIT, joint_sensors
 
     env = gymnasium.make("Swimmer-v5", max_episode_steps=NO_TIME_LIMIT)

@@ -44,7 +44,6 @@ def mujoco_available() -> tuple[bool, str]:
 class _TanhPieces:
     def __init__(self, n: int, m: int, seed: int):
         from pitorch.models import LinearForwardModel, TanhController
-
         from pitorch.optim import TiPI
 
         dtype = torch.float64

@@ -143,7 +143,14 @@ def main(argv=None) -> int:
                 return _fail(f"cannot tell the experiment of {args.resume!r}: it has no run.json naming one of "
                              f"{', '.join(EXPERIMENTS)}, and its name is not {{experiment}}__{{seed}}__{{timestamp}}")
             exp = EXPERIMENTS[name]
-            cfg = from_dict(exp.config, json.loads((run_dir / "config.json").read_text()))
+            saved = run_dir / "config.json"
+            try:
+                cfg = from_dict(exp.config, json.loads(saved.read_text()))
+            except json.JSONDecodeError as e:
+                return _fail(f"{saved} is not a JSON config ({e})")
+            except ConfigError as e:   # a field this version does not know, or a value it refuses
+                return _fail(f"{saved} does not fit this version's {exp.name} config (a run of another version of "
+                             f"pitorch?): {str(e).split('; valid keys')[0]}")
             if "steps" in cli and cli["steps"] != cfg.steps:
                 # the learning-rate schedule keeps the span it was started with (see --help)
                 keep = {"schedule_steps": cfg.schedule_steps or cfg.steps} if hasattr(cfg, "schedule_steps") else {}

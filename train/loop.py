@@ -24,6 +24,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from pitorch.online import OnlineGaussianPI
+from pitorch.small import Views, fits, numpy_view
 from pitorch.train.checkpoint import CheckpointError, checkpoint_path, load, save_atomic
 from pitorch.train.diagnostics import (
     PHASE_STEPS,
@@ -36,9 +39,6 @@ from pitorch.train.diagnostics import (
 from pitorch.train.setup import Setup
 from pitorch.train.stacking import BodyStack, member_view, stack_setups
 from pitorch.train.tensorboard import RunLogger, RunLoggers, histogram_protos
-
-from pitorch.online import OnlineGaussianPI
-from pitorch.small import Views, fits, numpy_view
 
 CHECKPOINT_SECONDS = 30.0
 """A checkpoint is written after the first step, every ``checkpoint_every`` steps, and at least this often."""

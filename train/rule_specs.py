@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+
 from pitorch.train.guard import check_limits, check_proportional
 
 __all__ = ["GradientRule", "HebbianRule", "TiPIRule", "DEPRule", "SoxRule", "LinearizedPIRule", "FixedRule"]

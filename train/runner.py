@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import torch
+
 from pitorch.train.checkpoint import checkpoint_path, earlier_wall_time, save_text_atomic, write_run_file
 from pitorch.train.config import ConfigError, dumps, to_dict
 from pitorch.train.experiments import EXPERIMENTS, Experiment

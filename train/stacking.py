@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 
 import torch
+
 from pitorch.models.bodies.stack import BodyStack
 from pitorch.train import rule_specs, updates
 from pitorch.train.config import ConfigError

@@ -53,10 +53,11 @@ def _trainable(config):
     """One Tune trial: the members of one shard as one population, resumed from their checkpoints if a
     previous attempt of this trial left any; reports the members' mean scalars at every logging step."""
     import torch
+    from ray import tune
+
     from pitorch.models.bodies.physics import limit_threads
     from pitorch.train.members import members_from_records
     from pitorch.train.runner import run_population
-    from ray import tune
 
     config = config["shard"]
     torch.set_num_threads(max(1, int(config["threads"])))

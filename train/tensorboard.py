@@ -144,6 +144,18 @@ def histogram_protos(values) -> list:
     return protos
 
 
+def event_file_time(logdir: str | Path) -> int:
+    """The time for a new event file's name in ``logdir``: now, in whole seconds, or one second after the latest
+    existing file's if that is not earlier (so that the new file's name sorts after every existing one)."""
+    now = int(time.time())
+    times = []
+    for f in Path(logdir).glob("events.out.tfevents.*"):
+        part = f.name.split(".")[3]
+        if part.isdigit():
+            times.append(int(part))
+    return max([now, *(t + 1 for t in times)])
+
+
 class EventFile:
     """A TensorBoard event file written in the calling thread: TFRecords (:func:`tf_record`, the framing of
     TensorBoard's ``RecordWriter``, with the CRC in C) of ``Event`` protos, but no writer thread and no queue.
@@ -154,14 +166,19 @@ class EventFile:
     The file is named as TensorBoard names its own (``events.out.tfevents.{time}.{host}.{pid}.{n}``) and starts
     with the version record. With ``purge_step`` (a resumed run) a ``SessionLog.START`` at that step follows,
     which tells TensorBoard to drop the earlier files' events from that step on, as ``SummaryWriter(purge_step=…)``
-    does. Records are buffered; :meth:`flush` puts them on disk.
+    does. TensorBoard reads a directory's event files in the order of their names, so the time in a new file's
+    name is later than every existing file's (:func:`event_file_time`): a run resumed within the second it was
+    killed in would otherwise sort before the killed run's file when its pid is smaller, and TensorBoard would
+    then read the old events last, as a restart, and keep only them. Records are buffered; :meth:`flush` puts
+    them on disk.
     """
 
     def __init__(self, logdir: str | Path, purge_step: int | None = None):
         from tensorboard.compat.proto.event_pb2 import Event, SessionLog
 
         self._Event = Event
-        name = f"events.out.tfevents.{int(time.time()):010d}.{socket.gethostname()}.{os.getpid()}.{next(_FILE_COUNTER)}"
+        stamp = event_file_time(logdir)
+        name = f"events.out.tfevents.{stamp:010d}.{socket.gethostname()}.{os.getpid()}.{next(_FILE_COUNTER)}"
         self.path = Path(logdir) / name
         self._fh = open(self.path, "wb")  # noqa: SIM115 (kept open for the run)
         self.add_event(Event(wall_time=time.time(), file_version="brain.Event:2"))

@@ -17,14 +17,14 @@ guard's counters as (P,) tensors.
 from __future__ import annotations
 
 import torch
-from pitorch.train.guard import StepGuard
-from pitorch.train.schedule import Schedule, same_factor
 
 import pitorch
 from pitorch.info import pi_objective_grad_members
 from pitorch.lyapunov import KRONECKER_MAX_N
 from pitorch.members import per_member
 from pitorch.optim import DEP, HebbianPI, MetricGradient, PullbackGradient, Sox, TiPI
+from pitorch.train.guard import StepGuard
+from pitorch.train.schedule import Schedule, same_factor
 
 __all__ = ["GradientUpdate", "HebbianUpdate", "TiPIUpdate", "DEPUpdate", "SoxUpdate", "LinearizedPIUpdate", "NoUpdate",
            "all_finite_rows", "linearized_loop", "mean_gprime"]

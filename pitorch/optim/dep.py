@@ -119,7 +119,7 @@ class DEP(Optimizer):
 
     Example:
         >>> import math, torch
-        >>> from models import DEPController
+        >>> from pitorch.models import DEPController
         >>> ctrl = DEPController(torch.zeros(2, 2, dtype=torch.float64), kappa=10.0)
         >>> opt = DEP([ctrl.C, ctrl.h], kappa=10.0, tau=8, time_dist=2)
         >>> g = torch.Generator().manual_seed(0)

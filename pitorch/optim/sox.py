@@ -34,7 +34,7 @@ the plain one over E; it does not vanish where the plain error is tiny, which is
 at their joint limits). For a batch of B bodies the steps are the batch means before the clip.
 
 The model is learned by the forward model's own estimator, after the controller's step (LpzRobots' order:
-ξ and L are the model's before it learns the transition); ``models.LinearForwardModel(estimator="lpz")``
+ξ and L are the model's before it learns the transition); ``pitorch.models.LinearForwardModel(estimator="lpz")``
 is LpzRobots' clipped model step.
 
 * :func:`sox_direction` — μ vᵀ − (ρ ⊙ y) xᵀ, −ρ ⊙ y and E, a plain function of the loop (the formulas above);
@@ -114,7 +114,7 @@ class Sox(Optimizer):
         params: ``[C, h]`` of a tanh controller (C (m, n), h (m,)); (P, m, n) and (P, m) for P members.
         lr: ε_C ≥ 0 (default 0.1, LpzRobots' "epsC"); a (P,) tensor gives each member its own.
         model: the forward model: an object with attributes ``A`` (n, m), ``S`` (n, n) and ``b`` (n,) (such as
-            ``models.LinearForwardModel``), a zero-argument callable returning ``(A, S, b)``, or such a tuple;
+            ``pitorch.models.LinearForwardModel``), a zero-argument callable returning ``(A, S, b)``, or such a tuple;
             read at every step.
         sense: σ ≥ 0 (default 1: the exact gradient).
         damping: d ≥ 0 of C += clip(d (C_native − C)³) (default 1e-5).

@@ -134,7 +134,7 @@ class TiPI(SmallSteps, Optimizer):
             ``[controller.C, controller.h]``; one parameter group.
         lr: ε_C ≥ 0 (default 0.1); it enters as ε_C / (100 (τ − 1)).
         model: the forward model: an object with attributes ``A`` (or ``V``) (n, m), ``S`` (or ``T``) (n, n)
-            and ``b`` (n,) (such as ``models.LinearForwardModel``; b defaults to 0 when absent), or a
+            and ``b`` (n,) (such as ``pitorch.models.LinearForwardModel``; b defaults to 0 when absent), or a
             zero-argument callable returning ``(A, S, b)``, or such a tuple; read at every step, not saved.
         tau: the window τ, an integer ≥ 2 (default 2).
         sense: α ≥ 0, the weight of the nonlinear term ρ (default 1).

@@ -9,9 +9,9 @@ import sys
 import numpy as np
 import pytest
 import torch
-from pitorch.models.bodies import MissingExtraError, colored_noise_step
 
 from pitorch import models
+from pitorch.models.bodies import MissingExtraError, colored_noise_step
 
 needs_mujoco = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,
                                   reason="the optional extra mujoco is not installed")
@@ -284,7 +284,7 @@ def test_render_writes_an_animation_of_a_moving_body(tmp_path):
 @needs_mujoco
 @pytest.mark.slow
 def test_tipi_swims_at_the_default_budget(tmp_path):
-    """The swimmer's default set-up, seed 3 (the slowest of the README's three): TiPI swims at >= 3 x the floor's
+    """The swimmer's default set-up, seed 3 (the slowest of docs/bodies.md's three): TiPI swims at >= 3 x the floor's
     speed (the best of uniform and coloured random actions and a fixed random C) over the last fifth of the run,
     and the claim says so."""
     import os

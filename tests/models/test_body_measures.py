@@ -6,6 +6,7 @@ import importlib.util
 import numpy as np
 import pytest
 import torch
+
 from pitorch.models.bodies.measures import Rows, coverage, upright, visited_cells
 
 needs_mujoco = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None,

@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 from model_references import F64, gen
+
 from pitorch.models import (
     ChainWorld,
     LinearController,

@@ -6,6 +6,7 @@ import pytest
 import torch
 from conftest import foreign_defaults
 from oscillator_references import F32, F64, NU
+
 from pitorch.models import LinearForwardModel
 
 # ======================================= models.forward =======================================

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+
 from pitorch.models import LinearForwardModel
 
 F64 = torch.float64

@@ -8,6 +8,7 @@ import torch
 pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
 
 import gymnasium  # noqa: E402
+
 from pitorch.models import GymWorld  # noqa: E402
 from pitorch.models.bodies.physics import Physics, never, termination, time_limit  # noqa: E402
 

@@ -4,6 +4,7 @@ closed forms (variance, autocorrelation, range), seeded draws, members as their 
 import numpy as np
 import pytest
 import torch
+
 from pitorch.models.random_actions import RandomActions
 
 F64 = torch.float64

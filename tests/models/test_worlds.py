@@ -6,6 +6,8 @@ import math
 import pytest
 import torch
 from model_references import F64, V_SKEW, gen
+
+import pitorch
 from pitorch.models import (
     ChainWorld,
     LinearController,
@@ -13,8 +15,6 @@ from pitorch.models import (
     RotationController,
     TanhController,
 )
-
-import pitorch
 from pitorch.oscillator import anisotropic_noise, rotation
 
 # -- the closed loop's stationary covariance is the Lyapunov solution (Eq. 9, 10, 14) --------------------

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import scipy.linalg
 import torch
-from pitorch.models import LinearController, LinearForwardModel, LinearWorld
-from pitorch.models.tensors import affine
-from pitorch.models.tensors import gaussian as _gaussian
 
 import pitorch
 from pitorch.checks import check_finite
 from pitorch.lyapunov import _doubling
+from pitorch.models import LinearController, LinearForwardModel, LinearWorld
+from pitorch.models.tensors import affine
+from pitorch.models.tensors import gaussian as _gaussian
 from pitorch.online import OnlineGaussianPI
 
 F64 = torch.float64

@@ -111,6 +111,7 @@ def test_gym_world_steps_its_bodies_as_gymnasiums_vector_env_does():
     :func:`models.bodies.colored_noise_step` drawn from an equally seeded generator."""
     pytest.importorskip("mujoco")
     import gymnasium as gym
+
     from pitorch.models import GymWorld
     from pitorch.models.bodies import NO_TIME_LIMIT, colored_noise_step
 
@@ -141,7 +142,6 @@ def test_gym_world_steps_its_bodies_as_gymnasiums_vector_env_does():
 @pytest.mark.parametrize("B,tau,time_dist", [(1, 20, 8), (3, 5, 2)])
 def test_dep_numpy_path_equals_torch_path(B, tau, time_dist, monkeypatch):
     from pitorch.models import DEPController
-
     from pitorch.optim import DEP
 
     def run():
@@ -191,9 +191,8 @@ def test_copied_and_unpickled_modules_step_on_their_own_views():
     import copy
     import io
 
-    from pitorch.models import LinearForwardModel, TanhController
-
     from pitorch import OnlineGaussianPI
+    from pitorch.models import LinearForwardModel, TanhController
 
     s = torch.tensor([[0.3, -0.2]], dtype=torch.float64)
     ctrl = TanhController(torch.eye(2, dtype=torch.float64))

@@ -125,7 +125,7 @@ def test_errors():
 
 def test_landscape_maxima_fig2():
     """Fig. 2 (c = 0.9, m = 0.8): 1, 2, 2 + 1, 2 + 2 maxima for tau = 1..4; tau = 1 peaks at pi/2 with the
-    value of Eq. 29 there (2.168018, the README's table)."""
+    value of Eq. 29 there (2.168018, docs/numerics.md's table)."""
     from pitorch.oscillator import landscape_maxima
 
     phis, curves, maxima = landscape_maxima(0.9, 0.8, [1, 2, 3, 4], 3601)

@@ -145,7 +145,7 @@ def eq49_vs_exact(c, m, phi):
 
 
 def test_eq49_against_exact_gradient_in_the_anisotropic_oscillator():
-    """Measured (README table): at c = 0.9, m = 0.8 the printed Eq. 49 points against the exact gradient
+    """Measured (docs/numerics.md's table): at c = 0.9, m = 0.8 the printed Eq. 49 points against the exact gradient
     (negative cosine) and gets the sign of dI/dφ wrong, so it would sweep φ backwards; the corrected form
     keeps the sign and a cosine > 0.8."""
     for c, m, phi in [(0.9, 0.8, 0.05), (0.9, 0.8, 0.3)]:

@@ -12,9 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import run_train
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
 from pitorch.train.experiments import EXPERIMENTS
 from pitorch.train.tensorboard import TAGS
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = ["--steps", "40", "--batch", "4", "--no-progress", "--set", "warmup=5", "--set", "histogram_every=10",

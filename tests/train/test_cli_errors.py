@@ -52,3 +52,33 @@ def test_bad_cli_exits_2_as_a_process(name, tmp_path):
     assert out.returncode == 2, (out.stdout, out.stderr)
     assert message in out.stderr and "Traceback" not in out.stderr
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("damage, message", [
+    ({"a_field_of_another_version": 1}, "does not fit this version's stationary config"),
+    ("{\"steps\": ", "is not a JSON config"),
+    (None, "is not a run directory (no config.json in it)"),
+], ids=["another version", "not json", "missing"])
+def test_resume_of_a_damaged_config_exits_2_naming_the_file(damage, message, tmp_path, capsys):
+    """--resume of a run directory whose config.json is missing, not JSON, or of another version: status 2, one
+    message that names config.json, no traceback, and the directory left as it was."""
+    import json
+
+    from pitorch.train.__main__ import main
+
+    assert main(["--experiment", "stationary", "--steps", "20", "--no-progress", "--logdir", str(tmp_path)]) == 0
+    (run_dir,) = tmp_path.iterdir()
+    config = run_dir / "config.json"
+    if damage is None:
+        config.unlink()
+    elif isinstance(damage, dict):
+        config.write_text(json.dumps(json.loads(config.read_text()) | damage))
+    else:
+        config.write_text(damage)
+    before = {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    code = main(["--resume", str(run_dir), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and message in " ".join(err.split()) and "Traceback" not in err
+    assert damage is None or str(config) in " ".join(err.split())
+    assert {p: p.read_bytes() for p in run_dir.rglob("*") if p.is_file()} == before

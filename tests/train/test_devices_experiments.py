@@ -8,6 +8,7 @@ import importlib.util
 
 import pytest
 import torch
+
 from pitorch.train.config import apply_overrides
 from pitorch.train.experiments import EXPERIMENTS
 from pitorch.train.loop import Loop

@@ -3,6 +3,7 @@ for members (a leading P), each member decided on its own."""
 
 import pytest
 import torch
+
 from pitorch.train.guard import StepGuard
 
 F64 = torch.float64

@@ -5,11 +5,12 @@ test_tensorboard.py."""
 import dataclasses
 import sys
 
+from tensorboard.plugins.hparams.metadata import PLUGIN_NAME
+from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData
+
 from pitorch.train.__main__ import tensorboard_command
 from pitorch.train.experiments import EXPERIMENTS
 from pitorch.train.hparams import HEADLINE, IDENTITY, columns, experiment_summary, session_values
-from tensorboard.plugins.hparams.metadata import PLUGIN_NAME
-from tensorboard.plugins.hparams.plugin_data_pb2 import HParamsPluginData
 
 
 def test_columns_are_identity_first_then_every_config_field_once():

@@ -4,6 +4,7 @@ rule's order is read once, when the loop is built."""
 
 import pytest
 import torch
+
 from pitorch.train.config import apply_overrides
 from pitorch.train.experiments import EXPERIMENTS
 from pitorch.train.loop import Loop

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import run_train as conftest_run_train
+
 from pitorch.train.config import ConfigError, apply_overrides
 from pitorch.train.experiments import EXPERIMENTS
 from pitorch.train.members import groups, make_members, parse_grid, parse_seeds
@@ -64,7 +65,7 @@ def test_member_equals_its_single_run(name, overrides, grid, tmp_path):
 def test_resonance_learning_c_agrees_until_the_guard_decides_at_every_step(tmp_path):
     """With c learned the resonance loop presses against the guard's spectral radius limit, and halving a step
     or not is a discrete decision: the members agree with their single runs to 1e-6 over the first 100 steps,
-    before the guard acts at every step (README: what a population changes)."""
+    before the guard acts at every step (docs/populations.md: what a population changes)."""
     _, _, worst = _compare("resonance", tmp_path, {"steps": 100, "variants": "phi+c"})
     assert worst <= TOL
 
@@ -205,6 +206,7 @@ def test_member_spectra_equal_the_single_spectrum_before_and_after_the_ring_wrap
     spectral peak of each member's time-ordered window (NumPy: Hann window, mean removed, |rfft|² summed over
     worlds and sensors), before and after the buffer wraps."""
     import numpy as np
+
     from pitorch.train.diagnostics import SPECTRUM_STEPS, Ring, dominant_frequencies
 
     def peak(x):   # x (T, B, n), time-ordered

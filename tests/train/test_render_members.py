@@ -26,6 +26,7 @@ def _run(module: str, *args) -> subprocess.CompletedProcess:
 @pytest.mark.slow
 def test_a_population_member_renders_as_its_single_run(tmp_path):
     import imageio.v3 as iio
+
     from pitorch.train.__main__ import main
 
     assert main([*RUN, "--seeds", "1:2", "--logdir", str(tmp_path / "pop")]) == 0   # training needs no GL

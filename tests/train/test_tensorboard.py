@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from pitorch.train.hparams import HEADLINE
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -257,8 +258,9 @@ def test_event_records_are_tensorboards_own_framing(tmp_path):
     import io
     import random
 
-    from pitorch.train.tensorboard import tf_record
     from tensorboard.summary.writer.record_writer import RecordWriter
+
+    from pitorch.train.tensorboard import tf_record
 
     rng = random.Random(0)
     for n in (0, 1, 7, 64, 333, 4096):
@@ -290,8 +292,9 @@ def _bins():
 def test_histogram_protos_equal_torchs_make_histogram(case):
     """train.tensorboard.histogram_protos (one bincount for all rows, protos parsed from their wire format)
     gives, row by row, the proto torch's SummaryWriter.add_histogram(bins="tensorflow") builds."""
-    from pitorch.train.tensorboard import histogram_protos
     from torch.utils.tensorboard.summary import make_histogram
+
+    from pitorch.train.tensorboard import histogram_protos
 
     values = HISTOGRAM_CASES[case](np.random.default_rng(0))
     protos = histogram_protos(values)
@@ -309,3 +312,16 @@ def test_histogram_protos_refuse_empty_rows():
         histogram_protos(np.zeros((3, 0)))
     with pytest.raises(ValueError, match="The histogram is empty"):   # every value beyond the edges
         histogram_protos(np.array([[1e21]]))
+
+
+def test_a_new_event_file_sorts_after_the_existing_ones(tmp_path):
+    """TensorBoard reads a run's event files in name order: a file made in the same second as an existing one
+    (a run resumed right after it was killed), or after a clock step back, still sorts after it."""
+    from pitorch.train.tensorboard import EventFile
+
+    later = int(time.time()) + 5
+    (tmp_path / f"events.out.tfevents.{later:010d}.host.99999.0").write_bytes(b"")
+    new = EventFile(tmp_path)
+    new.close()
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names[-1] == new.path.name and names[-1].split(".")[3] == f"{later + 1:010d}"

@@ -18,16 +18,16 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
+
 from pitorch.models import DEPController, GymWorld
 from pitorch.models.random_actions import RandomActions
+from pitorch.optim import DEP
 from pitorch.train import plots
 from pitorch.train.config import ConfigError, doc
 from pitorch.train.experiments.common import Claim, actuator_D2, as_number, choose_variants, config_dtype
 from pitorch.train.experiments.tanh import TanhConfig, tanh_claims, tanh_model, tanh_setup
 from pitorch.train.rule_specs import DEPRule, FixedRule
 from pitorch.train.setup import Setup
-
-from pitorch.optim import DEP
 
 __all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "HopperConfig", "AntConfig", "build_body",
            "claims_body", "floor_report", "preflight_body", "BODY_VARIANTS", "FLOORS", "RULES", "MEASURES"]

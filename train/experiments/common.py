@@ -6,6 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
+
 from pitorch.models import (
     LinearForwardModel,
 )

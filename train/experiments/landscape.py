@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from pitorch.oscillator import landscape_maxima
 from pitorch.train import plots
 from pitorch.train.config import BaseConfig, doc
 from pitorch.train.experiments.common import Claim
-
-from pitorch.oscillator import landscape_maxima
 
 # ---- landscape --------------------------------------------------------------------------------------------
 

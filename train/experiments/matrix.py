@@ -8,10 +8,12 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
+
 from pitorch.models import (
     LinearController,
     LinearWorld,
 )
+from pitorch.optim import HebbianPI, PullbackGradient
 from pitorch.train.config import BaseConfig, doc
 from pitorch.train.experiments.common import (
     Claim,
@@ -23,8 +25,6 @@ from pitorch.train.experiments.common import (
 )
 from pitorch.train.rule_specs import GradientRule, HebbianRule
 from pitorch.train.setup import Setup
-
-from pitorch.optim import HebbianPI, PullbackGradient
 
 V_NON_NORMAL = [[1.0, 0.5, 0.0], [0.0, 1.2, 0.3], [0.2, 0.0, 0.8]]
 

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
+
 from pitorch.models import (
     LinearWorld,
     RotationController,

@@ -7,11 +7,13 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import torch
+
 from pitorch.models import (
     ChainWorld,
     LinearForwardModel,
     TanhController,
 )
+from pitorch.optim import PullbackGradient, Sox, TiPI
 from pitorch.train.config import BaseConfig, doc
 from pitorch.train.experiments.common import (
     Claim,
@@ -25,8 +27,6 @@ from pitorch.train.rule_specs import FixedRule, LinearizedPIRule, SoxRule, TiPIR
 from pitorch.train.schedule import cosine_factor
 from pitorch.train.setup import Setup
 from pitorch.train.updates import mean_gprime
-
-from pitorch.optim import PullbackGradient, Sox, TiPI
 
 # ---- nonlinear loops: tanh controllers, TiPI ---------------------------------------------------------------
 

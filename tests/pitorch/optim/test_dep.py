@@ -10,8 +10,8 @@ import math
 
 import pytest
 import torch
-from pitorch.models import DEPController
 
+from pitorch.models import DEPController
 from pitorch.optim import DEP, dep_matrix, dep_normalize
 
 F64 = torch.float64

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 import torch
-from pitorch.models.forward import LinearForwardModel
 from tipi_problem import A0, C0, F64, H0, S0, SIGMA0, make_buffers, make_opt, sensor_sequence
 
+from pitorch.models.forward import LinearForwardModel
 from pitorch.optim.tipi import TiPI, tipi_update
 
 # -- a literal re-implementation of the published rule (docs/design.md), one robot, explicit loops --------
@@ -24,7 +24,7 @@ from pitorch.optim.tipi import TiPI, tipi_update
 #   clip 0.05                                     (C_native - C).map(power3) * damping, mapP(.05)
 #   eps_C = 0.1, alpha (sense) = 1, f_h = 1       pimax.cpp, the constructor's defaults (epsC, sense, factorH)
 #   ds_{t-l} = L_{t-l-1} ds_{t-l-1} + xi_{t-l};   pimax.cpp, learn(): L_buffer[t-(l+1)] and L_buffer[t-l]^T,
-#   du_l = L_{t-l}^T du_{l-1}                     i.e. the lags as published (see the README's note for tau >= 3)
+#   du_l = L_{t-l}^T du_{l-1}                     i.e. the lags as published (see docs/numerics.md's note for tau >= 3)
 # A constant changed in pitorch without the source changing therefore fails the tests below.
 
 def _clip(x, r):
