@@ -17,7 +17,7 @@ $(VENV)/.installed: $(VENV)/bin/activate pyproject.toml constraints.txt
 	touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.installed
-	$(PIP) -e '.[dev,docs,mujoco,ray]'
+	$(PIP) -e '.[dev,docs,mujoco,ray,rl]'
 	touch $@
 
 train: $(VENV)/.installed

@@ -75,6 +75,7 @@ nav:
   - Bodies: bodies.md
   - Populations and studies: populations.md
   - TensorBoard tags: tensorboard.md
+  - Exploration for RL: rl.md
   - Reliability: reliability.md
   - Numerics: numerics.md
   - Performance: performance.md

@@ -1,0 +1,127 @@
+"""``python -m benchmarks.rl``: what self-organized exploration buys an off-policy agent (not part of the tests).
+
+For each body, exploration and seed, one ``python -m train.rl`` run (pitorch.train.rl.run): the coverage of the
+replay buffer (distinct 1 m cells of the root's x, y visited by its states; x alone for a planar body) after
+each of ``--at`` steps, and the agent's evaluation return (its own deterministic policy, no intervention) at the
+end. Prints mean ± standard deviation over the seeds and writes ``rl.json``, ``rl.md`` and ``rl.png`` (coverage
+against steps) to ``--out``.
+
+    python -m benchmarks.rl --envs HalfCheetah-v5,Ant-v5 --seeds 1:3 --steps 10000 --at 2500,5000,10000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pitorch.models.bodies.measures import coverage
+from pitorch.train.config import apply_overrides
+from pitorch.train.members import parse_seeds
+from pitorch.train.rl import EXPLORE, RLConfig, run
+
+DEFAULT_OUT = Path(__file__).resolve().parent / "out"
+
+
+def measure(env_id: str, explore: str, seed: int, steps: int, at: list[int], overrides: dict) -> dict:
+    cfg = apply_overrides(RLConfig(), {"env_id": env_id, "explore": explore, "seed": seed, "steps": steps,
+                                       "eval_every": steps, "log_every": max(steps // 10, 1), **overrides})
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        summary, model = run(cfg, Path(d), progress=False)
+        wall = time.perf_counter() - t0
+    ex = model.exploration
+    path = ex.path.array()
+    return {"env": env_id, "explore": explore, "seed": seed, "wall_s": wall,
+            "coverage": {k: coverage(path[:k], ex.root.ground) for k in at if k <= len(path)},
+            "eval_return": summary["scalars"].get("eval/mean_reward"),
+            "acting_fraction": ex.acting_fraction()}
+
+
+def _mean_sd(xs):
+    xs = [x for x in xs if x is not None]
+    if not xs:
+        return "—"
+    sd = statistics.stdev(xs) if len(xs) > 1 else 0.0
+    return f"{statistics.mean(xs):.1f} ± {sd:.1f}"
+
+
+def table(results: list[dict], at: list[int]) -> str:
+    lines = ["| body | exploration | " + " | ".join(f"coverage at {k}" for k in at) + " | eval return | seeds |",
+             "|---|---|" + "---|" * len(at) + "---|---|"]
+    for env in dict.fromkeys(r["env"] for r in results):
+        for explore in dict.fromkeys(r["explore"] for r in results):
+            rs = [r for r in results if r["env"] == env and r["explore"] == explore]
+            if not rs:
+                continue
+            cov = [_mean_sd([r["coverage"].get(k) for r in rs]) for k in at]
+            lines.append(f"| {env} | {explore} | " + " | ".join(cov)
+                         + f" | {_mean_sd([r['eval_return'] for r in rs])} | {len(rs)} |")
+    return "\n".join(lines)
+
+
+def figure(results: list[dict], at: list[int], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = list(dict.fromkeys(r["env"] for r in results))
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
+    for ax, env in zip(axes[0], envs, strict=True):
+        for explore in dict.fromkeys(r["explore"] for r in results):
+            rs = [r for r in results if r["env"] == env and r["explore"] == explore]
+            ks = [k for k in at if all(k in r["coverage"] for r in rs)]
+            if not rs or not ks:
+                continue
+            c = np.array([[r["coverage"][k] for k in ks] for r in rs])
+            ax.plot(ks, c.mean(0), marker="o", label=explore)
+            ax.fill_between(ks, c.min(0), c.max(0), alpha=0.2)
+        ax.set(title=env, xlabel="environment steps", ylabel="buffer coverage (1 m cells)")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.rl", description=__doc__.split("\n\n")[0])
+    p.add_argument("--envs", default="HalfCheetah-v5,Ant-v5")
+    p.add_argument("--explore", default=",".join(EXPLORE))
+    p.add_argument("--seeds", default="1:3")
+    p.add_argument("--steps", type=int, default=10000)
+    p.add_argument("--at", default="2500,5000,10000", help="steps at which the buffer's coverage is reported")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a field of train.rl's config")
+    p.add_argument("--out", default=str(DEFAULT_OUT))
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    at = sorted(int(x) for x in args.at.split(","))
+    overrides = dict(item.split("=", 1) for item in args.set)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for env_id in args.envs.split(","):
+        for seed in parse_seeds(args.seeds):
+            for explore in args.explore.split(","):
+                r = measure(env_id, explore, seed, args.steps, at, overrides)
+                results.append(r)
+                print(f"{env_id} {explore} seed {seed}: coverage {r['coverage']}, eval return {r['eval_return']}, "
+                      f"rule acted {r['acting_fraction']:.2f}, {r['wall_s']:.0f} s", flush=True)
+                (out / "rl.json").write_text(json.dumps({"steps": args.steps, "at": at, "results": results},
+                                                        indent=1))
+    text = table(results, at)
+    print(text)
+    (out / "rl.md").write_text(f"`python -m benchmarks.rl {' '.join(argv or sys.argv[1:])}`\n\n{text}\n")
+    figure(results, at, out / "rl.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

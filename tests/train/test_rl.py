@@ -1,0 +1,158 @@
+"""Self-organized exploration for Stable-Baselines3 (pitorch.train.explore, python -m train.rl): the switch's
+statistics, the replay buffer's executed actions, evaluation without intervention, a rule that learns while the
+agent acts, reproducibility, and the command line."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+
+from pitorch.train.explore import Exploration, Intervention, exploring
+
+sb3 = pytest.importorskip("stable_baselines3", reason="the rl extra (pip install 'pitorch[rl]')")
+gym = pytest.importorskip("gymnasium")
+
+
+class Recorder(gym.Wrapper):
+    """Keeps every action the environment was stepped with."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.actions = []
+
+    def step(self, action):
+        self.actions.append(np.array(action, dtype=np.float64))
+        return self.env.step(action)
+
+
+def _agent(exploration, seed=3, steps=0, env=None, **kwargs):
+    env = env if env is not None else gym.make("Swimmer-v5", max_episode_steps=100)
+    model = exploring(sb3.SAC)("MlpPolicy", env, seed=seed, learning_starts=50, exploration=exploration,
+                               buffer_size=5000, batch_size=32, **kwargs)
+    if steps:
+        model.learn(steps)
+    return model
+
+
+def test_switch_acts_for_p_l_over_1_plus_p_l_of_the_steps():
+    p, length, n = 0.02, 10, 20000
+    schedule = Intervention(prefill=0, probability=p, length=length, generator=np.random.default_rng(7))
+    acted = sum(schedule(t) for t in range(n))
+    rate = p * length / (1 + p * length)
+    assert schedule.rate == pytest.approx(rate)
+    # the stretches make the draws dependent: the binomial error of the stretch starts, times L
+    starts = n / (1 / p + length)
+    assert abs(acted - rate * n) < 4 * length * math.sqrt(starts)
+    assert abs(acted / n - rate) < 0.03
+
+
+def test_prefill_acts_first_then_the_agent():
+    schedule = Intervention(prefill=30, probability=0.0, length=5)
+    assert [schedule(t) for t in range(40)] == [True] * 30 + [False] * 10
+
+
+@pytest.mark.parametrize("args, message", [({"prefill": -1}, "prefill"), ({"probability": 1.5}, "probability"),
+                                           ({"length": 0}, "length")])
+def test_bad_schedule_is_named(args, message):
+    with pytest.raises(ValueError, match=message):
+        Intervention(**args)
+
+
+def test_replay_buffer_holds_the_executed_actions():
+    env = Recorder(gym.make("Swimmer-v5", max_episode_steps=100))
+    model = _agent(Exploration("dep", prefill=60, probability=0.1, length=5), env=env, steps=200)
+    executed = np.array(env.actions)                          # Swimmer's actions are on [-1, 1]: scaled = executed
+    stored = model.replay_buffer.actions[:200, 0]
+    np.testing.assert_allclose(stored, executed, atol=1e-6)
+    ex = model.exploration
+    assert ex.steps == 200 and 60 < ex.rule_steps < 200
+    assert np.abs(executed[60:]).max() > 0                     # the agent and the rule both acted
+
+
+def test_evaluation_uses_the_agents_own_policy():
+    model = _agent(Exploration("dep", prefill=100, probability=0.5, length=10), steps=120)
+    steps = model.exploration.steps
+    obs, _ = model.env.envs[0].reset(seed=0)
+    got, _ = model.predict(obs, deterministic=True)
+    with torch.no_grad():
+        own = model.policy.actor(torch.as_tensor(obs[None], dtype=torch.float32), deterministic=True).numpy()[0]
+    np.testing.assert_allclose(got, model.policy.unscale_action(own), atol=1e-6)
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    evaluate_policy(model, gym.make("Swimmer-v5", max_episode_steps=50), n_eval_episodes=1, deterministic=True)
+    assert model.exploration.steps == steps                    # no intervention, not even a step counted
+
+
+def test_the_rule_keeps_learning_while_the_agent_acts():
+    model = _agent(Exploration("dep", prefill=0, probability=0.0), steps=150)
+    ex = model.exploration
+    assert ex.rule_steps == 0
+    C = ex.controller.C.detach()
+    assert torch.isfinite(C).all() and C.abs().max() > 0        # DEP's C from the sensors the agent moved
+
+
+def test_tipi_explores_and_its_model_learns():
+    model = _agent(Exploration("tipi", prefill=80, probability=0.05, length=10), steps=150)
+    ex = model.exploration
+    # the model learns every executed transition but the one across the episode's end at step 100
+    assert ex.rule_steps >= 80 and int(ex.model.n_updates) == 148
+    assert not torch.equal(ex.model.A, torch.eye(*ex.model.A.shape, dtype=ex.model.A.dtype))
+
+
+def test_a_seeded_run_is_reproducible():
+    def once():
+        model = _agent(Exploration("dep", prefill=40, probability=0.1, length=5), seed=5, steps=100)
+        return model.replay_buffer.actions[:100].copy(), model.replay_buffer.observations[:100].copy()
+
+    (a1, o1), (a2, o2) = once(), once()
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(o1, o2)
+
+
+def test_a_short_cli_run_writes_the_curves_and_the_summary(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = subprocess.run([sys.executable, "-m", "train.rl", "--env", "Swimmer-v5", "--steps", "500", "--seed", "2",
+                          "--logdir", str(tmp_path), "--no-progress", "--set", "eval_every=250", "--set",
+                          "eval_episodes=1", "--set", "episode_steps=100", "--set", "log_every=100", "--set",
+                          "prefill=200", "--set", "learning_starts=100"], cwd=ROOT, capture_output=True, text=True,
+                         env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300)
+    assert out.returncode == 0, out.stderr
+    (run_dir,) = tmp_path.iterdir()
+    assert run_dir.name.startswith("rl__Swimmer-v5__dep__2__"), out.stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    sc = summary["scalars"]
+    assert summary["steps"] == 500 and 0.4 <= sc["explore/acting_fraction"] <= 1
+    assert {"buffer/coverage", "eval/mean_reward", "rollout/ep_rew_mean"} <= set(sc)
+    ea = EventAccumulator(str(run_dir))
+    ea.Reload()
+    tags = set(ea.Tags()["scalars"])
+    assert {"buffer/coverage", "explore/acting_fraction", "eval/mean_reward", "rollout/ep_rew_mean"} <= tags
+    assert {100, 200, 300, 400, 500} <= {e.step for e in ea.Scalars("buffer/coverage")}   # and the evaluations
+
+
+@pytest.mark.parametrize("args, message", [(["--explore", "nope"], "explore must be one of"),
+                                           (["--set", "probability=2"], "probability = 2.0 is out of range"),
+                                           (["--env", "Nope-v1"], "env_id 'Nope-v1' cannot be made"),
+                                           (["--algo", "ppo"], "algo must be one of sac, td3")])
+def test_bad_cli_exits_2(args, message, tmp_path, capsys):
+    from pitorch.train.rl import main
+
+    assert main([*args, "--logdir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not any(tmp_path.iterdir())
+
+
+def test_without_the_extra_the_error_names_it(monkeypatch, tmp_path, capsys):
+    from pitorch.train.rl import main
+
+    monkeypatch.setitem(sys.modules, "stable_baselines3", None)
+    assert main(["--logdir", str(tmp_path)]) == 2
+    assert "pip install 'pitorch[rl]'" in capsys.readouterr().err
