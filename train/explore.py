@@ -218,9 +218,16 @@ class ExplorationMixin:
     def __init__(self, *args, exploration: Exploration | None = None, **kwargs):
         super().__init__(*args, **kwargs)
         self.exploration = exploration if exploration is not None else Exploration("dep")
-        self.exploration.attach(self.env, seed=self.seed)
+        if self.env is not None:          # a model loaded without an env attaches at its first step
+            self.exploration.attach(self.env, seed=self.seed)
+
+    def _excluded_save_params(self) -> list[str]:
+        # the exploration holds the bodies' MuJoCo data, which does not pickle; a loaded model gets a fresh one
+        return [*super()._excluded_save_params(), "exploration", "_exploration_resets"]
 
     def _sample_action(self, learning_starts, action_noise=None, n_envs=1):
+        if not self.exploration.attached:
+            self.exploration.attach(self.env, seed=self.seed)
         action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
         scaled, by_rule = self.exploration.step(buffer_action, getattr(self, "_exploration_resets", None))
         if by_rule:

@@ -156,3 +156,14 @@ def test_without_the_extra_the_error_names_it(monkeypatch, tmp_path, capsys):
     monkeypatch.setitem(sys.modules, "stable_baselines3", None)
     assert main(["--logdir", str(tmp_path)]) == 2
     assert "pip install 'pitorch[rl]'" in capsys.readouterr().err
+
+
+def test_a_saved_agent_loads_and_explores_again(tmp_path):
+    """SB3's save/load: the exploration (which holds the bodies' MuJoCo data) is not saved; a loaded agent gets a
+    fresh one, attached to the env it is given, and trains on."""
+    model = _agent(Exploration("dep", prefill=20), steps=60)
+    model.save(tmp_path / "agent.zip")
+    loaded = exploring(sb3.SAC).load(tmp_path / "agent.zip", env=gym.make("Swimmer-v5", max_episode_steps=100))
+    assert loaded.exploration.attached and loaded.exploration.steps == 0
+    loaded.learn(30)
+    assert loaded.exploration.steps == 30
