@@ -40,7 +40,8 @@ def measure(env_id: str, explore: str, seed: int, steps: int, at: list[int], ove
     ex = model.exploration
     path = ex.path.array()
     return {"env": env_id, "explore": explore, "seed": seed, "wall_s": wall,
-            "coverage": {k: coverage(path[:k], ex.root.ground) for k in at if k <= len(path)},
+            # keyed by the step count as a string, as the results read back from rl.json are
+            "coverage": {str(k): coverage(path[:k], ex.root.ground) for k in at if k <= len(path)},
             "eval_return": summary["scalars"].get("eval/mean_reward"),
             "acting_fraction": ex.acting_fraction()}
 
@@ -61,7 +62,7 @@ def table(results: list[dict], at: list[int]) -> str:
             rs = [r for r in results if r["env"] == env and r["explore"] == explore]
             if not rs:
                 continue
-            cov = [_mean_sd([r["coverage"].get(k) for r in rs]) for k in at]
+            cov = [_mean_sd([r["coverage"].get(str(k)) for r in rs]) for k in at]
             lines.append(f"| {env} | {explore} | " + " | ".join(cov)
                          + f" | {_mean_sd([r['eval_return'] for r in rs])} | {len(rs)} |")
     return "\n".join(lines)
@@ -78,10 +79,10 @@ def figure(results: list[dict], at: list[int], path: Path) -> None:
     for ax, env in zip(axes[0], envs, strict=True):
         for explore in dict.fromkeys(r["explore"] for r in results):
             rs = [r for r in results if r["env"] == env and r["explore"] == explore]
-            ks = [k for k in at if all(k in r["coverage"] for r in rs)]
+            ks = [k for k in at if all(str(k) in r["coverage"] for r in rs)]
             if not rs or not ks:
                 continue
-            c = np.array([[r["coverage"][k] for k in ks] for r in rs])
+            c = np.array([[r["coverage"][str(k)] for k in ks] for r in rs])
             ax.plot(ks, c.mean(0), marker="o", label=explore)
             ax.fill_between(ks, c.min(0), c.max(0), alpha=0.2)
         ax.set(title=env, xlabel="environment steps", ylabel="buffer coverage (1 m cells)")
@@ -89,6 +90,16 @@ def figure(results: list[dict], at: list[int], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def load(paths) -> tuple[list[dict], list[int]]:
+    """The results and the coverage steps of one or more ``rl.json`` files."""
+    results, at = [], []
+    for p in paths:
+        data = json.loads(Path(p).read_text())
+        results += data["results"]
+        at = sorted(set(at) | set(data["at"]))
+    return results, at
 
 
 def main(argv=None) -> int:
