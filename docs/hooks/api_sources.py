@@ -12,11 +12,14 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+from mkdocs.plugins import event_priority
+
 ROOT = Path(__file__).resolve().parents[2]
 TREE = ROOT / "build" / "api-src"
 PACKAGE_DIRS = {"models": ROOT / "models", "train": ROOT / "train"}
 
 
+@event_priority(100)   # before mkdocstrings reads its paths (a fresh clone has no build/ yet)
 def on_config(config, **kwargs):
     if TREE.exists():
         shutil.rmtree(TREE)
