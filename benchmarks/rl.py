@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from pitorch.models.bodies.measures import coverage
-from pitorch.train.config import apply_overrides
+from pitorch.train.config import apply_overrides, parse_set
 from pitorch.train.members import parse_seeds
 from pitorch.train.rl import EXPLORE, RLConfig, run
 
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     at = sorted(int(x) for x in args.at.split(","))
-    overrides = dict(item.split("=", 1) for item in args.set)
+    overrides = parse_set(args.set)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []

@@ -142,12 +142,12 @@ class Exploration:
         self.joints = joint_sensors(self.bodies[0].model, type(self.bodies[0]).__name__)
         n = m = len(self.joints.names)
         self.noise = torch.zeros(B, n, dtype=torch.float64)
-        self.model = LinearForwardModel(n, m, estimator="sgd", lr=self.model_lr,
-                                        S0=self.model_s0 * torch.eye(n, dtype=torch.float64), learn_world=False)
-        if self.rule == "dep":
+        if self.rule == "dep":           # DEP reads no forward model
             self.controller = DEPController(torch.zeros(m, n, dtype=torch.float64), kappa=self.dep_args["kappa"])
             self.optimizer = DEP([self.controller.C, self.controller.h], **self.dep_args)
         else:
+            self.model = LinearForwardModel(n, m, estimator="sgd", lr=self.model_lr,
+                                            S0=self.model_s0 * torch.eye(n, dtype=torch.float64), learn_world=False)
             self.controller = TanhController(torch.eye(m, n, dtype=torch.float64))
             self.optimizer = TiPI([self.controller.C, self.controller.h], model=self.model, **self.tipi_args)
 

@@ -16,7 +16,6 @@ dampings, τ, κ, world parameters, and the body).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 from pitorch.train.config import to_dict
@@ -44,10 +43,10 @@ def columns() -> tuple[tuple[str, str], ...]:
     in alphabetical order; type is ``"str"``, ``"float"`` or ``"bool"`` as the field's default is."""
     kinds: dict[str, str] = {"experiment": "str", "variant": "str", "seed": "float", "member": "str", "env_id": "str"}
     for exp in EXPERIMENTS.values():
-        for f in dataclasses.fields(exp.config):
-            default = _value(to_dict(exp.config())[f.name])
+        for name, default in to_dict(exp.config()).items():
+            default = _value(default)
             kind = "bool" if isinstance(default, bool) else "float" if isinstance(default, (int, float)) else "str"
-            kinds.setdefault(f.name, kind)
+            kinds.setdefault(name, kind)
     rest = sorted(k for k in kinds if k not in IDENTITY)
     return tuple((k, kinds[k]) for k in (*IDENTITY, *rest))
 
@@ -61,9 +60,10 @@ def session_values(experiment: str, cfg, variant: str, member: str = "", overrid
     return {k: v for k, v in out.items() if isinstance(v, (int, float, str, bool))}
 
 
+@functools.cache
 def experiment_summary():
-    """The hparams plugin's experiment summary with :func:`columns` and :data:`HEADLINE` (the same for every
-    run)."""
+    """The hparams plugin's experiment summary with :func:`columns` and :data:`HEADLINE`: the same for every run,
+    so it is made once (the event file serializes it; nothing writes into it)."""
     from tensorboard.compat.proto.summary_pb2 import Summary, SummaryMetadata
     from tensorboard.plugins.hparams.api_pb2 import DataType, Experiment, HParamInfo, MetricInfo, MetricName
     from tensorboard.plugins.hparams.metadata import EXPERIMENT_TAG, PLUGIN_DATA_VERSION, PLUGIN_NAME

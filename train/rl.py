@@ -75,12 +75,11 @@ def exploration_for(cfg: RLConfig):
     return Exploration(None, seed=cfg.seed)
 
 
-def build(cfg: RLConfig, run_dir: Path | None = None):
-    """The agent of ``cfg``, with its exploration attached and its logger writing into ``run_dir``."""
+def build(cfg: RLConfig):
+    """The agent of ``cfg``, with its exploration attached."""
     try:
         import gymnasium as gym
         import stable_baselines3 as sb3
-        from stable_baselines3.common.logger import configure
     except ImportError as e:
         raise MissingRL(f"python -m train.rl needs Stable-Baselines3: pip install 'pitorch[rl]' ({e})") from e
     from pitorch.train.explore import exploring
@@ -102,20 +101,19 @@ def build(cfg: RLConfig, run_dir: Path | None = None):
         from pink import PinkNoiseDist
 
         model.actor.action_dist = PinkNoiseDist(cfg.episode_steps, m)
-    if run_dir is not None:
-        model.set_logger(configure(str(run_dir), ["tensorboard"]))
     return model
 
 
-def run(cfg: RLConfig, run_dir: Path, progress: bool = True):
-    """Train the agent of ``cfg`` into ``run_dir``; returns the summary (also written as summary.json) and the
-    trained agent."""
+def run(cfg: RLConfig, run_dir: Path, progress: bool = True, model=None):
+    """Train the agent of ``cfg`` (``model``, as :func:`build` made it, or a new one) into ``run_dir``, its
+    logger writing there; returns the summary (also written as summary.json) and the trained agent."""
     import gymnasium as gym
-    from stable_baselines3.common.callbacks import EvalCallback
+    from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+    from stable_baselines3.common.logger import configure
 
     save_text_atomic(dumps(cfg), run_dir / "config.json")
-    model = build(cfg, run_dir)
-    from stable_baselines3.common.callbacks import BaseCallback
+    model = model if model is not None else build(cfg)
+    model.set_logger(configure(str(run_dir), ["tensorboard"]))
 
     class DumpEvery(BaseCallback):
         """Writes the logged values every ``log_every`` steps (SB3's off-policy loop writes them at episode ends
@@ -186,13 +184,13 @@ def main(argv=None) -> int:
         given = {"env_id": args.env, "algo": args.algo, "explore": args.explore, "steps": args.steps,
                  "seed": args.seed}
         cfg = apply_overrides(RLConfig(), {k: v for k, v in given.items() if v is not None} | parse_set(args.set))
-        build(cfg)                        # everything that can be refused is refused before a run directory exists
+        model = build(cfg)                # everything that can be refused is refused before a run directory exists
     except (ConfigError, MissingRL, ValueError) as e:
         print(f"python -m train.rl: error: {e}", file=sys.stderr)
         return 2
     run_dir = make_run_dir(args.logdir, f"rl__{cfg.env_id}__{cfg.explore}", cfg.seed)
     print(f"rl: {cfg.algo} on {cfg.env_id}, exploration {cfg.explore}: logging to {run_dir}")
-    summary, _ = run(cfg, run_dir, progress=not args.no_progress)
+    summary, _ = run(cfg, run_dir, progress=not args.no_progress, model=model)
     sc = summary["scalars"]
     print(f"summary: {run_dir / 'summary.json'}  ({summary['wall_time']:.1f} s)\n"
           f"  buffer/coverage {sc['buffer/coverage']:g}, explore/acting_fraction {sc['explore/acting_fraction']:.3f}"
