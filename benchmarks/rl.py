@@ -2,9 +2,9 @@
 
 For each body, exploration and seed, one ``python -m train.rl`` run (pitorch.train.rl.run): the coverage of the
 replay buffer (distinct 1 m cells of the root's x, y visited by its states; x alone for a planar body) after
-each of ``--at`` steps, and the agent's evaluation return (its own deterministic policy, no intervention) at the
-end. Prints mean ± standard deviation over the seeds and writes ``rl.json``, ``rl.md`` and ``rl.png`` (coverage
-against steps) to ``--out``.
+each of ``--at`` steps, and the agent's evaluation return (its own deterministic policy, no intervention) every
+gcd(``--at``) steps. Prints mean ± standard deviation over the seeds and writes ``rl.json``, ``rl.md`` and
+``rl.png`` (coverage and evaluation return against steps) to ``--out``.
 
     python -m benchmarks.rl --envs HalfCheetah-v5,Ant-v5 --seeds 1:3 --steps 10000 --at 2500,5000,10000
 """
@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import tempfile
@@ -32,18 +33,31 @@ DEFAULT_OUT = Path(__file__).resolve().parent / "out"
 
 def measure(env_id: str, explore: str, seed: int, steps: int, at: list[int], overrides: dict) -> dict:
     cfg = apply_overrides(RLConfig(), {"env_id": env_id, "explore": explore, "seed": seed, "steps": steps,
-                                       "eval_every": steps, "log_every": max(steps // 10, 1), **overrides})
+                                       "eval_every": math.gcd(*at), "log_every": max(steps // 10, 1), **overrides})
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         summary, model = run(cfg, Path(d), progress=False)
         wall = time.perf_counter() - t0
+        returns = eval_curve(Path(d))
     ex = model.exploration
     path = ex.path.array()
     return {"env": env_id, "explore": explore, "seed": seed, "wall_s": wall,
             # keyed by the step count as a string, as the results read back from rl.json are
             "coverage": {str(k): coverage(path[:k], ex.root.ground) for k in at if k <= len(path)},
             "eval_return": summary["scalars"].get("eval/mean_reward"),
+            "eval_curve": returns,
             "acting_fraction": ex.acting_fraction()}
+
+
+def eval_curve(run_dir: Path) -> dict[str, float]:
+    """The evaluation returns that a run's TensorBoard events hold, keyed by the step as a string."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    events.Reload()
+    if "eval/mean_reward" not in events.Tags()["scalars"]:
+        return {}
+    return {str(e.step): e.value for e in events.Scalars("eval/mean_reward")}
 
 
 def _mean_sd(xs):
@@ -75,18 +89,22 @@ def figure(results: list[dict], at: list[int], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     envs = list(dict.fromkeys(r["env"] for r in results))
-    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
-    for ax, env in zip(axes[0], envs, strict=True):
-        for explore in dict.fromkeys(r["explore"] for r in results):
-            rs = [r for r in results if r["env"] == env and r["explore"] == explore]
-            ks = [k for k in at if all(str(k) in r["coverage"] for r in rs)]
-            if not rs or not ks:
-                continue
-            c = np.array([[r["coverage"][str(k)] for k in ks] for r in rs])
-            ax.plot(ks, c.mean(0), marker="o", label=explore)
-            ax.fill_between(ks, c.min(0), c.max(0), alpha=0.2)
-        ax.set(title=env, xlabel="environment steps", ylabel="buffer coverage (1 m cells)")
-        ax.legend(fontsize=8)
+    curves = any(r.get("eval_curve") for r in results)
+    rows = [("coverage", "buffer coverage (1 m cells)")] + [("eval_curve", "evaluation return")] * curves
+    fig, axes = plt.subplots(len(rows), len(envs), figsize=(5 * len(envs), 3.6 * len(rows)), squeeze=False)
+    for row, (key, label) in zip(axes, rows, strict=True):
+        for ax, env in zip(row, envs, strict=True):
+            for explore in dict.fromkeys(r["explore"] for r in results):
+                rs = [r for r in results if r["env"] == env and r["explore"] == explore]
+                steps = sorted({int(k) for r in rs for k in r.get(key, {})})
+                ks = [k for k in steps if all(str(k) in r.get(key, {}) for r in rs)]
+                if not rs or not ks:
+                    continue
+                c = np.array([[r[key][str(k)] for k in ks] for r in rs])
+                ax.plot(ks, c.mean(0), marker="o", label=explore)
+                ax.fill_between(ks, c.min(0), c.max(0), alpha=0.2)
+            ax.set(title=env, xlabel="environment steps", ylabel=label)
+            ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
