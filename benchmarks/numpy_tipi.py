@@ -31,7 +31,7 @@ class NumpyTiPI:
         self.metric, self.cov_rate, self.bias_factor = metric, cov_rate, bias_factor
         self.clip_C, self.clip_h, self.clip_damp, self.clip_delta = clip_C, clip_h, clip_damp, clip_delta
         self.Sigma = 0.01 * np.eye(n)
-        self.s, self.a, self.xi = [], [], []      # newest first: s[l] = s_{t-l}
+        self.s, self.a, self.xi, self.g = [], [], [], []      # newest first: s[l] = s_{t-l}
 
     def step(self, s, A, S, b):
         s = np.asarray(s, dtype=np.float64)
@@ -40,10 +40,14 @@ class NumpyTiPI:
         self.s = [s] + self.s[:self.tau]
         self.a = [a] + self.a[:self.tau]
         self.xi = [xi] + self.xi[:self.tau]
+        # LpzRobots' g'(z) = 1.05 - tanh(z)^2; g'_{t-1} from z_{t-1} = C s_{t-1} + h with the C, h of now, and
+        # kept for the later lags (pimax.cpp's gs_buffer); g'_t is not used
+        g_prev = [1.05 - np.tanh(self.C @ self.s[1] + self.h) ** 2] if len(self.s) > 1 else []
+        self.g = [None] + g_prev + self.g[1:self.tau - 1]
         tau = self.tau
         if len(self.s) < tau + 1:
             return a
-        g = [1.05 - x ** 2 for x in self.a[:tau]]                  # LpzRobots' g'(z) = 1.05 - tanh(z)^2
+        g = self.g
 
         def L(lag, v):                                              # L_{t-lag} = A diag(g') C + S
             return A @ (g[lag] * (self.C @ v)) + S @ v

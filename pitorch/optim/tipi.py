@@ -314,8 +314,11 @@ class TiPI(SmallSteps, Optimizer):
         else:
             xi = torch.zeros_like(s)
         # New tensors, never in place: an optimizer loaded from this one's state_dict shares its tensors.
-        for key, new in (("s", s), ("a", act), ("z", z), ("xi", xi)):
+        for key, new in (("s", s), ("a", act), ("xi", xi)):
             state[key] = torch.cat([new.unsqueeze(0), state[key][:-1]])
+        # z_{t−1} again with the C, h of now (pimax.cpp's gs_buffer): the g′ of lag 1, kept for the later lags
+        z_prev = state["s"][1] @ C.mT + (h.unsqueeze(-2) if lead else h) if t >= 1 else state["z"][0]
+        state["z"] = torch.cat([z.unsqueeze(0), z_prev.unsqueeze(0), state["z"][1:-1]])
         state["step"] = state["step"] + 1
         if t + 1 < tau + 1:
             return
@@ -323,8 +326,7 @@ class TiPI(SmallSteps, Optimizer):
             C, h, A, S, state["s"], state["a"], state["z"], state["xi"], state["Sigma"], lr=lr,
             sense=group["sense"], damping=group["damping"], native=group["native"], metric=group["metric"],
             cov_rate=group["cov_rate"], bias_factor=group["bias_factor"], clip_C=group["clip_C"],
-            clip_h=group["clip_h"], clip_damp=group["clip_damp"], clip_delta=group["clip_delta"],
-            gp=G_PRIME_OFFSET - state["a"] ** 2)   # = g_prime(z): state["a"] is tanh(z), bit for bit
+            clip_h=group["clip_h"], clip_damp=group["clip_damp"], clip_delta=group["clip_delta"])
         state["Sigma"], state["delta_s"] = Sigma, ds
         C.add_(dC)
         h.add_(dh)

@@ -67,10 +67,13 @@ def tipi_step_numpy(buf: dict, C: np.ndarray, h: np.ndarray, A: np.ndarray, S: n
     for x, new in ((sb, s), (ab, act), (zb, z), (xib, xi)):
         x[1:] = x[:-1]          # the window moves one lag back (an overlapping copy, which NumPy handles)
         x[0] = new
+    if t >= 1:                  # z_{t−1} again with the C, h of now (pimax.cpp's gs_buffer), kept for later lags
+        zb[1] = sb[1] @ CT + h
     buf["step"] += 1
     if t + 1 < tau + 1:
         return None
-    gp = G_PRIME_OFFSET - ab * ab                                   # g′_{t−l}, (τ, B, m)
+    th = np.tanh(zb)
+    gp = G_PRIME_OFFSET - th * th                                   # g′_{t−l}, (τ, B, m)
     # Step 2: δs_{t−τ} = 0, δs_{t−l} = L_{t−l−1} δs_{t−l−1} + ξ_{t−l}, L v = A (g′ ⊙ C v) + S v
     ds = [None] * tau
     prev = ds[tau - 1] = xib[tau - 1]

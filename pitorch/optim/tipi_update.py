@@ -47,7 +47,7 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
                 a: torch.Tensor, z: torch.Tensor, xi: torch.Tensor, Sigma: torch.Tensor, *, lr: float = 0.1,
                 sense: float = 1.0, damping: float = 1e-5, native: float = 1.2, metric: bool = True,
                 cov_rate: float = 0.01, bias_factor: float = 1.0, clip_C: float = 0.015, clip_h: float = 0.05,
-                clip_damp: float = 0.05, clip_delta: float = 0.1, gp: torch.Tensor | None = None):
+                clip_damp: float = 0.05, clip_delta: float = 0.1):
     r"""One step of the TiPI rule (docs/rules.md, "TiPI", steps 1-6): returns (ΔC, Δh, new Σ, δs_t).
 
     The buffers are indexed by the lag: ``s[l]`` is s_{t−l}, for l = 0 … τ−1, and τ is their length. With
@@ -72,8 +72,11 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
 
     Index conventions (how the ambiguities of the published rule are resolved):
 
-    * at lag l the rule takes a, s and g′ at time t−l, with ``a[l]`` the action emitted then and ``z[l]`` the
-      pre-activation it was emitted at (so a = tanh(z)); ``s[0]``, ``a[0]`` and ``z[0]`` are not used (ξ_t in
+    * at lag l the rule takes a, s and g′ at time t−l, with ``a[l]`` the action emitted then and
+      g′_{t−l} = g′(``z[l]``). :class:`TiPI` buffers z as LpzRobots' ``pimax.cpp`` does (its ``gs_buffer``):
+      z_{t−l} = C s_{t−l} + h with the C, h of step t−l+1, the step after a_{t−l} was emitted, so that lag 1
+      is taken with the current C, h (pimax.cpp recomputes tanh(C s_{t−1} + h) at every step) and a later lag
+      keeps the value of the step at which it was lag 1. ``s[0]``, ``a[0]`` and ``z[0]`` are not used (ξ_t in
       ``xi[0]`` already carries s_t).
     * every L is formed from the *current* A, S, C and the buffered g′ (LpzRobots buffers L with the A, C of
       the step it was formed at; for τ = 2, the only L used is L_{t−1}, formed now in both).
@@ -90,13 +93,11 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
     Args:
         C: controller matrix (m, n).  h: bias (m,).
         A: model response (n, m).  S: model world matrix (n, n).
-        s: sensors (τ, B, n).  a: actions (τ, B, m).  z: pre-activations C s + h (τ, B, m).
+        s: sensors (τ, B, n).  a: actions (τ, B, m).  z: pre-activations C s + h of g′ (τ, B, m), above.
         xi: prediction errors ξ_{t−l} = s_{t−l} − (A a_{t−l−1} + S s_{t−l−1} + b), (τ, B, n).
         Sigma: running covariance of δs_t (n, n).
         lr: ε_C.  sense: α.  damping: d.  native: the diagonal of C_native.  metric: use m = 1/g′².
         cov_rate: ε_Σ.  bias_factor: f_h.  clip_C, clip_h, clip_damp, clip_delta: the clip radii (inf: off).
-        gp: g′(z) (τ, B, m) if already known (default: computed from z); :class:`TiPI` passes 1.05 − a² of its
-            buffered noiseless a = tanh z, which saves the second tanh over the window.
 
     Returns:
         ΔC (m, n) and Δh (m,) to add to C and h, the updated Σ (n, n), and the clipped δs_t (B, n).
@@ -131,7 +132,7 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
     if isinstance(lr, torch.Tensor) and not lead:
         raise ValueError("lr: one rate per member needs stacked members (C of shape (P, m, n))")
 
-    gp = g_prime(z) if gp is None else gp                               # g′_{t−l}, (τ, B, m)
+    gp = g_prime(z)                                                     # g′_{t−l}, (τ, B, m)
     # L_{t−l} = A diag(g′_{t−l}) C + S per lag and robot, applied without forming it (rows of a batch):
     # L v = A (g′ ⊙ C v) + S v and Lᵀ u = Cᵀ (g′ ⊙ Aᵀ u) + Sᵀ u — O(B n m) instead of O(B n² m).
 

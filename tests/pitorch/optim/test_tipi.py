@@ -134,8 +134,9 @@ def test_lr_zero_changes_nothing_but_sigma():
 
 @pytest.mark.parametrize("tau", [2, 3])
 def test_optimizer_follows_the_rule_along_a_sequence(tau):
-    """Against the literal rule: no update for the first τ steps, then each step's ΔC, Δh with z_k, a_k buffered at
-    emission (the C, h before step k's update) and ξ_k = s_k − (A a_{k−1} + S s_{k−1} + b)."""
+    """Against the literal rule: no update for the first τ steps, then each step's ΔC, Δh with a_k buffered at
+    emission (the C, h before step k's update), z_k = C s_k + h with the C, h of step k + 1 (pimax.cpp's
+    gs_buffer: lag 1 taken with the current C, h) and ξ_k = s_k − (A a_{k−1} + S s_{k−1} + b)."""
     C, h, opt = make_opt(tau, cov_rate=0.2)
     A, S, b = (x.tolist() for x in opt.model)
     seq = sensor_sequence(tau + 4, 1)
@@ -147,6 +148,8 @@ def test_optimizer_follows_the_rule_along_a_sequence(tau):
         ak = np.tanh(zk)
         xik = sk - (np.array(A) @ hist[-1][1] + np.array(S) @ hist[-1][0] + np.array(b)) if hist else 0 * sk
         hist.append((sk, ak, zk, xik))
+        if k >= 1:                                               # z_{k−1} again, with the C, h of now
+            hist[-2] = (hist[-2][0], hist[-2][1], Cr @ hist[-2][0] + hr, hist[-2][3])
         opt.step(s, torch.tanh(s @ C.detach().T + h.detach()))
         if k < tau:
             torch.testing.assert_close(C.detach(), torch.tensor(C0, dtype=F64), rtol=0, atol=0)

@@ -15,21 +15,6 @@ from pitorch.optim.tipi_update import _check_buffer
 
 # -- tipi_update ----------------------------------------------------------------------------------------------
 
-def test_tipi_update_takes_gp_in_place_of_the_tanh_of_z():
-    """gp = g′(z) given: z is then not read (the optimizer passes 1.05 − a² of its buffered a = tanh z)."""
-    C, h, (A, S, _), sensors = problem(B=3, T=3)
-    s = torch.stack(sensors)
-    z = s @ C.T + h
-    xi = 0.05 * torch.flip(s, [0])
-    Sigma = 0.01 * torch.eye(2, dtype=F64)
-    hyper = dict(lr=3.0, damping=0.01)
-    got = tipi_update(C, h, A, S, s, torch.tanh(z), torch.zeros_like(z), xi, Sigma,
-                      gp=1.05 - torch.tanh(z) ** 2, **hyper)
-    want = ref_update(*(x.numpy() for x in (C, h, A, S, s, torch.tanh(z), z, xi, Sigma)), **hyper)
-    for x, w in zip(got, want, strict=True):
-        np.testing.assert_allclose(x.numpy(), w, rtol=1e-12, atol=1e-15)
-
-
 def test_tipi_update_names_a_sensor_buffer_of_the_wrong_width():
     C, h, (A, S, _), _ = problem()
     s = torch.zeros(2, 1, 3, dtype=F64)
