@@ -59,7 +59,7 @@ def as_np(x):
     return (x.detach().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)).astype(np.float64)
 
 
-def ref_run(C, h, model, sensors, *, tau=2, **hyper):
+def ref_run(C, h, model, sensors, *, tau=2, recompute_g=True, **hyper):
     """The optimizer's loop around :func:`ref_update` for a fixed model (A, S, b): C, h, Σ, ξ buffer at the end.
     a is buffered as emitted (with the C, h before the step's update), z of lag 1 with the C, h of the step."""
     C, h, A, S, b = (as_np(x) for x in (C, h, *model))
@@ -73,7 +73,7 @@ def ref_run(C, h, model, sensors, *, tau=2, **hyper):
         xi = s - (buf["a"][0] @ A.T + buf["s"][0] @ S.T + b) if t >= 1 else np.zeros_like(s)
         for k, new in (("s", s), ("a", np.tanh(z)), ("z", z), ("xi", xi)):
             buf[k] = np.concatenate([new[None], buf[k][:-1]])
-        if t >= 1:                          # z_{t−1} again with the C, h of now (pimax.cpp's gs_buffer)
+        if t >= 1 and recompute_g:          # z_{t−1} again with the C, h of now (pimax.cpp's gs_buffer)
             buf["z"][1] = buf["s"][1] @ C.T + h
         if t + 1 >= tau + 1:
             dC, dh, Sigma, _ = ref_update(C, h, A, S, buf["s"], buf["a"], buf["z"], buf["xi"], Sigma, **hyper)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["JointSensors", "joint_sensors", "RootFreedom", "root_freedom"]
+__all__ = ["JointSensors", "joint_sensors", "RootFreedom", "root_freedom", "UpAxis", "up_axis"]
 
 
 class JointSensors:
@@ -106,3 +106,56 @@ def root_freedom(model) -> RootFreedom:
         elif kind == int(mujoco.mjtJoint.mjJNT_HINGE) and (axis[0] > 1e-6 or axis[1] > 1e-6):
             tilts = True
     return RootFreedom(tuple(sorted(ground)), tilts)
+
+
+def _quat_matrix(q) -> np.ndarray:
+    """The rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+class UpAxis:
+    """The root body's up-axis (the z axis of its frame, in world coordinates) from the root's own coordinates in
+    qpos (:func:`up_axis`): ``up(qpos)`` maps rows of qpos (N, nq) to (N, len(components)), the components of the
+    axis that can change (x, y, z for a free root; the two outside a hinge's axis for a planar runner)."""
+
+    def __init__(self, kind: str, adr: int, axis=None, frame=None, components=(0, 1, 2)):
+        self.kind, self.adr, self.components = kind, int(adr), tuple(components)
+        self.axis = None if axis is None else np.asarray(axis, dtype=np.float64)
+        self.frame = None if frame is None else np.asarray(frame, dtype=np.float64)
+
+    def up(self, qpos: np.ndarray) -> np.ndarray:
+        if self.kind == "free":                       # the third column of the quaternion's rotation matrix
+            w, x, y, z = (qpos[:, self.adr + 3 + k] for k in range(4))   # after the position x, y, z
+            full = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], 1)
+        else:                                         # Rodrigues' rotation of the frame's z about the hinge's axis
+            theta = qpos[:, self.adr][:, None]
+            u, v = self.axis, self.frame[:, 2]
+            full = v * np.cos(theta) + np.cross(u, v) * np.sin(theta) + u * (u @ v) * (1 - np.cos(theta))
+        return full[:, list(self.components)]
+
+
+def up_axis(model, env_id: str = "the body") -> UpAxis:
+    """The :class:`UpAxis` of ``model``'s root (body 1): a free joint (its quaternion in qpos), or slides with one
+    hinge about a horizontal axis (a planar runner: HalfCheetah, Hopper, Walker2d). ValueError for a root that
+    does not tilt or tilts otherwise (a ball joint, several hinges)."""
+    import mujoco
+
+    start, count = int(model.body_jntadr[1]), max(int(model.body_jntnum[1]), 0) if model.nbody > 1 else 0
+    kinds = [int(model.jnt_type[j]) for j in range(start, start + count)]
+    if kinds == [int(mujoco.mjtJoint.mjJNT_FREE)]:
+        return UpAxis("free", model.jnt_qposadr[start])
+    hinges = [j for j, k in zip(range(start, start + count), kinds, strict=True)
+              if k == int(mujoco.mjtJoint.mjJNT_HINGE)]
+    others = set(kinds) - {int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)}
+    frame = _quat_matrix(model.body_quat[1])          # the root's frame at qpos = 0, in the world's
+    if len(hinges) == 1 and not others:
+        axis = frame @ np.asarray(model.jnt_axis[hinges[0]], dtype=np.float64)
+        axis /= np.linalg.norm(axis)
+        if abs(axis[2]) < 1 - 1e-9:                   # a horizontal component: the hinge tilts the root
+            components = tuple(i for i in range(3) if abs(abs(axis[i]) - 1) > 1e-9)
+            return UpAxis("hinge", model.jnt_qposadr[hinges[0]], axis, frame, components)
+    raise ValueError(f"orientation=True needs a body whose root tilts through a free joint or one hinge about a "
+                     f"horizontal axis; the root of {env_id} does not")

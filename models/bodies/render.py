@@ -103,7 +103,7 @@ def body_copy(world, batch_index: int = 0):
     disturbed)."""
     import mujoco
 
-    copy = GymWorld(world.env_id, batch=1, seed=world.seed, velocities=world.velocities,
+    copy = GymWorld(world.env_id, batch=1, seed=world.seed, velocities=world.velocities, orientation=world.orientation,
                     velocity_scale=world.velocity_scale, noise=world.noise, noise_rate=world.noise_rate,
                     generator=torch.Generator().manual_seed(world.seed + 7))
     copy.reset()

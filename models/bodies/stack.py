@@ -37,7 +37,7 @@ __all__ = ["BodyStack"]
 def _kind(w) -> tuple:
     """What the worlds of one stack must share: the stack reads world 0's sensors, ranges and time step."""
     j = w.joints
-    return (w.env_id, w.batch, w.n_sensors, w.n_motors, w.sensors, w.velocities, w.velocity_scale, w.dt,
+    return (w.env_id, w.batch, w.n_sensors, w.n_motors, w.sensors, w.velocities, w.orientation, w.velocity_scale, w.dt,
             tuple(w.low), tuple(w.high), None if j is None else (tuple(j.qpos), tuple(j.qvel), tuple(j.low),
                                                                  tuple(j.high)))
 
@@ -223,6 +223,8 @@ class BodyStack:
         if w.velocities:
             qvel = np.stack(self._qvel)[:, j.qvel]
             out = np.concatenate([out, qvel * w.velocity_scale / j.half], 1)
+        if w.up_axis is not None:                     # the torso's tilt, from the root's coordinates in qpos
+            out = np.concatenate([out, w.up_axis.up(np.stack(self._qpos))], 1)
         return out.reshape(P, B, -1)
 
     def _sense(self, obs, unstable: np.ndarray | None, record: bool = True) -> torch.Tensor:

@@ -13,7 +13,7 @@ from torch import nn
 from pitorch.checks import check_int, check_number
 
 from .environment import NO_TIME_LIMIT, MissingExtraError, accepts, default_gl, gymnasium_module
-from .joints import RootFreedom, joint_sensors, root_freedom
+from .joints import RootFreedom, joint_sensors, root_freedom, up_axis
 from .measures import CellCounter, Rows, joint_amplitude, speed, upright, visited_cells
 from .physics import Physics, never, termination, time_limit
 from .state import integration_state, mujoco_envs, set_integration_state
@@ -37,7 +37,10 @@ class GymWorld(nn.Module):
     that the actuators drive, scaled to [−1, 1] by each joint's range, both read from the MuJoCo model
     (:func:`joint_sensors`), so any body with hinge actuators works without an index table; ``velocities``
     adds the joint velocities times ``velocity_scale`` seconds over the half range (the fraction of the half
-    range crossed in that time). Coloured sensor noise of strength σ (``noise``) and rate r (``noise_rate``)
+    range crossed in that time); ``orientation`` adds the torso's tilt: the up-axis of the root body in world
+    coordinates, computed from the root's own coordinates in qpos (its x and z components for a planar runner,
+    x, y and z for a free root; each in [−1, 1]; :func:`models.bodies.joints.up_axis`). Coloured
+    sensor noise of strength σ (``noise``) and rate r (``noise_rate``)
     is added on top: s ← s + σ n with n ← n + √r U(−1, 1) − r n per step
     (:func:`models.bodies.noise.colored_noise_step`).
 
@@ -62,6 +65,8 @@ class GymWorld(nn.Module):
         sensors: ``"joints"`` (default for MuJoCo bodies), ``"observation"`` (the env's observation vector;
             the default for other environments) or a list of observation indices.
         velocities: with joint sensors, add the scaled joint velocities (n = 2m).
+        orientation: with joint sensors, add the root body's up-axis (2 or 3 sensors, after the velocities); for a
+            body whose root tilts (HalfCheetah, Hopper, Ant; not the Swimmer).
         velocity_scale: seconds; a joint velocity enters as qvel · velocity_scale / half range.
         noise: strength σ ≥ 0 of the coloured sensor noise (0: none).
         noise_rate: its rate r ∈ (0, 1] (LpzRobots' default colour is 0.1; 1 is white noise).
@@ -87,7 +92,7 @@ class GymWorld(nn.Module):
     """
 
     def __init__(self, env_id: str, batch: int = 1, *, seed: int = 0, sensors: str | list[int] | None = None,
-                 velocities: bool = False, velocity_scale: float = 0.1, noise: float = 0.0,
+                 velocities: bool = False, orientation: bool = False, velocity_scale: float = 0.1, noise: float = 0.0,
                  noise_rate: float = 0.1, generator: torch.Generator | None = None,
                  env_kwargs: dict | None = None, physics_threads: int = 0):
         super().__init__()
@@ -114,13 +119,14 @@ class GymWorld(nn.Module):
         except gym.error.Error as exc:
             raise ValueError(f"env_id {env_id!r} cannot be made: {exc}") from exc
         try:
-            self._setup(gym, env_id, sensors, velocities)
+            self._setup(gym, env_id, sensors, velocities, orientation)
             self._choose_physics(physics_threads)
         except BaseException:
             self.envs.close()
             raise
         self.env_id, self.batch, self.seed = env_id, batch, int(seed)
         self.velocities, self.velocity_scale = bool(velocities), float(velocity_scale)
+        self.orientation = bool(orientation)
         self.noise, self.noise_rate, self.generator = float(noise), float(noise_rate), generator
         # batch-last in memory (see models.tensors.affine); after a step the state is a row of the stack's (P, B, n)
         # output, and the loop reads the stack's state, so a resumed run computes with the layouts of an
@@ -131,7 +137,7 @@ class GymWorld(nn.Module):
         self.info: dict = {}
         self._new_history()
 
-    def _setup(self, gym, env_id, sensors, velocities) -> None:
+    def _setup(self, gym, env_id, sensors, velocities, orientation) -> None:
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         Box = gym.spaces.Box
         if not isinstance(obs_space, Box) or not isinstance(act_space, Box):
@@ -142,7 +148,7 @@ class GymWorld(nn.Module):
         if sensors is None:
             sensors = "joints" if bodies is not None else "observation"
         n_obs = obs_space.shape[0]
-        self.joints = None
+        self.joints, self.up_axis = None, None
         if sensors == "joints":
             if bodies is None:
                 raise ValueError(f"sensors='joints' needs a MuJoCo body; {env_id} is not one (use "
@@ -150,8 +156,11 @@ class GymWorld(nn.Module):
             self.joints = joint_sensors(bodies[0].model, env_id)
             self.sensors = None
             self.n_sensors = len(self.joints.names) * (2 if velocities else 1)
-        elif velocities:
-            raise ValueError("velocities=True needs sensors='joints' (the joint velocities of the driven joints)")
+            self.up_axis = up_axis(bodies[0].model, env_id) if orientation else None
+            self.n_sensors += len(self.up_axis.components) if orientation else 0
+        elif velocities or orientation:
+            raise ValueError(f"{'velocities' if velocities else 'orientation'}=True needs sensors='joints' (the "
+                             f"driven joints' angles and the body's own state)")
         else:
             idx = list(range(n_obs)) if sensors == "observation" else sensors
             if isinstance(idx, str):

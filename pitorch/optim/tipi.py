@@ -145,6 +145,9 @@ class TiPI(SmallSteps, Optimizer):
         bias_factor: f_h ≥ 0, the relative rate of h (default 1).
         clip_C, clip_h, clip_damp, clip_delta: clip radii > 0 of ΔC per lag (0.015), Δh per lag (0.05), the
             damping (0.05) and δs_t (0.1); ``float("inf")`` switches a clip off.
+        recompute_g: take g′_{t−1} from C s_{t−1} + h with the C, h of the step (default True, pimax.cpp's
+            convention, :func:`tipi_update`); False keeps the pre-activation a_{t−1} was emitted at, one update
+            older (the convention of this library's earlier versions).
         check_finite: test the sensor batch and the model for NaN/inf at every step (default True: a named
             ValueError, never a silent NaN); one host synchronisation per test on a GPU, so a caller that checks
             at its own boundary, as ``python -m train``'s loop does, passes False.
@@ -171,7 +174,7 @@ class TiPI(SmallSteps, Optimizer):
     def __init__(self, params, lr: float = 0.1, *, model=None, tau: int = 2, sense: float = 1.0,
                  damping: float = 1e-5, native: float = 1.2, metric: bool = True, cov_rate: float = 0.01,
                  bias_factor: float = 1.0, clip_C: float = 0.015, clip_h: float = 0.05, clip_damp: float = 0.05,
-                 clip_delta: float = 0.1, check_finite: bool = True, impl: str = "auto"):
+                 clip_delta: float = 0.1, recompute_g: bool = True, check_finite: bool = True, impl: str = "auto"):
         if impl not in IMPLS:
             raise ValueError(f"Invalid impl: {impl!r} (expected one of {', '.join(map(repr, IMPLS))})")
         lr = check_member_values(lr, "learning rate") if isinstance(lr, torch.Tensor) and lr.ndim == 1 \
@@ -183,12 +186,15 @@ class TiPI(SmallSteps, Optimizer):
             raise ValueError(f"Invalid tau: {tau!r} (expected an integer >= 2)")
         if not isinstance(metric, bool):
             raise ValueError(f"Invalid metric flag: {metric!r}")
+        if not isinstance(recompute_g, bool):
+            raise ValueError(f"Invalid recompute_g flag: {recompute_g!r}")
         cov_rate = _finite_number(cov_rate, "cov_rate", 0.0)
         if cov_rate > 1:
             raise ValueError(f"Invalid cov_rate: {cov_rate!r} (expected a number in [0, 1])")
         defaults = dict(lr=lr, tau=tau, sense=_finite_number(sense, "sense", 0.0),
                         damping=_finite_number(damping, "damping", 0.0), native=_finite_number(native, "native"),
-                        metric=metric, cov_rate=cov_rate, bias_factor=_finite_number(bias_factor, "bias_factor", 0.0))
+                        metric=metric, recompute_g=recompute_g, cov_rate=cov_rate,
+                        bias_factor=_finite_number(bias_factor, "bias_factor", 0.0))
         for name, r in (("clip_C", clip_C), ("clip_h", clip_h), ("clip_damp", clip_damp),
                         ("clip_delta", clip_delta)):
             defaults[name] = _finite_number(r, name, 0.0, allow_inf=True, low_open=True)
@@ -264,6 +270,11 @@ class TiPI(SmallSteps, Optimizer):
         self._np_buffers = None
         super().load_state_dict(state_dict)
 
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state)
+        for group in self.param_groups:          # a state_dict saved before recompute_g existed
+            group.setdefault("recompute_g", True)
+
     def step(self, s, a=None, closure=None):
         """One time step with the sensor batch ``s`` (B, n), or (P, B, n) for members: buffer s, a, z, ξ and,
         once τ + 1 steps are in, update C and h in place. ``a`` of the same leading shape, if given, is checked
@@ -317,7 +328,8 @@ class TiPI(SmallSteps, Optimizer):
         for key, new in (("s", s), ("a", act), ("xi", xi)):
             state[key] = torch.cat([new.unsqueeze(0), state[key][:-1]])
         # z_{t−1} again with the C, h of now (pimax.cpp's gs_buffer): the g′ of lag 1, kept for the later lags
-        z_prev = state["s"][1] @ C.mT + (h.unsqueeze(-2) if lead else h) if t >= 1 else state["z"][0]
+        z_prev = state["s"][1] @ C.mT + (h.unsqueeze(-2) if lead else h) if t >= 1 and group["recompute_g"] \
+            else state["z"][0]
         state["z"] = torch.cat([z.unsqueeze(0), z_prev.unsqueeze(0), state["z"][1:-1]])
         state["step"] = state["step"] + 1
         if t + 1 < tau + 1:

@@ -67,7 +67,7 @@ def tipi_step_numpy(buf: dict, C: np.ndarray, h: np.ndarray, A: np.ndarray, S: n
     for x, new in ((sb, s), (ab, act), (zb, z), (xib, xi)):
         x[1:] = x[:-1]          # the window moves one lag back (an overlapping copy, which NumPy handles)
         x[0] = new
-    if t >= 1:                  # z_{t−1} again with the C, h of now (pimax.cpp's gs_buffer), kept for later lags
+    if t >= 1 and group["recompute_g"]:   # z_{t−1} again with the C, h of now (pimax.cpp's gs_buffer)
         zb[1] = sb[1] @ CT + h
     buf["step"] += 1
     if t + 1 < tau + 1:

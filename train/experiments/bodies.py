@@ -60,6 +60,8 @@ class BodyConfig(TanhConfig):
     noise_color: float = doc(0.1, "rate r of the coloured sensor noise, n <- n + sqrt(r) U(-1, 1) - r n (1: white)",
                              lambda x: 0 < x <= 1)
     velocities: bool = doc(False, "add the scaled joint velocities to the sensors")
+    orientation: bool = doc(False, "add the torso's tilt to the sensors: the root body's up-axis (x, z for a planar "
+                                   "body; x, y, z for a free one); bodies whose root tilts")
     velocity_scale: float = doc(0.1, "seconds: a joint velocity enters as qvel * velocity_scale / half range",
                                 lambda x: x > 0)
     actuator_noise: float = doc(0.0, "actuator noise variance (the sensor noise already excites the body)",
@@ -152,7 +154,7 @@ def preflight_body(cfg) -> None:
     """Make the body once (one copy, closed again), so that an unknown env_id or a body without hinge actuators
     or joint ranges is a ConfigError (exit status 2) before a run directory exists."""
     try:
-        GymWorld(cfg.env_id, batch=1, seed=cfg.seed, velocities=cfg.velocities).close()
+        GymWorld(cfg.env_id, batch=1, seed=cfg.seed, velocities=cfg.velocities, orientation=cfg.orientation).close()
     except ValueError as exc:
         raise ConfigError(f"env_id = {cfg.env_id!r} cannot be used: {exc}") from None
 
@@ -162,7 +164,7 @@ def body_variants(cfg):
 
 
 def _make_world(cfg, g) -> GymWorld:
-    return GymWorld(cfg.env_id, batch=cfg.batch, seed=cfg.seed, velocities=cfg.velocities,
+    return GymWorld(cfg.env_id, batch=cfg.batch, seed=cfg.seed, velocities=cfg.velocities, orientation=cfg.orientation,
                     velocity_scale=cfg.velocity_scale, noise=cfg.sensor_noise, noise_rate=cfg.noise_color, generator=g,
                     physics_threads=cfg.physics_threads)
 

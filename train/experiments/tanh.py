@@ -46,6 +46,8 @@ class TanhConfig(BaseConfig):
     metric: bool = doc(True, "TiPI's 1/g'^2 metric")
     tipi_before_model: bool = doc(True, "TiPI steps before the forward model learns the step's transition, with "
                                         "the model's xi and A of before (LpzRobots' pimax.cpp order); false: after")
+    tipi_recompute_g: bool = doc(True, "TiPI takes g' of lag 1 from C s_{t-1} + h with the current C, h (pimax.cpp); "
+                                       "false: from the pre-activation the action was emitted at")
     sox_lr: float = doc(0.1, "Sox's epsilon_C (LpzRobots' epsC)", lambda x: x >= 0)
     sox_model_lr: float = doc(0.1, "Sox's epsilon_A, the rate of its forward model (LpzRobots' model step, "
                                    "estimator lpz)", lambda x: x > 0)
@@ -123,7 +125,8 @@ def tanh_setup(cfg, variant, g, world, n, m):
                   check_finite=False)
         rule = SoxRule(opt, schedule=cosine_factor(cfg))
     elif variant["rule"] == "tipi":
-        opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric)
+        opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric,
+                   recompute_g=cfg.tipi_recompute_g)
         rule = TiPIRule(opt, schedule=cosine_factor(cfg), before_model=cfg.tipi_before_model)
     elif variant["rule"] == "linearized":
         opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,

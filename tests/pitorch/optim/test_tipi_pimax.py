@@ -69,9 +69,9 @@ def pimax_loop(C, h, model, sensors, *, tau, lr, sense=1.0, damping=1e-5, native
     return C, h
 
 
-def tipi_loop(C, h, model, sensors, *, tau, lr, impl):
+def tipi_loop(C, h, model, sensors, *, tau, lr, impl, **kw):
     Cp, hp = torch.nn.Parameter(C.clone()), torch.nn.Parameter(h.clone())
-    opt = TiPI([Cp, hp], lr, model=model, tau=tau, impl=impl)
+    opt = TiPI([Cp, hp], lr, model=model, tau=tau, impl=impl, **kw)
     for s in sensors:
         opt.step(s)
     return Cp.detach().numpy(), hp.detach().numpy()
@@ -94,15 +94,38 @@ def test_tipi_runs_as_pimax_cpp(tau, impl):
         assert np.abs(literal[0] - got[0]).max() > 1e-9
 
 
+@pytest.mark.parametrize("impl", ["torch", "numpy"])
 @pytest.mark.parametrize("tau", [2, 3])
-def test_g_prime_of_the_emitted_actions_is_not_pimax_cpp(tau):
-    """The former convention (g′ = 1.05 − a² of the emitted actions, whose C is one step older) parts from
-    pimax.cpp's by more than rounding on the same stream: the test above can tell the two apart."""
+def test_recompute_g_false_takes_the_emitted_actions_g_prime(tau, impl):
+    """``recompute_g=False`` (g′ = 1.05 − a² of the emitted actions, whose C is one update older) is the port with
+    that g′; and it parts from pimax.cpp's by more than rounding on the same stream, so the test above can tell
+    the two apart."""
     C, h, model, sensors = problem(m=2, n=3, T=40, seed=3)
-    kw = dict(tau=tau, lr=5.0, current_L=tau > 2, start_C=tau > 2)
-    new = pimax_loop(C, h, model, sensors, **kw)
-    old = pimax_loop(C, h, model, sensors, emitted_g=True, **kw)
+    kw = dict(tau=tau, lr=5.0)
+    port = dict(current_L=tau > 2, start_C=tau > 2)
+    got = tipi_loop(C, h, model, sensors, impl=impl, recompute_g=False, **kw)
+    old = pimax_loop(C, h, model, sensors, emitted_g=True, **port, **kw)
+    for x, w in zip(got, old, strict=True):
+        np.testing.assert_allclose(x, w, rtol=1e-11, atol=1e-13)
+    new = pimax_loop(C, h, model, sensors, **port, **kw)
     assert np.abs(new[0] - old[0]).max() > 1e-7
+
+
+def test_recompute_g_must_be_a_bool():
+    C, h, model, _ = problem()
+    with pytest.raises(ValueError, match="Invalid recompute_g flag: 1"):
+        TiPI([torch.nn.Parameter(C), torch.nn.Parameter(h)], model=model, recompute_g=1)
+
+
+def test_a_state_dict_without_recompute_g_loads_with_the_default():
+    C, h, model, sensors = problem()
+    Cp, hp = torch.nn.Parameter(C.clone()), torch.nn.Parameter(h.clone())
+    opt = TiPI([Cp, hp], model=model, recompute_g=False)
+    opt.step(sensors[0])
+    saved = opt.state_dict()
+    del saved["param_groups"][0]["recompute_g"]
+    opt.load_state_dict(saved)
+    assert opt.param_groups[0]["recompute_g"] is True
 
 
 def test_the_buffered_z_of_lag_one_is_the_current_controllers():
