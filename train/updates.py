@@ -174,17 +174,19 @@ class HebbianUpdate(_OptimizerUpdate):
         return dict(self.guard.outcome)
 
 
-def _model_rule(kind, keys, specs, model, param_map):
-    """The members' TiPI or Sox as one optimizer over the stacked C, h and model (their settings ``keys`` must
-    agree; the rates come per member from the schedule), and that schedule."""
-    g0 = _same(specs, lambda r: {k: r.optimizer.param_groups[0][k] for k in keys}, f"{kind.__name__}'s settings")
+def _settings(optimizer) -> dict:
+    """Every hyperparameter of a member's rule (its parameter group but the parameters and the rate, which
+    comes per member): the stacked optimizer is built with all of them, so that none falls back to a default."""
+    return {k: v for k, v in optimizer.param_groups[0].items() if k not in ("params", "lr")}
+
+
+def _model_rule(kind, specs, model, param_map):
+    """The members' TiPI or Sox as one optimizer over the stacked C, h and model (their settings must agree; the
+    rates come per member from the schedule), and that schedule."""
+    g0 = _same(specs, lambda r: _settings(r.optimizer), f"{kind.__name__}'s settings")
     opt = kind([param_map[id(p)] for p in specs[0].optimizer.param_groups[0]["params"]], lr=0.0, model=model,
                check_finite=specs[0].optimizer.check_finite, **g0)
     return opt, _schedule(opt, specs)
-
-
-_TIPI_KEYS = ("tau", "sense", "damping", "native", "metric", "cov_rate", "bias_factor", "clip_C", "clip_h",
-              "clip_damp", "clip_delta")
 
 
 class TiPIUpdate(_OptimizerUpdate):
@@ -193,16 +195,13 @@ class TiPIUpdate(_OptimizerUpdate):
     ``before_model``)."""
 
     def __init__(self, specs, controller, model, world, param_map):
-        super().__init__(*_model_rule(TiPI, _TIPI_KEYS, specs, model, param_map))
+        super().__init__(*_model_rule(TiPI, specs, model, param_map))
         self.before_model = _same(specs, lambda r: r.before_model, "the order of the rule and the model")
 
     def step(self, s, a, s_next) -> dict:
         self.optimizer.step(s)
         self.schedule.step()
         return {}
-
-
-_SOX_KEYS = ("sense", "damping", "native", "log_error", "clip")
 
 
 class SoxUpdate(_OptimizerUpdate):
@@ -213,7 +212,7 @@ class SoxUpdate(_OptimizerUpdate):
     before_model = True
 
     def __init__(self, specs, controller, model, world, param_map):
-        super().__init__(*_model_rule(Sox, _SOX_KEYS, specs, model, param_map))
+        super().__init__(*_model_rule(Sox, specs, model, param_map))
 
     def step(self, s, a, s_next) -> dict:
         self.optimizer.step(s, a, s_next)
@@ -288,14 +287,11 @@ class LinearizedPIUpdate(_OptimizerUpdate):
         self.recent = [x.to(self.model.D.device) for x in state["recent"]]
 
 
-_DEP_KEYS = ("kappa", "tau", "time_dist", "bias_rate", "regularization")
-
-
 class DEPUpdate(_OptimizerUpdate):
     """:class:`pitorch.optim.DEP` over the members, each member's C from its own window."""
 
     def __init__(self, specs, controller, model, world, param_map):
-        g0 = _same(specs, lambda r: {k: r.optimizer.param_groups[0][k] for k in _DEP_KEYS}, "DEP's settings")
+        g0 = _same(specs, lambda r: _settings(r.optimizer), "DEP's settings")
         for r in specs[1:]:
             if not torch.equal(r.optimizer.inverse_model, specs[0].optimizer.inverse_model):
                 raise ValueError("the members' DEP rules differ in their inverse model: they cannot be stacked")

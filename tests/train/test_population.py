@@ -62,6 +62,24 @@ def test_member_equals_its_single_run(name, overrides, grid, tmp_path):
     assert worst <= TOL
 
 
+@pytest.mark.parametrize("rule", ["tipi", "sox", "dep"])
+def test_the_stacked_rule_keeps_every_setting_of_the_members_rule(rule, tmp_path):
+    """A run (a population of one) steps with one optimizer stacked from its members' rules; it must carry
+    every hyperparameter of theirs, none dropped to its default (as TiPI's recompute_g once was)."""
+    from pitorch.train.loop import Loop
+
+    exp = EXPERIMENTS["swimmer"]
+    cfg = apply_overrides(exp.config(), {"steps": 4, "variants": rule, "tipi_recompute_g": False,
+                                         "metric": False, "tau": 3, "sox_log_error": True, "dep_time_dist": 3,
+                                         "dep_tau": 5})
+    ((_, options),) = exp.variants(cfg)
+    setup = exp.build(cfg, options, torch.Generator().manual_seed(1))
+    own = {k: v for k, v in setup.rule.optimizer.param_groups[0].items() if k not in ("params", "lr")}
+    loop = Loop(setup, tmp_path, cfg, progress=False)
+    stacked = loop.setup.rule.optimizer.param_groups[0]
+    assert {k: stacked[k] for k in own} == own
+
+
 def test_resonance_learning_c_agrees_until_the_guard_decides_at_every_step(tmp_path):
     """With c learned the resonance loop presses against the guard's spectral radius limit, and halving a step
     or not is a discrete decision: the members agree with their single runs to 1e-6 over the first 100 steps,
