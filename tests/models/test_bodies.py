@@ -284,9 +284,9 @@ def test_render_writes_an_animation_of_a_moving_body(tmp_path):
 @needs_mujoco
 @pytest.mark.slow
 def test_tipi_swims_at_the_default_budget(tmp_path):
-    """The swimmer's default set-up, seed 3 (5 × the floor, the closest of docs/bodies.md's seeds that clear it): TiPI swims at >= 3 x the floor's
-    speed (the best of uniform and coloured random actions and a fixed random C) over the last fifth of the run,
-    and the claim says so."""
+    """The swimmer's default set-up, seed 3 (5 × the floor, the closest of docs/bodies.md's seeds that clear it):
+    TiPI swims at >= 3 x the floor's speed (the best of uniform and coloured random actions and a fixed random C)
+    over the last fifth of the run, and the claim says so."""
     import os
     import subprocess
     from pathlib import Path
