@@ -77,7 +77,8 @@ def test_a_body_experiment_learns_with_the_tilt_sensors(tmp_path):
     from pitorch.train.runner import run_experiment
 
     exp = EXPERIMENTS["halfcheetah"]
-    cfg = apply_overrides(exp.config(), {"steps": 60, "orientation": True, "clip_steps": 0, "warmup": 10,
+    cfg = apply_overrides(exp.config(), {"steps": 60, "orientation": True, "velocities": False, "clip_steps": 0,
+                                         "warmup": 10,
                                          "variants": ("tipi", "dep", "sox", "random", "colored")})
     summary = run_experiment(exp, cfg, tmp_path, progress=False)
     for variant in cfg.variants:

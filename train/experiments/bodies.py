@@ -128,6 +128,8 @@ class HalfCheetahConfig(BodyConfig):
     """HalfCheetah-v5: a planar runner with six torque-driven hinge joints."""
 
     env_id: str = doc("HalfCheetah-v5", "gymnasium id of a MuJoCo body with hinge actuators")
+    velocities: bool = doc(True, "add the scaled joint velocities to the sensors (with them DEP runs the cheetah "
+                                 "upright at 0.2-0.3 m/s in each of 8 seeds; docs/bodies.md)")
     target_upright: float = doc(0.9, "claim: a rule's world/upright is at least this (on its feet, not on its "
                                      "back)", lambda x: 0 <= x <= 1)
 
