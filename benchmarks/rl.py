@@ -3,7 +3,8 @@
 For each body, exploration and seed, one ``python -m train.rl`` run (pitorch.train.rl.run): the coverage of the
 replay buffer (distinct 1 m cells of the root's x, y visited by its states; x alone for a planar body) after
 each of ``--at`` steps, and the agent's evaluation return (its own deterministic policy, no intervention) every
-gcd(``--at``) steps. Prints mean ± standard deviation over the seeds and writes ``rl.json``, ``rl.md`` and
+``--eval-every`` steps (default: the greatest common divisor of ``--at``); ``wall_s`` is the whole run's, its
+evaluations included. Prints mean ± standard deviation over the seeds and writes ``rl.json``, ``rl.md`` and
 ``rl.png`` (coverage and evaluation return against steps) to ``--out``.
 
     python -m benchmarks.rl --envs HalfCheetah-v5,Ant-v5 --seeds 1:3 --steps 10000 --at 2500,5000,10000
@@ -31,9 +32,11 @@ from pitorch.train.rl import EXPLORE, RLConfig, run
 DEFAULT_OUT = Path(__file__).resolve().parent / "out"
 
 
-def measure(env_id: str, explore: str, seed: int, steps: int, at: list[int], overrides: dict) -> dict:
+def measure(env_id: str, explore: str, seed: int, steps: int, at: list[int], overrides: dict,
+            eval_every: int | None = None) -> dict:
     cfg = apply_overrides(RLConfig(), {"env_id": env_id, "explore": explore, "seed": seed, "steps": steps,
-                                       "eval_every": math.gcd(*at), "log_every": max(steps // 10, 1), **overrides})
+                                       "eval_every": eval_every or math.gcd(*at), "log_every": max(steps // 10, 1),
+                                       **overrides})
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         summary, model = run(cfg, Path(d), progress=False)
@@ -82,7 +85,7 @@ def table(results: list[dict], at: list[int]) -> str:
     return "\n".join(lines)
 
 
-def figure(results: list[dict], at: list[int], path: Path) -> None:
+def figure(results: list[dict], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -127,11 +130,19 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", default="1:3")
     p.add_argument("--steps", type=int, default=10000)
     p.add_argument("--at", default="2500,5000,10000", help="steps at which the buffer's coverage is reported")
+    p.add_argument("--eval-every", type=int, default=None,
+                   help="steps between evaluations of the agent's own policy (default: the gcd of --at)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a field of train.rl's config")
     p.add_argument("--out", default=str(DEFAULT_OUT))
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     at = sorted(int(x) for x in args.at.split(","))
+    eval_every = args.eval_every if args.eval_every is not None else math.gcd(*at)
+    if not 1 <= eval_every <= args.steps:
+        p.error(f"--eval-every = {eval_every} must be in [1, --steps = {args.steps}]")
+    if args.eval_every is None and eval_every < args.steps // 100:
+        p.error(f"the evaluations would be every gcd(--at) = {eval_every} steps, more than 100 in the run: give "
+                f"--eval-every")
     overrides = parse_set(args.set)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -139,7 +150,7 @@ def main(argv=None) -> int:
     for env_id in args.envs.split(","):
         for seed in parse_seeds(args.seeds):
             for explore in args.explore.split(","):
-                r = measure(env_id, explore, seed, args.steps, at, overrides)
+                r = measure(env_id, explore, seed, args.steps, at, overrides, eval_every)
                 results.append(r)
                 print(f"{env_id} {explore} seed {seed}: coverage {r['coverage']}, eval return {r['eval_return']}, "
                       f"rule acted {r['acting_fraction']:.2f}, {r['wall_s']:.0f} s", flush=True)
@@ -148,7 +159,7 @@ def main(argv=None) -> int:
     text = table(results, at)
     print(text)
     (out / "rl.md").write_text(f"`python -m benchmarks.rl {' '.join(argv or sys.argv[1:])}`\n\n{text}\n")
-    figure(results, at, out / "rl.png")
+    figure(results, out / "rl.png")
     return 0
 
 

@@ -205,6 +205,9 @@ def main(argv=None) -> int:
                 members = make_members(cfg, population=args.population,
                                        seeds=parse_seeds(args.seeds) if args.seeds else None,
                                        grid=parse_grid(args.grid))
+                if exp.preflight is not None:        # a grid may give a member a body the base config has not
+                    for member in members:
+                        exp.preflight(member.cfg)
                 run_dir = make_run_dir(args.logdir, name, f"pop{len(members)}")
             else:
                 run_dir = make_run_dir(args.logdir, name, cfg.seed)

@@ -121,17 +121,18 @@ class UpAxis:
     qpos (:func:`up_axis`): ``up(qpos)`` maps rows of qpos (N, nq) to (N, len(components)), the components of the
     axis that can change (x, y, z for a free root; the two outside a hinge's axis for a planar runner)."""
 
-    def __init__(self, kind: str, adr: int, axis=None, frame=None, components=(0, 1, 2)):
-        self.kind, self.adr, self.components = kind, int(adr), tuple(components)
+    def __init__(self, kind: str, adr: int, axis=None, frame=None, components=(0, 1, 2), ref: float = 0.0):
+        self.kind, self.adr, self.components, self.ref = kind, int(adr), tuple(components), float(ref)
         self.axis = None if axis is None else np.asarray(axis, dtype=np.float64)
         self.frame = None if frame is None else np.asarray(frame, dtype=np.float64)
 
     def up(self, qpos: np.ndarray) -> np.ndarray:
         if self.kind == "free":                       # the third column of the quaternion's rotation matrix
             w, x, y, z = (qpos[:, self.adr + 3 + k] for k in range(4))   # after the position x, y, z
-            full = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], 1)
+            s = 2 / (w * w + x * x + y * y + z * z)   # the rotation of q / |q|, as MuJoCo normalizes it
+            full = np.stack([s * (x * z + w * y), s * (y * z - w * x), 1 - s * (x * x + y * y)], 1)
         else:                                         # Rodrigues' rotation of the frame's z about the hinge's axis
-            theta = qpos[:, self.adr][:, None]
+            theta = qpos[:, self.adr][:, None] - self.ref          # the hinge turns by qpos − qpos0
             u, v = self.axis, self.frame[:, 2]
             full = v * np.cos(theta) + np.cross(u, v) * np.sin(theta) + u * (u @ v) * (1 - np.cos(theta))
         return full[:, list(self.components)]
@@ -156,6 +157,7 @@ def up_axis(model, env_id: str = "the body") -> UpAxis:
         axis /= np.linalg.norm(axis)
         if abs(axis[2]) < 1 - 1e-9:                   # a horizontal component: the hinge tilts the root
             components = tuple(i for i in range(3) if abs(abs(axis[i]) - 1) > 1e-9)
-            return UpAxis("hinge", model.jnt_qposadr[hinges[0]], axis, frame, components)
+            adr = int(model.jnt_qposadr[hinges[0]])
+            return UpAxis("hinge", adr, axis, frame, components, ref=float(model.qpos0[adr]))
     raise ValueError(f"orientation=True needs a body whose root tilts through a free joint or one hinge about a "
                      f"horizontal axis; the root of {env_id} does not")

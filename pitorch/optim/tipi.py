@@ -100,7 +100,8 @@ class TiPI(SmallSteps, Optimizer):
     **Calling it.** Once per time step, ``opt.step(s)`` with the current sensors s_t of shape (B, n). The step
     computes z_t = C s_t + h and a_t = tanh(z_t) with C, h as they are *before* this step's update (so a_t is
     the action the controller emitted, if it acted on s_t before the call), buffers s_t, a_t, z_t and the
-    prediction error ξ_t = s_t − (A a_{t−1} + S s_{t−1} + b), and then updates C and h. Until τ + 1 steps
+    prediction error ξ_t = s_t − (A a_{t−1} + S s_{t−1} + b), takes z_{t−1} = C s_{t−1} + h again with these C,
+    h (pimax.cpp's g′ of lag 1, ``recompute_g``), and then updates C and h. Until τ + 1 steps
     have been buffered (the window needs ξ_{t−τ+1}, which needs s_{t−τ}) a step only fills the buffers.
     Passing ``a`` is optional and only checks it: it must equal tanh(C s + h) (to 1e-5); actuator noise is not
     part of the buffered action, it reaches the rule through ξ.
@@ -272,8 +273,8 @@ class TiPI(SmallSteps, Optimizer):
 
     def __setstate__(self, state: dict) -> None:
         super().__setstate__(state)
-        for group in self.param_groups:          # a state_dict saved before recompute_g existed
-            group.setdefault("recompute_g", True)
+        for group in self.param_groups:          # a state_dict saved before recompute_g existed: its convention
+            group.setdefault("recompute_g", False)
 
     def step(self, s, a=None, closure=None):
         """One time step with the sensor batch ``s`` (B, n), or (P, B, n) for members: buffer s, a, z, ξ and,

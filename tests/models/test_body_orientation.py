@@ -56,7 +56,11 @@ def test_the_angles_stay_first_and_the_noise_covers_the_new_sensors():
         s = world.reset()
         assert s.shape == (1, 3 + 2)
         assert (s - world.clean).abs()[0, 3:].min() > 0                # noise on the up-axis too
-        assert len(world.joints.names) == 3
+        env = world.mujoco_envs()[0]
+        angles = world.joints.scale(env.data.qpos[world.joints.qpos])
+        np.testing.assert_allclose(world.clean[0, :3].numpy(), angles, atol=1e-15)
+        pitch = env.data.qpos[env.model.joint("rooty").qposadr[0]]
+        np.testing.assert_allclose(world.clean[0, 3:].numpy(), [math.sin(pitch), math.cos(pitch)], atol=1e-12)
     finally:
         world.close()
 
@@ -87,7 +91,7 @@ def test_a_body_experiment_learns_with_the_tilt_sensors(tmp_path):
 
 
 _TILTED_ROOT = """<mujoco><worldbody><body name="torso" pos="0 0 1" quat="0.9 0.3 0.2 0.1">
-  <joint name="slide" type="slide" axis="1 0 0"/><joint name="hinge" type="hinge" axis="1 0 0"/>
+  <joint name="slide" type="slide" axis="1 0 0"/><joint name="hinge" type="hinge" axis="1 0 0" ref="0.7"/>
   <geom type="box" size="0.2 0.1 0.05"/></body></worldbody></mujoco>"""
 
 
@@ -95,7 +99,8 @@ _TILTED_ROOT = """<mujoco><worldbody><body name="torso" pos="0 0 1" quat="0.9 0.
 def test_up_axis_equals_mujocos_kinematics(source):
     """For random root coordinates, the up-axis from qpos equals the z column of the root's frame as MuJoCo's
     own forward kinematics computes it (mj_kinematics), in the components it reports; a tilted root frame
-    (body_quat ≠ 1) and a hinge about x included."""
+    (body_quat ≠ 1), a hinge about x with a reference angle (qpos0 ≠ 0) and quaternions off norm 1 (as after
+    gymnasium's reset noise) included."""
     import gymnasium as gym
     import mujoco
 
@@ -111,9 +116,7 @@ def test_up_axis_equals_mujocos_kinematics(source):
     rng = np.random.default_rng(0)
     rows, want = [], []
     for _ in range(5):
-        data.qpos[:] = rng.uniform(-1.5, 1.5, model.nq)
-        if axis.kind == "free":
-            data.qpos[axis.adr + 3:axis.adr + 7] /= np.linalg.norm(data.qpos[axis.adr + 3:axis.adr + 7])
+        data.qpos[:] = rng.uniform(-1.5, 1.5, model.nq)      # a free joint's quaternion not of norm 1
         mujoco.mj_kinematics(model, data)
         rows.append(data.qpos.copy())
         want.append(data.xmat[1].reshape(3, 3)[:, 2][list(axis.components)])

@@ -18,6 +18,10 @@ BAD = {
     "argparse": (["--steps", "ten"], "invalid int value"),
     "unstable start": (["--experiment", "resonance", "--set", "c=0.6"], "c + w must be < 1"),
     "no cuda": (["--device", "cuda"], "is not available"),
+    "a body that cannot tilt": (["--experiment", "swimmer", "--set", "orientation=true"],
+                                "'Swimmer-v5' with orientation = true cannot be used"),
+    "a grid member's body": (["--experiment", "swimmer", "--grid", "orientation=false,true"],
+                             "'Swimmer-v5' with orientation = true cannot be used"),
 }
 
 

@@ -14,6 +14,7 @@ behaviour in TensorBoard.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -129,7 +130,7 @@ class HalfCheetahConfig(BodyConfig):
 
     env_id: str = doc("HalfCheetah-v5", "gymnasium id of a MuJoCo body with hinge actuators")
     velocities: bool = doc(True, "add the scaled joint velocities to the sensors (with them DEP runs the cheetah "
-                                 "upright at 0.2-0.3 m/s in each of 8 seeds; docs/bodies.md)")
+                                 "upright at 0.13-0.30 m/s in each of 8 seeds; docs/bodies.md)")
     target_upright: float = doc(0.9, "claim: a rule's world/upright is at least this (on its feet, not on its "
                                      "back)", lambda x: 0 <= x <= 1)
 
@@ -153,12 +154,21 @@ class AntConfig(BodyConfig):
 
 
 def preflight_body(cfg) -> None:
-    """Make the body once (one copy, closed again), so that an unknown env_id or a body without hinge actuators
-    or joint ranges is a ConfigError (exit status 2) before a run directory exists."""
+    """Make the body once (one copy, closed again), so that an unknown env_id, a body without hinge actuators
+    or joint ranges, or a sensor set it cannot have is a ConfigError (exit status 2) before a run directory
+    exists; once per distinct body and sensor set (a population's members are checked one by one)."""
+    message = _body_problem(cfg.env_id, cfg.velocities, cfg.orientation)
+    if message:
+        raise ConfigError(message)
+
+
+@functools.lru_cache(maxsize=64)
+def _body_problem(env_id: str, velocities: bool, orientation: bool) -> str:
     try:
-        GymWorld(cfg.env_id, batch=1, seed=cfg.seed, velocities=cfg.velocities, orientation=cfg.orientation).close()
+        GymWorld(env_id, batch=1, velocities=velocities, orientation=orientation).close()
     except ValueError as exc:
-        raise ConfigError(f"env_id = {cfg.env_id!r} cannot be used: {exc}") from None
+        return f"env_id = {env_id!r}{' with orientation = true' if orientation else ''} cannot be used: {exc}"
+    return ""
 
 
 def body_variants(cfg):

@@ -117,15 +117,21 @@ def test_recompute_g_must_be_a_bool():
         TiPI([torch.nn.Parameter(C), torch.nn.Parameter(h)], model=model, recompute_g=1)
 
 
-def test_a_state_dict_without_recompute_g_loads_with_the_default():
+@pytest.mark.parametrize("flag", [True, False])
+def test_a_state_dict_carries_recompute_g_and_one_made_before_it_resumes_its_own_convention(flag):
+    """A state_dict's recompute_g is the one restored (torch restores a group's hyperparameters with it); a
+    state_dict saved before the flag existed was made with g′ of the emitted actions, and resumes with it."""
     C, h, model, sensors = problem()
     Cp, hp = torch.nn.Parameter(C.clone()), torch.nn.Parameter(h.clone())
-    opt = TiPI([Cp, hp], model=model, recompute_g=False)
+    opt = TiPI([Cp, hp], model=model, recompute_g=flag)
     opt.step(sensors[0])
     saved = opt.state_dict()
+    other = TiPI([Cp, hp], model=model, recompute_g=not flag)
+    other.load_state_dict(saved)
+    assert other.param_groups[0]["recompute_g"] is flag
     del saved["param_groups"][0]["recompute_g"]
-    opt.load_state_dict(saved)
-    assert opt.param_groups[0]["recompute_g"] is True
+    other.load_state_dict(saved)
+    assert other.param_groups[0]["recompute_g"] is False
 
 
 def test_the_buffered_z_of_lag_one_is_the_current_controllers():
