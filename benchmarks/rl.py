@@ -107,6 +107,7 @@ def figure(results: list[dict], path: Path) -> None:
                 ax.plot(ks, c.mean(0), marker="o", label=explore)
                 ax.fill_between(ks, c.min(0), c.max(0), alpha=0.2)
             ax.set(title=env, xlabel="environment steps", ylabel=label)
+            ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")   # 10k, not 10000 running into 15000
             ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
