@@ -8,6 +8,10 @@ evaluations included. Prints mean ± standard deviation over the seeds and write
 ``rl.png`` (coverage and evaluation return against steps) to ``--out``.
 
     python -m benchmarks.rl --envs HalfCheetah-v5,Ant-v5 --seeds 1:3 --steps 10000 --at 2500,5000,10000
+
+Runs of one body or exploration each (one process per core) merge afterwards, without running anything:
+
+    python -m benchmarks.rl --from out_none/rl.json out_dep/rl.json --out merged
 """
 
 from __future__ import annotations
@@ -72,15 +76,20 @@ def _mean_sd(xs):
 
 
 def table(results: list[dict], at: list[int]) -> str:
-    lines = ["| body | exploration | " + " | ".join(f"coverage at {k}" for k in at) + " | eval return | seeds |",
-             "|---|---|" + "---|" * len(at) + "---|---|"]
+    """Mean ± sd over seeds per body and exploration: the coverage at each of ``at``, the evaluation return at
+    each of ``at`` that the runs evaluated at (their ``eval_curve``), the final evaluation return."""
+    evaluated = [k for k in at if any(str(k) in r.get("eval_curve", {}) for r in results)]
+    lines = ["| body | exploration | " + " | ".join(f"coverage at {k}" for k in at)
+             + "".join(f" | eval return at {k}" for k in evaluated) + " | final eval return | seeds |",
+             "|---|---|" + "---|" * (len(at) + len(evaluated)) + "---|---|"]
     for env in dict.fromkeys(r["env"] for r in results):
         for explore in dict.fromkeys(r["explore"] for r in results):
             rs = [r for r in results if r["env"] == env and r["explore"] == explore]
             if not rs:
                 continue
-            cov = [_mean_sd([r["coverage"].get(str(k)) for r in rs]) for k in at]
-            lines.append(f"| {env} | {explore} | " + " | ".join(cov)
+            cells = [_mean_sd([r["coverage"].get(str(k)) for r in rs]) for k in at]
+            cells += [_mean_sd([r.get("eval_curve", {}).get(str(k)) for r in rs]) for k in evaluated]
+            lines.append(f"| {env} | {explore} | " + " | ".join(cells)
                          + f" | {_mean_sd([r['eval_return'] for r in rs])} | {len(rs)} |")
     return "\n".join(lines)
 
@@ -118,9 +127,13 @@ def load(paths) -> tuple[list[dict], list[int]]:
     """The results and the coverage steps of one or more ``rl.json`` files."""
     results, at = [], []
     for p in paths:
-        data = json.loads(Path(p).read_text())
-        results += data["results"]
-        at = sorted(set(at) | set(data["at"]))
+        try:
+            data = json.loads(Path(p).read_text())
+            results += data["results"]
+            at = sorted(set(at) | set(data["at"]))
+        except (ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{str(p)!r} is not an rl.json of python -m benchmarks.rl"
+                             f" ({type(e).__name__}: {e})") from e
     return results, at
 
 
@@ -135,7 +148,18 @@ def main(argv=None) -> int:
                    help="steps between evaluations of the agent's own policy (default: the gcd of --at)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a field of train.rl's config")
     p.add_argument("--out", default=str(DEFAULT_OUT))
+    p.add_argument("--from", dest="saved", nargs="+", metavar="RL_JSON", default=None,
+                   help="run nothing: merge these saved rl.json files into one table and figure")
     args = p.parse_args(argv)
+    if args.saved:
+        missing = [f for f in args.saved if not Path(f).is_file()]
+        if missing:
+            p.error(f"--from: no such file {missing[0]!r}")
+        try:
+            results, at = load(args.saved)
+        except (ValueError, KeyError, TypeError) as e:
+            p.error(f"--from: {e}")
+        return _report(results, at, Path(args.out), argv)
     torch.set_num_threads(1)
     at = sorted(int(x) for x in args.at.split(","))
     eval_every = args.eval_every if args.eval_every is not None else math.gcd(*at)
@@ -157,6 +181,11 @@ def main(argv=None) -> int:
                       f"rule acted {r['acting_fraction']:.2f}, {r['wall_s']:.0f} s", flush=True)
                 (out / "rl.json").write_text(json.dumps({"steps": args.steps, "at": at, "results": results},
                                                         indent=1))
+    return _report(results, at, out, argv)
+
+
+def _report(results: list[dict], at: list[int], out: Path, argv) -> int:
+    out.mkdir(parents=True, exist_ok=True)
     text = table(results, at)
     print(text)
     (out / "rl.md").write_text(f"`python -m benchmarks.rl {' '.join(argv or sys.argv[1:])}`\n\n{text}\n")

@@ -1,0 +1,64 @@
+"""``python -m benchmarks.rl --from``: saved results of separate runs merge into one table and figure.
+
+The runs themselves take minutes each and are not part of the tests; these results are written by hand in the
+format ``benchmarks.rl`` saves, and the table is checked against NumPy's mean and standard deviation.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+from benchmarks import rl  # noqa: E402
+
+
+def _result(env, explore, seed, cov, curve):
+    return {"env": env, "explore": explore, "seed": seed, "wall_s": 1.0,
+            "coverage": {str(k): v for k, v in cov.items()},
+            "eval_return": curve[max(curve)], "eval_curve": {str(k): v for k, v in curve.items()},
+            "acting_fraction": 0.25}
+
+
+def _save(path, results, at):
+    path.write_text(json.dumps({"steps": max(at), "at": at, "results": results}))
+    return str(path)
+
+
+def test_saved_runs_merge_into_one_table_and_figure(tmp_path, capsys):
+    none = [_result("HalfCheetah-v5", "none", s, {10: c, 20: 2 * c}, {10: -r, 20: r})
+            for s, c, r in [(1, 3, 10.0), (2, 5, 30.0), (3, 10, 50.0)]]
+    dep = [_result("HalfCheetah-v5", "dep", s, {10: c, 20: c + 1}, {10: r, 20: 2 * r})
+           for s, c, r in [(1, 7, 1.0), (2, 9, 2.0)]]
+    a = _save(tmp_path / "a.json", none, [10, 20])
+    b = _save(tmp_path / "b.json", dep, [10, 20])
+    assert rl.main(["--from", a, b, "--out", str(tmp_path / "merged")]) == 0
+    md = (tmp_path / "merged" / "rl.md").read_text()
+    assert (tmp_path / "merged" / "rl.png").stat().st_size > 0
+    header, _, row_none, row_dep = md.strip().splitlines()[-4:]
+    assert header == ("| body | exploration | coverage at 10 | coverage at 20 | eval return at 10 | eval return at 20 "
+                      "| final eval return | seeds |")
+
+    def cell(xs):
+        return f"{np.mean(xs):.1f} ± {np.std(xs, ddof=1):.1f}"
+
+    assert row_none == (f"| HalfCheetah-v5 | none | {cell([3, 5, 10])} | {cell([6, 10, 20])} | "
+                        f"{cell([-10, -30, -50])} | {cell([10, 30, 50])} | {cell([10, 30, 50])} | 3 |")
+    assert row_dep == (f"| HalfCheetah-v5 | dep | {cell([7, 9])} | {cell([8, 10])} | {cell([1, 2])} | "
+                       f"{cell([2, 4])} | {cell([2, 4])} | 2 |")
+    assert row_dep in capsys.readouterr().out
+
+
+def test_a_missing_or_foreign_file_is_named(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        rl.main(["--from", str(tmp_path / "nothing.json"), "--out", str(tmp_path)])
+    assert e.value.code == 2
+    assert "nothing.json" in capsys.readouterr().err
+    foreign = tmp_path / "foreign.json"
+    foreign.write_text('{"steps": 10}')
+    with pytest.raises(SystemExit) as e:
+        rl.main(["--from", str(foreign), "--out", str(tmp_path)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "foreign.json" in err and "is not an rl.json" in err
+    assert not (tmp_path / "rl.md").exists()
