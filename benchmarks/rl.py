@@ -123,17 +123,34 @@ def figure(results: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+RESULT_KEYS = ("env", "explore", "seed", "coverage", "eval_return")
+
+
 def load(paths) -> tuple[list[dict], list[int]]:
-    """The results and the coverage steps of one or more ``rl.json`` files."""
-    results, at = [], []
+    """The results and the coverage steps of one or more ``rl.json`` files; ValueError naming the file for one
+    that is not ``benchmarks.rl``'s, holds no result, or repeats a run (body, exploration, seed) of another."""
+    results, at, where = [], [], {}
     for p in paths:
         try:
             data = json.loads(Path(p).read_text())
-            results += data["results"]
-            at = sorted(set(at) | set(data["at"]))
+            rs, steps = data["results"], sorted(set(at) | set(data["at"]))
+            if not isinstance(rs, list) or not rs:
+                raise ValueError("it holds no result")
+            for r in rs:
+                if not isinstance(r, dict) or not isinstance(r.get("coverage"), dict):
+                    raise ValueError(f"a result is not a run's: {str(r)[:60]}")
+                missing = [k for k in RESULT_KEYS if k not in r]
+                if missing:
+                    raise KeyError(missing[0])
+                run = (r["env"], r["explore"], r["seed"])
+                if run in where:
+                    raise ValueError(f"it repeats {' '.join(map(str, run))} of {where[run]!r}")
+                where[run] = str(p)
         except (ValueError, KeyError, TypeError) as e:
             raise ValueError(f"{str(p)!r} is not an rl.json of python -m benchmarks.rl"
                              f" ({type(e).__name__}: {e})") from e
+        results += rs
+        at = steps
     return results, at
 
 

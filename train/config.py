@@ -219,8 +219,16 @@ def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
 
+# Fields added after runs were saved, with the value such a run ran with: a saved config.json that lacks one
+# (a run of an earlier version) resumes as it was run, not with the new default.
+FORMER_VALUES = {"tipi_recompute_g": False}   # TiPI's g' of the emitted actions, before pimax.cpp's
+
+
 def from_dict(cfg_cls, data: dict):
-    return apply_overrides(cfg_cls(), data)
+    """A saved config (a run's config.json) as ``cfg_cls``; see ``FORMER_VALUES`` for fields it predates."""
+    fields = {f.name for f in dataclasses.fields(cfg_cls)}
+    former = {k: v for k, v in FORMER_VALUES.items() if k in fields and k not in data}
+    return apply_overrides(cfg_cls(), {**former, **data})
 
 
 def dumps(cfg) -> str:

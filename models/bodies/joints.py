@@ -144,7 +144,9 @@ def up_axis(model, env_id: str = "the body") -> UpAxis:
     does not tilt or tilts otherwise (a ball joint, several hinges)."""
     import mujoco
 
-    start, count = int(model.body_jntadr[1]), max(int(model.body_jntnum[1]), 0) if model.nbody > 1 else 0
+    if model.nbody < 2:
+        raise ValueError(f"orientation=True needs a body whose root tilts; {env_id} has no body but the world")
+    start, count = int(model.body_jntadr[1]), max(int(model.body_jntnum[1]), 0)
     kinds = [int(model.jnt_type[j]) for j in range(start, start + count)]
     if kinds == [int(mujoco.mjtJoint.mjJNT_FREE)]:
         return UpAxis("free", model.jnt_qposadr[start])

@@ -62,3 +62,44 @@ def test_a_missing_or_foreign_file_is_named(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "foreign.json" in err and "is not an rl.json" in err
     assert not (tmp_path / "rl.md").exists()
+
+
+@pytest.mark.parametrize("content,reason", [
+    ('{"steps": 1, "at": [10], "results": []}', "it holds no result"),
+    ('{"steps": 1, "at": [10], "results": [{"env": "x", "coverage": {}}]}', "KeyError: 'explore'"),
+    ('{"steps": 1, "at": [10], "results": [3]}', "a result is not a run's"),
+])
+def test_a_file_without_runs_is_named(tmp_path, capsys, content, reason):
+    bad = tmp_path / "bad.json"
+    bad.write_text(content)
+    with pytest.raises(SystemExit) as e:
+        rl.main(["--from", str(bad), "--out", str(tmp_path)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "bad.json" in err and reason in err
+
+
+def test_the_same_run_twice_is_refused_not_counted_twice(tmp_path, capsys):
+    """Two files holding one run (the same file given twice, a copy) would halve its spread and double its seeds."""
+    a = _save(tmp_path / "a.json", [_result("Ant-v5", "dep", 1, {10: 4}, {10: 1.0})], [10])
+    b = _save(tmp_path / "b.json", [_result("Ant-v5", "dep", 1, {10: 4}, {10: 1.0})], [10])
+    with pytest.raises(SystemExit) as e:
+        rl.main(["--from", a, b, "--out", str(tmp_path)])
+    assert e.value.code == 2
+    assert "repeats Ant-v5 dep 1 of" in capsys.readouterr().err
+
+
+def test_the_evaluation_curve_is_read_back_at_the_steps_sb3_logged_it(tmp_path):
+    """``eval_curve`` reads what SB3's logger writes for ``EvalCallback`` (its TensorBoard format), keyed by the
+    step as a string; a run that never evaluated has no curve."""
+    from stable_baselines3.common.logger import configure
+
+    logger = configure(str(tmp_path / "run"), ["tensorboard"])
+    for step, value in [(10, -1.5), (20, 2.25), (30, 7.0)]:
+        logger.record("eval/mean_reward", value)
+        logger.record("rollout/ep_rew_mean", 100.0)
+        logger.dump(step)
+    logger.close()
+    assert rl.eval_curve(tmp_path / "run") == {"10": -1.5, "20": 2.25, "30": 7.0}
+    (tmp_path / "none").mkdir()
+    assert rl.eval_curve(tmp_path / "none") == {}

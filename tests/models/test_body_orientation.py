@@ -123,3 +123,17 @@ def test_up_axis_equals_mujocos_kinematics(source):
     np.testing.assert_allclose(axis.up(np.stack(rows)), np.stack(want), atol=1e-12)
     assert axis.components == {"HalfCheetah-v5": (0, 2), "Hopper-v5": (0, 2), "Ant-v5": (0, 1, 2),
                                "tilted root": (0, 1, 2)}[source]
+
+
+@pytest.mark.parametrize("xml,match", [
+    ("<mujoco><worldbody><geom type='plane' size='1 1 1'/></worldbody></mujoco>", "has no body but the world"),
+    ("<mujoco><worldbody><body><geom size='0.1'/></body></worldbody></mujoco>", "the root of empty does not"),
+])
+def test_up_axis_names_a_model_without_a_tilting_root(xml, match):
+    """A model of the world alone, or whose body 1 has no joint, is a named ValueError, not an IndexError."""
+    import mujoco
+
+    from pitorch.models.bodies.joints import up_axis
+
+    with pytest.raises(ValueError, match=match):
+        up_axis(mujoco.MjModel.from_xml_string(xml), "empty")

@@ -108,3 +108,30 @@ def test_resuming_a_finished_run_says_so_and_changes_nothing(tmp_path, capsys):
     assert "is finished (40 steps): nothing to resume, nothing changed" in out
     after = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in run_dir.rglob("*") if p.is_file()}
     assert after == before
+
+
+def test_a_config_saved_before_a_field_existed_resumes_with_the_value_it_ran_with(tmp_path, capsys):
+    """A run saved before ``tipi_recompute_g`` existed ran TiPI with the emitted actions' g′: resumed, its config
+    (and so its summary and HPARAMS) says False, as its optimizer's restored state does; a config that names the
+    field keeps it, and a new run takes the new default."""
+    import json
+
+    from pitorch.train.__main__ import main
+    from pitorch.train.config import from_dict
+    from pitorch.train.experiments import EXPERIMENTS
+
+    exp = EXPERIMENTS["tanh-chain"]
+    assert exp.config().tipi_recompute_g is True
+    assert from_dict(exp.config, {}).tipi_recompute_g is False
+    assert from_dict(exp.config, {"tipi_recompute_g": True}).tipi_recompute_g is True
+    assert not hasattr(from_dict(EXPERIMENTS["sweep"].config, {}), "tipi_recompute_g")
+
+    logdir = tmp_path / "runs"
+    assert main(["--experiment", "tanh-chain", "--steps", "20", "--set", "variants=tipi", "--no-progress",
+                 "--logdir", str(logdir)]) == 0
+    (run_dir,) = logdir.iterdir()
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved.pop("tipi_recompute_g") is True
+    (run_dir / "config.json").write_text(json.dumps(saved))
+    assert main(["--resume", str(run_dir), "--steps", "30", "--no-progress"]) == 0
+    assert json.loads((run_dir / "summary.json").read_text())["config"]["tipi_recompute_g"] is False
