@@ -48,7 +48,7 @@ def measure(env_id: str, explore: str, seed: int, steps: int, at: list[int], ove
         returns = eval_curve(Path(d))
     ex = model.exploration
     path = ex.path.array()
-    return {"env": env_id, "explore": explore, "seed": seed, "wall_s": wall,
+    return {"env": env_id, "explore": explore, "seed": seed, "steps": steps, "wall_s": wall,
             # keyed by the step count as a string, as the results read back from rl.json are
             "coverage": {str(k): coverage(path[:k], ex.root.ground) for k in at if k <= len(path)},
             "eval_return": summary["scalars"].get("eval/mean_reward"),
@@ -146,6 +146,7 @@ def load(paths) -> tuple[list[dict], list[int]]:
                 if run in where:
                     raise ValueError(f"it repeats {' '.join(map(str, run))} of {where[run]!r}")
                 where[run] = str(p)
+                r.setdefault("steps", data.get("steps"))   # files written before a result named its budget
         except (ValueError, KeyError, TypeError) as e:
             raise ValueError(f"{str(p)!r} is not an rl.json of python -m benchmarks.rl"
                              f" ({type(e).__name__}: {e})") from e
@@ -166,7 +167,7 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a field of train.rl's config")
     p.add_argument("--out", default=str(DEFAULT_OUT))
     p.add_argument("--from", dest="saved", nargs="+", metavar="RL_JSON", default=None,
-                   help="run nothing: merge these saved rl.json files into one table and figure")
+                   help="run nothing: merge these saved rl.json files into one rl.json, table and figure")
     args = p.parse_args(argv)
     if args.saved:
         missing = [f for f in args.saved if not Path(f).is_file()]
@@ -176,7 +177,11 @@ def main(argv=None) -> int:
             results, at = load(args.saved)
         except (ValueError, KeyError, TypeError) as e:
             p.error(f"--from: {e}")
-        return _report(results, at, Path(args.out), argv)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        steps = max((r["steps"] for r in results if r["steps"] is not None), default=None)
+        (out / "rl.json").write_text(json.dumps({"steps": steps, "at": at, "results": results}, indent=1))
+        return _report(results, at, out, argv)
     torch.set_num_threads(1)
     at = sorted(int(x) for x in args.at.split(","))
     eval_every = args.eval_every if args.eval_every is not None else math.gcd(*at)

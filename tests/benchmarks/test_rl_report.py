@@ -47,6 +47,12 @@ def test_saved_runs_merge_into_one_table_and_figure(tmp_path, capsys):
     assert row_dep == (f"| HalfCheetah-v5 | dep | {cell([7, 9])} | {cell([8, 10])} | {cell([1, 2])} | "
                        f"{cell([2, 4])} | {cell([2, 4])} | 2 |")
     assert row_dep in capsys.readouterr().out
+    merged = json.loads((tmp_path / "merged" / "rl.json").read_text())
+    assert merged["at"] == [10, 20] and merged["steps"] == 20
+    assert [(r["explore"], r["seed"]) for r in merged["results"]] == [("none", 1), ("none", 2), ("none", 3),
+                                                                       ("dep", 1), ("dep", 2)]
+    assert rl.main(["--from", str(tmp_path / "merged" / "rl.json"), "--out", str(tmp_path / "again")]) == 0
+    assert (tmp_path / "again" / "rl.md").read_text().splitlines()[2:] == md.splitlines()[2:]
 
 
 def test_a_missing_or_foreign_file_is_named(tmp_path, capsys):
