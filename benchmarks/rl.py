@@ -101,20 +101,25 @@ def figure(results: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     envs = list(dict.fromkeys(r["env"] for r in results))
+    # one colour and place in the legend per exploration, whichever a figure holds, so that figures compare
+    seen = set(r["explore"] for r in results)
+    explorations = [e for e in EXPLORE if e in seen] + sorted(seen - set(EXPLORE))
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colours = {e: cycle[i % len(cycle)] for i, e in enumerate(list(EXPLORE) + sorted(seen - set(EXPLORE)))}
     curves = any(r.get("eval_curve") for r in results)
     rows = [("coverage", "buffer coverage (1 m cells)")] + [("eval_curve", "evaluation return")] * curves
     fig, axes = plt.subplots(len(rows), len(envs), figsize=(5 * len(envs), 3.6 * len(rows)), squeeze=False)
     for row, (key, label) in zip(axes, rows, strict=True):
         for ax, env in zip(row, envs, strict=True):
-            for explore in dict.fromkeys(r["explore"] for r in results):
+            for explore in explorations:
                 rs = [r for r in results if r["env"] == env and r["explore"] == explore]
                 steps = sorted({int(k) for r in rs for k in r.get(key, {})})
                 ks = [k for k in steps if all(str(k) in r.get(key, {}) for r in rs)]
                 if not rs or not ks:
                     continue
                 c = np.array([[r[key][str(k)] for k in ks] for r in rs])
-                ax.plot(ks, c.mean(0), marker="o", label=explore)
-                ax.fill_between(ks, c.min(0), c.max(0), alpha=0.2)
+                ax.plot(ks, c.mean(0), marker="o", label=explore, color=colours[explore])
+                ax.fill_between(ks, c.min(0), c.max(0), alpha=0.2, color=colours[explore])
             ax.set(title=env, xlabel="environment steps", ylabel=label)
             ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")   # 10k, not 10000 running into 15000
             ax.legend(fontsize=8)
