@@ -21,12 +21,15 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from pitorch.train.checkpoint import save_text_atomic
 from pitorch.train.config import ConfigError, apply_overrides, doc, dumps, parse_set, to_dict
 from pitorch.train.runner import make_run_dir
 
 EXPLORE = ("none", "dep", "tipi", "pink")
 ALGOS = ("sac", "td3")
+PINK_STREAM = 0x70696E6B   # "pink": the pink noise's generator is a stream of the run's seed of its own
 
 
 @dataclass
@@ -91,16 +94,18 @@ def build(cfg: RLConfig):
     algorithm = {"sac": sb3.SAC, "td3": sb3.TD3}[cfg.algo]
     m = env.action_space.shape[0]
     kwargs = {}
+    # the pink noise's own generator, seeded from the run's seed (unseeded, pink-noise-rl draws from the OS)
+    pink_rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, PINK_STREAM]))
     if cfg.explore == "pink" and cfg.algo == "td3":
         from pink import PinkActionNoise
 
-        kwargs["action_noise"] = PinkActionNoise(cfg.pink_sigma, cfg.episode_steps, m)
+        kwargs["action_noise"] = PinkActionNoise(cfg.pink_sigma, cfg.episode_steps, m, rng=pink_rng)
     model = exploring(algorithm)("MlpPolicy", env, seed=cfg.seed, learning_starts=cfg.learning_starts,
                                  exploration=exploration_for(cfg), verbose=0, **kwargs)
     if cfg.explore == "pink" and cfg.algo == "sac":
         from pink import PinkNoiseDist
 
-        model.actor.action_dist = PinkNoiseDist(cfg.episode_steps, m)
+        model.actor.action_dist = PinkNoiseDist(cfg.episode_steps, m, rng=pink_rng)
     return model
 
 

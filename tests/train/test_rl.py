@@ -115,6 +115,25 @@ def test_a_seeded_run_is_reproducible():
     np.testing.assert_array_equal(o1, o2)
 
 
+@pytest.mark.parametrize("algo", ["sac", "td3"])
+def test_a_seeded_pink_noise_run_is_reproducible(algo):
+    """Pink noise draws from its own generator, seeded from the run's seed (pink-noise-rl's default draws from
+    the OS, which made the pink runs of one seed differ)."""
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.rl import RLConfig, build
+
+    def once(seed):
+        cfg = apply_overrides(RLConfig(), {"env_id": "Swimmer-v5", "explore": "pink", "algo": algo, "seed": seed,
+                                           "episode_steps": 60, "learning_starts": 40})
+        model = build(cfg)
+        model.learn(120)
+        return model.replay_buffer.actions[:120].copy()
+
+    first = once(4)
+    np.testing.assert_array_equal(first, once(4))
+    assert not np.array_equal(first[40:], once(5)[40:])
+
+
 def test_a_short_cli_run_writes_the_curves_and_the_summary(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
