@@ -45,7 +45,7 @@ def measure(env_id: str, explore: str, seed: int, steps: int, at: list[int], ove
         t0 = time.perf_counter()
         summary, model = run(cfg, Path(d), progress=False)
         wall = time.perf_counter() - t0
-        returns = eval_curve(Path(d))
+        returns, lengths = eval_curve(Path(d)), eval_curve(Path(d), "eval/mean_ep_length")
     ex = model.exploration
     path = ex.path.array()
     return {"env": env_id, "explore": explore, "seed": seed, "steps": steps, "wall_s": wall,
@@ -53,18 +53,21 @@ def measure(env_id: str, explore: str, seed: int, steps: int, at: list[int], ove
             "coverage": {str(k): coverage(path[:k], ex.root.ground) for k in at if k <= len(path)},
             "eval_return": summary["scalars"].get("eval/mean_reward"),
             "eval_curve": returns,
+            # the evaluation episodes' length: where a body's return counts a bonus per healthy step, its share
+            "eval_length": lengths,
             "acting_fraction": ex.acting_fraction()}
 
 
-def eval_curve(run_dir: Path) -> dict[str, float]:
-    """The evaluation returns that a run's TensorBoard events hold, keyed by the step as a string."""
+def eval_curve(run_dir: Path, tag: str = "eval/mean_reward") -> dict[str, float]:
+    """The evaluation returns (or another of SB3's ``eval/`` scalars, ``tag``) that a run's TensorBoard events
+    hold, keyed by the step as a string."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     events.Reload()
-    if "eval/mean_reward" not in events.Tags()["scalars"]:
+    if tag not in events.Tags()["scalars"]:
         return {}
-    return {str(e.step): e.value for e in events.Scalars("eval/mean_reward")}
+    return {str(e.step): e.value for e in events.Scalars(tag)}
 
 
 def _mean_sd(xs):
@@ -75,13 +78,21 @@ def _mean_sd(xs):
     return f"{statistics.mean(xs):.1f} ± {sd:.1f}"
 
 
+def _last(curve: dict | None):
+    """A curve's value at its last step (None for a run that has none)."""
+    return curve[max(curve, key=int)] if curve else None
+
+
 def table(results: list[dict], at: list[int]) -> str:
     """Mean ± sd over seeds per body and exploration: the coverage at each of ``at``, the evaluation return at
-    each of ``at`` that the runs evaluated at (their ``eval_curve``), the final evaluation return."""
+    each of ``at`` that the runs evaluated at (their ``eval_curve``), the final evaluation return and, where the
+    runs recorded it, the final evaluation episode length (``eval_length``)."""
     evaluated = [k for k in at if any(str(k) in r.get("eval_curve", {}) for r in results)]
+    lengths = any(r.get("eval_length") for r in results)
     lines = ["| body | exploration | " + " | ".join(f"coverage at {k}" for k in at)
-             + "".join(f" | eval return at {k}" for k in evaluated) + " | final eval return | seeds |",
-             "|---|---|" + "---|" * (len(at) + len(evaluated)) + "---|---|"]
+             + "".join(f" | eval return at {k}" for k in evaluated) + " | final eval return"
+             + " | final eval episode length" * lengths + " | seeds |",
+             "|---|---|" + "---|" * (len(at) + len(evaluated) + lengths) + "---|---|"]
     for env in dict.fromkeys(r["env"] for r in results):
         for explore in dict.fromkeys(r["explore"] for r in results):
             rs = [r for r in results if r["env"] == env and r["explore"] == explore]
@@ -89,8 +100,10 @@ def table(results: list[dict], at: list[int]) -> str:
                 continue
             cells = [_mean_sd([r["coverage"].get(str(k)) for r in rs]) for k in at]
             cells += [_mean_sd([r.get("eval_curve", {}).get(str(k)) for r in rs]) for k in evaluated]
-            lines.append(f"| {env} | {explore} | " + " | ".join(cells)
-                         + f" | {_mean_sd([r['eval_return'] for r in rs])} | {len(rs)} |")
+            cells.append(_mean_sd([r["eval_return"] for r in rs]))
+            if lengths:
+                cells.append(_mean_sd([_last(r.get("eval_length")) for r in rs]))
+            lines.append(f"| {env} | {explore} | " + " | ".join(cells) + f" | {len(rs)} |")
     return "\n".join(lines)
 
 

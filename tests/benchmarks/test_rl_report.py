@@ -103,9 +103,26 @@ def test_the_evaluation_curve_is_read_back_at_the_steps_sb3_logged_it(tmp_path):
     logger = configure(str(tmp_path / "run"), ["tensorboard"])
     for step, value in [(10, -1.5), (20, 2.25), (30, 7.0)]:
         logger.record("eval/mean_reward", value)
+        logger.record("eval/mean_ep_length", step * 10.0)
         logger.record("rollout/ep_rew_mean", 100.0)
         logger.dump(step)
     logger.close()
     assert rl.eval_curve(tmp_path / "run") == {"10": -1.5, "20": 2.25, "30": 7.0}
+    assert rl.eval_curve(tmp_path / "run", "eval/mean_ep_length") == {"10": 100.0, "20": 200.0, "30": 300.0}
     (tmp_path / "none").mkdir()
     assert rl.eval_curve(tmp_path / "none") == {}
+
+
+def test_the_table_gives_the_final_evaluation_episode_length_where_the_runs_recorded_it():
+    """A body whose return counts a bonus per healthy step (Ant, Hopper): the last evaluation's episode length
+    (at the last step, not the last key written) beside the return, mean ± sd over the seeds; runs saved
+    before it was recorded leave it out."""
+    rs = [_result("Ant-v5", "dep", s, {10: 1}, {10: 0.0, 20: 1.0}) for s in (1, 2, 3)]
+    for r, lengths in zip(rs, [{"20": 900.0, "10": 50.0}, {"10": 1.0, "20": 1000.0}, {"20": 500.0, "10": 2.0}],
+                          strict=True):
+        r["eval_length"] = lengths
+    header, _, row = rl.table(rs, [10]).splitlines()
+    assert header.endswith("| final eval return | final eval episode length | seeds |")
+    x = np.array([900.0, 1000.0, 500.0])
+    assert row.endswith(f"| {x.mean():.1f} ± {x.std(ddof=1):.1f} | 3 |")
+    assert "episode length" not in rl.table([_result("Ant-v5", "dep", 1, {10: 1}, {10: 0.0})], [10])
