@@ -1,6 +1,6 @@
 """Self-organized exploration for off-policy reinforcement learning (Stable-Baselines3's SAC and TD3).
 
-A self-organizing rule (DEP or TiPI) drives the body's actuators from the body's own joint angles, read from the
+A self-organizing rule (DEP, TiPI or Sox) drives the body's actuators from the body's own joint angles, read from the
 MuJoCo model as the body experiments read them, for stretches of the agent's training; the agent learns from
 the replay buffer, which holds whatever was executed. The schemes are those of DEP-RL (Schumacher, Häufle,
 Büchler, Schmitt, Martius, ICLR 2023):
@@ -11,9 +11,11 @@ Büchler, Schmitt, Martius, ICLR 2023):
 * both together (the paper's), the default.
 
 The rule keeps learning at every step, whoever acted: DEP from the sensors and the executed action (its C comes
-from the sensors' velocities alone), TiPI's forward model from every executed transition. TiPI's controller step
-assumes that its own actions were executed, so it steps only inside its own stretches, with its window restarted
-at the start of each. Evaluation (``model.predict(obs, deterministic=True)``, SB3's ``EvalCallback``) never
+from the sensors' velocities alone), Sox from every executed transition (its time-loop error takes the action
+that was sent, whoever sent it, and its step the controller's own response at the state), TiPI's and Sox's forward
+models from every executed transition. TiPI's controller step assumes that its own actions were executed (its
+window of sensors is the loop's own), so it steps only inside its own stretches, with its window restarted at the
+start of each. Evaluation (``model.predict(obs, deterministic=True)``, SB3's ``EvalCallback``) never
 goes through the exploration: the agent's own deterministic policy is evaluated.
 
 Usage with your own SB3 model (``pip install 'pitorch[rl]'``)::
@@ -37,9 +39,9 @@ from pitorch.models import DEPController, LinearForwardModel, TanhController
 from pitorch.models.bodies.joints import joint_sensors, root_freedom
 from pitorch.models.bodies.measures import CellCounter, Rows
 from pitorch.models.bodies.noise import colored_noise_step
-from pitorch.optim import DEP, TiPI
+from pitorch.optim import DEP, Sox, TiPI
 
-RULES = ("dep", "tipi")
+RULES = ("dep", "tipi", "sox")
 """The rules that can explore."""
 
 
@@ -81,8 +83,8 @@ class Exploration:
     """A self-organizing rule as the exploration of an off-policy agent (see the module).
 
     Args:
-        rule: ``"dep"`` or ``"tipi"``; ``None``: no rule, the agent always acts (the buffer's coverage is still
-            measured: the baselines of ``python -m train.rl``).
+        rule: ``"dep"``, ``"tipi"`` or ``"sox"``; ``None``: no rule, the agent always acts (the buffer's coverage
+            is still measured: the baselines of ``python -m train.rl``).
         prefill: steps at the start where the rule alone acts (default 5 000).
         probability, length: the switch: after the prefill, the rule takes over for ``length`` steps with
             probability ``probability`` at each step of the agent's (defaults 0.01 and 20, DEP-RL's
@@ -92,13 +94,17 @@ class Exploration:
         kappa, tau, time_dist, bias_rate: DEP's κ, τ, θ and bias rate (the bodies' defaults: 1, 20, 8, 2e-5).
         lr, tipi_tau, model_lr, model_s0: TiPI's ε_C and τ, its forward model's SGD rate and fixed S (the bodies'
             defaults: 0.3, 2, 0.05, 0.05).
+        sox_lr, sox_model_lr: Sox's ε_C and its forward model's rate (the bodies' defaults: 0.1 and 0.1; Sox
+            descends the logarithmic time-loop error and learns LpzRobots' extended model, S included, as on the
+            bodies).
         seed: the seed of the switch's and the noise's generators (default: the agent's seed, or 0).
     """
 
     def __init__(self, rule: str = "dep", *, prefill: int = 5000, probability: float = 0.01, length: int = 20,
                  sensor_noise: float = 0.1, noise_rate: float = 0.1, kappa: float = 1.0, tau: int = 20,
                  time_dist: int = 8, bias_rate: float = 2e-5, lr: float = 0.3, tipi_tau: int = 2,
-                 model_lr: float = 0.05, model_s0: float = 0.05, seed: int | None = None):
+                 model_lr: float = 0.05, model_s0: float = 0.05, sox_lr: float = 0.1, sox_model_lr: float = 0.1,
+                 seed: int | None = None):
         if rule is not None and rule not in RULES:
             raise ValueError(f"rule must be one of {', '.join(RULES)} or None, got {rule!r}")
         if rule is None:
@@ -114,6 +120,7 @@ class Exploration:
         self.dep_args = {"kappa": kappa, "tau": tau, "time_dist": time_dist, "bias_rate": bias_rate}
         self.tipi_args = {"lr": lr, "tau": tipi_tau}
         self.model_lr, self.model_s0 = model_lr, model_s0
+        self.sox_lr, self.sox_model_lr = sox_lr, sox_model_lr
         self.attached = False
 
     # -- set-up, once the agent's environments exist -------------------------------------------------------
@@ -145,6 +152,13 @@ class Exploration:
         if self.rule == "dep":           # DEP reads no forward model
             self.controller = DEPController(torch.zeros(m, n, dtype=torch.float64), kappa=self.dep_args["kappa"])
             self.optimizer = DEP([self.controller.C, self.controller.h], **self.dep_args)
+        elif self.rule == "sox":         # the bodies' Sox: LpzRobots' extended model, the logarithmic error
+            self.model = LinearForwardModel(n, m, estimator="lpz", lr=self.sox_model_lr, learn_world=True,
+                                            S0=self.model_s0 * torch.eye(n, dtype=torch.float64), cause_aware=0.01,
+                                            noise_rate=0.005)
+            self.controller = TanhController(torch.eye(m, n, dtype=torch.float64))
+            self.optimizer = Sox([self.controller.C, self.controller.h], lr=self.sox_lr, model=self.model,
+                                 log_error=True)
         else:
             self.model = LinearForwardModel(n, m, estimator="sgd", lr=self.model_lr,
                                             S0=self.model_s0 * torch.eye(n, dtype=torch.float64), learn_world=False)
@@ -180,6 +194,8 @@ class Exploration:
         learnable = self.last_action is not None and not fresh
         if self.rule == "dep" and learnable:
             self.optimizer.step(s, self.last_action)          # DEP.step(x_t, y_{t-1}), whoever chose y_{t-1}
+        if self.rule == "sox" and learnable:                  # Sox.step(x_{t-1}, y_{t-1}, x_t), before the model
+            self.optimizer.step(self.last_sensors, self.last_action, s)
         act = self.schedule(self.steps)
         if act:
             with torch.no_grad():
@@ -192,7 +208,7 @@ class Exploration:
             self.rule_steps += 1
         else:
             action = np.clip(np.asarray(agent_action, dtype=np.float64), -1.0, 1.0)
-        if self.rule == "tipi" and learnable:
+        if self.rule in ("tipi", "sox") and learnable:
             self.model.learn(self.last_sensors, self.last_action, s)   # from every executed transition
         self.acting, self.steps = act, self.steps + 1
         self.last_sensors, self.last_action = s, torch.as_tensor(action, dtype=torch.float64)

@@ -1,5 +1,5 @@
 """python -m train.rl: an off-policy agent of Stable-Baselines3 (SAC or TD3) on a MuJoCo body, with self-organized
-exploration (DEP or TiPI, pitorch.train.explore), pink action noise (Eberhard et al., ICLR 2023) or the
+exploration (DEP, TiPI or Sox, pitorch.train.explore), pink action noise (Eberhard et al., ICLR 2023) or the
 algorithm's own noise, watched in TensorBoard.
 
     python -m train.rl --env HalfCheetah-v5 --algo sac --explore dep --steps 20000 --seed 1 --logdir runs
@@ -27,7 +27,7 @@ from pitorch.train.checkpoint import save_text_atomic
 from pitorch.train.config import ConfigError, apply_overrides, doc, dumps, parse_set, to_dict
 from pitorch.train.runner import make_run_dir
 
-EXPLORE = ("none", "dep", "tipi", "pink")
+EXPLORE = ("none", "dep", "tipi", "pink", "sox")
 ALGOS = ("sac", "td3")
 PINK_STREAM = 0x70696E6B   # "pink": the pink noise's generator is a stream of the run's seed of its own
 
@@ -38,24 +38,26 @@ class RLConfig:
 
     env_id: str = doc("HalfCheetah-v5", "the gymnasium MuJoCo body")
     algo: str = doc("sac", "the off-policy algorithm of Stable-Baselines3", choices=ALGOS)
-    explore: str = doc("dep", "the exploration: none (the algorithm's own), dep, tipi (self-organized), pink "
-                              "(pink action noise)", choices=EXPLORE)
+    explore: str = doc("dep", "the exploration: none (the algorithm's own), dep, tipi, sox (self-organized), "
+                              "pink (pink action noise)", choices=EXPLORE)
     steps: int = doc(20000, "environment steps of training", lambda x: x > 0)
-    seed: int = doc(1, "seed of the agent, the environments and the exploration", lambda x: x >= 0)
-    prefill: int = doc(5000, "dep, tipi: steps at the start where the rule alone acts", lambda x: x >= 0)
-    probability: float = doc(0.01, "dep, tipi: after the prefill, the probability per step that the rule takes "
+    seed: int = doc(1, "seed of the agent, the environments and the exploration (numpy's range)",
+                    lambda x: 0 <= x < 2**32)
+    prefill: int = doc(5000, "dep, tipi, sox: steps at the start where the rule alone acts", lambda x: x >= 0)
+    probability: float = doc(0.01, "dep, tipi, sox: after the prefill, the probability per step that the rule takes "
                                    "over", lambda x: 0 <= x <= 1)
-    length: int = doc(20, "dep, tipi: the steps of each take-over", lambda x: x >= 1)
+    length: int = doc(20, "dep, tipi, sox: the steps of each take-over", lambda x: x >= 1)
     learning_starts: int = doc(1000, "steps before the agent's gradient updates start (SB3's learning_starts; "
                                      "its own warm-up acts uniformly at random, where no rule acts)",
                                lambda x: x >= 0)
     pink_sigma: float = doc(0.1, "pink: the noise's scale for TD3 (SAC's pink noise keeps its learned scale)",
                             lambda x: x >= 0)
-    sensor_noise: float = doc(0.1, "dep, tipi: the coloured noise on the joint angles", lambda x: x >= 0)
+    sensor_noise: float = doc(0.1, "dep, tipi, sox: the coloured noise on the joint angles", lambda x: x >= 0)
     dep_kappa: float = doc(1.0, "DEP's kappa", lambda x: x > 0)
     dep_tau: int = doc(20, "DEP's window of lags", lambda x: x >= 3)
     dep_time_dist: int = doc(8, "DEP's theta", lambda x: x >= 1)
     tipi_lr: float = doc(0.3, "TiPI's epsilon_C", lambda x: x >= 0)
+    sox_lr: float = doc(0.1, "Sox's epsilon_C", lambda x: x >= 0)
     eval_every: int = doc(5000, "steps between evaluations of the deterministic policy (0: none)", lambda x: x >= 0)
     eval_episodes: int = doc(3, "episodes per evaluation", lambda x: x >= 1)
     episode_steps: int = doc(1000, "steps of an episode (gymnasium's time limit)", lambda x: x >= 1)
@@ -71,10 +73,10 @@ def exploration_for(cfg: RLConfig):
     and only measures the buffer's coverage)."""
     from pitorch.train.explore import Exploration
 
-    if cfg.explore in ("dep", "tipi"):
+    if cfg.explore in ("dep", "tipi", "sox"):
         return Exploration(cfg.explore, prefill=cfg.prefill, probability=cfg.probability, length=cfg.length,
                            sensor_noise=cfg.sensor_noise, kappa=cfg.dep_kappa, tau=cfg.dep_tau,
-                           time_dist=cfg.dep_time_dist, lr=cfg.tipi_lr, seed=cfg.seed)
+                           time_dist=cfg.dep_time_dist, lr=cfg.tipi_lr, sox_lr=cfg.sox_lr, seed=cfg.seed)
     return Exploration(None, seed=cfg.seed)
 
 
@@ -83,14 +85,20 @@ def build(cfg: RLConfig):
     try:
         import gymnasium as gym
         import stable_baselines3 as sb3
+        if cfg.explore == "pink":
+            import pink  # noqa: F401
     except ImportError as e:
-        raise MissingRL(f"python -m train.rl needs Stable-Baselines3: pip install 'pitorch[rl]' ({e})") from e
+        raise MissingRL(f"python -m train.rl needs Stable-Baselines3 (and pink-noise-rl for pink): "
+                        f"pip install 'pitorch[rl]' ({e})") from e
     from pitorch.train.explore import exploring
 
     try:
         env = gym.make(cfg.env_id, max_episode_steps=cfg.episode_steps)
     except Exception as e:   # gymnasium raises several types for an unknown or unusable id
         raise ConfigError(f"env_id {cfg.env_id!r} cannot be made: {type(e).__name__}: {e}") from e
+    if not isinstance(env.action_space, gym.spaces.Box) or len(env.action_space.shape) != 1:
+        raise ConfigError(f"env_id {cfg.env_id!r} has the action space {env.action_space}: SAC and TD3 need "
+                          f"continuous actions (a one-dimensional Box)")
     algorithm = {"sac": sb3.SAC, "td3": sb3.TD3}[cfg.algo]
     m = env.action_space.shape[0]
     kwargs = {}
@@ -171,7 +179,7 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", help="the gymnasium MuJoCo body (default HalfCheetah-v5)")
     parser.add_argument("--algo", help="sac (default) or td3")
-    parser.add_argument("--explore", help="none, dep (default), tipi or pink")
+    parser.add_argument("--explore", help="none, dep (default), tipi, sox or pink")
     parser.add_argument("--steps", type=int, help="environment steps (default 20000)")
     parser.add_argument("--seed", type=int, help="seed (default 1)")
     parser.add_argument("--logdir", default="runs", help="where the run directory goes (default runs)")
@@ -190,10 +198,10 @@ def main(argv=None) -> int:
                  "seed": args.seed}
         cfg = apply_overrides(RLConfig(), {k: v for k, v in given.items() if v is not None} | parse_set(args.set))
         model = build(cfg)                # everything that can be refused is refused before a run directory exists
+        run_dir = make_run_dir(args.logdir, f"rl__{cfg.env_id}__{cfg.explore}", cfg.seed)
     except (ConfigError, MissingRL, ValueError) as e:
         print(f"python -m train.rl: error: {e}", file=sys.stderr)
         return 2
-    run_dir = make_run_dir(args.logdir, f"rl__{cfg.env_id}__{cfg.explore}", cfg.seed)
     print(f"rl: {cfg.algo} on {cfg.env_id}, exploration {cfg.explore}: logging to {run_dir}")
     summary, _ = run(cfg, run_dir, progress=not args.no_progress, model=model)
     sc = summary["scalars"]

@@ -25,13 +25,16 @@ __all__ = ["make_run_dir", "run_experiment", "run_population", "population_summa
 
 def make_run_dir(logdir: str | Path, experiment: str, seed) -> Path:
     """``{logdir}/{experiment}__{seed}__{timestamp}`` (CleanRL's naming), made unique with a suffix; a population
-    passes ``pop{P}`` for the seed."""
+    passes ``pop{P}`` for the seed. A ``logdir`` where no directory can be made is a :class:`ConfigError`."""
     base = Path(logdir) / f"{experiment}__{seed}__{int(time.time())}"
     path, k = base, 1
     while path.exists():
         path = base.with_name(f"{base.name}-{k}")
         k += 1
-    path.mkdir(parents=True)
+    try:
+        path.mkdir(parents=True)
+    except OSError as exc:      # a file in the way, a read-only or virtual file system: named, not a traceback
+        raise ConfigError(f"logdir {str(logdir)!r} cannot hold a run directory: {exc.strerror or exc}") from exc
     return path
 
 

@@ -43,13 +43,19 @@ def _agent(exploration, seed=3, steps=0, env=None, **kwargs):
 def test_switch_acts_for_p_l_over_1_plus_p_l_of_the_steps():
     p, length, n = 0.02, 10, 20000
     schedule = Intervention(prefill=0, probability=p, length=length, generator=np.random.default_rng(7))
-    acted = sum(schedule(t) for t in range(n))
+    acts = np.array([schedule(t) for t in range(n)])
+    acted = int(acts.sum())
     rate = p * length / (1 + p * length)
     assert schedule.rate == pytest.approx(rate)
-    # the stretches make the draws dependent: the binomial error of the stretch starts, times L
-    starts = n / (1 / p + length)
-    assert abs(acted - rate * n) < 4 * length * math.sqrt(starts)
-    assert abs(acted / n - rate) < 0.03
+    # every stretch is exactly L steps (the last may be cut off by the end), and follows a step of the agent's
+    edges = np.flatnonzero(np.diff(np.r_[0, acts.astype(int), 0]))
+    runs = edges[1::2] - edges[::2]
+    assert (runs[:-1] == length).all() and 1 <= runs[-1] <= length and edges[0] > 0
+    # each of the agent's steps starts a stretch with probability p: a binomial count, within 4 of its sd
+    draws, starts = n - acted, len(runs)
+    assert abs(starts - p * draws) < 4 * math.sqrt(draws * p * (1 - p))
+    # so the stretches make the acted steps dependent: their error is L times the starts'
+    assert abs(acted - rate * n) < 4 * length * math.sqrt(n / (1 / p + length))
 
 
 def test_prefill_acts_first_then_the_agent():
@@ -95,6 +101,31 @@ def test_the_rule_keeps_learning_while_the_agent_acts():
     assert ex.rule_steps == 0
     C = ex.controller.C.detach()
     assert torch.isfinite(C).all() and C.abs().max() > 0        # DEP's C from the sensors the agent moved
+
+
+def test_sox_learns_from_the_agents_steps_too():
+    """Sox's time-loop error takes the action that was sent, whoever sent it: its controller and its model learn
+    at every step while the agent alone acts."""
+    model = _agent(Exploration("sox", prefill=0, probability=0.0), steps=150)
+    ex = model.exploration
+    assert ex.rule_steps == 0 and int(ex.optimizer.state[ex.controller.C]["step"]) == 148
+    assert int(ex.model.n_updates) == 148           # every transition but the one across the episode's end
+    C = ex.controller.C.detach()
+    assert torch.isfinite(C).all() and not torch.equal(C, torch.eye(*C.shape, dtype=C.dtype))
+
+
+def test_the_explorations_defaults_are_the_bodies():
+    """Exploration's rules run with the body experiments' defaults (which the body tables measured)."""
+    from train.experiments.bodies import BodyConfig
+
+    body, ex = BodyConfig(), Exploration("sox")
+    assert ex.dep_args == {"kappa": body.dep_kappa, "tau": body.dep_tau, "time_dist": body.dep_time_dist,
+                           "bias_rate": body.dep_bias_rate}
+    assert ex.tipi_args == {"lr": body.lr, "tau": body.tau}
+    assert (ex.model_lr, ex.model_s0, ex.sox_lr, ex.sox_model_lr) == (body.model_lr, body.model_s0, body.sox_lr,
+                                                                      body.sox_model_lr)
+    assert (ex.sensor_noise, ex.noise_rate) == (body.sensor_noise, body.noise_color)
+    assert body.sox_extended and body.sox_log_error
 
 
 def test_tipi_explores_and_its_model_learns():
@@ -159,7 +190,9 @@ def test_a_short_cli_run_writes_the_curves_and_the_summary(tmp_path):
 @pytest.mark.parametrize("args, message", [(["--explore", "nope"], "explore must be one of"),
                                            (["--set", "probability=2"], "probability = 2.0 is out of range"),
                                            (["--env", "Nope-v1"], "env_id 'Nope-v1' cannot be made"),
-                                           (["--algo", "ppo"], "algo must be one of sac, td3")])
+                                           (["--algo", "ppo"], "algo must be one of sac, td3"),
+                                           (["--env", "CartPole-v1"], "SAC and TD3 need continuous actions"),
+                                           (["--set", "seed=4294967296"], "seed = 4294967296 is out of range")])
 def test_bad_cli_exits_2(args, message, tmp_path, capsys):
     from pitorch.train.rl import main
 
@@ -167,6 +200,15 @@ def test_bad_cli_exits_2(args, message, tmp_path, capsys):
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not any(tmp_path.iterdir())
+
+
+def test_a_logdir_that_cannot_hold_a_run_exits_2(tmp_path, capsys):
+    from pitorch.train.rl import main
+
+    (tmp_path / "file").write_text("")
+    assert main(["--env", "Swimmer-v5", "--logdir", str(tmp_path / "file")]) == 2
+    err = capsys.readouterr().err
+    assert "logdir" in err and "cannot hold a run directory" in err and "Traceback" not in err
 
 
 def test_without_the_extra_the_error_names_it(monkeypatch, tmp_path, capsys):
