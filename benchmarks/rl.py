@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from pitorch.models.bodies.measures import coverage
-from pitorch.train.config import apply_overrides, parse_set
+from pitorch.train.config import ConfigError, apply_overrides, parse_set
 from pitorch.train.members import parse_seeds
 from pitorch.train.rl import EXPLORE, RLConfig, run
 
@@ -201,27 +201,56 @@ def main(argv=None) -> int:
         (out / "rl.json").write_text(json.dumps({"steps": steps, "at": at, "results": results}, indent=1))
         return _report(results, at, out, argv)
     torch.set_num_threads(1)
-    at = sorted(int(x) for x in args.at.split(","))
-    eval_every = args.eval_every if args.eval_every is not None else math.gcd(*at)
-    if not 1 <= eval_every <= args.steps:
-        p.error(f"--eval-every = {eval_every} must be in [1, --steps = {args.steps}]")
-    if args.eval_every is None and eval_every < args.steps // 100:
-        p.error(f"the evaluations would be every gcd(--at) = {eval_every} steps, more than 100 in the run: give "
-                f"--eval-every")
-    overrides = parse_set(args.set)
+    try:
+        at, eval_every, plan, overrides = _plan(args)
+    except ConfigError as e:
+        p.error(str(e))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = []
-    for env_id in args.envs.split(","):
-        for seed in parse_seeds(args.seeds):
-            for explore in args.explore.split(","):
-                r = measure(env_id, explore, seed, args.steps, at, overrides, eval_every)
-                results.append(r)
-                print(f"{env_id} {explore} seed {seed}: coverage {r['coverage']}, eval return {r['eval_return']}, "
-                      f"rule acted {r['acting_fraction']:.2f}, {r['wall_s']:.0f} s", flush=True)
-                (out / "rl.json").write_text(json.dumps({"steps": args.steps, "at": at, "results": results},
-                                                        indent=1))
+    for env_id, seed, explore in plan:
+        r = measure(env_id, explore, seed, args.steps, at, overrides, eval_every)
+        results.append(r)
+        print(f"{env_id} {explore} seed {seed}: coverage {r['coverage']}, eval return {r['eval_return']}, "
+              f"rule acted {r['acting_fraction']:.2f}, {r['wall_s']:.0f} s", flush=True)
+        (out / "rl.json").write_text(json.dumps({"steps": args.steps, "at": at, "results": results}, indent=1))
     return _report(results, at, out, argv)
+
+
+def _plan(args) -> tuple[list[int], int, list[tuple[str, int, str]], dict]:
+    """The runs of ``args`` (body, seed, exploration) with --at, the evaluation interval and the --set overrides,
+    every one checked before the first runs: a :class:`ConfigError` names what is wrong."""
+    try:
+        at = sorted({int(x) for x in args.at.split(",")})
+    except ValueError:
+        raise ConfigError(f"--at must be steps separated by commas, such as 2500,5000,10000, got {args.at!r}") \
+            from None
+    if args.steps < 1 or at[0] < 1 or at[-1] > args.steps:
+        raise ConfigError(f"--at = {args.at!r} must be steps in [1, --steps = {args.steps}]")
+    eval_every = args.eval_every if args.eval_every is not None else math.gcd(*at)
+    if not 1 <= eval_every <= args.steps:
+        raise ConfigError(f"--eval-every = {eval_every} must be in [1, --steps = {args.steps}]")
+    if args.eval_every is None and eval_every < args.steps // 100:
+        raise ConfigError(f"the evaluations would be every gcd(--at) = {eval_every} steps, more than 100 in the "
+                          f"run: give --eval-every")
+    overrides = parse_set(args.set)
+    envs = [e.strip() for e in args.envs.split(",")]
+    explores = [e.strip() for e in args.explore.split(",")]
+    plan = [(env_id, seed, explore) for env_id in envs for seed in parse_seeds(args.seeds) for explore in explores]
+    try:
+        import gymnasium as gym
+    except ImportError as e:
+        raise ConfigError(f"python -m benchmarks.rl needs Stable-Baselines3: pip install 'pitorch[rl]' ({e})") \
+            from e
+    for env_id in envs:
+        try:
+            gym.spec(env_id)
+        except Exception as e:      # gymnasium raises several types for an unknown id
+            raise ConfigError(f"--envs: {env_id!r} is no gymnasium environment ({type(e).__name__})") from e
+    for env_id, seed, explore in plan:     # every config is refused now, not after the runs before it
+        apply_overrides(RLConfig(), {"env_id": env_id, "explore": explore, "seed": seed, "steps": args.steps,
+                                     "eval_every": eval_every, **overrides})
+    return at, eval_every, plan, overrides
 
 
 def _report(results: list[dict], at: list[int], out: Path, argv) -> int:

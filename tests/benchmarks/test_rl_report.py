@@ -126,3 +126,21 @@ def test_the_table_gives_the_final_evaluation_episode_length_where_the_runs_reco
     x = np.array([900.0, 1000.0, 500.0])
     assert row.endswith(f"| {x.mean():.1f} ± {x.std(ddof=1):.1f} | 3 |")
     assert "episode length" not in rl.table([_result("Ant-v5", "dep", 1, {10: 1}, {10: 0.0})], [10])
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--explore", "dep,foo"], "explore must be one of"),
+    (["--at", "abc"], "--at must be steps separated by commas"),
+    (["--steps", "100", "--at", "50,200"], "--at = '50,200' must be steps in [1, --steps = 100]"),
+    (["--envs", "HalfCheetah-v5,Nope-v1"], "--envs: 'Nope-v1' is no gymnasium environment"),
+    (["--seeds", "3:1"], "--seeds must look like"),
+    (["--set", "probability=3"], "probability = 3.0 is out of range"),
+])
+def test_bad_input_exits_2_before_any_run(args, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(rl, "measure", lambda *a, **k: pytest.fail("a run started"))
+    with pytest.raises(SystemExit) as exit_:
+        rl.main([*args, "--out", str(tmp_path / "out")])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
