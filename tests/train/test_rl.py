@@ -137,13 +137,14 @@ def test_tipi_explores_and_its_model_learns():
 
 
 def test_a_seeded_run_is_reproducible():
-    def once():
-        model = _agent(Exploration("dep", prefill=40, probability=0.1, length=5), seed=5, steps=100)
+    def once(seed=5):
+        model = _agent(Exploration("dep", prefill=40, probability=0.1, length=5), seed=seed, steps=100)
         return model.replay_buffer.actions[:100].copy(), model.replay_buffer.observations[:100].copy()
 
     (a1, o1), (a2, o2) = once(), once()
     np.testing.assert_array_equal(a1, a2)
     np.testing.assert_array_equal(o1, o2)
+    assert not np.array_equal(a1, once(6)[0])       # the seed reaches the rule's noise and the agent
 
 
 @pytest.mark.parametrize("algo", ["sac", "td3"])
