@@ -242,11 +242,11 @@ def _plan(args) -> tuple[list[int], int, list[tuple[str, int, str]], dict]:
     except ImportError as e:
         raise ConfigError(f"python -m benchmarks.rl needs Stable-Baselines3: pip install 'pitorch[rl]' ({e})") \
             from e
-    for env_id in envs:
+    for env_id in envs:     # made as train.rl makes it (an unversioned id or module:Env-vN included)
         try:
-            gym.spec(env_id)
-        except Exception as e:      # gymnasium raises several types for an unknown id
-            raise ConfigError(f"--envs: {env_id!r} is no gymnasium environment ({type(e).__name__})") from e
+            gym.make(env_id).close()
+        except Exception as e:      # gymnasium raises several types for an unknown or unusable id
+            raise ConfigError(f"--envs: {env_id!r} cannot be made ({type(e).__name__}: {e})") from e
     for env_id, seed, explore in plan:     # every config is refused now, not after the runs before it
         apply_overrides(RLConfig(), {"env_id": env_id, "explore": explore, "seed": seed, "steps": args.steps,
                                      "eval_every": eval_every, **overrides})

@@ -165,6 +165,12 @@ class Exploration:
             self.controller = TanhController(torch.eye(m, n, dtype=torch.float64))
             self.optimizer = TiPI([self.controller.C, self.controller.h], model=self.model, **self.tipi_args)
 
+    def new_episode(self) -> None:
+        """The bodies were reset outside an episode's end (a new ``learn`` call): no transition is learned across
+        it, and TiPI starts a new window."""
+        self.last_sensors = self.last_action = None
+        self.acting = False
+
     # -- what the bodies sense ----------------------------------------------------------------------------
     def sensors(self) -> torch.Tensor:
         """The joint angles of the B bodies scaled to [−1, 1], with the coloured sensor noise: (B, n)."""
@@ -236,6 +242,13 @@ class ExplorationMixin:
         self.exploration = exploration if exploration is not None else Exploration("dep")
         if self.env is not None:          # a model loaded without an env attaches at its first step
             self.exploration.attach(self.env, seed=self.seed)
+
+    def _setup_learn(self, *args, **kwargs):
+        before = self._last_obs
+        out = super()._setup_learn(*args, **kwargs)
+        if self._last_obs is not before and self.exploration.attached:   # SB3 reset the environments
+            self.exploration.new_episode()
+        return out
 
     def _excluded_save_params(self) -> list[str]:
         # the exploration holds the bodies' MuJoCo data, which does not pickle; a loaded model gets a fresh one

@@ -30,6 +30,7 @@ from pitorch.train.runner import make_run_dir
 EXPLORE = ("none", "dep", "tipi", "pink", "sox")
 ALGOS = ("sac", "td3")
 PINK_STREAM = 0x70696E6B   # "pink": the pink noise's generator is a stream of the run's seed of its own
+EVAL_SEED = 10_000         # the evaluation episodes' starts are seeded from seed + EVAL_SEED
 
 
 @dataclass
@@ -97,6 +98,7 @@ def build(cfg: RLConfig):
     except Exception as e:   # gymnasium raises several types for an unknown or unusable id
         raise ConfigError(f"env_id {cfg.env_id!r} cannot be made: {type(e).__name__}: {e}") from e
     if not isinstance(env.action_space, gym.spaces.Box) or len(env.action_space.shape) != 1:
+        env.close()
         raise ConfigError(f"env_id {cfg.env_id!r} has the action space {env.action_space}: SAC and TD3 need "
                           f"continuous actions (a one-dimensional Box)")
     algorithm = {"sac": sb3.SAC, "td3": sb3.TD3}[cfg.algo]
@@ -155,8 +157,10 @@ def run(cfg: RLConfig, run_dir: Path, progress: bool = True, model=None):
     callbacks = [DumpEvery(), Progress()]
     if cfg.eval_every > 0:
         from stable_baselines3.common.monitor import Monitor
+        from stable_baselines3.common.vec_env import DummyVecEnv
 
-        eval_env = Monitor(gym.make(cfg.env_id, max_episode_steps=cfg.episode_steps))
+        eval_env = DummyVecEnv([lambda: Monitor(gym.make(cfg.env_id, max_episode_steps=cfg.episode_steps))])
+        eval_env.seed(cfg.seed + EVAL_SEED)   # unseeded, SB3's evaluation episodes start from the OS's entropy
         callbacks.append(EvalCallback(eval_env, eval_freq=cfg.eval_every, n_eval_episodes=cfg.eval_episodes,
                                       deterministic=True, verbose=0))
     t0 = time.perf_counter()

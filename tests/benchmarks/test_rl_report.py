@@ -132,7 +132,7 @@ def test_the_table_gives_the_final_evaluation_episode_length_where_the_runs_reco
     (["--explore", "dep,foo"], "explore must be one of"),
     (["--at", "abc"], "--at must be steps separated by commas"),
     (["--steps", "100", "--at", "50,200"], "--at = '50,200' must be steps in [1, --steps = 100]"),
-    (["--envs", "HalfCheetah-v5,Nope-v1"], "--envs: 'Nope-v1' is no gymnasium environment"),
+    (["--envs", "HalfCheetah-v5,Nope-v1"], "--envs: 'Nope-v1' cannot be made"),
     (["--seeds", "3:1"], "--seeds must look like"),
     (["--set", "probability=3"], "probability = 3.0 is out of range"),
 ])

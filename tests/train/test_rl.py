@@ -103,20 +103,47 @@ def test_the_rule_keeps_learning_while_the_agent_acts():
     assert torch.isfinite(C).all() and C.abs().max() > 0        # DEP's C from the sensors the agent moved
 
 
+class SensorRecord(Exploration):
+    """Keeps what the bodies sensed at every step."""
+
+    def sensors(self):
+        s = super().sensors()
+        self.seen = [*getattr(self, "seen", []), s.clone()]
+        return s
+
+
 def test_sox_learns_from_the_agents_steps_too():
-    """Sox's time-loop error takes the action that was sent, whoever sent it: its controller and its model learn
-    at every step while the agent alone acts."""
-    model = _agent(Exploration("sox", prefill=0, probability=0.0), steps=150)
+    """Sox's time-loop error takes the action that was sent, whoever sent it: while the agent alone acts, its
+    controller and its model learn every transition (x_{t-1}, y_{t-1}, x_t), Sox first, as the body experiments'
+    Sox with its own model does when fed the same stream."""
+    from pitorch.optim import Sox
+    from pitorch.train.experiments.bodies import BodyConfig
+    from pitorch.train.experiments.tanh import sox_model
+
+    model = _agent(SensorRecord("sox", prefill=0, probability=0.0), steps=150)
     ex = model.exploration
     assert ex.rule_steps == 0 and int(ex.optimizer.state[ex.controller.C]["step"]) == 148
     assert int(ex.model.n_updates) == 148           # every transition but the one across the episode's end
-    C = ex.controller.C.detach()
-    assert torch.isfinite(C).all() and not torch.equal(C, torch.eye(*C.shape, dtype=C.dtype))
+    x = torch.cat(ex.seen)                                                    # (150, n)
+    y = torch.as_tensor(model.replay_buffer.actions[:150, 0], dtype=torch.float64)   # the executed actions
+    body = BodyConfig()
+    replay = sox_model(body, x.shape[1], y.shape[1])
+    C = torch.nn.Parameter(body.c0 * torch.eye(y.shape[1], x.shape[1], dtype=torch.float64))
+    h = torch.nn.Parameter(torch.zeros(y.shape[1], dtype=torch.float64))
+    sox = Sox([C, h], lr=body.sox_lr, model=replay, log_error=body.sox_log_error)
+    for t in range(1, 150):
+        if t != 100:                                # step 100 starts the second episode
+            sox.step(x[t - 1:t], y[t - 1:t], x[t:t + 1])
+            replay.learn(x[t - 1:t], y[t - 1:t], x[t:t + 1])
+    torch.testing.assert_close(ex.controller.C.detach(), C.detach(), rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(ex.model.A, replay.A, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(ex.model.S, replay.S, rtol=1e-10, atol=1e-12)
+    assert not torch.equal(C.detach(), torch.eye(*C.shape, dtype=C.dtype))
 
 
 def test_the_explorations_defaults_are_the_bodies():
     """Exploration's rules run with the body experiments' defaults (which the body tables measured)."""
-    from train.experiments.bodies import BodyConfig
+    from pitorch.train.experiments.bodies import BodyConfig
 
     body, ex = BodyConfig(), Exploration("sox")
     assert ex.dep_args == {"kappa": body.dep_kappa, "tau": body.dep_tau, "time_dist": body.dep_time_dist,
@@ -144,7 +171,23 @@ def test_a_seeded_run_is_reproducible():
     (a1, o1), (a2, o2) = once(), once()
     np.testing.assert_array_equal(a1, a2)
     np.testing.assert_array_equal(o1, o2)
-    assert not np.array_equal(a1, once(6)[0])       # the seed reaches the rule's noise and the agent
+    assert not np.array_equal(a1, once(6)[0])       # the seed reaches the agent
+
+
+def test_the_explorations_seed_reaches_the_rules_noise():
+    def rule_actions(seed):
+        model = _agent(Exploration("sox", prefill=40, seed=seed), seed=5, steps=40)
+        return model.replay_buffer.actions[:40].copy()
+
+    first = rule_actions(7)
+    np.testing.assert_array_equal(first, rule_actions(7))
+    assert not np.array_equal(first, rule_actions(8))      # the same agent and body, another sensor noise
+
+
+def test_a_second_learn_call_learns_no_transition_across_the_reset():
+    model = _agent(Exploration("sox", prefill=0, probability=0.0), steps=50)
+    model.learn(30)                                  # SB3 resets the environment: 30 new steps, 29 transitions
+    assert int(model.exploration.model.n_updates) == 49 + 29
 
 
 @pytest.mark.parametrize("algo", ["sac", "td3"])
@@ -164,6 +207,21 @@ def test_a_seeded_pink_noise_run_is_reproducible(algo):
     first = once(4)
     np.testing.assert_array_equal(first, once(4))
     assert not np.array_equal(first[40:], once(5)[40:])
+
+
+def test_a_seeded_runs_evaluation_repeats(tmp_path):
+    """The evaluation episodes start from a seeded state (SB3 leaves its evaluation env unseeded, so the headline
+    return of one seed differed from run to run while the training repeated)."""
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.rl import RLConfig, run
+
+    cfg = apply_overrides(RLConfig(), {"env_id": "Swimmer-v5", "steps": 200, "seed": 3, "eval_every": 200,
+                                       "eval_episodes": 2, "episode_steps": 50, "prefill": 100,
+                                       "learning_starts": 100})
+    for d in "ab":
+        (tmp_path / d).mkdir()
+    (a, _), (b, _) = (run(cfg, tmp_path / d, progress=False) for d in "ab")
+    assert a["scalars"]["eval/mean_reward"] == b["scalars"]["eval/mean_reward"]
 
 
 def test_a_short_cli_run_writes_the_curves_and_the_summary(tmp_path):
