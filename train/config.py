@@ -221,12 +221,23 @@ def to_dict(cfg) -> dict:
 
 # Fields added after runs were saved, with the value such a run ran with: a saved config.json that lacks one
 # (a run of an earlier version) resumes as it was run, not with the new default.
-FORMER_VALUES = {"tipi_recompute_g": False}   # TiPI's g' of the emitted actions, before pimax.cpp's
+FORMER_VALUES = {
+    "tipi_recompute_g": False,      # TiPI's g' of the emitted actions, before pimax.cpp's
+    "tipi_order": "model_first",    # the model learned first until tipi_before_model (then tipi_order) existed
+    "sox_order": "rule_first",      # Sox stepped before the model, the next action after it, before sox.cpp's order
+}
+# Fields renamed since runs were saved: the old name and, per old value, the new field's value.
+RENAMED = {"tipi_before_model": ("tipi_order", {True: "rule_first", False: "model_first"})}
 
 
 def from_dict(cfg_cls, data: dict):
-    """A saved config (a run's config.json) as ``cfg_cls``; see ``FORMER_VALUES`` for fields it predates."""
+    """A saved config (a run's config.json) as ``cfg_cls``; see ``FORMER_VALUES`` for fields it predates and
+    ``RENAMED`` for fields saved under another name."""
     fields = {f.name for f in dataclasses.fields(cfg_cls)}
+    data = dict(data)
+    for old, (new, values) in RENAMED.items():
+        if old in data and new in fields and new not in data:
+            data[new] = values[data.pop(old)]
     former = {k: v for k, v in FORMER_VALUES.items() if k in fields and k not in data}
     return apply_overrides(cfg_cls(), {**former, **data})
 

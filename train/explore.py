@@ -200,8 +200,6 @@ class Exploration:
         learnable = self.last_action is not None and not fresh
         if self.rule == "dep" and learnable:
             self.optimizer.step(s, self.last_action)          # DEP.step(x_t, y_{t-1}), whoever chose y_{t-1}
-        if self.rule == "sox" and learnable:                  # Sox.step(x_{t-1}, y_{t-1}, x_t), before the model
-            self.optimizer.step(self.last_sensors, self.last_action, s)
         act = self.schedule(self.steps)
         if act:
             with torch.no_grad():
@@ -214,6 +212,8 @@ class Exploration:
             self.rule_steps += 1
         else:
             action = np.clip(np.asarray(agent_action, dtype=np.float64), -1.0, 1.0)
+        if self.rule == "sox" and learnable:   # sox.cpp: Sox.step(x_{t-1}, y_{t-1}, x_t) after y_t, before the model
+            self.optimizer.step(self.last_sensors, self.last_action, s)
         if self.rule in ("tipi", "sox") and learnable:
             self.model.learn(self.last_sensors, self.last_action, s)   # from every executed transition
         self.acting, self.steps = act, self.steps + 1

@@ -1,7 +1,14 @@
 """The one training loop: act, step the worlds, learn the forward model and take the controller's step, log.
 
-Within a step the rule steps after the model has learned the transition, or before it where the rule reads the
-model as it was (``rule.before_model``: Sox, and TiPI in LpzRobots' order), read once when the loop is built.
+The order within a step is the rule's (``rule.order``, one of :data:`ORDERS`, read once when the loop is built):
+
+* ``"lpzrobots"`` — LpzRobots' controller step (``pimax.cpp``, ``sox.cpp``): when s_{t+1} arrives the controller
+  first emits a_{t+1} on it with the C, h of before; then the rule learns from the transition (s_t, a_t, s_{t+1})
+  that ended there, reading ξ and the model as they were before the model learns that transition; then the model
+  learns it. The loop keeps the emitted a_{t+1} for the next step (and in its checkpoints). TiPI and Sox take it
+  by default.
+* ``"rule_first"`` — the rule steps, then the model learns the transition; the next action is emitted after both.
+* ``"model_first"`` — the model learns the transition, then the rule steps (DEP, the gradient and Hebbian rules).
 
 It runs P ≥ 1 members at once: every tensor of its set-up carries a leading member dimension P
 (:mod:`train.stacking`; a single run is P = 1), and every per-run quantity — the online PI estimate, the
@@ -75,7 +82,10 @@ def _fault_plan() -> tuple[int, int] | None:
         raise ValueError(f"{FAULT_ENV} must look like SIGKILL@120 (a signal name and a loop step), "
                          f"got {spec!r}") from None
 
-__all__ = ["STOP", "FAULT_ENV", "Loop", "WorldDivergedError"]
+ORDERS = ("lpzrobots", "rule_first", "model_first")
+"""The orders of the rule, the model's update and the next action within a loop step (the module's docstring)."""
+
+__all__ = ["STOP", "FAULT_ENV", "ORDERS", "Loop", "WorldDivergedError"]
 
 
 class WorldDivergedError(RuntimeError):
@@ -130,8 +140,14 @@ class Loop:
         # one small learner on the CPU (pitorch.small): the per-step bookkeeping in NumPy, chosen once here
         self._numpy = P == 1 and fits(self.err_sum, setup.world.batch, n)
         self._views = Views()
-        # a rule that learns from the model before the model learns the step (Sox, LpzRobots' order), chosen once
-        self._rule_first = bool(getattr(setup.rule, "before_model", False))
+        # the order of the rule, the model and the next action (ORDERS), chosen once
+        order = getattr(setup.rule, "order", "model_first")
+        if order not in ORDERS:
+            raise ValueError(f"the rule's order must be one of {', '.join(ORDERS)}, got {order!r}")
+        self.order = order
+        self._rule_first = order in ("lpzrobots", "rule_first")
+        self._act_first = order == "lpzrobots"
+        self._next_action: torch.Tensor | None = None   # a_{t+1}, emitted before the rule learned (lpzrobots)
         self.stop_requested = False
         self.loop_seconds = 0.0
         self.steps_run = 0
@@ -166,6 +182,8 @@ class Loop:
         noise = getattr(su.controller, "generator", None)
         if hasattr(noise, "state_dict"):   # the members' noise drawn ahead (models.tensors.MemberNoise)
             out["noise_ahead"] = noise.state_dict()
+        if self._next_action is not None:   # the action already emitted on the world's state (lpzrobots)
+            out["next_action"] = self._next_action.cpu()
         return out
 
     def load_state_dict(self, state: dict) -> None:
@@ -195,6 +213,8 @@ class Loop:
         self.err_count = int(state["err_count"])
         self.loop_seconds = float(state.get("loop_seconds", 0.0))
         self.steps_run = int(state.get("steps_run", 0))
+        action = state.get("next_action") if self._act_first else None
+        self._next_action = action.to(device) if action is not None else None
 
     def save(self) -> None:
         save_atomic(self.state_dict(), checkpoint_path(self.run_dir))
@@ -342,10 +362,13 @@ class Loop:
                     status = "interrupted"
                     break
                 with torch.no_grad():
-                    a = su.controller(s)
+                    a = su.controller(s) if self._next_action is None else self._next_action
                     s_next = su.world.step(a)
                 if not self._sensors_ok(s_next, cfg.max_abs_sensor):
                     raise self._diverged(s, s_next)
+                if self._act_first:   # a_{t+1} on s_{t+1}, with the C, h of before the rule learns from s_{t+1}
+                    with torch.no_grad():
+                        self._next_action = su.controller(s_next)
                 learns = self.global_step >= cfg.warmup and (self.global_step - cfg.warmup) % cfg.update_every == 0
                 if learns and self._rule_first:
                     self._rule_step(s, a, s_next)

@@ -61,15 +61,29 @@ class HebbianRule(_Guarded):
     under the step guard."""
 
 
+RULE_ORDERS = ("lpzrobots", "rule_first", "model_first")
+"""The orders a model-reading rule can take in the loop (``train.loop.ORDERS``)."""
+
+
+def _check_order(order) -> None:
+    if order not in RULE_ORDERS:
+        raise ValueError(f"order must be one of {', '.join(RULE_ORDERS)}, got {order!r}")
+
+
 @dataclass
 class TiPIRule:
-    """The TiPI rule (Martius, Der, Ay 2013) driving a tanh controller: :class:`pitorch.optim.TiPI`, fed the
-    sensor batch s_t the controller acted on. TiPI clips its own steps: no guard. ``before_model``: step before
-    the forward model learns the step's transition (LpzRobots' ``pimax.cpp`` order) instead of after it."""
+    """The TiPI rule (Martius, Der, Ay 2013) driving a tanh controller: :class:`pitorch.optim.TiPI`. TiPI clips
+    its own steps: no guard. ``order`` (:data:`train.loop.ORDERS`): ``"lpzrobots"`` (default, ``pimax.cpp``'s)
+    feeds TiPI the new sensors s_{t+1} after the controller has emitted a_{t+1} on them and before the model
+    learns the transition that ended there; ``"rule_first"`` and ``"model_first"`` feed it s_t, before or after
+    the model learns (s_t, a_t, s_{t+1}) (the model has then learned the transition ending at s_t already)."""
 
     optimizer: torch.optim.Optimizer
     schedule: Callable[[int], float] | None = None
-    before_model: bool = False
+    order: str = "lpzrobots"
+
+    def __post_init__(self):
+        _check_order(self.order)
 
 
 @dataclass
@@ -84,10 +98,17 @@ class DEPRule:
 @dataclass
 class SoxRule:
     """Homeokinesis (:class:`pitorch.optim.Sox`) driving a tanh controller: fed the transition (s_t, a_t,
-    s_{t+1}) before the forward model learns it. Sox clips its own steps: no guard."""
+    s_{t+1}); Sox clips its own steps: no guard. ``order`` (:data:`train.loop.ORDERS`): ``"lpzrobots"`` (default,
+    ``sox.cpp``'s) after the controller has emitted a_{t+1} on s_{t+1} and before the model learns the transition;
+    ``"rule_first"`` before the model learns it, the next action after the update (this library's order before
+    it took sox.cpp's); ``"model_first"`` after the model has learned it."""
 
     optimizer: torch.optim.Optimizer
     schedule: Callable[[int], float] | None = None
+    order: str = "lpzrobots"
+
+    def __post_init__(self):
+        _check_order(self.order)
 
 
 @dataclass

@@ -191,28 +191,30 @@ def _model_rule(kind, specs, model, param_map):
 
 class TiPIUpdate(_OptimizerUpdate):
     """:class:`pitorch.optim.TiPI` over the members, one ε_C per member, each member's own model, window and
-    Σ, fed the sensor batch s_t the controller acted on; before or after the model learns (the records'
-    ``before_model``)."""
+    Σ, in the records' ``order`` (:data:`train.loop.ORDERS`). In ``"lpzrobots"`` order (pimax.cpp's) it is fed
+    s_{t+1}, on which the controller has just emitted a_{t+1}, before the model learns (s_t, a_t, s_{t+1}): ξ_{t+1}
+    and A are the model's before it learns the transition ξ_{t+1} measures. In the other orders it is fed s_t,
+    the sensors the step's action acted on."""
 
     def __init__(self, specs, controller, model, world, param_map):
         super().__init__(*_model_rule(TiPI, specs, model, param_map))
-        self.before_model = _same(specs, lambda r: r.before_model, "the order of the rule and the model")
+        self.order = _same(specs, lambda r: r.order, "the order of the rule and the model")
+        self._new_sensors = self.order == "lpzrobots"
 
     def step(self, s, a, s_next) -> dict:
-        self.optimizer.step(s)
+        self.optimizer.step(s_next if self._new_sensors else s)
         self.schedule.step()
         return {}
 
 
 class SoxUpdate(_OptimizerUpdate):
     """:class:`pitorch.optim.Sox` over the members, one ε_C per member, each member's own model, fed the
-    transition (s_t, a_t, s_{t+1}) *before* the model learns it (``before_model``: LpzRobots' order, ξ and the
-    loop's Jacobian are the model's before its update)."""
-
-    before_model = True
+    transition (s_t, a_t, s_{t+1}) in the records' ``order`` (:data:`train.loop.ORDERS`; ``"lpzrobots"``: sox.cpp's,
+    the next action emitted first, ξ and the loop's Jacobian the model's before its update)."""
 
     def __init__(self, specs, controller, model, world, param_map):
         super().__init__(*_model_rule(Sox, specs, model, param_map))
+        self.order = _same(specs, lambda r: r.order, "the order of the rule and the model")
 
     def step(self, s, a, s_next) -> dict:
         self.optimizer.step(s, a, s_next)

@@ -23,7 +23,7 @@ from pitorch.train.experiments.common import (
     config_dtype,
     phase_portrait_only,
 )
-from pitorch.train.rule_specs import FixedRule, LinearizedPIRule, SoxRule, TiPIRule
+from pitorch.train.rule_specs import RULE_ORDERS, FixedRule, LinearizedPIRule, SoxRule, TiPIRule
 from pitorch.train.schedule import cosine_factor
 from pitorch.train.setup import Setup
 from pitorch.train.updates import mean_gprime
@@ -44,8 +44,17 @@ class TanhConfig(BaseConfig):
     lr: float = doc(0.1, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1)))", lambda x: x >= 0)
     tau: int = doc(2, "TiPI's window tau >= 2", lambda x: x >= 2)
     metric: bool = doc(True, "TiPI's 1/g'^2 metric")
-    tipi_before_model: bool = doc(True, "TiPI steps before the forward model learns the step's transition, with "
-                                        "the model's xi and A of before (LpzRobots' pimax.cpp order); false: after")
+    tipi_order: str = doc("lpzrobots", "the order of TiPI, the model and the next action in a step: lpzrobots "
+                                       "(pimax.cpp: the controller acts on s_{t+1}, TiPI steps with s_{t+1} and the "
+                                       "model's xi and A of before it learns the transition; then the model learns); "
+                                       "rule_first (TiPI with s_t, then the model learns s_t -> s_{t+1}; the model has "
+                                       "learned the transition ending at s_t one step earlier); model_first (the "
+                                       "model learns, then TiPI with s_t)", choices=RULE_ORDERS)
+    sox_order: str = doc("lpzrobots", "the order of Sox, the model and the next action in a step: lpzrobots "
+                                      "(sox.cpp: the controller acts on s_{t+1} first, then Sox learns from "
+                                      "(s_t, a_t, s_{t+1}) with the model of before, then the model learns); "
+                                      "rule_first (Sox, the model, then the next action); model_first",
+                         choices=RULE_ORDERS)
     tipi_recompute_g: bool = doc(True, "TiPI takes g' of lag 1 from C s_{t-1} + h with the current C, h (pimax.cpp); "
                                        "false: from the pre-activation the action was emitted at")
     sox_lr: float = doc(0.1, "Sox's epsilon_C (LpzRobots' epsC)", lambda x: x >= 0)
@@ -123,11 +132,11 @@ def tanh_setup(cfg, variant, g, world, n, m):
         # the loop has checked the sensors it passes (check_finite=False: no second synchronisation)
         opt = Sox([controller.C, controller.h], lr=cfg.sox_lr, model=model, log_error=cfg.sox_log_error,
                   check_finite=False)
-        rule = SoxRule(opt, schedule=cosine_factor(cfg))
+        rule = SoxRule(opt, schedule=cosine_factor(cfg), order=cfg.sox_order)
     elif variant["rule"] == "tipi":
         opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric,
                    recompute_g=cfg.tipi_recompute_g)
-        rule = TiPIRule(opt, schedule=cosine_factor(cfg), before_model=cfg.tipi_before_model)
+        rule = TiPIRule(opt, schedule=cosine_factor(cfg), order=cfg.tipi_order)
     elif variant["rule"] == "linearized":
         opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
                                response=lambda: model.A * mean_gprime(controller, world.state).unsqueeze(-2),

@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from lpz_port import sox_step
 
 from pitorch.optim import Sox, sox_direction
 from pitorch.optim.sox import loop_pinv_solves
@@ -25,27 +26,6 @@ def _problem(n=3, m=2, B=1, seed=0, scale=0.6):
                 x_next=r(B, n))
 
 
-def numpy_sox_step(C, h, A, S, b, x, y_c, x_f, eps, sense, damping, native, log_error, clip):
-    """A literal reading of the homeokinetic step for one row, with NumPy's pinv (SVD) for L⁺."""
-    xi = x_f - (A @ y_c + S @ x + b)
-    z = C @ x + h
-    y = np.tanh(z)
-    gp = 1 - y ** 2
-    L = A @ np.diag(gp) @ C + S
-    Lp = np.linalg.pinv(L)
-    v = Lp @ xi
-    chi = Lp.T @ v
-    mu = np.diag(gp) @ A.T @ chi
-    rho = 2 * sense * (mu * (C @ v))
-    E = v @ v
-    w = 0.1 / (E + 0.001) if log_error else 1.0
-    C = C + np.clip(w * eps * (np.outer(mu, v) - np.outer(rho * y, x)), -clip, clip)
-    m, n = C.shape
-    C = C + np.clip(damping * (native * np.eye(m, n) - C) ** 3, -clip, clip)
-    h = h + np.clip(-w * eps * rho * y, -clip, clip)
-    return C, h, E
-
-
 @pytest.mark.parametrize("log_error", [False, True])
 @pytest.mark.parametrize("seed,n,m", [(0, 3, 2), (1, 2, 2), (2, 4, 3), (3, 2, 1)])
 def test_step_equals_a_numpy_reading_of_the_equations(seed, n, m, log_error):
@@ -54,7 +34,7 @@ def test_step_equals_a_numpy_reading_of_the_equations(seed, n, m, log_error):
     kw = dict(sense=0.7, damping=1e-3, native=1.2, log_error=log_error, clip=0.05)
     opt = Sox([C, h], lr=0.3, model=(p["A"], p["S"], p["b"]), **kw)
     E = opt.step(p["x"], p["y"], p["x_next"])
-    ref_C, ref_h, ref_E = numpy_sox_step(*(p[k].numpy() for k in ("C", "h", "A", "S", "b")), p["x"][0].numpy(),
+    ref_C, ref_h, ref_E = sox_step(*(p[k].numpy() for k in ("C", "h", "A", "S", "b")), p["x"][0].numpy(),
                                          p["y"][0].numpy(), p["x_next"][0].numpy(), eps=0.3, **kw)
     np.testing.assert_allclose(C.detach().numpy(), ref_C, rtol=1e-10, atol=1e-13)
     np.testing.assert_allclose(h.detach().numpy(), ref_h, rtol=1e-10, atol=1e-13)

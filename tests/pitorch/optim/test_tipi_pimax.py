@@ -1,72 +1,14 @@
-"""pitorch.optim.TiPI beside a literal reading of LpzRobots' PiMax loop (selforg/controller/pimax.cpp, the
-equations of ``step``, ``stepNoLearning`` and ``learn`` at georgmartius/lpzrobots 89cc518), with the forward
-model held fixed, on the same sensor stream.
-
-The port below keeps pimax.cpp's ring buffers indexed by time: ``a_buf[t]`` the action emitted at t,
-``gs_buf[t−1]`` = g′(C s_{t−1} + h) computed at step t with the C, h of step t, ``L_buf[t−1]`` = A diag(gs) C + S
-formed at step t, ``xi_buf[t]``; the window's δs_{t−l} = L_buf[t−l−1] δs_{t−l−1} + ξ_{t−l}, and C, h are
-incremented lag after lag. Two of pitorch's documented conventions (docs/rules.md, "TiPI") differ from it for
-τ ≥ 3 only, and can be switched into the port: L formed from the current C with the buffered g′
-(``current_L``), and ρ taken with the C of the start of the step at every lag (``start_C``). The one convention
-of the fill is pitorch's: the buffers fill from step 1 and the controller learns from step τ on.
-"""
+"""pitorch.optim.TiPI beside a literal reading of LpzRobots' PiMax loop (:mod:`lpz_port`), with the forward model
+held fixed, on the same sensor stream (the training loop's TiPI beside the port, the model learning, is in
+tests/train/test_loop_order.py)."""
 
 import numpy as np
 import pytest
 import torch
+from lpz_port import pimax_loop
 from tipi_references import F64, as_np, problem
 
 from pitorch.optim.tipi import TiPI
-
-
-def _clip(x, r):
-    return np.clip(x, -r, r)
-
-
-def pimax_loop(C, h, model, sensors, *, tau, lr, sense=1.0, damping=1e-5, native=1.2, current_L=False,
-               start_C=False, emitted_g=False):
-    """C and h after pimax.cpp's loop over ``sensors`` (one robot, each (1, n)) with the model (A, S, b) fixed.
-    ``emitted_g`` takes g′ as 1.05 − a² of the emitted actions instead (this library's former convention)."""
-    C, h, A, S, b = (as_np(x) for x in (C, h, *model))
-    m, n = C.shape
-    s_buf, a_buf, xi_buf, gs_buf, L_buf = {}, {}, {}, {}, {}
-    Sigma = 0.01 * np.eye(n)
-    C_native = native * np.eye(m, n)
-    eps = lr / (100.0 * (tau - 1))
-    for t, s_t in enumerate(sensors):
-        s_buf[t] = as_np(s_t)[0]
-        a_buf[t] = np.tanh(C @ s_buf[t] + h)                     # stepNoLearning: a_t with the C, h of now
-        if t == 0:
-            continue
-        s, a_tm1 = s_buf[t - 1], a_buf[t - 1]
-        xi_buf[t] = s_buf[t] - (A @ a_tm1 + b + S @ s)           # learn(): ξ_t
-        z = C @ s + h                                            # z_{t−1} with the C, h of now
-        gs_buf[t - 1] = 1.05 - (a_tm1 ** 2 if emitted_g else np.tanh(z) ** 2)
-        L_buf[t - 1] = A @ (C * gs_buf[t - 1][:, None]) + S
-        if t < tau:
-            continue
-
-        def L(k, C=C):
-            return A @ (C * gs_buf[k][:, None]) + S if current_L else L_buf[k]
-
-        ds = {tau: np.zeros(n)}
-        for lag in range(tau - 1, -1, -1):
-            ds[lag] = (L(t - lag - 1) @ ds[lag + 1] if lag < tau - 1 else 0.0) + xi_buf[t - lag]
-        ds[0] = _clip(ds[0], 0.1)
-        Sigma = Sigma + (np.outer(ds[0], ds[0]) - Sigma) * 0.01
-        du = {1: np.linalg.solve(Sigma + 1e-4 * np.eye(n), ds[0])}
-        for lag in range(2, tau):
-            du[lag] = L(t - lag).T @ du[lag - 1]
-        C_start = C.copy()
-        for lag in range(1, tau):
-            al, sl, gs = a_buf[t - lag], s_buf[t - lag], gs_buf[t - lag]
-            dmu = (A.T @ du[lag]) * gs
-            epsrel = ((C_start if start_C else C) @ ds[lag]) * dmu * 2 * sense
-            metric = 1.0 / gs ** 2
-            C = C + _clip((np.outer(dmu, ds[lag]) - np.outer(epsrel * al, sl)) * metric[:, None] * eps, 0.015)
-            h = h + _clip(epsrel * al * metric * (-eps), 0.05)
-        C = C + _clip((C_native - C) ** 3 * damping, 0.05)
-    return C, h
 
 
 def tipi_loop(C, h, model, sensors, *, tau, lr, impl, **kw):
