@@ -20,7 +20,40 @@ from .checks import check_int as _check_int
 from .estimators import gaussian_mi_from_cov
 from .small import Views, fits, numpy_view
 
-__all__ = ["OnlineGaussianPI"]
+__all__ = ["OnlineGaussianPI", "moments_update"]
+
+
+def moments_update(xp, s, history, history_mean, history_cov, mean, cov, steps: int, tau: int, decay: float) -> None:
+    r"""One step of :class:`OnlineGaussianPI`'s moments, in place, written once for NumPy arrays (``xp = numpy``,
+    on views of the buffers) and torch tensors (``xp = torch``); leading dimensions are members.
+
+    ``s`` (…, B, n) is the new batch s_t; the ring ``history`` (τ, …, B, n) holds the last τ batches centred by
+    their means, ``history_mean`` (τ, …, n) and ``history_cov`` (τ, …, n, n) their means and (1/B) covariances;
+    ``mean`` (…, 2n) and ``cov`` (…, 2n, 2n) are the joint moments of z = (s_{t−τ}, s_t), updated once ``steps``
+    (the updates before this one) ≥ τ with α_u = (1 − β)/(1 − βᵘ), u = steps − τ + 1 (the class docstring). The
+    batch's covariance S_z is assembled from the kept blocks of s_{t−τ} and the two new ones (half the products).
+    """
+    B = s.shape[-2]
+    slot = steps % tau
+    one = B == 1   # one trajectory: the batch is its own mean, its centred rows and covariances exact zeros
+    ybar = s[..., 0, :] if one else s.sum(-2) / B           # (…, n)
+    if not one:
+        yc = s - ybar[..., None, :]                         # (…, B, n), centred
+        yy = (yc.mT @ yc) / B                               # (…, n, n)
+    if steps >= tau:
+        u = steps - tau + 1
+        alpha = 1.0 / u if decay == 1.0 else (1.0 - decay) / (1.0 - decay ** u)
+        delta = xp.concat([history_mean[slot], ybar], -1) - mean
+        new = (1.0 - alpha) * cov + ((1.0 - alpha) * alpha) * (delta[..., :, None] * delta[..., None, :])
+        if not one:   # S_z (for B = 1 it is zero)
+            xy = (history[slot].mT @ yc) / B                # cross block ⟨(s_{t−τ} − m)(s_t − m)ᵀ⟩
+            new += alpha * xp.concat([xp.concat([history_cov[slot], xy], -1), xp.concat([xy.mT, yy], -1)], -2)
+        cov[...] = new
+        mean += alpha * delta
+    history_mean[slot] = ybar
+    if not one:
+        history[slot] = yc
+        history_cov[slot] = yy
 
 
 class OnlineGaussianPI(nn.Module):
@@ -60,7 +93,7 @@ class OnlineGaussianPI(nn.Module):
     ``mean`` (2n,), ``cov`` (2n, 2n), and in the extra state the step count and B; :meth:`state_dict` /
     :meth:`load_state_dict` round-trip them (B may differ from the module's current one).
 
-    Example:
+    Examples:
         >>> est = OnlineGaussianPI(n=2, tau=1, decay=0.999)
         >>> for s in sensor_batches:          # doctest: +SKIP
         ...     est.update(s)                 # s: (B, 2)
@@ -88,6 +121,7 @@ class OnlineGaussianPI(nn.Module):
         self.register_buffer("mean", torch.zeros(*lead, 2 * n, dtype=dtype, device=device))
         self.register_buffer("cov", torch.zeros(*lead, 2 * n, 2 * n, dtype=dtype, device=device))
         self._views = Views()          # NumPy views of the buffers for the small path (pitorch.small)
+        self._numpy: bool | None = None   # whether update() runs in NumPy on those views: chosen at the first update
 
     def extra_repr(self) -> str:
         return f"n={self.n}, tau={self.tau}, decay={self.decay}"
@@ -104,8 +138,8 @@ class OnlineGaussianPI(nn.Module):
 
     def reset(self) -> None:
         """Forget all data (keeps n, tau, decay, dtype and device)."""
-        self.steps, self.batch_size = 0, None
-        self.history = self.history.new_zeros(self.tau, 0, self.n)
+        self.steps, self.batch_size, self._numpy = 0, None, None
+        self.history = self.history.new_zeros(self.history.shape[:-2] + (0, self.n))
         self.history_mean.zero_()
         self.history_cov.zero_()
         self.mean.zero_()
@@ -114,126 +148,39 @@ class OnlineGaussianPI(nn.Module):
     def update(self, s: torch.Tensor) -> None:
         """Feed the sensor batch s_t of shape (B, n); B must stay the same between calls (or :meth:`reset`).
         With ``members=P`` the batch is (P, B, n) and each member's moments come from its own B rows."""
-        if self.members is not None:
-            if self.members == 1 and self._one_small_member(s):   # NumPy moments on views of its buffers
-                if self.batch_size is None:
-                    self.batch_size = s.shape[1]
-                    self.history = self.history.new_zeros(self.tau, 1, s.shape[1], self.n)
-                return self._update_numpy(numpy_view(s)[0], lead=1)
-            with torch.no_grad():
-                return self._update_members(s)
+        lead = () if self.members is None else (self.members,)
+        want = ", ".join(map(str, (*("P = " + str(p) for p in lead), "B", self.n)))
         if not isinstance(s, torch.Tensor) or not s.is_floating_point():
-            raise ValueError(f"s must be a floating tensor of shape (B, {self.n}), got "
+            raise ValueError(f"s must be a floating tensor of shape ({want}), got "
                              f"{getattr(s, 'dtype', type(s).__name__)}")
-        if s.ndim != 2 or s.shape[1] != self.n or s.shape[0] == 0:
-            raise ValueError(f"s must have shape (B, {self.n}) with B >= 1, got shape {tuple(s.shape)}")
-        B = s.shape[0]
+        if s.ndim != 2 + len(lead) or tuple(s.shape[:-2]) != lead or s.shape[-1] != self.n or s.shape[-2] == 0:
+            raise ValueError(f"s must have shape ({want}) with B >= 1, got shape {tuple(s.shape)}")
+        B = s.shape[-2]
         if self.batch_size is None:
             self.batch_size = B
             self.history = self._new_history(B)
+            self._numpy = None
         elif B != self.batch_size:
             raise ValueError(f"s must keep the batch size of the earlier updates, B = {self.batch_size}, got "
                              f"shape {tuple(s.shape)} (call reset() to start over)")
-        mean = self._buffers["mean"]
-        if s.dtype == mean.dtype and fits(s, B, self.n) and mean.device.type == "cpu":
-            return self._update_numpy(numpy_view(s))
-        with torch.no_grad():
-            self._update_torch(s.detach().to(dtype=mean.dtype, device=mean.device), B)
-
-    def _one_small_member(self, s) -> bool:
-        """Whether ``s`` is one member's small CPU batch (1, B, n) of the buffers' dtype, with the batch size of
-        the earlier updates (anything else takes the members' torch path, which also names a bad input)."""
-        return (isinstance(s, torch.Tensor) and s.ndim == 3 and s.shape[0] == 1 and s.shape[2] == self.n
-                and s.dtype == self.mean.dtype and self.mean.device.type == "cpu" and fits(s, s.shape[1], self.n)
-                and self.batch_size in (None, s.shape[1]))
-
-    def _update_torch(self, s: torch.Tensor, B: int) -> None:
-        slot = self.steps % self.tau
-        # s_t centred by its batch mean, batch-last (n, B), and its (1/B) covariance: the s_t-block of the joint
-        # covariance now, and the s_{t−τ}-block τ steps from now (kept, not recomputed: half the products)
-        ybar = s.mT.mean(1)
-        yc = s.mT - ybar.unsqueeze(1)
-        yy = torch.mm(yc, yc.mT).div_(B)
-        if self.steps >= self.tau:
-            u = self.steps - self.tau + 1
-            alpha = 1.0 / u if self.decay == 1.0 else (1.0 - self.decay) / (1.0 - self.decay ** u)
-            xy = self.history[slot].mT @ yc.mT                # cross block, B ⟨(s_{t−τ} − mean)(s_t − mean)ᵀ⟩
-            batch_cov = torch.cat([torch.cat([self.history_cov[slot], xy.div_(B)], 1), torch.cat([xy.mT, yy], 1)], 0)
-            delta = torch.cat([self.history_mean[slot], ybar]).sub_(self.mean)
-            self.cov.mul_(1.0 - alpha).addr_(delta, delta, alpha=(1.0 - alpha) * alpha).add_(batch_cov, alpha=alpha)
-            self.mean.add_(delta, alpha=alpha)
-        self.history[slot] = yc.mT
-        self.history_mean[slot] = ybar
-        self.history_cov[slot] = yy
-        self.steps += 1
-
-    def _update_numpy(self, s: np.ndarray, lead: int = 0) -> None:
-        """:meth:`update` for a small batch on the CPU (:mod:`pitorch.small`): the same moments in NumPy, in place
-        on views of the buffers (of its one member's, ``lead`` = 1)."""
+        if self._numpy is None:   # chosen once per batch size and device (pitorch.small's rule)
+            mean = self._buffers["mean"]
+            self.__dict__["_numpy"] = fits(mean, B, self.n) and (not lead or lead == (1,))
         bufs = self._buffers
-        history, hmean, hcov, mean, cov = self._views.get(bufs["history"], bufs["history_mean"], bufs["history_cov"],
-                                                          bufs["mean"], bufs["cov"])
-        if lead:
-            history, hmean, hcov, mean, cov = history[:, 0], hmean[:, 0], hcov[:, 0], mean[0], cov[0]
-        B = s.shape[0]
-        steps, tau = self.steps, self.tau
-        slot = steps % tau
-        one = B == 1      # one trajectory: the batch is its own mean, its centred rows and covariances are 0
-        ybar = s[0] if one else np.add.reduce(s, 0) / B
-        if not one:
-            yc = s - ybar
-            yy = (yc.T @ yc) / B
-        if steps >= tau:
-            u = steps - tau + 1
-            alpha = 1.0 / u if self.decay == 1.0 else (1.0 - self.decay) / (1.0 - self.decay ** u)
-            delta = np.concatenate([hmean[slot], ybar]) - mean
-            new = (1.0 - alpha) * cov + ((1.0 - alpha) * alpha) * np.outer(delta, delta)
-            if not one:   # (for B = 1 these blocks add exact zeros)
-                n = self.n
-                xy = (history[slot].T @ yc) / B
-                new[:n, :n] += alpha * hcov[slot]
-                new[:n, n:] += alpha * xy
-                new[n:, :n] += alpha * xy.T
-                new[n:, n:] += alpha * yy
-            cov[...] = new
-            mean += alpha * delta
-        hmean[slot] = ybar
-        if not one:
-            history[slot] = yc
-            hcov[slot] = yy
-        self.__dict__["steps"] = steps + 1     # a plain int attribute: skip nn.Module.__setattr__ (µs per step)
+        names = ("history", "history_mean", "history_cov", "mean", "cov")
+        if self._numpy and s.dtype == bufs["mean"].dtype and s.device.type == "cpu":
+            arrays = self._views.get(*(bufs[k] for k in names))
+            moments_update(np, numpy_view(s), *arrays, self.steps, self.tau, self.decay)
+        else:
+            with torch.no_grad():
+                s = s.detach().to(dtype=bufs["mean"].dtype, device=bufs["mean"].device)
+                moments_update(torch, s, *(bufs[k] for k in names), self.steps, self.tau, self.decay)
+        self.__dict__["steps"] = self.steps + 1   # a plain int attribute: skip nn.Module.__setattr__ (µs per step)
 
-    def _update_members(self, s: torch.Tensor) -> None:
-        """:meth:`update` of P independent estimators at once (a population, ``members=P``)."""
-        P, n = self.members, self.n
-        if not isinstance(s, torch.Tensor) or s.ndim != 3 or s.shape[0] != P or s.shape[2] != n or s.shape[1] == 0:
-            got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
-            raise ValueError(f"s must have shape (P = {P}, B, {n}) with B >= 1, got {got}")
-        B = s.shape[1]
-        if self.batch_size is None:
-            self.batch_size = B
-            self.history = self.history.new_zeros(self.tau, P, B, n)
-        elif B != self.batch_size:
-            raise ValueError(f"s must keep the batch size of the earlier updates, B = {self.batch_size}, got "
-                             f"shape {tuple(s.shape)} (call reset() to start over)")
-        s = s.detach().to(dtype=self.mean.dtype, device=self.mean.device)
-        slot = self.steps % self.tau
-        ybar = s.mean(-2)                                   # (P, n)
-        yc = s - ybar.unsqueeze(-2)                         # (P, B, n)
-        yy = (yc.mT @ yc).div_(B)
-        if self.steps >= self.tau:
-            u = self.steps - self.tau + 1
-            alpha = 1.0 / u if self.decay == 1.0 else (1.0 - self.decay) / (1.0 - self.decay ** u)
-            xy = (self.history[slot].mT @ yc).div_(B)
-            batch_cov = torch.cat([torch.cat([self.history_cov[slot], xy], -1), torch.cat([xy.mT, yy], -1)], -2)
-            delta = torch.cat([self.history_mean[slot], ybar], -1).sub_(self.mean)
-            outer = delta.unsqueeze(-1) * delta.unsqueeze(-2)
-            self.cov.mul_(1.0 - alpha).add_(outer, alpha=(1.0 - alpha) * alpha).add_(batch_cov, alpha=alpha)
-            self.mean.add_(delta, alpha=alpha)
-        self.history[slot] = yc
-        self.history_mean[slot] = ybar
-        self.history_cov[slot] = yy
-        self.steps += 1
+    def _apply(self, fn, *args, **kwargs):
+        out = super()._apply(fn, *args, **kwargs)
+        self.__dict__["_numpy"] = None   # .to(): choose again at the next update
+        return out
 
     @torch.no_grad()
     def value(self) -> torch.Tensor:
@@ -252,8 +199,10 @@ class OnlineGaussianPI(nn.Module):
         return torch.where(ok, mi, zero)
 
     def _new_history(self, B: int) -> torch.Tensor:
-        """Zeros of shape (τ, B, n) stored batch-last ((τ, n, B) in memory): see :meth:`update`."""
-        return self.history.new_zeros(self.tau, self.n, B).transpose(1, 2)
+        """Zeros of shape (τ, [P,] B, n) stored batch-last ((τ, [P,] n, B) in memory: the cross block's product
+        reads the rows as columns)."""
+        lead = () if self.members is None else (self.members,)
+        return self.history.new_zeros(self.tau, *lead, self.n, B).transpose(-1, -2)
 
     def get_extra_state(self):
         return {"steps": self.steps, "batch_size": self.batch_size, "n": self.n, "tau": self.tau,
@@ -268,10 +217,9 @@ class OnlineGaussianPI(nn.Module):
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # the history buffer's B is data-dependent: take the saved shape before the default copy
         key = prefix + "history"
-        if key in state_dict and state_dict[key].shape != self.history.shape and self.members is not None:
-            self.history = self.history.new_zeros(state_dict[key].shape)
-        elif key in state_dict and state_dict[key].shape != self.history.shape:
-            shape = state_dict[key].shape
-            self.history = self._new_history(shape[1]) if len(shape) == 3 and shape[0] == self.tau \
-                and shape[2] == self.n else self.history.new_zeros(shape)
+        if key in state_dict and state_dict[key].shape != self.history.shape:
+            shape = tuple(state_dict[key].shape)
+            fits_layout = len(shape) == self.history.ndim and shape[0] == self.tau and shape[-1] == self.n
+            self.history = self._new_history(shape[-2]) if fits_layout else self.history.new_zeros(shape)
+        self.__dict__["_numpy"] = None
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)

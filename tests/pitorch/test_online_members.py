@@ -40,17 +40,21 @@ def test_online_gaussian_pi_members_equal_independent_estimators(tau, decay):
 
 
 def test_online_gaussian_pi_members_shape_errors():
-    """The members' input check against the messages written out: the shape (P, B, n) it needs and what it
-    got (a shape, or the type of a non-tensor), for each axis that can be wrong."""
+    """The members' input check against the messages written out (the single learner's, with the leading P): the
+    shape (P, B, n) it needs and what it got (a shape, or the type of a non-tensor), for each axis that can be
+    wrong."""
     from pitorch import OnlineGaussianPI
     est = OnlineGaussianPI(2, members=3)
-    want = "s must have shape (P = 3, B, 2) with B >= 1, got "
+    want = "s must have shape (P = 3, B, 2) with B >= 1, got shape "
     for bad, got in [(torch.zeros(3, 4), "(3, 4)"), (torch.zeros(2, 4, 2), "(2, 4, 2)"),
                      (torch.zeros(3, 4, 1), "(3, 4, 1)"), (torch.zeros(3, 0, 2), "(3, 0, 2)"),
-                     (torch.zeros(3, 4, 2, 1), "(3, 4, 2, 1)"), ([[0.0]], "list")]:
+                     (torch.zeros(3, 4, 2, 1), "(3, 4, 2, 1)")]:
         with pytest.raises(ValueError) as info:
             est.update(bad)
         assert str(info.value) == want + got
+    with pytest.raises(ValueError) as info:
+        est.update([[0.0]])
+    assert str(info.value) == "s must be a floating tensor of shape (P = 3, B, 2), got list"
     est.update(torch.zeros(3, 1, 2))   # B = 1 is a batch
     assert est.batch_size == 1
 
