@@ -25,13 +25,14 @@ markdown_extensions:
   - pymdownx.arithmatex:
       generic: true
 
-# maths typeset by MathJax (loaded from jsDelivr when the site is read; without it the LaTeX stays readable)
+# maths typeset by MathJax, served from the site itself (docs/hooks/mathjax.py): it renders with no network
 extra_javascript:
   - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+  - javascripts/mathjax/tex-mml-chtml.js
 
 hooks:
   - docs/hooks/api_sources.py
+  - docs/hooks/mathjax.py
 
 plugins:
   - search
@@ -43,6 +44,7 @@ plugins:
           options:
             extensions:
               - docs/hooks/griffe_rest.py:RestMarkup   # reST roles and math blocks, read as Markdown
+              - docs/hooks/griffe_rest.py:RepositoryPaths   # "Source code in" names the repository's file
             docstring_style: google
             docstring_options:
               # the docstrings give types in words and shapes ((B, n), (P, m, n)), and document parameters

@@ -109,7 +109,7 @@ class LinearController(_Controller):
         generator: source of θ (see the module docstring).
         learnable: whether ``C`` requires grad.
 
-    Example:
+    Examples:
         >>> import torch
         >>> ctrl = LinearController(torch.eye(2, dtype=torch.float64))
         >>> ctrl(torch.ones(4, 2, dtype=torch.float64)).shape

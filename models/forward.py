@@ -83,7 +83,7 @@ class LinearForwardModel(nn.Module):
     The state (A, S, b, D, the RLS statistics and the update count) lives in buffers, so ``state_dict``
     round-trips and ``.to()`` moves it.
 
-    Example:
+    Examples:
         >>> import torch
         >>> model = LinearForwardModel(2, 2)
         >>> s, a = torch.randn(8, 2, dtype=torch.float64), torch.randn(8, 2, dtype=torch.float64)

@@ -50,7 +50,7 @@ class RandomActions(nn.Module):
         generator: source of the draws (a seeded ``torch.Generator`` reproduces them).
         dtype: of the actions (default float64).
 
-    Example:
+    Examples:
         >>> import torch
         >>> ctrl = RandomActions(3, 2, batch=4, process="colored", generator=torch.Generator().manual_seed(0))
         >>> a = ctrl(torch.zeros(4, 3, dtype=torch.float64))

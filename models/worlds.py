@@ -59,7 +59,7 @@ class LinearWorld(nn.Module):
         check: validate the shapes and finiteness of what ``step`` and ``reset`` get (turn off in hot loops
             on a GPU: each check synchronizes).
 
-    Example:
+    Examples:
         >>> import torch
         >>> world = LinearWorld.random(batch=3, generator=torch.Generator().manual_seed(0))
         >>> s = world.reset()

@@ -135,7 +135,7 @@ def gaussian_pi(samples, tau: int = 1) -> torch.Tensor:
             a marginal covariance is singular (a constant sensor or linearly dependent sensors); tau not an
             integer >= 1.
 
-    Example:
+    Examples:
         >>> import torch, pitorch
         >>> from pitorch.estimators import gaussian_pi
         >>> g = torch.Generator().manual_seed(0)

@@ -181,7 +181,7 @@ def predictive_information(R, D, tau: int = 1, *, method: str = "auto", check: b
         UnstableDynamicsError: spectral radius of R ≥ 1.
         ValueError: bad shapes or values of R, D or tau.
 
-    Example:
+    Examples:
         >>> import torch, pitorch
         >>> R = 0.9 * pitorch.rotation(torch.tensor(torch.pi / 2, dtype=torch.float64))
         >>> D = torch.diag(torch.tensor([0.2, 1.8], dtype=torch.float64))

@@ -190,7 +190,7 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
         ValueError: wrong shapes, non-floating or non-finite input, D not symmetric positive semi-definite
             (an indefinite or non-symmetric D).
 
-    Example:
+    Examples:
         >>> import torch, pitorch
         >>> R = 0.9 * pitorch.rotation(torch.tensor(1.0, dtype=torch.float64))
         >>> S = pitorch.lyapunov(R, torch.eye(2, dtype=torch.float64))

@@ -10,17 +10,18 @@
 * :class:`Sox` — homeokinesis (Der & Martius 2012): descent on the time-loop error of a tanh loop with a learned
   forward model.
 
-The naive rule is plain SGD on the negated objective, through R = T + V C:
+Examples:
+    The naive rule is plain SGD on the negated objective, through R = T + V C:
 
->>> import torch, pitorch
->>> V = torch.tensor([[1.0, 0.5], [0.0, 1.2]], dtype=torch.float64)
->>> C = torch.nn.Parameter(0.2 * torch.eye(2, dtype=torch.float64))
->>> opt = torch.optim.SGD([C], lr=0.01)
->>> loss = -pitorch.pi_objective(V @ C, torch.eye(2, dtype=torch.float64), damping=0.1)
->>> loss.backward(); opt.step()
->>> R = (V @ C).detach()
->>> bool(torch.linalg.matrix_norm(R @ R.T - R.T @ R) > 1e-6)  # it leaves the normal set (section Consistency)
-True
+    >>> import torch, pitorch
+    >>> V = torch.tensor([[1.0, 0.5], [0.0, 1.2]], dtype=torch.float64)
+    >>> C = torch.nn.Parameter(0.2 * torch.eye(2, dtype=torch.float64))
+    >>> opt = torch.optim.SGD([C], lr=0.01)
+    >>> loss = -pitorch.pi_objective(V @ C, torch.eye(2, dtype=torch.float64), damping=0.1)
+    >>> loss.backward(); opt.step()
+    >>> R = (V @ C).detach()
+    >>> bool(torch.linalg.matrix_norm(R @ R.T - R.T @ R) > 1e-6)  # it leaves the normal set (section Consistency)
+    True
 """
 
 from .dep import DEP, dep_matrix, dep_normalize

@@ -117,7 +117,7 @@ class DEP(Optimizer):
     Leading dimensions are members: C (P, m, n) and h (P, m) are P independent learners, x is (P, B, n) and the
     window (L, P, B, n): each member's C comes from its own window.
 
-    Example:
+    Examples:
         >>> import math, torch
         >>> from pitorch.models import DEPController
         >>> ctrl = DEPController(torch.zeros(2, 2, dtype=torch.float64), kappa=10.0)

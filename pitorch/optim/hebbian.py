@@ -65,7 +65,7 @@ class HebbianPI(Optimizer):
     ``step(s)`` takes the sensor batch s of shape (..., n); the update uses the mean over all leading
     dimensions. There is no closure: the rule needs no loss.
 
-    Example:
+    Examples:
         >>> import torch
         >>> C = torch.nn.Parameter(0.2 * torch.eye(2, dtype=torch.float64))
         >>> opt = HebbianPI([C], lr=1e-2, response=torch.eye(2, dtype=torch.float64), damping=0.5)

@@ -57,7 +57,7 @@ class MetricGradient(Optimizer):
             silent NaN); one host synchronisation per test on a GPU, so a caller that checks at its own
             boundary, as ``python -m train``'s loop does, passes False.
 
-    Example:
+    Examples:
         >>> import torch, pitorch
         >>> from pitorch.metrics import Pullback
         >>> V = torch.tensor([[1.0, 0.5], [0.0, 1.2]], dtype=torch.float64)
