@@ -1,6 +1,7 @@
 r"""Section 3: the tanh loop with TiPI, the cost of control and learning beside the world's own step.
 
-The loop per time step (LpzRobots' order, see :class:`pitorch.optim.TiPI`):
+The loop's work per time step (timed here; the training loop's order of these calls is :data:`train.loop.ORDERS`, which
+changes no cost):
 
     a = controller(s)            models.TanhController, a = tanh(C s + h)
     opt.step(s)                  pitorch.optim.TiPI (τ = 2): buffers s, a, z, ξ and updates C, h

@@ -34,7 +34,7 @@ the plain one over E; it does not vanish where the plain error is tiny, which is
 at their joint limits). For a batch of B bodies the steps are the batch means before the clip.
 
 The model is learned by the forward model's own estimator, after the controller's step (LpzRobots' order:
-ξ and L are the model's before it learns the transition); ``pitorch.models.LinearForwardModel(estimator="lpz")``
+the action y_t on x_t is emitted first, then ξ and L are the model's before it learns the transition); ``pitorch.models.LinearForwardModel(estimator="lpz")``
 is LpzRobots' clipped model step.
 
 * :func:`sox_direction` — μ vᵀ − (ρ ⊙ y) xᵀ, −ρ ⊙ y and E, a plain function of the loop (the formulas above);
@@ -108,7 +108,8 @@ class Sox(Optimizer):
 
     descent on the time-loop error E = ‖L⁺ ξ‖² of the loop linearized by the forward model (module docstring).
     ``step(x, y, x_next)`` takes the sensors x_{t−1} (B, n), the action y_{t−1} (B, m) that was sent and the new
-    sensors x_t (B, n); call it before the forward model learns the transition (LpzRobots' order).
+    sensors x_t (B, n); in LpzRobots' order (sox.cpp's ``step``) call it after the controller has emitted y_t on
+    x_t and before the forward model learns the transition.
 
     Args:
         params: ``[C, h]`` of a tanh controller (C (m, n), h (m,)); (P, m, n) and (P, m) for P members.

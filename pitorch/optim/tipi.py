@@ -94,8 +94,10 @@ class TiPI(SmallSteps, Optimizer):
     gradient ascent on ½ ln|Σ_δs| of the loop linearized by the forward model, L = A diag(g′) C + S: in full
     in :func:`tipi_update` and docs/rules.md ("TiPI", steps 1-6). Step 7 (learning the forward model)
     is not part of this optimizer: the model learns itself elsewhere (e.g. ``LinearForwardModel.learn``), and
-    the optimizer reads its current A, S, b at every step. For LpzRobots' order, call ``step`` before the
-    model's update.
+    the optimizer reads its current A, S, b at every step. For LpzRobots' order (pimax.cpp's ``step``): when s_t
+    arrives, emit a_t = tanh(C s_t + h) first, then call ``step(s_t)``, then let the model learn the transition
+    (s_{t−1}, a_{t−1}) → s_t; ξ_t and A are then the model's before it learns what ξ_t measures (``python -m
+    train``'s loop does this, ``tipi_order=lpzrobots``).
 
     **Calling it.** Once per time step, ``opt.step(s)`` with the current sensors s_t of shape (B, n). The step
     computes z_t = C s_t + h and a_t = tanh(z_t) with C, h as they are *before* this step's update (so a_t is
