@@ -5,6 +5,7 @@ Usage::
     python -m benchmarks                # the full run (a few minutes on two cores)
     python -m benchmarks --quick        # a short run (about a minute), smaller batches, fewer repeats
     python -m benchmarks --sections pi,loop --out /tmp/bench
+    python -m benchmarks --baseline 316b982   # python -m train runs here and in a worktree of 316b982, alternating
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from . import bodies, body, candidates, growth, linalg, loops, population, rule_timing, tanh
+from . import baseline, bodies, body, candidates, growth, linalg, loops, population, rule_timing, tanh
 from .report import find_row, other_threads, report
 from .timing import machine_facts, ratio
 
@@ -328,31 +329,62 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="a short run (about a minute): smaller batches, fewer repeats")
     p.add_argument("--tiny", action="store_true", help="a smoke run of every section at toy sizes (seconds; for tests)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
-    p.add_argument("--sections", default=",".join(SECTIONS),
-                   help=f"comma-separated subset of {', '.join(SECTIONS)} (default: all)")
+    p.add_argument("--sections", default=None,
+                   help=f"comma-separated subset of {', '.join(SECTIONS)} (default: all; with --baseline alone: none)")
+    p.add_argument("--baseline", metavar="REF", default=None,
+                   help="also run python -m train's end-to-end runs (the sweep at B = 4096, one TiPI swimmer, "
+                        "tanh-chain) in this checkout and in a git worktree of REF, alternating, and print their "
+                        "env-steps/s ratios; a run below 0.95x of REF's is named a regression (exit 1)")
+    p.add_argument("--baseline-repeats", type=int, default=3, metavar="N",
+                   help="alternating runs per side and run with --baseline (default 3)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads for the headline numbers (default 1; the other count is timed beside it)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random problems and worlds")
     p.add_argument("--no-write", action="store_true", help="print only; write no files")
     args = p.parse_args(argv)
-    sections = [s.strip() for s in args.sections.split(",") if s.strip()]
+    given = args.sections if args.sections is not None else ("" if args.baseline else ",".join(SECTIONS))
+    sections = [s.strip() for s in given.split(",") if s.strip()]
     bad = [s for s in sections if s not in SECTIONS]
-    if bad or not sections:
+    if bad or (not sections and not args.baseline):
         p.error(f"--sections must be a comma-separated subset of {', '.join(SECTIONS)}, got {args.sections!r}")
     if args.threads < 1:
         p.error(f"--threads must be >= 1, got {args.threads}")
+    if args.baseline_repeats < 1:
+        p.error(f"--baseline-repeats must be >= 1, got {args.baseline_repeats}")
+    if args.baseline is not None:
+        try:
+            baseline.resolve(args.baseline)
+        except baseline.BaselineError:
+            p.error(f"--baseline must name a commit of this repository, got {args.baseline!r}")
     mode = "tiny" if args.tiny else ("quick" if args.quick else "full")
     out = None if args.no_write else args.out
-    res = run_sections(make_plan(mode), sections, threads=args.threads, out=out, seed=args.seed,
-                       log=lambda s: print(s, file=sys.stderr, flush=True))
-    text = report(res)
-    print(text)
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "results.json").write_text(json.dumps(_jsonable(res), indent=1, default=str))
-        (out / "report.txt").write_text(text + "\n")
-        print(f"raw numbers: {out / 'results.json'}")
-    return 1 if res["errors"] else 0
+    log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    failed = False
+    if sections:
+        res = run_sections(make_plan(mode), sections, threads=args.threads, out=out, seed=args.seed, log=log)
+        text = report(res)
+        print(text)
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "results.json").write_text(json.dumps(_jsonable(res), indent=1, default=str))
+            (out / "report.txt").write_text(text + "\n")
+            print(f"raw numbers: {out / 'results.json'}")
+        failed = bool(res["errors"])
+    if args.baseline is not None:
+        log(f"baseline: python -m train here and in a worktree of {args.baseline}, alternating ...")
+        try:
+            cmp = baseline.compare(args.baseline, repeats=args.baseline_repeats, quick=mode != "full", progress=log)
+        except baseline.BaselineError as exc:
+            print(f"baseline: {exc}", file=sys.stderr)
+            return 1
+        text = baseline.table(cmp)
+        print(text)
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "baseline.json").write_text(json.dumps(cmp, indent=1))
+            (out / "baseline.txt").write_text(text + "\n")
+        failed = failed or any(r["regression"] for r in cmp["rows"])
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -92,9 +92,9 @@ class _Controller(nn.Module):
 
     def _affine_noisy(self, s: torch.Tensor, C: torch.Tensor) -> torch.Tensor:
         """C s (+ θ) with the noise added inside the product (:func:`affine`)."""
-        if self.D2_cholesky is None or s.ndim != 2:
+        if self.D2_cholesky is None or s.ndim not in (2, 3):
             return self._noisy(affine(s, C))
-        return affine(s, C, gaussian((s.shape[0],), self.D2_cholesky, self.generator))
+        return affine(s, C, gaussian(tuple(s.shape[:-1]), self.D2_cholesky, self.generator))
 
     def extra_repr(self) -> str:
         return f"n_sensors={self.n_sensors}, n_motors={self.n_motors}, noise={self.D2 is not None}"

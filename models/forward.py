@@ -176,8 +176,10 @@ class LinearForwardModel(nn.Module):
         return self._predict(s, a)
 
     def _predict(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        if s.ndim == 2 and a.ndim == 2 and self.A.ndim == 2:   # batch-last products (see models.tensors.affine)
-            return affine(s, self.S, affine(a, self.A, self.b.expand(s.shape[0], -1)))
+        if s.ndim == a.ndim == self.A.ndim and s.ndim in (2, 3) and s.shape[:-2] == self.A.shape[:-2]:
+            # batch-last products (see models.tensors.affine); (P, B, ·) against the members' (P, ·, ·)
+            b = self.b.unsqueeze(-2).expand(*s.shape[:-1], -1)
+            return affine(s, self.S, affine(a, self.A, b))
         b = self.b if self.b.ndim == 1 else self.b.unsqueeze(-2)    # (P, n) in a population's stacked model
         return a @ self.A.mT + s @ self.S.mT + b
 

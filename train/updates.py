@@ -16,6 +16,8 @@ guard's counters as (P,) tensors.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 import pitorch
@@ -63,11 +65,28 @@ def all_finite_rows(x: torch.Tensor) -> torch.Tensor:
     return torch.isfinite(x).flatten(1).all(1)
 
 
+def step_function(optimizer):
+    """The optimizer's ``step``, chosen once, when the update is built: without ``torch.optim``'s wrapper (its
+    profiler range and hook dispatch, about 45 µs a call on a CPU: a third of TiPI's own step for one robot) where
+    no step hook is registered, on the optimizer or on every optimizer; the wrapped ``step`` otherwise (a guarded
+    rule's :class:`train.guard.StepGuard` is a pair of hooks). The loop's optimizers are built here and held by
+    no one else, so no hook can arrive later unseen but a global one."""
+    from torch.optim import optimizer as _torch_optimizer
+
+    raw = getattr(type(optimizer).step, "__wrapped__", None)
+    hooks = (optimizer._optimizer_step_pre_hooks, optimizer._optimizer_step_post_hooks,
+             _torch_optimizer._global_optimizer_pre_hooks, _torch_optimizer._global_optimizer_post_hooks)
+    if raw is None or any(hooks):
+        return optimizer.step
+    return functools.partial(raw, optimizer)
+
+
 class _OptimizerUpdate:
-    """An optimizer and its schedule, saved and restored together."""
+    """An optimizer and its schedule, saved and restored together; ``_step`` is its step (:func:`step_function`)."""
 
     def __init__(self, optimizer, schedule: Schedule | None):
         self.optimizer, self.schedule = optimizer, schedule
+        self._step = step_function(optimizer)
 
     def state_dict(self) -> dict:
         out = {"optimizer": self.optimizer.state_dict()}
@@ -202,7 +221,7 @@ class TiPIUpdate(_OptimizerUpdate):
         self._new_sensors = self.order == "lpzrobots"
 
     def step(self, s, a, s_next) -> dict:
-        self.optimizer.step(s_next if self._new_sensors else s)
+        self._step(s_next if self._new_sensors else s)
         self.schedule.step()
         return {}
 
@@ -217,7 +236,7 @@ class SoxUpdate(_OptimizerUpdate):
         self.order = _same(specs, lambda r: r.order, "the order of the rule and the model")
 
     def step(self, s, a, s_next) -> dict:
-        self.optimizer.step(s, a, s_next)
+        self._step(s, a, s_next)
         self.schedule.step()
         return {}
 
@@ -303,7 +322,7 @@ class DEPUpdate(_OptimizerUpdate):
         super().__init__(opt, None)
 
     def step(self, s, a, s_next) -> dict:
-        self.optimizer.step(s_next, a)
+        self._step(s_next, a)
         return {}
 
 

@@ -34,9 +34,11 @@ def _probe(loop: Loop, cfg, tmp_path):
     of the states it took)."""
     su = loop.setup
     world, controller, model = su.world, su.controller, su.model
-    rule = su.rule.optimizer if hasattr(su.rule, "optimizer") else su.rule
+    # the rule's own optimizer step as the loop calls it (train.updates.step_function), else the update's step
+    inner = type(su.rule).__name__ in ("TiPIUpdate", "SoxUpdate")   # these step their optimizer through _step
+    rule, name = (su.rule, "_step") if inner else (su.rule, "step")
     states, actions, raw = [], [], []
-    step, forward, learn, rule_step = world.step, controller.forward, model.learn, rule.step
+    step, forward, learn, rule_step = world.step, controller.forward, model.learn, getattr(rule, name)
 
     def spy_step(a):
         if not states:
@@ -59,7 +61,8 @@ def _probe(loop: Loop, cfg, tmp_path):
         raw.append(("rule", *(x.clone() for x in sensors)))
         return rule_step(*args)
 
-    world.step, controller.forward, model.learn, rule.step = spy_step, spy_forward, spy_learn, spy_rule
+    world.step, controller.forward, model.learn = spy_step, spy_forward, spy_learn
+    setattr(rule, name, spy_rule)
     logger = RunLogger(tmp_path)
     try:
         assert loop.run(cfg.steps, logger) == "done"

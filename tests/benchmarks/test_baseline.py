@@ -1,0 +1,75 @@
+"""``python -m benchmarks --baseline REF``: REF's tree is laid out so that ``python -m train`` runs REF's own code in
+either layout (the top-level packages of December 2026's early mains, or ``pitorch.train`` and ``pitorch.models``
+of today's), the comparison alternates the sides and names a regression. No timing is asserted."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from benchmarks import __main__ as bench
+from benchmarks import baseline
+
+ROOT = Path(__file__).resolve().parents[2]
+OLD_LAYOUT = "316b982"   # train/, models/ as top-level packages
+
+
+def _has(ref: str) -> bool:
+    try:
+        baseline.resolve(ref)
+        return True
+    except baseline.BaselineError:
+        return False
+
+
+def _resolved(where: Path, module: str) -> str:
+    out = subprocess.run([sys.executable, "-c", f"import {module} as m; print(m.__file__)"], cwd=where,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip()
+
+
+def test_this_checkouts_layout_imports_its_own_files(tmp_path):
+    where = baseline.lay_out(ROOT, tmp_path / "this")
+    for module, path in (("pitorch.train.loop", "train/loop.py"), ("pitorch.models.forward", "models/forward.py"),
+                         ("pitorch.online", "pitorch/online.py"), ("train", "train/__init__.py")):
+        assert Path(_resolved(where, module)).resolve() == (ROOT / path).resolve()
+
+
+@pytest.mark.skipif(not _has(OLD_LAYOUT), reason=f"{OLD_LAYOUT} is not in this clone's history")
+def test_an_old_layouts_worktree_imports_its_own_files(tmp_path):
+    worktree = tmp_path / "src"
+    subprocess.run(["git", "worktree", "add", "--detach", "--force", str(worktree), OLD_LAYOUT], cwd=ROOT,
+                   check=True, capture_output=True)
+    try:
+        where = baseline.lay_out(worktree, tmp_path / "ref")
+        loop = Path(_resolved(where, "train.loop")).resolve()
+        assert loop == (worktree / "train" / "loop.py").resolve()
+        assert Path(_resolved(where, "models.forward")).resolve() == (worktree / "models" / "forward.py").resolve()
+    finally:
+        subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=ROOT, capture_output=True)
+
+
+def test_the_comparison_alternates_the_sides_and_names_a_regression(monkeypatch):
+    calls = []
+    rates = {"this": iter([90.0, 80.0, 100.0]), "ref": iter([100.0, 100.0, 100.0])}
+
+    def fake_run(where, run, logdir, steps=None):
+        side = where.name
+        calls.append(side)
+        return next(rates[side])
+
+    monkeypatch.setattr(baseline, "run_once", fake_run)
+    result = baseline.compare("HEAD", repeats=3, runs=[baseline.RUNS[0]], progress=lambda s: None)
+    assert calls == ["this", "ref", "ref", "this", "this", "ref"]
+    (row,) = result["rows"]
+    assert row["ratio"] == pytest.approx(0.9) and row["regression"]
+    text = baseline.table(result)
+    assert "REGRESSION" in text and f"regressions (below {baseline.REGRESSION:.2f}x of HEAD): sweep B=4096" in text
+
+
+def test_a_ref_that_names_no_commit_is_a_usage_error():
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--baseline", "no-such-ref-anywhere", "--no-write"])
+    assert exc.value.code == 2
