@@ -45,7 +45,8 @@ class MemberNoise(list):
             new = torch.empty(len(self), size, dtype=self.dtype, device=self[0].device)
             for row, g in zip(new.unbind(0), self, strict=True):
                 row.normal_(generator=g)
-            self.buf, self.pos = torch.cat([left, new], 1), 0
+            # no copy where nothing is left over (a draw of a whole block or more: B = 4 096 worlds)
+            self.buf, self.pos = (torch.cat([left, new], 1) if left.shape[1] else new), 0
         out = self.buf[:, self.pos:self.pos + n]
         self.pos += n
         return out

@@ -128,8 +128,11 @@ class GradientUpdate(_OptimizerUpdate):
         self.guard = _guard(opt, controller, model, specs[0])
 
     def _gradient(self) -> torch.Tensor:
-        """Set each member's gradient of −K; returns the mask (P,) of members that can step."""
-        self.optimizer.zero_grad()
+        """Set each member's gradient of −K; returns the mask (P,) of members that can step. The gradients of a
+        member that cannot step are zeroed, after all of them are computed (each member's block depends on its own
+        parameters only), and only where such a member exists: on the CPU one host check decides."""
+        for p in self.guard.params:   # zero_grad(set_to_none=True), without torch.optim's profiler range
+            p.grad = None
         C = self.controller.C
         R = self.model.closed_loop(C.detach())
         D = self.model.D
@@ -148,17 +151,17 @@ class GradientUpdate(_OptimizerUpdate):
                     ok[k] = True
                 except (pitorch.UnstableDynamicsError, ValueError):
                     pass
-        dK = torch.where(per_member(ok, dK).to(torch.bool), dK, torch.zeros_like(dK))
+            dK = torch.where(per_member(ok, dK).to(torch.bool), dK, torch.zeros_like(dK))
         grad_C = -(self.model.V.mT @ dK)
-        ok &= all_finite_rows(grad_C)
-        grad_C = torch.where(per_member(ok, grad_C).to(torch.bool), grad_C, torch.zeros_like(grad_C))
         if C.is_leaf and C.requires_grad:   # a LinearController's C: set the gradient, no autograd
             C.grad = grad_C
+            grads = [C]
         else:
             C.backward(grad_C)
             grads = [p for p in self.guard.params if p.grad is not None]
-            for p in grads:   # a member steps only if all its gradients are finite
-                ok &= all_finite_rows(p.grad.reshape(P, -1).unsqueeze(-1))
+        for p in grads:   # a member steps only if all its gradients are finite
+            ok &= all_finite_rows(p.grad.reshape(P, -1).unsqueeze(-1))
+        if R.device.type != "cpu" or not bool(ok.all()):
             for p in grads:
                 p.grad = torch.where(per_member(ok, p.grad).to(torch.bool), p.grad, torch.zeros_like(p.grad))
         return ok
