@@ -73,3 +73,19 @@ def test_a_ref_that_names_no_commit_is_a_usage_error():
     with pytest.raises(SystemExit) as exc:
         bench.main(["--baseline", "no-such-ref-anywhere", "--no-write"])
     assert exc.value.code == 2
+
+
+def test_one_run_reads_the_loops_env_steps_per_second_from_its_summary(tmp_path):
+    """A real ``python -m train`` process from the laid-out tree (a tiny sweep): its rate, and its run removed."""
+    where = baseline.lay_out(ROOT, tmp_path / "this")
+    run = baseline.TrainRun("tiny sweep", ("--experiment", "sweep", "--batch", "16", "--steps", "300"), "")
+    rate = baseline.run_once(where, run, tmp_path / "logs", steps="30")
+    assert rate > 0
+    assert not list((tmp_path / "logs").glob("*/summary.json"))
+
+
+def test_a_failing_run_names_the_command_and_its_exit_status(tmp_path):
+    where = baseline.lay_out(ROOT, tmp_path / "this")
+    run = baseline.TrainRun("bad", ("--experiment", "no-such-experiment", "--steps", "3"), "")
+    with pytest.raises(baseline.BaselineError, match=r"python -m train --experiment no-such-experiment .* \(exit 2\)"):
+        baseline.run_once(where, run, tmp_path / "logs")
