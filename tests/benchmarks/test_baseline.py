@@ -23,18 +23,20 @@ def _has(ref: str) -> bool:
         return False
 
 
-def _resolved(where: Path, module: str) -> str:
-    out = subprocess.run([sys.executable, "-c", f"import {module} as m; print(m.__file__)"], cwd=where,
-                         capture_output=True, text=True, timeout=120)
+def _resolved(where: Path, *modules: str) -> list[str]:
+    """The files ``modules`` are imported from by a Python process started in ``where`` (one process)."""
+    code = "import importlib\n" + "".join(f"print(importlib.import_module({m!r}).__file__)\n" for m in modules)
+    out = subprocess.run([sys.executable, "-c", code], cwd=where, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    return out.stdout.strip()
+    return out.stdout.split()
 
 
 def test_this_checkouts_layout_imports_its_own_files(tmp_path):
     where = baseline.lay_out(ROOT, tmp_path / "this")
-    for module, path in (("pitorch.train.loop", "train/loop.py"), ("pitorch.models.forward", "models/forward.py"),
-                         ("pitorch.online", "pitorch/online.py"), ("train", "train/__init__.py")):
-        assert Path(_resolved(where, module)).resolve() == (ROOT / path).resolve()
+    cases = (("pitorch.train.loop", "train/loop.py"), ("pitorch.models.forward", "models/forward.py"),
+             ("pitorch.online", "pitorch/online.py"), ("train", "train/__init__.py"))
+    got = _resolved(where, *(m for m, _ in cases))
+    assert [Path(g).resolve() for g in got] == [(ROOT / path).resolve() for _, path in cases]
 
 
 @pytest.mark.skipif(not _has(OLD_LAYOUT), reason=f"{OLD_LAYOUT} is not in this clone's history")
@@ -44,9 +46,9 @@ def test_an_old_layouts_worktree_imports_its_own_files(tmp_path):
                    check=True, capture_output=True)
     try:
         where = baseline.lay_out(worktree, tmp_path / "ref")
-        loop = Path(_resolved(where, "train.loop")).resolve()
+        loop, forward = (Path(p).resolve() for p in _resolved(where, "train.loop", "models.forward"))
         assert loop == (worktree / "train" / "loop.py").resolve()
-        assert Path(_resolved(where, "models.forward")).resolve() == (worktree / "models" / "forward.py").resolve()
+        assert forward == (worktree / "models" / "forward.py").resolve()
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=ROOT, capture_output=True)
 
