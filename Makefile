@@ -2,8 +2,9 @@ PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PIP    := $(PY) -m pip install --disable-pip-version-check -q -c constraints.txt
-# the tests on both cores (pytest-xdist); `make test PYTEST_ARGS=` runs them in one process
-PYTEST_ARGS ?= -n 2
+# the tests on both cores (pytest-xdist, work stealing: a long test at the end no longer leaves a core idle, 410 s ->
+# 334 s here); `make test PYTEST_ARGS=` runs them in one process
+PYTEST_ARGS ?= -n 2 --dist worksteal
 
 .PHONY: train test lint bench clean mutation docs docs-serve tensorboard
 
