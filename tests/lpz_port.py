@@ -58,8 +58,8 @@ def pimax_run(C, h, model, sensors, *, tau, lr, sense=1.0, damping=1e-5, native=
     Returns a dict: ``C``, ``h`` and the model's ``A``, ``S``, ``b`` at the end, and ``actions`` (T, m), the action
     emitted at each step. ``model_lr=None`` holds the model fixed; otherwise ε_A of the model step above, which
     learns every transition (s_{t−1}, a_{t−1}) → s_t, t ≥ 1, from the first (the controller's buffers start at
-    ``start``); ``A_native`` defaults to the initial A. ``emitted_g`` takes g′ as 1.05 − a² of the emitted actions instead
-    (this library's former convention)."""
+    ``start``); ``A_native`` defaults to the initial A. ``emitted_g`` takes g′ as 1.05 − a² of the emitted actions
+    instead (this library's former convention)."""
     C, h, A, S, b = (_np(x) for x in (C, h, *model))
     A_native = A.copy() if A_native is None else _np(A_native)
     m, n = C.shape
@@ -84,7 +84,7 @@ def pimax_run(C, h, model, sensors, *, tau, lr, sense=1.0, damping=1e-5, native=
             gs_buf[t - 1] = 1.05 - (a_tm1 ** 2 if emitted_g else np.tanh(z) ** 2)
             L_buf[t - 1] = A @ (C * gs_buf[t - 1][:, None]) + S
         if learns and t - start >= tau:
-            def L(k, C=C):
+            def L(k, C=C, A=A, S=S):   # the model of this step, before it learns
                 return A @ (C * gs_buf[k][:, None]) + S if current_L else L_buf[k]
 
             ds = {tau: np.zeros(n)}

@@ -34,7 +34,8 @@ the plain one over E; it does not vanish where the plain error is tiny, which is
 at their joint limits). For a batch of B bodies the steps are the batch means before the clip.
 
 The model is learned by the forward model's own estimator, after the controller's step (LpzRobots' order:
-the action y_t on x_t is emitted first, then ξ and L are the model's before it learns the transition); ``pitorch.models.LinearForwardModel(estimator="lpz")``
+the action y_t on x_t is emitted first, then ξ and L are the model's before it learns the transition);
+``pitorch.models.LinearForwardModel(estimator="lpz")``
 is LpzRobots' clipped model step.
 
 * :func:`sox_direction` — μ vᵀ − (ρ ⊙ y) xᵀ, −ρ ⊙ y and E, a plain function of the loop (the formulas above);
