@@ -137,10 +137,8 @@ def gaussian(shape: tuple[int, ...], factor: torch.Tensor, generator) -> torch.T
     (:func:`draw_normal`) ``factor`` may be one factor per member, (P, n, n).
     """
     z = draw_normal((*shape, factor.shape[-1]), factor.dtype, factor.device, generator)
-    if len(shape) == 1 and factor.ndim == 2:
+    if len(shape) == 2 or (len(shape) == 1 and factor.ndim == 2):   # (P, B) members: one batched wide product
         return (factor @ z.mT).mT
-    if len(shape) == 2:
-        return (factor @ z.mT).mT   # (n, n) or (P, n, n) against (P, n, B): one batched wide product
     return z @ factor.mT
 
 

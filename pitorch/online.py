@@ -159,7 +159,6 @@ class OnlineGaussianPI(nn.Module):
         if self.batch_size is None:
             self.batch_size = B
             self.history = self._new_history(B)
-            self._numpy = None
         elif B != self.batch_size:
             raise ValueError(f"s must keep the batch size of the earlier updates, B = {self.batch_size}, got "
                              f"shape {tuple(s.shape)} (call reset() to start over)")

@@ -43,6 +43,7 @@ from pitorch.train.diagnostics import (
     diagnostics,
     dominant_frequencies,
 )
+from pitorch.train.rule_specs import RULE_ORDERS as ORDERS  # the orders of a step (module docstring)
 from pitorch.train.setup import Setup
 from pitorch.train.stacking import BodyStack, member_view, stack_setups
 from pitorch.train.tensorboard import RunLogger, RunLoggers, histogram_protos
@@ -81,9 +82,6 @@ def _fault_plan() -> tuple[int, int] | None:
     except (ValueError, AttributeError):
         raise ValueError(f"{FAULT_ENV} must look like SIGKILL@120 (a signal name and a loop step), "
                          f"got {spec!r}") from None
-
-ORDERS = ("lpzrobots", "rule_first", "model_first")
-"""The orders of the rule, the model's update and the next action within a loop step (the module's docstring)."""
 
 __all__ = ["STOP", "FAULT_ENV", "ORDERS", "Loop", "WorldDivergedError"]
 

@@ -122,10 +122,6 @@ def stack_setups(setups: list[Setup]) -> Setup:
     world = stack_worlds([su.world for su in setups])
     controller = stack_modules([su.controller for su in setups])
     model = stack_modules([su.model for su in setups])
-    # the loop passes the model its own tensors, of the shapes it made them, and checks the sensors itself
-    # (Loop._sensors_ok): the model's per-call check of shapes and finiteness (≈ 50 µs for one body) is redundant
-    if hasattr(model, "check"):
-        model.check = False
     noise = _member_noise(setups, world, controller)
     if noise is not None:
         world.generator = controller.generator = noise

@@ -82,7 +82,8 @@ def step_function(optimizer):
 
 
 class _OptimizerUpdate:
-    """An optimizer and its schedule, saved and restored together; ``_step`` is its step (:func:`step_function`)."""
+    """An optimizer and its schedule, saved and restored together; ``_step`` is its step (:func:`step_function`),
+    chosen here: a subclass registers its optimizer's hooks (a guard) before calling this."""
 
     def __init__(self, optimizer, schedule: Schedule | None):
         self.optimizer, self.schedule = optimizer, schedule
@@ -122,10 +123,10 @@ class GradientUpdate(_OptimizerUpdate):
             metric = specs[0].optimizer.metric
             opt = PullbackGradient(params, lr=0.0, response=lambda: model.V, regularization=metric.regularization,
                                    rcond=metric.rcond, check_finite=False)
+        self.guard = _guard(opt, controller, model, specs[0])   # before the step is chosen: its hooks
         super().__init__(opt, _schedule(opt, specs))
         self.controller, self.model = controller, model
         self.damping = _per_member((r.damping for r in specs), model.D)
-        self.guard = _guard(opt, controller, model, specs[0])
 
     def _gradient(self) -> torch.Tensor:
         """Set each member's gradient of −K; returns the mask (P,) of members that can step. The gradients of a
@@ -169,7 +170,7 @@ class GradientUpdate(_OptimizerUpdate):
     def step(self, s, a, s_next) -> dict[str, torch.Tensor]:
         ok = self._gradient()
         self.guard.active = ok
-        self.optimizer.step()
+        self._step()
         self.schedule.step()
         return dict(self.guard.outcome) | {"guard/unstable_model": (~ok).to(torch.int64)}
 
@@ -187,11 +188,11 @@ class HebbianUpdate(_OptimizerUpdate):
                         world=(lambda: model.T) if specs[0].optimizer.world is not None else None,
                         backprojection=g0["backprojection"], damping=damping, maximize=g0["maximize"],
                         check_finite=False)
+        self.guard = _guard(opt, controller, model, specs[0])   # before the step is chosen: its hooks
         super().__init__(opt, _schedule(opt, specs))
-        self.guard = _guard(opt, controller, model, specs[0])
 
     def step(self, s, a, s_next) -> dict[str, torch.Tensor]:
-        self.optimizer.step(s_next)
+        self._step(s_next)
         self.schedule.step()
         return dict(self.guard.outcome)
 
@@ -296,7 +297,7 @@ class LinearizedPIUpdate(_OptimizerUpdate):
         self.optimizer.zero_grad()
         R = linearized_loop(self.controller, self.model, states)
         (-pitorch.time_local_pi(R, self.model.D.unsqueeze(-3), self.tau).mean(-1).sum()).backward()
-        self.optimizer.step()
+        self._step()
         with torch.no_grad():
             C.copy_(before[0] + (C - before[0]).clamp(-self.clip_C, self.clip_C))
             h.copy_(before[1] + (h - before[1]).clamp(-self.clip_h, self.clip_h))
