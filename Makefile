@@ -18,7 +18,7 @@ $(VENV)/.installed: $(VENV)/bin/activate pyproject.toml constraints.txt
 	touch $@
 
 $(VENV)/.installed-dev: $(VENV)/.installed
-	$(PIP) -e '.[dev,docs,mujoco,ray,rl]'
+	$(PIP) -e '.[dev,docs,mujoco,ray,rl,myo]'
 	touch $@
 
 train: $(VENV)/.installed
@@ -47,7 +47,7 @@ lint: $(VENV)/.installed-dev
 # Mutation testing of pitorch/ against the fast tests ([tool.mutmut] in pyproject.toml, docs/development.md). About 30 minutes on 2 cores, at the lowest CPU priority; not part of `make test` or CI.
 # The results stay in mutants/ (git-ignored): `mutmut results`, `mutmut show NAME`.
 $(VENV)/.installed-mutation: $(VENV)/.installed-dev
-	$(PIP) -e '.[dev,mujoco,ray,mutation]'
+	$(PIP) -e '.[dev,mujoco,ray,myo,mutation]'
 	touch $@
 
 mutation: $(VENV)/.installed-mutation

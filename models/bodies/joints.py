@@ -5,29 +5,45 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["JointSensors", "joint_sensors", "RootFreedom", "root_freedom", "UpAxis", "up_axis"]
+__all__ = ["JointSensors", "joint_sensors", "driven_joints", "RootFreedom", "root_freedom", "UpAxis", "up_axis"]
 
 
 class JointSensors:
     """Where the actuated joints of a MuJoCo model live and how their angles are scaled (:func:`joint_sensors`).
 
-    Attributes (numpy arrays, one entry per actuator): ``names`` (joint names), ``qpos`` (indices into
-    ``data.qpos``), ``qvel`` (indices into ``data.qvel``), ``low``, ``high`` (the joint ranges,
-    ``jnt_range``). ``scale(q)`` maps angles q ∈ [low, high] affinely onto [−1, 1].
+    Attributes (numpy arrays, one entry per distinct driven joint, in the order of the first actuator that drives
+    it): ``names`` (joint names), ``qpos`` (indices into ``data.qpos``), ``qvel`` (indices into ``data.qvel``),
+    ``low``, ``high`` (the joint ranges, ``jnt_range``). ``actuator_joint``: for each actuator, the index of its
+    joint in ``names`` (an overactuated body drives one joint with several actuators; None where the joints were
+    not found through actuators). ``scale(q)`` maps angles q ∈ [low, high] affinely onto [−1, 1].
     """
 
-    def __init__(self, names, qpos, qvel, low, high):
+    def __init__(self, names, qpos, qvel, low, high, actuator_joint=None):
         self.names, self.qpos, self.qvel = list(names), np.asarray(qpos), np.asarray(qvel)
         self.low, self.high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
         self.center, self.half = 0.5 * (self.low + self.high), 0.5 * (self.high - self.low)
+        self.actuator_joint = None if actuator_joint is None else np.asarray(actuator_joint, dtype=np.int64)
 
     def scale(self, q: np.ndarray) -> np.ndarray:
         return (q - self.center) / self.half
+
+    def incidence(self, n_sensors: int | None = None) -> np.ndarray:
+        """The (m, n) matrix with a 1 where actuator a drives the joint of sensor j (the first len(names) sensors
+        are the joints' angles; any further sensors, velocities or tilt, get zeros): DEP's inverse model M = +1 of
+        torque joints, generalized to several actuators per joint (each reads its own joint's angle)."""
+        if self.actuator_joint is None:
+            raise ValueError("these joints were not found through actuators: no actuator-joint incidence")
+        n = len(self.names) if n_sensors is None else int(n_sensors)
+        out = np.zeros((len(self.actuator_joint), n))
+        out[np.arange(len(self.actuator_joint)), self.actuator_joint] = 1.0
+        return out
 
 
 def joint_sensors(model, env_id: str = "this body") -> JointSensors:
     """The joints that ``model``'s actuators drive, read from the MuJoCo model itself: ``actuator_trnid`` names
     each actuator's joint, ``jnt_qposadr`` / ``jnt_dofadr`` its place in qpos / qvel, ``jnt_range`` its limits.
+    A joint driven by several actuators (an overactuated body) is one sensor; ``actuator_joint`` maps each
+    actuator to it.
 
     Raises:
         ValueError: the body has no actuators, an actuator drives something other than a hinge joint (a
@@ -37,7 +53,7 @@ def joint_sensors(model, env_id: str = "this body") -> JointSensors:
 
     if model.nu == 0:
         raise ValueError(f"{env_id} has no actuators: joint-angle sensors need hinge actuators")
-    names, qpos, qvel, low, high = [], [], [], [], []
+    names, qpos, qvel, low, high, owner = [], [], [], [], [], []
     for a in range(model.nu):
         aname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
         if int(model.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT):
@@ -55,12 +71,38 @@ def joint_sensors(model, env_id: str = "this body") -> JointSensors:
             raise ValueError(f"joint {jname!r} of {env_id} (driven by actuator {aname!r}) has no joint range "
                              f"(limited={bool(model.jnt_limited[j])}, range=[{lo:g}, {hi:g}]): the angle cannot "
                              f"be scaled to [-1, 1]")
+        if jname in names:
+            owner.append(names.index(jname))
+            continue
+        owner.append(len(names))
         names.append(jname)
         qpos.append(int(model.jnt_qposadr[j]))
         qvel.append(int(model.jnt_dofadr[j]))
         low.append(lo)
         high.append(hi)
-    return JointSensors(names, qpos, qvel, low, high)
+    return JointSensors(names, qpos, qvel, low, high, owner)
+
+
+def driven_joints(model, data) -> JointSensors:
+    """The hinge joints with a range on which some actuator has a moment arm (MuJoCo's ``actuator_moment`` at
+    the current state, ``data``): the joints that a muscle body's tendons cross, whose angles its measures
+    read (a muscle drives a tendon, not a joint, so :func:`joint_sensors` does not apply). Slide joints
+    (e.g. the knee's coupled translations) and joints without a range are left out."""
+    import mujoco
+
+    mujoco.mj_forward(model, data)
+    moment = np.zeros((model.nu, model.nv))
+    mujoco.mju_sparse2dense(moment, data.actuator_moment, data.moment_rownnz, data.moment_rowadr,
+                            data.moment_colind)
+    dofs = np.flatnonzero(np.abs(moment).sum(0) > 0)
+    joints = sorted({int(model.dof_jntid[v]) for v in dofs})
+    joints = [j for j in joints if int(model.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)
+              and bool(model.jnt_limited[j]) and model.jnt_range[j, 1] > model.jnt_range[j, 0]]
+    if not joints:
+        raise ValueError("no actuator of this body has a moment arm on a hinge joint with a range")
+    return JointSensors([mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}" for j in joints],
+                        [int(model.jnt_qposadr[j]) for j in joints], [int(model.jnt_dofadr[j]) for j in joints],
+                        [float(model.jnt_range[j, 0]) for j in joints], [float(model.jnt_range[j, 1]) for j in joints])
 
 
 class RootFreedom:

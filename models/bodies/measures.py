@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["Rows", "MemberRows", "CellCounter", "speed", "joint_amplitude", "coverage", "visited_cells", "upright",
-           "CELL"]
+__all__ = ["Rows", "MemberRows", "CellCounter", "speed", "joint_amplitude", "joint_spread", "coverage",
+           "visited_cells", "upright", "effector_coverage", "CELL", "EFFECTOR_CELL"]
 
 CELL = 1.0
 """m: the side of the cells that ``coverage`` counts (METRA's ``MjNumUniqueCoords``)."""
+EFFECTOR_CELL = 0.02
+"""m: the side of the cells that ``effector_coverage`` counts (DEP-RL's reaching measure: 2 cm cubes)."""
 
 
 class Rows:
@@ -93,6 +95,22 @@ def joint_amplitude(angles: Rows, window: int) -> float:
         return 0.0
     x = angles.last(max(int(window), 2))
     return float(x.std(0).mean())
+
+
+def joint_spread(angles: Rows, window: int) -> float:
+    """Over the last ``window`` steps, the standard deviation of each joint's angle as a fraction of the joint's
+    range, mean over joints and bodies, from the scaled angles (steps, B, m) in [−1, 1] (a range of 2): half
+    their standard deviation. A joint swept evenly over its whole range gives 1/√12 ≈ 0.29; a joint at rest 0."""
+    return 0.5 * joint_amplitude(angles, window)
+
+
+def effector_coverage(positions: np.ndarray, cell: float = EFFECTOR_CELL) -> float:
+    """The number of distinct cubes of side ``cell`` that a site (a hand, a foot) visited, from its positions
+    (steps, B, 3) over the run, mean over the B bodies: DEP-RL's state-space coverage of the end effector."""
+    if not len(positions):
+        return 0.0
+    cells = np.floor(np.asarray(positions) / cell).astype(np.int64)
+    return float(np.mean([len(np.unique(cells[:, b], axis=0)) for b in range(cells.shape[1])]))
 
 
 def visited_cells(path: np.ndarray, ground: tuple[int, ...]) -> list[np.ndarray]:

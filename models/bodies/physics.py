@@ -55,14 +55,21 @@ def termination(env):
     """How the MuJoCo environment ``env`` (an ``unwrapped`` gymnasium env) decides ``terminated`` after its physics,
     as a function of it; or None where pitorch cannot tell without calling its ``step``.
 
-    Known are the classes of gymnasium's v5 bodies, exactly (not their subclasses, which may step differently):
-    Swimmer, HalfCheetah, Reacher, Pusher and HumanoidStandup never terminate; Hopper, Walker2d, Ant and Humanoid
+    Known are the classes of gymnasium's v5 bodies and pitorch's overactuated arm, exactly (not their subclasses,
+    which may step differently): Swimmer, HalfCheetah, Reacher, Pusher, HumanoidStandup and the arm never
+    terminate; Hopper, Walker2d, Ant and Humanoid
     terminate when ``is_healthy`` fails and ``terminate_when_unhealthy`` is on. A body that renders in its step
     (``render_mode="human"``) is not stepped past gymnasium either."""
     import importlib
 
     name = type(env).__name__
-    if name not in _V5 or getattr(env, "render_mode", None) == "human":
+    if getattr(env, "render_mode", None) == "human":
+        return None
+    if name == "OveractuatedArmEnv":                   # pitorch's own body, which never terminates
+        from .arm import OveractuatedArmEnv
+
+        return never if type(env) is OveractuatedArmEnv else None
+    if name not in _V5:
         return None
     try:
         cls = getattr(importlib.import_module(f"gymnasium.envs.mujoco.{_V5[name]}"), name)

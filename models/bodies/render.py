@@ -105,8 +105,12 @@ def body_copy(world, batch_index: int = 0):
 
     copy = GymWorld(world.env_id, batch=1, seed=world.seed, velocities=world.velocities, orientation=world.orientation,
                     velocity_scale=world.velocity_scale, noise=world.noise, noise_rate=world.noise_rate,
-                    generator=torch.Generator().manual_seed(world.seed + 7))
+                    generator=torch.Generator().manual_seed(world.seed + 7), env_kwargs=world.env_kwargs,
+                    effector=world.effector)
     copy.reset()
+    if world.muscles:              # the muscle lengths' running ranges: the copy senses as the body does
+        copy.length_low.copy_(world.length_low[batch_index:batch_index + 1])
+        copy.length_high.copy_(world.length_high[batch_index:batch_index + 1])
     src = world.mujoco_envs()[batch_index]
     dst = copy.mujoco_envs()[0]
     mujoco.mj_setState(dst.model, dst.data, integration_state(src), mujoco.mjtState.mjSTATE_INTEGRATION)

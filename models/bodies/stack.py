@@ -28,6 +28,7 @@ import torch
 
 from .environment import NO_TIME_LIMIT
 from .measures import MemberRows, Rows
+from .muscles import normalize_lengths
 from .noise import colored_noise_step
 from .physics import Physics
 
@@ -36,10 +37,10 @@ __all__ = ["BodyStack"]
 
 def _kind(w) -> tuple:
     """What the worlds of one stack must share: the stack reads world 0's sensors, ranges and time step."""
-    j = w.joints
-    return (w.env_id, w.batch, w.n_sensors, w.n_motors, w.sensors, w.velocities, w.orientation, w.velocity_scale, w.dt,
-            tuple(w.low), tuple(w.high), None if j is None else (tuple(j.qpos), tuple(j.qvel), tuple(j.low),
-                                                                 tuple(j.high)))
+    j = w.driven
+    return (w.env_id, w.batch, w.n_sensors, w.n_motors, w.sensors, w.muscles, w.effector, w.velocities, w.orientation,
+            w.velocity_scale, w.dt, tuple(w.low), tuple(w.high),
+            None if j is None else (tuple(j.qpos), tuple(j.qvel), tuple(j.low), tuple(j.high)))
 
 
 class BodyStack:
@@ -74,6 +75,9 @@ class BodyStack:
             data = [b.data for b in self.bodies]
             self._qpos, self._qvel = [d.qpos for d in data], [d.qvel for d in data]
             self._xpos, self._xmat = [d.xpos[1] for d in data], [d.xmat[1] for d in data]
+            site = first._site
+            self._site = None if site is None else [d.site_xpos[site] for d in data]
+            self._lengths = [d.actuator_length for d in data]
         if self.physics is not None:
             self._limits = np.stack([w._limits for w in self.worlds])
             self._ends = [(k, i, end) for k, w in enumerate(self.worlds) for i, end in enumerate(w._ends)]
@@ -104,7 +108,13 @@ class BodyStack:
         self.color = torch.stack([w._buffers["color"] for w in ws])
         for w, c in zip(ws, self.color.unbind(0), strict=True):
             w._buffers["color"] = c
-        for name in ("_dx", "_path", "_angles", "_up_z"):
+        if ws[0].muscles:                  # the running ranges of the muscle lengths, updated in place
+            for name in ("length_low", "length_high"):
+                shared = torch.stack([w._buffers[name] for w in ws])
+                setattr(self, name, shared)
+                for w, row in zip(ws, shared.unbind(0), strict=True):
+                    w._buffers[name] = row
+        for name in ("_dx", "_path", "_angles", "_up_z", "_effector"):
             rows = [getattr(w, name) for w in ws]
             shared = Rows((self.members, *rows[0].shape), np.stack([r.array() for r in rows], 1))
             setattr(self, name, shared)
@@ -131,7 +141,8 @@ class BodyStack:
         """Reset every world's environments (world k with its own seeds) and return the sensors (P, B, n)."""
         obs = [o for w in self.worlds for o in w.reset_environments()]
         self._adopt()
-        return self._observe(obs if self.worlds[0].joints is None else None, None)
+        w0 = self.worlds[0]
+        return self._observe(obs if w0.joints is None and not w0.muscles else None, None)
 
     def step(self, a: torch.Tensor) -> torch.Tensor:
         """Step the P·B bodies with motor values a (P, B, m) in [−1, 1]; returns s_{t+1}, shape (P, B, n)."""
@@ -210,12 +221,17 @@ class BodyStack:
         self.x_position[...] = x
         self._path.append(root)
         self._up_z.append(up)
+        if self._site is not None:
+            self._effector.append(np.stack(self._site).reshape(P, B, 3))
         return self._sense(obs, unstable)
 
     def _read(self, obs) -> np.ndarray:
         """The sensors before the noise, a (P, B, n) float64 array."""
         w = self.worlds[0]
         P, B = self.members, self.batch
+        if w.muscles:                                  # depRL's normalization by each muscle's running range
+            low, high = (x.numpy().reshape(P * B, -1) for x in (self.length_low, self.length_high))
+            return normalize_lengths(np.stack(self._lengths), low, high).reshape(P, B, -1)
         if w.joints is None:
             return np.asarray(obs, dtype=np.float64)[:, w.sensors].reshape(P, B, -1)
         j = w.joints
@@ -232,8 +248,12 @@ class BodyStack:
         draws U(0, 1) of shape (B, n) from its own generator, only where its noise is on, as its run alone does."""
         cols = self._read(obs)
         w0 = self.worlds[0]
-        if w0.joints is not None and record:
-            self._angles.append(cols[:, :, :len(w0.joints.names)])
+        if w0.driven is not None and record:
+            if w0.joints is not None:                 # the sensed angles come first
+                self._angles.append(cols[:, :, :len(w0.joints.names)])
+            else:                                     # a muscle body: its driven joints, read from qpos
+                self._angles.append(w0.driven.scale(np.stack(self._qpos)[:, w0.driven.qpos]).reshape(
+                    self.members, self.batch, -1))
         if unstable is not None and unstable.any():
             cols[unstable] = np.nan
         state, color = w0._buffers["state"], self.color
@@ -286,7 +306,8 @@ class BodyStack:
         """The sensors of the bodies' current simulator state (a new noise draw), without stepping them."""
         if not self._owns_its_worlds():
             self._adopt()
-        return self._sense(None if self.worlds[0].joints is not None else
+        w0 = self.worlds[0]
+        return self._sense(None if w0.joints is not None or w0.muscles else
                            [w.observation(i) for w in self.worlds for i in range(self.batch)], None, record=False)
 
     # -- checkpoints ------------------------------------------------------------------------------------------

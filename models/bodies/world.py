@@ -13,12 +13,30 @@ from torch import nn
 from pitorch.checks import check_int, check_number
 
 from .environment import NO_TIME_LIMIT, MissingExtraError, accepts, default_gl, gymnasium_module
-from .joints import RootFreedom, joint_sensors, root_freedom, up_axis
-from .measures import CellCounter, Rows, joint_amplitude, speed, upright, visited_cells
+from .joints import RootFreedom, root_freedom
+from .measures import (
+    EFFECTOR_CELL,
+    CellCounter,
+    Rows,
+    effector_coverage,
+    joint_amplitude,
+    joint_spread,
+    speed,
+    upright,
+    visited_cells,
+)
+from .muscles import provider_module
 from .physics import Physics, never, termination, time_limit
-from .state import integration_state, mujoco_envs, set_integration_state
+from .sensing import choose_sensors
+from .state import load_world_state, mujoco_envs, world_state
 
-__all__ = ["GymWorld"]
+__all__ = ["GymWorld", "NO_TERMINATION"]
+
+NO_TERMINATION = {"terminate_when_unhealthy": False, "min_height": -float("inf"), "max_rot": float("inf"),
+                  "far_th": float("inf")}
+"""The environment keywords that switch its episode's end off, each passed where the environment's class takes it
+and the caller did not set it: gymnasium's health termination (Hopper, Ant, ...), MyoSuite's walker's fall
+(``min_height``, ``max_rot``) and its reachers' distance (``far_th``)."""
 
 
 def _float64_array(a: torch.Tensor) -> np.ndarray:
@@ -35,7 +53,10 @@ class GymWorld(nn.Module):
 
     Sensing (docs/bodies.md, "How a body is sensed"). For a MuJoCo body the default sensors are the angles of the joints
     that the actuators drive, scaled to [−1, 1] by each joint's range, both read from the MuJoCo model
-    (:func:`joint_sensors`), so any body with hinge actuators works without an index table; ``velocities``
+    (:func:`joint_sensors`), so any body with hinge actuators works without an index table (a joint driven by
+    several actuators is one sensor); a muscle body (MyoSuite, every actuator a MuJoCo muscle) senses its
+    muscles' lengths instead (``sensors="muscles"``, its default), each normalized by its running range as depRL
+    does (:func:`models.bodies.muscles.normalize_lengths`); ``velocities``
     adds the joint velocities times ``velocity_scale`` seconds over the half range (the fraction of the half
     range crossed in that time); ``orientation`` adds the torso's tilt: the up-axis of the root body in world
     coordinates, computed from the root's own coordinates in qpos (its x and z components for a planar runner,
@@ -49,21 +70,25 @@ class GymWorld(nn.Module):
     observation, the reward, the info), so that its positions are those of ``env.step`` bit for bit at the cost
     of the simulator alone; ``physics_threads`` > 1 steps the bodies on a thread pool (same numbers). Its episode
     ends as gymnasium's would (:func:`models.bodies.physics.termination`, the ``TimeLimit``), and it is reset
-    through ``env.reset``. Any other environment is stepped with its own ``env.step`` (chosen once, here). A body
+    through ``env.reset``. Any other environment (a MyoSuite body among them: its step maps the motor values
+    onto the muscles' excitations and integrates their activation dynamics) is stepped with its own ``env.step``
+    (chosen once, here). A body
     that MuJoCo finds unstable (it warns and resets it) gets NaN sensors for that step, which ends its run.
 
     Continuity. By default no body is reset by gymnasium's time limit during a run (``max_episode_steps``
     "never"), and a body class with a health termination (``terminate_when_unhealthy``, e.g. Ant, Hopper)
-    gets it switched off. An episode that still ends is reset inside the vector env in the same step
-    (``AutoresetMode.SAME_STEP``): its s_{t+1} is the new first observation and ``done`` marks it, so that the
-    loop does not learn the forward model across the reset.
+    gets it switched off, as do MyoSuite's fall and distance terminations (:data:`NO_TERMINATION`). An episode
+    that still ends is reset inside the vector env in the same step (``AutoresetMode.SAME_STEP``): its s_{t+1} is
+    the new first observation and ``done`` marks it, so that the loop does not learn the forward model across the
+    reset.
 
     Args:
         env_id: a registered gymnasium id with Box observation and action spaces, e.g. ``"Swimmer-v5"``.
         batch: number of environments B.
         seed: seeds the B environments (seed, seed + 1, ...) at ``reset``.
-        sensors: ``"joints"`` (default for MuJoCo bodies), ``"observation"`` (the env's observation vector;
-            the default for other environments) or a list of observation indices.
+        sensors: ``"joints"`` (default for MuJoCo bodies), ``"muscles"`` (the normalized muscle lengths; default
+            for muscle bodies), ``"observation"`` (the env's observation vector; the default for other
+            environments) or a list of observation indices.
         velocities: with joint sensors, add the scaled joint velocities (n = 2m).
         orientation: with joint sensors, add the root body's up-axis (2 or 3 sensors, after the velocities); for a
             body whose root tilts (HalfCheetah, Hopper, Ant; not the Swimmer).
@@ -72,9 +97,11 @@ class GymWorld(nn.Module):
         noise_rate: its rate r ∈ (0, 1] (LpzRobots' default colour is 0.1; 1 is white noise).
         generator: source of the sensor noise (a seeded ``torch.Generator`` reproduces it).
         env_kwargs: passed to the environment (e.g. ``max_episode_steps``, ``xml_file``,
-            ``render_mode``).
+            ``render_mode``, the overactuated arm's ``actuators_per_joint``); kept as :attr:`env_kwargs`.
         physics_threads: threads that step the MuJoCo bodies (1: a plain loop; 0: one per 32 bodies, see
             :func:`models.bodies.physics.auto_threads`; the results do not depend on it).
+        effector: the name of a MuJoCo site (a hand, a foot) whose position each step records, for
+            :meth:`effector_coverage`; None: none.
 
     Attributes:
         done: (B,) bool, the copies reset in the last step. ``info``: the info of the last reset (the vector
@@ -83,7 +110,10 @@ class GymWorld(nn.Module):
             reset then, empty dicts for the others).
         physics: the :class:`models.bodies.physics.Physics` of the B bodies, or None where ``env.step`` steps
             them.
-        joints: the :class:`JointSensors` (joint sensing only). ``dt``: simulated seconds per step.
+        joints: the :class:`JointSensors` (joint sensing only). ``driven``: the joints whose angles the measures
+            read (the sensed joints; for a muscle body the hinges its muscles cross,
+            :func:`models.bodies.joints.driven_joints`). ``muscles``: whether the sensors are muscle lengths.
+            ``dt``: simulated seconds per step.
         root: the :class:`models.bodies.joints.RootFreedom` of a MuJoCo body (the ground axes of its coverage,
             whether it can tilt), read from its root joints.
         x_position: (B,) numpy array, the x position of each body's root (``data.xpos[1]``).
@@ -94,7 +124,7 @@ class GymWorld(nn.Module):
     def __init__(self, env_id: str, batch: int = 1, *, seed: int = 0, sensors: str | list[int] | None = None,
                  velocities: bool = False, orientation: bool = False, velocity_scale: float = 0.1, noise: float = 0.0,
                  noise_rate: float = 0.1, generator: torch.Generator | None = None,
-                 env_kwargs: dict | None = None, physics_threads: int = 0):
+                 env_kwargs: dict | None = None, physics_threads: int = 0, effector: str | None = None):
         super().__init__()
         default_gl()
         gym = gymnasium_module()
@@ -105,10 +135,14 @@ class GymWorld(nn.Module):
         physics_threads = check_int(physics_threads, "physics_threads", 0)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise ValueError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+        if effector is not None and not isinstance(effector, str):
+            raise ValueError(f"effector must be a site name or None, got {effector!r}")
+        provider_module(env_id)
         kwargs = dict(env_kwargs or {})
         kwargs.setdefault("max_episode_steps", NO_TIME_LIMIT)
-        if "terminate_when_unhealthy" not in kwargs and accepts(env_id, gym, "terminate_when_unhealthy"):
-            kwargs["terminate_when_unhealthy"] = False
+        for name, value in NO_TERMINATION.items():
+            if name not in kwargs and accepts(env_id, gym, name):
+                kwargs[name] = value
         try:
             self.envs = gym.make_vec(env_id, num_envs=batch, vectorization_mode="sync",
                                      vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
@@ -119,12 +153,13 @@ class GymWorld(nn.Module):
         except gym.error.Error as exc:
             raise ValueError(f"env_id {env_id!r} cannot be made: {exc}") from exc
         try:
-            self._setup(gym, env_id, sensors, velocities, orientation)
+            self._setup(gym, env_id, sensors, velocities, orientation, effector)
             self._choose_physics(physics_threads)
         except BaseException:
             self.envs.close()
             raise
         self.env_id, self.batch, self.seed = env_id, batch, int(seed)
+        self.env_kwargs = dict(env_kwargs or {})     # as given (a copy of a body is made with them)
         self.velocities, self.velocity_scale = bool(velocities), float(velocity_scale)
         self.orientation = bool(orientation)
         self.noise, self.noise_rate, self.generator = float(noise), float(noise_rate), generator
@@ -133,11 +168,15 @@ class GymWorld(nn.Module):
         # uninterrupted one
         self.register_buffer("state", torch.zeros(self.n_sensors, batch, dtype=torch.float64).mT)
         self.register_buffer("color", torch.zeros(batch, self.n_sensors, dtype=torch.float64))
+        if self.muscles:     # the running range of each body's muscle lengths (float64: the simulator's lengths)
+            self.register_buffer("length_low", torch.full((batch, self.n_sensors), float("inf"), dtype=torch.float64))
+            self.register_buffer("length_high", torch.full((batch, self.n_sensors), -float("inf"),
+                                                           dtype=torch.float64))
         self.clean = self.state
         self.info: dict = {}
         self._new_history()
 
-    def _setup(self, gym, env_id, sensors, velocities, orientation) -> None:
+    def _setup(self, gym, env_id, sensors, velocities, orientation, effector) -> None:
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         Box = gym.spaces.Box
         if not isinstance(obs_space, Box) or not isinstance(act_space, Box):
@@ -145,32 +184,9 @@ class GymWorld(nn.Module):
                              f"{type(obs_space).__name__} and {type(act_space).__name__}")
         bodies = self.mujoco_envs()
         self.root = root_freedom(bodies[0].model) if bodies is not None else RootFreedom((), False)
-        if sensors is None:
-            sensors = "joints" if bodies is not None else "observation"
-        n_obs = obs_space.shape[0]
-        self.joints, self.up_axis = None, None
-        if sensors == "joints":
-            if bodies is None:
-                raise ValueError(f"sensors='joints' needs a MuJoCo body; {env_id} is not one (use "
-                                 f"sensors='observation' or observation indices)")
-            self.joints = joint_sensors(bodies[0].model, env_id)
-            self.sensors = None
-            self.n_sensors = len(self.joints.names) * (2 if velocities else 1)
-            self.up_axis = up_axis(bodies[0].model, env_id) if orientation else None
-            self.n_sensors += len(self.up_axis.components) if orientation else 0
-        elif velocities or orientation:
-            raise ValueError(f"{'velocities' if velocities else 'orientation'}=True needs sensors='joints' (the "
-                             f"driven joints' angles and the body's own state)")
-        else:
-            idx = list(range(n_obs)) if sensors == "observation" else sensors
-            if isinstance(idx, str):
-                raise ValueError(f"sensors must be 'joints', 'observation' or a list of observation indices, "
-                                 f"got {sensors!r}")
-            idx = [int(i) for i in idx]
-            if not idx or min(idx) < 0 or max(idx) >= n_obs:
-                raise ValueError(f"sensors must be indices into the {n_obs} observations of {env_id}, got {idx}")
-            self.sensors = idx
-            self.n_sensors = len(idx)
+        for name, value in vars(choose_sensors(bodies, env_id, obs_space.shape[0], sensors, velocities, orientation,
+                                               effector)).items():
+            setattr(self, name, value)
         self.n_motors = act_space.shape[0]
         self.low = np.asarray(act_space.low, dtype=np.float64)
         self.high = np.asarray(act_space.high, dtype=np.float64)
@@ -202,6 +218,9 @@ class GymWorld(nn.Module):
         self.__dict__["_stack"] = None             # the arrays below are new: a stack adopts them again
         self._new_history()
         self.color = torch.zeros_like(self.color)
+        if self.muscles:
+            self.length_low = torch.full_like(self.length_low, float("inf"))
+            self.length_high = torch.full_like(self.length_high, -float("inf"))
         return list(obs)
 
     def observation(self, i: int) -> np.ndarray:
@@ -273,11 +292,12 @@ class GymWorld(nn.Module):
             self._elapsed = np.zeros(self.batch, dtype=np.int64)   # steps into each body's episode
         self.x_position = np.zeros(self.batch)
         self.distance = np.zeros(self.batch)
-        m = len(self.joints.names) if self.joints is not None else 0
+        m = len(self.driven.names) if self.driven is not None else 0
         self._dx = Rows((self.batch,))           # per step: x displacement of each body (0 across a reset)
         self._path = Rows((self.batch, 2))       # per step: (B, 2) root x, y
         self._angles = Rows((self.batch, m))     # per step: (B, m) scaled joint angles, before the noise
         self._up_z = Rows((self.batch,))         # per step: (B,) z component of the root's up-axis
+        self._effector = Rows((self.batch, 3))   # per step: (B, 3) the effector site's position (when named)
 
     @property
     def steps_taken(self) -> int:
@@ -287,6 +307,18 @@ class GymWorld(nn.Module):
         """|Δx| over the last ``window`` steps per simulated second, mean over bodies (m/s):
         :func:`models.bodies.measures.speed`."""
         return speed(self._dx, window, self.dt)
+
+    def joint_spread(self, window: int) -> float:
+        """Over the last ``window`` steps, the standard deviation of each driven joint's angle as a fraction of
+        its range, mean over joints and bodies: :func:`models.bodies.measures.joint_spread`."""
+        return joint_spread(self._angles, window)
+
+    def effector_coverage(self, cell: float = EFFECTOR_CELL) -> float:
+        """The distinct cells of side ``cell`` (2 cm) that the effector site visited over the run, mean over
+        bodies: :func:`models.bodies.measures.effector_coverage` (0 without an effector)."""
+        if self.effector is None:
+            return 0.0
+        return effector_coverage(self._effector.array(), cell)
 
     def joint_amplitude(self, window: int) -> float:
         """Standard deviation of the scaled joint angles over the last ``window`` steps:
@@ -325,54 +357,13 @@ class GymWorld(nn.Module):
 
     def get_extra_state(self):
         """Tensors and plain Python values only, so that a checkpoint loads with ``torch.load(...,
-        weights_only=True)`` (torch's default since 2.6: opening someone else's checkpoint runs no code)."""
-        bodies = self.mujoco_envs()
-
-        def t(x):
-            return torch.from_numpy(np.array(x, copy=True))
-
-        def hist(rows: Rows):
-            return t(rows.array())
-
-        return {
-            "mj_state": None if bodies is None else [t(integration_state(b)) for b in bodies],
-            "x_position": t(self.x_position), "distance": t(self.distance), "done": t(self.done),
-            "elapsed": None if self.physics is None else t(self._elapsed),
-            # the bodies' reset-noise generators: a body reset after a resume draws what it would have drawn
-            "reset_rng": None if bodies is None else [b.np_random.bit_generator.state for b in bodies],
-            "dx": hist(self._dx), "path": hist(self._path), "angles": hist(self._angles), "up": hist(self._up_z),
-            "clean": self.clean.detach().cpu().clone(),
-        }
+        weights_only=True)``: :func:`models.bodies.state.world_state`."""
+        return world_state(self)
 
     def set_extra_state(self, state) -> None:
-        """Reset the environments, then put each MuJoCo body back into its saved integration state. Other
-        environments restart their episodes (their simulator state is not restored)."""
-
-        def arr(x, dtype=np.float64):
-            return (x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)).astype(dtype, copy=True)
-
-        self.envs.reset(seed=self.seed)
-        self.__dict__["_stack"] = None             # the arrays below are new: a stack adopts them again
-        bodies = self.mujoco_envs()
-        if bodies is not None and state.get("mj_state") is not None:
-            for b, full in zip(bodies, state["mj_state"], strict=True):
-                set_integration_state(b, arr(full))
-        self.x_position = arr(state["x_position"])
-        self.distance = arr(state["distance"])
-        self.done = arr(state["done"], bool)
-        if self.physics is not None:
-            self._elapsed = arr(state["elapsed"], np.int64) if state.get("elapsed") is not None else \
-                np.zeros(self.batch, dtype=np.int64)   # a checkpoint of an earlier version: counted from here
-        if bodies is not None and state.get("reset_rng") is not None:
-            for b, rng in zip(bodies, state["reset_rng"], strict=True):
-                b.np_random.bit_generator.state = rng
-        self._dx = Rows((self.batch,), arr(state["dx"]))
-        self._path = Rows((self.batch, 2), arr(state["path"]))
-        self._angles = Rows(self._angles.shape, arr(state["angles"]))
-        # a checkpoint of an earlier version has no up-axis history: upright then counts the steps from here on
-        self._up_z = Rows((self.batch,), arr(state["up"]) if "up" in state else None)
-        clean = state["clean"].to(dtype=self.state.dtype, device=self.state.device)
-        self.clean = clean.mT.contiguous().mT
+        """Reset the environments, then put each MuJoCo body back into its saved integration state, and the
+        measures' history with it: :func:`models.bodies.state.load_world_state`."""
+        load_world_state(self, state)
 
     def close(self) -> None:
         if self.physics is not None:
@@ -380,6 +371,7 @@ class GymWorld(nn.Module):
         self.envs.close()
 
     def extra_repr(self) -> str:
-        what = f"joints={self.joints.names}" if self.joints is not None else f"sensors={self.sensors}"
+        what = f"joints={self.joints.names}" if self.joints is not None else \
+            "sensors='muscles'" if self.muscles else f"sensors={self.sensors}"
         return (f"{self.env_id!r}, batch={self.batch}, {what}, n_motors={self.n_motors}, noise={self.noise}, "
                 f"noise_rate={self.noise_rate}")

@@ -51,10 +51,13 @@ def variant_dirs(run_dir: Path) -> list[Path]:
     return subs or [run_dir]
 
 
-BODIES = ("swimmer", "halfcheetah", "hopper", "ant")
+BODIES = ("swimmer", "halfcheetah", "hopper", "ant", "myoarm", "myoleg", "myohand", "overactuated")
 # every kind of variant on some body, a rule and a floor on each (each variant of a body costs seconds)
 BODY_VARIANTS = {"swimmer": "tipi,sox,colored,random", "halfcheetah": "dep,initial,uniform", "hopper": "sox,uniform",
-                 "ant": "dep,colored"}
+                 "ant": "dep,colored", "myoarm": "dep,random", "myoleg": "tipi,pink", "myohand": "sox,uniform",
+                 "overactuated": "dep,pink,colored"}
+# the bodies with a fixed base (no speed, no ground coverage) and a named effector; they log the joint spread
+EFFECTOR_BODIES = ("myoarm", "myoleg", "myohand", "overactuated")
 
 
 @pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n != "landscape"])
@@ -88,15 +91,25 @@ def test_each_experiment_end_to_end(name, tmp_path, capsys):
         rows = [json.loads(line) for line in (vdir / "metrics.jsonl").read_text().splitlines()]
         assert rows[-1]["step"] == 40
     if name in BODIES:
+        travels = name not in EFFECTOR_BODIES or name == "myoleg"     # the legs have a free root
         for vdir in variant_dirs(run_dir):
             tags = event_tags(vdir)
-            assert {"world/speed", "world/joint_amplitude", "world/distance"} <= set(tags["scalars"]), vdir
+            assert {"world/joint_amplitude", "world/distance"} <= set(tags["scalars"]), vdir
             assert {"figures/paths", "world/clip"} <= set(tags["images"]), vdir
-            assert {"world/coverage", "world/upright"} & set(tags["scalars"]), vdir   # what the root allows
-            assert "figures/cells" in tags["images"], vdir
+            if travels:
+                assert "world/speed" in tags["scalars"], vdir
+                assert {"world/coverage", "world/upright"} & set(tags["scalars"]), vdir   # what the root allows
+                assert "figures/cells" in tags["images"], vdir
+            else:
+                assert not {"world/speed", "world/coverage", "figures/cells"} & (set(tags["scalars"]) |
+                                                                                set(tags["images"])), vdir
+            if name in EFFECTOR_BODIES:
+                assert {"world/joint_spread", "world/effector_coverage"} <= set(tags["scalars"]), vdir
         # the floor and every variant's ratio to it (a run of one variant has no floor to compare with)
-        assert set(summary["floor"]) <= {"world/speed", "world/coverage", "world/upright"}
-        assert summary["floor"]["world/speed"]["variant"] in ("uniform", "colored", "random")
+        assert set(summary["floor"]) <= {"world/speed", "world/coverage", "world/upright", "world/joint_spread",
+                                         "world/effector_coverage"}
+        main_measure = "world/speed" if name not in EFFECTOR_BODIES else "world/effector_coverage"
+        assert summary["floor"][main_measure]["variant"] in ("uniform", "colored", "pink", "random")
         assert all(v in summary["variants"] for v in summary["to_floor"])
     for tag in ("controller/spectral_radius",) + (("info/pi_true", "info/pi_model") if name not in BODIES else ()):
         for variant, final in summary["variants"].items():   # one scheme for one variant or many

@@ -5,7 +5,8 @@ An :class:`Experiment` has a config dataclass, a ``build(cfg, variant, generator
 overlays them), and a ``claims(cfg, results)`` that sets the paper's claim beside the measured value.
 
 One module per family: ``rotation`` (sweep, resonance), ``matrix`` (consistency, hebbian, stationary),
-``landscape``, ``tanh`` (tanh-chain) and ``bodies`` (MuJoCo bodies); ``common`` holds what they share.
+``landscape``, ``tanh`` (tanh-chain), ``bodies`` (MuJoCo bodies) and ``muscles`` (MyoSuite's muscle bodies, the
+overactuated arm); ``common`` holds what they share.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from pitorch.train.experiments.matrix import (
     claims_hebbian,
     claims_stationary,
 )
+from pitorch.train.experiments.muscles import MyoArmConfig, MyoHandConfig, MyoLegConfig, OveractuatedConfig
 from pitorch.train.experiments.rotation import (
     ResonanceConfig,
     SweepConfig,
@@ -73,5 +75,18 @@ EXPERIMENTS: dict[str, Experiment] = {
                                      ("halfcheetah", "HalfCheetah-v5", HalfCheetahConfig),
                                      ("hopper", "Hopper-v5 (no termination)", HopperConfig),
                                      ("ant", "Ant-v5 (no termination)", AntConfig))),
+        *(Experiment(name, f"DEP, TiPI and Sox on MyoSuite's {body}, sensing muscle lengths, no reward: joint spread "
+                     f"and effector coverage against random excitations (needs the myo extra)", config, build_body,
+                     claims_body, body_variants,
+                     requires=(("gymnasium", "myo"), ("mujoco", "myo"), ("myosuite", "myo"), ("pink", "myo")),
+                     preflight=preflight_body, summarize=floor_report)
+          for name, body, config in (("myoarm", "arm (50 muscles, myoArmReachRandom-v0)", MyoArmConfig),
+                                     ("myoleg", "legs (80 muscles, myoLegWalk-v0)", MyoLegConfig),
+                                     ("myohand", "hand (39 muscles, myoHandReachRandom-v0)", MyoHandConfig))),
+        Experiment("overactuated", "DEP-RL's overactuated arm: k torque actuators of gear 1/k per joint; DEP's "
+                   "correlated drive against i.i.d. noise, whose torque falls as 1/sqrt(k) (needs the mujoco extra)",
+                   OveractuatedConfig, build_body, claims_body, body_variants,
+                   requires=(("gymnasium", "mujoco"), ("mujoco", "mujoco"), ("pink", "mujoco")),
+                   preflight=preflight_body, summarize=floor_report),
     ]
 }

@@ -35,10 +35,11 @@ __all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "HopperConfig", "
 
 RULES = ("tipi", "dep", "sox", "linearized")
 """The variants that learn."""
-FLOORS = ("uniform", "colored", "random")
-"""The random baselines whose best is the floor of each measure."""
+FLOORS = ("uniform", "colored", "pink", "random")
+"""The random baselines whose best is the floor of each measure (those that ran; each experiment names the ones
+it runs by default, ``BodyConfig.FLOORS``)."""
 BODY_VARIANTS = RULES + ("initial",) + FLOORS
-MEASURES = ("world/speed", "world/coverage", "world/upright")
+MEASURES = ("world/speed", "world/coverage", "world/upright", "world/joint_spread", "world/effector_coverage")
 """The measures of behaviour judged against the floor (upright: the larger, the better, as the others)."""
 _NAMES = {"tipi": "TiPI", "dep": "DEP", "sox": "Sox", "linearized": "the linearized-PI rule"}
 
@@ -87,6 +88,11 @@ class BodyConfig(TanhConfig):
     sox_log_error: bool = doc(True, "Sox descends the logarithmic time-loop error ln E (steps weighted "
                                     "0.1 / (E + 0.001)): with the plain error the joints of torque bodies freeze "
                                     "at their limits")
+    effector: str = doc("", "a MuJoCo site (a hand, a foot) whose visited 2 cm cells world/effector_coverage "
+                            "counts ('': none)")
+    dep_inverse: float = doc(1.0, "DEP's inverse model M = dep_inverse x the actuator-joint incidence (+1 for joint "
+                                  "angles: a motor moves its own joint the same way; -1 for muscle lengths: an "
+                                  "excited muscle shortens)", lambda x: x in (-1.0, 1.0))
     floor_color: float = doc(0.1, "rate r of the colored floor's random actions (LpzRobots' ColorUniformNoise; "
                                   "1: white)", lambda x: 0 < x <= 1)
     target_speed: float = doc(2.0, "claim: a rule's world/speed is at least this many times the floor's",
@@ -95,15 +101,27 @@ class BodyConfig(TanhConfig):
                                  lambda x: x > 0)
     target_upright: float = doc(0.8, "claim: a rule's world/upright is at least this (bodies that can tilt)",
                                 lambda x: 0 <= x <= 1)
+    target_spread: float = doc(2.0, "claim: a rule's world/joint_spread is at least this many times the floor's "
+                                    "(experiments that claim it)", lambda x: x > 0)
+    target_effector: float = doc(1.0, "claim: a rule's world/effector_coverage is at least this many times the "
+                                      "floor's (bodies with an effector)", lambda x: x > 0)
     variants: tuple[str, ...] = doc(("tipi", "dep", "sox", "initial", "uniform", "colored", "random"),
                                     "variants to run: tipi, dep (differential extrinsic plasticity), sox "
                                     "(homeokinesis), linearized (the generic linearized-PI rule), initial (C0 "
                                     "fixed), and the floors: uniform (i.i.d. uniform random actions), colored "
-                                    "(coloured random actions), random (a fixed random C)",
+                                    "(coloured random actions), pink (pink noise), random (a fixed random C)",
                                     choices=BODY_VARIANTS)
 
     MEMBER_FIELDS: ClassVar[tuple[str, ...]] = TanhConfig.MEMBER_FIELDS + ("sensor_noise", "noise_color",
                                                                            "floor_color")
+    FLOORS: ClassVar[tuple[str, ...]] = ("uniform", "colored", "random")
+    """The floors this experiment runs by default: its claims say which of them did not run."""
+    SPREAD: ClassVar[bool] = False
+    """Whether the experiment logs and claims world/joint_spread."""
+
+    def env_kwargs(self) -> dict:
+        """Keywords of the body's environment (a body with parameters of its own adds them)."""
+        return {}
 
     def validate(self):
         names = self.variants
@@ -157,15 +175,17 @@ def preflight_body(cfg) -> None:
     """Make the body once (one copy, closed again), so that an unknown env_id, a body without hinge actuators
     or joint ranges, or a sensor set it cannot have is a ConfigError (exit status 2) before a run directory
     exists; once per distinct body and sensor set (a population's members are checked one by one)."""
-    message = _body_problem(cfg.env_id, cfg.velocities, cfg.orientation)
+    message = _body_problem(cfg.env_id, cfg.velocities, cfg.orientation, cfg.effector,
+                            tuple(sorted(cfg.env_kwargs().items())))
     if message:
         raise ConfigError(message)
 
 
 @functools.lru_cache(maxsize=64)
-def _body_problem(env_id: str, velocities: bool, orientation: bool) -> str:
+def _body_problem(env_id: str, velocities: bool, orientation: bool, effector: str = "", kwargs: tuple = ()) -> str:
     try:
-        GymWorld(env_id, batch=1, velocities=velocities, orientation=orientation).close()
+        GymWorld(env_id, batch=1, velocities=velocities, orientation=orientation, effector=effector or None,
+                 env_kwargs=dict(kwargs)).close()
     except ValueError as exc:
         return f"env_id = {env_id!r}{' with orientation = true' if orientation else ''} cannot be used: {exc}"
     return ""
@@ -178,7 +198,16 @@ def body_variants(cfg):
 def _make_world(cfg, g) -> GymWorld:
     return GymWorld(cfg.env_id, batch=cfg.batch, seed=cfg.seed, velocities=cfg.velocities, orientation=cfg.orientation,
                     velocity_scale=cfg.velocity_scale, noise=cfg.sensor_noise, noise_rate=cfg.noise_color, generator=g,
-                    physics_threads=cfg.physics_threads)
+                    physics_threads=cfg.physics_threads, effector=cfg.effector or None, env_kwargs=cfg.env_kwargs())
+
+
+def inverse_model(cfg, world, dtype) -> torch.Tensor:
+    """DEP's inverse model M (m, n): ``dep_inverse`` times the actuator-joint incidence for joint sensors (each
+    actuator reads its own joint's angle; zeros for velocities and tilt), times the identity for muscle lengths
+    (each muscle reads its own length)."""
+    n, m = world.n_sensors, world.n_motors
+    base = torch.as_tensor(world.joints.incidence(n)) if world.joints is not None else torch.eye(m, n)
+    return cfg.dep_inverse * base.to(dtype)
 
 
 def _window(cfg) -> int:
@@ -191,14 +220,15 @@ def build_body(cfg, variant, g):
     n, m = world.n_sensors, world.n_motors
     rule_name = variant["rule"]
     clip_controller = None
+    M = inverse_model(cfg, world, config_dtype(cfg))
     if rule_name == "dep":
         controller = DEPController(torch.zeros(m, n, dtype=config_dtype(cfg)), kappa=cfg.dep_kappa,
                                    D2=actuator_D2(cfg, m), generator=g)
         model = tanh_model(cfg, n, m)
         # the loop has checked the sensors it passes (check_finite=False: no second synchronisation)
         rule = DEPRule(DEP([controller.C, controller.h], kappa=cfg.dep_kappa, tau=cfg.dep_tau, check_finite=False,
-                           time_dist=cfg.dep_time_dist, bias_rate=cfg.dep_bias_rate))
-    elif rule_name in ("uniform", "colored"):
+                           time_dist=cfg.dep_time_dist, bias_rate=cfg.dep_bias_rate, inverse_model=M))
+    elif rule_name in ("uniform", "colored", "pink"):
         def random_actions(batch, generator):
             return RandomActions(n, m, batch, process=rule_name, rate=cfg.floor_color, generator=generator,
                                  dtype=config_dtype(cfg))
@@ -207,11 +237,17 @@ def build_body(cfg, variant, g):
         # the clip drives one copy of body 0 with its own draws (the run's generator is left alone)
         clip_controller = random_actions(1, torch.Generator().manual_seed(cfg.seed + 11))
     else:
-        controller, model, rule = tanh_setup(cfg, variant, g, world, n, m)
+        controller, model, rule = tanh_setup(cfg, variant, g, world, n, m, identity=M.abs())
     window = _window(cfg)
 
     def extra(loop):
-        out = {"world/speed": world.speed(window), "world/joint_amplitude": world.joint_amplitude(window)}
+        out = {"world/joint_amplitude": world.joint_amplitude(window)}
+        if world.root.ground:                         # a body that travels (not a fixed base: the arms)
+            out["world/speed"] = world.speed(window)
+        if cfg.SPREAD:
+            out["world/joint_spread"] = world.joint_spread(window)
+        if world.effector is not None:
+            out["world/effector_coverage"] = world.effector_coverage()
         if world.root.ground:
             out["world/coverage"] = world.coverage()
         if world.root.tilts:
@@ -261,12 +297,16 @@ def floor_report(cfg, results) -> dict:
 def _claim_lines(cfg, results, rule: str, report: dict) -> list[Claim]:
     name, r = _NAMES[rule], results[rule]
     floor = report.get("floor", {})
-    missing = [v for v in FLOORS if v not in results]
+    missing = [v for v in cfg.FLOORS if v not in results]
     note = f"; floor over {', '.join(v for v in FLOORS if v in results)} (not run: {', '.join(missing)})" \
         if missing else ""
     out = []
     for tag, target, unit, what in (("world/speed", cfg.target_speed, "m/s", "moves faster than"),
-                                    ("world/coverage", cfg.target_coverage, "cells", "covers more ground than")):
+                                    ("world/coverage", cfg.target_coverage, "cells", "covers more ground than"),
+                                    ("world/joint_spread", cfg.target_spread, "of the range",
+                                     "moves its joints further than"),
+                                    ("world/effector_coverage", cfg.target_effector, "cells of 2 cm",
+                                     f"moves its {cfg.effector or 'effector'} through more space than")):
         if tag not in r:
             continue
         value = as_number(r[tag])

@@ -119,13 +119,15 @@ def sox_model(cfg, n: int, m: int) -> LinearForwardModel:
                               cause_aware=0.01 if cfg.sox_extended else 0.0, noise_rate=cfg.noise_rate, dtype=dtype)
 
 
-def tanh_setup(cfg, variant, g, world, n, m):
+def tanh_setup(cfg, variant, g, world, n, m, identity: torch.Tensor | None = None):
+    """The controller, the model and the rule record of a tanh variant; C starts at c0 · ``identity`` (m, n)
+    (default the identity: motor i reads sensor i; an overactuated body passes its actuator-joint incidence)."""
     dtype = config_dtype(cfg)
     if variant["rule"] == "random":
         gen = torch.Generator().manual_seed(cfg.seed + 1000)
         C0 = cfg.random_gain / math.sqrt(n) * torch.randn(m, n, dtype=dtype, generator=gen)
     else:
-        C0 = cfg.c0 * torch.eye(m, n, dtype=dtype)
+        C0 = cfg.c0 * (torch.eye(m, n, dtype=dtype) if identity is None else identity.to(dtype))
     controller = TanhController(C0, D2=actuator_D2(cfg, m), generator=g)
     model = sox_model(cfg, n, m) if variant["rule"] == "sox" else tanh_model(cfg, n, m)
     if variant["rule"] == "sox":
