@@ -1,7 +1,8 @@
 """``python -m benchmarks.rl``: what self-organized exploration buys an off-policy agent (not part of the tests).
 
 For each body, exploration and seed, one ``python -m train.rl`` run (pitorch.train.rl.run): the coverage of the
-replay buffer (distinct 1 m cells of the root's x, y visited by its states; x alone for a planar body) after
+replay buffer (distinct 1 m cells of the root's x, y visited by its states; x alone for a planar body; the 2 cm
+cells of the effector for a body with a fixed base, e.g. MyoSuite's arm) after
 each of ``--at`` steps, and the agent's evaluation return (its own deterministic policy, no intervention) every
 ``--eval-every`` steps (default: the greatest common divisor of ``--at``); ``wall_s`` is the whole run's, its
 evaluations included. Prints mean ± standard deviation over the seeds and writes ``rl.json``, ``rl.md`` and
@@ -28,7 +29,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pitorch.models.bodies.measures import coverage
 from pitorch.train.config import ConfigError, apply_overrides, parse_set
 from pitorch.train.members import parse_seeds
 from pitorch.train.rl import EXPLORE, RLConfig, run
@@ -50,7 +50,7 @@ def measure(env_id: str, explore: str, seed: int, steps: int, at: list[int], ove
     path = ex.path.array()
     return {"env": env_id, "explore": explore, "seed": seed, "steps": steps, "wall_s": wall,
             # keyed by the step count as a string, as the results read back from rl.json are
-            "coverage": {str(k): coverage(path[:k], ex.root.ground) for k in at if k <= len(path)},
+            "coverage": {str(k): ex.coverage_until(k) for k in at if k <= len(path)},
             "eval_return": summary["scalars"].get("eval/mean_reward"),
             "eval_curve": returns,
             # the evaluation episodes' length: where a body's return counts a bonus per healthy step, its share

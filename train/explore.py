@@ -1,7 +1,8 @@
 """Self-organized exploration for off-policy reinforcement learning (Stable-Baselines3's SAC and TD3).
 
-A self-organizing rule (DEP, TiPI or Sox) drives the body's actuators from the body's own joint angles, read from the
-MuJoCo model as the body experiments read them, for stretches of the agent's training; the agent learns from
+A self-organizing rule (DEP, TiPI or Sox) drives the body's actuators from the body's own joint angles (a muscle
+body's: its muscles' lengths, normalized by their running range as depRL does), read from the MuJoCo model as the
+body experiments read them, for stretches of the agent's training; the agent learns from
 the replay buffer, which holds whatever was executed. The schemes are those of DEP-RL (Schumacher, Häufle,
 Büchler, Schmitt, Martius, ICLR 2023):
 
@@ -37,12 +38,17 @@ import torch
 
 from pitorch.models import DEPController, LinearForwardModel, TanhController
 from pitorch.models.bodies.joints import joint_sensors, root_freedom
-from pitorch.models.bodies.measures import CellCounter, Rows
+from pitorch.models.bodies.measures import CellCounter, Rows, coverage, effector_coverage
+from pitorch.models.bodies.muscles import DEFAULT_EFFECTORS, is_muscle_body, normalize_lengths
 from pitorch.models.bodies.noise import colored_noise_step
 from pitorch.optim import DEP, Sox, TiPI
 
 RULES = ("dep", "tipi", "sox")
 """The rules that can explore."""
+TORQUE_DEFAULTS = {"sensor_noise": 0.1, "kappa": 1.0, "time_dist": 8}
+"""The body experiments' sensor noise, DEP's κ and θ on joint angles (``BodyConfig``)."""
+MUSCLE_DEFAULTS = {"sensor_noise": 0.01, "kappa": 100.0, "time_dist": 5}
+"""The muscle experiments' (``MuscleConfig``): depRL's κ and θ, a small sensor noise on the normalized lengths."""
 
 
 class Intervention:
@@ -92,6 +98,11 @@ class Exploration:
         sensor_noise, noise_rate: the coloured noise on the joint angles (strength 0.1, rate 0.1), as on the
             body experiments: it starts DEP, whose C is zero until the joints move.
         kappa, tau, time_dist, bias_rate: DEP's κ, τ, θ and bias rate (the bodies' defaults: 1, 20, 8, 2e-5).
+            On a muscle body (every actuator a MuJoCo muscle) the sensors are the muscles' normalized lengths,
+            DEP's inverse model is M = −1, and the arguments left at their defaults (``None`` for
+            ``sensor_noise``, ``kappa`` and ``time_dist``) take the muscle experiments' (0.01, depRL's 100 and 5).
+        effector: the MuJoCo site whose 2 cm cells the buffer's coverage counts on a body that does not travel
+            (a fixed base: the arms); default :data:`models.bodies.muscles.DEFAULT_EFFECTORS` of the env id.
         lr, tipi_tau, model_lr, model_s0: TiPI's ε_C and τ, its forward model's SGD rate and fixed S (the bodies'
             defaults: 0.3, 2, 0.05, 0.05).
         sox_lr, sox_model_lr: Sox's ε_C and its forward model's rate (the bodies' defaults: 0.1 and 0.1; Sox
@@ -101,10 +112,16 @@ class Exploration:
     """
 
     def __init__(self, rule: str = "dep", *, prefill: int = 5000, probability: float = 0.01, length: int = 20,
-                 sensor_noise: float = 0.1, noise_rate: float = 0.1, kappa: float = 1.0, tau: int = 20,
-                 time_dist: int = 8, bias_rate: float = 2e-5, lr: float = 0.3, tipi_tau: int = 2,
+                 sensor_noise: float | None = None, noise_rate: float = 0.1, kappa: float | None = None, tau: int = 20,
+                 time_dist: int | None = None, bias_rate: float = 2e-5, lr: float = 0.3, tipi_tau: int = 2,
                  model_lr: float = 0.05, model_s0: float = 0.05, sox_lr: float = 0.1, sox_model_lr: float = 0.1,
-                 seed: int | None = None):
+                 effector: str | None = None, seed: int | None = None):
+        # the arguments left to the body: the torque bodies' defaults now, the muscle bodies' at attach
+        self._body_defaults = {k for k, v in (("sensor_noise", sensor_noise), ("kappa", kappa),
+                                              ("time_dist", time_dist)) if v is None}
+        sensor_noise = TORQUE_DEFAULTS["sensor_noise"] if sensor_noise is None else sensor_noise
+        kappa = TORQUE_DEFAULTS["kappa"] if kappa is None else kappa
+        time_dist = TORQUE_DEFAULTS["time_dist"] if time_dist is None else time_dist
         if rule is not None and rule not in RULES:
             raise ValueError(f"rule must be one of {', '.join(RULES)} or None, got {rule!r}")
         if rule is None:
@@ -121,6 +138,7 @@ class Exploration:
         self.tipi_args = {"lr": lr, "tau": tipi_tau}
         self.model_lr, self.model_s0 = model_lr, model_s0
         self.sox_lr, self.sox_model_lr = sox_lr, sox_model_lr
+        self.effector = effector
         self.attached = False
 
     # -- set-up, once the agent's environments exist -------------------------------------------------------
@@ -136,33 +154,60 @@ class Exploration:
             raise ValueError("the exploration needs MuJoCo environments (gymnasium's MujocoEnv): "
                              f"{type(self.bodies[0]).__name__} has no MuJoCo model")
         self.root = root_freedom(self.bodies[0].model)
+        self.muscles = is_muscle_body(self.bodies[0].model)
+        if self.muscles:
+            for name in self._body_defaults:
+                value = MUSCLE_DEFAULTS[name]
+                if name == "sensor_noise":
+                    self.sensor_noise = value
+                else:
+                    self.dep_args[name] = value
+        spec = getattr(vec_env.envs[0], "spec", None)
+        effector = self.effector or DEFAULT_EFFECTORS.get(getattr(spec, "id", None))
+        self._site = None
+        if not self.root.ground and effector is not None:   # a fixed base: the coverage of its effector
+            import mujoco
+
+            site = mujoco.mj_name2id(self.bodies[0].model, mujoco.mjtObj.mjOBJ_SITE, effector)
+            if site < 0:
+                raise ValueError(f"effector {effector!r} is not a site of {type(self.bodies[0]).__name__}")
+            self._site = int(site)
         B = len(self.bodies)
         self.generator = torch.Generator().manual_seed(seed)
         self.schedule = Intervention(*self.schedule_args, generator=np.random.default_rng(seed))
         self.path, self.cells = Rows((B, 2)), CellCounter(self.root.ground)
+        self.effector_path = Rows((B, 3))
         self.last_sensors = self.last_action = None
         self.acting = False
         self.steps = self.rule_steps = 0
         self.attached = True
         if self.rule is None:
             return
-        self.joints = joint_sensors(self.bodies[0].model, type(self.bodies[0]).__name__)
-        n = m = len(self.joints.names)
+        if self.muscles:                 # the muscles' lengths, each normalized by its running range (depRL)
+            self.joints = None
+            n = m = int(self.bodies[0].model.nu)
+            self.length_low, self.length_high = np.full((B, n), np.inf), np.full((B, n), -np.inf)
+        else:
+            self.joints = joint_sensors(self.bodies[0].model, type(self.bodies[0]).__name__)
+            n, m = len(self.joints.names), int(self.bodies[0].model.nu)
         self.noise = torch.zeros(B, n, dtype=torch.float64)
+        # M = −1 for muscle lengths (an excited muscle shortens), the actuator-joint incidence for joint angles
+        M = -torch.eye(m, n, dtype=torch.float64) if self.muscles else \
+            torch.as_tensor(self.joints.incidence(), dtype=torch.float64)
         if self.rule == "dep":           # DEP reads no forward model
             self.controller = DEPController(torch.zeros(m, n, dtype=torch.float64), kappa=self.dep_args["kappa"])
-            self.optimizer = DEP([self.controller.C, self.controller.h], **self.dep_args)
+            self.optimizer = DEP([self.controller.C, self.controller.h], inverse_model=M, **self.dep_args)
         elif self.rule == "sox":         # the bodies' Sox: LpzRobots' extended model, the logarithmic error
             self.model = LinearForwardModel(n, m, estimator="lpz", lr=self.sox_model_lr, learn_world=True,
                                             S0=self.model_s0 * torch.eye(n, dtype=torch.float64), cause_aware=0.01,
                                             noise_rate=0.005)
-            self.controller = TanhController(torch.eye(m, n, dtype=torch.float64))
+            self.controller = TanhController(M.abs())
             self.optimizer = Sox([self.controller.C, self.controller.h], lr=self.sox_lr, model=self.model,
                                  log_error=True)
         else:
             self.model = LinearForwardModel(n, m, estimator="sgd", lr=self.model_lr,
                                             S0=self.model_s0 * torch.eye(n, dtype=torch.float64), learn_world=False)
-            self.controller = TanhController(torch.eye(m, n, dtype=torch.float64))
+            self.controller = TanhController(M.abs())
             self.optimizer = TiPI([self.controller.C, self.controller.h], model=self.model, **self.tipi_args)
 
     def new_episode(self) -> None:
@@ -173,8 +218,13 @@ class Exploration:
 
     # -- what the bodies sense ----------------------------------------------------------------------------
     def sensors(self) -> torch.Tensor:
-        """The joint angles of the B bodies scaled to [−1, 1], with the coloured sensor noise: (B, n)."""
-        q = np.stack([self.joints.scale(b.data.qpos[self.joints.qpos]) for b in self.bodies])
+        """The joint angles of the B bodies scaled to [−1, 1] (a muscle body's normalized muscle lengths), with the
+        coloured sensor noise: (B, n)."""
+        if self.muscles:
+            q = normalize_lengths(np.stack([b.data.actuator_length for b in self.bodies]), self.length_low,
+                                  self.length_high)
+        else:
+            q = np.stack([self.joints.scale(b.data.qpos[self.joints.qpos]) for b in self.bodies])
         s = torch.from_numpy(q)
         if self.sensor_noise > 0:
             self.noise = colored_noise_step(self.noise, self.noise_rate, self.generator)
@@ -192,6 +242,8 @@ class Exploration:
         ``agent_action`` is the agent's own scaled action; ``episode_starts`` marks bodies that were just reset
         (their last transition is not learned from)."""
         self.path.append(self.root_position())
+        if self._site is not None:
+            self.effector_path.append(np.stack([b.data.site_xpos[self._site] for b in self.bodies]))
         if self.rule is None:
             self.steps += 1
             return np.clip(np.asarray(agent_action, dtype=np.float64), -1.0, 1.0), False
@@ -223,8 +275,17 @@ class Exploration:
     # -- what is measured -----------------------------------------------------------------------------------
     def coverage(self) -> float:
         """Distinct 1 m cells of the roots' x, y (x alone for a planar runner) visited so far, mean over bodies:
-        the buffer's states, as METRA counts them."""
+        the buffer's states, as METRA counts them; for a body with a fixed base, the distinct 2 cm cells of its
+        effector (:func:`models.bodies.measures.effector_coverage`)."""
+        if self._site is not None:
+            return effector_coverage(self.effector_path.array())
         return self.cells.count(self.path)
+
+    def coverage_until(self, steps: int) -> float:
+        """:meth:`coverage` of the buffer's first ``steps`` states."""
+        if self._site is not None:
+            return effector_coverage(self.effector_path.array()[:steps])
+        return coverage(self.path.array()[:steps], self.root.ground)
 
     def acting_fraction(self) -> float:
         """The fraction of the steps so far where the rule acted."""

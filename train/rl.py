@@ -4,12 +4,14 @@ algorithm's own noise, watched in TensorBoard.
 
     python -m train.rl --env HalfCheetah-v5 --algo sac --explore dep --steps 20000 --seed 1 --logdir runs
     python -m train.rl --env Ant-v5 --explore tipi --set prefill=10000 --set probability=0.02
+    python -m train.rl --env myoArmReachRandom-v0 --explore dep      # a MyoSuite muscle body (pitorch[myo])
 
 The run directory (runs/rl__{env}__{explore}__{seed}__{timestamp}) gets SB3's TensorBoard curves (rollout/
 ep_rew_mean: the training return; eval/mean_reward: the agent's own deterministic policy, no intervention;
 train/*), buffer/coverage (distinct 1 m cells of the root's x, y visited by the states in the replay buffer,
-x alone for a planar body) and explore/acting_fraction, config.json and summary.json (the final values). Needs
-pip install 'pitorch[rl]'.
+x alone for a planar body; for a body with a fixed base, the distinct 2 cm cells of its effector, e.g. the arm's
+fingertip) and explore/acting_fraction, config.json and summary.json (the final values). Needs
+pip install 'pitorch[rl]' (and pitorch[myo] for MyoSuite's bodies).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pitorch.models.bodies.environment import MissingExtraError
 from pitorch.train.checkpoint import save_text_atomic
 from pitorch.train.config import ConfigError, apply_overrides, doc, dumps, parse_set, to_dict
 from pitorch.train.runner import make_run_dir
@@ -53,15 +56,20 @@ class RLConfig:
                                lambda x: x >= 0)
     pink_sigma: float = doc(0.1, "pink: the noise's scale for TD3 (SAC's pink noise keeps its learned scale)",
                             lambda x: x >= 0)
-    sensor_noise: float = doc(0.1, "dep, tipi, sox: the coloured noise on the joint angles", lambda x: x >= 0)
-    dep_kappa: float = doc(1.0, "DEP's kappa", lambda x: x > 0)
+    sensor_noise: float = doc(-1.0, "dep, tipi, sox: the coloured noise on the sensors (-1: the body's default, 0.1 "
+                                    "on joint angles, 0.01 on a muscle body's normalized lengths)",
+                              lambda x: x == -1 or x >= 0)
+    dep_kappa: float = doc(0.0, "DEP's kappa (0: the body's default, 1 for torque joints, depRL's 100 for muscles)",
+                           lambda x: x >= 0)
     dep_tau: int = doc(20, "DEP's window of lags", lambda x: x >= 3)
-    dep_time_dist: int = doc(8, "DEP's theta", lambda x: x >= 1)
+    dep_time_dist: int = doc(0, "DEP's theta (0: the body's default, 8 for torque joints, depRL's 5 for muscles)",
+                             lambda x: x >= 0)
     tipi_lr: float = doc(0.3, "TiPI's epsilon_C", lambda x: x >= 0)
     sox_lr: float = doc(0.1, "Sox's epsilon_C", lambda x: x >= 0)
     eval_every: int = doc(5000, "steps between evaluations of the deterministic policy (0: none)", lambda x: x >= 0)
     eval_episodes: int = doc(3, "episodes per evaluation", lambda x: x >= 1)
-    episode_steps: int = doc(1000, "steps of an episode (gymnasium's time limit)", lambda x: x >= 1)
+    episode_steps: int = doc(0, "steps of an episode (gymnasium's time limit; 0: the environment's registered one, "
+                                "1000 for gymnasium's MuJoCo bodies, 150 for MyoSuite's arm)", lambda x: x >= 0)
     log_every: int = doc(1000, "steps between the points of the curves", lambda x: x >= 1)
 
 
@@ -76,9 +84,23 @@ def exploration_for(cfg: RLConfig):
 
     if cfg.explore in ("dep", "tipi", "sox"):
         return Exploration(cfg.explore, prefill=cfg.prefill, probability=cfg.probability, length=cfg.length,
-                           sensor_noise=cfg.sensor_noise, kappa=cfg.dep_kappa, tau=cfg.dep_tau,
-                           time_dist=cfg.dep_time_dist, lr=cfg.tipi_lr, sox_lr=cfg.sox_lr, seed=cfg.seed)
+                           sensor_noise=None if cfg.sensor_noise == -1 else cfg.sensor_noise,
+                           kappa=cfg.dep_kappa or None, tau=cfg.dep_tau, time_dist=cfg.dep_time_dist or None,
+                           lr=cfg.tipi_lr, sox_lr=cfg.sox_lr, seed=cfg.seed)
     return Exploration(None, seed=cfg.seed)
+
+
+def make_env(cfg: RLConfig):
+    """The task's environment: ``gym.make`` with the run's time limit (its registered one for ``episode_steps`` 0)."""
+    import gymnasium as gym
+
+    return gym.make(cfg.env_id, **({"max_episode_steps": cfg.episode_steps} if cfg.episode_steps else {}))
+
+
+def episode_length(env) -> int:
+    """The made environment's time limit (the pink noise's series length), 1000 where it has none."""
+    spec = getattr(env, "spec", None)
+    return int(getattr(spec, "max_episode_steps", None) or 1000)
 
 
 def build(cfg: RLConfig):
@@ -91,10 +113,12 @@ def build(cfg: RLConfig):
     except ImportError as e:
         raise MissingRL(f"python -m train.rl needs Stable-Baselines3 (and pink-noise-rl for pink): "
                         f"pip install 'pitorch[rl]' ({e})") from e
+    from pitorch.models.bodies.muscles import provider_module
     from pitorch.train.explore import exploring
 
+    provider_module(cfg.env_id)          # MyoSuite registers its bodies when imported (MissingExtraError if absent)
     try:
-        env = gym.make(cfg.env_id, max_episode_steps=cfg.episode_steps)
+        env = make_env(cfg)
     except Exception as e:   # gymnasium raises several types for an unknown or unusable id
         raise ConfigError(f"env_id {cfg.env_id!r} cannot be made: {type(e).__name__}: {e}") from e
     if not isinstance(env.action_space, gym.spaces.Box) or len(env.action_space.shape) != 1:
@@ -109,20 +133,19 @@ def build(cfg: RLConfig):
     if cfg.explore == "pink" and cfg.algo == "td3":
         from pink import PinkActionNoise
 
-        kwargs["action_noise"] = PinkActionNoise(cfg.pink_sigma, cfg.episode_steps, m, rng=pink_rng)
+        kwargs["action_noise"] = PinkActionNoise(cfg.pink_sigma, episode_length(env), m, rng=pink_rng)
     model = exploring(algorithm)("MlpPolicy", env, seed=cfg.seed, learning_starts=cfg.learning_starts,
                                  exploration=exploration_for(cfg), verbose=0, **kwargs)
     if cfg.explore == "pink" and cfg.algo == "sac":
         from pink import PinkNoiseDist
 
-        model.actor.action_dist = PinkNoiseDist(cfg.episode_steps, m, rng=pink_rng)
+        model.actor.action_dist = PinkNoiseDist(episode_length(env), m, rng=pink_rng)
     return model
 
 
 def run(cfg: RLConfig, run_dir: Path, progress: bool = True, model=None):
     """Train the agent of ``cfg`` (``model``, as :func:`build` made it, or a new one) into ``run_dir``, its
     logger writing there; returns the summary (also written as summary.json) and the trained agent."""
-    import gymnasium as gym
     from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
     from stable_baselines3.common.logger import configure
 
@@ -159,7 +182,7 @@ def run(cfg: RLConfig, run_dir: Path, progress: bool = True, model=None):
         from stable_baselines3.common.monitor import Monitor
         from stable_baselines3.common.vec_env import DummyVecEnv
 
-        eval_env = DummyVecEnv([lambda: Monitor(gym.make(cfg.env_id, max_episode_steps=cfg.episode_steps))])
+        eval_env = DummyVecEnv([lambda: Monitor(make_env(cfg))])
         eval_env.seed(cfg.seed + EVAL_SEED)   # unseeded, SB3's evaluation episodes start from the OS's entropy
         callbacks.append(EvalCallback(eval_env, eval_freq=cfg.eval_every, n_eval_episodes=cfg.eval_episodes,
                                       deterministic=True, verbose=0))
@@ -202,8 +225,8 @@ def main(argv=None) -> int:
                  "seed": args.seed}
         cfg = apply_overrides(RLConfig(), {k: v for k, v in given.items() if v is not None} | parse_set(args.set))
         model = build(cfg)                # everything that can be refused is refused before a run directory exists
-        run_dir = make_run_dir(args.logdir, f"rl__{cfg.env_id}__{cfg.explore}", cfg.seed)
-    except (ConfigError, MissingRL, ValueError) as e:
+        run_dir = make_run_dir(args.logdir, f"rl__{cfg.env_id.replace('/', '-')}__{cfg.explore}", cfg.seed)
+    except (ConfigError, MissingRL, MissingExtraError, ValueError) as e:
         print(f"python -m train.rl: error: {e}", file=sys.stderr)
         return 2
     print(f"rl: {cfg.algo} on {cfg.env_id}, exploration {cfg.explore}: logging to {run_dir}")

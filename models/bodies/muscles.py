@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["is_muscle_body", "normalize_lengths", "LENGTH_REGULARIZATION", "PROVIDERS", "provider_module"]
+__all__ = ["is_muscle_body", "normalize_lengths", "LENGTH_REGULARIZATION", "PROVIDERS", "provider_module",
+           "DEFAULT_EFFECTORS"]
 
 LENGTH_REGULARIZATION = 0.1
 """δ of :func:`normalize_lengths` (depRL's; in the lengths' unit, metres)."""
@@ -28,6 +29,13 @@ LENGTH_REGULARIZATION = 0.1
 PROVIDERS = {"myo": ("myosuite", "myo"), "pitorch/": ("pitorch.models.bodies.arm", "mujoco")}
 """Environment-id prefixes whose environments a module registers when it is imported: prefix → (module, the
 pitorch extra that installs what it needs). ``pitorch/`` ids are pitorch's own bodies (the overactuated arm)."""
+
+
+DEFAULT_EFFECTORS = {"myoArmReachRandom-v0": "IFtip", "myoArmReachFixed-v0": "IFtip", "myoLegWalk-v0": "TOE_r",
+                     "myoHandReachRandom-v0": "IFtip_r", "myoHandReachFixed-v0": "IFtip_r",
+                     "myoElbowPose1D6MRandom-v0": "wrist", "myoElbowPose1D6MFixed-v0": "wrist",
+                     "pitorch/OveractuatedArm-v0": "hand"}
+"""The site whose 2 cm cells are counted on each of these bodies (a fingertip, a toe, the wrist, the arm's hand)."""
 
 
 def provider_module(env_id: str) -> None:

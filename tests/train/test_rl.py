@@ -287,3 +287,74 @@ def test_a_saved_agent_loads_and_explores_again(tmp_path):
     assert loaded.exploration.attached and loaded.exploration.steps == 0
     loaded.learn(30)
     assert loaded.exploration.steps == 30
+
+
+# ---- muscle bodies (MyoSuite) and the overactuated arm ------------------------------------------------------
+
+def _myo_env():
+    import importlib.util
+    import warnings
+
+    if importlib.util.find_spec("myosuite") is None:
+        pytest.skip("needs the myo extra (MyoSuite)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import myosuite  # noqa: F401
+    return gym.make("myoElbowPose1D6MRandom-v0", max_episode_steps=100)
+
+
+def test_dep_explores_a_muscle_body_from_its_normalized_lengths():
+    """On MyoSuite's elbow (6 muscles): the sensors are the lengths normalized as depRL does, M = -1, and the
+    arguments left to the body take the muscle experiments' defaults (kappa 100, theta 5, noise 0.01)."""
+    from pitorch.models.bodies.muscles import normalize_lengths
+    from pitorch.train.experiments.muscles import MuscleConfig
+
+    model = _agent(Exploration("dep", prefill=60, probability=0.0), env=_myo_env(), steps=60)
+    ex, body = model.exploration, MuscleConfig()
+    assert ex.muscles and ex.joints is None
+    assert (ex.dep_args["kappa"], ex.dep_args["time_dist"], ex.sensor_noise) == (body.dep_kappa, body.dep_time_dist,
+                                                                                 body.sensor_noise)
+    assert torch.equal(ex.optimizer.inverse_model, -torch.eye(6, dtype=torch.float64))
+    low, high = ex.length_low.copy(), ex.length_high.copy()
+    lengths = np.stack([b.data.actuator_length for b in ex.bodies])
+    ex.sensor_noise = 0.0
+    np.testing.assert_array_equal(ex.sensors().numpy(), normalize_lengths(lengths, low, high))
+    assert float(torch.linalg.matrix_norm(ex.controller.C)) > 0     # DEP has seen the lengths move
+
+
+def test_an_explicit_kappa_stays_on_a_muscle_body():
+    model = _agent(Exploration("dep", kappa=7.0, prefill=10), env=_myo_env(), steps=10)
+    assert model.exploration.dep_args["kappa"] == 7.0 and model.exploration.sensor_noise == 0.01
+
+
+def test_the_buffer_coverage_of_a_fixed_base_counts_its_effector_cells():
+    """The overactuated arm does not travel: its buffer's coverage is the hand's distinct 2 cm cells."""
+    import pitorch.models.bodies.arm  # noqa: F401
+    from pitorch.models.bodies.measures import effector_coverage
+
+    env = gym.make("pitorch/OveractuatedArm-v0", actuators_per_joint=3, max_episode_steps=100)
+    model = _agent(Exploration("dep", prefill=80, kappa=100.0), env=env, steps=80)
+    ex = model.exploration
+    assert ex._site is not None and len(ex.effector_path) == 80
+    assert ex.coverage() == effector_coverage(ex.effector_path.array()) > 1
+    assert ex.coverage_until(40) <= ex.coverage()
+    np.testing.assert_array_equal(ex.optimizer.inverse_model.numpy(), np.repeat(np.eye(2), 3, axis=0))
+
+
+def test_the_cli_explores_a_myosuite_arm_and_a_missing_myosuite_exits_2(tmp_path, monkeypatch, capsys):
+    from pitorch.train.rl import main
+
+    _myo_env()
+    out = subprocess.run([sys.executable, "-W", "ignore", "-m", "train.rl", "--env", "myoElbowPose1D6MRandom-v0",
+                          "--steps", "120", "--logdir", str(tmp_path), "--no-progress", "--set", "eval_every=0",
+                          "--set", "prefill=100", "--set", "learning_starts=100", "--set", "log_every=60"],
+                         cwd=ROOT, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"),
+                         timeout=300)
+    assert out.returncode == 0, out.stderr
+    (run_dir,) = tmp_path.iterdir()
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["scalars"]["buffer/coverage"] > 0 and summary["config"]["episode_steps"] == 0
+    monkeypatch.setitem(sys.modules, "myosuite", None)
+    assert main(["--env", "myoArmReachRandom-v0", "--logdir", str(tmp_path / "none")]) == 2
+    assert "pip install 'pitorch[myo]'" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists() or not any((tmp_path / "none").iterdir())
