@@ -75,6 +75,7 @@ nav:
   - The learning rules: rules.md
   - The experiments: experiments.md
   - Bodies: bodies.md
+  - Muscles and overactuation: muscles.md
   - Populations and studies: populations.md
   - TensorBoard tags: tensorboard.md
   - Exploration for RL: rl.md

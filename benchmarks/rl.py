@@ -51,6 +51,7 @@ def measure(env_id: str, explore: str, seed: int, steps: int, at: list[int], ove
     return {"env": env_id, "explore": explore, "seed": seed, "steps": steps, "wall_s": wall,
             # keyed by the step count as a string, as the results read back from rl.json are
             "coverage": {str(k): ex.coverage_until(k) for k in at if k <= len(path)},
+            "coverage_unit": "2 cm cells of the effector" if ex._site is not None else "1 m cells",
             "eval_return": summary["scalars"].get("eval/mean_reward"),
             "eval_curve": returns,
             # the evaluation episodes' length: where a body's return counts a bonus per healthy step, its share
@@ -133,6 +134,9 @@ def figure(results: list[dict], path: Path) -> None:
                 c = np.array([[r[key][str(k)] for k in ks] for r in rs])
                 ax.plot(ks, c.mean(0), marker="o", label=explore, color=colours[explore])
                 ax.fill_between(ks, c.min(0), c.max(0), alpha=0.2, color=colours[explore])
+            if key == "coverage":   # the unit of the body's coverage (2 cm cells of a fixed base's effector)
+                unit = next((r.get("coverage_unit") for r in results if r["env"] == env), None)
+                label = f"buffer coverage ({unit or '1 m cells'})"
             ax.set(title=env, xlabel="environment steps", ylabel=label)
             ax.xaxis.set_major_formatter(lambda x, _: f"{x / 1000:g}k")   # 10k, not 10000 running into 15000
             ax.legend(fontsize=8)
@@ -242,7 +246,14 @@ def _plan(args) -> tuple[list[int], int, list[tuple[str, int, str]], dict]:
     except ImportError as e:
         raise ConfigError(f"python -m benchmarks.rl needs Stable-Baselines3: pip install 'pitorch[rl]' ({e})") \
             from e
+    from pitorch.models.bodies.environment import MissingExtraError
+    from pitorch.models.bodies.muscles import provider_module
+
     for env_id in envs:     # made as train.rl makes it (an unversioned id or module:Env-vN included)
+        try:
+            provider_module(env_id)      # MyoSuite's bodies are registered when it is imported
+        except MissingExtraError as e:
+            raise ConfigError(f"--envs: {e}") from e
         try:
             gym.make(env_id).close()
         except Exception as e:      # gymnasium raises several types for an unknown or unusable id

@@ -110,6 +110,24 @@ def paths(world, title: str):
     return fig
 
 
+def effector_path(world, title: str):
+    """The effector site's path (body 0) over the run in the two world axes along which it moved most, coloured by
+    time: the states behind ``world/effector_coverage``."""
+    plt = pyplot()
+    p = world.effector_positions()[:, 0]
+    axes = np.argsort(p.std(0))[::-1][:2] if len(p) > 1 else np.array([0, 2])
+    axes.sort()
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    points = ax.scatter(p[:, axes[0]], p[:, axes[1]], c=np.arange(len(p)), s=2, cmap="viridis")
+    fig.colorbar(points, ax=ax, label="step")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel(f"{'xyz'[axes[0]]} (m)")
+    ax.set_ylabel(f"{'xyz'[axes[1]]} (m)")
+    ax.set_title(title, fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
 def cells(world, title: str):
     """The 1 m cells behind ``world/coverage``: every cell a body's root visited, one colour per body; x against y
     for a body that travels in the plane, one row of x cells per body for a planar runner."""

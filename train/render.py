@@ -11,6 +11,7 @@ Examples::
     python -m train.render runs/swimmer__1__1765650000                 # the tipi variant, 300 steps
     python -m train.render runs/swimmer__1__1765650000/dep --steps 600 --out dep.gif
     python -m train.render runs/halfcheetah__pop4__1765650000/seed=2/dep     # a population's member
+    python -m train.render runs/myoarm__1__1765650000/dep --learn            # DEP keeps learning as it drives
 """
 
 from __future__ import annotations
@@ -34,6 +35,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--every", type=int, default=2, help="render every k-th step (default 2)")
     p.add_argument("--size", default="320x240", help="frame size WIDTHxHEIGHT (default 320x240)")
     p.add_argument("--out", default=None, help="output file, .gif or .mp4 (default RUN_DIR/VARIANT.gif)")
+    p.add_argument("--learn", action="store_true",
+                   help="the dep variant keeps learning while it drives the body (a fresh window; without it DEP's "
+                        "last C is frozen, and a muscle body soon falls still)")
     return p
 
 
@@ -107,9 +111,19 @@ def main(argv=None) -> int:
         one = body_copy(world)
     finally:
         stacked.world.close()
+    learn = None
+    if args.learn:
+        optimizer = getattr(setups[k].rule, "optimizer", None)
+        if variant != "dep" or optimizer is None:
+            one.close()
+            return _fail(f"--learn drives the dep variant only (its rule needs no forward model), not {variant!r}")
+
+        def learn(a, s):
+            with torch.no_grad():
+                optimizer.step(s.to(controller.C.dtype), a)
     try:
         frames = render_body(one, controller, args.steps, every=args.every, width=width, height=height,
-                             progress=True)
+                             progress=True, learn=learn)
         out = write_animation(frames, args.out or (run_dir / f"{variant or name}.gif"), 1.0 / (one.dt * args.every))
     except RenderError as exc:
         return _fail(str(exc))

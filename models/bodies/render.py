@@ -40,13 +40,24 @@ def _renderer(model, width: int, height: int):
                           f"{os.environ.get('MUJOCO_GL', '<unset>')})") from exc
 
 
-def _camera(model):
+def _camera(model, world=None):
+    """A tracking camera: from above for a body in a fluid, from the side otherwise, at a distance that grows with
+    the body's size; for a body with a fixed base and an effector (MyoSuite's arm, the overactuated arm) it
+    follows the effector's body from close by."""
     import mujoco
 
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    if world is not None and world.effector is not None and not world.root.ground:
+        cam.trackbodyid = int(model.site_bodyid[world._site])
+        cam.distance, cam.elevation, cam.azimuth = 1.2, -25.0, 135.0
+        return cam
     cam.trackbodyid = 1
-    size = float(sum(model.geom_rbound[g] for g in range(model.ngeom) if model.geom_bodyid[g] > 0))
+    # the body's own visible geoms: those of the root's subtree, not the scene's, nor MyoSuite's hidden wrapping
+    # geoms (groups 3 and above)
+    size = float(sum(model.geom_rbound[g] for g in range(model.ngeom)
+                     if model.geom_bodyid[g] > 0 and model.body_rootid[model.geom_bodyid[g]] == 1
+                     and model.geom_group[g] < 3 and model.geom_rgba[g][3] > 0))
     top = float(model.opt.viscosity) > 0     # a body in a fluid moves in the plane: look from above
     cam.distance = (3.0 if top else 1.6) * max(size, 0.5)
     cam.elevation = -90.0 if top else -15.0
@@ -56,9 +67,11 @@ def _camera(model):
 
 @torch.no_grad()
 def render_body(world, controller, steps: int, *, every: int = 2, width: int = 320, height: int = 240,
-                progress: bool = False) -> np.ndarray:
+                progress: bool = False, learn=None) -> np.ndarray:
     """Drive body 0 of ``world`` (a :class:`models.GymWorld`) with ``controller`` for ``steps`` steps from its
-    current state, no learning; returns the frames of every ``every``-th step, (T, height, width, 3) uint8."""
+    current state; returns the frames of every ``every``-th step, (T, height, width, 3) uint8. No learning, unless
+    ``learn(a, s)`` is given: it is called after each step with the action and the new sensors (DEP, whose C
+    comes from its window of recent motion, keeps a body moving only while it learns)."""
     from tqdm.auto import tqdm
 
     bodies = world.mujoco_envs()
@@ -66,12 +79,15 @@ def render_body(world, controller, steps: int, *, every: int = 2, width: int = 3
         raise RenderError(f"{world.env_id} is not a MuJoCo body: nothing to render")
     body = bodies[0]
     renderer = _renderer(body.model, width, height)
-    cam = _camera(body.model)
+    cam = _camera(body.model, world)
     frames = []
     s = world.state
     try:
         for t in tqdm(range(steps), disable=not progress, desc="render", leave=False):
-            s = world.step(controller(s.to(controller.C.dtype)).to(s.dtype))
+            a = controller(s.to(controller.C.dtype))
+            s = world.step(a.to(s.dtype))
+            if learn is not None:
+                learn(a, s)
             if t % every == 0:
                 renderer.update_scene(body.data, cam)
                 frames.append(renderer.render().copy())

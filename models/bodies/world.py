@@ -320,6 +320,10 @@ class GymWorld(nn.Module):
             return 0.0
         return effector_coverage(self._effector.array(), cell)
 
+    def effector_positions(self) -> np.ndarray:
+        """(steps + 1, B, 3): the effector site's positions since the reset (empty without an effector)."""
+        return self._effector.array().copy()
+
     def joint_amplitude(self, window: int) -> float:
         """Standard deviation of the scaled joint angles over the last ``window`` steps:
         :func:`models.bodies.measures.joint_amplitude`."""

@@ -14,7 +14,8 @@ from pitorch.train.loop import Loop
 from pitorch.train.runner import build_setup
 from pitorch.train.tensorboard import RunLogger
 
-NAMES = sorted(name for name, exp in EXPERIMENTS.items() if exp.run is None)
+# the MyoSuite bodies share one config class and one code path: the hand (the cheapest to make) stands for them
+NAMES = sorted(name for name, exp in EXPERIMENTS.items() if exp.run is None and name not in ("myoarm", "myoleg"))
 
 
 def _optimizer(rule):
@@ -24,8 +25,10 @@ def _optimizer(rule):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_optimizers_follow_the_parameters_moved_to_float32(name, tmp_path):
-    if name in ("swimmer", "halfcheetah") and importlib.util.find_spec("mujoco") is None:
+    if name in ("swimmer", "halfcheetah", "overactuated") and importlib.util.find_spec("mujoco") is None:
         pytest.skip("the optional extra mujoco is not installed")
+    if name.startswith("myo") and importlib.util.find_spec("myosuite") is None:
+        pytest.skip("the optional extra myo is not installed")
     exp = EXPERIMENTS[name]
     cfg = apply_overrides(exp.config(), {"steps": 30, "warmup": 5, "log_every": 10, "checkpoint_every": 20,
                                          "dtype": "float32"} | ({"clip_steps": 0} if hasattr(exp.config(), "clip_steps")

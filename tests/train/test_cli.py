@@ -60,7 +60,9 @@ BODY_VARIANTS = {"swimmer": "tipi,sox,colored,random", "halfcheetah": "dep,initi
 EFFECTOR_BODIES = ("myoarm", "myoleg", "myohand", "overactuated")
 
 
-@pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n != "landscape"])
+# myoarm runs the code path of myoleg and myohand (one config class) and takes 3-4 s to make each of its bodies;
+# tests/models/test_muscles.py builds it
+@pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n not in ("landscape", "myoarm")])
 def test_each_experiment_end_to_end(name, tmp_path, capsys):
     args = ["--experiment", name, "--logdir", str(tmp_path), *TINY]
     if name in BODIES:   # a process of its own: the clip needs a fresh OpenGL context
@@ -95,16 +97,17 @@ def test_each_experiment_end_to_end(name, tmp_path, capsys):
         for vdir in variant_dirs(run_dir):
             tags = event_tags(vdir)
             assert {"world/joint_amplitude", "world/distance"} <= set(tags["scalars"]), vdir
-            assert {"figures/paths", "world/clip"} <= set(tags["images"]), vdir
+            assert "world/clip" in tags["images"], vdir
             if travels:
                 assert "world/speed" in tags["scalars"], vdir
                 assert {"world/coverage", "world/upright"} & set(tags["scalars"]), vdir   # what the root allows
-                assert "figures/cells" in tags["images"], vdir
+                assert {"figures/paths", "figures/cells"} <= set(tags["images"]), vdir
             else:
-                assert not {"world/speed", "world/coverage", "figures/cells"} & (set(tags["scalars"]) |
-                                                                                set(tags["images"])), vdir
+                assert not {"world/speed", "world/coverage", "figures/cells", "figures/paths"} & (
+                    set(tags["scalars"]) | set(tags["images"])), vdir
             if name in EFFECTOR_BODIES:
                 assert {"world/joint_spread", "world/effector_coverage"} <= set(tags["scalars"]), vdir
+                assert "figures/effector" in tags["images"], vdir
         # the floor and every variant's ratio to it (a run of one variant has no floor to compare with)
         assert set(summary["floor"]) <= {"world/speed", "world/coverage", "world/upright", "world/joint_spread",
                                          "world/effector_coverage"}

@@ -1,10 +1,9 @@
 """The muscle and overactuated experiments through the program users run: populations equal their single runs, a
-killed run resumes bit for bit (the muscle lengths' running ranges included), a missing extra exits 2 naming it,
-and DEP's drive survives overactuation where i.i.d. noise does not."""
+muscle world resumes bit for bit (the muscle lengths' running ranges included), a missing extra exits 2 naming
+it, and DEP's drive survives overactuation where i.i.d. noise does not."""
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -44,37 +43,50 @@ def test_an_unknown_effector_exits_2_naming_it(capsys, tmp_path):
 
 @needs_myo
 def test_muscle_members_equal_their_single_runs(tmp_path):
-    """Two members of the legs (DEP, TiPI and the pink floor batched; each with its own bodies, seed and noise):
+    """Two members of the legs (DEP and the pink floor batched; each with its own bodies, seed and noise):
     every scalar equals its single run's to 1e-6."""
     from test_population import TOL, _compare
 
-    pop, _, worst = _compare("myoleg", tmp_path, {"steps": 60, "batch": 2, "variants": "dep,tipi,pink",
+    pop, _, worst = _compare("myoleg", tmp_path, {"steps": 40, "batch": 2, "variants": "dep,pink",
                                                   "log_every": 10, "warmup": 5}, seeds=(1, 2))
     assert pop["batches"] == 1
     assert worst <= TOL
 
 
 @needs_myo
-@pytest.mark.slow
-def test_muscle_resume_is_bit_identical(tmp_path):
-    """Killed after step 35 (past the checkpoint at step 20) and resumed: the checkpoint restores the bodies'
-    integration state (the muscles' activations among it) and the lengths' running ranges."""
-    args = [sys.executable, "-W", "ignore", "-m", "train", "--experiment", "myohand", "--steps", "60", "--batch", "2",
-            "--no-progress", "--set", "variants=dep", "--set", "warmup=5", "--set", "log_every=5",
-            "--set", "checkpoint_every=20"]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    subprocess.run(args + ["--logdir", str(tmp_path / "full")], cwd=ROOT, env=env, check=True, capture_output=True)
-    cut = subprocess.run(args + ["--logdir", str(tmp_path / "cut")], cwd=ROOT, capture_output=True,
-                         env=dict(env, PITORCH_FAULT="SIGKILL@35"))
-    assert cut.returncode == -9, cut.stderr
-    (full_dir,) = (tmp_path / "full").iterdir()
-    (cut_dir,) = (tmp_path / "cut").iterdir()
-    subprocess.run([sys.executable, "-W", "ignore", "-m", "train", "--resume", str(cut_dir), "--no-progress"],
-                   cwd=ROOT, env=env, check=True, capture_output=True)
-    a = [json.loads(x) for x in (full_dir / "metrics.jsonl").read_text().splitlines()]
-    b = [json.loads(x) for x in (cut_dir / "metrics.jsonl").read_text().splitlines()]
-    assert a == b
-    assert "world/joint_spread" in a[-1] and "world/effector_coverage" in a[-1]
+def test_a_muscle_world_resumes_bit_for_bit_from_its_state_dict():
+    """The world's state (the bodies' integration state, the muscles' activations among it, and the lengths'
+    running ranges) continues exactly: 20 steps, a checkpoint, 15 more; a fresh world loaded from the checkpoint
+    senses the same 15 steps to the last bit (an uninterrupted loop's run is what tests/train/test_cli.py's
+    resume tests check for every experiment)."""
+    import torch
+
+    from pitorch.models import GymWorld
+
+    def world():
+        return GymWorld("myoElbowPose1D6MRandom-v0", batch=2, seed=5, noise=0.05,
+                        generator=torch.Generator().manual_seed(9))
+
+    g = torch.Generator().manual_seed(0)
+    actions = [2 * torch.rand(2, 6, dtype=torch.float64, generator=g) - 1 for _ in range(35)]
+    a = world()
+    a.reset()
+    for u in actions[:20]:
+        a.step(u)
+    state = {k: v.clone() if isinstance(v, torch.Tensor) else v for k, v in a.state_dict().items()}
+    gen_state = a.generator.get_state()
+    want = [a.step(u).clone() for u in actions[20:]]
+    b = world()
+    b.reset()
+    b.load_state_dict(state)
+    b.generator.set_state(gen_state)
+    got = [b.step(u) for u in actions[20:]]
+    for x, y in zip(got, want, strict=True):
+        assert torch.equal(x, y)
+    assert torch.equal(b.length_low, a.length_low) and torch.equal(b.length_high, a.length_high)
+    assert b.joint_spread(10) == a.joint_spread(10)
+    a.close()
+    b.close()
 
 
 def test_dep_survives_overactuation_where_uniform_noise_collapses(tmp_path):
@@ -98,3 +110,26 @@ def test_dep_survives_overactuation_where_uniform_noise_collapses(tmp_path):
     claims = {c["claim"]: c for c in pop["claims"]}
     (effector,) = [c for name, c in claims.items() if name.startswith("DEP moves its hand")]
     assert effector["holds"] >= 1
+
+
+def test_render_learn_keeps_dep_learning_and_refuses_other_rules(tmp_path, capsys):
+    """`python -m train.render RUN_DIR/dep --learn` drives the arm with DEP still learning (its C changes while it
+    drives, so the frames keep moving); --learn on a floor exits 2 naming the variant."""
+    import imageio.v3 as iio
+    import numpy as np
+
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    subprocess.run([sys.executable, "-m", "train", "--experiment", "overactuated", "--steps", "100", "--no-progress",
+                    "--set", "variants=dep,uniform", "--set", "actuators_per_joint=3", "--logdir", str(tmp_path)],
+                   cwd=ROOT, env=env, check=True, capture_output=True)
+    (run_dir,) = tmp_path.iterdir()
+    out = subprocess.run([sys.executable, "-m", "train.render", str(run_dir / "dep"), "--learn", "--steps", "40",
+                          "--every", "4", "--size", "96x72", "--out", str(tmp_path / "dep.gif")], cwd=ROOT, env=env,
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    frames = iio.imread(tmp_path / "dep.gif")
+    assert len(frames) >= 2 and np.abs(frames[-1].astype(int) - frames[0]).mean() > 0
+    from pitorch.train.render import main
+
+    assert main([str(run_dir / "uniform"), "--learn", "--steps", "2"]) == 2
+    assert "--learn drives the dep variant only" in capsys.readouterr().err

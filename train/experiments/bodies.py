@@ -6,9 +6,10 @@ the controller, the forward model and the running estimates persist over the who
 a time limit. Behaviour is measured without a preferred direction: ``world/speed`` (|Δx| per simulated second
 over the last fifth of the run), ``world/coverage`` (METRA's distinct 1 m cells of the root over the run; x alone
 for a planar runner), ``world/upright`` (the fraction of steps on its feet, for a body that can tilt) and
-``world/joint_amplitude``. The floor of each measure is the best of the three random baselines: ``uniform``
-(i.i.d. uniform actions), ``colored`` (coloured random actions) and ``random`` (a fixed random C); a rule's claims
-compare it with that floor. The run ends with a top view of the paths, the visited cells and a clip of the final
+``world/joint_amplitude``. The floor of each measure is the best of the random baselines that ran: ``uniform``
+(i.i.d. uniform actions), ``colored`` (coloured random actions), ``pink`` (pink noise; run by default on the
+muscle and overactuated bodies) and ``random`` (a fixed random C); a rule's claims compare it with that floor.
+The run ends with a top view of the paths, the visited cells (or the effector's path) and a clip of the final
 behaviour in TensorBoard.
 """
 
@@ -256,10 +257,13 @@ def build_body(cfg, variant, g):
 
     def figures(loop):
         title = f"{cfg.env_id}, {rule_name}"
-        out = {"figures/phase_portrait": plots.phase_portrait(loop),
-               "figures/paths": plots.paths(world, f"{title}: root paths over {world.steps_taken} steps")}
-        if world.root.ground:
+        out = {"figures/phase_portrait": plots.phase_portrait(loop)}
+        if world.root.ground:                         # a root that travels (a fixed base has no path)
+            out["figures/paths"] = plots.paths(world, f"{title}: root paths over {world.steps_taken} steps")
             out["figures/cells"] = plots.cells(world, f"{title}: {world.coverage():g} cells of 1 m visited")
+        if world.effector is not None:
+            out["figures/effector"] = plots.effector_path(
+                world, f"{title}: the {world.effector} site, {world.effector_coverage():g} cells of 2 cm")
         if cfg.clip_steps > 0:
             from pitorch.models.bodies.render import RenderError, clip_from_world
 

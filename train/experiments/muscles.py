@@ -62,6 +62,10 @@ class MuscleConfig(BodyConfig):
 class MyoArmConfig(MuscleConfig):
     """myoArmReachRandom-v0: MyoSuite's arm and hand with 50 muscles, its index fingertip the effector."""
 
+    dep_time_dist: int = doc(60, "DEP's theta (depRL's 60 for its reaching arm; chosen among 8 settings of kappa, tau "
+                                 "and theta on tuning seeds 11-13: with theta = 5 one of them moved its joints only "
+                                 "0.09 of their range, docs/muscles.md)", lambda x: x >= 1)
+
 
 @dataclass
 class MyoLegConfig(MuscleConfig):
