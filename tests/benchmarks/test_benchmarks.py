@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import once_per_session
 
 from benchmarks import __main__ as bench
 from benchmarks import linalg
@@ -37,10 +38,12 @@ def test_bad_section_is_a_usage_error():
     assert exc.value.code == 2
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def tiny(tmp_path_factory):
-    out = tmp_path_factory.mktemp("bench")
-    assert bench.main(["--tiny", "--out", str(out)]) == 0
+    def make(out):
+        assert bench.main(["--tiny", "--out", str(out)]) == 0
+
+    out = once_per_session(tmp_path_factory, "bench-tiny", make)   # one run for all the tests, on any worker
     return out, json.loads((out / "results.json").read_text())
 
 

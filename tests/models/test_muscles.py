@@ -101,14 +101,15 @@ def test_an_excited_muscle_shortens_so_DEP_inverse_model_is_minus_one():
 
 
 def test_muscle_experiment_builds_DEP_with_minus_identity():
+    """DEP's inverse model on a muscle body is M = -1 (the identity's negative), from the config's dep_inverse."""
     _myosuite()
     from pitorch.train.experiments import EXPERIMENTS
 
-    exp = EXPERIMENTS["myoarm"]
+    exp = EXPERIMENTS["myohand"]       # the arm and the legs share its config class
     cfg = exp.config(steps=10, seed=1)
     setup = exp.build(cfg, {"rule": "dep"}, torch.Generator().manual_seed(1))
     M = setup.rule.optimizer.inverse_model
-    assert torch.equal(M, -torch.eye(50, dtype=M.dtype))
+    assert torch.equal(M, -torch.eye(39, dtype=M.dtype))
     setup.world.close()
 
 
@@ -205,3 +206,14 @@ def test_joint_spread_is_sd_over_range_of_the_last_window():
     by_hand = np.mean([[np.std(q[-100:, b, j]) / (high[j] - low[j]) for j in range(2)] for b in range(3)])
     assert joint_spread(rows, 100) == pytest.approx(by_hand, rel=1e-12)
     assert joint_spread(rows, 100) == pytest.approx(1 / np.sqrt(12), rel=0.15)   # uniform over the whole range
+
+
+@pytest.mark.parametrize("name", ["myoarm", "myoleg", "myohand"])
+def test_each_muscle_experiments_defaults_make_its_body(name):
+    """Every muscle experiment's default body, sensors and effector site exist (the check a run makes before its
+    run directory: a ConfigError, exit 2, otherwise)."""
+    _myosuite()
+    from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.experiments.bodies import preflight_body
+
+    preflight_body(EXPERIMENTS[name].config())

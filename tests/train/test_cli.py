@@ -51,18 +51,18 @@ def variant_dirs(run_dir: Path) -> list[Path]:
     return subs or [run_dir]
 
 
-BODIES = ("swimmer", "halfcheetah", "hopper", "ant", "myoarm", "myoleg", "myohand", "overactuated")
+BODIES = ("swimmer", "halfcheetah", "hopper", "ant", "overactuated")
 # every kind of variant on some body, a rule and a floor on each (each variant of a body costs seconds)
 BODY_VARIANTS = {"swimmer": "tipi,sox,colored,random", "halfcheetah": "dep,initial,uniform", "hopper": "sox,uniform",
-                 "ant": "dep,colored", "myoarm": "dep,random", "myoleg": "tipi,pink", "myohand": "sox,uniform",
-                 "overactuated": "dep,pink,colored"}
+                 "ant": "dep,colored", "overactuated": "tipi,pink"}
 # the bodies with a fixed base (no speed, no ground coverage) and a named effector; they log the joint spread
-EFFECTOR_BODIES = ("myoarm", "myoleg", "myohand", "overactuated")
+EFFECTOR_BODIES = ("overactuated",)
 
 
-# myoarm runs the code path of myoleg and myohand (one config class) and takes 3-4 s to make each of its bodies;
-# tests/models/test_muscles.py builds it
-@pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n not in ("landscape", "myoarm")])
+# the MyoSuite bodies run the body experiments' code with muscle sensors: tests/train/test_muscle_experiments.py
+# runs the legs through the runner (a population against its single runs), tests/models/test_muscles.py makes each
+# default body; here the overactuated arm stands for the bodies with a fixed base and an effector
+@pytest.mark.parametrize("name", [n for n in EXPERIMENTS if n not in ("landscape", "myoarm", "myoleg", "myohand")])
 def test_each_experiment_end_to_end(name, tmp_path, capsys):
     args = ["--experiment", name, "--logdir", str(tmp_path), *TINY]
     if name in BODIES:   # a process of its own: the clip needs a fresh OpenGL context
@@ -93,7 +93,7 @@ def test_each_experiment_end_to_end(name, tmp_path, capsys):
         rows = [json.loads(line) for line in (vdir / "metrics.jsonl").read_text().splitlines()]
         assert rows[-1]["step"] == 40
     if name in BODIES:
-        travels = name not in EFFECTOR_BODIES or name == "myoleg"     # the legs have a free root
+        travels = name not in EFFECTOR_BODIES
         for vdir in variant_dirs(run_dir):
             tags = event_tags(vdir)
             assert {"world/joint_amplitude", "world/distance"} <= set(tags["scalars"]), vdir

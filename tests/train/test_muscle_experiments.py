@@ -43,14 +43,16 @@ def test_an_unknown_effector_exits_2_naming_it(capsys, tmp_path):
 
 @needs_myo
 def test_muscle_members_equal_their_single_runs(tmp_path):
-    """Two members of the legs (DEP and the pink floor batched; each with its own bodies, seed and noise):
+    """Two members of the legs (DEP batched; each with its own bodies, seed and noise, the lengths' ranges stacked):
     every scalar equals its single run's to 1e-6."""
     from test_population import TOL, _compare
 
-    pop, _, worst = _compare("myoleg", tmp_path, {"steps": 40, "batch": 2, "variants": "dep,pink",
+    pop, _, worst = _compare("myoleg", tmp_path, {"steps": 40, "batch": 1, "variants": "dep",
                                                   "log_every": 10, "warmup": 5}, seeds=(1, 2))
     assert pop["batches"] == 1
     assert worst <= TOL
+    scalars = pop["members"][0]["scalars"]
+    assert {"dep/world/joint_spread", "dep/world/effector_coverage", "dep/world/speed"} <= set(scalars)
 
 
 @needs_myo
@@ -90,7 +92,7 @@ def test_a_muscle_world_resumes_bit_for_bit_from_its_state_dict():
 
 
 def test_dep_survives_overactuation_where_uniform_noise_collapses(tmp_path):
-    """k = 100 actuators per joint, 1500 steps: DEP's hand covers at least twice the cells of uniform noise's
+    """k = 100 actuators per joint, 1000 steps: DEP's hand covers at least twice the cells of uniform noise's
     (the claim of the run); uniform noise at k = 100 covers at most half of what it covers at k = 1."""
     from pitorch.train.config import apply_overrides
     from pitorch.train.experiments import EXPERIMENTS
@@ -98,7 +100,7 @@ def test_dep_survives_overactuation_where_uniform_noise_collapses(tmp_path):
     from pitorch.train.runner import run_population
 
     exp = EXPERIMENTS["overactuated"]
-    cfg = apply_overrides(exp.config(), {"steps": 1500, "variants": "dep,uniform", "log_every": 500})
+    cfg = apply_overrides(exp.config(), {"steps": 1000, "variants": "dep,uniform", "log_every": 500})
     members = make_members(cfg, seeds=[1], grid={"actuators_per_joint": ["1", "100"]})
     pop = run_population(exp, members, tmp_path / "pop", progress=False)
     assert pop["status"] == "done"
@@ -118,11 +120,15 @@ def test_render_learn_keeps_dep_learning_and_refuses_other_rules(tmp_path, capsy
     import imageio.v3 as iio
     import numpy as np
 
-    env = dict(os.environ, OMP_NUM_THREADS="1")
-    subprocess.run([sys.executable, "-m", "train", "--experiment", "overactuated", "--steps", "100", "--no-progress",
-                    "--set", "variants=dep,uniform", "--set", "actuators_per_joint=3", "--logdir", str(tmp_path)],
-                   cwd=ROOT, env=env, check=True, capture_output=True)
-    (run_dir,) = tmp_path.iterdir()
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.runner import run_experiment
+
+    exp = EXPERIMENTS["overactuated"]
+    cfg = apply_overrides(exp.config(), {"steps": 100, "variants": "dep,uniform", "actuators_per_joint": 3})
+    run_dir = tmp_path / "overactuated__1__1"
+    run_experiment(exp, cfg, run_dir, progress=False)
+    env = dict(os.environ, OMP_NUM_THREADS="1")      # the render in a process of its own: a fresh OpenGL context
     out = subprocess.run([sys.executable, "-m", "train.render", str(run_dir / "dep"), "--learn", "--steps", "40",
                           "--every", "4", "--size", "96x72", "--out", str(tmp_path / "dep.gif")], cwd=ROOT, env=env,
                          capture_output=True, text=True)

@@ -345,13 +345,10 @@ def test_the_cli_explores_a_myosuite_arm_and_a_missing_myosuite_exits_2(tmp_path
     from pitorch.train.rl import main
 
     _myo_env()
-    out = subprocess.run([sys.executable, "-W", "ignore", "-m", "train.rl", "--env", "myoElbowPose1D6MRandom-v0",
-                          "--steps", "120", "--logdir", str(tmp_path), "--no-progress", "--set", "eval_every=0",
-                          "--set", "prefill=100", "--set", "learning_starts=100", "--set", "log_every=60"],
-                         cwd=ROOT, capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"),
-                         timeout=300)
-    assert out.returncode == 0, out.stderr
-    (run_dir,) = tmp_path.iterdir()
+    assert main(["--env", "myoElbowPose1D6MRandom-v0", "--steps", "120", "--logdir", str(tmp_path / "runs"),
+                 "--no-progress", "--set", "eval_every=0", "--set", "prefill=100", "--set", "learning_starts=100",
+                 "--set", "log_every=60"]) == 0
+    (run_dir,) = (tmp_path / "runs").iterdir()
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["scalars"]["buffer/coverage"] > 0 and summary["config"]["episode_steps"] == 0
     monkeypatch.setitem(sys.modules, "myosuite", None)

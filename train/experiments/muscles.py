@@ -22,14 +22,34 @@ from typing import ClassVar
 from pitorch.train.config import doc
 from pitorch.train.experiments.bodies import BodyConfig
 
-__all__ = ["MuscleConfig", "MyoArmConfig", "MyoLegConfig", "MyoHandConfig", "OveractuatedConfig", "MUSCLE_VARIANTS"]
+__all__ = ["ManyActuatorsConfig", "MuscleConfig", "MyoArmConfig", "MyoLegConfig", "MyoHandConfig",
+           "OveractuatedConfig", "MUSCLE_VARIANTS"]
 
 MUSCLE_VARIANTS = ("dep", "tipi", "sox", "uniform", "colored", "pink", "random")
 """The variants the muscle and overactuated experiments run by default: the three rules and the four floors."""
 
 
 @dataclass
-class MuscleConfig(BodyConfig):
+class ManyActuatorsConfig(BodyConfig):
+    """What the muscle and overactuated bodies share: tens to hundreds of actuators, the four floors, the joint
+    spread measured and claimed."""
+
+    clip_steps: int = doc(0, "steps of the final behaviour rendered into TensorBoard (world/clip; 0: none)",
+                          lambda x: x >= 0)
+    model_sgd: bool = doc(False, "learn the forward model with plain SGD (A += eps xi a^T); false (default here): "
+                                 "the estimator field's; plain SGD diverges once |a|^2 eps > 2, which tens of motors "
+                                 "reach")
+    estimator: str = doc("lpz", "forward-model estimator: lpz (LpzRobots' clipped and damped SGD step, the default "
+                                "here: stable for hundreds of motors), rls or sgd", choices=("rls", "sgd", "lpz"))
+    variants: tuple[str, ...] = doc(MUSCLE_VARIANTS, BodyConfig.__dataclass_fields__["variants"].metadata["help"],
+                                    choices=BodyConfig.__dataclass_fields__["variants"].metadata["choices"])
+
+    FLOORS: ClassVar[tuple[str, ...]] = ("uniform", "colored", "pink", "random")
+    SPREAD: ClassVar[bool] = True
+
+
+@dataclass
+class MuscleConfig(ManyActuatorsConfig):
     """A MyoSuite muscle body sensed through its muscles' lengths; DEP (M = −1), TiPI and Sox against the floors."""
 
     env_id: str = doc("myoArmReachRandom-v0", "MyoSuite id of a muscle body (needs the myo extra)")
@@ -44,18 +64,6 @@ class MuscleConfig(BodyConfig):
                                   "muscles)", lambda x: x > 0)
     dep_time_dist: int = doc(5, "DEP's theta: the delay between the correlated sensor velocities (depRL's 5)",
                              lambda x: x >= 1)
-    clip_steps: int = doc(0, "steps of the final behaviour rendered into TensorBoard (world/clip; 0: none)",
-                          lambda x: x >= 0)
-    model_sgd: bool = doc(False, "learn the forward model with plain SGD (A += eps xi a^T); false (default here): "
-                                 "the estimator field's; plain SGD diverges once |a|^2 eps > 2, which tens of motors "
-                                 "reach")
-    estimator: str = doc("lpz", "forward-model estimator: lpz (LpzRobots' clipped and damped SGD step, the default "
-                                "here: stable for hundreds of motors), rls or sgd", choices=("rls", "sgd", "lpz"))
-    variants: tuple[str, ...] = doc(MUSCLE_VARIANTS, BodyConfig.__dataclass_fields__["variants"].metadata["help"],
-                                    choices=BodyConfig.__dataclass_fields__["variants"].metadata["choices"])
-
-    FLOORS: ClassVar[tuple[str, ...]] = ("uniform", "colored", "pink", "random")
-    SPREAD: ClassVar[bool] = True
 
 
 @dataclass
@@ -85,7 +93,7 @@ class MyoHandConfig(MuscleConfig):
 
 
 @dataclass
-class OveractuatedConfig(BodyConfig):
+class OveractuatedConfig(ManyActuatorsConfig):
     """DEP-RL's overactuated arm: two hinge joints, each driven by k torque actuators of gear 1/k, sensed through
     its two joint angles; DEP's inverse model is the actuator-joint incidence (every actuator of a joint reads
     that joint)."""
@@ -104,18 +112,6 @@ class OveractuatedConfig(BodyConfig):
     steps: int = doc(5000, "total loop steps (each 0.01 s of the arm)", lambda x: x > 0)
     target_effector: float = doc(2.0, "claim: a rule's world/effector_coverage is at least this many times the "
                                       "floor's", lambda x: x > 0)
-    clip_steps: int = doc(0, "steps of the final behaviour rendered into TensorBoard (world/clip; 0: none)",
-                          lambda x: x >= 0)
-    model_sgd: bool = doc(False, "learn the forward model with plain SGD (A += eps xi a^T); false (default here): "
-                                 "the estimator field's; plain SGD diverges once |a|^2 eps > 2, which tens of motors "
-                                 "reach")
-    estimator: str = doc("lpz", "forward-model estimator: lpz (LpzRobots' clipped and damped SGD step, the default "
-                                "here: stable for hundreds of motors), rls or sgd", choices=("rls", "sgd", "lpz"))
-    variants: tuple[str, ...] = doc(MUSCLE_VARIANTS, BodyConfig.__dataclass_fields__["variants"].metadata["help"],
-                                    choices=BodyConfig.__dataclass_fields__["variants"].metadata["choices"])
-
-    FLOORS: ClassVar[tuple[str, ...]] = ("uniform", "colored", "pink", "random")
-    SPREAD: ClassVar[bool] = True
 
     def env_kwargs(self) -> dict:
         return {"actuators_per_joint": self.actuators_per_joint, "mass": self.arm_mass, "damping": self.arm_damping,
