@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import run_train
+from conftest import once_per_session, run_train
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from pitorch.train.experiments import EXPERIMENTS
@@ -148,11 +148,11 @@ RESUME = ["--experiment", "sweep", "--no-progress", "--set", "variants=phi", "--
           "--set", "checkpoint_every=25", "--set", "log_every=5", "--set", "warmup=10"]
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def uninterrupted(tmp_path_factory):
-    """The uninterrupted run both interruption tests compare with."""
-    ref_dir = tmp_path_factory.mktemp("ref")
-    run_train(*RESUME, "--steps", "600", "--logdir", str(ref_dir))
+    """The uninterrupted run both interruption tests compare with (made once, whichever worker asks first)."""
+    ref_dir = once_per_session(tmp_path_factory, "resume-reference",
+                               lambda d: run_train(*RESUME, "--steps", "600", "--logdir", str(d)))
     return only_run_dir(ref_dir)
 
 
