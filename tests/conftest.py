@@ -19,23 +19,6 @@ ROOT = Path(__file__).resolve().parents[1]
 """The repository's root (where ``python -m train`` runs from)."""
 
 
-def once_per_session(tmp_path_factory, name: str, make) -> Path:
-    """A directory that ``make(directory)`` fills once per test session, shared by pytest-xdist's workers: the
-    first worker to ask makes it under a file lock, the others wait and read it (a module-scoped fixture is set
-    up again each time a worker returns to its module, and once per worker)."""
-    from filelock import FileLock
-
-    base = tmp_path_factory.getbasetemp()
-    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    out, done = root / name, root / f"{name}.done"
-    with FileLock(str(root / f"{name}.lock")):
-        if not done.exists():
-            out.mkdir(parents=True, exist_ok=True)
-            make(out)
-            done.touch()
-    return out
-
-
 def run_train(*args, check=True, env_extra=None, **kw):
     """``python -m train ARGS`` as a process of its own, from the repository's root (one torch thread)."""
     import subprocess

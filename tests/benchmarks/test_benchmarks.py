@@ -12,7 +12,6 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import once_per_session
 
 from benchmarks import __main__ as bench
 from benchmarks import linalg
@@ -40,10 +39,10 @@ def test_bad_section_is_a_usage_error():
 
 @pytest.fixture(scope="session")
 def tiny(tmp_path_factory):
-    def make(out):
-        assert bench.main(["--tiny", "--out", str(out)]) == 0
-
-    out = once_per_session(tmp_path_factory, "bench-tiny", make)   # one run for all the tests, on any worker
+    """One tiny benchmark run for the tests below, once per xdist worker (module-scoped, it was made again each
+    time a worker came back to this module: three runs of 13 s in one ``make test``)."""
+    out = tmp_path_factory.mktemp("bench")
+    assert bench.main(["--tiny", "--out", str(out)]) == 0
     return out, json.loads((out / "results.json").read_text())
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import once_per_session, run_train
+from conftest import run_train
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from pitorch.train.experiments import EXPERIMENTS
@@ -150,9 +150,10 @@ RESUME = ["--experiment", "sweep", "--no-progress", "--set", "variants=phi", "--
 
 @pytest.fixture(scope="session")
 def uninterrupted(tmp_path_factory):
-    """The uninterrupted run both interruption tests compare with (made once, whichever worker asks first)."""
-    ref_dir = once_per_session(tmp_path_factory, "resume-reference",
-                               lambda d: run_train(*RESUME, "--steps", "600", "--logdir", str(d)))
+    """The uninterrupted run both interruption tests compare with (session-scoped: once per xdist worker; a module
+    fixture is made again each time a worker comes back to its module)."""
+    ref_dir = tmp_path_factory.mktemp("ref")
+    run_train(*RESUME, "--steps", "600", "--logdir", str(ref_dir))
     return only_run_dir(ref_dir)
 
 

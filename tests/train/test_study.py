@@ -8,10 +8,8 @@ import os
 import subprocess
 import sys
 from pathlib import Path
-from types import SimpleNamespace
 
 import pytest
-from conftest import once_per_session
 
 ROOT = Path(__file__).resolve().parents[2]
 STUDY = ["--experiment", "sweep", "--seeds", "1:4", "--steps", "200", "--no-progress", "--set", "variants=phi",
@@ -32,11 +30,10 @@ def only(path: Path) -> Path:
 
 @pytest.fixture(scope="session")
 def local_population(tmp_path_factory):
-    def make(logdir):
-        out = run_train(*STUDY, "--logdir", str(logdir))
-        assert out.returncode == 0, out.stderr
-
-    return only(once_per_session(tmp_path_factory, "study-local", make))
+    logdir = tmp_path_factory.mktemp("local")
+    out = run_train(*STUDY, "--logdir", str(logdir))
+    assert out.returncode == 0, out.stderr
+    return only(logdir)
 
 
 def _members(run_dir: Path) -> dict:
@@ -47,20 +44,17 @@ def _members(run_dir: Path) -> dict:
 def killed_study(local_population, tmp_path_factory):
     """A study of 2 shards x 2 members, one of whose workers is SIGKILLed at loop step 150 (after its checkpoint at
     100; PITORCH_FAULT_ONCE: only once): Tune restarts the trial, which resumes from the members' checkpoints.
-    One Ray study serves the three tests below, on whichever worker runs them (each start of a local Ray instance
-    costs half a minute of CPU); they read it and do not write into it."""
+    One Ray study serves the three tests below (each start of a local Ray instance costs half a minute of CPU):
+    session-scoped, so that an xdist worker makes it at most once (a module fixture is made again each time a
+    worker comes back to its module)."""
     pytest.importorskip("ray")
-
-    def make(tmp):
-        marker = tmp / "fault-fired"
-        out = run_train(*STUDY, "--engine", "ray", "--shard-size", "2", "--logdir", str(tmp / "runs"),
-                        env_extra={"PITORCH_FAULT": "SIGKILL@150", "PITORCH_FAULT_ONCE": str(marker)})
-        assert out.returncode == 0, out.stderr[-3000:]
-        assert marker.exists(), "the fault never fired"
-        (tmp / "stdout.txt").write_text(out.stdout)
-
-    tmp = once_per_session(tmp_path_factory, "study-killed", make)
-    return only(tmp / "runs"), SimpleNamespace(stdout=(tmp / "stdout.txt").read_text())
+    tmp = tmp_path_factory.mktemp("study")
+    marker = tmp / "fault-fired"
+    out = run_train(*STUDY, "--engine", "ray", "--shard-size", "2", "--logdir", str(tmp / "runs"),
+                    env_extra={"PITORCH_FAULT": "SIGKILL@150", "PITORCH_FAULT_ONCE": str(marker)})
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert marker.exists(), "the fault never fired"
+    return only(tmp / "runs"), out
 
 
 @pytest.mark.slow
