@@ -94,7 +94,10 @@ def make_env(cfg: RLConfig):
     """The task's environment: ``gym.make`` with the run's time limit (its registered one for ``episode_steps`` 0)."""
     import gymnasium as gym
 
-    return gym.make(cfg.env_id, **({"max_episode_steps": cfg.episode_steps} if cfg.episode_steps else {}))
+    from pitorch.models.bodies.muscles import quiet_making
+
+    with quiet_making(cfg.env_id):
+        return gym.make(cfg.env_id, **({"max_episode_steps": cfg.episode_steps} if cfg.episode_steps else {}))
 
 
 def episode_length(env) -> int:

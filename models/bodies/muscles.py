@@ -18,10 +18,12 @@ so DEP's inverse model for muscle lengths is M = −1 (depRL's default), where a
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 
 __all__ = ["is_muscle_body", "normalize_lengths", "LENGTH_REGULARIZATION", "PROVIDERS", "provider_module",
-           "DEFAULT_EFFECTORS"]
+           "DEFAULT_EFFECTORS", "quiet_making"]
 
 LENGTH_REGULARIZATION = 0.1
 """δ of :func:`normalize_lengths` (depRL's; in the lengths' unit, metres)."""
@@ -53,6 +55,41 @@ def provider_module(env_id: str) -> None:
             except ImportError as exc:
                 raise MissingExtraError(f"{env_id} needs {exc.name or module}, which is not installed: install the "
                                         f"optional extra with pip install 'pitorch[{extra}]'") from exc
+
+
+_MYOSUITE_NOISE = "Attaching a spec with an empty prefix"
+"""MyoSuite 3.0 composes its models from parts and MuJoCo warns, twice per body made, that the composed spec has
+an empty prefix: harmless for a model that is never saved, and noise in every run's output."""
+
+
+@contextlib.contextmanager
+def quiet_making(env_id: str):
+    """Making a MyoSuite body (``myo…`` ids) without :data:`_MYOSUITE_NOISE`, MuJoCo's warning and its Python
+    twin; every other warning is shown as before, and MuJoCo's own handler is put back afterwards."""
+    if not env_id.startswith("myo"):
+        yield
+        return
+    import warnings
+
+    import mujoco
+
+    previous = mujoco.get_mju_user_warning()
+
+    def warn(message: str) -> None:
+        if _MYOSUITE_NOISE in message:
+            return
+        if previous is not None:
+            previous(message)
+        else:                       # MuJoCo's default: the message on standard output
+            print(f"WARNING: {message}\n", flush=True)
+
+    mujoco.set_mju_user_warning(warn)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=_MYOSUITE_NOISE)
+            yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 def is_muscle_body(model) -> bool:

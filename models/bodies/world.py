@@ -25,7 +25,7 @@ from .measures import (
     upright,
     visited_cells,
 )
-from .muscles import provider_module
+from .muscles import provider_module, quiet_making
 from .physics import Physics, never, termination, time_limit
 from .sensing import choose_sensors
 from .state import load_world_state, mujoco_envs, world_state
@@ -144,9 +144,10 @@ class GymWorld(nn.Module):
             if name not in kwargs and accepts(env_id, gym, name):
                 kwargs[name] = value
         try:
-            self.envs = gym.make_vec(env_id, num_envs=batch, vectorization_mode="sync",
-                                     vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
-                                     **kwargs)
+            with quiet_making(env_id):
+                self.envs = gym.make_vec(env_id, num_envs=batch, vectorization_mode="sync",
+                                         vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
+                                         **kwargs)
         except gym.error.DependencyNotInstalled as exc:
             raise MissingExtraError(f"{env_id} needs a dependency that is not installed ({exc}); install "
                                     f"pip install 'pitorch[mujoco]'") from exc

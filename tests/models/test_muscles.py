@@ -217,3 +217,27 @@ def test_each_muscle_experiments_defaults_make_its_body(name):
     from pitorch.train.experiments.bodies import preflight_body
 
     preflight_body(EXPERIMENTS[name].config())
+
+
+def test_making_a_myosuite_body_silences_only_its_spec_warning(capsys):
+    """quiet_making drops MyoSuite's 'empty prefix' warning (MuJoCo's and Python's), shows every other MuJoCo
+    warning as MuJoCo would, and puts MuJoCo's handler back afterwards; other ids are left alone."""
+    import warnings
+
+    from pitorch.models.bodies.muscles import quiet_making
+
+    before = mujoco.get_mju_user_warning()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with quiet_making("myoArmReachRandom-v0"):
+            handler = mujoco.get_mju_user_warning()
+            handler("Attaching a spec with an empty prefix may prevent the model from being saved correctly.")
+            handler("Nan, Inf or huge value in QACC at DOF 3. The simulation is unstable.")
+            warnings.warn("Attaching a spec with an empty prefix may prevent ...", UserWarning, stacklevel=1)
+            warnings.warn("something else", UserWarning, stacklevel=1)
+    out = capsys.readouterr().out
+    assert "QACC at DOF 3" in out and "empty prefix" not in out
+    assert [str(w.message) for w in caught] == ["something else"]
+    assert mujoco.get_mju_user_warning() is before
+    with quiet_making("Swimmer-v5"):
+        assert mujoco.get_mju_user_warning() is before
