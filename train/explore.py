@@ -38,17 +38,27 @@ import torch
 
 from pitorch.models import DEPController, LinearForwardModel, TanhController
 from pitorch.models.bodies.joints import joint_sensors, root_freedom
-from pitorch.models.bodies.measures import CellCounter, Rows, coverage, effector_coverage
+from pitorch.models.bodies.measures import EFFECTOR_CELL, CellCounter, Rows, coverage, effector_coverage
 from pitorch.models.bodies.muscles import DEFAULT_EFFECTORS, is_muscle_body, normalize_lengths
 from pitorch.models.bodies.noise import colored_noise_step
+from pitorch.models.bodies.sensing import dep_inverse_model, site_id
 from pitorch.optim import DEP, Sox, TiPI
+from pitorch.train.experiments.bodies import BodyConfig
+from pitorch.train.experiments.muscles import MuscleConfig
 
 RULES = ("dep", "tipi", "sox")
 """The rules that can explore."""
-TORQUE_DEFAULTS = {"sensor_noise": 0.1, "kappa": 1.0, "time_dist": 8}
-"""The body experiments' sensor noise, DEP's κ and θ on joint angles (``BodyConfig``)."""
-MUSCLE_DEFAULTS = {"sensor_noise": 0.01, "kappa": 100.0, "time_dist": 5}
-"""The muscle experiments' (``MuscleConfig``): depRL's κ and θ, a small sensor noise on the normalized lengths."""
+
+
+def _defaults(config) -> dict:
+    """A body experiment's sensor noise and DEP's κ and θ, as the exploration's arguments."""
+    return {"sensor_noise": config.sensor_noise, "kappa": config.dep_kappa, "time_dist": config.dep_time_dist}
+
+
+TORQUE_DEFAULTS = _defaults(BodyConfig)
+"""The body experiments' sensor noise, DEP's κ and θ on joint angles (``BodyConfig``: 0.1, 1, 8)."""
+MUSCLE_DEFAULTS = _defaults(MuscleConfig)
+"""The muscle experiments' (``MuscleConfig``: 0.01 on the normalized lengths, depRL's κ = 100 and θ = 5)."""
 
 
 class Intervention:
@@ -166,17 +176,12 @@ class Exploration:
         effector = self.effector or DEFAULT_EFFECTORS.get(getattr(spec, "id", None))
         self._site = None
         if not self.root.ground and effector is not None:   # a fixed base: the coverage of its effector
-            import mujoco
-
-            site = mujoco.mj_name2id(self.bodies[0].model, mujoco.mjtObj.mjOBJ_SITE, effector)
-            if site < 0:
-                raise ValueError(f"effector {effector!r} is not a site of {type(self.bodies[0]).__name__}")
-            self._site = int(site)
+            self._site = site_id(self.bodies[0].model, effector, type(self.bodies[0]).__name__)
         B = len(self.bodies)
         self.generator = torch.Generator().manual_seed(seed)
         self.schedule = Intervention(*self.schedule_args, generator=np.random.default_rng(seed))
         self.path, self.cells = Rows((B, 2)), CellCounter(self.root.ground)
-        self.effector_path = Rows((B, 3))
+        self.effector_path, self.effector_cells = Rows((B, 3)), CellCounter((0, 1, 2), EFFECTOR_CELL)
         self.last_sensors = self.last_action = None
         self.acting = False
         self.steps = self.rule_steps = 0
@@ -192,8 +197,7 @@ class Exploration:
             n, m = len(self.joints.names), int(self.bodies[0].model.nu)
         self.noise = torch.zeros(B, n, dtype=torch.float64)
         # M = −1 for muscle lengths (an excited muscle shortens), the actuator-joint incidence for joint angles
-        M = -torch.eye(m, n, dtype=torch.float64) if self.muscles else \
-            torch.as_tensor(self.joints.incidence(), dtype=torch.float64)
+        M = dep_inverse_model(self.joints, n, m, -1.0 if self.muscles else 1.0)
         if self.rule == "dep":           # DEP reads no forward model
             self.controller = DEPController(torch.zeros(m, n, dtype=torch.float64), kappa=self.dep_args["kappa"])
             self.optimizer = DEP([self.controller.C, self.controller.h], inverse_model=M, **self.dep_args)
@@ -278,7 +282,7 @@ class Exploration:
         the buffer's states, as METRA counts them; for a body with a fixed base, the distinct 2 cm cells of its
         effector (:func:`models.bodies.measures.effector_coverage`)."""
         if self._site is not None:
-            return effector_coverage(self.effector_path.array())
+            return self.effector_cells.count(self.effector_path)
         return self.cells.count(self.path)
 
     def coverage_until(self, steps: int) -> float:

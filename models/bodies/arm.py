@@ -28,6 +28,8 @@ from gymnasium import utils
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 from gymnasium.spaces import Box
 
+from pitorch.checks import check_int, check_number
+
 __all__ = ["OveractuatedArmEnv", "overactuated_arm_xml", "ENV_ID"]
 
 ENV_ID = "pitorch/OveractuatedArm-v0"
@@ -38,15 +40,11 @@ def overactuated_arm_xml(actuators_per_joint: int = 1, *, mass: float = 0.5, dam
                          gravity: float = 0.0, gear: float = 1.0, length: float = 0.3) -> str:
     """The MJCF of the arm (module docstring) with ``actuators_per_joint`` = k actuators of gear ``gear / k`` on
     each of its two joints."""
-    k = int(actuators_per_joint)
-    if k < 1:
-        raise ValueError(f"actuators_per_joint must be an integer >= 1, got {actuators_per_joint!r}")
-    for name, value, low in (("mass", mass, 0.0), ("damping", damping, -1.0), ("gear", gear, 0.0),
-                             ("length", length, 0.0)):
-        if not np.isfinite(value) or not value > low or (name == "damping" and value < 0):
-            raise ValueError(f"{name} must be a finite number {'>= 0' if name == 'damping' else '> 0'}, got {value!r}")
-    if not np.isfinite(gravity) or gravity < 0:
-        raise ValueError(f"gravity must be a finite number >= 0, got {gravity!r}")
+    k = check_int(actuators_per_joint, "actuators_per_joint")
+    mass, gear, length = (check_number(x, name, 0.0) for x, name in ((mass, "mass"), (gear, "gear"),
+                                                                     (length, "length")))
+    damping = check_number(damping, "damping", 0.0, low_open=False)
+    gravity = check_number(gravity, "gravity", 0.0, low_open=False)
     g = f"{gear / k:.17g}"
     motors = "\n".join(f'    <motor name="{joint}_{i}" joint="{joint}" gear="{g}" ctrlrange="-1 1"/>'
                        for joint in ("shoulder", "elbow") for i in range(k))

@@ -133,28 +133,40 @@ def coverage(path: np.ndarray, ground: tuple[int, ...]) -> float:
 
 
 class CellCounter:
-    """:func:`coverage` kept up to date as the path grows: each call folds in only the path's rows since the last
-    one (a log step at step T costs O(new rows), not O(T log T) over the whole path), and gives the same number.
+    """:func:`coverage` (or :func:`effector_coverage`) kept up to date as the path grows: each call folds in only the
+    path's rows since the last one (a log step at step T costs O(new rows), not O(T log T) over the whole path),
+    and gives the same number.
 
-    Cells are encoded as one int64 each (⌊x⌋ · 2³² + ⌊y⌋, exact for |cells| < 2³¹) and kept per body as a sorted
+    Args:
+        axes: the columns of the path's rows whose cells are counted (the ground axes of a root; all three of an
+            effector's position).
+        cell: the cells' side (:data:`CELL` for a root, :data:`EFFECTOR_CELL` for an effector).
+
+    Cells are encoded as one int64 each (21 bits per axis, exact for |cells| < 2²⁰) and kept per body as a sorted
     array of the distinct codes."""
 
-    def __init__(self, ground: tuple[int, ...]):
-        self.ground = tuple(ground)
+    BITS = 21
+
+    def __init__(self, axes: tuple[int, ...], cell: float = CELL):
+        if len(axes) > 3:
+            raise ValueError(f"axes must name at most 3 columns, got {axes!r}")
+        self.axes, self.cell = tuple(axes), float(cell)
         self._rows = None
         self._seen: list[np.ndarray] = []
         self._done = 0
 
     def count(self, path) -> float:
-        """The coverage of ``path`` (a :class:`Rows` or :class:`MemberRows` of (B, 2) rows): mean distinct cells."""
-        if not self.ground:
+        """The coverage of ``path`` (a :class:`Rows` or :class:`MemberRows` of (B, d) rows): mean distinct cells."""
+        if not self.axes:
             return 0.0
         if path is not self._rows or len(path) < self._done:     # another history (a reset, a loaded checkpoint)
             self._rows, self._done, self._seen = path, 0, []
         new = path.array()[self._done:]
         if len(new):
-            cells = np.floor(new[:, :, list(self.ground)] / CELL).astype(np.int64)
-            code = cells[..., 0] * (1 << 32) + (cells[..., 1] if len(self.ground) > 1 else 0)
+            cells = np.floor(new[:, :, list(self.axes)] / self.cell).astype(np.int64) + (1 << (self.BITS - 1))
+            code = np.zeros(cells.shape[:2], dtype=np.int64)
+            for i in range(len(self.axes)):
+                code |= cells[..., i] << (self.BITS * i)
             if not self._seen:
                 self._seen = [np.zeros(0, dtype=np.int64) for _ in range(code.shape[1])]
             self._seen = [np.union1d(seen, code[:, b]) for b, seen in enumerate(self._seen)]

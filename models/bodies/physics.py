@@ -33,12 +33,16 @@ import numpy as np
 __all__ = ["Physics", "termination", "never", "time_limit", "UNSTABLE_WARNINGS", "auto_threads", "limit_threads",
            "BODIES_PER_THREAD"]
 
-# the classes of gymnasium's v5 bodies, by how their ``step`` decides ``terminated``
-_NEVER = ("SwimmerEnv", "HalfCheetahEnv", "ReacherEnv", "PusherEnv", "HumanoidStandupEnv")
+# the classes of gymnasium's v5 bodies and pitorch's own, by how their ``step`` decides ``terminated``, and the
+# modules that define them
+_NEVER = ("SwimmerEnv", "HalfCheetahEnv", "ReacherEnv", "PusherEnv", "HumanoidStandupEnv", "OveractuatedArmEnv")
 _HEALTH = ("HopperEnv", "Walker2dEnv", "AntEnv", "HumanoidEnv")
-_V5 = {"SwimmerEnv": "swimmer_v5", "HalfCheetahEnv": "half_cheetah_v5", "ReacherEnv": "reacher_v5",
-       "PusherEnv": "pusher_v5", "HumanoidStandupEnv": "humanoidstandup_v5", "HopperEnv": "hopper_v5",
-       "Walker2dEnv": "walker2d_v5", "AntEnv": "ant_v5", "HumanoidEnv": "humanoid_v5"}
+_MODULES = {"SwimmerEnv": "gymnasium.envs.mujoco.swimmer_v5", "HalfCheetahEnv": "gymnasium.envs.mujoco.half_cheetah_v5",
+            "ReacherEnv": "gymnasium.envs.mujoco.reacher_v5", "PusherEnv": "gymnasium.envs.mujoco.pusher_v5",
+            "HumanoidStandupEnv": "gymnasium.envs.mujoco.humanoidstandup_v5",
+            "HopperEnv": "gymnasium.envs.mujoco.hopper_v5", "Walker2dEnv": "gymnasium.envs.mujoco.walker2d_v5",
+            "AntEnv": "gymnasium.envs.mujoco.ant_v5", "HumanoidEnv": "gymnasium.envs.mujoco.humanoid_v5",
+            "OveractuatedArmEnv": "pitorch.models.bodies.arm"}
 
 
 def never(env) -> bool:
@@ -63,16 +67,10 @@ def termination(env):
     import importlib
 
     name = type(env).__name__
-    if getattr(env, "render_mode", None) == "human":
-        return None
-    if name == "OveractuatedArmEnv":                   # pitorch's own body, which never terminates
-        from .arm import OveractuatedArmEnv
-
-        return never if type(env) is OveractuatedArmEnv else None
-    if name not in _V5:
+    if name not in _MODULES or getattr(env, "render_mode", None) == "human":
         return None
     try:
-        cls = getattr(importlib.import_module(f"gymnasium.envs.mujoco.{_V5[name]}"), name)
+        cls = getattr(importlib.import_module(_MODULES[name]), name)
     except (ImportError, AttributeError):
         return None
     if type(env) is not cls:

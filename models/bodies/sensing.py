@@ -5,10 +5,34 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import torch
+
 from .joints import driven_joints, joint_sensors, up_axis
 from .muscles import is_muscle_body
 
-__all__ = ["choose_sensors"]
+__all__ = ["choose_sensors", "site_id", "dep_inverse_model"]
+
+
+def dep_inverse_model(joints, n_sensors: int, n_motors: int, sign: float) -> torch.Tensor:
+    """DEP's inverse model M (m, n), float64: ``sign`` times the actuator-joint incidence for joint sensors (each
+    actuator reads its own joint's angle; zeros for velocities and tilt; ``joints`` a
+    :class:`models.bodies.JointSensors`), times the identity for muscle lengths or observations (``joints`` None:
+    each motor reads its own sensor). +1 for torque joints, −1 for muscles (:mod:`models.bodies.muscles`)."""
+    base = torch.eye(n_motors, n_sensors, dtype=torch.float64) if joints is None else \
+        torch.as_tensor(joints.incidence(n_sensors), dtype=torch.float64)
+    return float(sign) * base
+
+
+def site_id(model, name: str, env_id: str = "this body") -> int:
+    """The id of the MuJoCo site ``name`` of ``model`` (an effector); ValueError naming it and the body's sites."""
+    import mujoco
+
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name)
+    if site < 0:
+        names = [model.site(i).name for i in range(model.nsite)]
+        raise ValueError(f"effector {name!r} is not a site of {env_id}; its sites: "
+                         f"{', '.join(names[:30])}{' ...' if len(names) > 30 else ''}")
+    return int(site)
 
 
 def choose_sensors(bodies, env_id: str, n_obs: int, sensors, velocities: bool, orientation: bool,
@@ -32,14 +56,7 @@ def choose_sensors(bodies, env_id: str, n_obs: int, sensors, velocities: bool, o
     if effector is not None:
         if bodies is None:
             raise ValueError(f"effector={effector!r} needs a MuJoCo body; {env_id} is not one")
-        import mujoco
-
-        site = mujoco.mj_name2id(bodies[0].model, mujoco.mjtObj.mjOBJ_SITE, effector)
-        if site < 0:
-            names = [bodies[0].model.site(i).name for i in range(bodies[0].model.nsite)]
-            raise ValueError(f"effector {effector!r} is not a site of {env_id}; its sites: "
-                             f"{', '.join(names[:30])}{' ...' if len(names) > 30 else ''}")
-        out._site = int(site)
+        out._site = site_id(bodies[0].model, effector, env_id)
     if sensors == "muscles":
         if not muscle_body:
             raise ValueError(f"sensors='muscles' needs a muscle body (every actuator a MuJoCo muscle); {env_id} "

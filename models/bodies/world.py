@@ -18,7 +18,6 @@ from .measures import (
     EFFECTOR_CELL,
     CellCounter,
     Rows,
-    effector_coverage,
     joint_amplitude,
     joint_spread,
     speed,
@@ -316,10 +315,14 @@ class GymWorld(nn.Module):
 
     def effector_coverage(self, cell: float = EFFECTOR_CELL) -> float:
         """The distinct cells of side ``cell`` (2 cm) that the effector site visited over the run, mean over
-        bodies: :func:`models.bodies.measures.effector_coverage` (0 without an effector)."""
+        bodies: :func:`models.bodies.measures.effector_coverage` (0 without an effector), counted incrementally
+        (:class:`models.bodies.measures.CellCounter`)."""
         if self.effector is None:
             return 0.0
-        return effector_coverage(self._effector.array(), cell)
+        counters = self.__dict__.setdefault("_effector_cells", {})
+        if cell not in counters:                   # counted incrementally, as the root's coverage
+            counters[cell] = CellCounter((0, 1, 2), cell)
+        return counters[cell].count(self._effector)
 
     def effector_positions(self) -> np.ndarray:
         """(steps + 1, B, 3): the effector site's positions since the reset (empty without an effector)."""

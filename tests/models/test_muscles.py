@@ -196,6 +196,23 @@ def test_effector_coverage_counts_distinct_2cm_cells_by_hand():
     assert effector_coverage(np.zeros((0, 2, 3))) == 0.0
 
 
+def test_the_incremental_effector_count_equals_the_whole_paths():
+    """CellCounter over the three axes in 2 cm cells (what the world and the exploration log at every step) equals
+    effector_coverage of the whole path at each count, with negative coordinates and across a new history."""
+    from pitorch.models.bodies.measures import EFFECTOR_CELL, CellCounter
+
+    rng = np.random.default_rng(1)
+    counter = CellCounter((0, 1, 2), EFFECTOR_CELL)
+    for _ in range(2):
+        rows = Rows((2, 3))
+        p = np.zeros((2, 3))
+        for t in range(300):
+            p = p + rng.normal(0, 0.015, (2, 3))
+            rows.append(p - 0.5)
+            if t % 23 == 0 or t == 299:
+                assert counter.count(rows) == effector_coverage(rows.array()), t
+
+
 def test_joint_spread_is_sd_over_range_of_the_last_window():
     rng = np.random.default_rng(0)
     low, high = np.array([-1.0, 0.0]), np.array([2.0, 0.5])

@@ -22,6 +22,7 @@ from typing import ClassVar
 import torch
 
 from pitorch.models import DEPController, GymWorld
+from pitorch.models.bodies.sensing import dep_inverse_model
 from pitorch.models.random_actions import RandomActions
 from pitorch.optim import DEP
 from pitorch.train import plots
@@ -202,15 +203,6 @@ def _make_world(cfg, g) -> GymWorld:
                     physics_threads=cfg.physics_threads, effector=cfg.effector or None, env_kwargs=cfg.env_kwargs())
 
 
-def inverse_model(cfg, world, dtype) -> torch.Tensor:
-    """DEP's inverse model M (m, n): ``dep_inverse`` times the actuator-joint incidence for joint sensors (each
-    actuator reads its own joint's angle; zeros for velocities and tilt), times the identity for muscle lengths
-    (each muscle reads its own length)."""
-    n, m = world.n_sensors, world.n_motors
-    base = torch.as_tensor(world.joints.incidence(n)) if world.joints is not None else torch.eye(m, n)
-    return cfg.dep_inverse * base.to(dtype)
-
-
 def _window(cfg) -> int:
     """The last fifth of the run, in steps: the window of world/speed and world/joint_amplitude."""
     return max(cfg.steps // 5, 1)
@@ -221,7 +213,7 @@ def build_body(cfg, variant, g):
     n, m = world.n_sensors, world.n_motors
     rule_name = variant["rule"]
     clip_controller = None
-    M = inverse_model(cfg, world, config_dtype(cfg))
+    M = dep_inverse_model(world.joints, n, m, cfg.dep_inverse).to(config_dtype(cfg))   # DEP's M; C0's pattern
     if rule_name == "dep":
         controller = DEPController(torch.zeros(m, n, dtype=config_dtype(cfg)), kappa=cfg.dep_kappa,
                                    D2=actuator_D2(cfg, m), generator=g)

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+from pitorch.models.bodies.muscles import DEFAULT_EFFECTORS
 from pitorch.train.config import doc
 from pitorch.train.experiments.bodies import BodyConfig
 
@@ -53,7 +54,8 @@ class MuscleConfig(ManyActuatorsConfig):
     """A MyoSuite muscle body sensed through its muscles' lengths; DEP (M = −1), TiPI and Sox against the floors."""
 
     env_id: str = doc("myoArmReachRandom-v0", "MyoSuite id of a muscle body (needs the myo extra)")
-    effector: str = doc("IFtip", "the MuJoCo site whose 2 cm cells world/effector_coverage counts")
+    effector: str = doc(DEFAULT_EFFECTORS["myoArmReachRandom-v0"],
+                        "the MuJoCo site whose 2 cm cells world/effector_coverage counts")
     steps: int = doc(4000, "total loop steps (each one control step of the body)", lambda x: x > 0)
     sensor_noise: float = doc(0.01, "strength of the coloured sensor noise (depRL adds none; without it DEP, which "
                                     "starts from C = 0, runs the same motion in every seed, since MyoSuite's seed "
@@ -81,7 +83,8 @@ class MyoLegConfig(MuscleConfig):
     the effector."""
 
     env_id: str = doc("myoLegWalk-v0", "MyoSuite id of a muscle body (needs the myo extra)")
-    effector: str = doc("TOE_r", "the MuJoCo site whose 2 cm cells world/effector_coverage counts")
+    effector: str = doc(DEFAULT_EFFECTORS["myoLegWalk-v0"],
+                        "the MuJoCo site whose 2 cm cells world/effector_coverage counts")
 
 
 @dataclass
@@ -89,7 +92,8 @@ class MyoHandConfig(MuscleConfig):
     """myoHandReachRandom-v0: MyoSuite's hand and forearm with 39 muscles, its index fingertip the effector."""
 
     env_id: str = doc("myoHandReachRandom-v0", "MyoSuite id of a muscle body (needs the myo extra)")
-    effector: str = doc("IFtip_r", "the MuJoCo site whose 2 cm cells world/effector_coverage counts")
+    effector: str = doc(DEFAULT_EFFECTORS["myoHandReachRandom-v0"],
+                        "the MuJoCo site whose 2 cm cells world/effector_coverage counts")
 
 
 @dataclass
@@ -108,7 +112,8 @@ class OveractuatedConfig(ManyActuatorsConfig):
     arm_damping: float = doc(0.05, "N m s / rad: the damping of each joint", lambda x: x >= 0)
     arm_gravity: float = doc(0.0, "m/s^2: gravity along -z in the arm's vertical plane (0: none)", lambda x: x >= 0)
     arm_gear: float = doc(1.0, "N m: the torque of all k actuators of a joint at control 1", lambda x: x > 0)
-    effector: str = doc("hand", "the MuJoCo site whose 2 cm cells world/effector_coverage counts")
+    effector: str = doc(DEFAULT_EFFECTORS["pitorch/OveractuatedArm-v0"],
+                        "the MuJoCo site whose 2 cm cells world/effector_coverage counts")
     steps: int = doc(5000, "total loop steps (each 0.01 s of the arm)", lambda x: x > 0)
     target_effector: float = doc(2.0, "claim: a rule's world/effector_coverage is at least this many times the "
                                       "floor's", lambda x: x > 0)
