@@ -149,12 +149,11 @@ class OnlineGaussianPI(nn.Module):
         """Feed the sensor batch s_t of shape (B, n); B must stay the same between calls (or :meth:`reset`).
         With ``members=P`` the batch is (P, B, n) and each member's moments come from its own B rows."""
         lead = () if self.members is None else (self.members,)
-        want = ", ".join(map(str, (*("P = " + str(p) for p in lead), "B", self.n)))
         if not isinstance(s, torch.Tensor) or not s.is_floating_point():
-            raise ValueError(f"s must be a floating tensor of shape ({want}), got "
+            raise ValueError(f"s must be a floating tensor of shape ({self._want(lead)}), got "
                              f"{getattr(s, 'dtype', type(s).__name__)}")
         if s.ndim != 2 + len(lead) or tuple(s.shape[:-2]) != lead or s.shape[-1] != self.n or s.shape[-2] == 0:
-            raise ValueError(f"s must have shape ({want}) with B >= 1, got shape {tuple(s.shape)}")
+            raise ValueError(f"s must have shape ({self._want(lead)}) with B >= 1, got shape {tuple(s.shape)}")
         B = s.shape[-2]
         if self.batch_size is None:
             self.batch_size = B
@@ -175,6 +174,10 @@ class OnlineGaussianPI(nn.Module):
                 s = s.detach().to(dtype=bufs["mean"].dtype, device=bufs["mean"].device)
                 moments_update(torch, s, *(bufs[k] for k in names), self.steps, self.tau, self.decay)
         self.__dict__["steps"] = self.steps + 1   # a plain int attribute: skip nn.Module.__setattr__ (µs per step)
+
+    def _want(self, lead: tuple) -> str:
+        """The batch's expected shape, as the errors of :meth:`update` name it."""
+        return ", ".join(map(str, (*("P = " + str(p) for p in lead), "B", self.n)))
 
     def _apply(self, fn, *args, **kwargs):
         out = super()._apply(fn, *args, **kwargs)

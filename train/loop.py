@@ -301,7 +301,8 @@ class Loop:
         if xi.shape[-2]:
             if self._numpy and xi.device.type == "cpu":
                 e = numpy_view(xi)
-                self._views.get(self.err_sum)[0][...] += np.add.reduce(e * e, -1).mean(-1)
+                total, = self._views.get(self.err_sum)
+                total += np.add.reduce(np.add.reduce(e * e, -1), -1) / e.shape[-2]   # the mean over B of Σ ξ²
             else:
                 self.err_sum += (xi * xi).sum(-1).mean(-1)
             self.err_count += 1

@@ -34,6 +34,13 @@ from .physics import Physics
 
 __all__ = ["BodyStack"]
 
+_NUMPY_DTYPES = (torch.float32, torch.float64)
+
+
+def _rows(arrays: list[np.ndarray]) -> np.ndarray:
+    """The bodies' arrays as rows of one array, read only: a view of the one body's array, or a stack of several."""
+    return arrays[0][None] if len(arrays) == 1 else np.stack(arrays)
+
 
 def _kind(w) -> tuple:
     """What the worlds of one stack must share: the stack reads world 0's sensors, ranges and time step."""
@@ -89,6 +96,7 @@ class BodyStack:
         self._rate = rate.reshape(P, 1, 1)
         self._sqrt_rate = np.array([math.sqrt(r) for r in rate]).reshape(P, 1, 1)
         self._coef: dict = {}
+        self._noise_key, self._noise_cache = None, None
         self._adopt()
 
     # -- the worlds' arrays as views of the stack's ----------------------------------------------------------
@@ -207,8 +215,8 @@ class BodyStack:
         if self.bodies is None:
             root, up = np.zeros((P, B, 2)), np.ones((P, B))
         else:
-            root = np.stack(self._xpos)[:, :2].reshape(P, B, 2)
-            up = np.stack(self._xmat)[:, 8].reshape(P, B)
+            root = _rows(self._xpos)[:, :2].reshape(P, B, 2)
+            up = _rows(self._xmat)[:, 8].reshape(P, B)
         x = root[:, :, 0]
         if len(self._path):                           # a step (the reset's first row has no displacement)
             dx = x - self.x_position
@@ -222,7 +230,7 @@ class BodyStack:
         self._path.append(root)
         self._up_z.append(up)
         if self._site is not None:
-            self._effector.append(np.stack(self._site).reshape(P, B, 3))
+            self._effector.append(_rows(self._site).reshape(P, B, 3))
         return self._sense(obs, unstable)
 
     def _read(self, obs) -> np.ndarray:
@@ -231,16 +239,16 @@ class BodyStack:
         P, B = self.members, self.batch
         if w.muscles:                                  # depRL's normalization by each muscle's running range
             low, high = (x.numpy().reshape(P * B, -1) for x in (self.length_low, self.length_high))
-            return normalize_lengths(np.stack(self._lengths), low, high).reshape(P, B, -1)
+            return normalize_lengths(_rows(self._lengths), low, high).reshape(P, B, -1)
         if w.joints is None:
             return np.asarray(obs, dtype=np.float64)[:, w.sensors].reshape(P, B, -1)
         j = w.joints
-        out = j.scale(np.stack(self._qpos)[:, j.qpos])
+        out = j.scale(_rows(self._qpos)[:, j.qpos])
         if w.velocities:
-            qvel = np.stack(self._qvel)[:, j.qvel]
+            qvel = _rows(self._qvel)[:, j.qvel]
             out = np.concatenate([out, qvel * w.velocity_scale / j.half], 1)
         if w.up_axis is not None:                     # the torso's tilt, from the root's coordinates in qpos
-            out = np.concatenate([out, w.up_axis.up(np.stack(self._qpos))], 1)
+            out = np.concatenate([out, w.up_axis.up(_rows(self._qpos))], 1)
         return out.reshape(P, B, -1)
 
     def _sense(self, obs, unstable: np.ndarray | None, record: bool = True) -> torch.Tensor:
@@ -252,23 +260,21 @@ class BodyStack:
             if w0.joints is not None:                 # the sensed angles come first
                 self._angles.append(cols[:, :, :len(w0.joints.names)])
             else:                                     # a muscle body: its driven joints, read from qpos
-                self._angles.append(w0.driven.scale(np.stack(self._qpos)[:, w0.driven.qpos]).reshape(
+                self._angles.append(w0.driven.scale(_rows(self._qpos)[:, w0.driven.qpos]).reshape(
                     self.members, self.batch, -1))
         if unstable is not None and unstable.any():
             cols[unstable] = np.nan
         state, color = w0._buffers["state"], self.color
-        if state.device.type == "cpu" and state.dtype in (torch.float32, torch.float64) and \
-                color.device.type == "cpu":
+        if state.dtype in _NUMPY_DTYPES and state.device.type == "cpu" and color.device.type == "cpu":
             cols = cols.astype(np.float32 if state.dtype == torch.float32 else np.float64, copy=False)
             clean = torch.from_numpy(cols)
             out = clean
             if len(self._noisy):
-                u = torch.empty(color.shape, dtype=color.dtype, device="cpu")
+                rows, un, c, (sqrt_rate, rate, sigma) = self._noise_arrays(color)
+                shape = color.shape[1:]
                 for k in self._noisy:
-                    torch.rand(color.shape[1:], dtype=color.dtype, device="cpu", generator=self.worlds[k].generator,
-                               out=u[k])
-                c, un = color.numpy(), u.numpy()
-                sqrt_rate, rate, sigma = self._coefficients(c.dtype)
+                    torch.rand(shape, dtype=color.dtype, device="cpu", generator=self.worlds[k].generator,
+                               out=rows[k])
                 if len(self._noisy) == self.members:
                     # colored_noise_step in place for all members, the same operations in the same order
                     c[...] = c + sqrt_rate * (2 * un - 1) - rate * c
@@ -293,6 +299,18 @@ class BodyStack:
             w._buffers["state"] = s                  # plain dict writes: nn.Module.__setattr__ costs µs
             w.__dict__["clean"] = cl
         return out
+
+    def _noise_arrays(self, color: torch.Tensor):
+        """For the noise of the CPU path, kept between steps while ``color`` is the same tensor: the uniforms'
+        buffer as each member's (B, n) tensor rows (its generator draws into them) and as a NumPy array, the colour's
+        NumPy view and the coefficients (:meth:`_coefficients`)."""
+        key = (id(color), color.data_ptr(), color.dtype, tuple(color.shape))
+        if self._noise_key != key:
+            u = torch.empty(color.shape, dtype=color.dtype, device="cpu")
+            c = color.numpy()
+            self._noise_cache = (u.unbind(0), u.numpy(), c, self._coefficients(c.dtype))
+            self._noise_key = key
+        return self._noise_cache
 
     def _coefficients(self, dtype) -> tuple[np.ndarray, ...]:
         """√r, r and σ per member, (P, 1, 1) in the noise colour's dtype: what a Python float becomes in a NumPy
