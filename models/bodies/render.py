@@ -122,7 +122,8 @@ def body_copy(world, batch_index: int = 0):
     copy = GymWorld(world.env_id, batch=1, seed=world.seed, velocities=world.velocities, orientation=world.orientation,
                     velocity_scale=world.velocity_scale, noise=world.noise, noise_rate=world.noise_rate,
                     generator=torch.Generator().manual_seed(world.seed + 7), env_kwargs=world.env_kwargs,
-                    effector=world.effector)
+                    effector=world.effector, actuation=world.actuation, servo_kp=world.servo_kp,
+                    servo_kv=world.servo_kv)
     copy.reset()
     if world.muscles:              # the muscle lengths' running ranges: the copy senses as the body does
         copy.length_low.copy_(world.length_low[batch_index:batch_index + 1])

@@ -46,7 +46,7 @@ def _kind(w) -> tuple:
     """What the worlds of one stack must share: the stack reads world 0's sensors, ranges and time step."""
     j = w.driven
     return (w.env_id, w.batch, w.n_sensors, w.n_motors, w.sensors, w.muscles, w.effector, w.velocities, w.orientation,
-            w.velocity_scale, w.dt, tuple(w.low), tuple(w.high),
+            w.velocity_scale, w.dt, tuple(w.low), tuple(w.high), w.actuation, w.servo_kp, w.servo_kv,
             None if j is None else (tuple(j.qpos), tuple(j.qvel), tuple(j.low), tuple(j.high)))
 
 

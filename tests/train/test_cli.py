@@ -51,10 +51,12 @@ def variant_dirs(run_dir: Path) -> list[Path]:
     return subs or [run_dir]
 
 
-BODIES = ("swimmer", "halfcheetah", "hopper", "ant", "overactuated")
+BODIES = ("swimmer", "halfcheetah", "hopper", "ant", "humanoid", "overactuated")
 # every kind of variant on some body, a rule and a floor on each (each variant of a body costs seconds)
 BODY_VARIANTS = {"swimmer": "tipi,sox,colored,random", "halfcheetah": "dep,initial,uniform", "hopper": "sox,uniform",
-                 "ant": "dep,colored", "overactuated": "tipi,pink"}
+                 "ant": "dep,colored", "humanoid": "dep,uniform", "overactuated": "tipi,pink"}
+# the humanoid runs with servo motors: the actuation through the CLI, its clip and its floor
+BODY_SETS = {"humanoid": ("--set", "actuation=servo")}
 # the bodies with a fixed base (no speed, no ground coverage) and a named effector; they log the joint spread
 EFFECTOR_BODIES = ("overactuated",)
 
@@ -66,7 +68,8 @@ EFFECTOR_BODIES = ("overactuated",)
 def test_each_experiment_end_to_end(name, tmp_path, capsys):
     args = ["--experiment", name, "--logdir", str(tmp_path), *TINY]
     if name in BODIES:   # a process of its own: the clip needs a fresh OpenGL context
-        out = run_train(*args, "--set", "clip_steps=8", "--set", f"variants={BODY_VARIANTS[name]}").stdout
+        out = run_train(*args, "--set", "clip_steps=8", "--set", f"variants={BODY_VARIANTS[name]}",
+                        *BODY_SETS.get(name, ())).stdout
     else:
         out = run_main(capsys, *args).out
     run_dir = only_run_dir(tmp_path)
@@ -75,6 +78,7 @@ def test_each_experiment_end_to_end(name, tmp_path, capsys):
     assert "paper:" in out and "measured:" in out
     config = json.loads((run_dir / "config.json").read_text())
     assert config["steps"] == 40 and config["batch"] == 4
+    assert config.get("actuation", "torque") == ("servo" if name in BODY_SETS else "torque")
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "done" and summary["env_steps_per_second"] > 0
     assert summary["config"] == config and summary["claims"]

@@ -15,6 +15,7 @@ from pitorch.train.experiments.bodies import (
     AntConfig,
     HalfCheetahConfig,
     HopperConfig,
+    HumanoidConfig,
     SwimmerConfig,
     body_variants,
     build_body,
@@ -74,7 +75,8 @@ EXPERIMENTS: dict[str, Experiment] = {
           for name, body, config in (("swimmer", "Swimmer-v5", SwimmerConfig),
                                      ("halfcheetah", "HalfCheetah-v5", HalfCheetahConfig),
                                      ("hopper", "Hopper-v5 (no termination)", HopperConfig),
-                                     ("ant", "Ant-v5 (no termination)", AntConfig))),
+                                     ("ant", "Ant-v5 (no termination)", AntConfig),
+                                     ("humanoid", "Humanoid-v5 (no termination)", HumanoidConfig))),
         *(Experiment(name, f"DEP, TiPI and Sox on MyoSuite's {body}, sensing muscle lengths, no reward: joint spread "
                      f"and effector coverage against random excitations (needs the myo extra)", config, build_body,
                      claims_body, body_variants,

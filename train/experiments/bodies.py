@@ -23,6 +23,7 @@ import torch
 
 from pitorch.models import DEPController, GymWorld
 from pitorch.models.bodies.sensing import dep_inverse_model
+from pitorch.models.bodies.servo import ACTUATIONS, SERVO_KP, SERVO_KV
 from pitorch.models.random_actions import RandomActions
 from pitorch.optim import DEP
 from pitorch.train import plots
@@ -32,7 +33,8 @@ from pitorch.train.experiments.tanh import TanhConfig, tanh_claims, tanh_model, 
 from pitorch.train.rule_specs import DEPRule, FixedRule
 from pitorch.train.setup import Setup
 
-__all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "HopperConfig", "AntConfig", "build_body",
+__all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "HopperConfig", "AntConfig", "HumanoidConfig",
+           "build_body",
            "claims_body", "floor_report", "preflight_body", "BODY_VARIANTS", "FLOORS", "RULES", "MEASURES"]
 
 RULES = ("tipi", "dep", "sox", "linearized")
@@ -82,6 +84,13 @@ class BodyConfig(TanhConfig):
     dep_tau: int = doc(20, "DEP's window of lags (>= 3)", lambda x: x >= 3)
     dep_time_dist: int = doc(8, "DEP's theta: the delay between the correlated sensor velocities", lambda x: x >= 1)
     dep_bias_rate: float = doc(2e-5, "DEP's bias rate", lambda x: x >= 0)
+    actuation: str = doc("torque", "the motors: torque (the body's own) or servo (LpzRobots' motors: a PD position "
+                                   "servo on each joint, limited to the motor's torque range; a motor value is a "
+                                   "target angle across the joint's range)", choices=ACTUATIONS)
+    servo_kp: float = doc(SERVO_KP, "servo actuation: the torque at an angle error of the joint's half range, as a "
+                                    "multiple of the motor's largest torque", lambda x: x > 0)
+    servo_kv: float = doc(SERVO_KV, "servo actuation: the damping time, seconds (k_v = servo_kv * k_p)",
+                          lambda x: x >= 0)
     physics_threads: int = doc(0, "threads that step the bodies' physics (MuJoCo's mj_step on a thread pool; 0: one "
                                   "per 32 bodies of the run, at most the CPUs; the numbers do not depend on it)",
                                lambda x: x >= 0)
@@ -173,23 +182,35 @@ class AntConfig(BodyConfig):
                                  lambda x: x > 0)
 
 
+@dataclass
+class HumanoidConfig(BodyConfig):
+    """Humanoid-v5 without its health termination: a biped with seventeen torque-driven hinges and a free torso."""
+
+    env_id: str = doc("Humanoid-v5", "gymnasium id of a MuJoCo body with hinge actuators")
+    target_coverage: float = doc(2.0, "claim: a rule's world/coverage is at least this many times the floor's",
+                                 lambda x: x > 0)
+
+
 def preflight_body(cfg) -> None:
     """Make the body once (one copy, closed again), so that an unknown env_id, a body without hinge actuators
     or joint ranges, or a sensor set it cannot have is a ConfigError (exit status 2) before a run directory
     exists; once per distinct body and sensor set (a population's members are checked one by one)."""
     message = _body_problem(cfg.env_id, cfg.velocities, cfg.orientation, cfg.effector,
-                            tuple(sorted(cfg.env_kwargs().items())))
+                            tuple(sorted(cfg.env_kwargs().items())), cfg.actuation)
     if message:
         raise ConfigError(message)
 
 
 @functools.lru_cache(maxsize=64)
-def _body_problem(env_id: str, velocities: bool, orientation: bool, effector: str = "", kwargs: tuple = ()) -> str:
+def _body_problem(env_id: str, velocities: bool, orientation: bool, effector: str = "", kwargs: tuple = (),
+                  actuation: str = "torque") -> str:
     try:
         GymWorld(env_id, batch=1, velocities=velocities, orientation=orientation, effector=effector or None,
-                 env_kwargs=dict(kwargs)).close()
+                 env_kwargs=dict(kwargs), actuation=actuation).close()
     except ValueError as exc:
-        return f"env_id = {env_id!r}{' with orientation = true' if orientation else ''} cannot be used: {exc}"
+        with_ = "".join(f" with {k}" for k, on in (("orientation = true", orientation),
+                                                   (f"actuation = {actuation!r}", actuation != "torque")) if on)
+        return f"env_id = {env_id!r}{with_} cannot be used: {exc}"
     return ""
 
 
@@ -200,7 +221,8 @@ def body_variants(cfg):
 def _make_world(cfg, g) -> GymWorld:
     return GymWorld(cfg.env_id, batch=cfg.batch, seed=cfg.seed, velocities=cfg.velocities, orientation=cfg.orientation,
                     velocity_scale=cfg.velocity_scale, noise=cfg.sensor_noise, noise_rate=cfg.noise_color, generator=g,
-                    physics_threads=cfg.physics_threads, effector=cfg.effector or None, env_kwargs=cfg.env_kwargs())
+                    physics_threads=cfg.physics_threads, effector=cfg.effector or None, env_kwargs=cfg.env_kwargs(),
+                    actuation=cfg.actuation, servo_kp=cfg.servo_kp, servo_kv=cfg.servo_kv)
 
 
 def _window(cfg) -> int:
