@@ -79,7 +79,8 @@ def make_servos(model, joints: JointSensors, kp: float, kv: float, env_id: str =
             raise ValueError(f"actuator {name!r} of {env_id} has activation dynamics "
                              f"({mujoco.mjtDyn(int(model.actuator_dyntype[a])).name}): servo actuation replaces "
                              f"plain motors only")
-        if not bool(model.actuator_ctrllimited[a]) or not model.actuator_ctrlrange[a, 1] > model.actuator_ctrlrange[a, 0]:
+        lo, hi = model.actuator_ctrlrange[a]
+        if not bool(model.actuator_ctrllimited[a]) or not hi > lo:
             raise ValueError(f"actuator {name!r} of {env_id} has no control range: its torque range, which "
                              f"limits the servo, is unknown")
         if model.actuator_gear[a, 0] == 0:

@@ -93,7 +93,8 @@ def test_a_copy_of_a_servo_body_has_servos():
     w.reset()
     copy = body_copy(w)
     assert (copy.actuation, copy.servo_kp, copy.servo_kv) == ("servo", 2.5, 0.1)
-    np.testing.assert_array_equal(copy.mujoco_envs()[0].model.actuator_biasprm, w.mujoco_envs()[0].model.actuator_biasprm)
+    servo = (x.mujoco_envs()[0].model.actuator_biasprm for x in (copy, w))
+    np.testing.assert_array_equal(*servo)
     copy.close()
     w.close()
 
