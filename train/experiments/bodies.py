@@ -35,7 +35,8 @@ from pitorch.train.setup import Setup
 
 __all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "HopperConfig", "AntConfig", "HumanoidConfig",
            "build_body",
-           "claims_body", "floor_report", "preflight_body", "BODY_VARIANTS", "FLOORS", "RULES", "MEASURES"]
+           "claims_body", "floor_report", "preflight_body", "seed_success", "BODY_VARIANTS", "FLOORS", "RULES",
+           "MEASURES"]
 
 RULES = ("tipi", "dep", "sox", "linearized")
 """The variants that learn."""
@@ -129,6 +130,16 @@ class BodyConfig(TanhConfig):
     """The floors this experiment runs by default: its claims say which of them did not run."""
     SPREAD: ClassVar[bool] = False
     """Whether the experiment logs and claims world/joint_spread."""
+    TARGETS: ClassVar[tuple[str, ...]] = ("world/speed", "world/upright")
+    """The measures in which a rule must clear its target in a seed for the seed to count as a success
+    (:func:`seed_success`; the first is the main measure, whose ratio to the floor breaks ties in a study).
+    upright counts only for a body that can tilt."""
+    FLOOR_FIELDS: ClassVar[tuple[str, ...]] = (
+        "env_id", "batch", "steps", "dtype", "velocities", "orientation", "velocity_scale", "sensor_noise",
+        "noise_color", "actuation", "servo_kp", "servo_kv", "effector", "actuator_noise", "floor_color",
+        "random_gain", "physics_threads", "device")
+    """The fields besides the seed that the floors (random actions and a fixed random C) read: a study runs the
+    floors once for each distinct value of these, not once per setting of the rules' knobs."""
 
     def env_kwargs(self) -> dict:
         """Keywords of the body's environment (a body with parameters of its own adds them)."""
@@ -148,6 +159,8 @@ class BodyConfig(TanhConfig):
 @dataclass
 class SwimmerConfig(BodyConfig):
     """Swimmer-v5: three segments in a viscous fluid, two torque-driven hinge joints."""
+
+    TARGETS: ClassVar[tuple[str, ...]] = ("world/speed",)
 
     target_speed: float = doc(3.0, "claim: a rule's world/speed is at least this many times the floor's",
                               lambda x: x > 0)
@@ -181,6 +194,8 @@ class AntConfig(BodyConfig):
     target_coverage: float = doc(2.0, "claim: a rule's world/coverage is at least this many times the floor's",
                                  lambda x: x > 0)
 
+    TARGETS: ClassVar[tuple[str, ...]] = ("world/coverage",)
+
 
 @dataclass
 class HumanoidConfig(BodyConfig):
@@ -189,6 +204,8 @@ class HumanoidConfig(BodyConfig):
     env_id: str = doc("Humanoid-v5", "gymnasium id of a MuJoCo body with hinge actuators")
     target_coverage: float = doc(2.0, "claim: a rule's world/coverage is at least this many times the floor's",
                                  lambda x: x > 0)
+
+    TARGETS: ClassVar[tuple[str, ...]] = ("world/coverage",)
 
 
 def preflight_body(cfg) -> None:
@@ -346,6 +363,37 @@ def _claim_lines(cfg, results, rule: str, report: dict) -> list[Claim]:
                          f"{rule} {value:.3f}" + (f" (floors: {floors})" if floors else ""),
                          value >= cfg.target_upright, value, f"{rule} world/upright"))
     return out
+
+
+_TARGET_FIELDS = {"world/speed": "target_speed", "world/coverage": "target_coverage",
+                  "world/joint_spread": "target_spread", "world/effector_coverage": "target_effector"}
+
+
+def seed_success(cfg, results, rule: str) -> dict:
+    """Whether ``rule`` clears its targets in one seed's ``results`` (its variants' final scalars, the floors
+    among them): in each of ``cfg.TARGETS`` that it logged, its ratio to the best floor is at least the target
+    (and above 1), and its upright fraction at least ``target_upright``, as its claims judge them. Returns
+    ``{"success", "ratio"`` (the main measure's ratio to the floor), ``"value"`` (the main measure), ``"failed"``
+    (the measures it missed)``}``."""
+    report = floor_report(cfg, results)
+    r = results[rule]
+    failed, ratio, value = [], None, None
+    for tag in cfg.TARGETS:
+        if tag not in r:
+            continue
+        x = as_number(r[tag])
+        if tag == "world/upright":
+            ok = x >= cfg.target_upright
+        else:
+            if tag not in report.get("floor", {}):
+                raise ValueError(f"no floor ran for {tag}: a success needs the floors {', '.join(FLOORS)}")
+            q = report["to_floor"].get(rule, {}).get(tag, float("inf"))
+            ok = q >= getattr(cfg, _TARGET_FIELDS[tag]) and q > 1
+            if ratio is None:
+                ratio, value = q, x
+        if not ok:
+            failed.append(tag)
+    return {"success": not failed, "ratio": ratio, "value": value, "failed": failed}
 
 
 def claims_body(cfg, results):

@@ -47,6 +47,7 @@ class ManyActuatorsConfig(BodyConfig):
 
     FLOORS: ClassVar[tuple[str, ...]] = ("uniform", "colored", "pink", "random")
     SPREAD: ClassVar[bool] = True
+    TARGETS: ClassVar[tuple[str, ...]] = ("world/joint_spread",)
 
 
 @dataclass
@@ -117,6 +118,10 @@ class OveractuatedConfig(ManyActuatorsConfig):
     steps: int = doc(5000, "total loop steps (each 0.01 s of the arm)", lambda x: x > 0)
     target_effector: float = doc(2.0, "claim: a rule's world/effector_coverage is at least this many times the "
                                       "floor's", lambda x: x > 0)
+
+    TARGETS: ClassVar[tuple[str, ...]] = ("world/effector_coverage", "world/joint_spread")
+    FLOOR_FIELDS: ClassVar[tuple[str, ...]] = BodyConfig.FLOOR_FIELDS + (
+        "actuators_per_joint", "arm_mass", "arm_damping", "arm_gravity", "arm_gear")
 
     def env_kwargs(self) -> dict:
         return {"actuators_per_joint": self.actuators_per_joint, "mass": self.arm_mass, "damping": self.arm_damping,

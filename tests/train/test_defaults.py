@@ -1,0 +1,95 @@
+"""python -m train.defaults: a study that chooses a body's settings on tuning seeds and evaluates them on others; its
+success rule (the rule's ratio to the best floor of the same seed), the Wilson interval and the CLI's errors."""
+
+import json
+import math
+
+import pytest
+
+from pitorch.train.defaults import main, score, wilson
+from pitorch.train.experiments import EXPERIMENTS
+from pitorch.train.experiments.bodies import seed_success
+
+
+def _wilson_closed_form(k, n, z=1.959963984540054):
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return centre - half, centre + half
+
+
+@pytest.mark.parametrize("k, n", [(0, 8), (3, 8), (7, 8), (8, 8), (12, 20)])
+def test_wilson_interval_is_the_closed_form(k, n):
+    assert wilson(k, n) == pytest.approx(_wilson_closed_form(k, n), abs=1e-12)
+
+
+def _results(rule_speed, rule_upright=None, floors=(0.01, 0.02, 0.015, 0.005)):
+    names = ("uniform", "colored", "pink", "random")
+    out = {v: {"world/speed": s, "world/coverage": 3.0} for v, s in zip(names, floors, strict=True)}
+    out["tipi"] = {"world/speed": rule_speed, "world/coverage": 4.0}
+    if rule_upright is not None:
+        for v in out:
+            out[v]["world/upright"] = 0.5
+        out["tipi"]["world/upright"] = rule_upright
+    return out
+
+
+def test_a_seed_succeeds_where_the_rule_clears_the_target_against_the_best_floor():
+    swimmer = EXPERIMENTS["swimmer"].config()              # speed >= 3x the best floor (here colored's 0.02)
+    assert seed_success(swimmer, _results(0.061), "tipi") == {"success": True, "ratio": pytest.approx(3.05),
+                                                              "value": 0.061, "failed": []}
+    miss = seed_success(swimmer, _results(0.059), "tipi")
+    assert not miss["success"] and miss["failed"] == ["world/speed"]
+    hopper = EXPERIMENTS["hopper"].config()                # and upright >= 0.8 for a body that tilts
+    assert seed_success(hopper, _results(0.07, 0.85), "tipi")["success"]
+    fell = seed_success(hopper, _results(0.07, 0.6), "tipi")
+    assert fell["failed"] == ["world/upright"] and fell["ratio"] == pytest.approx(3.5)
+    ant = EXPERIMENTS["ant"].config()                      # coverage >= 2x: 4 cells against 3
+    assert seed_success(ant, _results(1.0), "tipi")["failed"] == ["world/coverage"]
+
+
+def test_a_setting_is_scored_by_its_success_rate_and_median_ratio():
+    swimmer = EXPERIMENTS["swimmer"].config()
+    s = score(swimmer, [_results(x) for x in (0.1, 0.08, 0.03, 0.07)], "tipi")
+    assert (s["k"], s["n"]) == (3, 4)
+    assert s["median_ratio"] == pytest.approx(3.75)
+    assert s["wilson95"] == pytest.approx(list(_wilson_closed_form(3, 4)))
+    assert s["value_mean"] == pytest.approx(0.07)
+
+
+@pytest.mark.slow
+def test_a_tiny_study_runs_end_to_end(tmp_path, capsys):
+    pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
+    rc = main(["--experiment", "swimmer", "--rule", "dep", "--grid", "dep_time_dist=4,8", "--set", "steps=40",
+               "--set", "clip_steps=0", "--set", "log_every=20", "--seeds", "1:2", "--eval-seeds", "101:102",
+               "--logdir", str(tmp_path), "--no-progress"])
+    assert rc == 0
+    (run_dir,) = tmp_path.iterdir()
+    report = json.loads((run_dir / "defaults.json").read_text())
+    assert [t["setting"] for t in report["trials"]] == [{"dep_time_dist": 4}, {"dep_time_dist": 8}]
+    assert all(t["score"]["n"] == 2 for t in report["trials"])
+    assert report["best"] in [t["setting"] for t in report["trials"]]
+    assert set(report["evaluation"]) <= {"chosen", "defaults"} and report["evaluation"]["chosen"]["n"] == 2
+    assert report["study_cpu_seconds"] > 0
+    # one floor population serves both grid points (the floors do not read DEP's knobs)
+    assert sorted(p.name for p in (run_dir / "study").iterdir()) == ["dep", "floors0"]
+    members = json.loads((run_dir / "study" / "dep" / "population.json").read_text())["members"]
+    assert [m["name"] for m in members] == ["dep_time_dist=4,seed=1", "dep_time_dist=4,seed=2",
+                                            "dep_time_dist=8,seed=1", "dep_time_dist=8,seed=2"]
+    out = capsys.readouterr().out
+    assert "| dep_time_dist = " in out and "Evaluation on seeds 101-102" in out
+    assert (run_dir / "defaults.md").read_text() in out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--experiment", "tanh-chain", "--rule", "tipi"], "not a body experiment"),
+    (["--experiment", "swimmer", "--rule", "hebbian"], "--rule must be one of tipi, dep, sox, linearized"),
+    (["--experiment", "swimmer", "--rule", "tipi", "--seeds", "1:8", "--eval-seeds", "8:9"], "share seeds [8]"),
+    (["--experiment", "swimmer", "--rule", "tipi", "--grid", "seed=1,2"], "seeds are not a grid axis"),
+    (["--experiment", "swimmer", "--rule", "tipi", "--set", "variants=tipi"], "variants is chosen by the study"),
+    (["--experiment", "swimmer", "--rule", "tipi", "--grid", "lr=-1"], "lr"),
+    (["--experiment", "nosuch", "--rule", "tipi"], "unknown experiment 'nosuch'"),
+])
+def test_bad_arguments_exit_2_with_the_reason(args, message, tmp_path, capsys):
+    assert main([*args, "--logdir", str(tmp_path)]) == 2
+    assert message in capsys.readouterr().err
