@@ -76,6 +76,7 @@ nav:
   - The experiments: experiments.md
   - Bodies: bodies.md
   - Muscles and overactuation: muscles.md
+  - How the defaults were chosen: defaults.md
   - Populations and studies: populations.md
   - TensorBoard tags: tensorboard.md
   - Exploration for RL: rl.md

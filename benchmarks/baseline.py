@@ -16,6 +16,7 @@ installed copy.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -38,13 +39,16 @@ class TrainRun:
     name: str
     args: tuple[str, ...]
     what: str
+    pins: tuple[tuple[str, str], ...] = ()
+    """Config values set (``--set``) on a side whose experiment has the field, so that both sides run the same
+    thing where a default changed after REF (a REF from before the field ran with that value)."""
 
 
 RUNS = (
     TrainRun("sweep B=4096", ("--experiment", "sweep", "--batch", "4096", "--steps", "300"),
              "the linear sweep, 4 096 worlds, 300 steps"),
     TrainRun("swimmer tipi P=1", ("--experiment", "swimmer", "--steps", "3000", "--set", "variants=tipi"),
-             "one TiPI swimmer (mujoco extra), 3 000 steps"),
+             "one TiPI swimmer on its torque motors (mujoco extra), 3 000 steps", pins=(("actuation", "torque"),)),
     TrainRun("tanh-chain tipi", ("--experiment", "tanh-chain", "--steps", "3000", "--set", "variants=tipi"),
              "TiPI on the tanh ring, 16 worlds, 3 000 steps"),
 )
@@ -83,14 +87,48 @@ def lay_out(tree: Path, dest: Path) -> Path:
     return dest
 
 
+def _env() -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+    env.pop("PYTHONPATH", None)
+    return env
+
+
+_FIELDS = """
+import dataclasses, importlib, json, sys
+for name in ("pitorch.train.experiments", "train.experiments"):
+    try:
+        experiments = importlib.import_module(name)
+        break
+    except ImportError:
+        continue
+print(json.dumps([f.name for f in dataclasses.fields(experiments.EXPERIMENTS[sys.argv[1]].config)]))
+"""
+
+
+@functools.cache
+def known_fields(where: Path, experiment: str) -> frozenset[str]:
+    """The config fields of ``experiment`` in the tree laid out at ``where`` (either layout), read by a Python process
+    started there."""
+    out = subprocess.run([sys.executable, "-c", _FIELDS, experiment], cwd=where, capture_output=True, text=True,
+                         env=_env(), timeout=300)
+    if out.returncode != 0:
+        tail = out.stderr.strip().splitlines()[-1:] or ["no output"]
+        raise BaselineError(f"the config fields of {experiment} cannot be read in {where}: {tail[0]}")
+    return frozenset(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
 def run_once(where: Path, run: TrainRun, logdir: Path, steps: str | None = None) -> float:
     """env-steps/s of one ``python -m train`` process run from ``where``."""
     args = list(run.args)
     if steps is not None:
         args[args.index("--steps") + 1] = steps
+    if run.pins:
+        fields = known_fields(where, args[args.index("--experiment") + 1])
+        for key, value in run.pins:
+            if key in fields:
+                args += ["--set", f"{key}={value}"]
     logdir.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
-    env.pop("PYTHONPATH", None)
+    env = _env()
     out = subprocess.run([sys.executable, "-m", "train", *args, "--seed", "1", "--no-progress", "--logdir",
                           str(logdir)], cwd=where, capture_output=True, text=True, env=env, timeout=1800)
     if out.returncode != 0:

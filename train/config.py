@@ -225,6 +225,7 @@ FORMER_VALUES = {
     "tipi_recompute_g": False,      # TiPI's g' of the emitted actions, before pimax.cpp's
     "tipi_order": "model_first",    # the model learned first until tipi_before_model (then tipi_order) existed
     "sox_order": "rule_first",      # Sox stepped before the model, the next action after it, before sox.cpp's order
+    "actuation": "torque",          # every body ran on its own torque motors before servos (the swimmer's default now)
 }
 # Fields renamed since runs were saved: the old name and, per old value, the new field's value.
 RENAMED = {"tipi_before_model": ("tipi_order", {True: "rule_first", False: "model_first"})}

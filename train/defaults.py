@@ -39,6 +39,9 @@ from pitorch.train.experiments.bodies import FLOORS, RULES, seed_success
 
 __all__ = ["check_study", "main", "run_defaults_study", "score", "wilson"]
 
+STUDY_SETS = {"clip_steps": 0}
+"""What a study changes in the experiment's defaults unless ``--set`` gives it: no clips are rendered (a clip costs
+seconds of software rendering per member and variant)."""
 TUNING_SEEDS = "1:8"
 EVALUATION_SEEDS = "101:108"
 
@@ -127,7 +130,7 @@ def check_study(experiment: str, rule: str, grid: dict, sets: dict | None, seeds
     for key in ("variants", "seed"):
         if key in grid or key in (sets or {}):
             raise ConfigError(f"{key} is chosen by the study itself; leave it out of --grid and --set")
-    base = apply_overrides(exp.config(), sets or {})
+    base = apply_overrides(exp.config(), STUDY_SETS | (sets or {}))
     make_members(apply_overrides(base, {"variants": rule}), seeds=seeds, grid=grid)
     return exp, base
 

@@ -164,6 +164,8 @@ class GymWorld(nn.Module):
                                     f"pip install 'pitorch[mujoco]'") from exc
         except gym.error.Error as exc:
             raise ValueError(f"env_id {env_id!r} cannot be made: {exc}") from exc
+        except TypeError as exc:          # a keyword the environment does not take (another body's env_kwargs)
+            raise ValueError(f"env_id {env_id!r} cannot be made with env_kwargs {sorted(kwargs)}: {exc}") from exc
         try:
             self._setup(gym, env_id, sensors, velocities, orientation, effector)
             self._choose_physics(physics_threads)

@@ -37,6 +37,8 @@ def test_this_checkouts_layout_imports_its_own_files(tmp_path):
              ("pitorch.online", "pitorch/online.py"), ("train", "train/__init__.py"))
     got = _resolved(where, *(m for m, _ in cases))
     assert [Path(g).resolve() for g in got] == [(ROOT / path).resolve() for _, path in cases]
+    # the swimmer run pins its torque motors where the tree has the field (the swimmer drives servos by default)
+    assert "actuation" in baseline.known_fields(where, "swimmer")
 
 
 @pytest.mark.skipif(not _has(OLD_LAYOUT), reason=f"{OLD_LAYOUT} is not in this clone's history")
@@ -49,6 +51,8 @@ def test_an_old_layouts_worktree_imports_its_own_files(tmp_path):
         loop, forward = (Path(p).resolve() for p in _resolved(where, "train.loop", "models.forward"))
         assert loop == (worktree / "train" / "loop.py").resolve()
         assert forward == (worktree / "models" / "forward.py").resolve()
+        fields = baseline.known_fields(where, "swimmer")        # before servos: nothing to pin, torques it is
+        assert "lr" in fields and "actuation" not in fields
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=ROOT, capture_output=True)
 

@@ -283,25 +283,28 @@ def test_render_writes_an_animation_of_a_moving_body(tmp_path):
 
 @needs_mujoco
 @pytest.mark.slow
-def test_tipi_swims_at_the_default_budget(tmp_path):
-    """The swimmer's default set-up, seed 2 (13 × the floor in docs/bodies.md; in pimax.cpp's order the one of seeds
-    1-6 that swims as a single run, while seed 3, this test's seed in the loop's earlier order, does not):
-    TiPI swims at >= 3 x the floor's speed (the best of uniform and coloured random actions and a fixed random C)
-    over the last fifth of the run, and the claim says so."""
+def test_dep_swims_at_the_default_budget_on_a_seed_no_study_saw(tmp_path):
+    """The swimmer's defaults (servos, DEP's kappa 2: chosen on tuning seeds 1-8, evaluated on 101-108, 7 of 8 in
+    docs/defaults.md), run as a user runs them on seed 109, which neither saw: DEP swims at >= 3 x the floor's
+    speed (the best of uniform, coloured and pink random actions and a fixed random C, on the same servos) over
+    the last fifth of the run, and the claim says so."""
     import os
     import subprocess
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[2]
-    subprocess.run([sys.executable, "-m", "train", "--experiment", "swimmer", "--seed", "2", "--no-progress",
-                    "--set", "variants=tipi,uniform,colored,random", "--set", "clip_steps=0", "--logdir",
+    floors = ("uniform", "colored", "pink", "random")
+    subprocess.run([sys.executable, "-m", "train", "--experiment", "swimmer", "--seed", "109", "--no-progress",
+                    "--set", f"variants=dep,{','.join(floors)}", "--set", "clip_steps=0", "--logdir",
                     str(tmp_path)], cwd=root, env=dict(os.environ, OMP_NUM_THREADS="1"), check=True,
                    capture_output=True)
     (run_dir,) = tmp_path.iterdir()
     summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["config"]["actuation"] == "servo"
     speed = {v: r["world/speed"] for v, r in summary["variants"].items()}
-    floor = max(speed[v] for v in ("uniform", "colored", "random"))
-    assert speed["tipi"] >= 3 * floor and summary["floor"]["world/speed"]["value"] == floor, speed
-    assert summary["to_floor"]["tipi"]["world/speed"] == speed["tipi"] / floor
-    (claim,) = [c for c in summary["claims"] if c["claim"].startswith("TiPI moves faster than random actions")]
+    floor = max(speed[v] for v in floors)
+    assert speed["dep"] >= 3 * floor and summary["floor"]["world/speed"]["value"] == floor, speed
+    assert speed["dep"] > 0.08, speed                      # a travelling wave (0.10-0.13 m/s in every studied seed)
+    assert summary["to_floor"]["dep"]["world/speed"] == speed["dep"] / floor
+    (claim,) = [c for c in summary["claims"] if c["claim"].startswith("DEP moves faster than random actions")]
     assert claim["holds"] is True and claim["status"] == "ok"

@@ -125,6 +125,10 @@ def test_a_config_saved_before_a_field_existed_resumes_with_the_value_it_ran_wit
     assert from_dict(exp.config, {}).tipi_recompute_g is False
     assert from_dict(exp.config, {"tipi_recompute_g": True}).tipi_recompute_g is True
     assert not hasattr(from_dict(EXPERIMENTS["sweep"].config, {}), "tipi_recompute_g")
+    # the swimmer drives servos by default now; a swimmer saved before actuation existed ran on torques
+    swimmer = EXPERIMENTS["swimmer"].config
+    assert swimmer().actuation == "servo" and from_dict(swimmer, {}).actuation == "torque"
+    assert from_dict(swimmer, {"actuation": "servo"}).actuation == "servo"
 
     logdir = tmp_path / "runs"
     assert main(["--experiment", "tanh-chain", "--steps", "20", "--set", "variants=tipi", "--no-progress",

@@ -19,9 +19,11 @@ BAD = {
     "unstable start": (["--experiment", "resonance", "--set", "c=0.6"], "c + w must be < 1"),
     "no cuda": (["--device", "cuda"], "is not available"),
     "a body that cannot tilt": (["--experiment", "swimmer", "--set", "orientation=true"],
-                                "'Swimmer-v5' with orientation = true cannot be used"),
+                                "'Swimmer-v5' with orientation = true and actuation = 'servo' cannot be used"),
     "a grid member's body": (["--experiment", "swimmer", "--grid", "orientation=false,true"],
-                             "'Swimmer-v5' with orientation = true cannot be used"),
+                             "'Swimmer-v5' with orientation = true and actuation = 'servo' cannot be used"),
+    "another body's keywords": (["--experiment", "overactuated", "--set", "env_id=Reacher-v5"],
+                                "cannot be made with env_kwargs"),
 }
 
 

@@ -158,12 +158,19 @@ class BodyConfig(TanhConfig):
 
 @dataclass
 class SwimmerConfig(BodyConfig):
-    """Swimmer-v5: three segments in a viscous fluid, two torque-driven hinge joints."""
+    """Swimmer-v5: three segments in a viscous fluid, two hinge joints, driven by LpzRobots' position servos by
+    default (chosen by the study of docs/defaults.md: DEP swims there in 7 of 8 evaluation seeds)."""
 
-    TARGETS: ClassVar[tuple[str, ...]] = ("world/speed",)
-
+    actuation: str = doc("servo", "the motors: servo (default here: PD position servos, a motor value is a target "
+                                  "angle; DEP swims at >= 3 x the floor in 7 of 8 evaluation seeds on them, in 0 of 8 "
+                                  "on torques) or torque (the body's own motors, where TiPI swims in 4 of 8 and on "
+                                  "servos in none)", choices=ACTUATIONS)
+    dep_kappa: float = doc(2.0, "DEP's kappa (chosen by the study on tuning seeds 1-8 among 0.5, 1, 2 with theta "
+                                "4, 8, 16: docs/defaults.md)", lambda x: x > 0)
     target_speed: float = doc(3.0, "claim: a rule's world/speed is at least this many times the floor's",
                               lambda x: x > 0)
+
+    TARGETS: ClassVar[tuple[str, ...]] = ("world/speed",)
 
 
 @dataclass
@@ -225,8 +232,9 @@ def _body_problem(env_id: str, velocities: bool, orientation: bool, effector: st
         GymWorld(env_id, batch=1, velocities=velocities, orientation=orientation, effector=effector or None,
                  env_kwargs=dict(kwargs), actuation=actuation).close()
     except ValueError as exc:
-        with_ = "".join(f" with {k}" for k, on in (("orientation = true", orientation),
-                                                   (f"actuation = {actuation!r}", actuation != "torque")) if on)
+        given = [k for k, on in (("orientation = true", orientation),
+                                 (f"actuation = {actuation!r}", actuation != "torque")) if on]
+        with_ = f" with {' and '.join(given)}" if given else ""
         return f"env_id = {env_id!r}{with_} cannot be used: {exc}"
     return ""
 
