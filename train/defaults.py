@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import resource
 import statistics
 import sys
@@ -37,7 +38,7 @@ from pitorch.train.config import ConfigError, apply_overrides, parse_set
 from pitorch.train.experiments import EXPERIMENTS
 from pitorch.train.experiments.bodies import FLOORS, RULES, seed_success
 
-__all__ = ["check_study", "main", "run_defaults_study", "score", "wilson"]
+__all__ = ["StudyError", "check_study", "main", "run_defaults_study", "score", "wilson"]
 
 STUDY_SETS = {"clip_steps": 0}
 """What a study changes in the experiment's defaults unless ``--set`` gives it: no clips are rendered (a clip costs
@@ -60,6 +61,10 @@ def _cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+class StudyError(RuntimeError):
+    """A population of the study did not end (interrupted), or a floor member failed: named in the message."""
+
+
 def _variant_results(member: dict, variants) -> dict:
     """A population summary's member scalars (``{variant}/{tag}``) as ``{variant: {tag: value}}``."""
     out: dict = {}
@@ -78,9 +83,11 @@ def _floor_key(cfg) -> tuple:
 def score(cfg, rows: list[dict], rule: str) -> dict:
     """The success rate of one setting over its seeds: ``rows`` holds each seed's ``{variant: scalars}`` with the
     rule and the floors; returns k, n, the Wilson interval, the median and each seed's ratio and main value."""
-    per_seed = [seed_success(cfg, r, rule) for r in rows]
+    per_seed = [seed_success(cfg, r, rule) if rule in r else
+                {"success": False, "ratio": None, "value": None, "failed": ["the run failed (diverged)"]}
+                for r in rows]
     k, n = sum(s["success"] for s in per_seed), len(per_seed)
-    ratios = [s["ratio"] for s in per_seed if s["ratio"] is not None]
+    ratios = [s["ratio"] for s in per_seed if s["ratio"] is not None and math.isfinite(s["ratio"])]
     values = [s["value"] for s in per_seed if s["value"] is not None]
     low, high = wilson(k, n) if n else (0.0, 1.0)
     return {"k": k, "n": n, "wilson95": [low, high], "median_ratio": statistics.median(ratios) if ratios else None,
@@ -109,9 +116,8 @@ def _population(exp, cfg, seeds, grid, run_dir: Path, engine: str, progress: boo
             summary = run_study(exp, members, run_dir, shard_size=len(seeds), verbose=0)
         else:
             summary = run_population(exp, members, run_dir, progress=progress)
-    failed = summary.get("members_failed", {})
-    if failed:
-        raise RuntimeError(f"members of {run_dir} failed: {failed}")
+    if summary["status"] != "done":
+        raise StudyError(f"the population in {run_dir} ended {summary['status']!r}, not done")
     return members, summary["members"]
 
 
@@ -153,6 +159,9 @@ def run_defaults_study(experiment: str, rule: str, grid: dict[str, list[str]], *
             fcfg = apply_overrides(cfg, {"variants": ",".join(floors)})
             d = where / f"floors{len(out)}"
             _, rows = _population(exp, fcfg, seeds, {}, d, engine, progress)
+            bad = {m["name"]: m.get("error") for m in rows if m["status"] != "done"}
+            if bad:                    # a random controller's run that fails leaves its seed without a floor
+                raise StudyError(f"floor members of {d} failed: {bad}")
             out[key] = {m["overrides"]["seed"]: _variant_results(m, floors) for m in rows}
         return out
 
@@ -270,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"python -m train.defaults: error: {exc}", file=sys.stderr)
         return 2
+    except StudyError as exc:
+        print(f"python -m train.defaults: stopped: {exc}", file=sys.stderr)
+        return 1
     print(markdown(report))
     print(f"written: {run_dir / 'defaults.json'}, {run_dir / 'defaults.md'}")
     return 0

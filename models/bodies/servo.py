@@ -40,14 +40,23 @@ SERVO_KV = 0.05
 """The default damping time, seconds."""
 
 
-def _gains(model, joints: JointSensors, kp: float, kv: float) -> tuple[np.ndarray, np.ndarray]:
-    """The joint-space gains (k_p in N m / rad, k_v in N m s / rad) of each actuator's servo, from the torque model
-    (before :func:`make_servos` rewrites its control range)."""
+def _force_range(model) -> np.ndarray:
+    """(nu, 2): the force range of each plain motor, its control range (gain 1) within its force range where that
+    is limited: what bounds its servo's force."""
+    force = np.array(model.actuator_ctrlrange, dtype=np.float64)
+    limited = model.actuator_forcelimited.astype(bool)
+    force[limited, 0] = np.maximum(force[limited, 0], model.actuator_forcerange[limited, 0])
+    force[limited, 1] = np.minimum(force[limited, 1], model.actuator_forcerange[limited, 1])
+    return force
+
+
+def _gains(model, joints: JointSensors, force: np.ndarray, kp: float, kv: float) -> tuple[np.ndarray, np.ndarray]:
+    """The joint-space gains (k_p in N m / rad, k_v in N m s / rad) of each actuator's servo: τ_max = |g| · the
+    largest force of the motor's range (:func:`_force_range` of the torque model)."""
     kp = check_number(kp, "servo_kp", 0.0)
     kv = check_number(kv, "servo_kv", 0.0, low_open=False)
     gear = np.asarray(model.actuator_gear[:, 0], dtype=np.float64)
-    ctrl = np.asarray(model.actuator_ctrlrange, dtype=np.float64)
-    tau_max = np.abs(gear) * np.abs(ctrl).max(1)
+    tau_max = np.abs(gear) * np.abs(force).max(1)
     half = joints.half[joints.actuator_joint]
     k_p = kp * tau_max / half
     return k_p, kv * k_p
@@ -85,13 +94,15 @@ def make_servos(model, joints: JointSensors, kp: float, kv: float, env_id: str =
                              f"limits the servo, is unknown")
         if model.actuator_gear[a, 0] == 0:
             raise ValueError(f"actuator {name!r} of {env_id} has gear 0")
-    k_p, k_v = _gains(model, joints, kp, kv)
+        plain = int(model.actuator_gaintype[a]) == int(mujoco.mjtGain.mjGAIN_FIXED) and \
+            model.actuator_gainprm[a, 0] == 1 and int(model.actuator_biastype[a]) == int(mujoco.mjtBias.mjBIAS_NONE)
+        if not plain:   # the torque range below is the control range times the gear only for a plain motor
+            raise ValueError(f"actuator {name!r} of {env_id} is not a plain motor (gain 1, no bias): its torque "
+                             f"range is not its control range times its gear")
+    force = _force_range(model)            # the motor's range bounds the servo's force
+    k_p, k_v = _gains(model, joints, force, kp, kv)
     gear = np.asarray(model.actuator_gear[:, 0], dtype=np.float64)
     low, high = joints.low[joints.actuator_joint], joints.high[joints.actuator_joint]
-    force = np.array(model.actuator_ctrlrange, dtype=np.float64)      # the motor's range bounds the servo's force
-    limited = model.actuator_forcelimited.astype(bool)
-    force[limited, 0] = np.maximum(force[limited, 0], model.actuator_forcerange[limited, 0])
-    force[limited, 1] = np.minimum(force[limited, 1], model.actuator_forcerange[limited, 1])
     model.actuator_gaintype[:] = int(mujoco.mjtGain.mjGAIN_FIXED)
     model.actuator_biastype[:] = int(mujoco.mjtBias.mjBIAS_AFFINE)
     model.actuator_gainprm[:] = 0.0

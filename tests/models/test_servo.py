@@ -107,3 +107,13 @@ def test_a_copy_of_a_servo_body_has_servos():
 def test_bad_servo_arguments_are_named(kwargs, match):
     with pytest.raises(ValueError, match=match):
         GymWorld("Swimmer-v5", batch=1, **kwargs)
+
+
+def test_only_plain_motors_become_servos():
+    from pitorch.models.bodies.servo import make_servos
+
+    w = GymWorld("Swimmer-v5", batch=1, actuation="servo")
+    body = w.mujoco_envs()[0]
+    with pytest.raises(ValueError, match="is not a plain motor"):   # a servo already: its range is not a torque
+        make_servos(body.model, w.joints, 4.0, 0.05, "Swimmer-v5")
+    w.close()

@@ -93,3 +93,16 @@ def test_a_tiny_study_runs_end_to_end(tmp_path, capsys):
 def test_bad_arguments_exit_2_with_the_reason(args, message, tmp_path, capsys):
     assert main([*args, "--logdir", str(tmp_path)]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_floor_that_never_moved_and_a_failed_run_are_scored():
+    swimmer = EXPERIMENTS["swimmer"].config()
+    still = _results(0.05, floors=(0.0, 0.0, 0.0, 0.0))
+    assert seed_success(swimmer, still, "tipi")["success"]             # any motion beats floors that never moved
+    assert not seed_success(swimmer, _results(0.0, floors=(0.0, 0.0, 0.0, 0.0)), "tipi")["success"]
+    failed = {v: r for v, r in _results(0.1).items() if v != "tipi"}   # the rule's run diverged: no results
+    s = score(swimmer, [_results(0.1), failed, still], "tipi")
+    assert (s["k"], s["n"]) == (2, 3) and s["per_seed"][1]["failed"] == ["the run failed (diverged)"]
+    assert math.isfinite(s["ratio_mean"]) and s["ratio_mean"] == pytest.approx(5.0)   # the infinite ratio left out
+    with pytest.raises(ValueError, match="logged none of the targets"):
+        seed_success(swimmer, {v: {"world/coverage": 1.0} for v in ("tipi", "uniform")}, "tipi")

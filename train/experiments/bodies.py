@@ -386,6 +386,8 @@ def seed_success(cfg, results, rule: str) -> dict:
     report = floor_report(cfg, results)
     r = results[rule]
     failed, ratio, value = [], None, None
+    if not any(tag in r for tag in cfg.TARGETS):
+        raise ValueError(f"{rule} logged none of the targets {', '.join(cfg.TARGETS)} (a body without them?)")
     for tag in cfg.TARGETS:
         if tag not in r:
             continue
@@ -395,7 +397,8 @@ def seed_success(cfg, results, rule: str) -> dict:
         else:
             if tag not in report.get("floor", {}):
                 raise ValueError(f"no floor ran for {tag}: a success needs the floors {', '.join(FLOORS)}")
-            q = report["to_floor"].get(rule, {}).get(tag, float("inf"))
+            # a floor of 0 (no random controller moved at all): any motion of the rule's is infinitely more
+            q = report["to_floor"].get(rule, {}).get(tag, float("inf") if x > 0 else 0.0)
             ok = q >= getattr(cfg, _TARGET_FIELDS[tag]) and q > 1
             if ratio is None:
                 ratio, value = q, x
