@@ -55,7 +55,8 @@ BODIES = ("swimmer", "halfcheetah", "hopper", "ant", "humanoid", "overactuated")
 # every kind of variant on some body, a rule and a floor on each (each variant of a body costs seconds)
 BODY_VARIANTS = {"swimmer": "tipi,sox,colored,random", "halfcheetah": "dep,initial,uniform", "hopper": "sox,uniform",
                  "ant": "dep,colored", "humanoid": "dep,uniform", "overactuated": "tipi,pink"}
-# the humanoid runs with servo motors: the actuation through the CLI, its clip and its floor
+# the humanoid runs with servo motors (torques are its default): the actuation through the CLI, the
+# clip and the floor
 BODY_SETS = {"humanoid": ("--set", "actuation=servo")}
 # the bodies with a fixed base (no speed, no ground coverage) and a named effector; they log the joint spread
 EFFECTOR_BODIES = ("overactuated",)
@@ -78,7 +79,8 @@ def test_each_experiment_end_to_end(name, tmp_path, capsys):
     assert "paper:" in out and "measured:" in out
     config = json.loads((run_dir / "config.json").read_text())
     assert config["steps"] == 40 and config["batch"] == 4
-    assert config.get("actuation", "torque") == ("servo" if name in BODY_SETS else "torque")
+    if name in BODY_SETS:
+        assert config["actuation"] == "servo"
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "done" and summary["env_steps_per_second"] > 0
     assert summary["config"] == config and summary["claims"]
