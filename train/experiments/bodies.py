@@ -200,10 +200,10 @@ class HopperConfig(BodyConfig):
 
 
 @dataclass
-class AntConfig(BodyConfig):
-    """Ant-v5 without its health termination: a quadruped with eight torque-driven hinges and a free torso."""
+class WalkerConfig(BodyConfig):
+    """A body with a free torso, judged by the ground it covers (its speed along x says little of a walk that
+    turns)."""
 
-    env_id: str = doc("Ant-v5", "gymnasium id of a MuJoCo body with hinge actuators")
     target_coverage: float = doc(2.0, "claim: a rule's world/coverage is at least this many times the floor's",
                                  lambda x: x > 0)
 
@@ -211,14 +211,17 @@ class AntConfig(BodyConfig):
 
 
 @dataclass
-class HumanoidConfig(BodyConfig):
+class AntConfig(WalkerConfig):
+    """Ant-v5 without its health termination: a quadruped with eight torque-driven hinges and a free torso."""
+
+    env_id: str = doc("Ant-v5", "gymnasium id of a MuJoCo body with hinge actuators")
+
+
+@dataclass
+class HumanoidConfig(WalkerConfig):
     """Humanoid-v5 without its health termination: a biped with seventeen torque-driven hinges and a free torso."""
 
     env_id: str = doc("Humanoid-v5", "gymnasium id of a MuJoCo body with hinge actuators")
-    target_coverage: float = doc(2.0, "claim: a rule's world/coverage is at least this many times the floor's",
-                                 lambda x: x > 0)
-
-    TARGETS: ClassVar[tuple[str, ...]] = ("world/coverage",)
 
 
 def preflight_body(cfg) -> None:
