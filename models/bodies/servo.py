@@ -28,9 +28,9 @@ import numpy as np
 
 from pitorch.checks import check_number
 
-from .joints import JointSensors
+from .joints import JointSensors, joint_sensors
 
-__all__ = ["ACTUATIONS", "SERVO_KP", "SERVO_KV", "make_servos"]
+__all__ = ["ACTUATIONS", "SERVO_KP", "SERVO_KV", "make_servos", "servo_bodies"]
 
 ACTUATIONS = ("torque", "servo")
 """``torque``: the body's own motors (the default); ``servo``: PD position servos on the same joints."""
@@ -116,3 +116,28 @@ def make_servos(model, joints: JointSensors, kp: float, kv: float, env_id: str =
     model.actuator_ctrlrange[:, 0] = np.minimum(gear * low, gear * high)
     model.actuator_ctrlrange[:, 1] = np.maximum(gear * low, gear * high)
     return model.actuator_ctrlrange[:, 0].copy(), model.actuator_ctrlrange[:, 1].copy()
+
+
+def servo_bodies(bodies, kp: float, kv: float, env_id: str = "this body") -> tuple[np.ndarray, np.ndarray]:
+    """Every body's actuators (the MuJoCo envs of one world, one model each) made PD position servos
+    (:func:`make_servos`); the new control range, onto which the motor values are mapped.
+
+    Raises:
+        ValueError: naming why the body cannot have servos (no MuJoCo body, tendon actuators, ...).
+    """
+    import mujoco
+
+    if bodies is None:
+        raise ValueError(f"servo actuation needs a MuJoCo body; {env_id} is not one")
+    model = bodies[0].model
+    tendons = [a for a in range(model.nu) if int(model.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT)]
+    if tendons:
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, tendons[0]) or f"#{tendons[0]}"
+        raise ValueError(f"servo actuation cannot be used on {env_id}: {len(tendons)} of its {model.nu} actuators "
+                         f"(the first {name!r}) do not drive a joint; a servo sets a hinge's angle")
+    try:
+        joints = joint_sensors(model, env_id)
+        ranges = [make_servos(b.model, joints, kp, kv, env_id) for b in bodies]
+    except ValueError as exc:
+        raise ValueError(f"servo actuation cannot be used on {env_id}: {exc}") from exc
+    return ranges[0]

@@ -13,7 +13,7 @@ from torch import nn
 from pitorch.checks import check_int, check_number
 
 from .environment import NO_TIME_LIMIT, MissingExtraError, accepts, default_gl, gymnasium_module
-from .joints import RootFreedom, joint_sensors, root_freedom
+from .joints import RootFreedom, root_freedom
 from .measures import (
     EFFECTOR_CELL,
     CellCounter,
@@ -27,7 +27,7 @@ from .measures import (
 from .muscles import provider_module, quiet_making
 from .physics import Physics, never, termination, time_limit
 from .sensing import choose_sensors
-from .servo import ACTUATIONS, SERVO_KP, SERVO_KV, make_servos
+from .servo import ACTUATIONS, SERVO_KP, SERVO_KV, servo_bodies
 from .state import load_world_state, mujoco_envs, world_state
 
 __all__ = ["GymWorld", "NO_TERMINATION"]
@@ -102,11 +102,9 @@ class GymWorld(nn.Module):
             :func:`models.bodies.physics.auto_threads`; the results do not depend on it).
         effector: the name of a MuJoCo site (a hand, a foot) whose position each step records, for
             :meth:`effector_coverage`; None: none.
-        actuation: ``"torque"`` (the body's own motors, default) or ``"servo"``: each actuator becomes a PD
-            position servo on its hinge, limited to the motor's torque range, and a motor value is a target angle
-            across the joint's range (LpzRobots' motors; :mod:`models.bodies.servo`). The sensors are unchanged.
-        servo_kp: the servos' proportional gain: the torque at an angle error of the joint's half range, as a
-            multiple of the motor's largest torque. servo_kv: their damping time, seconds.
+        actuation: ``"torque"`` (the body's own motors, default) or ``"servo"``: each actuator a PD position servo
+            on its hinge within the motor's torque range, a motor value a target angle across the joint's range
+            (LpzRobots' motors; :mod:`models.bodies.servo`); ``servo_kp``, ``servo_kv``: its gains (there).
 
     Attributes:
         done: (B,) bool, the copies reset in the last step. ``info``: the info of the last reset (the vector
@@ -208,27 +206,7 @@ class GymWorld(nn.Module):
             raise ValueError(f"the action space of {env_id} must be bounded, got low={self.low}, high={self.high}")
         self.dt = float(getattr(bodies[0], "dt", 1.0)) if bodies is not None else 1.0
         if self.actuation == "servo":
-            self.low, self.high = self._make_servos(env_id, bodies)
-
-    def _make_servos(self, env_id, bodies) -> tuple[np.ndarray, np.ndarray]:
-        """Every body's actuators made PD position servos (:func:`models.bodies.servo.make_servos`); the new
-        control range, onto which the motor values are mapped."""
-        if bodies is None:
-            raise ValueError(f"servo actuation needs a MuJoCo body; {env_id} is not one")
-        import mujoco
-
-        model = bodies[0].model
-        tendons = [a for a in range(model.nu) if int(model.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT)]
-        if tendons:
-            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, tendons[0]) or f"#{tendons[0]}"
-            raise ValueError(f"servo actuation cannot be used on {env_id}: {len(tendons)} of its {model.nu} actuators "
-                             f"(the first {name!r}) do not drive a joint; a servo sets a hinge's angle")
-        try:
-            joints = joint_sensors(model, env_id)
-            ranges = [make_servos(b.model, joints, self.servo_kp, self.servo_kv, env_id) for b in bodies]
-        except ValueError as exc:
-            raise ValueError(f"servo actuation cannot be used on {env_id}: {exc}") from exc
-        return ranges[0]
+            self.low, self.high = servo_bodies(bodies, self.servo_kp, self.servo_kv, env_id)
 
     def _choose_physics(self, threads: int) -> None:
         """Step the bodies with :class:`Physics` where every one's termination is known, else with ``env.step``."""

@@ -333,7 +333,7 @@ def test_unusable_body_exits_2_before_a_run_directory(env_id, match, capsys, tmp
 
     assert main(["--experiment", "halfcheetah", "--set", f"env_id={env_id}", "--logdir", str(tmp_path)]) == 2
     err = " ".join(capsys.readouterr().err.split())   # the message is wrapped at 110 columns
-    assert f"env_id = '{env_id}' cannot be used" in err and match in err and "Traceback" not in err
+    assert f"env_id = '{env_id}'" in err and "cannot be used" in err and match in err and "Traceback" not in err
     assert not any(tmp_path.iterdir())
 
 

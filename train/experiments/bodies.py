@@ -28,7 +28,16 @@ from pitorch.models.random_actions import RandomActions
 from pitorch.optim import DEP
 from pitorch.train import plots
 from pitorch.train.config import ConfigError, doc
-from pitorch.train.experiments.common import Claim, actuator_D2, as_number, choose_variants, config_dtype
+from pitorch.train.experiments.common import actuator_D2, choose_variants, config_dtype
+from pitorch.train.experiments.floors import (
+    BODY_VARIANTS,
+    FLOORS,
+    MEASURES,
+    RULES,
+    claim_lines,
+    floor_report,
+    seed_success,
+)
 from pitorch.train.experiments.tanh import TanhConfig, tanh_claims, tanh_model, tanh_setup
 from pitorch.train.rule_specs import DEPRule, FixedRule
 from pitorch.train.setup import Setup
@@ -38,15 +47,6 @@ __all__ = ["BodyConfig", "SwimmerConfig", "HalfCheetahConfig", "HopperConfig", "
            "claims_body", "floor_report", "preflight_body", "seed_success", "BODY_VARIANTS", "FLOORS", "RULES",
            "MEASURES"]
 
-RULES = ("tipi", "dep", "sox", "linearized")
-"""The variants that learn."""
-FLOORS = ("uniform", "colored", "pink", "random")
-"""The random baselines whose best is the floor of each measure (those that ran; each experiment names the ones
-it runs by default, ``BodyConfig.FLOORS``)."""
-BODY_VARIANTS = RULES + ("initial",) + FLOORS
-MEASURES = ("world/speed", "world/coverage", "world/upright", "world/joint_spread", "world/effector_coverage")
-"""The measures of behaviour judged against the floor (upright: the larger, the better, as the others)."""
-_NAMES = {"tipi": "TiPI", "dep": "DEP", "sox": "Sox", "linearized": "the linearized-PI rule"}
 
 
 @dataclass
@@ -326,100 +326,10 @@ def build_body(cfg, variant, g):
     return Setup(world, controller, model, rule, g, extra_scalars=extra, figures=figures)
 
 
-def floor_report(cfg, results) -> dict:
-    """The floor of each measure (the best of the random baselines that ran, and which it was) and every
-    variant's ratio to it, for summary.json: ``{"floor": {measure: {"value", "variant"}}, "to_floor": {variant:
-    {measure: ratio}}}``; empty where no floor ran."""
-    floors = [v for v in FLOORS if v in results]
-    if not floors:
-        return {}
-    floor, ratios = {}, {}
-    for tag in MEASURES:
-        values = {v: as_number(results[v].get(tag)) for v in floors if tag in results[v]}
-        if not values:
-            continue
-        best = max(values, key=values.get)
-        floor[tag] = {"value": values[best], "variant": best}
-        for v, r in results.items():
-            if tag in r and values[best] > 0:
-                ratios.setdefault(v, {})[tag] = as_number(r[tag]) / values[best]
-    return {"floor": floor, "to_floor": ratios}
-
-
-def _claim_lines(cfg, results, rule: str, report: dict) -> list[Claim]:
-    name, r = _NAMES[rule], results[rule]
-    floor = report.get("floor", {})
-    missing = [v for v in cfg.FLOORS if v not in results]
-    note = f"; floor over {', '.join(v for v in FLOORS if v in results)} (not run: {', '.join(missing)})" \
-        if missing else ""
-    out = []
-    for tag, target, unit, what in (("world/speed", cfg.target_speed, "m/s", "moves faster than"),
-                                    ("world/coverage", cfg.target_coverage, "cells", "covers more ground than"),
-                                    ("world/joint_spread", cfg.target_spread, "of the range",
-                                     "moves its joints further than"),
-                                    ("world/effector_coverage", cfg.target_effector, "cells of 2 cm",
-                                     f"moves its {cfg.effector or 'effector'} through more space than")):
-        if tag not in r:
-            continue
-        value = as_number(r[tag])
-        if tag not in floor:
-            out.append(Claim(f"{name} {what} random actions on {cfg.env_id}: {tag} >= {target:g} x the floor",
-                             f"{rule} {value:.4g} {unit}; no floor run", None, None, f"{rule} {tag} / floor"))
-            continue
-        best = floor[tag]
-        ratio = report["to_floor"].get(rule, {}).get(tag, float("inf"))   # no ratio to a floor of 0
-        out.append(Claim(f"{name} {what} random actions on {cfg.env_id}: {tag} >= {target:g} x the floor (the "
-                         f"best of the random baselines)",
-                         f"{rule} {value:.4g} {unit}, floor {best['value']:.4g} ({best['variant']}): {ratio:.3g} x"
-                         + note, ratio >= target and ratio > 1, ratio, f"{rule} {tag} / floor"))
-    if "world/upright" in r:
-        value = as_number(r["world/upright"])
-        floors = ", ".join(f"{v} {as_number(results[v].get('world/upright')):.2f}" for v in FLOORS
-                           if v in results and "world/upright" in results[v])
-        out.append(Claim(f"{name} keeps {cfg.env_id} on its feet: world/upright >= {cfg.target_upright:g}",
-                         f"{rule} {value:.3f}" + (f" (floors: {floors})" if floors else ""),
-                         value >= cfg.target_upright, value, f"{rule} world/upright"))
-    return out
-
-
-_TARGET_FIELDS = {"world/speed": "target_speed", "world/coverage": "target_coverage",
-                  "world/joint_spread": "target_spread", "world/effector_coverage": "target_effector"}
-
-
-def seed_success(cfg, results, rule: str) -> dict:
-    """Whether ``rule`` clears its targets in one seed's ``results`` (its variants' final scalars, the floors
-    among them): in each of ``cfg.TARGETS`` that it logged, its ratio to the best floor is at least the target
-    (and above 1), and its upright fraction at least ``target_upright``, as its claims judge them. Returns
-    ``{"success", "ratio"`` (the main measure's ratio to the floor), ``"value"`` (the main measure), ``"failed"``
-    (the measures it missed)``}``."""
-    report = floor_report(cfg, results)
-    r = results[rule]
-    failed, ratio, value = [], None, None
-    if not any(tag in r for tag in cfg.TARGETS):
-        raise ValueError(f"{rule} logged none of the targets {', '.join(cfg.TARGETS)} (a body without them?)")
-    for tag in cfg.TARGETS:
-        if tag not in r:
-            continue
-        x = as_number(r[tag])
-        if tag == "world/upright":
-            ok = x >= cfg.target_upright
-        else:
-            if tag not in report.get("floor", {}):
-                raise ValueError(f"no floor ran for {tag}: a success needs the floors {', '.join(FLOORS)}")
-            # a floor of 0 (no random controller moved at all): any motion of the rule's is infinitely more
-            q = report["to_floor"].get(rule, {}).get(tag, float("inf") if x > 0 else 0.0)
-            ok = q >= getattr(cfg, _TARGET_FIELDS[tag]) and q > 1
-            if ratio is None:
-                ratio, value = q, x
-        if not ok:
-            failed.append(tag)
-    return {"success": not failed, "ratio": ratio, "value": value, "failed": failed}
-
-
 def claims_body(cfg, results):
     report = floor_report(cfg, results)
     out = []
     for rule in RULES:
         if rule in results:
-            out.extend(_claim_lines(cfg, results, rule, report))
+            out.extend(claim_lines(cfg, results, rule, report))
     return out + tanh_claims(cfg, results, distance=True)
