@@ -9,7 +9,7 @@ A study is two populations of the project's own (``--engine local``, or Ray Tune
 2. the rule at every point of ``--grid`` on the tuning seeds.
 
 A seed is a success where the rule clears its targets against the best floor of that seed, with the same sensors and
-actuation (:func:`train.experiments.bodies.seed_success`: the main measure's ratio to the floor at least the target,
+actuation (:func:`train.experiments.floors.seed_success`: the main measure's ratio to the floor at least the target,
 and upright where the body can tilt). Each grid point is scored by its success rate over the tuning seeds, ties
 broken by the median ratio of the main measure to its floor. The best point, and the experiment's defaults beside
 it, are then run with the floors on the evaluation seeds. The report gives each one's success k/n with its 95 %
@@ -36,7 +36,7 @@ from pathlib import Path
 
 from pitorch.train.config import ConfigError, apply_overrides, parse_set
 from pitorch.train.experiments import EXPERIMENTS
-from pitorch.train.experiments.bodies import FLOORS, RULES, seed_success
+from pitorch.train.experiments.floors import FLOORS, RULES, seed_success
 
 __all__ = ["StudyError", "check_study", "main", "run_defaults_study", "score", "wilson"]
 

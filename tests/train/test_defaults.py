@@ -8,7 +8,7 @@ import pytest
 
 from pitorch.train.defaults import main, score, wilson
 from pitorch.train.experiments import EXPERIMENTS
-from pitorch.train.experiments.bodies import seed_success
+from pitorch.train.experiments.floors import seed_success
 
 
 def _wilson_closed_form(k, n, z=1.959963984540054):
