@@ -8,7 +8,7 @@ import pytest
 
 from pitorch.train.defaults import main, score, wilson
 from pitorch.train.experiments import EXPERIMENTS
-from pitorch.train.experiments.floors import seed_success
+from pitorch.train.experiments.floors import claim_lines, floor_report, seed_success
 
 
 def _wilson_closed_form(k, n, z=1.959963984540054):
@@ -100,6 +100,11 @@ def test_a_floor_that_never_moved_and_a_failed_run_are_scored():
     still = _results(0.05, floors=(0.0, 0.0, 0.0, 0.0))
     assert seed_success(swimmer, still, "tipi")["success"]             # any motion beats floors that never moved
     assert not seed_success(swimmer, _results(0.0, floors=(0.0, 0.0, 0.0, 0.0)), "tipi")["success"]
+    for speed, holds in ((0.05, True), (0.0, False)):     # the claims judge alike: a still rule beats no floor
+        (claim,) = [c for c in claim_lines(swimmer, _results(speed, floors=(0.0,) * 4), "tipi",
+                                           floor_report(swimmer, _results(speed, floors=(0.0,) * 4)))
+                    if c.quantity == "tipi world/speed / floor"]
+        assert claim.holds is holds
     failed = {v: r for v, r in _results(0.1).items() if v != "tipi"}   # the rule's run diverged: no results
     s = score(swimmer, [_results(0.1), failed, still], "tipi")
     assert (s["k"], s["n"]) == (2, 3) and s["per_seed"][1]["failed"] == ["the run failed (diverged)"]

@@ -39,6 +39,24 @@ def floor_report(cfg, results) -> dict:
     return {"floor": floor, "to_floor": ratios}
 
 
+_TARGET_FIELDS = {"world/speed": "target_speed", "world/coverage": "target_coverage",
+                  "world/joint_spread": "target_spread", "world/effector_coverage": "target_effector"}
+"""Each measure judged by its ratio to the floor, and the config field of its target."""
+
+
+def clears(cfg, results, rule: str, tag: str, report: dict) -> tuple[bool, float]:
+    """Whether ``rule`` clears its target in the measure ``tag`` (one that it logged): its ratio to the floor of
+    ``report`` (:func:`floor_report`; a floor of 0, where no random controller moved at all, is beaten by any motion
+    of the rule's and by none without it) at least the target and above 1; or its upright fraction at least
+    ``target_upright``. Returns (holds, the ratio or the upright fraction): what the claims and
+    :func:`seed_success` both judge by."""
+    value = as_number(results[rule][tag])
+    if tag == "world/upright":
+        return value >= cfg.target_upright, value
+    ratio = report["to_floor"].get(rule, {}).get(tag, float("inf") if value > 0 else 0.0)
+    return ratio >= getattr(cfg, _TARGET_FIELDS[tag]) and ratio > 1, ratio
+
+
 def claim_lines(cfg, results, rule: str, report: dict) -> list[Claim]:
     name, r = _NAMES[rule], results[rule]
     floor = report.get("floor", {})
@@ -46,43 +64,37 @@ def claim_lines(cfg, results, rule: str, report: dict) -> list[Claim]:
     note = f"; floor over {', '.join(v for v in FLOORS if v in results)} (not run: {', '.join(missing)})" \
         if missing else ""
     out = []
-    for tag, target, unit, what in (("world/speed", cfg.target_speed, "m/s", "moves faster than"),
-                                    ("world/coverage", cfg.target_coverage, "cells", "covers more ground than"),
-                                    ("world/joint_spread", cfg.target_spread, "of the range",
-                                     "moves its joints further than"),
-                                    ("world/effector_coverage", cfg.target_effector, "cells of 2 cm",
-                                     f"moves its {cfg.effector or 'effector'} through more space than")):
+    for tag, unit, what in (("world/speed", "m/s", "moves faster than"),
+                            ("world/coverage", "cells", "covers more ground than"),
+                            ("world/joint_spread", "of the range", "moves its joints further than"),
+                            ("world/effector_coverage", "cells of 2 cm",
+                             f"moves its {cfg.effector or 'effector'} through more space than")):
         if tag not in r:
             continue
-        value = as_number(r[tag])
+        value, target = as_number(r[tag]), getattr(cfg, _TARGET_FIELDS[tag])
         if tag not in floor:
             out.append(Claim(f"{name} {what} random actions on {cfg.env_id}: {tag} >= {target:g} x the floor",
                              f"{rule} {value:.4g} {unit}; no floor run", None, None, f"{rule} {tag} / floor"))
             continue
         best = floor[tag]
-        ratio = report["to_floor"].get(rule, {}).get(tag, float("inf"))   # no ratio to a floor of 0
+        holds, ratio = clears(cfg, results, rule, tag, report)
         out.append(Claim(f"{name} {what} random actions on {cfg.env_id}: {tag} >= {target:g} x the floor (the "
                          f"best of the random baselines)",
                          f"{rule} {value:.4g} {unit}, floor {best['value']:.4g} ({best['variant']}): {ratio:.3g} x"
-                         + note, ratio >= target and ratio > 1, ratio, f"{rule} {tag} / floor"))
+                         + note, holds, ratio, f"{rule} {tag} / floor"))
     if "world/upright" in r:
-        value = as_number(r["world/upright"])
+        holds, value = clears(cfg, results, rule, "world/upright", report)
         floors = ", ".join(f"{v} {as_number(results[v].get('world/upright')):.2f}" for v in FLOORS
                            if v in results and "world/upright" in results[v])
         out.append(Claim(f"{name} keeps {cfg.env_id} on its feet: world/upright >= {cfg.target_upright:g}",
                          f"{rule} {value:.3f}" + (f" (floors: {floors})" if floors else ""),
-                         value >= cfg.target_upright, value, f"{rule} world/upright"))
+                         holds, value, f"{rule} world/upright"))
     return out
-
-
-_TARGET_FIELDS = {"world/speed": "target_speed", "world/coverage": "target_coverage",
-                  "world/joint_spread": "target_spread", "world/effector_coverage": "target_effector"}
 
 
 def seed_success(cfg, results, rule: str) -> dict:
     """Whether ``rule`` clears its targets in one seed's ``results`` (its variants' final scalars, the floors
-    among them): in each of ``cfg.TARGETS`` that it logged, its ratio to the best floor is at least the target
-    (and above 1), and its upright fraction at least ``target_upright``, as its claims judge them. Returns
+    among them): in each of ``cfg.TARGETS`` that it logged, as its claims judge it (:func:`clears`). Returns
     ``{"success", "ratio"`` (the main measure's ratio to the floor), ``"value"`` (the main measure), ``"failed"``
     (the measures it missed)``}``."""
     report = floor_report(cfg, results)
@@ -93,17 +105,11 @@ def seed_success(cfg, results, rule: str) -> dict:
     for tag in cfg.TARGETS:
         if tag not in r:
             continue
-        x = as_number(r[tag])
-        if tag == "world/upright":
-            ok = x >= cfg.target_upright
-        else:
-            if tag not in report.get("floor", {}):
-                raise ValueError(f"no floor ran for {tag}: a success needs the floors {', '.join(FLOORS)}")
-            # a floor of 0 (no random controller moved at all): any motion of the rule's is infinitely more
-            q = report["to_floor"].get(rule, {}).get(tag, float("inf") if x > 0 else 0.0)
-            ok = q >= getattr(cfg, _TARGET_FIELDS[tag]) and q > 1
-            if ratio is None:
-                ratio, value = q, x
+        if tag != "world/upright" and tag not in report.get("floor", {}):
+            raise ValueError(f"no floor ran for {tag}: a success needs the floors {', '.join(FLOORS)}")
+        ok, q = clears(cfg, results, rule, tag, report)
+        if tag != "world/upright" and ratio is None:
+            ratio, value = q, as_number(r[tag])
         if not ok:
             failed.append(tag)
     return {"success": not failed, "ratio": ratio, "value": value, "failed": failed}
