@@ -39,13 +39,15 @@ def run_grid(seeds: list[int], ks: list[int], steps: int | None, sets: list[str]
 
 def collect(summary: dict) -> dict:
     """{measure: {variant: {k: [values over seeds]}}} from a population summary."""
+    from pitorch.train.runner import variant_scalars
+
     out: dict = {}
     for m in summary["members"]:
         k = int(dict(x.split("=") for x in m["name"].split(","))["actuators_per_joint"])
-        for tag, value in m["scalars"].items():
-            variant, _, measure = tag.partition("/")
-            if measure in MEASURES:
-                out.setdefault(measure, {}).setdefault(variant, {}).setdefault(k, []).append(value)
+        for variant, scalars in variant_scalars(m["scalars"]).items():
+            for measure, value in scalars.items():
+                if measure in MEASURES:
+                    out.setdefault(measure, {}).setdefault(variant, {}).setdefault(k, []).append(value)
     return out
 
 

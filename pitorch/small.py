@@ -18,26 +18,27 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["SMALL_ROWS", "SMALL_DIM", "fits", "one_learner", "numpy_view", "Views"]
+__all__ = ["SMALL_ROWS", "SMALL_DIM", "NUMPY_DTYPES", "fits", "one_learner", "numpy_view", "Views"]
 
 SMALL_ROWS = 4
 """At most this many rows (robots) B: a larger batch stays with torch (and keeps its exact numbers)."""
 SMALL_DIM = 8
 """At most this many sensors and motors."""
 
-_DTYPES = (torch.float64, torch.float32)
+NUMPY_DTYPES = (torch.float64, torch.float32)
+"""The dtypes whose CPU tensors the small path views as NumPy arrays."""
 
 
 def fits(x: torch.Tensor, rows: int, cols: int) -> bool:
     """Whether ``rows`` × ``cols`` is small and ``x`` a CPU tensor of float64 or float32 (read at every call, so
     that a test can move the limits)."""
-    return rows <= SMALL_ROWS and cols <= SMALL_DIM and x.device.type == "cpu" and x.dtype in _DTYPES
+    return rows <= SMALL_ROWS and cols <= SMALL_DIM and x.device.type == "cpu" and x.dtype in NUMPY_DTYPES
 
 
 def one_learner(x: torch.Tensor) -> bool:
     """Whether the stack ``x`` (…, m, n) holds one learner — two-dimensional, or one member (1, m, n) — on the CPU
     in float64 or float32: where a NumPy implementation can run on views of its memory."""
-    return (x.ndim == 2 or (x.ndim == 3 and x.shape[0] == 1)) and x.device.type == "cpu" and x.dtype in _DTYPES
+    return (x.ndim == 2 or (x.ndim == 3 and x.shape[0] == 1)) and x.device.type == "cpu" and x.dtype in NUMPY_DTYPES
 
 
 def numpy_view(x: torch.Tensor) -> np.ndarray:

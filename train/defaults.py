@@ -37,6 +37,7 @@ from pathlib import Path
 from pitorch.train.config import ConfigError, apply_overrides, parse_set
 from pitorch.train.experiments import EXPERIMENTS
 from pitorch.train.experiments.floors import FLOORS, RULES, seed_success
+from pitorch.train.runner import make_run_dir, run_population, variant_scalars
 
 __all__ = ["StudyError", "check_study", "main", "run_defaults_study", "score", "wilson"]
 
@@ -66,13 +67,8 @@ class StudyError(RuntimeError):
 
 
 def _variant_results(member: dict, variants) -> dict:
-    """A population summary's member scalars (``{variant}/{tag}``) as ``{variant: {tag: value}}``."""
-    out: dict = {}
-    for key, value in member["scalars"].items():
-        variant, _, tag = key.partition("/")
-        if variant in variants:
-            out.setdefault(variant, {})[tag] = value
-    return out
+    """A population summary's member scalars as ``{variant: {tag: value}}``, for ``variants`` only."""
+    return {v: r for v, r in variant_scalars(member["scalars"]).items() if v in variants}
 
 
 def _floor_key(cfg) -> tuple:
@@ -101,7 +97,6 @@ def score(cfg, rows: list[dict], rule: str) -> dict:
 def _population(exp, cfg, seeds, grid, run_dir: Path, engine: str, progress: bool):
     """Run the members of ``seeds`` × ``grid`` of ``cfg`` and return them with the population's summary."""
     from pitorch.train.members import make_members
-    from pitorch.train.runner import run_population
 
     members = make_members(cfg, seeds=seeds, grid=grid)
     if exp.preflight is not None:
@@ -262,7 +257,6 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     from pitorch.train.members import parse_grid, parse_seeds
-    from pitorch.train.runner import make_run_dir
 
     try:
         tuning, evaluation = parse_seeds(args.seeds), parse_seeds(args.eval_seeds)

@@ -93,6 +93,16 @@ def flat_scalars(named: dict) -> dict:
     return {f"{v}/{k}": x for v, r in named.items() for k, x in r.items()}
 
 
+def variant_scalars(flat: dict) -> dict:
+    """The inverse of :func:`flat_scalars`: ``{variant: {tag: value}}`` from ``"{variant}/{tag}"`` keys (the tags
+    keep their own slashes)."""
+    out: dict = {}
+    for key, value in flat.items():
+        variant, _, tag = key.partition("/")
+        out.setdefault(variant, {})[tag] = value
+    return out
+
+
 def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: bool = False,
                    progress: bool = True) -> dict:
     """Run (or resume) ``exp`` with ``cfg`` in ``run_dir``; returns the summary (also written as summary.json).

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["JointSensors", "joint_sensors", "driven_joints", "RootFreedom", "root_freedom", "UpAxis", "up_axis"]
+__all__ = ["JointSensors", "actuator_name", "joint_sensors", "driven_joints", "RootFreedom", "root_freedom", "UpAxis",
+           "up_axis"]
 
 
 class JointSensors:
@@ -39,6 +40,13 @@ class JointSensors:
         return out
 
 
+def actuator_name(model, a: int) -> str:
+    """Actuator ``a``'s name in ``model`` (``#a`` for an unnamed one), as the errors name it."""
+    import mujoco
+
+    return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
+
+
 def joint_sensors(model, env_id: str = "this body") -> JointSensors:
     """The joints that ``model``'s actuators drive, read from the MuJoCo model itself: ``actuator_trnid`` names
     each actuator's joint, ``jnt_qposadr`` / ``jnt_dofadr`` its place in qpos / qvel, ``jnt_range`` its limits.
@@ -55,7 +63,7 @@ def joint_sensors(model, env_id: str = "this body") -> JointSensors:
         raise ValueError(f"{env_id} has no actuators: joint-angle sensors need hinge actuators")
     names, qpos, qvel, low, high, owner = [], [], [], [], [], []
     for a in range(model.nu):
-        aname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
+        aname = actuator_name(model, a)
         if int(model.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT):
             raise ValueError(f"actuator {aname!r} of {env_id} does not drive a joint (transmission type "
                              f"{mujoco.mjtTrn(int(model.actuator_trntype[a])).name}): joint-angle sensors need "

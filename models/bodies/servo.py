@@ -28,7 +28,7 @@ import numpy as np
 
 from pitorch.checks import check_number
 
-from .joints import JointSensors, joint_sensors
+from .joints import JointSensors, actuator_name, joint_sensors
 
 __all__ = ["ACTUATIONS", "SERVO_KP", "SERVO_KV", "make_servos", "servo_bodies"]
 
@@ -83,7 +83,7 @@ def make_servos(model, joints: JointSensors, kp: float, kv: float, env_id: str =
     if joints.actuator_joint is None or len(joints.actuator_joint) != model.nu:
         raise ValueError(f"servo actuation needs every actuator of {env_id} to drive a hinge joint")
     for a in range(model.nu):
-        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
+        name = actuator_name(model, a)
         if int(model.actuator_dyntype[a]) != int(mujoco.mjtDyn.mjDYN_NONE):
             raise ValueError(f"actuator {name!r} of {env_id} has activation dynamics "
                              f"({mujoco.mjtDyn(int(model.actuator_dyntype[a])).name}): servo actuation replaces "
@@ -132,7 +132,7 @@ def servo_bodies(bodies, kp: float, kv: float, env_id: str = "this body") -> tup
     model = bodies[0].model
     tendons = [a for a in range(model.nu) if int(model.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT)]
     if tendons:
-        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, tendons[0]) or f"#{tendons[0]}"
+        name = actuator_name(model, tendons[0])
         raise ValueError(f"servo actuation cannot be used on {env_id}: {len(tendons)} of its {model.nu} actuators "
                          f"(the first {name!r}) do not drive a joint; a servo sets a hinge's angle")
     try:

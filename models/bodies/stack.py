@@ -26,6 +26,8 @@ import math
 import numpy as np
 import torch
 
+from pitorch.small import NUMPY_DTYPES
+
 from .environment import NO_TIME_LIMIT
 from .measures import MemberRows, Rows
 from .muscles import normalize_lengths
@@ -33,9 +35,6 @@ from .noise import colored_noise_step
 from .physics import Physics
 
 __all__ = ["BodyStack"]
-
-_NUMPY_DTYPES = (torch.float32, torch.float64)
-
 
 def _rows(arrays: list[np.ndarray]) -> np.ndarray:
     """The bodies' arrays as rows of one array, read only: a view of the one body's array, or a stack of several."""
@@ -265,7 +264,7 @@ class BodyStack:
         if unstable is not None and unstable.any():
             cols[unstable] = np.nan
         state, color = w0._buffers["state"], self.color
-        if state.dtype in _NUMPY_DTYPES and state.device.type == "cpu" and color.device.type == "cpu":
+        if state.dtype in NUMPY_DTYPES and state.device.type == "cpu" and color.device.type == "cpu":
             cols = cols.astype(np.float32 if state.dtype == torch.float32 else np.float64, copy=False)
             clean = torch.from_numpy(cols)
             out = clean

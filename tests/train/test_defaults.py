@@ -111,3 +111,11 @@ def test_a_floor_that_never_moved_and_a_failed_run_are_scored():
     assert math.isfinite(s["ratio_mean"]) and s["ratio_mean"] == pytest.approx(5.0)   # the infinite ratio left out
     with pytest.raises(ValueError, match="logged none of the targets"):
         seed_success(swimmer, {v: {"world/coverage": 1.0} for v in ("tipi", "uniform")}, "tipi")
+
+
+def test_variant_scalars_undo_flat_scalars():
+    from pitorch.train.runner import flat_scalars, variant_scalars
+
+    named = {"dep": {"world/speed": 0.1, "info/pi_estimate": 2.0}, "uniform": {"world/speed": 0.01}}
+    assert flat_scalars(named)["dep/world/speed"] == 0.1
+    assert variant_scalars(flat_scalars(named)) == named
