@@ -39,7 +39,7 @@ def run_grid(seeds: list[int], ks: list[int], steps: int | None, sets: list[str]
 
 def collect(summary: dict) -> dict:
     """{measure: {variant: {k: [values over seeds]}}} from a population summary."""
-    from pitorch.train.runner import variant_scalars
+    from pitorch.train.scalars import variant_scalars
 
     out: dict = {}
     for m in summary["members"]:

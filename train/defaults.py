@@ -37,7 +37,8 @@ from pathlib import Path
 from pitorch.train.config import ConfigError, apply_overrides, parse_set
 from pitorch.train.experiments import EXPERIMENTS
 from pitorch.train.experiments.floors import FLOORS, RULES, seed_success
-from pitorch.train.runner import make_run_dir, run_population, variant_scalars
+from pitorch.train.runner import make_run_dir, run_population
+from pitorch.train.scalars import variant_scalars
 
 __all__ = ["StudyError", "check_study", "main", "run_defaults_study", "score", "wilson"]
 

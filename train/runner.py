@@ -17,6 +17,7 @@ from pitorch.train.experiments import EXPERIMENTS, Experiment
 from pitorch.train.hparams import experiment_summary, session_values
 from pitorch.train.loop import Loop, WorldDivergedError
 from pitorch.train.members import Member, groups
+from pitorch.train.scalars import flat_scalars
 from pitorch.train.stacking import member_view, stack_setups
 from pitorch.train.tensorboard import RunLogger, RunLoggers
 
@@ -86,21 +87,6 @@ def variant_names(exp: Experiment, results: dict) -> dict:
     """A run's results by variant, as summary.json keys them: an experiment without variants has one, named
     after the experiment, so that every summary has the same scheme, ``variants[variant][tag]``."""
     return {(v or exp.name): r for v, r in results.items()}
-
-
-def flat_scalars(named: dict) -> dict:
-    """summary.json's ``scalars``: every variant's final values as ``"{variant}/{tag}"``, for one variant or many."""
-    return {f"{v}/{k}": x for v, r in named.items() for k, x in r.items()}
-
-
-def variant_scalars(flat: dict) -> dict:
-    """The inverse of :func:`flat_scalars`: ``{variant: {tag: value}}`` from ``"{variant}/{tag}"`` keys (the tags
-    keep their own slashes)."""
-    out: dict = {}
-    for key, value in flat.items():
-        variant, _, tag = key.partition("/")
-        out.setdefault(variant, {})[tag] = value
-    return out
 
 
 def run_experiment(exp: Experiment | str, cfg, run_dir: str | Path, *, resume: bool = False,

@@ -114,7 +114,7 @@ def test_a_floor_that_never_moved_and_a_failed_run_are_scored():
 
 
 def test_variant_scalars_undo_flat_scalars():
-    from pitorch.train.runner import flat_scalars, variant_scalars
+    from pitorch.train.scalars import flat_scalars, variant_scalars
 
     named = {"dep": {"world/speed": 0.1, "info/pi_estimate": 2.0}, "uniform": {"world/speed": 0.01}}
     assert flat_scalars(named)["dep/world/speed"] == 0.1
