@@ -6,7 +6,7 @@ of dispatch, a NumPy operation 0.3-0.7 µs, and a step is some hundred of them; 
 training loop compute a small step in NumPy, on arrays that share the tensors' memory (``Tensor.numpy()``: no
 copy). What they keep stays torch tensors, so ``state_dict``, ``.to()`` and every caller see the same numbers.
 The two paths agree to rounding (NumPy's and torch's small matrix products round differently in the last bits);
-``tests/pitorch/test_numpy_pieces.py`` and ``tests/pitorch/optim/test_tipi_numpy_equals_torch.py`` run each
+``tests/pitorch/test_numpy_pieces.py`` and ``tests/pitorch/optim/test_tipi_backends.py`` run each
 piece both ways.
 
 A problem is small when it has at most :data:`SMALL_ROWS` rows (robots) and at most :data:`SMALL_DIM` columns,

@@ -106,7 +106,7 @@ class Model:
 
 
 def took(opt, path):
-    assert (opt._np_buffers is not None) == (path == "small"), "the step did not take the path asked for"
+    assert (opt.impl == "numpy") == (path == "small"), "the step did not take the path asked for"
 
 
 MODEL = (torch.eye(2, dtype=F64), 0.1 * torch.eye(2, dtype=F64), torch.zeros(2, dtype=F64))

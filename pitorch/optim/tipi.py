@@ -20,70 +20,31 @@ the stationary PI of Eq. 18 as τ → ∞. The steps 2-5 of the rule are its bac
 
 from __future__ import annotations
 
-import numpy as np
 import torch
+from torch.autograd.graph import increment_version
 from torch.optim import Optimizer
 
 from .. import small
-from ..checks import all_finite
 from ..checks import check_hyperparameter as _finite_number
 from ..checks import check_lr as _check_lr
 from ..members import check_member_values
 from ..small import numpy_view, one_learner
-from .tipi_numpy import SmallSteps, check_action
-from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZATION, g_prime, tipi_update
+from ..xp import NUMPY, backend
+from .forward_model import ModelArrays, model_fitting, model_matrices
+from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZATION, g_prime, tipi_step, tipi_update
 
 IMPLS = ("auto", "torch", "numpy")
 """The implementations of :class:`TiPI` (its ``impl`` argument)."""
 
-__all__ = ["TiPI", "IMPLS", "model_matrices", "model_fitting", "g_prime", "tipi_update", "G_PRIME_OFFSET", "SIGMA_INIT",
-           "SIGMA_REGULARIZATION", "RATE_SCALE"]
+__all__ = ["TiPI", "IMPLS", "model_matrices", "model_fitting", "check_action", "g_prime", "tipi_update",
+           "G_PRIME_OFFSET", "SIGMA_INIT", "SIGMA_REGULARIZATION", "RATE_SCALE"]
 
-def model_matrices(model, dtype: torch.dtype, device: torch.device, check_finite: bool = True):
-    """(A, S, b) of the forward model (read by TiPI and Sox): attributes A/V, S/T, b, or a zero-argument callable,
-    or a tuple."""
-    if isinstance(model, (tuple, list)):
-        parts = tuple(model)
-    elif (hasattr(model, "A") or hasattr(model, "V")) and (hasattr(model, "S") or hasattr(model, "T")):
-        A = model.A if hasattr(model, "A") else model.V
-        S = model.S if hasattr(model, "S") else model.T
-        parts = (A, S, model.b) if hasattr(model, "b") else (A, S)
-    elif callable(model):
-        parts = model()
-        parts = tuple(parts) if isinstance(parts, (tuple, list)) else (parts,)
-    else:
-        raise ValueError(f"Invalid model: {model!r} (expected an object with attributes A (or V), S (or T) and "
-                         f"b, or a zero-argument callable returning (A, S, b))")
-    if len(parts) not in (2, 3):
-        raise ValueError(f"Invalid model: it gave {len(parts)} matrices, expected (A, S, b) or (A, S)")
-    out = []
-    for name, x in zip(("A", "S", "b"), parts, strict=False):
-        if not isinstance(x, torch.Tensor) or not x.is_floating_point():
-            raise ValueError(f"model {name} must be a floating tensor, got "
-                             f"{x.dtype if isinstance(x, torch.Tensor) else type(x).__name__}")
-        if check_finite and not all_finite(x):
-            raise ValueError(f"model {name} must be finite, found NaN or inf")
-        out.append(x.detach().to(dtype=dtype, device=device))
-    if len(out) == 2:
-        out.append(torch.zeros(out[1].shape[-1], dtype=dtype, device=device))
-    return tuple(out)
+WINDOW_KEYS = ("s", "a", "z", "xi")
+"""The state's windows (τ, …, B, ·), lag first."""
+STATE_KEYS = (*WINDOW_KEYS, "delta_s", "Sigma", "step")
+"""The state of C that a step writes."""
 
-
-def model_fitting(model, C: torch.Tensor, check_finite: bool = True):
-    """(A, S, b) of the forward model (:func:`model_matrices`) in C's dtype and device, checked to fit the
-    controller C (m, n), or (P, m, n) for members: A (…, n, m), S (…, n, n), b (…, n); ValueError naming the
-    matrix otherwise."""
-    m, n = C.shape[-2:]
-    lead = tuple(C.shape[:-2])
-    A, S, b = model_matrices(model, C.dtype, C.device, check_finite)
-    for name, x, shape in (("A", A, (*lead, n, m)), ("S", S, (*lead, n, n)), ("b", b, (*lead, n))):
-        if tuple(x.shape) != shape:
-            raise ValueError(f"model {name} must have shape {shape} for C of shape {tuple(C.shape)}, got "
-                             f"{tuple(x.shape)}")
-    return A, S, b
-
-
-class TiPI(SmallSteps, Optimizer):
+class TiPI(Optimizer):
     r"""The TiPI rule of Martius, Der and Ay (2013) for a tanh controller a = tanh(C s + h), step by step.
 
     .. math::
@@ -123,14 +84,15 @@ class TiPI(SmallSteps, Optimizer):
     ``s`` is (P, B, n), the model's A, S, b carry the same leading P, ``lr`` may be a tensor (P,) of one ε_C
     per member, and every buffer gets the leading P.
 
-    **Implementations.** ``impl`` is chosen once, in the constructor, as torch.optim chooses its
-    ``foreach``/``fused`` variants: ``"torch"`` (any members, any device) or ``"numpy"``, the same rule in NumPy
-    on views of the same memory for one learner (a 2-D C, or P = 1) on the CPU with m, n ≤
+    **Implementations.** The step is written once (:func:`pitorch.optim.tipi_update.tipi_step`) over a backend
+    of :mod:`pitorch.xp`; ``impl`` chooses it once, in the constructor, as torch.optim chooses its
+    ``foreach``/``fused`` variants: ``"torch"`` (any members, any device) or ``"numpy"``, the same code on NumPy
+    views of the same memory for one learner (a 2-D C, or P = 1) on the CPU with m, n ≤
     :data:`pitorch.small.SMALL_DIM`, where a step is some hundred products of tiny matrices and NumPy's call
-    costs a third of torch's (:mod:`pitorch.optim.tipi_numpy`). ``"auto"`` (the default) takes NumPy wherever it
-    can run. Both update the buffers in place, as torch's own optimizers do with theirs (a reference kept to
-    ``state[C]["Sigma"]`` follows the steps; clone it for a snapshot); a ``state_dict()`` taken earlier is never
-    written into. They agree to rounding (``tests/pitorch/optim/test_tipi.py``).
+    costs a third of torch's. ``"auto"`` (the default) takes NumPy wherever it can run. Both update the buffers
+    in place, as torch's own optimizers do with theirs (a reference kept to ``state[C]["Sigma"]`` follows the
+    steps; clone it for a snapshot); a ``state_dict()`` taken earlier is never written into: the first step
+    after it copies the buffers. The two agree to rounding (``tests/pitorch/optim/test_tipi_backends.py``).
 
     Args:
         params: ``[C, h]`` in this order: the controller matrix (m, n) and bias (m,), e.g.
@@ -228,15 +190,17 @@ class TiPI(SmallSteps, Optimizer):
                              f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
         fits = numpy_ok and max(C.shape[-2:]) <= small.SMALL_DIM
         self.impl = impl if impl != "auto" else ("numpy" if fits else "torch")
-        # the NumPy implementation's views (pitorch.optim.tipi_numpy): of the state, the model, C and h, constants
-        self._np_buffers = self._np_model = self._np_params = self._np_const = None
+        self._xp = backend(self.impl)
+        # the backend's arrays of the state (owned: copied once after a state_dict), of the model and of C, h
+        self._buffers = self._param_views = None
+        self._model_arrays = ModelArrays(self, self._xp)   # the model's A, S, b as the backend's arrays
 
     def _model(self, C: torch.Tensor):
         return model_fitting(self.model, C, self.check_finite)
 
     def reset_buffers(self) -> None:
         """Forget the buffered window (s, a, z, ξ, δs and the step count); the running Σ is kept."""
-        self._np_buffers = None
+        self._buffers = None
         for state in self.state.values():
             for key in ("s", "a", "z", "xi", "delta_s", "step"):
                 state.pop(key, None)
@@ -266,17 +230,25 @@ class TiPI(SmallSteps, Optimizer):
         return state
 
     def state_dict(self) -> dict:
-        self._np_buffers = None          # the next small step copies the buffers before writing into them
+        self._buffers = None          # the next step copies the buffers before writing into them
         return super().state_dict()
 
     def load_state_dict(self, state_dict: dict) -> None:
-        self._np_buffers = None
+        self._buffers = None
         super().load_state_dict(state_dict)
+
+    def __getstate__(self) -> dict:   # torch.optim keeps its own three; a copy also needs the model and the backend
+        return {**super().__getstate__(), "model": self.model, "check_finite": self.check_finite,
+                "impl": self.impl}
 
     def __setstate__(self, state: dict) -> None:
         super().__setstate__(state)
         for group in self.param_groups:          # a state_dict saved before recompute_g existed: its convention
             group.setdefault("recompute_g", False)
+        self.__dict__.setdefault("impl", "torch")
+        self._xp = backend(self.impl)
+        self._buffers = self._param_views = None   # a copy makes its own arrays
+        self._model_arrays = ModelArrays(self, self._xp)
 
     def step(self, s, a=None, closure=None):
         """One time step with the sensor batch ``s`` (B, n), or (P, B, n) for members: buffer s, a, z, ξ and,
@@ -296,52 +268,90 @@ class TiPI(SmallSteps, Optimizer):
             raise ValueError(f"Invalid s: expected a tensor of shape ({', '.join(map(str, lead + ('B', n)))}), "
                              f"got {got}")
         B = s.shape[-2]
-        if self.impl == "numpy":
-            sn = numpy_view(s) if s.dtype == C.dtype and s.device.type == "cpu" else \
-                numpy_view(s.detach().to(dtype=C.dtype, device=C.device))
-            if self.check_finite and not np.isfinite(sn).all():
-                raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
-            self._step_numpy(C, h, sn.reshape(B, n), a, group)
-            return loss
-        # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
-        # world would make every one of them a strided product; one copy here is cheaper)
-        s = s.detach().to(dtype=C.dtype, device=C.device).contiguous()
-        if self.check_finite and not all_finite(s):
-            raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
-        with torch.no_grad():
-            self._step_torch(C, h, s, a, group, lead, B)
+        if self._xp is NUMPY:
+            self._step(C, h, s, a, group, lead, B)
+        else:
+            with torch.no_grad():
+                self._step(C, h, s, a, group, lead, B)
         return loss
 
-    def _step_torch(self, C, h, s, a, group, lead, B) -> None:
-        lr, tau = group["lr"], group["tau"]   # lr checked in __init__, as torch.optim does
-        m = C.shape[-2]
-        self._np_buffers = None          # the torch path replaces the state's tensors
-        A, S, b = self._model(C)
-        z = s @ C.mT + (h.unsqueeze(-2) if lead else h)
-        act = torch.tanh(z)
-        if a is not None:
-            check_action(a, act, (*lead, B, m))
-        state = self._state(C, B)
-        t = int(state["step"])
-        if t >= 1:
-            xi = s - (state["a"][0] @ A.mT + state["s"][0] @ S.mT + (b.unsqueeze(-2) if lead else b))
+    def _step(self, C, h, s, a, group, lead, B) -> None:
+        """:meth:`step` on the chosen backend: the arrays of s, C, h, the model and the state, then
+        :func:`tipi_step`, and C, h updated in place."""
+        xp = self._xp
+        m, n = C.shape[-2:]
+        s = s.detach().to(dtype=C.dtype, device=C.device)
+        if xp is NUMPY:
+            sx = numpy_view(s).reshape(B, n)
         else:
-            xi = torch.zeros_like(s)
-        # New tensors, never in place: an optimizer loaded from this one's state_dict shares its tensors.
-        for key, new in (("s", s), ("a", act), ("xi", xi)):
-            state[key] = torch.cat([new.unsqueeze(0), state[key][:-1]])
-        # z_{t−1} again with the C, h of now (pimax.cpp's gs_buffer): the g′ of lag 1, kept for the later lags
-        z_prev = state["s"][1] @ C.mT + (h.unsqueeze(-2) if lead else h) if t >= 1 and group["recompute_g"] \
-            else state["z"][0]
-        state["z"] = torch.cat([z.unsqueeze(0), z_prev.unsqueeze(0), state["z"][1:-1]])
-        state["step"] = state["step"] + 1
-        if t + 1 < tau + 1:
-            return
-        dC, dh, Sigma, ds = tipi_update(
-            C, h, A, S, state["s"], state["a"], state["z"], state["xi"], state["Sigma"], lr=lr,
-            sense=group["sense"], damping=group["damping"], native=group["native"], metric=group["metric"],
-            cov_rate=group["cov_rate"], bias_factor=group["bias_factor"], clip_C=group["clip_C"],
-            clip_h=group["clip_h"], clip_damp=group["clip_damp"], clip_delta=group["clip_delta"])
-        state["Sigma"], state["delta_s"] = Sigma, ds
-        C.add_(dC)
-        h.add_(dh)
+            # row-major: the rule's products over the window are written for (B, n) rows (a batch-last s from a
+            # world would make every one of them a strided product; one copy here is cheaper)
+            sx = s.contiguous()
+        if self.check_finite and not xp.all_finite(sx):
+            raise ValueError("Invalid s: it must be finite, found NaN or inf in the sensor batch")
+        Cx, hx = self._params(C, h)
+        A, S, b = self._model_arrays.get(C)
+        if a is not None:
+            act = xp.tanh(sx @ Cx.mT + hx[..., None, :])
+            check_action(a, torch.from_numpy(act).reshape(*lead, B, m) if xp is NUMPY else act, (*lead, B, m))
+        buf = self._window(C, B)
+        lr = group["lr"]
+        if isinstance(lr, torch.Tensor):   # one rate per member: a float for NumPy's one learner
+            lr = float(lr) if xp is NUMPY else lr.to(dtype=C.dtype, device=C.device)
+        step = tipi_step(xp, buf, Cx, hx, A, S, b, sx, group, lr)
+        if step is not None:
+            Cx += step[0]
+            hx += step[1]
+            if xp is NUMPY:   # written through views: bump the versions as a torch in-place operation does
+                increment_version(C)
+                increment_version(h)
+
+    def _params(self, C: torch.Tensor, h: torch.Tensor):
+        """C and h as the backend's arrays: the parameters themselves for torch, NumPy views of their memory (one
+        learner, without its member dimension) kept while they keep their storage."""
+        if self._xp is not NUMPY:
+            return C, h
+        views = self._param_views
+        if views is None or views[0] != C.data_ptr() or views[1] != h.data_ptr():
+            m, n = C.shape[-2:]
+            views = self._param_views = (C.data_ptr(), h.data_ptr(), numpy_view(C).reshape(m, n),
+                                         numpy_view(h).reshape(m))
+        return views[2], views[3]
+
+    def _window(self, C: torch.Tensor, B: int) -> dict:
+        """The state of C as the backend's arrays, written in place by the step. The state's tensors are replaced
+        by private copies once (after a ``state_dict()`` or a load, so that a state taken earlier, or an
+        optimizer loaded from it, is not written into); NumPy views drop one learner's member dimension."""
+        buf = self._buffers
+        state = self.state[C]
+        tau = self.param_groups[0]["tau"]
+        if buf is not None and state.get("s") is buf["tensor"] and buf["s"].shape[-2] == B \
+                and buf["s"].shape[0] == tau:
+            return buf
+        state = self._state(C, B)
+        numpy = self._xp is NUMPY
+        lead = C.ndim - 2 if numpy else 0   # a member dimension of 1 that the NumPy views drop
+        buf = {}
+        for key in STATE_KEYS:
+            x = state[key] = state[key].clone(memory_format=torch.contiguous_format)
+            if key == "step":
+                buf[key] = numpy_view(x)                     # the host-side counter, on either backend
+            elif not numpy:
+                buf[key] = x
+            elif lead and key in WINDOW_KEYS:
+                buf[key] = numpy_view(x).reshape(x.shape[0], *x.shape[2:])
+            else:
+                buf[key] = numpy_view(x).reshape(x.shape[lead:])
+        buf["tensor"] = state["s"]
+        self._buffers = buf
+        return buf
+
+def check_action(a, act: torch.Tensor, shape: tuple[int, ...]) -> None:
+    """``a`` (if given to :meth:`TiPI.step`) must be the noiseless tanh(C s + h) ``act`` of that shape."""
+    if not isinstance(a, torch.Tensor) or tuple(a.shape) != tuple(shape):
+        got = tuple(a.shape) if isinstance(a, torch.Tensor) else type(a).__name__
+        raise ValueError(f"Invalid a: expected a tensor of shape {tuple(shape)}, got {got}")
+    if not torch.allclose(a.detach().to(act), act, rtol=1e-5, atol=1e-5):
+        err = (a.detach().to(act) - act).abs().max().item()
+        raise ValueError(f"Invalid a: it differs from tanh(C s + h) by up to {err:.3g}; pass the "
+                         f"noiseless controller output computed with the current C, h (or omit a)")

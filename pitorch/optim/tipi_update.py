@@ -3,13 +3,12 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 
-from ..members import per_member
+from ..xp import TORCH
 
-__all__ = ["tipi_update", "g_prime", "G_PRIME_OFFSET", "SIGMA_INIT", "SIGMA_REGULARIZATION", "RATE_SCALE"]
+__all__ = ["tipi_update", "tipi_core", "tipi_step", "g_prime", "G_PRIME_OFFSET", "SIGMA_INIT", "SIGMA_REGULARIZATION",
+           "RATE_SCALE"]
 
 G_PRIME_OFFSET = 1.05
 """g′(z) is taken as 1.05 − tanh²(z) (LpzRobots' regularized derivative, kept away from zero)."""
@@ -27,11 +26,6 @@ RATE_SCALE = 100.0
 def g_prime(z: torch.Tensor) -> torch.Tensor:
     """The regularized derivative of tanh used by the rule: 1.05 − tanh²(z) (never below 0.05)."""
     return G_PRIME_OFFSET - torch.tanh(z) ** 2
-
-
-def _clip(x: torch.Tensor, r: float) -> torch.Tensor:
-    """clip_r: each element to [−r, r] (r may be inf: no clipping)."""
-    return x if math.isinf(r) else x.clamp(-r, r)
 
 
 def _check_buffer(x, name: str, shape: tuple[int | None, ...]) -> torch.Tensor:
@@ -132,57 +126,112 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
     if isinstance(lr, torch.Tensor) and not lead:
         raise ValueError("lr: one rate per member needs stacked members (C of shape (P, m, n))")
 
-    gp = g_prime(z)                                                     # g′_{t−l}, (τ, B, m)
+    members_lr = isinstance(lr, torch.Tensor)
+    if members_lr:
+        lr = lr.to(dtype=C.dtype, device=C.device)
+    dC, dh, Sigma, ds0 = tipi_core(TORCH, C, h, A, S, s, a, z, xi, Sigma, lr=lr, sense=sense, damping=damping,
+                                   native=native, metric=metric, cov_rate=cov_rate, bias_factor=bias_factor,
+                                   clip_C=clip_C, clip_h=clip_h, clip_damp=clip_damp, clip_delta=clip_delta)
+    if dC is None:
+        dC, dh = torch.zeros_like(C), torch.zeros_like(h)
+    return dC, dh, Sigma, ds0
+
+
+def tipi_core(xp, C, h, A, S, s, a, z, xi, Sigma, *, lr, sense: float, damping: float, native: float,
+              metric: bool, cov_rate: float, bias_factor: float, clip_C: float, clip_h: float, clip_damp: float,
+              clip_delta: float):
+    r"""Steps 2-6 of the rule (:func:`tipi_update`'s formulas, in the same order), written once over the backend
+    ``xp`` (:mod:`pitorch.xp`) for NumPy arrays or torch tensors with any leading member dimensions; ``lr`` is a
+    number or one rate per member, an array (P,) of C's backend. Returns (ΔC, Δh, new Σ, clipped δs_t), with
+    ΔC = Δh = None where no update is taken (ε_C = 0, a number); nothing is written in place."""
+    tau = s.shape[0]
+    B = s.shape[-2]
+    m, n = C.shape[-2:]
+    gp = G_PRIME_OFFSET - xp.tanh(z) ** 2                               # g′_{t−l}, (τ, …, B, m)
+    CT, AT, ST = C.mT, A.mT, S.mT
     # L_{t−l} = A diag(g′_{t−l}) C + S per lag and robot, applied without forming it (rows of a batch):
     # L v = A (g′ ⊙ C v) + S v and Lᵀ u = Cᵀ (g′ ⊙ Aᵀ u) + Sᵀ u — O(B n m) instead of O(B n² m).
-
-    def L_apply(lag, v):
-        return ((v @ C.mT) * gp[lag]) @ A.mT + v @ S.mT
-
-    def LT_apply(lag, u):
-        return ((u @ A) * gp[lag]) @ C + u @ S
-
     # Step 2: δs_{t−τ} = 0, δs_{t−l} = L_{t−l−1} δs_{t−l−1} + ξ_{t−l} for l = τ−1 … 0.
     ds = [None] * tau
-    prev = torch.zeros_like(xi[0])
-    for lag in range(tau - 1, -1, -1):
-        prev = xi[lag] if lag == tau - 1 else L_apply(lag + 1, prev) + xi[lag]
-        ds[lag] = prev
-    ds[0] = _clip(ds[0], clip_delta)
-
+    prev = ds[tau - 1] = xi[tau - 1]
+    for lag in range(tau - 2, -1, -1):
+        prev = ds[lag] = ((prev @ CT) * gp[lag + 1]) @ AT + prev @ ST + xi[lag]
+    ds0 = ds[0] = xp.clip(ds[0], clip_delta)
     # Step 3: Σ ← Σ + ε_Σ (⟨δs_t δs_tᵀ⟩ − Σ).
-    Sigma = Sigma + cov_rate * (ds[0].mT @ ds[0] / B - Sigma)
-
-    # Step 4: δu_1 = (Σ + λ1)⁻¹ δs_t (a solve), δu_l = L_{t−l}ᵀ δu_{l−1}.
-    eye = torch.eye(n, dtype=Sigma.dtype, device=Sigma.device)
-    du = [None, torch.linalg.solve(Sigma + SIGMA_REGULARIZATION * eye, ds[0].mT).mT]
+    Sigma = Sigma + cov_rate * (ds0.mT @ ds0 / B - Sigma)
+    # Step 4: δu_1 = (Σ + λ1)⁻¹ δs_t (an LU solve), δu_l = L_{t−l}ᵀ δu_{l−1}.
+    try:
+        du = [None, xp.solve(Sigma + SIGMA_REGULARIZATION * xp.eye(n, n, Sigma), ds0.mT).mT]
+    except torch.linalg.LinAlgError as e:
+        raise torch.linalg.LinAlgError(f"TiPI: Sigma + {SIGMA_REGULARIZATION:g} * 1 is singular ({e}); "
+                                       f"Sigma = {Sigma.tolist()}") from None
+    members_lr = not isinstance(lr, (int, float))
+    if not members_lr and lr == 0:   # after the solve: a singular Σ + λ1 raises with ε_C = 0 too
+        return None, None, Sigma, ds0
     for lag in range(2, tau):
-        du.append(LT_apply(lag, du[lag - 1]))
-
-    dC = torch.zeros_like(C)
-    dh = torch.zeros_like(h)
-    members_lr = isinstance(lr, torch.Tensor)
-    if not members_lr and lr == 0:
-        return dC, dh, Sigma, ds[0]
+        u = du[lag - 1]
+        du.append(((u @ A) * gp[lag]) @ C + u @ S)
     rate = lr / (RATE_SCALE * (tau - 1))
-    rate_h = rate
+    rate_C, rate_h = rate / B, -rate * bias_factor
     if members_lr:   # one ε_C per member: (P,) viewed to broadcast over ΔC (P, m, n) and Δh (P, m)
-        rate, rate_h = per_member(rate, C), per_member(rate, h)
-    # Step 5, per lag: μ, ρ, the metric, and the batch means of the two increments, each clipped.
+        rate_C, rate_h = rate_C.reshape(-1, 1, 1), rate_h.reshape(-1, 1)
+    sense2 = 2.0 * sense
+    dC = dh = None
+    # Step 5, per lag: μ = g′ ⊙ Aᵀ δu_l, ρ = 2α (C δs_{t−l}) ⊙ μ, the metric m = 1/g′², the clipped batch means.
     for lag in range(1, tau):
         g = gp[lag]
-        mu = g * (du[lag] @ A)                                         # g′ ⊙ Aᵀ δu_l, (B, m)
-        rho = 2.0 * sense * (ds[lag] @ C.mT) * mu                      # 2α (C δs_{t−l}) ⊙ μ
-        w = 1.0 / g ** 2 if metric else torch.ones_like(g)
-        rho_a = rho * a[lag]
-        X = (w * mu).mT @ ds[lag] - (w * rho_a).mT @ s[lag]            # Σ_b diag(m)(μ δsᵀ − (ρ⊙a) sᵀ)
-        dC = dC + _clip(rate / B * X, clip_C)
-        dh = dh + _clip(-rate_h * bias_factor * (w * rho_a).mean(-2), clip_h)
-    # Step 6: damping towards C_native, after the learning increments.
+        mu = g * (du[lag] @ A)
+        rho_a = sense2 * (ds[lag] @ CT) * mu * a[lag]
+        if metric:
+            w = 1.0 / (g * g)
+            mu, rho_a = w * mu, w * rho_a
+        step_C = xp.clip(rate_C * (mu.mT @ ds[lag] - rho_a.mT @ s[lag]), clip_C)
+        step_h = xp.clip(rate_h * (rho_a.sum(-2) / B), clip_h)
+        dC = step_C if dC is None else dC + step_C
+        dh = step_h if dh is None else dh + step_h
+    # Step 6: damping towards C_native = native · eye(m, n), after the learning increments.
     if damping:
-        C_native = native * torch.eye(m, n, dtype=C.dtype, device=C.device)
-        dC = dC + _clip(damping * (C_native - (C + dC)) ** 3, clip_damp)
+        e = native * xp.eye(m, n, C) - (C + dC)
+        dC = dC + xp.clip(damping * (e * e * e), clip_damp)
     if members_lr:   # ε_C = 0 switches a member's whole update off, damping included, as for one learner
         on = lr != 0
-        dC, dh = dC * per_member(on, C), dh * per_member(on, h)
-    return dC, dh, Sigma, ds[0]
+        dC, dh = dC * on.reshape(-1, 1, 1), dh * on.reshape(-1, 1)
+    return dC, dh, Sigma, ds0
+
+
+def tipi_step(xp, buf: dict, C, h, A, S, b, s, group: dict, lr):
+    r"""One :meth:`TiPI.step` over the backend ``xp``: buffer s_t, a_t = tanh(C s_t + h), z_t and
+    ξ_t = s_t − (A a_{t−1} + S s_{t−1} + b) in the window, take z_{t−1} again with the C, h of now
+    (``recompute_g``, pimax.cpp's ``gs_buffer``) and, once τ + 1 steps are in, steps 2-6 (:func:`tipi_core`).
+
+    ``buf`` holds the optimizer's state as arrays of the backend, updated in place: the windows ``s``, ``xi``
+    (τ, …, B, n), ``a``, ``z`` (τ, …, B, m) (lag 0 = now), ``Sigma`` (…, n, n), ``delta_s`` (…, B, n) and
+    ``step`` (a 0-d int64 NumPy view of the state's CPU counter). C (…, m, n) and h (…, m) are only read; ``lr``
+    is ε_C, a number or one rate per member (an array (P,) of the backend).
+
+    Returns:
+        (ΔC, Δh) to add to C and h, or None while the window is filling and with ε_C = 0 (no update).
+    """
+    tau = group["tau"]
+    CT, hb = C.mT, h[..., None, :]
+    z = s @ CT + hb
+    act = xp.tanh(z)
+    sb, ab, zb, xib = buf["s"], buf["a"], buf["z"], buf["xi"]
+    t = int(buf["step"])
+    # ξ_t = s_t − (A a_{t−1} + S s_{t−1} + b); 0 before there is a previous step
+    xi = s - (ab[0] @ A.mT + sb[0] @ S.mT + b[..., None, :]) if t >= 1 else xp.zeros_like(s)
+    for window, new in ((sb, s), (ab, act), (zb, z), (xib, xi)):
+        xp.push(window, new)
+    if t >= 1 and group["recompute_g"]:   # z_{t−1} again with the C, h of now (pimax.cpp's gs_buffer)
+        zb[1] = sb[1] @ CT + hb
+    buf["step"] += 1
+    if t + 1 < tau + 1:
+        return None
+    dC, dh, Sigma, ds0 = tipi_core(
+        xp, C, h, A, S, sb, ab, zb, xib, buf["Sigma"], lr=lr, sense=group["sense"],
+        damping=group["damping"], native=group["native"], metric=group["metric"], cov_rate=group["cov_rate"],
+        bias_factor=group["bias_factor"], clip_C=group["clip_C"], clip_h=group["clip_h"],
+        clip_damp=group["clip_damp"], clip_delta=group["clip_delta"])
+    buf["Sigma"][...] = Sigma
+    buf["delta_s"][...] = ds0
+    return None if dC is None else (dC, dh)

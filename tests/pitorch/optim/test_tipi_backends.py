@@ -41,7 +41,7 @@ def _run(small: bool, monkeypatch, *, n=3, m=2, B=1, tau=2, steps=60, dtype=torc
     for _ in range(steps):
         opt.step(0.5 * torch.randn(B, n, dtype=dtype, generator=gen))
         model.drift(gen)
-    assert (opt._np_buffers is not None) == small, "the step did not take the path asked for"
+    assert (opt.impl == "numpy") == small, "the step did not take the path asked for"
     return C.detach().clone(), h.detach().clone(), {k: opt.state[C][k].clone() for k in STATE_KEYS + ("step",)}
 
 
@@ -185,3 +185,35 @@ def test_tipi_numpy_path_keeps_the_batch_size_check():
     opt.reset_buffers()
     opt.step(torch.zeros(1, 2, dtype=torch.float64))
     assert opt.state[C]["s"].shape == (2, 1, 2)
+
+
+@pytest.mark.parametrize("impl", ["numpy", "torch"])
+def test_a_copied_or_unpickled_tipi_steps_on_as_the_original(impl):
+    """copy.deepcopy and pickle of a TiPI in mid-run (its window filled, C updated) give an optimizer that steps
+    on exactly as the original does, on each backend, and writes only its own state. Found while writing the
+    step once over pitorch.xp: torch.optim's __getstate__ keeps only defaults, state and param groups, so a copy
+    had lost its model and implementation and raised AttributeError at its first step."""
+    import copy
+    import pickle
+
+    gen = torch.Generator().manual_seed(3)
+    C = torch.nn.Parameter(torch.eye(2, dtype=torch.float64))
+    h = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))
+    model = _Model(2, 2, gen)
+    opt = TiPI([C, h], model=model, lr=5.0, impl=impl)
+    sensors = 0.5 * torch.randn(12, 1, 2, dtype=torch.float64, generator=gen)
+    for s in sensors[:6]:
+        opt.step(s)
+    copies = [copy.deepcopy(opt), pickle.loads(pickle.dumps(opt))]
+    held = opt.state[C]["Sigma"].clone()
+    for s in sensors[6:]:
+        opt.step(s)
+        for other in copies:
+            other.step(s)
+    assert not torch.equal(C.detach(), torch.eye(2, dtype=torch.float64)), "the run never updated C"
+    for other in copies:
+        C2 = other.param_groups[0]["params"][0]
+        assert other.impl == impl
+        torch.testing.assert_close(C2, C, rtol=0, atol=0)
+        torch.testing.assert_close(other.state[C2]["Sigma"], opt.state[C]["Sigma"], rtol=0, atol=0)
+    assert not torch.equal(held, opt.state[C]["Sigma"])

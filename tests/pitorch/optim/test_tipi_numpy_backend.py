@@ -1,12 +1,11 @@
-"""pitorch.optim.tipi_numpy: the NumPy implementation's checks and constants, and a run in which the model's
+"""pitorch.optim.TiPI on the NumPy backend: its checks, and a run in which the model's
 tensors, C's and h's storage and the hyperparameters change, against the torch implementation."""
 
-import numpy as np
 import pytest
 import torch
 from small_references import small_paths
 
-# --- pitorch.optim.tipi_numpy: the small path's checks and constants ---------------------------------------
+# --- TiPI on the NumPy backend: the checks ---------------------------------------
 
 
 class _ModelObject:
@@ -36,7 +35,7 @@ def test_small_path_checks_the_action_with_its_documented_tolerance_and_message(
     assert bool((act.abs() > 0.2).all())
     opt.step(s, a=act + 9e-6)                         # inside 1e-5 + 1e-5 |act|, outside 1e-8 + 1e-5 |act|
     opt.step(s, a=(act + 1e-6).to(torch.float32))     # another dtype, converted before the comparison
-    assert opt._np_buffers is not None, "the small path was not taken"
+    assert opt.impl == "numpy", "the small path was not taken"
     act = torch.tanh(s @ C.detach().T + h.detach())
     bad = act.clone()
     bad[0, 1] = 0.5 * act[0, 1]                       # off by half of |act|: far outside the tolerance
@@ -62,7 +61,7 @@ def test_small_path_names_the_non_finite_model_matrix(name):
     _, _, fresh = _small_tipi(model=opt.model)
     s = torch.tensor([[0.4, -0.7]], dtype=torch.float64)
     opt.step(s)
-    assert opt._np_buffers is not None, "the small path was not taken"
+    assert opt.impl == "numpy", "the small path was not taken"
     getattr(opt.model, name).view(-1)[-1] = float("nan")
     with pytest.raises(ValueError) as info:
         opt.step(s)
@@ -72,22 +71,7 @@ def test_small_path_names_the_non_finite_model_matrix(name):
     assert str(info.value) == f"model {name} must be finite, found NaN or inf"
 
 
-@pytest.mark.parametrize("dtype, code", [(np.float64, "d"), (np.float32, "s")])
-def test_tipi_numpy_constants_are_built_in_the_learners_dtype(dtype, code):
-    """constants() against the values written out: λ 1 with λ = 1e-4 (LpzRobots' pimax.cpp, learn():
-    lambda = 0.0001), native · eye(m, n), LAPACK's gesv of the learner's precision (typecode d or s), all in the
-    learner's dtype, and the key it was built from."""
-    from pitorch.optim.tipi_numpy import constants
-    np_dtype = np.dtype(dtype)
-    const = constants({"native": 1.3}, 2, 3, np_dtype)     # TiPI passes C's NumPy dtype
-    assert const["key"] == (1.3, 2, 3, np_dtype)
-    assert const["ridge"].dtype == np_dtype and const["native"].dtype == np_dtype
-    np.testing.assert_array_equal(const["ridge"], np.eye(3, dtype=np_dtype) * np_dtype.type(1e-4))
-    np.testing.assert_array_equal(const["native"], 1.3 * np.eye(2, 3, dtype=np_dtype))
-    assert const["gesv"].typecode == code
-
-
-# --- pitorch.optim.tipi_numpy: the small path follows replaced tensors and changed hyperparameters ----------
+# --- TiPI on the NumPy backend: the views follow replaced tensors and changed hyperparameters ----------
 
 
 def _replacing_run(use_small: bool, monkeypatch, steps=36):
@@ -119,7 +103,7 @@ def _replacing_run(use_small: bool, monkeypatch, steps=36):
             h.data = h.data + 0.01
         elif t == 28:
             opt.param_groups[0]["native"] = 1.6
-    assert (opt._np_buffers is not None) == use_small, "the step did not take the path asked for"
+    assert (opt.impl == "numpy") == use_small, "the step did not take the path asked for"
     return C.detach().clone(), h.detach().clone(), opt.state[C]["Sigma"].clone()
 
 

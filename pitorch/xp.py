@@ -1,0 +1,154 @@
+"""The backend namespace the per-step formulas are written over: the few operations they need, for NumPy arrays
+and for torch tensors.
+
+A formula such as TiPI's step (:func:`pitorch.optim.tipi_update.tipi_core`) or DEP's matrix
+(:func:`pitorch.optim.dep.dep_core`) is written once, as a function of ``xp`` and its arrays. Products, sums,
+indexing and the arithmetic operators are those that NumPy arrays and torch tensors share (``@``, ``.mT``,
+``.sum(-1)``, ``x[..., None, :]``); what the two spell differently, or where NumPy's general function costs ten
+times the call it needs on a 2 × 2 matrix, is here:
+
+* :data:`NUMPY`, for one small learner on the CPU, on NumPy views of the tensors' memory (:mod:`pitorch.small`
+  says when a problem is small): ``solve`` calls LAPACK's ``gesv`` directly, ``clip`` is ``minimum``/``maximum``;
+* :data:`TORCH`, for everything else: populations, other devices, large problems.
+
+Leading dimensions are members in both, so one learner is P = 1 of the same code (NumPy's backend runs it
+without the leading 1). :func:`backend` gives the namespace of an implementation's name (an optimizer's or a
+module's ``impl``, ``"numpy"`` or ``"torch"``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+__all__ = ["NUMPY", "TORCH", "backend", "Backend"]
+
+
+class Backend:
+    """The operations of one backend (:data:`NUMPY` or :data:`TORCH`); ``name`` is the implementation's name."""
+
+    name: str
+
+    def __repr__(self) -> str:
+        return f"pitorch.xp.{self.name.upper()}"
+
+    def __reduce__(self):            # a copy or a pickle is the module's own namespace
+        return (backend, (self.name,))
+
+
+class _NumPy(Backend):
+    name = "numpy"
+    tanh = staticmethod(np.tanh)
+    sqrt = staticmethod(np.sqrt)
+    zeros_like = staticmethod(np.zeros_like)
+
+    def __init__(self):
+        self._gesv: dict = {}
+        self._eye: dict = {}
+
+    @staticmethod
+    def clip(x: np.ndarray, r: float) -> np.ndarray:
+        """Each element to [−r, r] (r = inf: unchanged); NaN stays NaN, as with ``torch.clamp``."""
+        return x if math.isinf(r) else np.minimum(np.maximum(x, -r), r)
+
+    def solve(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """X with A X = B, A (n, n), B (n, k), by LAPACK's LU solve ``gesv`` (as torch.linalg.solve); a stack of
+        matrices goes through ``numpy.linalg.solve``. ``torch.linalg.LinAlgError`` for a singular A."""
+        if A.ndim != 2:
+            try:
+                return np.linalg.solve(A, B)
+            except np.linalg.LinAlgError as e:
+                raise torch.linalg.LinAlgError(str(e)) from None
+        gesv = self._gesv.get(A.dtype)
+        if gesv is None:
+            import scipy.linalg.lapack as lapack
+
+            gesv = self._gesv[A.dtype] = lapack.get_lapack_funcs("gesv", dtype=A.dtype)
+        *_, x, info = gesv(A, B)
+        if info != 0:
+            raise torch.linalg.LinAlgError(f"LAPACK gesv info {info}")
+        return x
+
+    def eye(self, m: int, n: int, like: np.ndarray) -> np.ndarray:
+        """eye(m, n) in ``like``'s dtype: one read-only array per shape and dtype, made once."""
+        key = (m, n, like.dtype)
+        x = self._eye.get(key)
+        if x is None:
+            x = self._eye[key] = np.eye(m, n, dtype=like.dtype)
+            x.flags.writeable = False
+        return x
+
+    @staticmethod
+    def concat(arrays, axis: int = 0) -> np.ndarray:
+        return np.concatenate(arrays, axis)
+
+    @staticmethod
+    def row_norm(x: np.ndarray) -> np.ndarray:
+        """The Euclidean norm of each row (…, m, n) → (…, m, 1)."""
+        return np.sqrt(np.add.reduce(x * x, -1, keepdims=True))
+
+    @staticmethod
+    def push(window: np.ndarray, new) -> None:
+        """Move the window (lag-first: ``window[0]`` is now) one lag back in place and write ``new`` at lag 0."""
+        window[1:] = window[:-1]        # an overlapping copy, which NumPy handles
+        window[0] = new
+
+    @staticmethod
+    def all_finite(x: np.ndarray) -> bool:
+        return bool(np.isfinite(x).all())
+
+
+class _Torch(Backend):
+    name = "torch"
+    tanh = staticmethod(torch.tanh)
+    sqrt = staticmethod(torch.sqrt)
+    zeros_like = staticmethod(torch.zeros_like)
+
+    @staticmethod
+    def clip(x: torch.Tensor, r: float) -> torch.Tensor:
+        return x if math.isinf(r) else x.clamp(-r, r)
+
+    @staticmethod
+    def solve(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.solve(A, B)
+
+    @staticmethod
+    def eye(m: int, n: int, like: torch.Tensor) -> torch.Tensor:
+        return torch.eye(m, n, dtype=like.dtype, device=like.device)
+
+    @staticmethod
+    def concat(arrays, axis: int = 0) -> torch.Tensor:
+        return torch.cat(arrays, axis)
+
+    @staticmethod
+    def row_norm(x: torch.Tensor) -> torch.Tensor:
+        return torch.linalg.vector_norm(x, dim=-1, keepdim=True)
+
+    @staticmethod
+    def push(window: torch.Tensor, new) -> None:
+        if window.shape[0] > 1:
+            window[1:] = window[:-1].clone()   # torch refuses an overlapping copy
+        window[0] = new
+
+    @staticmethod
+    def all_finite(x: torch.Tensor) -> bool:
+        from .checks import all_finite
+
+        return all_finite(x)
+
+
+NUMPY = _NumPy()
+"""NumPy arrays (one small learner on the CPU, on views of the tensors' memory)."""
+TORCH = _Torch()
+"""torch tensors (any members, any device)."""
+
+
+def backend(name: str) -> Backend:
+    """The namespace of an implementation's name, ``"numpy"`` or ``"torch"``."""
+    if name == "numpy":
+        return NUMPY
+    if name == "torch":
+        return TORCH
+    raise ValueError(f"Invalid impl: {name!r} (expected 'numpy' or 'torch')")
