@@ -90,6 +90,12 @@ class _NumPy(Backend):
         return np.sqrt(np.add.reduce(x * x, -1, keepdims=True))
 
     @staticmethod
+    def lag_sum(mu: np.ndarray, past: np.ndarray) -> np.ndarray:
+        """Σ over the lags k and rows b of mu[k, …, b] past[k, …, b]ᵀ, (K, …, B, m) × (K, …, B, n) → (m, n): one
+        product over the K·B rows (one learner: a leading member dimension must be 1)."""
+        return mu.reshape(-1, mu.shape[-1]).T @ past.reshape(-1, past.shape[-1])
+
+    @staticmethod
     def push(window: np.ndarray, new) -> None:
         """Move the window (lag-first: ``window[0]`` is now) one lag back in place and write ``new`` at lag 0."""
         window[1:] = window[:-1]        # an overlapping copy, which NumPy handles
@@ -125,6 +131,11 @@ class _Torch(Backend):
     @staticmethod
     def row_norm(x: torch.Tensor) -> torch.Tensor:
         return torch.linalg.vector_norm(x, dim=-1, keepdim=True)
+
+    @staticmethod
+    def lag_sum(mu: torch.Tensor, past: torch.Tensor) -> torch.Tensor:
+        """Σ over the lags k and rows b of mu[k, …, b] past[k, …, b]ᵀ → (…, m, n), per member."""
+        return torch.einsum("k...bi,k...bj->...ij", mu, past)
 
     @staticmethod
     def push(window: torch.Tensor, new) -> None:

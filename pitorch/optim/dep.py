@@ -35,19 +35,19 @@ sensor streams agrees with this module to 6e-8 in everything but this one step.
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch.autograd.graph import increment_version
 from torch.optim import Optimizer
 
 from .. import small
-from ..checks import all_finite, check_hyperparameter
-from ..small import numpy_view, one_learner
+from ..checks import check_hyperparameter
+from ..small import Views, numpy_view, one_learner
+from ..xp import NUMPY, TORCH, backend
 
 IMPLS = ("auto", "torch", "numpy")
 """The implementations of :class:`DEP` (its ``impl`` argument)."""
 
-__all__ = ["DEP", "IMPLS", "dep_matrix", "dep_normalize"]
+__all__ = ["DEP", "IMPLS", "dep_matrix", "dep_normalize", "dep_core", "dep_normalize_core"]
 
 BIAS_CLIP = 0.05
 """The bias step is clipped elementwise to ±0.05 (depRL)."""
@@ -69,25 +69,35 @@ def dep_matrix(x: torch.Tensor, M: torch.Tensor, tau: int, time_dist: int) -> to
         C, shape (m, n); zeros while the window is too short (K < 1). A population's window (L, P, B, n) gives
         one C per member, (P, m, n).
     """
+    C = dep_core(TORCH, x, M, tau, time_dist)
+    if C is None:   # the window is too short
+        return torch.zeros(*x.shape[1:-2], M.shape[0], x.shape[-1], dtype=x.dtype, device=x.device)
+    return C
+
+
+def dep_core(xp, x, M, tau: int, time_dist: int):
+    r""":func:`dep_matrix` written once over the backend ``xp`` (:mod:`pitorch.xp`) for NumPy arrays or torch
+    tensors, the window (L, …, B, n) with any leading member dimensions; None while the window is too short
+    (K < 1). NumPy's backend is one learner: its C is (m, n)."""
     L = x.shape[0]
     K = min(L - 1 - time_dist, tau) - 2
-    C = torch.zeros(*x.shape[1:-2], M.shape[0], x.shape[-1], dtype=x.dtype, device=x.device)
     if K < 1:
-        return C
+        return None
     v = x[1:] - x[:-1]                      # v[j] = ẋ at window index j + 1; ẋ_{t−k} = v[L − 2 − k]
-    ks = torch.arange(1, K + 1, device=x.device)
-    now = v[L - 2 - ks]                     # (K, B, n): ẋ_{t−k}
-    past = v[L - 2 - ks - time_dist]        # (K, B, n): ẋ_{t−k−θ}
-    mu = now @ M.mT                         # (K, B, m): M ẋ_{t−k}
-    if x.ndim == 4:   # members: (K, P, B, ·)
-        return torch.einsum("kpbi,kpbj->pij", mu, past) / x.shape[-2]
-    return torch.einsum("kbi,kbj->ij", mu, past) / x.shape[1]
+    ks = range(L - 3, L - 3 - K, -1)        # L − 2 − k for k = 1 … K
+    now = v[list(ks)]                       # (K, …, B, n): ẋ_{t−k}
+    past = v[[k - time_dist for k in ks]]   # (K, …, B, n): ẋ_{t−k−θ}
+    return xp.lag_sum(now @ M.mT, past) / x.shape[-2]
 
 
 def dep_normalize(C: torch.Tensor, M: torch.Tensor, kappa: float, regularization: float = 1e-12) -> torch.Tensor:
     r"""C̃_i = κ C_i / (‖(C Mᵀ)_i‖ + δ): each row scaled so that the motor-space response R = C Mᵀ has row norm κ."""
-    R = C @ M.mT
-    return C * (kappa / (torch.linalg.vector_norm(R, dim=-1, keepdim=True) + regularization))
+    return dep_normalize_core(TORCH, C, M, kappa, regularization)
+
+
+def dep_normalize_core(xp, C, M, kappa: float, regularization: float):
+    """:func:`dep_normalize` written once over the backend ``xp``."""
+    return C * (kappa / (xp.row_norm(C @ M.mT) + regularization))
 
 
 class DEP(Optimizer):
@@ -109,7 +119,8 @@ class DEP(Optimizer):
         check_finite: test the sensor batch for NaN/inf at every step (default True: a named ValueError, never a
             silent NaN); one host synchronisation per test on a GPU, so a caller that checks at its own
             boundary, as ``python -m train``'s loop does, passes False.
-        impl: ``"auto"`` (default), ``"torch"`` or ``"numpy"``, chosen once here: NumPy on views of the same
+        impl: ``"auto"`` (default), ``"torch"`` or ``"numpy"``, chosen once here: the backend of
+            :mod:`pitorch.xp` that the step (written once, :func:`dep_core`) runs on. NumPy on views of the same
             memory for one learner on the CPU with m, n ≤ :data:`pitorch.small.SMALL_DIM` (a step of a few
             tiny products costs a third of torch's there), torch for anything else; ``"auto"`` takes NumPy
             wherever it can run. Both give the same window and C to rounding.
@@ -170,13 +181,24 @@ class DEP(Optimizer):
                              f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
         self.impl = impl if impl != "auto" else \
             ("numpy" if one_learner(C) and max(m, n) <= small.SMALL_DIM else "torch")
+        self._xp = backend(self.impl)
+        self._views, self._window_view = Views(), None   # NumPy's views of C, M, h and of the last window
+
+    def __getstate__(self) -> dict:   # torch.optim keeps its own three; a copy also needs M and the backend
+        return {**super().__getstate__(), "inverse_model": self.inverse_model, "check_finite": self.check_finite,
+                "impl": self.impl}
+
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state)
+        self.__dict__.setdefault("impl", "torch")
+        self._xp = backend(self.impl)
+        self._views, self._window_view = Views(), None   # a copy makes its own views
 
     @property
     def window(self) -> torch.Tensor | None:
         """The sensor values kept, oldest first, (L, B, n); None before the first step."""
         return self.state[self.param_groups[0]["params"][0]].get("x")
 
-    @torch.no_grad()
     def step(self, x: torch.Tensor, y_prev: torch.Tensor | None = None, closure=None):
         """Append x_t, recompute C, step h with y_{t−1} (the motor values that led to x_t; None: no bias step)."""
         loss = None
@@ -192,61 +214,59 @@ class DEP(Optimizer):
                 or x.shape[-1] != n:
             got = tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
             raise ValueError(f"x must have shape ({', '.join(map(str, lead + ('B', n)))}), got {got}")
-        if self.impl == "numpy":
-            self._step_numpy(C, h, x, y_prev, group)
-            return loss
-        if self.check_finite and not all_finite(x):
-            raise ValueError("x must be finite, found NaN or inf in the sensor values")
-        state = self.state[C]
-        keep = group["tau"] + group["time_dist"]
-        x = x.detach().to(C.dtype).unsqueeze(0)
-        window = state.get("x")
-        if window is not None and window.shape[1:] != x.shape[1:]:
-            raise ValueError(f"x must keep its batch shape {tuple(window.shape[1:])}, got {tuple(x.shape[1:])}")
-        window = x.clone() if window is None else torch.cat([window, x])[-(keep + 1):]
-        state["x"] = window
-        if window.shape[0] < group["time_dist"] + 3:
-            return loss
-        raw = dep_matrix(window, self.inverse_model, group["tau"], group["time_dist"])
-        C.copy_(dep_normalize(raw, self.inverse_model, group["kappa"], group["regularization"]))
-        if h is not None and y_prev is not None:
-            y = y_prev.detach().to(h.dtype).reshape(*lead, -1, m).mean(-2)
-            h.sub_((group["bias_rate"] * y).clamp(-BIAS_CLIP, BIAS_CLIP) + BIAS_DECAY * h)
+        if self._xp is NUMPY:
+            self._step(C, h, x, y_prev, group)
+        else:
+            with torch.no_grad():
+                self._step(C, h, x, y_prev, group)
         return loss
 
-    def _step_numpy(self, C: torch.Tensor, h: torch.Tensor | None, x: torch.Tensor, y_prev, group: dict) -> None:
-        """:meth:`step` of one small learner on the CPU in NumPy (:mod:`pitorch.small`): the same window, the
-        same C (:func:`dep_matrix`, :func:`dep_normalize`) and bias step. The window is a new tensor every step,
-        as on the torch path."""
-        xn = numpy_view(x) if x.dtype == C.dtype else numpy_view(x.detach().to(C.dtype))
-        if self.check_finite and not np.isfinite(xn).all():
+    def _step(self, C: torch.Tensor, h: torch.Tensor | None, x: torch.Tensor, y_prev, group: dict) -> None:
+        """:meth:`step` on the chosen backend (:mod:`pitorch.xp`): the window grows by x_t (a new tensor every
+        step), C is recomputed from it (:func:`dep_core`, :func:`dep_normalize_core`) and written into the
+        controller's C, and h takes its bias step; through NumPy views for one small learner, with the
+        parameters' versions bumped as a torch in-place operation does."""
+        xp = self._xp
+        numpy = xp is NUMPY
+        x = x.detach()
+        if x.dtype != C.dtype:
+            x = x.to(C.dtype)
+        xa = numpy_view(x) if numpy else x
+        if self.check_finite and not xp.all_finite(xa):
             raise ValueError("x must be finite, found NaN or inf in the sensor values")
         state = self.state[C]
-        tau, time_dist = group["tau"], group["time_dist"]
         window = state.get("x")
-        if window is not None and tuple(window.shape[1:]) != xn.shape:
-            raise ValueError(f"x must keep its batch shape {tuple(window.shape[1:])}, got {tuple(xn.shape)}")
-        keep = tau + time_dist
-        w = xn[None].copy() if window is None else np.concatenate([numpy_view(window), xn[None]])[-(keep + 1):]
-        state["x"] = torch.from_numpy(w)
-        L = w.shape[0]
-        if L < time_dist + 3:
+        if window is not None and tuple(window.shape[1:]) != tuple(x.shape):
+            raise ValueError(f"x must keep its batch shape {tuple(window.shape[1:])}, got {tuple(x.shape)}")
+        keep = group["tau"] + group["time_dist"]
+        if numpy:   # the views of C, h, M, kept while they keep their storage, and of the window this step made
+            Cx, M, *hx = self._views.get(C, self.inverse_model, *(() if h is None else (h,)))
+            last = self._window_view
+            wa = None if window is None else (last[1] if last is not None and last[0] is window
+                                               else numpy_view(window))
+        else:
+            Cx, M, hx, wa = C, self.inverse_model, [h], window
+        if wa is None:
+            w = xa[None].copy() if numpy else xa[None].clone()
+        else:
+            w = xp.concat([wa, xa[None]])[-(keep + 1):]
+        state["x"] = torch.from_numpy(w) if numpy else w
+        if numpy:
+            self._window_view = (state["x"], w)
+        if w.shape[0] < group["time_dist"] + 3:   # depRL learns once its buffer holds more than 2 + θ entries
             return
-        M = numpy_view(self.inverse_model)
-        K = min(L - 1 - time_dist, tau) - 2
-        v = w[1:] - w[:-1]                             # v[j] = ẋ at window index j + 1; ẋ_{t−k} = v[L − 2 − k]
-        ks = np.arange(1, K + 1)
-        now, past = v[L - 2 - ks], v[L - 2 - ks - time_dist]
-        B = w.shape[-2]
-        raw = (now @ M.T).reshape(-1, M.shape[0]).T @ past.reshape(-1, past.shape[-1]) / B
-        R = raw @ M.T
-        Cn = raw * (group["kappa"] / (np.sqrt(np.add.reduce(R * R, -1, keepdims=True)) + group["regularization"]))
-        numpy_view(C)[...] = Cn
-        increment_version(C)
-        if h is not None and y_prev is not None:
-            y = numpy_view(y_prev.detach().to(h.dtype)).reshape(-1, Cn.shape[0])
-            y = np.add.reduce(y, 0) / y.shape[0]
-            step = np.minimum(np.maximum(group["bias_rate"] * y, -BIAS_CLIP), BIAS_CLIP)
-            hn = numpy_view(h)
-            hn[...] = hn - (step + BIAS_DECAY * hn)
-            increment_version(h)
+        raw = dep_core(xp, w, M, group["tau"], group["time_dist"])
+        Cx[...] = 0.0 if raw is None else dep_normalize_core(xp, raw, M, group["kappa"], group["regularization"])
+        bias = h is not None and y_prev is not None
+        if bias:
+            y = y_prev.detach()
+            if y.dtype != h.dtype:
+                y = y.to(h.dtype)
+            y = (numpy_view(y) if numpy else y).reshape(*C.shape[:-2], -1, C.shape[-2])
+            y = y.sum(-2) / y.shape[-2]
+            hx = hx[0]
+            hx[...] = hx - (xp.clip(group["bias_rate"] * y, BIAS_CLIP) + BIAS_DECAY * hx)
+        if numpy:
+            increment_version(C)
+            if bias:
+                increment_version(h)

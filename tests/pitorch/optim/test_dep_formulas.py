@@ -186,3 +186,29 @@ def test_dep_numpy_path_errors():
     opt.step(torch.zeros(2, 2, dtype=F64))
     with pytest.raises(ValueError, match=full("x must keep its batch shape (2, 2), got (3, 2)")):
         opt.step(torch.zeros(3, 2, dtype=F64))
+
+
+@pytest.mark.parametrize("impl", ["numpy", "torch"])
+def test_a_copied_or_unpickled_dep_steps_on_as_the_original(impl):
+    """copy.deepcopy and pickle of a DEP in mid-run give an optimizer that steps on exactly as the original, on
+    each backend (torch.optim's __getstate__ alone loses the inverse model and the implementation)."""
+    import copy
+    import pickle
+
+    gen = torch.Generator().manual_seed(5)
+    C, h = torch.zeros(2, 3, dtype=torch.float64), torch.zeros(2, dtype=torch.float64)
+    opt = DEP([C, h], kappa=2.0, tau=5, time_dist=2, bias_rate=0.1, impl=impl)
+    xs = torch.randn(20, 1, 3, dtype=torch.float64, generator=gen)
+    y = torch.full((1, 2), 0.3, dtype=torch.float64)
+    for x in xs[:8]:
+        opt.step(x, y)
+    copies = [copy.deepcopy(opt), pickle.loads(pickle.dumps(opt))]
+    for x in xs[8:]:
+        for o in (opt, *copies):
+            o.step(x, y)
+    assert float(C.abs().sum()) > 0
+    for o in copies:
+        C2, h2 = o.param_groups[0]["params"]
+        assert o.impl == impl
+        torch.testing.assert_close(C2, C, rtol=0, atol=0)
+        torch.testing.assert_close(h2, h, rtol=0, atol=0)
