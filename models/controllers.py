@@ -8,7 +8,6 @@ reproduce a run bit for bit (``None`` uses torch's global generator, reproducibl
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -16,6 +15,7 @@ from pitorch import small
 from pitorch.checks import check_finite, check_spd
 from pitorch.oscillator import rotation
 from pitorch.small import Views, numpy_view, one_learner
+from pitorch.xp import NUMPY, TORCH
 
 from .tensors import affine, gaussian, matrix, scalar
 
@@ -84,6 +84,16 @@ class _Controller(nn.Module):
         C, h = self._views.get(self._parameters["C"], self._parameters["h"])
         x = numpy_view(s)
         return (C[0], h[0], x[0]) if C.ndim == 3 else (C, h, x)
+
+    def _act(self, s: torch.Tensor) -> torch.Tensor:
+        """a = tanh(z) (+ θ) with the subclass's pre-activation ``_z``, written once over :mod:`pitorch.xp`: on
+        NumPy views for one small robot outside autograd (:meth:`_small`), in torch otherwise."""
+        if self._small(s):
+            C, h, x = self._small_views(s)
+            a = torch.from_numpy(NUMPY.tanh(self._z(NUMPY, x, C, h))).reshape(*s.shape[:-1], C.shape[0])
+        else:
+            a = torch.tanh(self.pre_activation(s))
+        return self._noisy(a)
 
     def _noisy(self, a: torch.Tensor) -> torch.Tensor:
         if self.D2_cholesky is None:
@@ -193,7 +203,12 @@ class TanhController(_Controller):
     def pre_activation(self, s: torch.Tensor) -> torch.Tensor:
         """z = C s + h, shape (B, m)."""
         self._check_s(s)
-        return affine(s, self.C) + (self.h if self.h.ndim == 1 else self.h.unsqueeze(-2))   # (P, m) in a population
+        return self._z(TORCH, s, self.C, self.h)
+
+    @staticmethod
+    def _z(xp, s, C, h):
+        """z = C s + h over the backend ``xp`` (:mod:`pitorch.xp`); h (P, m) of a population broadcasts over B."""
+        return xp.affine(s, C) + (h if h.ndim == 1 else h[..., None, :])
 
     def derivative(self, s: torch.Tensor) -> torch.Tensor:
         """g′(z) = 1 − tanh²(z) at z = C s + h, shape (B, m)."""
@@ -201,10 +216,7 @@ class TanhController(_Controller):
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = tanh(C s + h) (+ θ) for s of shape (B, n); returns (B, m)."""
-        if self._small(s):   # outside autograd, one robot on the CPU: NumPy on views (pitorch.small)
-            C, h, x = self._small_views(s)
-            return self._noisy(torch.from_numpy(np.tanh(x @ C.T + h)).reshape(*s.shape[:-1], C.shape[0]))
-        return self._noisy(torch.tanh(self.pre_activation(s)))
+        return self._act(s)
 
 
 class DEPController(_Controller):
@@ -240,9 +252,12 @@ class DEPController(_Controller):
     def pre_activation(self, s: torch.Tensor) -> torch.Tensor:
         """z = κ q / (‖q‖ + δ) + h with q = C s, shape (B, m)."""
         self._check_s(s)
-        q = affine(s, self.C)
-        h = self.h if self.h.ndim == 1 else self.h.unsqueeze(-2)   # (P, m) in a population
-        return q * (self.kappa / (torch.linalg.vector_norm(q, dim=-1, keepdim=True) + self.REGULARIZATION)) + h
+        return self._z(TORCH, s, self.C, self.h)
+
+    def _z(self, xp, s, C, h):
+        """z = κ q / (‖q‖ + δ) + h over the backend ``xp``; h (P, m) of a population broadcasts over B."""
+        q = xp.affine(s, C)
+        return q * (self.kappa / (xp.row_norm(q) + self.REGULARIZATION)) + (h if h.ndim == 1 else h[..., None, :])
 
     def gain(self, s: torch.Tensor) -> torch.Tensor:
         r"""The batch-mean linear response ∂a/∂s = diag(g′(z)) κ/‖q‖ (1 − q̂ q̂ᵀ) C, shape (m, n)."""
@@ -257,13 +272,7 @@ class DEPController(_Controller):
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = tanh(κ q/‖q‖ + h) (+ θ) for s of shape (B, n); returns (B, m)."""
-        if self._small(s):   # outside autograd, one robot on the CPU: NumPy on views (pitorch.small)
-            C, h, x = self._small_views(s)
-            q = x @ C.T
-            norm = np.sqrt(np.add.reduce(q * q, -1, keepdims=True))
-            z = q * (self.kappa / (norm + self.REGULARIZATION)) + h
-            return self._noisy(torch.from_numpy(np.tanh(z)).reshape(*s.shape[:-1], C.shape[0]))
-        return self._noisy(torch.tanh(self.pre_activation(s)))
+        return self._act(s)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", kappa={self.kappa}"

@@ -32,7 +32,6 @@ matrices it stays symmetric positive definite (λ_min ≥ min(noise_init, ν), �
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import nn
 from torch.autograd.graph import increment_version
@@ -42,6 +41,7 @@ from pitorch.checks import cached_eye, check_finite
 from pitorch.checks import check_int as _positive_int
 from pitorch.checks import check_number as _number
 from pitorch.small import Views, numpy_view, one_learner
+from pitorch.xp import NUMPY, TORCH
 
 from .tensors import affine, matrix
 
@@ -55,6 +55,28 @@ LPZ_CLIP = 0.1
 
 ESTIMATORS = ("rls", "sgd", "lpz")
 """The estimators of :class:`LinearForwardModel`."""
+
+
+def sgd_learn(xp, A, S, b, s, a, s_next, *, lr: float, learn_world: bool):
+    r"""The ``"sgd"`` step written once over the backend ``xp`` (:mod:`pitorch.xp`), in place: ξ = s' − (A a +
+    S s + b), then A ← A + (ε/B) ξᵀa, S ← S + (ε/B) ξᵀs (with ``learn_world``), b ← b + ε ⟨ξ⟩; leading
+    dimensions are members. Returns ξ (…, B, n), the error before the update."""
+    B = s.shape[-2]
+    xi = s_next - xp.affine(s, S, xp.affine(a, A, b[..., None, :]))
+    xp.axpy(A, xi.mT @ a, lr / B)
+    if learn_world:
+        xp.axpy(S, xi.mT @ s, lr / B)
+    xp.axpy(b, xi.sum(-2) / B, lr)
+    return xi
+
+
+def noise_update(xp, D, xi, rate: float) -> None:
+    r"""D̂ ← (1 − r) D̂ + r (ξᵀξ / B + ν 1), then symmetrized exactly, in place, over the backend ``xp``; every
+    estimator's last step."""
+    B, n = xi.shape[-2:]
+    Dn = xp.addmm(D, xi.mT, xi, 1 - rate, rate / B)
+    Dn = Dn + (rate * NOISE_FLOOR) * xp.eye(n, n, Dn)
+    D[...] = (Dn + Dn.mT) * 0.5
 
 
 class LinearForwardModel(nn.Module):
@@ -212,8 +234,8 @@ class LinearForwardModel(nn.Module):
         # leading P on every buffer (member k is updated from its own rows only, as its single run would be);
         # for one learner every product is batch-last (sᵀ, aᵀ are (n, B) / (m, B); see models.tensors.affine)
         B = s.shape[-2]
-        xi = s_next - self._predict(s, a)
         if self.estimator == "rls":
+            xi = s_next - self._predict(s, a)
             parts = [a, s] if self.learn_world else [a]
             y = s_next if self.learn_world else s_next - affine(s, self.S)
             ones = torch.ones(*s.shape[:-2], 1, B, dtype=s.dtype, device=s.device)
@@ -229,18 +251,11 @@ class LinearForwardModel(nn.Module):
             W = torch.linalg.solve_ex(lhs, rhs)[0] if self.ridge > 0 else torch.linalg.solve(lhs, rhs)
             self._set_weights(W)
         elif self.estimator == "lpz":
+            xi = s_next - self._predict(s, a)
             self._learn_lpz(s, a, xi)
         else:
-            self.A.add_(xi.mT @ a, alpha=self.lr / B)
-            if self.learn_world:
-                self.S.add_(xi.mT @ s, alpha=self.lr / B)
-            self.b.add_(xi.mean(-2), alpha=self.lr)
-        # D̂ ← (1 − r) D̂ + r (ξᵀξ / B + ν 1), then symmetrized exactly
-        r = self.noise_rate
-        product = torch.addmm if xi.ndim == 2 else torch.baddbmm
-        D = product(self.D, xi.mT, xi, beta=1 - r, alpha=r / B)
-        D.diagonal(dim1=-2, dim2=-1).add_(r * NOISE_FLOOR)
-        self.D.copy_(D).add_(D.mT).mul_(0.5)
+            xi = sgd_learn(TORCH, self.A, self.S, self.b, s, a, s_next, lr=self.lr, learn_world=self.learn_world)
+        noise_update(TORCH, self.D, xi, self.noise_rate)
         self.n_updates.add_(1)
         return xi
 
@@ -263,25 +278,16 @@ class LinearForwardModel(nn.Module):
                 and s.device.type == a.device.type == s_next.device.type == "cpu")
 
     def _learn_sgd_numpy(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
-        """:meth:`learn` with the SGD estimator in NumPy, in place on views of the buffers: the same updates in
-        the same order (ξ, then A, S, b, then D̂)."""
+        """:meth:`learn` with the SGD estimator on NumPy's backend, in place on views of the buffers:
+        :func:`sgd_learn` and :func:`noise_update`, as on torch's."""
         bufs = self._buffers
         A, S, b, D, count = self._views.get(bufs["A"], bufs["S"], bufs["b"], bufs["D"], bufs["n_updates"])
         sn, an, yn = numpy_view(s), numpy_view(a), numpy_view(s_next)
         stacked = A.ndim == 3   # one member of a stack: its (1, …) buffers and batches
         if stacked:
             A, S, b, D, sn, an, yn = A[0], S[0], b[0], D[0], sn[0], an[0], yn[0]
-        B = sn.shape[0]
-        xi = yn - (sn @ S.T + (an @ A.T + b))
-        A += (self.lr / B) * (xi.T @ an)
-        if self.learn_world:
-            S += (self.lr / B) * (xi.T @ sn)
-        b += self.lr * (np.add.reduce(xi, 0) / B)
-        # D̂ ← (1 − r) D̂ + r (ξᵀξ / B + ν 1), then symmetrized exactly
-        r = self.noise_rate
-        Dn = (1 - r) * D + (r / B) * (xi.T @ xi)
-        Dn.flat[::Dn.shape[0] + 1] += r * NOISE_FLOOR
-        D[...] = 0.5 * (Dn + Dn.T)
+        xi = sgd_learn(NUMPY, A, S, b, sn, an, yn, lr=self.lr, learn_world=self.learn_world)
+        noise_update(NUMPY, D, xi, self.noise_rate)
         count += 1
         for k in ("A", "S", "b", "D", "n_updates"):   # as a torch in-place update would (autograd's checks)
             increment_version(bufs[k])

@@ -8,6 +8,7 @@ import math
 import torch
 
 from pitorch.checks import as_matrix, check_finite
+from pitorch.xp import affine
 
 __all__ = ["matrix", "scalar", "draw_normal", "draw_uniform", "gaussian", "affine", "MemberNoise"]
 
@@ -142,23 +143,3 @@ def gaussian(shape: tuple[int, ...], factor: torch.Tensor, generator) -> torch.T
     return z @ factor.mT
 
 
-def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
-    """x Mᵀ (+ add) for a batch x of shape (…, B, k) and M of shape (…, j, k); returns (…, B, j), stored
-    batch-last.
-
-    Computed as (M xᵀ)ᵀ: when x is stored batch-last (xᵀ contiguous, as every batch this package's worlds and
-    controllers return) this is one wide matrix product, 3-6× faster than ``x @ M.mT`` at B = 4096, n ≤ 8 on
-    a CPU, where a GEMM with an inner dimension of 2-8 is slow. Leading dimensions are members: (P, B, k)
-    against (P, j, k) is one batched wide product, and a single learner's (1, B, k) costs what its (B, k) does.
-    ``add`` (…, B, j) is added in the same call. Differentiable.
-    """
-    if x.ndim == 2 and M.ndim == 2:
-        return (M @ x.mT).mT if add is None else torch.addmm(add.mT, M, x.mT).mT
-    if x.ndim == 3 and M.ndim in (2, 3):
-        # one kernel whatever x's layout (a row-major x, e.g. a state restored from a checkpoint, is made batch-last
-        # first): the same numbers to the last bit, so that a resumed run is the uninterrupted one
-        xt = x.mT if x.mT.is_contiguous() else x.mT.contiguous()
-        M3 = M if M.ndim == 3 else M.expand(x.shape[0], *M.shape)
-        return (M3 @ xt).mT if add is None else torch.baddbmm(add.mT, M3, xt).mT
-    out = x @ M.mT
-    return out if add is None else out + add

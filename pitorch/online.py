@@ -12,20 +12,21 @@ from __future__ import annotations
 
 import numbers
 
-import numpy as np
 import torch
 from torch import nn
 
 from .checks import check_int as _check_int
 from .estimators import gaussian_mi_from_cov
 from .small import Views, fits, numpy_view
+from .xp import NUMPY, TORCH
 
 __all__ = ["OnlineGaussianPI", "moments_update"]
 
 
 def moments_update(xp, s, history, history_mean, history_cov, mean, cov, steps: int, tau: int, decay: float) -> None:
-    r"""One step of :class:`OnlineGaussianPI`'s moments, in place, written once for NumPy arrays (``xp = numpy``,
-    on views of the buffers) and torch tensors (``xp = torch``); leading dimensions are members.
+    r"""One step of :class:`OnlineGaussianPI`'s moments, in place, written once over the backend ``xp`` of
+    :mod:`pitorch.xp`: NumPy arrays (:data:`pitorch.xp.NUMPY`, on views of the buffers) or torch tensors
+    (:data:`pitorch.xp.TORCH`); leading dimensions are members.
 
     ``s`` (…, B, n) is the new batch s_t; the ring ``history`` (τ, …, B, n) holds the last τ batches centred by
     their means, ``history_mean`` (τ, …, n) and ``history_cov`` (τ, …, n, n) their means and (1/B) covariances;
@@ -168,11 +169,11 @@ class OnlineGaussianPI(nn.Module):
         names = ("history", "history_mean", "history_cov", "mean", "cov")
         if self._numpy and s.dtype == bufs["mean"].dtype and s.device.type == "cpu":
             arrays = self._views.get(*(bufs[k] for k in names))
-            moments_update(np, numpy_view(s), *arrays, self.steps, self.tau, self.decay)
+            moments_update(NUMPY, numpy_view(s), *arrays, self.steps, self.tau, self.decay)
         else:
             with torch.no_grad():
                 s = s.detach().to(dtype=bufs["mean"].dtype, device=bufs["mean"].device)
-                moments_update(torch, s, *(bufs[k] for k in names), self.steps, self.tau, self.decay)
+                moments_update(TORCH, s, *(bufs[k] for k in names), self.steps, self.tau, self.decay)
         self.__dict__["steps"] = self.steps + 1   # a plain int attribute: skip nn.Module.__setattr__ (µs per step)
 
     def _want(self, lead: tuple) -> str:

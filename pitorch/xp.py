@@ -23,7 +23,29 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["NUMPY", "TORCH", "backend", "Backend"]
+__all__ = ["NUMPY", "TORCH", "backend", "Backend", "affine"]
+
+
+def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
+    """x Mᵀ (+ add) for a batch x of shape (…, B, k) and M of shape (…, j, k); returns (…, B, j), stored
+    batch-last.
+
+    Computed as (M xᵀ)ᵀ: when x is stored batch-last (xᵀ contiguous, as every batch this package's worlds and
+    controllers return) this is one wide matrix product, 3-6× faster than ``x @ M.mT`` at B = 4096, n ≤ 8 on
+    a CPU, where a GEMM with an inner dimension of 2-8 is slow. Leading dimensions are members: (P, B, k)
+    against (P, j, k) is one batched wide product, and a single learner's (1, B, k) costs what its (B, k) does.
+    ``add`` (…, B, j) is added in the same call. Differentiable.
+    """
+    if x.ndim == 2 and M.ndim == 2:
+        return (M @ x.mT).mT if add is None else torch.addmm(add.mT, M, x.mT).mT
+    if x.ndim == 3 and M.ndim in (2, 3):
+        # one kernel whatever x's layout (a row-major x, e.g. a state restored from a checkpoint, is made batch-last
+        # first): the same numbers to the last bit, so that a resumed run is the uninterrupted one
+        xt = x.mT if x.mT.is_contiguous() else x.mT.contiguous()
+        M3 = M if M.ndim == 3 else M.expand(x.shape[0], *M.shape)
+        return (M3 @ xt).mT if add is None else torch.baddbmm(add.mT, M3, xt).mT
+    out = x @ M.mT
+    return out if add is None else out + add
 
 
 class Backend:
@@ -90,6 +112,21 @@ class _NumPy(Backend):
         return np.sqrt(np.add.reduce(x * x, -1, keepdims=True))
 
     @staticmethod
+    def affine(x: np.ndarray, M: np.ndarray, add=None) -> np.ndarray:
+        """x Mᵀ (+ add)."""
+        return x @ M.mT if add is None else x @ M.mT + add
+
+    @staticmethod
+    def axpy(y: np.ndarray, x, alpha: float) -> None:
+        """y ← y + α x in place."""
+        y += alpha * x
+
+    @staticmethod
+    def addmm(D: np.ndarray, X: np.ndarray, Y: np.ndarray, beta: float, alpha: float) -> np.ndarray:
+        """β D + α X Y."""
+        return beta * D + alpha * (X @ Y)
+
+    @staticmethod
     def lag_sum(mu: np.ndarray, past: np.ndarray) -> np.ndarray:
         """Σ over the lags k and rows b of mu[k, …, b] past[k, …, b]ᵀ, (K, …, B, m) × (K, …, B, n) → (m, n): one
         product over the K·B rows (one learner: a leading member dimension must be 1)."""
@@ -131,6 +168,16 @@ class _Torch(Backend):
     @staticmethod
     def row_norm(x: torch.Tensor) -> torch.Tensor:
         return torch.linalg.vector_norm(x, dim=-1, keepdim=True)
+
+    affine = staticmethod(affine)
+
+    @staticmethod
+    def axpy(y: torch.Tensor, x, alpha: float) -> None:
+        y.add_(x, alpha=alpha)
+
+    @staticmethod
+    def addmm(D: torch.Tensor, X: torch.Tensor, Y: torch.Tensor, beta: float, alpha: float) -> torch.Tensor:
+        return (torch.addmm if X.ndim == 2 else torch.baddbmm)(D, X, Y, beta=beta, alpha=alpha)
 
     @staticmethod
     def lag_sum(mu: torch.Tensor, past: torch.Tensor) -> torch.Tensor:
