@@ -10,7 +10,8 @@ import torch
 from pitorch.checks import as_matrix, check_finite
 from pitorch.xp import affine
 
-__all__ = ["matrix", "scalar", "draw_normal", "draw_uniform", "gaussian", "affine", "MemberNoise"]
+__all__ = ["matrix", "scalar", "draw_normal", "draw_uniform", "gaussian", "affine", "MemberNoise",
+           "colored_noise_update"]
 
 
 class MemberNoise(list):
@@ -143,3 +144,10 @@ def gaussian(shape: tuple[int, ...], factor: torch.Tensor, generator) -> torch.T
     return z @ factor.mT
 
 
+def colored_noise_update(n, u, sqrt_rate, rate):
+    r"""n + √r (2u − 1) − r n for uniforms u ∈ [0, 1): the step of coloured noise (LpzRobots'
+    ``ColorUniformNoise``), written once for torch tensors and NumPy arrays: the sensor noise of
+    :func:`models.bodies.noise.colored_noise_step` and of a body stack's members (√r and r one per member,
+    (P, 1, 1)). (:class:`models.RandomActions`' coloured process adds its increment as one term, n + (√r (2u − 1)
+    − r n), which rounds differently in the last bit; its floors were measured so and are kept.)"""
+    return n + sqrt_rate * (2 * u - 1) - rate * n

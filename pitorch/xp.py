@@ -142,6 +142,11 @@ class _NumPy(Backend):
     def all_finite(x: np.ndarray) -> bool:
         return bool(np.isfinite(x).all())
 
+    @staticmethod
+    def within(x: np.ndarray, limit: float) -> bool:
+        """Whether every element is finite and within ±limit (NaN fails the comparison)."""
+        return bool(np.abs(x).max() <= limit)
+
 
 class _Torch(Backend):
     name = "torch"
@@ -195,6 +200,12 @@ class _Torch(Backend):
         from .checks import all_finite
 
         return all_finite(x)
+
+    @staticmethod
+    def within(x: torch.Tensor, limit: float) -> bool:
+        # one reduction in the batch's own layout (a batch-last (…, B, n) is read as its contiguous transpose)
+        lo, hi = torch.aminmax(x.mT if x.ndim >= 2 and x.mT.is_contiguous() else x)
+        return bool((lo >= -limit) & (hi <= limit))
 
 
 NUMPY = _NumPy()

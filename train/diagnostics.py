@@ -27,16 +27,13 @@ class Ring:
     def __init__(self, capacity: int, shape: tuple[int, ...], dtype, device):
         self.buf = torch.zeros(capacity, *shape, dtype=dtype, device=device)
         self.count = 0
-        self._views = Views()     # NumPy view of buf (CPU only) for push_array
+        self._views = Views()     # NumPy view of buf (CPU only) for a pushed NumPy row
 
-    def push(self, row: torch.Tensor) -> None:
-        self.buf[self.count % self.buf.shape[0]] = row
-        self.count += 1
-
-    def push_array(self, row: np.ndarray) -> None:
-        """:meth:`push` of a NumPy row into a CPU buffer (a small loop's path: no torch dispatch)."""
-        view = self._views.get(self.buf)[0]
-        view[self.count % view.shape[0]] = row
+    def push(self, row) -> None:
+        """Copy ``row`` in: a tensor, or a NumPy array into a CPU buffer's view (a small loop's backend, no torch
+        dispatch)."""
+        buf = self._views.get(self.buf)[0] if isinstance(row, np.ndarray) else self.buf
+        buf[self.count % buf.shape[0]] = row
         self.count += 1
 
     def value(self) -> torch.Tensor:

@@ -29,7 +29,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from pitorch.online import OnlineGaussianPI
@@ -47,6 +46,7 @@ from pitorch.train.rule_specs import RULE_ORDERS as ORDERS  # the orders of a st
 from pitorch.train.setup import Setup
 from pitorch.train.stacking import BodyStack, member_view, stack_setups
 from pitorch.train.tensorboard import RunLogger, RunLoggers, histogram_protos
+from pitorch.xp import NUMPY, TORCH
 
 CHECKPOINT_SECONDS = 30.0
 """A checkpoint is written after the first step, every ``checkpoint_every`` steps, and at least this often."""
@@ -135,8 +135,9 @@ class Loop:
         self.guards: dict[str, torch.Tensor] = {}
         self.err_sum = torch.zeros(P, dtype=dtype, device=device)
         self.err_count = 0
-        # one small learner on the CPU (pitorch.small): the per-step bookkeeping in NumPy, chosen once here
-        self._numpy = P == 1 and fits(self.err_sum, setup.world.batch, n)
+        # the backend of the per-step bookkeeping (pitorch.xp), chosen once here: NumPy views for one small learner
+        # on the CPU (pitorch.small), torch otherwise
+        self._xp = NUMPY if P == 1 and fits(self.err_sum, setup.world.batch, n) else TORCH
         self._views = Views()
         # the order of the rule, the model and the next action (ORDERS), chosen once
         order = getattr(setup.rule, "order", "model_first")
@@ -278,10 +279,7 @@ class Loop:
 
     def _sensors_ok(self, s: torch.Tensor, limit: float) -> bool:
         """Whether every sensor value is finite and within ±limit (NaN fails both comparisons)."""
-        if self._numpy:
-            return bool(np.abs(numpy_view(s)).max() <= limit)
-        lo, hi = torch.aminmax(s.mT if s.mT.is_contiguous() else s)
-        return bool((lo >= -limit) & (hi <= limit))
+        return self._xp.within(numpy_view(s) if self._xp is NUMPY else s, limit)
 
     def _diverged(self, s: torch.Tensor, s_next: torch.Tensor) -> WorldDivergedError:
         limit = self.cfg.max_abs_sensor
@@ -299,23 +297,17 @@ class Loop:
     def _account(self, xi: torch.Tensor) -> None:
         """Add the step's mean squared prediction error to the sums behind ``model/prediction_error``."""
         if xi.shape[-2]:
-            if self._numpy and xi.device.type == "cpu":
-                e = numpy_view(xi)
-                total, = self._views.get(self.err_sum)
-                total += np.add.reduce(np.add.reduce(e * e, -1), -1) / e.shape[-2]   # the mean over B of Σ ξ²
-            else:
-                self.err_sum += (xi * xi).sum(-1).mean(-1)
+            numpy = self._xp is NUMPY
+            e = numpy_view(xi) if numpy else xi
+            total = self._views.get(self.err_sum)[0] if numpy else self.err_sum
+            total += (e * e).sum(-1).sum(-1) / e.shape[-2]   # the mean over B of Σ ξ²
             self.err_count += 1
 
     def _push(self, s: torch.Tensor) -> None:
         """Keep the new states for the phase portrait (world 0) and the spectrum (up to 8 worlds)."""
-        if self._numpy:
-            x = numpy_view(s)
-            self._phase.push_array(x[:, 0])
-            self._recent.push_array(x[:, :self._recent.buf.shape[2]])
-            return
-        self._phase.push(s[:, 0].detach())
-        self._recent.push(s[:, :self._recent.buf.shape[2]].detach())
+        x = numpy_view(s) if self._xp is NUMPY else s.detach()
+        self._phase.push(x[:, 0])
+        self._recent.push(x[:, :self._recent.buf.shape[2]])
 
     def _learn(self, s, a, s_next) -> torch.Tensor:
         """The model's update from the step's transitions; a body that ended its episode was reset (its copies'

@@ -6,7 +6,9 @@ import math
 
 import torch
 
-__all__ = ["colored_noise_step"]
+from ..tensors import colored_noise_update
+
+__all__ = ["colored_noise_step", "colored_noise_update"]
 
 
 def colored_noise_step(n: torch.Tensor, rate: float, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -18,4 +20,5 @@ def colored_noise_step(n: torch.Tensor, rate: float, generator: torch.Generator 
     """
     u = torch.rand(n.shape, dtype=n.dtype, device=generator.device if generator is not None else n.device,
                    generator=generator).to(n.device)
-    return n + math.sqrt(rate) * (2 * u - 1) - rate * n
+    return colored_noise_update(n, u, math.sqrt(rate), rate)
+

@@ -31,7 +31,7 @@ from pitorch.small import NUMPY_DTYPES
 from .environment import NO_TIME_LIMIT
 from .measures import MemberRows, Rows
 from .muscles import normalize_lengths
-from .noise import colored_noise_step
+from .noise import colored_noise_step, colored_noise_update
 from .physics import Physics
 
 __all__ = ["BodyStack"]
@@ -275,12 +275,11 @@ class BodyStack:
                     torch.rand(shape, dtype=color.dtype, device="cpu", generator=self.worlds[k].generator,
                                out=rows[k])
                 if len(self._noisy) == self.members:
-                    # colored_noise_step in place for all members, the same operations in the same order
-                    c[...] = c + sqrt_rate * (2 * un - 1) - rate * c
+                    c[...] = colored_noise_update(c, un, sqrt_rate, rate)   # in place for all members
                     out = torch.from_numpy(cols + sigma * c)
                 else:
                     idx = self._noisy
-                    c[idx] = c[idx] + sqrt_rate[idx] * (2 * un[idx] - 1) - rate[idx] * c[idx]
+                    c[idx] = colored_noise_update(c[idx], un[idx], sqrt_rate[idx], rate[idx])
                     noisy = cols.astype(np.result_type(cols, c), copy=True)
                     noisy[idx] = cols[idx] + sigma[idx] * c[idx]
                     out = torch.from_numpy(noisy)
