@@ -57,13 +57,18 @@ class _Controller(nn.Module):
     """How ``forward`` computes outside autograd: ``"numpy"`` (one small learner on the CPU, :mod:`pitorch.small`)
     or ``"torch"``, chosen by :meth:`resolve_impl`."""
 
-    def resolve_impl(self) -> None:
+    def resolve_impl(self, impl: str | None = None) -> None:
         """Choose, once, how ``forward`` computes outside autograd: ``"numpy"`` on views of C and h for one learner
-        (C of shape (m, n), or one member (1, m, n)) on the CPU with m, n ≤ :data:`pitorch.small.SMALL_DIM`,
-        ``"torch"`` otherwise. Called at construction, after ``.to()`` and when members are stacked."""
+        (C of shape (m, n), or one member (1, m, n)) on the CPU, ``"torch"`` otherwise. Without ``impl`` by
+        :func:`pitorch.small.choose` for one row (at construction, after ``.to()`` and when members are stacked);
+        the training loop passes its choice for the run, and a controller without a NumPy form stays torch."""
         C, h = self._parameters.get("C"), self._parameters.get("h")
-        numpy = C is not None and h is not None and one_learner(C) and max(C.shape[-2:]) <= small.SMALL_DIM
-        self.__dict__["impl"] = "numpy" if numpy else "torch"
+        if impl not in (None, "numpy", "torch"):
+            raise ValueError(f"impl must be 'numpy' or 'torch', got {impl!r}")
+        can = C is not None and h is not None and one_learner(C)
+        if impl is None:
+            impl = small.choose(C, 1, max(C.shape[-2:])) if can else "torch"
+        self.__dict__["impl"] = "numpy" if impl == "numpy" and can else "torch"
 
     def _apply(self, fn, *args, **kwargs):
         out = super()._apply(fn, *args, **kwargs)

@@ -165,14 +165,19 @@ class LinearForwardModel(nn.Module):
     """How :meth:`learn` computes: ``"numpy"`` (the SGD estimator of one small learner on the CPU,
     :mod:`pitorch.small`) or ``"torch"``, chosen by :meth:`resolve_impl`."""
 
-    def resolve_impl(self) -> None:
+    def resolve_impl(self, impl: str | None = None) -> None:
         """Choose, once, how :meth:`learn` computes: ``"numpy"`` on views of the buffers for the SGD estimator of
-        one learner (A of shape (n, m), or one member (1, n, m)) on the CPU with n, m ≤
-        :data:`pitorch.small.SMALL_DIM`, ``"torch"`` otherwise (RLS, populations, other devices). Called at
-        construction, after ``.to()`` and when members are stacked."""
+        one learner (A of shape (n, m), or one member (1, n, m)) on the CPU, ``"torch"`` otherwise (RLS,
+        populations, other devices). Without ``impl`` by :func:`pitorch.small.choose` for one row (at
+        construction, after ``.to()`` and when members are stacked); the training loop passes its choice for the
+        run, and an estimator without a NumPy form stays torch."""
         A = self._buffers["A"]
-        numpy = self.estimator == "sgd" and one_learner(A) and max(A.shape[-2:]) <= small.SMALL_DIM
-        self.__dict__["impl"] = "numpy" if numpy else "torch"
+        if impl not in (None, "numpy", "torch"):
+            raise ValueError(f"impl must be 'numpy' or 'torch', got {impl!r}")
+        can = self.estimator == "sgd" and one_learner(A)
+        if impl is None:
+            impl = small.choose(A, 1, max(A.shape[-2:])) if can else "torch"
+        self.__dict__["impl"] = "numpy" if impl == "numpy" and can else "torch"
 
     def _apply(self, fn, *args, **kwargs):
         out = super()._apply(fn, *args, **kwargs)

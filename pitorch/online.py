@@ -17,7 +17,7 @@ from torch import nn
 
 from .checks import check_int as _check_int
 from .estimators import gaussian_mi_from_cov
-from .small import Views, fits, numpy_view
+from .small import NUMPY_DTYPES, Views, fits, numpy_view
 from .xp import NUMPY, TORCH
 
 __all__ = ["OnlineGaussianPI", "moments_update"]
@@ -175,6 +175,16 @@ class OnlineGaussianPI(nn.Module):
                 s = s.detach().to(dtype=bufs["mean"].dtype, device=bufs["mean"].device)
                 moments_update(TORCH, s, *(bufs[k] for k in names), self.steps, self.tau, self.decay)
         self.__dict__["steps"] = self.steps + 1   # a plain int attribute: skip nn.Module.__setattr__ (µs per step)
+
+    def set_impl(self, impl: str) -> None:
+        """Run :meth:`update` on ``impl``'s backend (``"numpy"`` where the moments are one learner's CPU
+        float tensors, else ``"torch"``) instead of choosing at the first update; the training loop sets it once
+        for all its pieces. A ``.to()`` or a load chooses again."""
+        if impl not in ("numpy", "torch"):
+            raise ValueError(f"impl must be 'numpy' or 'torch', got {impl!r}")
+        mean = self._buffers["mean"]
+        self.__dict__["_numpy"] = impl == "numpy" and mean.device.type == "cpu" and mean.dtype in NUMPY_DTYPES \
+            and self.members in (None, 1)
 
     def _want(self, lead: tuple) -> str:
         """The batch's expected shape, as the errors of :meth:`update` name it."""

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["SMALL_ROWS", "SMALL_DIM", "NUMPY_DTYPES", "fits", "one_learner", "numpy_view", "Views"]
+__all__ = ["SMALL_ROWS", "SMALL_DIM", "NUMPY_DTYPES", "fits", "one_learner", "choose", "numpy_view", "Views"]
 
 SMALL_ROWS = 4
 """At most this many rows (robots) B: a larger batch stays with torch (and keeps its exact numbers)."""
@@ -39,6 +39,15 @@ def one_learner(x: torch.Tensor) -> bool:
     """Whether the stack ``x`` (…, m, n) holds one learner — two-dimensional, or one member (1, m, n) — on the CPU
     in float64 or float32: where a NumPy implementation can run on views of its memory."""
     return (x.ndim == 2 or (x.ndim == 3 and x.shape[0] == 1)) and x.device.type == "cpu" and x.dtype in NUMPY_DTYPES
+
+
+def choose(x: torch.Tensor, rows: int, cols: int) -> str:
+    """The one rule by which a run, or a piece used alone, chooses its backend (:mod:`pitorch.xp`): ``"numpy"``
+    where ``x`` (a learner's C, or any stack of its members) holds one learner (:func:`one_learner`) and the
+    problem is small (:func:`fits`: ``rows`` robots, ``cols`` sensors or motors), ``"torch"`` otherwise. The
+    training loop applies it once, at construction, to all its pieces together; an optimizer or a module used
+    alone applies it to itself with one row."""
+    return "numpy" if one_learner(x) and fits(x, rows, cols) else "torch"
 
 
 def numpy_view(x: torch.Tensor) -> np.ndarray:

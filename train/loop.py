@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 
 from pitorch.online import OnlineGaussianPI
-from pitorch.small import Views, fits, numpy_view
+from pitorch.small import Views, choose, numpy_view
 from pitorch.train.checkpoint import CheckpointError, checkpoint_path, load, save_atomic
 from pitorch.train.diagnostics import (
     PHASE_STEPS,
@@ -135,9 +135,15 @@ class Loop:
         self.guards: dict[str, torch.Tensor] = {}
         self.err_sum = torch.zeros(P, dtype=dtype, device=device)
         self.err_count = 0
-        # the backend of the per-step bookkeeping (pitorch.xp), chosen once here: NumPy views for one small learner
-        # on the CPU (pitorch.small), torch otherwise
-        self._xp = NUMPY if P == 1 and fits(self.err_sum, setup.world.batch, n) else TORCH
+        # the backend (pitorch.xp) of every piece of the run, chosen once here by one rule (pitorch.small.choose):
+        # NumPy views for one small learner on the CPU, torch otherwise; the pieces without a NumPy form stay torch
+        impl = choose(self.err_sum.reshape(P, 1, 1), setup.world.batch, max(n, getattr(setup.world, "n_motors", n)))
+        for piece in (setup.controller, setup.model, getattr(setup.rule, "optimizer", None), self.pi_estimate):
+            if callable(getattr(piece, "set_impl", None)):
+                piece.set_impl(impl)
+            elif callable(getattr(piece, "resolve_impl", None)):
+                piece.resolve_impl(impl)
+        self._xp = NUMPY if impl == "numpy" else TORCH
         self._views = Views()
         # the order of the rule, the model and the next action (ORDERS), chosen once
         order = getattr(setup.rule, "order", "model_first")

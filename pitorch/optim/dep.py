@@ -176,12 +176,19 @@ class DEP(Optimizer):
             got = tuple(inverse_model.shape) if isinstance(inverse_model, torch.Tensor) else type(inverse_model)
             raise ValueError(f"inverse_model must be a tensor of shape ({m}, {n}), got {got}")
         self.inverse_model = inverse_model.detach().to(dtype=C.dtype, device=C.device)
+        self.set_impl(small.choose(C, 1, max(m, n)) if impl == "auto" else impl)
+
+    def set_impl(self, impl: str) -> None:
+        """Run the step on ``impl``'s backend (``"numpy"`` or ``"torch"``, :mod:`pitorch.xp`) from now on; the
+        training loop sets it once for all its pieces (:func:`pitorch.small.choose`). The window carries over."""
+        C = self.param_groups[0]["params"][0]
+        if impl not in IMPLS[1:]:
+            raise ValueError(f"Invalid impl: {impl!r} (expected one of {', '.join(map(repr, IMPLS))})")
         if impl == "numpy" and not one_learner(C):
             raise ValueError(f"Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in "
                              f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
-        self.impl = impl if impl != "auto" else \
-            ("numpy" if one_learner(C) and max(m, n) <= small.SMALL_DIM else "torch")
-        self._xp = backend(self.impl)
+        self.impl = impl
+        self._xp = backend(impl)
         self._views, self._window_view = Views(), None   # NumPy's views of C, M, h and of the last window
 
     def __getstate__(self) -> dict:   # torch.optim keeps its own three; a copy also needs M and the backend

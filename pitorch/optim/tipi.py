@@ -184,13 +184,20 @@ class TiPI(Optimizer):
             raise ValueError("Invalid model: TiPI needs model= (the forward model's A, S, b)")
         self.model = model
         self._model(C)                                   # fail early on a model that does not fit C
-        numpy_ok = one_learner(C) and (not isinstance(lr, torch.Tensor) or lr.numel() == 1)
-        if impl == "numpy" and not numpy_ok:
+        self.set_impl(small.choose(C, 1, max(C.shape[-2:])) if impl == "auto" else impl)
+
+    def set_impl(self, impl: str) -> None:
+        """Run the step on ``impl``'s backend (``"numpy"`` or ``"torch"``, :mod:`pitorch.xp`) from now on; the
+        training loop sets it once for all its pieces (:func:`pitorch.small.choose`). The state carries over."""
+        C = self.param_groups[0]["params"][0]
+        lr = self.param_groups[0]["lr"]
+        if impl not in IMPLS[1:]:
+            raise ValueError(f"Invalid impl: {impl!r} (expected one of {', '.join(map(repr, IMPLS))})")
+        if impl == "numpy" and not (one_learner(C) and (not isinstance(lr, torch.Tensor) or lr.numel() == 1)):
             raise ValueError(f"Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in "
                              f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
-        fits = numpy_ok and max(C.shape[-2:]) <= small.SMALL_DIM
-        self.impl = impl if impl != "auto" else ("numpy" if fits else "torch")
-        self._xp = backend(self.impl)
+        self.impl = impl
+        self._xp = backend(impl)
         # the backend's arrays of the state (owned: copied once after a state_dict), of the model and of C, h
         self._buffers = self._param_views = None
         self._model_arrays = ModelArrays(self, self._xp)   # the model's A, S, b as the backend's arrays
