@@ -110,3 +110,15 @@ def test_views_are_not_copied_or_pickled():
         x2 = torch.zeros(2, dtype=torch.float64)
         (a,) = w.get(x2)
         assert np.shares_memory(a, x2.numpy())
+
+
+@pytest.mark.parametrize("shape, rows, cols, want", [((2, 2), 1, 2, "numpy"), ((1, 2, 2), 4, 8, "numpy"),
+                                                     ((1, 2, 2), 5, 8, "torch"), ((2, 2), 4, 9, "torch"),
+                                                     ((3, 2, 2), 1, 2, "torch")])
+def test_choose_is_one_learner_and_fits(shape, rows, cols, want):
+    """choose() against its docstring: NumPy only for one learner (a matrix or a stack of one) whose problem fits
+    (rows <= SMALL_ROWS, cols <= SMALL_DIM); a stack of several members, more rows or columns: torch."""
+    x = torch.zeros(shape, dtype=torch.float64)
+    assert small.choose(x, rows, cols) == want
+    assert small.choose(x.float(), rows, cols) == want
+    assert small.choose(x.to(torch.float16), rows, cols) == "torch"
