@@ -275,10 +275,12 @@ class LinearForwardModel(nn.Module):
             self.S.add_(((xi.mT @ s).mul_(eps / B) - 10 * d * self.S).clamp_(-c, c))
 
     def _small(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> bool:
-        """Whether this batch suits the NumPy implementation: at most :data:`pitorch.small.SMALL_ROWS` rows on the
-        CPU, of the model's dtype and shape."""
+        """Whether this batch suits the NumPy implementation: one learner's buffers (also where a caller replaced
+        them without choosing again), at most :data:`pitorch.small.SMALL_ROWS` rows on the CPU, of the model's dtype
+        and shape."""
         A = self.A
-        return (s.ndim == a.ndim == s_next.ndim == A.ndim and s.shape[-2] <= small.SMALL_ROWS
+        return (s.ndim == a.ndim == s_next.ndim == A.ndim and (A.ndim == 2 or A.shape[0] == 1)
+                and s.shape[-2] <= small.SMALL_ROWS
                 and s.dtype == a.dtype == s_next.dtype == A.dtype
                 and s.device.type == a.device.type == s_next.device.type == "cpu")
 

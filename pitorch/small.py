@@ -3,14 +3,15 @@
 One robot's loop is made of products of 2 × 2 to 8 × 8 matrices. A torch operation on such a tensor costs 1-3 µs
 of dispatch, a NumPy operation 0.3-0.7 µs, and a step is some hundred of them; so the optimizer
 :class:`pitorch.optim.TiPI`, the controllers, the forward model, :class:`pitorch.OnlineGaussianPI` and the
-training loop compute a small step in NumPy, on arrays that share the tensors' memory (``Tensor.numpy()``: no
-copy). What they keep stays torch tensors, so ``state_dict``, ``.to()`` and every caller see the same numbers.
-The two paths agree to rounding (NumPy's and torch's small matrix products round differently in the last bits);
-``tests/pitorch/test_numpy_pieces.py`` and ``tests/pitorch/optim/test_tipi_backends.py`` run each
-piece both ways.
+training loop compute a small step on NumPy's backend (:mod:`pitorch.xp`), on arrays that share the tensors'
+memory (``Tensor.numpy()``: no copy). What they keep stays torch tensors, so ``state_dict``, ``.to()`` and every
+caller see the same numbers. The two backends agree to rounding (NumPy's and torch's small matrix products
+round differently in the last bits); ``tests/pitorch/test_numpy_pieces.py`` and
+``tests/pitorch/optim/test_tipi_backends.py`` run each piece on both.
 
 A problem is small when it has at most :data:`SMALL_ROWS` rows (robots) and at most :data:`SMALL_DIM` columns,
-lives on the CPU in float64 or float32, and is not a population's stack (those batch their members in torch).
+lives on the CPU in float64 or float32, and is one learner, not a population's stack (those batch their members
+in torch). :func:`choose` is the one rule that decides it.
 """
 
 from __future__ import annotations
@@ -20,8 +21,10 @@ import torch
 
 __all__ = ["SMALL_ROWS", "SMALL_DIM", "NUMPY_DTYPES", "fits", "one_learner", "choose", "numpy_view", "Views"]
 
-SMALL_ROWS = 4
-"""At most this many rows (robots) B: a larger batch stays with torch (and keeps its exact numbers)."""
+SMALL_ROWS = 1024
+"""At most this many rows (robots) B. Measured on tanh-chain (n = m = 6, TiPI, one learner, 2 CPU cores), every
+piece in NumPy against every piece in torch: 1.5× at B = 16 and 32, 1.2× at 1024, 1.1× at 2048, 0.96× at 4096
+(``docs/numerics.md``); the limit keeps a margin below the crossing."""
 SMALL_DIM = 8
 """At most this many sensors and motors."""
 

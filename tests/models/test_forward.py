@@ -278,7 +278,7 @@ SMALL = [  # (estimator, n, m, B, dtype, takes the NumPy path): one learner's sm
     ("sgd", 2, 2, 1, F64, True),
     ("sgd", 3, 2, 4, F32, True),
     ("sgd", 8, 8, 2, F64, True),
-    ("sgd", 2, 2, 5, F64, False),     # B > SMALL_ROWS = 4
+    ("sgd", 2, 2, 1025, F64, False),  # B > SMALL_ROWS = 1024
     ("sgd", 9, 2, 1, F64, False),     # n > SMALL_DIM = 8
     ("rls", 2, 2, 1, F64, False),     # RLS always in torch
 ]

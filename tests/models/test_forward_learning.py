@@ -70,7 +70,8 @@ def test_forward_model_noise_estimate(estimator):
         s_next = world.step(a)
         predicted = model.predict(s, a)
         xi = model.learn(s, a, s_next)
-        assert torch.equal(xi, s_next - predicted)   # the error before the update
+        # the error before the update (to rounding: at B = 64 learn runs on NumPy's backend, predict on torch's)
+        torch.testing.assert_close(xi, s_next - predicted, rtol=1e-13, atol=1e-14)
         s = s_next
     assert torch.equal(model.D, model.D.mT)
     assert ((model.D - world.D1).abs() / world.D1.diagonal().max()).max() < 0.1

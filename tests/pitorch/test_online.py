@@ -48,7 +48,7 @@ def test_online_update_messages():
         pop.update(torch.zeros(3, 5, 2, dtype=F64))
 
 
-@pytest.mark.parametrize("B", [3, 6])   # B = 3: NumPy small path, B = 6: torch path (pitorch.small.SMALL_ROWS = 4)
+@pytest.mark.parametrize("B", [3, 1025])   # B = 3: NumPy backend, B = 1025: torch (pitorch.small.SMALL_ROWS = 1024)
 @pytest.mark.parametrize("members", [None, 2])
 def test_online_float32_batches_are_accumulated_in_the_module_dtype(B, members):
     """float32 batches fed to a float64 estimator: the moments are the β-weighted ones of the same values in

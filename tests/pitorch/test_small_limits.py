@@ -12,12 +12,12 @@ import pitorch.small as small
 # --- pitorch.small -----------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("rows, cols, expected", [(4, 8, True), (1, 1, True), (5, 8, False), (4, 9, False),
-                                                  (0, 0, True), (5, 9, False)])
+@pytest.mark.parametrize("rows, cols, expected", [(1024, 8, True), (1, 1, True), (1025, 8, False), (1024, 9, False),
+                                                  (0, 0, True), (1025, 9, False)])
 def test_fits_is_the_documented_size_limit(rows, cols, expected):
-    """fits() against its docstring, written out: rows <= SMALL_ROWS (4) and cols <= SMALL_DIM (8), at and one
-    past each limit."""
-    assert (small.SMALL_ROWS, small.SMALL_DIM) == (4, 8)
+    """fits() against its docstring, written out: rows <= SMALL_ROWS (1024) and cols <= SMALL_DIM (8), at and
+    one past each limit."""
+    assert (small.SMALL_ROWS, small.SMALL_DIM) == (1024, 8)
     assert small.fits(torch.zeros(2, 2, dtype=torch.float64), rows, cols) is expected
     assert small.fits(torch.zeros(2, 2, dtype=torch.float32), rows, cols) is expected
 
@@ -112,8 +112,8 @@ def test_views_are_not_copied_or_pickled():
         assert np.shares_memory(a, x2.numpy())
 
 
-@pytest.mark.parametrize("shape, rows, cols, want", [((2, 2), 1, 2, "numpy"), ((1, 2, 2), 4, 8, "numpy"),
-                                                     ((1, 2, 2), 5, 8, "torch"), ((2, 2), 4, 9, "torch"),
+@pytest.mark.parametrize("shape, rows, cols, want", [((2, 2), 1, 2, "numpy"), ((1, 2, 2), 1024, 8, "numpy"),
+                                                     ((1, 2, 2), 1025, 8, "torch"), ((2, 2), 4, 9, "torch"),
                                                      ((3, 2, 2), 1, 2, "torch")])
 def test_choose_is_one_learner_and_fits(shape, rows, cols, want):
     """choose() against its docstring: NumPy only for one learner (a matrix or a stack of one) whose problem fits

@@ -25,11 +25,11 @@ def _impls(loop: Loop) -> dict:
             "pi": "numpy" if loop.pi_estimate._numpy else "torch", "loop": loop._xp.name}
 
 
-@pytest.mark.parametrize("batch, want", [(1, "numpy"), (4, "numpy"), (5, "torch"), (16, "torch")])
+@pytest.mark.parametrize("batch, want", [(1, "numpy"), (16, "numpy"), (1024, "numpy"), (1025, "torch")])
 def test_the_loop_sets_one_backend_for_all_its_pieces(batch, want, tmp_path):
-    """One learner with at most 4 robots: every piece in NumPy; 5 or more (tanh-chain's default 16): every piece
-    in torch, TiPI too (alone it would take NumPy for any batch). The model learns by SGD here (RLS has no NumPy
-    form and stays torch, the next test). The run then steps."""
+    """One learner with at most SMALL_ROWS = 1024 robots (tanh-chain's default 16 among them): every piece in
+    NumPy; 1025: every piece in torch, TiPI too (alone it chooses with one row, so NumPy for any batch). The model
+    learns by SGD here (RLS has no NumPy form and stays torch, the next test). The run then steps."""
     loop = _loop(tmp_path, "tipi", batch, model_sgd=True)
     impls = _impls(loop)
     assert impls == dict.fromkeys(impls, want)
