@@ -89,5 +89,6 @@ nav:
   - API reference:
       - pitorch: api/pitorch.md
       - pitorch.optim: api/optim.md
+      - pitorch.xp: api/backends.md
       - pitorch.models: api/models.md
       - pitorch.train: api/train.md

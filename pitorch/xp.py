@@ -49,7 +49,18 @@ def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) ->
 
 
 class Backend:
-    """The operations of one backend (:data:`NUMPY` or :data:`TORCH`); ``name`` is the implementation's name."""
+    """The operations of one backend (:data:`NUMPY` or :data:`TORCH`); ``name`` is the implementation's name.
+
+    * ``tanh``, ``sqrt``, ``zeros_like``, ``eye(m, n, like)``, ``concat(arrays, axis)``;
+    * ``clip(x, r)``: each element to [−r, r], r = inf leaves x unchanged, NaN stays NaN;
+    * ``solve(A, B)``: X with A X = B (an LU solve), ``torch.linalg.LinAlgError`` for a singular A;
+    * ``row_norm(x)``: the Euclidean norm of each row, keeping the last axis;
+    * ``affine(x, M, add=None)``: x Mᵀ (+ add) (torch's batch-last product, :func:`affine`);
+    * ``axpy(y, x, alpha)``: y ← y + α x in place; ``addmm(D, X, Y, beta, alpha)``: β D + α X Y;
+    * ``lag_sum(mu, past)``: Σ over the lags and rows of mu pastᵀ (DEP's correlation);
+    * ``push(window, new)``: a lag-first window moved one lag back in place, ``new`` written at lag 0;
+    * ``all_finite(x)`` and ``within(x, limit)``: host-side checks, a bool.
+    """
 
     name: str
 
