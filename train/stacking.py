@@ -65,21 +65,21 @@ def stack_modules(modules: list[torch.nn.Module]) -> torch.nn.Module:
         if diff:
             raise ValueError(f"members 0 and {k} of a population differ in {', '.join(diff)} of their "
                              f"{type(first).__name__}: such members cannot be stacked into one batched program")
-    out = copy.copy(first)
-    out.__dict__ = dict(first.__dict__)
-    out._parameters, out._buffers, out._modules = {}, {}, {}
-    out._non_persistent_buffers_set = set(first._non_persistent_buffers_set)
-    for name, p in first._parameters.items():
-        if p is None:
-            out._parameters[name] = None
-            continue
-        stacked = torch.stack([mod._parameters[name].detach() for mod in modules])
-        out._parameters[name] = torch.nn.Parameter(stacked, requires_grad=p.requires_grad)
-    for name, b in first._buffers.items():
-        out._buffers[name] = None if b is None else torch.stack([mod._buffers[name] for mod in modules])
+    # a copy of member 0 through public APIs only: its own tensors and generator are not copied (they are replaced
+    # below), everything else is; then the stacked tensors are registered in place of member 0's
+    own = [*first.parameters(recurse=False), *first.buffers(recurse=False)]
+    own += [getattr(first, name) for name in ("generator", *free) if hasattr(first, name)]
+    out = copy.deepcopy(first, {id(x): x for x in own})
+    persistent = set(first.state_dict(keep_vars=True))
+    for name, p in first.named_parameters(recurse=False):
+        stacked = torch.stack([mod.get_parameter(name).detach() for mod in modules])
+        out.register_parameter(name, torch.nn.Parameter(stacked, requires_grad=p.requires_grad))
+    for name, _ in first.named_buffers(recurse=False):
+        out.register_buffer(name, torch.stack([mod.get_buffer(name) for mod in modules]),
+                            persistent=name in persistent)
     for name in free:
         setattr(out, name, tuple(getattr(mod, name) for mod in modules))
-    if "generator" in first.__dict__:
+    if hasattr(first, "generator"):
         out.generator = [mod.generator for mod in modules]
     out.members = len(modules)
     if hasattr(out, "resolve_impl"):   # the implementation is chosen anew for the stack (one member or many)

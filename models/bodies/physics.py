@@ -80,9 +80,12 @@ def termination(env):
 
 def time_limit(env) -> int | None:
     """The ``max_episode_steps`` of gymnasium's ``TimeLimit`` wrapper around ``env`` (a made env), or None."""
+    from gymnasium.wrappers import TimeLimit
+
     while env is not None:
-        if hasattr(env, "_max_episode_steps"):
-            return int(env._max_episode_steps)
+        if isinstance(env, TimeLimit):   # its public spec carries its own limit (an env made by gymnasium.make)
+            spec = env.spec
+            return None if spec is None or spec.max_episode_steps is None else int(spec.max_episode_steps)
         env = getattr(env, "env", None)
     return None
 
