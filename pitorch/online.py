@@ -17,7 +17,7 @@ from torch import nn
 
 from .checks import check_int as _check_int
 from .estimators import gaussian_mi_from_cov
-from .small import NUMPY_DTYPES, Views, fits, numpy_view
+from .small import Views, fits, numpy_view
 from .xp import NUMPY, TORCH
 
 __all__ = ["OnlineGaussianPI", "moments_update"]
@@ -123,6 +123,7 @@ class OnlineGaussianPI(nn.Module):
         self.register_buffer("cov", torch.zeros(*lead, 2 * n, 2 * n, dtype=dtype, device=device))
         self._views = Views()          # NumPy views of the buffers for the small path (pitorch.small)
         self._numpy: bool | None = None   # whether update() runs in NumPy on those views: chosen at the first update
+        self._impl: str | None = None     # the backend a training loop set (set_impl), kept through reset and loads
 
     def extra_repr(self) -> str:
         return f"n={self.n}, tau={self.tau}, decay={self.decay}"
@@ -162,9 +163,11 @@ class OnlineGaussianPI(nn.Module):
         elif B != self.batch_size:
             raise ValueError(f"s must keep the batch size of the earlier updates, B = {self.batch_size}, got "
                              f"shape {tuple(s.shape)} (call reset() to start over)")
-        if self._numpy is None:   # chosen once per batch size and device (pitorch.small's rule)
-            mean = self._buffers["mean"]
-            self.__dict__["_numpy"] = fits(mean, B, self.n) and (not lead or lead == (1,))
+        if self._numpy is None:   # chosen once per batch size and device: the loop's choice, else pitorch.small's rule
+            mean, one = self._buffers["mean"], not lead or lead == (1,)
+            impl = self.__dict__.get("_impl")
+            self.__dict__["_numpy"] = one and (fits(mean, B, self.n) if impl is None else
+                                                impl == "numpy" and fits(mean, 0, 0))
         bufs = self._buffers
         names = ("history", "history_mean", "history_cov", "mean", "cov")
         if self._numpy and s.dtype == bufs["mean"].dtype and s.device.type == "cpu":
@@ -176,15 +179,24 @@ class OnlineGaussianPI(nn.Module):
                 moments_update(TORCH, s, *(bufs[k] for k in names), self.steps, self.tau, self.decay)
         self.__dict__["steps"] = self.steps + 1   # a plain int attribute: skip nn.Module.__setattr__ (µs per step)
 
+    @property
+    def impl(self) -> str | None:
+        """The backend of :meth:`update`: the one :meth:`set_impl` set, else the one chosen at the first update
+        (None before it)."""
+        impl = self.__dict__.get("_impl")
+        if impl is not None or self._numpy is None:
+            return impl
+        return "numpy" if self._numpy else "torch"
+
     def set_impl(self, impl: str) -> None:
         """Run :meth:`update` on ``impl``'s backend (``"numpy"`` where the moments are one learner's CPU
-        float tensors, else ``"torch"``) instead of choosing at the first update; the training loop sets it once
-        for all its pieces. A ``.to()`` or a load chooses again."""
+        float tensors, else ``"torch"``) instead of choosing by the batch at the first update; the training loop
+        sets it once for all its pieces. The choice holds through :meth:`reset`, a load and ``.to()`` (which
+        only check again that NumPy can view the moments)."""
         if impl not in ("numpy", "torch"):
             raise ValueError(f"impl must be 'numpy' or 'torch', got {impl!r}")
-        mean = self._buffers["mean"]
-        self.__dict__["_numpy"] = impl == "numpy" and mean.device.type == "cpu" and mean.dtype in NUMPY_DTYPES \
-            and self.members in (None, 1)
+        self.__dict__["_impl"] = impl
+        self.__dict__["_numpy"] = None   # decided at the next update
 
     def _want(self, lead: tuple) -> str:
         """The batch's expected shape, as the errors of :meth:`update` name it."""

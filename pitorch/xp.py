@@ -59,6 +59,7 @@ class Backend:
     * ``axpy(y, x, alpha)``: y ← y + α x in place; ``addmm(D, X, Y, beta, alpha)``: β D + α X Y;
     * ``lag_sum(mu, past)``: Σ over the lags and rows of mu pastᵀ (DEP's correlation);
     * ``push(window, new)``: a lag-first window moved one lag back in place, ``new`` written at lag 0;
+    * ``like(x, ref)``: x in ref's dtype (and device);
     * ``all_finite(x)`` and ``within(x, limit)``: host-side checks, a bool.
     """
 
@@ -150,6 +151,11 @@ class _NumPy(Backend):
         window[0] = new
 
     @staticmethod
+    def like(x: np.ndarray, ref: np.ndarray) -> np.ndarray:
+        """x in ``ref``'s dtype."""
+        return x.astype(ref.dtype, copy=False)
+
+    @staticmethod
     def all_finite(x: np.ndarray) -> bool:
         return bool(np.isfinite(x).all())
 
@@ -205,6 +211,10 @@ class _Torch(Backend):
         if window.shape[0] > 1:
             window[1:] = window[:-1].clone()   # torch refuses an overlapping copy
         window[0] = new
+
+    @staticmethod
+    def like(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+        return x.to(dtype=ref.dtype, device=ref.device)
 
     @staticmethod
     def all_finite(x: torch.Tensor) -> bool:

@@ -183,7 +183,7 @@ class DEP(Optimizer):
         training loop sets it once for all its pieces (:func:`pitorch.small.choose`). The window carries over."""
         C = self.param_groups[0]["params"][0]
         if impl not in IMPLS[1:]:
-            raise ValueError(f"Invalid impl: {impl!r} (expected one of {', '.join(map(repr, IMPLS))})")
+            raise ValueError(f"Invalid impl: {impl!r} (expected 'torch' or 'numpy')")
         if impl == "numpy" and not one_learner(C):
             raise ValueError(f"Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in "
                              f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")

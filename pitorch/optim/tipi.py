@@ -192,7 +192,7 @@ class TiPI(Optimizer):
         C = self.param_groups[0]["params"][0]
         lr = self.param_groups[0]["lr"]
         if impl not in IMPLS[1:]:
-            raise ValueError(f"Invalid impl: {impl!r} (expected one of {', '.join(map(repr, IMPLS))})")
+            raise ValueError(f"Invalid impl: {impl!r} (expected 'torch' or 'numpy')")
         if impl == "numpy" and not (one_learner(C) and (not isinstance(lr, torch.Tensor) or lr.numel() == 1)):
             raise ValueError(f"Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in "
                              f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
@@ -238,7 +238,9 @@ class TiPI(Optimizer):
 
     def state_dict(self) -> dict:
         self._buffers = None          # the next step copies the buffers before writing into them
-        return super().state_dict()
+        out = super().state_dict()    # torch's holds the per-parameter dicts themselves: give the caller its own
+        out["state"] = {k: dict(v) for k, v in out["state"].items()}
+        return out
 
     def load_state_dict(self, state_dict: dict) -> None:
         self._buffers = None
@@ -304,7 +306,7 @@ class TiPI(Optimizer):
         buf = self._window(C, B)
         lr = group["lr"]
         if isinstance(lr, torch.Tensor):   # one rate per member: a float for NumPy's one learner
-            lr = float(lr) if xp is NUMPY else lr.to(dtype=C.dtype, device=C.device)
+            lr = float(lr) if xp is NUMPY else lr.to(device=C.device)
         step = tipi_step(xp, buf, Cx, hx, A, S, b, sx, group, lr)
         if step is not None:
             Cx += step[0]
@@ -339,8 +341,9 @@ class TiPI(Optimizer):
         numpy = self._xp is NUMPY
         lead = C.ndim - 2 if numpy else 0   # a member dimension of 1 that the NumPy views drop
         buf = {}
-        for key in STATE_KEYS:
-            x = state[key] = state[key].clone(memory_format=torch.contiguous_format)
+        for key in STATE_KEYS:   # the counter is kept on the host (a state loaded onto another device moves it)
+            x = state[key] = state[key].to("cpu" if key == "step" else state[key].device).clone(
+                memory_format=torch.contiguous_format)
             if key == "step":
                 buf[key] = numpy_view(x)                     # the host-side counter, on either backend
             elif not numpy:

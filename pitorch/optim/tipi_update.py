@@ -126,9 +126,8 @@ def tipi_update(C: torch.Tensor, h: torch.Tensor, A: torch.Tensor, S: torch.Tens
     if isinstance(lr, torch.Tensor) and not lead:
         raise ValueError("lr: one rate per member needs stacked members (C of shape (P, m, n))")
 
-    members_lr = isinstance(lr, torch.Tensor)
-    if members_lr:
-        lr = lr.to(dtype=C.dtype, device=C.device)
+    if isinstance(lr, torch.Tensor):
+        lr = lr.to(device=C.device)
     dC, dh, Sigma, ds0 = tipi_core(TORCH, C, h, A, S, s, a, z, xi, Sigma, lr=lr, sense=sense, damping=damping,
                                    native=native, metric=metric, cov_rate=cov_rate, bias_factor=bias_factor,
                                    clip_C=clip_C, clip_h=clip_h, clip_damp=clip_damp, clip_delta=clip_delta)
@@ -172,8 +171,10 @@ def tipi_core(xp, C, h, A, S, s, a, z, xi, Sigma, *, lr, sense: float, damping: 
         u = du[lag - 1]
         du.append(((u @ A) * gp[lag]) @ C + u @ S)
     rate = lr / (RATE_SCALE * (tau - 1))
+    if members_lr:   # one ε_C per member, (P,), formed in its own precision and then cast to C's
+        rate = xp.like(rate, C)
     rate_C, rate_h = rate / B, -rate * bias_factor
-    if members_lr:   # one ε_C per member: (P,) viewed to broadcast over ΔC (P, m, n) and Δh (P, m)
+    if members_lr:   # viewed to broadcast over ΔC (P, m, n) and Δh (P, m)
         rate_C, rate_h = rate_C.reshape(-1, 1, 1), rate_h.reshape(-1, 1)
     sense2 = 2.0 * sense
     dC = dh = None

@@ -148,3 +148,29 @@ def test_online_population_state_into_a_single_estimator_is_refused_on_the_momen
     message = str(info.value)
     assert "size mismatch for mean" in message and "size mismatch for cov" in message
     assert "size mismatch for history:" not in message
+
+
+@pytest.mark.parametrize("impl", ["numpy", "torch"])
+def test_online_keeps_the_backend_it_was_set_to_through_reset_load_and_move(impl):
+    """set_impl (the training loop's one choice) holds through reset(), load_state_dict() and .to(): a resumed run
+    must take the backend of the uninterrupted one, not re-choose by the batch (which would say NumPy at B = 1).
+    Found in review: the estimate had re-chosen on a load, and a resumed overactuated run (m = 200 motors, so torch
+    for every piece) then moved its PI estimate to NumPy."""
+    g = torch.Generator().manual_seed(2)
+    est = OnlineGaussianPI(2, tau=1, members=1)
+    est.set_impl(impl)
+    for _ in range(5):
+        est.update(torch.randn(1, 1, 2, dtype=F64, generator=g))
+    assert est.impl == impl and est._numpy is (impl == "numpy")
+    other = OnlineGaussianPI(2, tau=1, members=1)
+    other.set_impl(impl)
+    other.load_state_dict(est.state_dict())
+    est.reset()
+    est.to(F64)
+    for e in (est, other):
+        e.update(torch.randn(1, 1, 2, dtype=F64, generator=g))
+        assert e.impl == impl and e._numpy is (impl == "numpy")
+    fresh = OnlineGaussianPI(2, tau=1, members=1)
+    assert fresh.impl is None
+    fresh.update(torch.zeros(1, 1, 2, dtype=F64))
+    assert fresh.impl == "numpy"                     # alone: the batch's rule (one small learner on the CPU)

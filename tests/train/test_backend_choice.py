@@ -22,7 +22,7 @@ def _loop(tmp_path, variant: str, batch: int, **overrides) -> Loop:
 def _impls(loop: Loop) -> dict:
     su = loop.setup
     return {"controller": su.controller.impl, "model": su.model.impl, "rule": su.rule.optimizer.impl,
-            "pi": "numpy" if loop.pi_estimate._numpy else "torch", "loop": loop._xp.name}
+            "pi": loop.pi_estimate.impl, "loop": loop._xp.name}
 
 
 @pytest.mark.parametrize("batch, want", [(1, "numpy"), (16, "numpy"), (1024, "numpy"), (1025, "torch")])

@@ -179,7 +179,7 @@ def test_dep_constructor_errors(params, kwargs, message):
 
 
 def test_dep_numpy_path_errors():
-    """The NumPy path (B ≤ 4) raises the torch path's messages."""
+    """The NumPy backend raises the torch backend's messages."""
     opt = DEP([_C(2, 2), _C(2)])
     with pytest.raises(ValueError, match=full("x must be finite, found NaN or inf in the sensor values")):
         opt.step(torch.full((2, 2), float("nan"), dtype=F64))

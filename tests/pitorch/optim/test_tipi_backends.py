@@ -217,3 +217,32 @@ def test_a_copied_or_unpickled_tipi_steps_on_as_the_original(impl):
         torch.testing.assert_close(C2, C, rtol=0, atol=0)
         torch.testing.assert_close(other.state[C2]["Sigma"], opt.state[C]["Sigma"], rtol=0, atol=0)
     assert not torch.equal(held, opt.state[C]["Sigma"])
+
+
+@pytest.mark.parametrize("impl", ["numpy", "torch"])
+def test_an_optimizer_loaded_from_an_earlier_state_dict_is_not_written_by_the_original(impl):
+    """sd = opt.state_dict(); opt steps; opt2.load_state_dict(sd); opt steps again: opt2's state must not move.
+    torch's state_dict holds the per-parameter dicts themselves, so the copy TiPI makes after a state_dict used to
+    land in the caller's dict, and opt2 then shared the tensors opt writes (found in review; the NumPy path of
+    576bced had the same bug)."""
+    gen = torch.Generator().manual_seed(4)
+
+    def make():
+        C = torch.nn.Parameter(torch.eye(2, dtype=torch.float64))
+        h = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))
+        return TiPI([C, h], model=model, lr=5.0, impl=impl), C
+
+    model = _Model(2, 2, gen)
+    opt, C = make()
+    sensors = 0.5 * torch.randn(8, 1, 2, dtype=torch.float64, generator=gen)
+    for s in sensors[:5]:
+        opt.step(s)
+    sd = opt.state_dict()
+    opt.step(sensors[5])
+    opt2, C2 = make()
+    opt2.load_state_dict(sd)
+    held = {k: v.clone() for k, v in opt2.state[C2].items()}
+    opt.step(sensors[6])
+    opt.step(sensors[7])
+    for k, v in held.items():
+        assert torch.equal(opt2.state[C2][k], v), k
