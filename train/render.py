@@ -61,6 +61,7 @@ def main(argv=None) -> int:
     from pitorch.train.checkpoint import CheckpointError, checkpoint_path, experiment_of, load
     from pitorch.train.config import ConfigError, from_dict
     from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.rule_specs import DEPRule
     from pitorch.train.stacking import member_slice, stack_setups
 
     path = Path(args.run_dir)
@@ -113,10 +114,13 @@ def main(argv=None) -> int:
         stacked.world.close()
     learn = None
     if args.learn:
-        optimizer = getattr(setups[k].rule, "optimizer", None)
-        if variant != "dep" or optimizer is None:
+        rule = setups[k].rule
+        if variant != "dep" or not isinstance(rule, DEPRule):
             one.close()
             return _fail(f"--learn drives the dep variant only (its rule needs no forward model), not {variant!r}")
+        from pitorch.optim import DEP
+
+        optimizer = DEP(rule.params, **rule.settings)   # member k's own C and h, from its record
 
         def learn(a, s):
             with torch.no_grad():

@@ -5,7 +5,8 @@ Each member's :class:`train.setup.Setup` comes from its experiment's builder wit
 seeded generator. :func:`stack_setups` stacks every parameter and buffer of the world, the controller and the
 forward model along a new leading dimension, turns the member generators into a list (member k draws its noise
 from its own generator, in the order and the shapes of its run) and builds the one batched rule of
-:mod:`train.updates` from the members' rule records (:mod:`train.rule_specs`). Member k's numbers equal
+:mod:`train.updates` from the members' rule records (:mod:`train.rule_specs`): the one place where its optimizer
+is made. Member k's numbers equal
 those of the population of one with its seed and config to rounding (``tests/train/test_population.py``).
 
 Members can be stacked only where they share their structure (sizes, the estimator, the schedule, the logging

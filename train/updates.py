@@ -43,20 +43,29 @@ def _same(specs, get, what: str):
     return values[0]
 
 
-def _groups(specs, param_map) -> list[dict]:
-    """The members' param groups with their parameters replaced by the stacked ones (rates set by the
-    schedule)."""
-    return [{"params": [param_map[id(p)] for p in group["params"]], "lr": 0.0}
-            for group in specs[0].optimizer.param_groups]
+def _bases(specs) -> list[torch.Tensor]:
+    """Per param group, the members' base rates (before any schedule), read from their records, as a (P,)
+    tensor."""
+    if hasattr(specs[0], "groups"):
+        return [torch.tensor([float(r.groups[g]["lr"]) for r in specs], dtype=torch.float64)
+                for g in range(len(specs[0].groups))]
+    return [torch.tensor([float(r.lr) for r in specs], dtype=torch.float64)]
 
 
-def _schedule(optimizer, specs) -> Schedule:
-    """The members' schedule: per param group, their base rates (before any schedule) as a (P,) tensor."""
-    bases = []
-    for g in range(len(specs[0].optimizer.param_groups)):
-        bases.append(torch.tensor([float(r.optimizer.param_groups[g].get("initial_lr",
-                                                                         r.optimizer.param_groups[g]["lr"]))
-                                   for r in specs], dtype=torch.float64))
+def _groups(specs, param_map, bases) -> list[dict]:
+    """The members' param groups with their parameters replaced by the stacked ones, each with the members'
+    rates."""
+    _same(specs, lambda r: len(r.groups), "their number of parameter groups")
+    return [{"params": [param_map[id(p)] for p in group["params"]], "lr": base}
+            for group, base in zip(specs[0].groups, bases, strict=True)]
+
+
+def _params(specs, param_map) -> list:
+    return [param_map[id(p)] for p in specs[0].params]
+
+
+def _schedule(optimizer, specs, bases) -> Schedule:
+    """The members' schedule over their base rates."""
     return Schedule(optimizer, same_factor([r.schedule for r in specs]), bases)
 
 
@@ -115,16 +124,17 @@ class GradientUpdate(_OptimizerUpdate):
     of NaN. A member whose model loop has no stationary state skips its step (``guard/unstable_model``)."""
 
     def __init__(self, specs, controller, model, world, param_map):
-        kind = _same(specs, lambda r: type(r.optimizer), "the optimizer")
-        params = _groups(specs, param_map)
-        if kind is torch.optim.SGD:
-            opt = MetricGradient(params, lr=0.0, check_finite=False)
+        pullback = _same(specs, lambda r: r.pullback, "the rule (pull-back or not)")
+        bases = _bases(specs)
+        params = _groups(specs, param_map, bases)
+        if not pullback:
+            opt = MetricGradient(params, check_finite=False)
         else:
-            metric = specs[0].optimizer.metric
-            opt = PullbackGradient(params, lr=0.0, response=lambda: model.V, regularization=metric.regularization,
-                                   rcond=metric.rcond, check_finite=False)
+            r0 = _same(specs, lambda r: (r.regularization, r.rcond), "the pull-back metric's regularization")
+            opt = PullbackGradient(params, response=lambda: model.V, regularization=r0[0], rcond=r0[1],
+                                   check_finite=False)
         self.guard = _guard(opt, controller, model, specs[0])   # before the step is chosen: its hooks
-        super().__init__(opt, _schedule(opt, specs))
+        super().__init__(opt, _schedule(opt, specs, bases))
         self.controller, self.model = controller, model
         self.damping = _per_member((r.damping for r in specs), model.D)
 
@@ -180,16 +190,15 @@ class HebbianUpdate(_OptimizerUpdate):
     sensor batch s_{t+1}, under the guard."""
 
     def __init__(self, specs, controller, model, world, param_map):
-        g0 = specs[0].optimizer.param_groups[0]
-        _same(specs, lambda r: (r.optimizer.param_groups[0]["backprojection"], r.optimizer.param_groups[0]["maximize"],
-                                r.optimizer.world is not None), "backprojection, maximize or the world model")
-        damping = _per_member((r.optimizer.param_groups[0]["damping"] for r in specs), model.D)
-        opt = HebbianPI(_groups(specs, param_map), lr=0.0, response=lambda: model.V,
-                        world=(lambda: model.T) if specs[0].optimizer.world is not None else None,
-                        backprojection=g0["backprojection"], damping=damping, maximize=g0["maximize"],
-                        check_finite=False)
-        self.guard = _guard(opt, controller, model, specs[0])   # before the step is chosen: its hooks
-        super().__init__(opt, _schedule(opt, specs))
+        r0 = specs[0]
+        _same(specs, lambda r: (r.backprojection, r.maximize, r.world), "backprojection, maximize or the world model")
+        damping = _per_member((r.damping for r in specs), model.D)
+        bases = _bases(specs)
+        opt = HebbianPI(_groups(specs, param_map, bases), response=lambda: model.V,
+                        world=(lambda: model.T) if r0.world else None, backprojection=r0.backprojection,
+                        damping=damping, maximize=r0.maximize, check_finite=False)
+        self.guard = _guard(opt, controller, model, r0)   # before the step is chosen: its hooks
+        super().__init__(opt, _schedule(opt, specs, bases))
 
     def step(self, s, a, s_next) -> dict[str, torch.Tensor]:
         self._step(s_next)
@@ -197,19 +206,13 @@ class HebbianUpdate(_OptimizerUpdate):
         return dict(self.guard.outcome)
 
 
-def _settings(optimizer) -> dict:
-    """Every hyperparameter of a member's rule (its parameter group but the parameters and the rate, which
-    comes per member): the stacked optimizer is built with all of them, so that none falls back to a default."""
-    return {k: v for k, v in optimizer.param_groups[0].items() if k not in ("params", "lr")}
-
-
 def _model_rule(kind, specs, model, param_map):
-    """The members' TiPI or Sox as one optimizer over the stacked C, h and model (their settings must agree; the
-    rates come per member from the schedule), and that schedule."""
-    g0 = _same(specs, lambda r: _settings(r.optimizer), f"{kind.__name__}'s settings")
-    opt = kind([param_map[id(p)] for p in specs[0].optimizer.param_groups[0]["params"]], lr=0.0, model=model,
-               check_finite=specs[0].optimizer.check_finite, **g0)
-    return opt, _schedule(opt, specs)
+    """The members' TiPI or Sox as one optimizer over the stacked C, h and model, built here once from the
+    records (their settings must agree; one rate per member), and its schedule."""
+    settings = _same(specs, lambda r: r.settings, f"{kind.__name__}'s settings")
+    bases = _bases(specs)
+    opt = kind(_params(specs, param_map), lr=bases[0], model=model, **settings)
+    return opt, _schedule(opt, specs, bases)
 
 
 class TiPIUpdate(_OptimizerUpdate):
@@ -279,12 +282,13 @@ class LinearizedPIUpdate(_OptimizerUpdate):
 
     def __init__(self, specs, controller, model, world, param_map):
         r0 = specs[0]
-        _same(specs, lambda r: (r.tau, r.window, r.clip_C, r.clip_h, r.optimizer.metric.regularization),
+        _same(specs, lambda r: (r.tau, r.window, r.clip_C, r.clip_h, r.regularization),
               "tau, window, clips or regularization")
-        opt = PullbackGradient(_groups(specs, param_map), lr=0.0,
+        bases = _bases(specs)
+        opt = PullbackGradient(_params(specs, param_map), lr=bases[0],
                                response=lambda: model.A * mean_gprime(controller, world.state).unsqueeze(-2),
-                               regularization=r0.optimizer.metric.regularization)
-        super().__init__(opt, _schedule(opt, specs))
+                               regularization=r0.regularization)
+        super().__init__(opt, _schedule(opt, specs, bases))
         self.controller, self.model = controller, model
         self.tau, self.window, self.clip_C, self.clip_h = r0.tau, r0.window, r0.clip_C, r0.clip_h
         self.recent: list[torch.Tensor] = []
@@ -316,14 +320,16 @@ class DEPUpdate(_OptimizerUpdate):
     """:class:`pitorch.optim.DEP` over the members, each member's C from its own window."""
 
     def __init__(self, specs, controller, model, world, param_map):
-        g0 = _same(specs, lambda r: _settings(r.optimizer), "DEP's settings")
+        def rest(r):
+            return {k: v for k, v in r.settings.items() if k != "inverse_model"}
+
+        settings = _same(specs, rest, "DEP's settings")
+        M = specs[0].settings.get("inverse_model")
         for r in specs[1:]:
-            if not torch.equal(r.optimizer.inverse_model, specs[0].optimizer.inverse_model):
+            other = r.settings.get("inverse_model")
+            if (other is None) != (M is None) or (M is not None and not torch.equal(other, M)):
                 raise ValueError("the members' DEP rules differ in their inverse model: they cannot be stacked")
-        opt = DEP([param_map[id(p)] for p in specs[0].optimizer.param_groups[0]["params"]],
-                  inverse_model=specs[0].optimizer.inverse_model, check_finite=specs[0].optimizer.check_finite,
-                  **g0)
-        super().__init__(opt, None)
+        super().__init__(DEP(_params(specs, param_map), inverse_model=M, **settings), None)
 
     def step(self, s, a, s_next) -> dict:
         self._step(s_next, a)

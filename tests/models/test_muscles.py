@@ -108,7 +108,7 @@ def test_muscle_experiment_builds_DEP_with_minus_identity():
     exp = EXPERIMENTS["myohand"]       # the arm and the legs share its config class
     cfg = exp.config(steps=10, seed=1)
     setup = exp.build(cfg, {"rule": "dep"}, torch.Generator().manual_seed(1))
-    M = setup.rule.optimizer.inverse_model
+    M = setup.rule.settings["inverse_model"]
     assert torch.equal(M, -torch.eye(39, dtype=M.dtype))
     setup.world.close()
 

@@ -1,7 +1,7 @@
 """``train.runner.build_setup`` builds with the experiment's builder and then moves the modules with ``.to()``;
-the loop stacks the member and builds its batched rule from the member's optimizer, whose parameters must
-still be the member controller's (``nn.Module.to`` keeps each Parameter object and swaps its data): the loop's
-optimizer then steps the stacked float32 parameters of the controller it runs."""
+the loop stacks the member and builds its batched rule, once, from the member's rule record, whose parameters
+must still be the member controller's (``nn.Module.to`` keeps each Parameter object and swaps its data): the
+loop's optimizer then steps the stacked float32 parameters of the controller it runs."""
 
 import importlib.util
 
@@ -23,6 +23,13 @@ def _optimizer(rule):
     return opt if isinstance(opt, torch.optim.Optimizer) else None
 
 
+def _record_params(record) -> list | None:
+    """The member parameters a rule record names (None for a record that learns nothing)."""
+    if hasattr(record, "groups"):
+        return [p for g in record.groups for p in g["params"]]
+    return getattr(record, "params", None)
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_optimizers_follow_the_parameters_moved_to_float32(name, tmp_path):
     if name in ("swimmer", "halfcheetah", "overactuated") and importlib.util.find_spec("mujoco") is None:
@@ -36,11 +43,12 @@ def test_optimizers_follow_the_parameters_moved_to_float32(name, tmp_path):
     checked = 0
     for k, (variant, options) in enumerate(exp.variants(cfg)):
         setup = build_setup(exp, cfg, options, "cpu", torch.float32)
-        member_opt = _optimizer(setup.rule)
-        if member_opt is None:
+        member_params = _record_params(setup.rule)
+        if member_params is None:
             continue
+        assert not hasattr(setup.rule, "optimizer"), "a record builds no optimizer"
         own = {id(p) for p in setup.controller.parameters()}
-        assert all(id(p) in own for g in member_opt.param_groups for p in g["params"]), variant
+        assert all(id(p) in own for p in member_params), variant
         run_dir = tmp_path / f"v{k}"
         loop = Loop(setup, run_dir, cfg, progress=False)
         opt = _optimizer(loop.setup.rule)

@@ -82,13 +82,25 @@ def test_members_are_decided_one_by_one():
     assert torch.equal(C[2].detach(), C0[2])
 
 
-def test_guarded_rules_refuse_momentum_at_construction():
+def test_rule_records_name_a_bad_group_rate_or_setting_where_they_are_made():
+    """A record builds no optimizer, so it checks what it is given: parameter groups with a rate each, a rate
+    >= 0, and only settings that its optimizer has (the update builds the optimizer, once, from them)."""
     from pitorch.models import LinearController
-    from pitorch.train.rule_specs import GradientRule
+    from pitorch.train.rule_specs import DEPRule, GradientRule, TiPIRule
 
     ctrl = LinearController(0.3 * torch.eye(2, dtype=F64))
-    with pytest.raises(ValueError, match="proportional to the learning rate"):
-        GradientRule(torch.optim.SGD([ctrl.C], lr=0.1, momentum=0.5))
+    with pytest.raises(ValueError, match="group 0 must be a dict with the keys 'params' and 'lr'"):
+        GradientRule([{"params": [ctrl.C], "lr": 0.1, "momentum": 0.5}])
+    with pytest.raises(ValueError, match="Invalid learning rate"):
+        GradientRule([{"params": [ctrl.C], "lr": -0.1}])
+    with pytest.raises(ValueError, match="groups must be a non-empty list"):
+        GradientRule({"params": [ctrl.C], "lr": 0.1})
+    C, h = torch.zeros(2, 2, dtype=F64), torch.zeros(2, dtype=F64)
+    with pytest.raises(ValueError, match="momentum: not a setting of TiPI"):
+        TiPIRule([C, h], settings={"momentum": 0.5})
+    with pytest.raises(ValueError, match="lr: not a setting of DEP"):
+        DEPRule([C, h], settings={"lr": 0.5})
+    assert not hasattr(TiPIRule([C, h], settings={"tau": 3}), "optimizer")
 
 
 @pytest.mark.parametrize("kw, match", [
@@ -102,4 +114,4 @@ def test_limits_are_checked_by_the_guard_and_the_rule_records(kw, match):
     with pytest.raises(ValueError, match=match):
         StepGuard(_sgd(C), lambda: C, **kw)
     with pytest.raises(ValueError, match=match):
-        HebbianRule(_sgd(C), **kw)
+        HebbianRule([{"params": [C], "lr": 0.1}], **kw)

@@ -64,8 +64,9 @@ def test_member_equals_its_single_run(name, overrides, grid, tmp_path):
 
 @pytest.mark.parametrize("rule", ["tipi", "sox", "dep"])
 def test_the_stacked_rule_keeps_every_setting_of_the_members_rule(rule, tmp_path):
-    """A run (a population of one) steps with one optimizer stacked from its members' rules; it must carry
-    every hyperparameter of theirs, none dropped to its default (as TiPI's recompute_g once was)."""
+    """A run (a population of one) steps with one optimizer built from its members' rule records; it must carry
+    every setting of theirs, none dropped to its default (as TiPI's recompute_g once was): in its parameter group,
+    or as an attribute (check_finite, DEP's inverse model)."""
     from pitorch.train.loop import Loop
 
     exp = EXPERIMENTS["swimmer"]
@@ -74,10 +75,14 @@ def test_the_stacked_rule_keeps_every_setting_of_the_members_rule(rule, tmp_path
                                          "dep_tau": 5})
     ((_, options),) = exp.variants(cfg)
     setup = exp.build(cfg, options, torch.Generator().manual_seed(1))
-    own = {k: v for k, v in setup.rule.optimizer.param_groups[0].items() if k not in ("params", "lr")}
+    own = setup.rule.settings
+    assert own, "the record carries no settings: the test checks nothing"
     loop = Loop(setup, tmp_path, cfg, progress=False)
-    stacked = loop.setup.rule.optimizer.param_groups[0]
-    assert {k: stacked[k] for k in own} == own
+    opt = loop.setup.rule.optimizer
+    group = opt.param_groups[0]
+    for k, v in own.items():
+        got = group[k] if k in group else getattr(opt, k)
+        assert torch.equal(got, v) if isinstance(v, torch.Tensor) else got == v, k
 
 
 def test_resonance_learning_c_agrees_until_the_guard_decides_at_every_step(tmp_path):

@@ -25,7 +25,6 @@ from pitorch.models import DEPController, GymWorld
 from pitorch.models.bodies.sensing import dep_inverse_model
 from pitorch.models.bodies.servo import ACTUATIONS, SERVO_KP, SERVO_KV
 from pitorch.models.random_actions import RandomActions
-from pitorch.optim import DEP
 from pitorch.train import plots
 from pitorch.train.config import ConfigError, doc
 from pitorch.train.experiments.common import actuator_D2, choose_variants, config_dtype
@@ -275,8 +274,9 @@ def build_body(cfg, variant, g):
                                    D2=actuator_D2(cfg, m), generator=g)
         model = tanh_model(cfg, n, m)
         # the loop has checked the sensors it passes (check_finite=False: no second synchronisation)
-        rule = DEPRule(DEP([controller.C, controller.h], kappa=cfg.dep_kappa, tau=cfg.dep_tau, check_finite=False,
-                           time_dist=cfg.dep_time_dist, bias_rate=cfg.dep_bias_rate, inverse_model=M))
+        rule = DEPRule([controller.C, controller.h],
+                       settings={"kappa": cfg.dep_kappa, "tau": cfg.dep_tau, "check_finite": False,
+                                 "time_dist": cfg.dep_time_dist, "bias_rate": cfg.dep_bias_rate, "inverse_model": M})
     elif rule_name in ("uniform", "colored", "pink"):
         def random_actions(batch, generator):
             return RandomActions(n, m, batch, process=rule_name, rate=cfg.floor_color, generator=generator,

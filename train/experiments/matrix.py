@@ -13,7 +13,6 @@ from pitorch.models import (
     LinearController,
     LinearWorld,
 )
-from pitorch.optim import HebbianPI, PullbackGradient
 from pitorch.train.config import BaseConfig, doc
 from pitorch.train.experiments.common import (
     Claim,
@@ -65,12 +64,8 @@ def _non_normal_loop(cfg, g):
 
 def build_consistency(cfg, variant, g):
     world, controller, model = _non_normal_loop(cfg, g)
-    if variant["rule"] == "pullback":
-        opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V,
-                               check_finite=False)   # GradientRule checks the gradient itself
-    else:
-        opt = torch.optim.SGD([controller.C], lr=cfg.lr)
-    rule = GradientRule(opt, damping=cfg.damping, **rule_options(cfg))
+    rule = GradientRule([{"params": [controller.C], "lr": cfg.lr}], pullback=variant["rule"] == "pullback",
+                        damping=cfg.damping, **rule_options(cfg))
     return Setup(world, controller, model, rule, g,
                  figures=phase_portrait_only)
 
@@ -109,9 +104,8 @@ class HebbianConfig(BaseConfig):
 def build_hebbian(cfg, variant, g):
     world, controller, model = _non_normal_loop(cfg, g)
     # the loop has checked the sensor batch it passes (check_finite=False: no second synchronisation)
-    opt = HebbianPI([controller.C], lr=cfg.lr, response=lambda: model.V, world=lambda: model.T, check_finite=False,
-                    damping=cfg.damping)
-    rule = HebbianRule(opt, **rule_options(cfg))
+    rule = HebbianRule([{"params": [controller.C], "lr": cfg.lr}], world=True, damping=cfg.damping,
+                       **rule_options(cfg))
 
     def extra(loop):
         R = world.closed_loop(controller.C.detach())
@@ -163,9 +157,8 @@ def build_stationary(cfg, variant, g):
     controller = LinearController(torch.linalg.solve(V, cfg.r0 * torch.eye(n, dtype=dtype)), D2=actuator_D2(cfg, n),
                                   generator=g)
     model = linear_model(cfg, n, n, learn_world=False)
-    opt = PullbackGradient([controller.C], lr=cfg.lr, response=lambda: model.V,
-                           check_finite=False)   # GradientRule checks the gradient itself
-    rule = GradientRule(opt, damping=cfg.damping, **rule_options(cfg))
+    rule = GradientRule([{"params": [controller.C], "lr": cfg.lr}], pullback=True, damping=cfg.damping,
+                        **rule_options(cfg))
 
     def extra(loop):
         R = world.closed_loop(controller.C.detach())

@@ -68,8 +68,7 @@ def _build_rotation(cfg, variant, g, world, title: str, mark: float) -> Setup:
     groups = [{"params": [controller.phi], "lr": cfg.lr}]
     if learn_c:
         groups.append({"params": [controller.c], "lr": cfg.lr_c})
-    opt = torch.optim.SGD(groups, lr=cfg.lr)
-    rule = GradientRule(opt, damping=cfg.damping if learn_c else 0.0, **rule_options(cfg))
+    rule = GradientRule(groups, damping=cfg.damping if learn_c else 0.0, **rule_options(cfg))
 
     def figures(loop):
         return {"figures/landscape": plots.landscape_trajectory(loop, world.T, lambda: controller.c.item(), title,

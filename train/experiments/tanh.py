@@ -13,7 +13,6 @@ from pitorch.models import (
     LinearForwardModel,
     TanhController,
 )
-from pitorch.optim import PullbackGradient, Sox, TiPI
 from pitorch.train.config import BaseConfig, doc
 from pitorch.train.experiments.common import (
     Claim,
@@ -26,7 +25,6 @@ from pitorch.train.experiments.common import (
 from pitorch.train.rule_specs import RULE_ORDERS, FixedRule, LinearizedPIRule, SoxRule, TiPIRule
 from pitorch.train.schedule import cosine_factor
 from pitorch.train.setup import Setup
-from pitorch.train.updates import mean_gprime
 
 # ---- nonlinear loops: tanh controllers, TiPI ---------------------------------------------------------------
 
@@ -132,18 +130,16 @@ def tanh_setup(cfg, variant, g, world, n, m, identity: torch.Tensor | None = Non
     model = sox_model(cfg, n, m) if variant["rule"] == "sox" else tanh_model(cfg, n, m)
     if variant["rule"] == "sox":
         # the loop has checked the sensors it passes (check_finite=False: no second synchronisation)
-        opt = Sox([controller.C, controller.h], lr=cfg.sox_lr, model=model, log_error=cfg.sox_log_error,
-                  check_finite=False)
-        rule = SoxRule(opt, schedule=cosine_factor(cfg), order=cfg.sox_order)
+        rule = SoxRule([controller.C, controller.h], lr=cfg.sox_lr,
+                       settings={"log_error": cfg.sox_log_error, "check_finite": False}, schedule=cosine_factor(cfg),
+                       order=cfg.sox_order)
     elif variant["rule"] == "tipi":
-        opt = TiPI([controller.C, controller.h], lr=cfg.lr, model=model, tau=cfg.tau, metric=cfg.metric,
-                   recompute_g=cfg.tipi_recompute_g)
-        rule = TiPIRule(opt, schedule=cosine_factor(cfg), order=cfg.tipi_order)
+        rule = TiPIRule([controller.C, controller.h], lr=cfg.lr,
+                        settings={"tau": cfg.tau, "metric": cfg.metric, "recompute_g": cfg.tipi_recompute_g},
+                        schedule=cosine_factor(cfg), order=cfg.tipi_order)
     elif variant["rule"] == "linearized":
-        opt = PullbackGradient([controller.C, controller.h], lr=cfg.lin_lr,
-                               response=lambda: model.A * mean_gprime(controller, world.state).unsqueeze(-2),
-                               regularization=1e-3)
-        rule = LinearizedPIRule(opt, tau=cfg.tau, schedule=cosine_factor(cfg))
+        rule = LinearizedPIRule([controller.C, controller.h], lr=cfg.lin_lr, regularization=1e-3, tau=cfg.tau,
+                                schedule=cosine_factor(cfg))
     else:
         rule = FixedRule()
     return controller, model, rule
