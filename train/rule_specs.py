@@ -24,7 +24,8 @@ import torch
 from pitorch.checks import check_lr
 from pitorch.train.guard import check_limits
 
-__all__ = ["GradientRule", "HebbianRule", "TiPIRule", "DEPRule", "SoxRule", "LinearizedPIRule", "FixedRule"]
+__all__ = ["GradientRule", "HebbianRule", "TiPIRule", "DEPRule", "SoxRule", "LinearizedPIRule", "FixedRule",
+           "RuleRecord"]
 
 
 def _check_params(params, what: str) -> list:
@@ -204,3 +205,7 @@ class LinearizedPIRule:
 @dataclass
 class FixedRule:
     """No learning: the baselines (the initial controller, a fixed random controller)."""
+
+
+RuleRecord = GradientRule | HebbianRule | TiPIRule | DEPRule | SoxRule | LinearizedPIRule | FixedRule
+"""Any rule record: what :class:`train.setup.Setup`'s ``rule`` holds for a member."""

@@ -4,15 +4,19 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import torch
 
-__all__ = ["Setup", "World", "ForwardModel", "Rule"]
+if TYPE_CHECKING:
+    from pitorch.train.rule_specs import RuleRecord
+
+__all__ = ["Setup", "World", "ForwardModel", "Update"]
 
 
-class Rule(Protocol):
-    """Updates the controller once per loop step from the model; returns guard counters (P,) to log."""
+class Update(Protocol):
+    """A batched rule of :mod:`train.updates`: updates the controller once per loop step from the model; returns
+    guard counters (P,) to log."""
 
     def step(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> dict[str, torch.Tensor]: ...
 
@@ -61,7 +65,7 @@ class Setup:
     world: World
     controller: torch.nn.Module
     model: ForwardModel
-    rule: object   # a record of train.rule_specs (a member's), or its batched Rule (train.updates)
+    rule: RuleRecord | Update   # a member's record (train.rule_specs); the loop's set-up holds the batched update
     generator: torch.Generator
     extra_scalars: Callable[[object], dict[str, float]] | None = None
     figures: Callable[[object], dict] | None = None
