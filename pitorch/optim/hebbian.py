@@ -95,66 +95,41 @@ class HebbianPI(Optimizer):
         super().__init__(params, dict(lr=lr, damping=damping, backprojection=backprojection, maximize=maximize))
         self.response, self.world = response, world
 
-    def direction(self, C: torch.Tensor, s: torch.Tensor, backprojection: bool, damping: float) -> torch.Tensor:
-        """The mean of ã s̃ᵀ (minus the damping term) for the sensor batch s, per unit learning rate."""
-        if C.ndim == 3:
-            return self._member_direction(C, s, backprojection, damping)
+    def direction(self, C: torch.Tensor, s: torch.Tensor, backprojection: bool, damping) -> torch.Tensor:
+        """The mean of ã s̃ᵀ (minus the damping term) for the sensor batch s, per unit learning rate. Leading
+        dimensions are members: for C (P, m, n) the batch is (P, B, n), the response V (P, n, m) and the world T
+        (P, n, n) are stacked per member and ``damping`` is a number or one value per member (P,); for one C
+        (m, n) the batch is (..., n)."""
         V = resolve(self.response, "response V").to(C.dtype)
-        m, n = C.shape
-        if V.shape != (n, m):
-            raise ValueError(f"response V must have shape {(n, m)} for C of shape {(m, n)}, got {tuple(V.shape)}")
-        R = V @ C
-        if self.world is not None:
-            T = resolve(self.world, "world T").to(C.dtype)
-            if T.shape != (n, n):
-                raise ValueError(f"world T must have shape {(n, n)}, got {tuple(T.shape)}")
-            R = R + T
-        if not isinstance(s, torch.Tensor) or s.ndim < 1 or s.shape[-1] != n:
-            got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
-            raise ValueError(f"s must be a tensor of shape (..., {n}), got {got}")
-        if self.check_finite and not all_finite(s):
-            raise ValueError("s must be finite, found NaN or inf in the sensor batch")
-        s = s.detach().reshape(-1, n).to(C.dtype)
-        N = s.shape[0]
-        M = s.mT @ s / N                                       # ⟨s sᵀ⟩, the sample Σ
-        if damping:
-            if N < 2:
-                raise ValueError(f"damping > 0 needs at least 2 samples per step, got {N}")
-            a, b = s[: N // 2], s[N // 2:]
-            M1, M2 = a.mT @ a / a.shape[0], b.mT @ b / b.shape[0]   # two independent estimates of Σ
-            M = M - 0.5 * damping * (M1 @ M2 + M2 @ M1)             # their product estimates Σ² without bias
-        X = M @ R                                              # ⟨s s̃ᵀ⟩ with s̃ = Rᵀ s
-        return backproject(V, X) if backprojection else V.mT @ X
-
-    def _member_direction(self, C, s, backprojection, damping):
-        """:meth:`direction` for a population: C (P, m, n), s (P, B, n), the response V (P, n, m) and the world
-        T (P, n, n) stacked per member, ``damping`` a number or one value per member (P,)."""
-        V = resolve(self.response, "response V").to(C.dtype)
-        P, m, n = C.shape
-        if V.shape != (P, n, m):
-            raise ValueError(f"response V must have shape {(P, n, m)} for C of shape {(P, m, n)}, got "
+        lead = tuple(C.shape[:-2])
+        m, n = C.shape[-2:]
+        if V.shape != (*lead, n, m):
+            raise ValueError(f"response V must have shape {(*lead, n, m)} for C of shape {tuple(C.shape)}, got "
                              f"{tuple(V.shape)}")
         R = V @ C
         if self.world is not None:
             T = resolve(self.world, "world T").to(C.dtype)
-            if T.shape != (P, n, n):
-                raise ValueError(f"world T must have shape {(P, n, n)}, got {tuple(T.shape)}")
+            if T.shape != (*lead, n, n):
+                raise ValueError(f"world T must have shape {(*lead, n, n)}, got {tuple(T.shape)}")
             R = R + T
-        if not isinstance(s, torch.Tensor) or s.ndim != 3 or s.shape[0] != P or s.shape[-1] != n:
+        fits = isinstance(s, torch.Tensor) and s.shape[-1:] == (n,) and (
+            s.ndim >= 1 if not lead else s.ndim == 3 and tuple(s.shape[:1]) == lead)
+        if not fits:
             got = tuple(s.shape) if isinstance(s, torch.Tensor) else type(s).__name__
-            raise ValueError(f"s must be a tensor of shape ({P}, B, {n}), got {got}")
+            want = f"({lead[0]}, B, {n})" if lead else f"(..., {n})"
+            raise ValueError(f"s must be a tensor of shape {want}, got {got}")
         if self.check_finite and not all_finite(s):
             raise ValueError("s must be finite, found NaN or inf in the sensor batch")
-        s = s.detach().to(C.dtype)
-        N = s.shape[1]
-        M = s.mT @ s / N
+        s = s.detach().reshape(*lead, -1, n).to(C.dtype)
+        N = s.shape[-2]
+        M = s.mT @ s / N                                       # ⟨s sᵀ⟩, the sample Σ
         if isinstance(damping, torch.Tensor) or damping:
             if N < 2:
                 raise ValueError(f"damping > 0 needs at least 2 samples per step, got {N}")
-            a, b = s[:, : N // 2], s[:, N // 2:]
-            M1, M2 = a.mT @ a / a.shape[1], b.mT @ b / b.shape[1]
-            M = M - (0.5 * per_member(damping, M)) * (M1 @ M2 + M2 @ M1)
-        X = M @ R
+            a, b = s[..., : N // 2, :], s[..., N // 2:, :]
+            M1, M2 = a.mT @ a / a.shape[-2], b.mT @ b / b.shape[-2]   # two independent estimates of Σ
+            M = M - (0.5 * per_member(damping, M)) * (M1 @ M2 + M2 @ M1)   # their product estimates Σ² unbiased
+        X = M @ R                                              # ⟨s s̃ᵀ⟩ with s̃ = Rᵀ s
         return backproject(V, X) if backprojection else V.mT @ X
 
     @torch.no_grad()

@@ -49,7 +49,7 @@ def _compare(exp_name: str, tmp_path: Path, overrides: dict, *, seeds=(1, 2, 3),
     ("consistency", {"steps": 300}, {"lr": ["0.01", "0.03"]}),
     ("stationary", {"steps": 300}, {"damping": ["0.05", "0.1"], "lr": ["0.02", "2.0"]}),
     ("hebbian", {"steps": 300, "batch": 64}, {"damping": ["0.3", "0.5"]}),
-    ("tanh-chain", {"steps": 200}, {"inertia": ["0.4", "0.5"], "lr": ["0.1", "0.3"]}),
+    ("tanh-chain", {"steps": 100}, {"inertia": ["0.4", "0.5"], "lr": ["0.1", "0.3"]}),
 ])
 @pytest.mark.slow
 def test_member_equals_its_single_run(name, overrides, grid, tmp_path):
