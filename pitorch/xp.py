@@ -23,6 +23,8 @@ import math
 import numpy as np
 import torch
 
+from .checks import all_finite
+
 __all__ = ["NUMPY", "TORCH", "backend", "Backend", "affine"]
 
 
@@ -51,7 +53,7 @@ def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) ->
 class Backend:
     """The operations of one backend (:data:`NUMPY` or :data:`TORCH`); ``name`` is the implementation's name.
 
-    * ``tanh``, ``sqrt``, ``zeros_like``, ``eye(m, n, like)``, ``concat(arrays, axis)``;
+    * ``tanh``, ``zeros_like``, ``eye(m, n, like)``, ``concat(arrays, axis)``;
     * ``clip(x, r)``: each element to [−r, r], r = inf leaves x unchanged, NaN stays NaN;
     * ``solve(A, B)``: X with A X = B (an LU solve), ``torch.linalg.LinAlgError`` for a singular A;
     * ``row_norm(x)``: the Euclidean norm of each row, keeping the last axis;
@@ -75,7 +77,6 @@ class Backend:
 class _NumPy(Backend):
     name = "numpy"
     tanh = staticmethod(np.tanh)
-    sqrt = staticmethod(np.sqrt)
     zeros_like = staticmethod(np.zeros_like)
 
     def __init__(self):
@@ -168,7 +169,6 @@ class _NumPy(Backend):
 class _Torch(Backend):
     name = "torch"
     tanh = staticmethod(torch.tanh)
-    sqrt = staticmethod(torch.sqrt)
     zeros_like = staticmethod(torch.zeros_like)
 
     @staticmethod
@@ -216,11 +216,7 @@ class _Torch(Backend):
     def like(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
         return x.to(dtype=ref.dtype, device=ref.device)
 
-    @staticmethod
-    def all_finite(x: torch.Tensor) -> bool:
-        from .checks import all_finite
-
-        return all_finite(x)
+    all_finite = staticmethod(all_finite)
 
     @staticmethod
     def within(x: torch.Tensor, limit: float) -> bool:

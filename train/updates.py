@@ -130,8 +130,8 @@ class GradientUpdate(_OptimizerUpdate):
         if not pullback:
             opt = MetricGradient(params, check_finite=False)
         else:
-            r0 = _same(specs, lambda r: (r.regularization, r.rcond), "the pull-back metric's regularization")
-            opt = PullbackGradient(params, response=lambda: model.V, regularization=r0[0], rcond=r0[1],
+            reg, rcond = _same(specs, lambda r: (r.regularization, r.rcond), "the pull-back metric's regularization")
+            opt = PullbackGradient(params, response=lambda: model.V, regularization=reg, rcond=rcond,
                                    check_finite=False)
         self.guard = _guard(opt, controller, model, specs[0])   # before the step is chosen: its hooks
         super().__init__(opt, _schedule(opt, specs, bases))

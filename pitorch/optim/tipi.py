@@ -28,7 +28,7 @@ from .. import small
 from ..checks import check_hyperparameter as _finite_number
 from ..checks import check_lr as _check_lr
 from ..members import check_member_values
-from ..small import numpy_view, one_learner
+from ..small import Views, numpy_view, one_learner
 from ..xp import NUMPY, backend
 from .forward_model import ModelArrays, model_fitting, model_matrices
 from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZATION, g_prime, tipi_step, tipi_update
@@ -199,7 +199,7 @@ class TiPI(Optimizer):
         self.impl = impl
         self._xp = backend(impl)
         # the backend's arrays of the state (owned: copied once after a state_dict), of the model and of C, h
-        self._buffers = self._param_views = None
+        self._buffers, self._param_views = None, Views()
         self._model_arrays = ModelArrays(self, self._xp)   # the model's A, S, b as the backend's arrays
 
     def _model(self, C: torch.Tensor):
@@ -256,7 +256,7 @@ class TiPI(Optimizer):
             group.setdefault("recompute_g", False)
         self.__dict__.setdefault("impl", "torch")
         self._xp = backend(self.impl)
-        self._buffers = self._param_views = None   # a copy makes its own arrays
+        self._buffers, self._param_views = None, Views()   # a copy makes its own arrays
         self._model_arrays = ModelArrays(self, self._xp)
 
     def step(self, s, a=None, closure=None):
@@ -316,16 +316,12 @@ class TiPI(Optimizer):
                 increment_version(h)
 
     def _params(self, C: torch.Tensor, h: torch.Tensor):
-        """C and h as the backend's arrays: the parameters themselves for torch, NumPy views of their memory (one
-        learner, without its member dimension) kept while they keep their storage."""
+        """C and h as the backend's arrays: the parameters themselves for torch, NumPy views of their memory
+        (:class:`pitorch.small.Views`; one learner, without its member dimension)."""
         if self._xp is not NUMPY:
             return C, h
-        views = self._param_views
-        if views is None or views[0] != C.data_ptr() or views[1] != h.data_ptr():
-            m, n = C.shape[-2:]
-            views = self._param_views = (C.data_ptr(), h.data_ptr(), numpy_view(C).reshape(m, n),
-                                         numpy_view(h).reshape(m))
-        return views[2], views[3]
+        Cn, hn = self._param_views.get(C, h)
+        return (Cn[0], hn[0]) if Cn.ndim == 3 else (Cn, hn)
 
     def _window(self, C: torch.Tensor, B: int) -> dict:
         """The state of C as the backend's arrays, written in place by the step. The state's tensors are replaced
@@ -348,10 +344,10 @@ class TiPI(Optimizer):
                 buf[key] = numpy_view(x)                     # the host-side counter, on either backend
             elif not numpy:
                 buf[key] = x
-            elif lead and key in WINDOW_KEYS:
-                buf[key] = numpy_view(x).reshape(x.shape[0], *x.shape[2:])
-            else:
-                buf[key] = numpy_view(x).reshape(x.shape[lead:])
+            elif not lead:
+                buf[key] = numpy_view(x)
+            else:                                            # the windows are lag-first: (τ, 1, B, ·)
+                buf[key] = numpy_view(x)[:, 0] if key in WINDOW_KEYS else numpy_view(x)[0]
         buf["tensor"] = state["s"]
         self._buffers = buf
         return buf
