@@ -249,10 +249,13 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
             check_finite(R, "R")
             check_finite(D, "D")
             check_spd(D, "D")
-        with torch.no_grad():
-            out = _pi_objective_grad_single(R.detach(), D.detach(), float(damping), value)
-        if out is not None:
-            return out
+        try:
+            with torch.no_grad():
+                K, grad, ok = pi_objective_grad_small(R.detach(), D.detach(), float(damping), value)
+            if bool(ok):
+                return K, grad
+        except torch.linalg.LinAlgError:   # an eigensolver that does not converge on a failed Σ
+            pass
         # not stable, or a factorization failed: the general path below raises the precise error
     with torch.no_grad():
         pi, Sigma = _pi_and_sigma(R, D, 1, method, check)
@@ -270,56 +273,52 @@ def pi_objective_grad(R, D, damping: float = 0.0, *, method: str = "auto", check
     return (K if value else None), grad
 
 
-def _pi_objective_grad_single(R: torch.Tensor, D: torch.Tensor, damping: float, value: bool = True):
-    """(K, ∂K/∂R) of :func:`pi_objective_grad` for one unbatched n × n problem, n ≤ 8, in about twenty tensor
-    operations (a controller update of the training loop is one such problem per step, and its cost there is
-    per-operation overhead, not arithmetic).
+def pi_objective_grad_small(R: torch.Tensor, D: torch.Tensor, damping, value: bool = False):
+    """(K, ∂K/∂R, ok) of :func:`pi_objective_grad` (τ = 1) for n ≤ 8, with leading dimensions as members: R, D of
+    shape (..., n, n), one problem (n, n) or a population's stacked loops (P, n, n), and ``damping`` a number or a
+    tensor (P,) of one value per member. About twenty tensor operations for all members together (a controller
+    update of the training loop is one such problem per member and step, and its cost there is per-operation
+    overhead, not arithmetic).
 
     Both Lyapunov equations come from one LU factorization of M = 1 − R ⊗ R: vec Σ = M⁻¹ vec D (row-major vec,
     so (R ⊗ R) vec Σ = vec R Σ Rᵀ), and the adjoint equation Λ = Rᵀ Λ R + G has the matrix Mᵀ (a transposed
     solve). Stability is Lyapunov's theorem: for D ≻ 0 the solution Σ is positive definite iff ρ(R) < 1, so the
-    Cholesky factor of Σ, needed anyway for Σ⁻¹ and the PI, is the check. Returns None where it fails (R not
-    stable, or not solvable in this precision): the general path then raises the precise error.
+    Cholesky factor of Σ, needed anyway for Σ⁻¹ and the PI, is the check.
+
+    Returns:
+        (K, grad, ok): K of shape (...) or None where ``value`` is False, grad (..., n, n), and ok (...) False
+        where a member's factorization failed (its loop is not stable, or not solvable in this precision). That
+        member's numbers are then not to be used: :func:`pi_objective_grad`'s general path raises the precise
+        error.
     """
-    n = R.shape[-1]
-    LU, piv, _ = torch.linalg.lu_factor_ex(cached_eye(n * n, R.dtype, R.device) - torch.kron(R, R))
-    # Σ and Λ are symmetric up to rounding (the solves do not impose it; Cholesky reads one triangle)
-    Sigma = torch.linalg.lu_solve(LU, piv, D.reshape(n * n, 1)).view(n, n)
-    L, info = torch.linalg.cholesky_ex(Sigma)   # a singular M leaves inf/NaN or an indefinite Σ: caught here
-    G = torch.add(torch.cholesky_inverse(L), cached_eye(n, R.dtype, R.device), alpha=-2.0 * damping)   # 2 ∂K/∂Σ
-    Lam2 = torch.linalg.lu_solve(LU, piv, G.reshape(n * n, 1), adjoint=True).view(n, n)   # 2 Λ
-    grad = Lam2 @ (R @ Sigma)
-    total = grad.sum()
-    if not bool((info == 0) & (total - total == 0)):   # x − x == 0 iff x is finite (NaN and ±inf give NaN)
-        return None
-    if not value:
-        return None, grad
-    # ½ ln|Σ|/|D| = ½ ln|1 + W Wᵀ| (Σ = D + R Σ Rᵀ), W = L_D⁻¹ R L, from eigenvalues with log1p as in
-    # predictive_information
-    W = torch.linalg.solve_triangular(torch.linalg.cholesky(D), R @ L, upper=False)
-    K = 0.5 * torch.log1p(torch.linalg.eigvalsh(W @ W.mT).clamp_min(0)).sum()
-    if damping:
-        K = K - damping * torch.diagonal(Sigma).sum()
-    return K, grad
-
-
-def pi_objective_grad_members(R: torch.Tensor, D: torch.Tensor, damping: torch.Tensor):
-    """∂K/∂R of :func:`pi_objective_grad` (τ = 1) for a population's stacked loops R, D (P, n, n), n ≤ 8, with
-    one damping per member (P,): the arithmetic of the unbatched fast path, member by member in one batched
-    call (one batched LU of 1 − R ⊗ R). Returns (grad (P, n, n), ok (P,)); ``ok`` is False where a member's
-    factorization failed (its loop is not stable, or not solvable in this precision), and that member's
-    gradient is then to be computed by :func:`pi_objective_grad`, which raises the precise error."""
-    P, n = R.shape[0], R.shape[-1]
-    RR = (R[:, :, None, :, None] * R[:, None, :, None, :]).reshape(P, n * n, n * n)   # torch.kron per member
-    LU, piv, _ = torch.linalg.lu_factor_ex(cached_eye(n * n, R.dtype, R.device) - RR)
-    Sigma = torch.linalg.lu_solve(LU, piv, D.reshape(P, n * n, 1)).view(P, n, n)
-    L, info = torch.linalg.cholesky_ex(Sigma)
+    n, lead = R.shape[-1], R.shape[:-2]
     eye = cached_eye(n, R.dtype, R.device)
-    G = torch.cholesky_inverse(L) + (-2.0 * damping.to(R)).reshape(P, 1, 1) * eye
-    Lam2 = torch.linalg.lu_solve(LU, piv, G.reshape(P, n * n, 1), adjoint=True).view(P, n, n)
+    # R ⊗ R, member by member (torch.kron's own kernel where there is one member: it is faster by ~17 µs a call)
+    RR = torch.kron(R, R) if R.ndim == 2 else \
+        (R[..., :, None, :, None] * R[..., None, :, None, :]).reshape(*lead, n * n, n * n)
+    LU, piv, _ = torch.linalg.lu_factor_ex(cached_eye(n * n, R.dtype, R.device) - RR)
+    # Σ and Λ are symmetric up to rounding (the solves do not impose it; Cholesky reads one triangle)
+    Sigma = torch.linalg.lu_solve(LU, piv, D.reshape(*lead, n * n, 1)).view(*lead, n, n)
+    L, info = torch.linalg.cholesky_ex(Sigma)   # a singular M leaves inf/NaN or an indefinite Σ: caught here
+    if isinstance(damping, torch.Tensor):   # 2 ∂K/∂Σ = Σ⁻¹ − 2 λ 1
+        G = torch.cholesky_inverse(L) + (-2.0 * damping.to(R)).reshape(*lead, 1, 1) * eye
+    else:
+        G = torch.add(torch.cholesky_inverse(L), eye, alpha=-2.0 * damping)
+    Lam2 = torch.linalg.lu_solve(LU, piv, G.reshape(*lead, n * n, 1), adjoint=True).view(*lead, n, n)   # 2 Λ
     grad = Lam2 @ (R @ Sigma)
     total = grad.sum((-2, -1))
-    return grad, (info == 0) & (total - total == 0)
+    K = None
+    if value:
+        # ½ ln|Σ|/|D| = ½ ln|1 + W Wᵀ| (Σ = D + R Σ Rᵀ), W = L_D⁻¹ R L, from eigenvalues with log1p as in
+        # predictive_information
+        LD, info_D = torch.linalg.cholesky_ex(D)
+        info = info | info_D
+        W = torch.linalg.solve_triangular(LD, R @ L, upper=False)
+        K = 0.5 * torch.log1p(torch.linalg.eigvalsh(W @ W.mT).clamp_min(0)).sum(-1)
+        if isinstance(damping, torch.Tensor) or damping:
+            K = K - (damping.to(K) if isinstance(damping, torch.Tensor) else damping) \
+                * torch.diagonal(Sigma, dim1=-2, dim2=-1).sum(-1)
+    return K, grad, (info == 0) & (total - total == 0)   # x − x == 0 iff x is finite (NaN and ±inf give NaN)
 
 
 class _SymSqrt(torch.autograd.Function):

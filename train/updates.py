@@ -21,7 +21,7 @@ import functools
 import torch
 
 import pitorch
-from pitorch.info import pi_objective_grad_members
+from pitorch.info import pi_objective_grad_small
 from pitorch.lyapunov import KRONECKER_MAX_N
 from pitorch.members import per_member
 from pitorch.optim import DEP, HebbianPI, MetricGradient, PullbackGradient, Sox, TiPI
@@ -150,7 +150,7 @@ class GradientUpdate(_OptimizerUpdate):
         P = R.shape[0]
         finite = all_finite_rows(R)
         if R.shape[-1] <= KRONECKER_MAX_N:   # one batched LU of 1 − R ⊗ R for all members
-            dK, ok = pi_objective_grad_members(torch.nan_to_num(R), D, self.damping)
+            _, dK, ok = pi_objective_grad_small(torch.nan_to_num(R), D, self.damping)
         else:   # Lyapunov solves, member by member below
             dK, ok = torch.zeros_like(R), torch.zeros_like(finite)
         ok &= finite

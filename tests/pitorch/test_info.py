@@ -235,11 +235,11 @@ def test_pi_objective_grad_batched_and_errors():
 
 
 @pytest.mark.parametrize("n", [1, 2, 3])
-def test_pi_objective_grad_members_equals_autograd_member_by_member(n):
-    """The population's batched gradient (``pitorch.info.pi_objective_grad_members``, one batched LU of
+def test_pi_objective_grad_small_equals_autograd_member_by_member(n):
+    """The population's batched gradient (``pitorch.info.pi_objective_grad_small``, one batched LU of
     1 − R ⊗ R): member k's gradient is ∂K_k/∂R_k of K_k = PI(R_k, D_k) − λ_k tr Σ_k (Eq. 18, 37) by autograd
     through ``pi_objective``, one member at a time; a member whose loop is unstable is flagged, not returned."""
-    from pitorch.info import pi_objective_grad_members
+    from pitorch.info import pi_objective_grad_small
 
     g = torch.Generator().manual_seed(n)
     X = torch.randn(4, n, n, dtype=torch.float64, generator=g)
@@ -248,9 +248,11 @@ def test_pi_objective_grad_members_equals_autograd_member_by_member(n):
     Y = torch.randn(4, n, n, dtype=torch.float64, generator=g)
     D = torch.eye(n, dtype=torch.float64) + 0.2 * Y @ Y.mT
     damping = torch.tensor([0.0, 0.1, 0.4, 0.1], dtype=torch.float64)
-    grad, ok = pi_objective_grad_members(R, D, damping)
+    K, grad, ok = pi_objective_grad_small(R, D, damping, value=True)
     assert grad.shape == (4, n, n) and ok.tolist() == [True, True, True, False]
     for k in range(3):
         Rk = R[k].clone().requires_grad_()
         (want,) = torch.autograd.grad(pitorch.pi_objective(Rk, D[k], damping=damping[k].item()), Rk)
         torch.testing.assert_close(grad[k], want, rtol=1e-8, atol=1e-10)
+        torch.testing.assert_close(K[k], pitorch.pi_objective(R[k], D[k], damping=damping[k].item()),
+                                   rtol=1e-10, atol=1e-12)

@@ -20,7 +20,7 @@ from info_references import (
 )
 
 import pitorch
-from pitorch.info import pi_objective_grad_members
+from pitorch.info import pi_objective_grad_small
 
 # --- pi_objective_grad ---------------------------------------------------------------------------------------
 
@@ -74,7 +74,7 @@ def test_pi_objective_grad_validates_r_and_d_on_the_unbatched_path():
 
 def test_pi_objective_grad_member_damping_errors_and_float32_members():
     """A negative member damping is refused in torch.optim's wording; float32 members with a float64 damping
-    tensor keep float32 (K and the gradient, also of pi_objective_grad_members) and match float64 references."""
+    tensor keep float32 (K and the gradient, also of pi_objective_grad_small) and match float64 references."""
     Rs = np.stack([stable(2, 27), stable(2, 28, radius=0.5)])
     Ds = np.stack([spd(2, 29), spd(2, 30)])
     lam = torch.tensor([0.1, 0.7], dtype=F64)
@@ -83,23 +83,24 @@ def test_pi_objective_grad_member_damping_errors_and_float32_members():
         pitorch.pi_objective_grad(t(Rs), t(Ds), torch.tensor([0.1, -1.0], dtype=F64))
     R32, D32 = t(Rs, torch.float32), t(Ds, torch.float32)
     K, grad = pitorch.pi_objective_grad(R32, D32, lam)
-    grad_m, ok = pi_objective_grad_members(R32, D32, lam)
-    assert K.dtype == grad.dtype == grad_m.dtype == torch.float32 and ok.tolist() == [True, True]
+    K_m, grad_m, ok = pi_objective_grad_small(R32, D32, lam, value=True)
+    assert K.dtype == grad.dtype == K_m.dtype == grad_m.dtype == torch.float32 and ok.tolist() == [True, True]
     for k in range(2):
         Rk, Dk, lk = R32[k].double().numpy(), D32[k].double().numpy(), float(lam[k])
         assert K[k].item() == pytest.approx(objective_np(Rk, Dk, lk), rel=1e-4)
+        assert K_m[k].item() == pytest.approx(objective_np(Rk, Dk, lk), rel=1e-4)
         want = fd_grad(lambda X, Dk=Dk, lk=lk: objective_np(X, Dk, lk), Rk)
         np.testing.assert_allclose(grad[k].numpy(), want, rtol=1e-3, atol=1e-4)
         np.testing.assert_allclose(grad_m[k].numpy(), want, rtol=1e-3, atol=1e-4)
 
 
-def test_pi_objective_grad_members_flags_only_the_member_whose_solve_is_not_finite():
+def test_pi_objective_grad_small_flags_only_the_member_whose_solve_is_not_finite():
     """A member at the stability boundary (R = 1: 1 − R ⊗ R singular, its solve gives NaN) is flagged alone; the
     stable members beside it keep their gradients (against finite differences)."""
     Rs = np.stack([stable(2, 36), np.eye(2), stable(2, 37, radius=0.5)])
     D = spd(2, 38)
     lam = torch.tensor([0.2, 0.2, 0.0], dtype=F64)
-    grad, ok = pi_objective_grad_members(t(Rs), t(np.stack([D] * 3)), lam)
+    _, grad, ok = pi_objective_grad_small(t(Rs), t(np.stack([D] * 3)), lam)
     assert ok.tolist() == [True, False, True]
     for k in (0, 2):
         np.testing.assert_allclose(grad[k].numpy(), fd_grad(lambda X, lk=float(lam[k]): objective_np(X, D, lk), Rs[k]),
@@ -108,7 +109,7 @@ def test_pi_objective_grad_members_flags_only_the_member_whose_solve_is_not_fini
 
 def test_float32_fast_paths_use_no_identity_of_the_default_dtype(monkeypatch):
     """With a cold identity cache and torch's default dtype float64, float32 loops (the unbatched fast path and
-    pi_objective_grad_members) still compute in float32 and match the float64 finite-difference reference."""
+    pi_objective_grad_small over members) still compute in float32 and match the float64 finite-difference reference."""
     import pitorch.checks
 
     monkeypatch.setattr(pitorch.checks, "_EYES", {})
@@ -119,7 +120,7 @@ def test_float32_fast_paths_use_no_identity_of_the_default_dtype(monkeypatch):
     torch.set_default_dtype(F64)
     try:
         K, grad = pitorch.pi_objective_grad(R32, D32, 0.1)
-        grad_m, ok = pi_objective_grad_members(R32[None], D32[None], torch.tensor([0.1], dtype=torch.float32))
+        _, grad_m, ok = pi_objective_grad_small(R32[None], D32[None], torch.tensor([0.1], dtype=torch.float32))
     finally:
         torch.set_default_dtype(previous)
     assert K.dtype == grad.dtype == grad_m.dtype == torch.float32 and ok.tolist() == [True]
