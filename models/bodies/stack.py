@@ -111,27 +111,27 @@ class BodyStack:
             shared = np.stack([getattr(w, name) for w in ws])
             setattr(self, name, shared)
             for w, row in zip(ws, shared, strict=True):
-                w.__dict__[name] = row
-        self.color = torch.stack([w._buffers["color"] for w in ws])
+                setattr(w, name, row)
+        self.color = torch.stack([w.color for w in ws])
         for w, c in zip(ws, self.color.unbind(0), strict=True):
-            w._buffers["color"] = c
+            w.register_buffer("color", c)
         if ws[0].muscles:                  # the running ranges of the muscle lengths, updated in place
             for name in ("length_low", "length_high"):
-                shared = torch.stack([w._buffers[name] for w in ws])
+                shared = torch.stack([getattr(w, name) for w in ws])
                 setattr(self, name, shared)
                 for w, row in zip(ws, shared.unbind(0), strict=True):
-                    w._buffers[name] = row
+                    w.register_buffer(name, row)
         for name in ("_dx", "_path", "_angles", "_up_z", "_effector"):
             rows = [getattr(w, name) for w in ws]
             shared = Rows((self.members, *rows[0].shape), np.stack([r.array() for r in rows], 1))
             setattr(self, name, shared)
             for k, w in enumerate(ws):
-                w.__dict__[name] = MemberRows(shared, k)
+                setattr(w, name, MemberRows(shared, k))
         for w in ws:
-            w.__dict__["_stack"] = self
+            w._stack = self
 
     def _owns_its_worlds(self) -> bool:
-        return all(w.__dict__.get("_stack") is self for w in self.worlds)
+        return all(w._stack is self for w in self.worlds)
 
     # -- stepping ---------------------------------------------------------------------------------------------
 
@@ -179,7 +179,7 @@ class BodyStack:
                     o, info = env.reset()
                 obs.append(o)
                 infos.append(info)
-            w.__dict__["info"] = infos
+            w.info = infos
         return obs
 
     def _ends_and_resets(self):
@@ -201,7 +201,7 @@ class BodyStack:
                 for i in np.flatnonzero(done[k]):
                     reset_obs[i], infos[i] = w.envs.envs[i].reset()
                     self._elapsed[k, i] = 0
-                w.__dict__["info"] = infos
+                w.info = infos
             if need_obs:   # a body reset in the step senses gymnasium's reset observation (AutoresetMode.SAME_STEP)
                 obs.extend(reset_obs[i] if i in reset_obs else w.observation(i) for i in range(self.batch))
         return obs
@@ -263,7 +263,7 @@ class BodyStack:
                     self.members, self.batch, -1))
         if unstable is not None and unstable.any():
             cols[unstable] = np.nan
-        state, color = w0._buffers["state"], self.color
+        state, color = w0.state, self.color
         if state.dtype in NUMPY_DTYPES and state.device.type == "cpu" and color.device.type == "cpu":
             cols = cols.astype(np.float32 if state.dtype == torch.float32 else np.float64, copy=False)
             clean = torch.from_numpy(cols)
@@ -294,8 +294,7 @@ class BodyStack:
                 outs.append(torch.add(clean[k], self.color[k], alpha=w.noise))
             out = torch.stack(outs)
         for w, s, cl in zip(self.worlds, out.unbind(0), clean.unbind(0), strict=True):
-            w._buffers["state"] = s                  # plain dict writes: nn.Module.__setattr__ costs µs
-            w.__dict__["clean"] = cl
+            w.sensed(s, cl)
         return out
 
     def _noise_arrays(self, color: torch.Tensor):

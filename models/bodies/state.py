@@ -71,7 +71,7 @@ def load_world_state(world, state: dict) -> None:
         return (x.numpy() if isinstance(x, torch.Tensor) else np.asarray(x)).astype(dtype, copy=True)
 
     world.envs.reset(seed=world.seed)
-    world.__dict__["_stack"] = None             # the arrays below are new: a stack adopts them again
+    world._stack = None             # the arrays below are new: a stack adopts them again
     bodies = world.mujoco_envs()
     if bodies is not None and state.get("mj_state") is not None:
         for b, full in zip(bodies, state["mj_state"], strict=True):

@@ -130,6 +130,8 @@ class GymWorld(nn.Module):
                  env_kwargs: dict | None = None, physics_threads: int = 0, effector: str | None = None,
                  actuation: str = "torque", servo_kp: float = SERVO_KP, servo_kv: float = SERVO_KV):
         super().__init__()
+        self._stack = None                  # the BodyStack whose arrays this world's are views of (it steps it)
+        self._cells, self._effector_cells = None, {}   # the coverage counters, made at their first call
         default_gl()
         gym = gymnasium_module()
         batch = check_int(batch, "batch")
@@ -229,7 +231,7 @@ class GymWorld(nn.Module):
         the vector env reset with the world's seeds, fresh histories and noise colour; the B observations."""
         obs, info = self.envs.reset(seed=self.seed)
         self.info = info
-        self.__dict__["_stack"] = None             # the arrays below are new: a stack adopts them again
+        self._stack = None             # the arrays below are new: a stack adopts them again
         self._new_history()
         self.color = torch.zeros_like(self.color)
         if self.muscles:
@@ -248,14 +250,22 @@ class GymWorld(nn.Module):
 
     def _apply(self, fn, recurse=True):
         """``Module.to`` and friends replace the buffers: the stack that stepped this world adopts them again."""
-        self.__dict__["_stack"] = None
+        self._stack = None
         return super()._apply(fn, recurse)
+
+    def sensed(self, state: torch.Tensor, clean: torch.Tensor) -> None:
+        """Take the sensors that the stepping :class:`models.bodies.stack.BodyStack` computed for this world: s_t
+        with its noise (the ``state`` buffer) and without it (``clean``). A stack of P worlds makes P of these calls
+        per step, so the module writes its own buffer and attribute dicts: ``nn.Module.__setattr__`` costs 5.7 µs
+        a call here, ``register_buffer`` 3 µs, the dict write 0.2 µs."""
+        self._buffers["state"] = state
+        self.__dict__["clean"] = clean
 
     def _solo(self):
         """The stack of this world alone, which steps it (made again when another stack has adopted the world)."""
         from .stack import BodyStack
 
-        stack = self.__dict__.get("_stack")
+        stack = self._stack
         if stack is None or stack.members != 1:
             stack = BodyStack([self])
         return stack
@@ -333,7 +343,7 @@ class GymWorld(nn.Module):
         (:class:`models.bodies.measures.CellCounter`)."""
         if self.effector is None:
             return 0.0
-        counters = self.__dict__.setdefault("_effector_cells", {})
+        counters = self._effector_cells
         if cell not in counters:                   # counted incrementally, as the root's coverage
             counters[cell] = CellCounter((0, 1, 2), cell)
         return counters[cell].count(self._effector)
@@ -351,9 +361,9 @@ class GymWorld(nn.Module):
         """Distinct 1 m cells visited by the roots over the run (x, y; x alone for a planar runner), mean over
         bodies: :func:`models.bodies.measures.coverage` (0 for a body without a root that travels), counted
         incrementally (:class:`models.bodies.measures.CellCounter`)."""
-        if "_cells" not in self.__dict__:
-            self.__dict__["_cells"] = CellCounter(self.root.ground)
-        return self.__dict__["_cells"].count(self._path)
+        if self._cells is None:
+            self._cells = CellCounter(self.root.ground)
+        return self._cells.count(self._path)
 
     def visited_cells(self) -> list[np.ndarray]:
         """Per body, the cells behind :meth:`coverage` (:func:`models.bodies.measures.visited_cells`)."""
