@@ -14,7 +14,7 @@ from torch import nn
 from pitorch import small
 from pitorch.checks import check_finite, check_spd
 from pitorch.oscillator import rotation
-from pitorch.small import Views, numpy_view, one_learner
+from pitorch.small import Views, numpy_view
 from pitorch.xp import NUMPY, TORCH
 
 from .tensors import affine, gaussian, matrix, scalar
@@ -55,24 +55,21 @@ class _Controller(nn.Module):
 
     impl = "torch"
     """How ``forward`` computes outside autograd: ``"numpy"`` (one small learner on the CPU, :mod:`pitorch.small`)
-    or ``"torch"``, chosen by :meth:`resolve_impl`."""
+    or ``"torch"``, chosen by :meth:`set_impl`."""
 
-    def resolve_impl(self, impl: str | None = None) -> None:
+    def set_impl(self, impl: str = "auto") -> None:
         """Choose, once, how ``forward`` computes outside autograd: ``"numpy"`` on views of C and h for one learner
-        (C of shape (m, n), or one member (1, m, n)) on the CPU, ``"torch"`` otherwise. Without ``impl`` by
-        :func:`pitorch.small.choose` for one row (at construction, after ``.to()`` and when members are stacked);
-        the training loop passes its choice for the run, and a controller without a NumPy form stays torch."""
+        (C of shape (m, n), or one member (1, m, n)) on the CPU, ``"torch"`` otherwise; ``"auto"`` by
+        :func:`pitorch.small.choose` for one row (at construction, after ``.to()`` and when members are stacked).
+        The rule is :func:`pitorch.small.resolve`: the training loop passes its choice for the run, and a
+        controller without a NumPy form (no C and h) stays torch."""
         C, h = self._parameters.get("C"), self._parameters.get("h")
-        if impl not in (None, "numpy", "torch"):
-            raise ValueError(f"impl must be 'numpy' or 'torch', got {impl!r}")
-        can = C is not None and h is not None and one_learner(C)
-        if impl is None:
-            impl = small.choose(C, 1, max(C.shape[-2:])) if can else "torch"
-        self.__dict__["impl"] = "numpy" if impl == "numpy" and can else "torch"
+        has = C is not None and h is not None
+        self.__dict__["impl"] = small.resolve(impl, C, "C", "(m, n) or (1, m, n)", has_numpy=has)
 
     def _apply(self, fn, *args, **kwargs):
         out = super()._apply(fn, *args, **kwargs)
-        self.resolve_impl()   # .to(), .double(), .cuda(): the tensors may have moved
+        self.set_impl()   # .to(), .double(), .cuda(): the tensors may have moved
         return out
 
     def _small(self, s) -> bool:
@@ -204,7 +201,7 @@ class TanhController(_Controller):
             h = h.detach().clone().to(dtype=C.dtype, device=C.device)
         self.C = nn.Parameter(C.detach().clone())
         self.h = nn.Parameter(h)
-        self.resolve_impl()
+        self.set_impl()
 
     def pre_activation(self, s: torch.Tensor) -> torch.Tensor:
         """z = C s + h, shape (B, m)."""
@@ -253,7 +250,7 @@ class DEPController(_Controller):
             matrix(torch.as_tensor(h, dtype=C.dtype).reshape(1, -1), "h", (1, m))[0]
         self.C = nn.Parameter(C.detach().clone(), requires_grad=False)
         self.h = nn.Parameter(h.detach().clone().to(device=C.device), requires_grad=False)
-        self.resolve_impl()
+        self.set_impl()
 
     def pre_activation(self, s: torch.Tensor) -> torch.Tensor:
         """z = κ q / (‖q‖ + δ) + h with q = C s, shape (B, m)."""

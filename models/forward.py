@@ -40,7 +40,7 @@ from pitorch import small
 from pitorch.checks import cached_eye, check_finite
 from pitorch.checks import check_int as _positive_int
 from pitorch.checks import check_number as _number
-from pitorch.small import Views, numpy_view, one_learner
+from pitorch.small import Views, numpy_view
 from pitorch.xp import NUMPY, TORCH
 
 from .tensors import affine, matrix
@@ -159,29 +159,24 @@ class LinearForwardModel(nn.Module):
             self.register_buffer("prior", self._weights().clone())
         if estimator == "lpz":
             self.register_buffer("A_native", A0.detach().clone())
-        self.resolve_impl()
+        self.set_impl()
 
     impl = "torch"
     """How :meth:`learn` computes: ``"numpy"`` (the SGD estimator of one small learner on the CPU,
-    :mod:`pitorch.small`) or ``"torch"``, chosen by :meth:`resolve_impl`."""
+    :mod:`pitorch.small`) or ``"torch"``, chosen by :meth:`set_impl`."""
 
-    def resolve_impl(self, impl: str | None = None) -> None:
+    def set_impl(self, impl: str = "auto") -> None:
         """Choose, once, how :meth:`learn` computes: ``"numpy"`` on views of the buffers for the SGD estimator of
-        one learner (A of shape (n, m), or one member (1, n, m)) on the CPU, ``"torch"`` otherwise (RLS,
-        populations, other devices). Without ``impl`` by :func:`pitorch.small.choose` for one row (at
-        construction, after ``.to()`` and when members are stacked); the training loop passes its choice for the
-        run, and an estimator without a NumPy form stays torch."""
-        A = self._buffers["A"]
-        if impl not in (None, "numpy", "torch"):
-            raise ValueError(f"impl must be 'numpy' or 'torch', got {impl!r}")
-        can = self.estimator == "sgd" and one_learner(A)
-        if impl is None:
-            impl = small.choose(A, 1, max(A.shape[-2:])) if can else "torch"
-        self.__dict__["impl"] = "numpy" if impl == "numpy" and can else "torch"
+        one learner (A of shape (n, m), or one member (1, n, m)) on the CPU, ``"torch"`` otherwise; ``"auto"`` by
+        :func:`pitorch.small.choose` for one row (at construction, after ``.to()`` and when members are stacked).
+        The rule is :func:`pitorch.small.resolve`: the training loop passes its choice for the run, and an
+        estimator without a NumPy form (RLS, lpz) stays torch."""
+        self.__dict__["impl"] = small.resolve(impl, self._buffers["A"], "A", "(n, m) or (1, n, m)",
+                                              has_numpy=self.estimator == "sgd")
 
     def _apply(self, fn, *args, **kwargs):
         out = super()._apply(fn, *args, **kwargs)
-        self.resolve_impl()   # .to(), .double(), .cuda(): the buffers may have moved
+        self.set_impl()   # .to(), .double(), .cuda(): the buffers may have moved
         return out
 
     # -- the model --------------------------------------------------------------------------------------

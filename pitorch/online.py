@@ -17,7 +17,7 @@ from torch import nn
 
 from .checks import check_int as _check_int
 from .estimators import gaussian_mi_from_cov
-from .small import Views, fits, numpy_view
+from .small import IMPLS, Views, fits, numpy_view
 from .xp import NUMPY, TORCH
 
 __all__ = ["OnlineGaussianPI", "moments_update"]
@@ -188,14 +188,14 @@ class OnlineGaussianPI(nn.Module):
             return impl
         return "numpy" if self._numpy else "torch"
 
-    def set_impl(self, impl: str) -> None:
+    def set_impl(self, impl: str = "auto") -> None:
         """Run :meth:`update` on ``impl``'s backend (``"numpy"`` where the moments are one learner's CPU
-        float tensors, else ``"torch"``) instead of choosing by the batch at the first update; the training loop
-        sets it once for all its pieces. The choice holds through :meth:`reset`, a load and ``.to()`` (which
-        only check again that NumPy can view the moments)."""
-        if impl not in ("numpy", "torch"):
-            raise ValueError(f"impl must be 'numpy' or 'torch', got {impl!r}")
-        self.__dict__["_impl"] = impl
+        float tensors, else ``"torch"``) instead of choosing by the batch at the first update (``"auto"``, the
+        default); the training loop sets it once for all its pieces. The choice holds through :meth:`reset`, a
+        load and ``.to()`` (which only check again that NumPy can view the moments)."""
+        if impl not in IMPLS:
+            raise ValueError(f"Invalid impl: {impl!r} (expected one of {', '.join(map(repr, IMPLS))})")
+        self.__dict__["_impl"] = None if impl == "auto" else impl
         self.__dict__["_numpy"] = None   # decided at the next update
 
     def _want(self, lead: tuple) -> str:

@@ -19,7 +19,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["SMALL_ROWS", "SMALL_DIM", "NUMPY_DTYPES", "fits", "one_learner", "choose", "numpy_view", "Views"]
+__all__ = ["SMALL_ROWS", "SMALL_DIM", "NUMPY_DTYPES", "IMPLS", "fits", "one_learner", "choose", "resolve", "numpy_view",
+           "Views"]
 
 SMALL_ROWS = 1024
 """At most this many rows (robots) B. Measured on tanh-chain (n = m = 6, TiPI, one learner, 2 CPU cores), every
@@ -51,6 +52,31 @@ def choose(x: torch.Tensor, rows: int, cols: int) -> str:
     training loop applies it once, at construction, to all its pieces together; an optimizer or a module used
     alone applies it to itself with one row."""
     return "numpy" if one_learner(x) and fits(x, rows, cols) else "torch"
+
+
+IMPLS = ("auto", "torch", "numpy")
+"""The backends a piece's ``set_impl`` (and an optimizer's ``impl`` argument) takes."""
+
+
+def resolve(impl: str, x: torch.Tensor, name: str, shape: str, has_numpy: bool = True) -> str:
+    """The backend that a piece's ``set_impl(impl)`` takes, by one rule for every piece (the rule's optimizers,
+    the controllers, the forward model):
+
+    * ``"auto"``: :func:`choose` for one row;
+    * ``"numpy"``: refused (``ValueError``) where the piece's tensor ``x`` (called ``name``, of the one learner's
+      ``shape``) is not one learner (:func:`one_learner`);
+    * a piece with no NumPy form (``has_numpy`` False: RLS and lpz models, a controller without C and h) runs
+      torch whatever is asked, so that the training loop can give its one choice to every piece."""
+    if impl not in IMPLS:
+        raise ValueError(f"Invalid impl: {impl!r} (expected one of {', '.join(map(repr, IMPLS))})")
+    if not has_numpy:
+        return "torch"
+    if impl == "auto":
+        return choose(x, 1, max(x.shape[-2:]))
+    if impl == "numpy" and not one_learner(x):
+        raise ValueError(f"Invalid impl: 'numpy' runs one learner ({name} of shape {shape}) on the CPU in "
+                         f"float32 or float64; got {name} of shape {tuple(x.shape)}, {x.dtype} on {x.device}")
+    return impl
 
 
 def numpy_view(x: torch.Tensor) -> np.ndarray:

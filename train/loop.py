@@ -141,8 +141,6 @@ class Loop:
         for piece in (setup.controller, setup.model, getattr(setup.rule, "optimizer", None), self.pi_estimate):
             if callable(getattr(piece, "set_impl", None)):
                 piece.set_impl(impl)
-            elif callable(getattr(piece, "resolve_impl", None)):
-                piece.resolve_impl(impl)
         self._xp = NUMPY if impl == "numpy" else TORCH
         self._views = Views()
         # the order of the rule, the model and the next action (ORDERS), chosen once

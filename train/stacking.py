@@ -83,8 +83,8 @@ def stack_modules(modules: list[torch.nn.Module]) -> torch.nn.Module:
     if hasattr(first, "generator"):
         out.generator = [mod.generator for mod in modules]
     out.members = len(modules)
-    if hasattr(out, "resolve_impl"):   # the implementation is chosen anew for the stack (one member or many)
-        out.resolve_impl()
+    if hasattr(out, "set_impl"):   # the implementation is chosen anew for the stack (one member or many)
+        out.set_impl()
     return out
 
 

@@ -41,10 +41,10 @@ from torch.optim import Optimizer
 
 from .. import small
 from ..checks import check_hyperparameter
-from ..small import Views, numpy_view, one_learner
+from ..small import Views, numpy_view
 from ..xp import NUMPY, TORCH, backend
 
-IMPLS = ("auto", "torch", "numpy")
+IMPLS = small.IMPLS
 """The implementations of :class:`DEP` (its ``impl`` argument)."""
 
 __all__ = ["DEP", "IMPLS", "dep_matrix", "dep_normalize", "dep_core", "dep_normalize_core"]
@@ -176,17 +176,13 @@ class DEP(Optimizer):
             got = tuple(inverse_model.shape) if isinstance(inverse_model, torch.Tensor) else type(inverse_model)
             raise ValueError(f"inverse_model must be a tensor of shape ({m}, {n}), got {got}")
         self.inverse_model = inverse_model.detach().to(dtype=C.dtype, device=C.device)
-        self.set_impl(small.choose(C, 1, max(m, n)) if impl == "auto" else impl)
+        self.set_impl(impl)
 
-    def set_impl(self, impl: str) -> None:
-        """Run the step on ``impl``'s backend (``"numpy"`` or ``"torch"``, :mod:`pitorch.xp`) from now on; the
-        training loop sets it once for all its pieces (:func:`pitorch.small.choose`). The window carries over."""
-        C = self.param_groups[0]["params"][0]
-        if impl not in IMPLS[1:]:
-            raise ValueError(f"Invalid impl: {impl!r} (expected 'torch' or 'numpy')")
-        if impl == "numpy" and not one_learner(C):
-            raise ValueError(f"Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in "
-                             f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
+    def set_impl(self, impl: str = "auto") -> None:
+        """Run the step on ``impl``'s backend (``"numpy"`` or ``"torch"``, :mod:`pitorch.xp`; ``"auto"`` by
+        :func:`pitorch.small.choose`) from now on, by the rule of :func:`pitorch.small.resolve`; the training loop
+        sets it once for all its pieces. The window carries over."""
+        impl = small.resolve(impl, self.param_groups[0]["params"][0], "C", "(m, n) or (1, m, n)")
         self.impl = impl
         self._xp = backend(impl)
         self._views, self._window_view = Views(), None   # NumPy's views of C, M, h and of the last window

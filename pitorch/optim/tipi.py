@@ -28,12 +28,12 @@ from .. import small
 from ..checks import check_hyperparameter as _finite_number
 from ..checks import check_lr as _check_lr
 from ..members import check_member_values
-from ..small import Views, numpy_view, one_learner
+from ..small import Views, numpy_view
 from ..xp import NUMPY, backend
 from .forward_model import ModelArrays, model_fitting, model_matrices
 from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZATION, g_prime, tipi_step, tipi_update
 
-IMPLS = ("auto", "torch", "numpy")
+IMPLS = small.IMPLS
 """The implementations of :class:`TiPI` (its ``impl`` argument)."""
 
 __all__ = ["TiPI", "IMPLS", "model_matrices", "model_fitting", "check_action", "g_prime", "tipi_update",
@@ -184,18 +184,17 @@ class TiPI(Optimizer):
             raise ValueError("Invalid model: TiPI needs model= (the forward model's A, S, b)")
         self.model = model
         self._model(C)                                   # fail early on a model that does not fit C
-        self.set_impl(small.choose(C, 1, max(C.shape[-2:])) if impl == "auto" else impl)
+        self.set_impl(impl)
 
-    def set_impl(self, impl: str) -> None:
-        """Run the step on ``impl``'s backend (``"numpy"`` or ``"torch"``, :mod:`pitorch.xp`) from now on; the
-        training loop sets it once for all its pieces (:func:`pitorch.small.choose`). The state carries over."""
+    def set_impl(self, impl: str = "auto") -> None:
+        """Run the step on ``impl``'s backend (``"numpy"`` or ``"torch"``, :mod:`pitorch.xp`; ``"auto"`` by
+        :func:`pitorch.small.choose`) from now on, by the rule of :func:`pitorch.small.resolve`; the training loop
+        sets it once for all its pieces. The state carries over."""
         C = self.param_groups[0]["params"][0]
+        impl = small.resolve(impl, C, "C", "(m, n) or (1, m, n)")
         lr = self.param_groups[0]["lr"]
-        if impl not in IMPLS[1:]:
-            raise ValueError(f"Invalid impl: {impl!r} (expected 'torch' or 'numpy')")
-        if impl == "numpy" and not (one_learner(C) and (not isinstance(lr, torch.Tensor) or lr.numel() == 1)):
-            raise ValueError(f"Invalid impl: 'numpy' runs one learner (C of shape (m, n) or (1, m, n)) on the CPU in "
-                             f"float32 or float64; got C of shape {tuple(C.shape)}, {C.dtype} on {C.device}")
+        if impl == "numpy" and isinstance(lr, torch.Tensor) and lr.numel() != 1:
+            raise ValueError(f"Invalid impl: 'numpy' runs one learner, got {lr.numel()} members' learning rates")
         self.impl = impl
         self._xp = backend(impl)
         # the backend's arrays of the state (owned: copied once after a state_dict), of the model and of C, h

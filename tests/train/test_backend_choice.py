@@ -63,3 +63,38 @@ def test_a_rule_alone_chooses_by_the_same_rule_with_one_row():
     h3 = torch.nn.Parameter(torch.zeros(3, 2, dtype=torch.float64))
     stacked = tuple(x.expand(3, *x.shape).clone() for x in model)
     assert TiPI([C3, h3], model=stacked).impl == choose(C3, 1, 2) == "torch"
+
+
+def _pieces(P: int) -> dict:
+    """A controller, an SGD and an RLS model, TiPI and the PI estimate of P members (C of shape (P, 2, 2))."""
+    from models import LinearForwardModel, TanhController
+    from pitorch.online import OnlineGaussianPI
+    from pitorch.optim import TiPI
+    from pitorch.train.stacking import stack_modules
+
+    ctrl = stack_modules([TanhController(0.5 * torch.eye(2, dtype=torch.float64)) for _ in range(P)])
+    sgd, rls = (stack_modules([LinearForwardModel(2, 2, estimator=e).double() for _ in range(P)])
+                for e in ("sgd", "rls"))
+    rule = TiPI([ctrl.C, ctrl.h], model=sgd)
+    return {"controller": ctrl, "sgd model": sgd, "rls model": rls, "TiPI": rule, "PI": OnlineGaussianPI(2)}
+
+
+@pytest.mark.parametrize("piece", ["controller", "sgd model", "rls model", "TiPI", "PI"])
+def test_every_piece_takes_the_same_set_impl(piece):
+    """One method, one rule (pitorch.small.resolve) on every piece that the loop gives its choice: the same three
+    names, the same refusal of a fourth; "numpy" refused for three members where the piece has a NumPy form;
+    a piece without one (the RLS model) runs torch whatever is asked; "auto" is the rule for one row."""
+    one, three = _pieces(1)[piece], _pieces(3)[piece]
+    with pytest.raises(ValueError, match=r"^Invalid impl: 'fast' \(expected one of 'auto', 'torch', 'numpy'\)$"):
+        one.set_impl("fast")
+    for impl in ("torch", "numpy", "auto"):
+        one.set_impl(impl)
+        if piece == "PI" and impl == "auto":   # the estimate chooses by the batch of its first update
+            assert one.impl is None
+        else:
+            assert one.impl == ("torch" if piece == "rls model" else "numpy" if impl == "auto" else impl)
+    if piece in ("controller", "sgd model", "TiPI"):
+        with pytest.raises(ValueError, match=r"^Invalid impl: 'numpy' runs one learner \(. of shape .*3, 2, 2"):
+            three.set_impl("numpy")
+    three.set_impl("auto")
+    assert three.impl in (None, "torch")
