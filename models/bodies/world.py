@@ -14,16 +14,7 @@ from pitorch.checks import check_int, check_number
 
 from .environment import NO_TIME_LIMIT, MissingExtraError, accepts, default_gl, gymnasium_module
 from .joints import RootFreedom, root_freedom
-from .measures import (
-    EFFECTOR_CELL,
-    CellCounter,
-    Rows,
-    joint_amplitude,
-    joint_spread,
-    speed,
-    upright,
-    visited_cells,
-)
+from .measures import EFFECTOR_CELL, CellCounter, Rows, joint_amplitude, joint_spread, speed, upright, visited_cells
 from .muscles import provider_module, quiet_making
 from .physics import Physics, never, termination, time_limit
 from .sensing import choose_sensors
