@@ -287,9 +287,9 @@ def pi_objective_grad_small(R: torch.Tensor, D: torch.Tensor, damping, value: bo
 
     Returns:
         (K, grad, ok): K of shape (...) or None where ``value`` is False, grad (..., n, n), and ok (...) False
-        where a member's factorization failed (its loop is not stable, or not solvable in this precision). That
-        member's numbers are then not to be used: :func:`pi_objective_grad`'s general path raises the precise
-        error.
+        where a member's factorization failed (its loop is not stable, or not solvable in this precision; with
+        ``value``, also where its D is not positive definite, whose Cholesky factor K needs). That member's
+        numbers are then not to be used: :func:`pi_objective_grad`'s general path raises the precise error.
     """
     n, lead = R.shape[-1], R.shape[:-2]
     eye = cached_eye(n, R.dtype, R.device)

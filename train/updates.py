@@ -211,9 +211,9 @@ def _model_rule(kind, specs, model, param_map):
     records (their settings must agree; one rate per member), and its schedule."""
     settings = _same(specs, lambda r: r.settings, f"{kind.__name__}'s settings")
     bases = _bases(specs)
-    # the loop tests the sensors itself at every step (max_abs_sensor) and the model learns from them: the rule's
-    # own finiteness tests of s and of the model's A, S, b (4 host reductions a step) are off, as the other rules'
-    opt = kind(_params(specs, param_map), lr=bases[0], model=model, **{"check_finite": False, **settings})
+    # TiPI's and Sox's own finiteness tests cover the forward model's A, S, b, which the loop does not test: they
+    # stay as the records set them (a diverging model stops the run with its named error, before C turns NaN)
+    opt = kind(_params(specs, param_map), lr=bases[0], model=model, **settings)
     return opt, _schedule(opt, specs, bases)
 
 
@@ -331,6 +331,7 @@ class DEPUpdate(_OptimizerUpdate):
             other = r.settings.get("inverse_model")
             if (other is None) != (M is None) or (M is not None and not torch.equal(other, M)):
                 raise ValueError("the members' DEP rules differ in their inverse model: they cannot be stacked")
+        # DEP's own test covers only the sensor batch, which the loop tests at every step (max_abs_sensor)
         super().__init__(DEP(_params(specs, param_map), inverse_model=M, **{"check_finite": False, **settings}), None)
 
     def step(self, s, a, s_next) -> dict:
