@@ -119,3 +119,28 @@ def test_variant_scalars_undo_flat_scalars():
     named = {"dep": {"world/speed": 0.1, "info/pi_estimate": 2.0}, "uniform": {"world/speed": 0.01}}
     assert flat_scalars(named)["dep/world/speed"] == 0.1
     assert variant_scalars(flat_scalars(named)) == named
+
+
+def test_the_cheetahs_softer_servos_chosen_by_its_study_reach_its_bodies():
+    """HalfCheetah's default servo gain is the study's choice (servo_kp 2, docs/defaults.md), the other bodies keep
+    4, and the built world drives its bodies with it: each actuator's gain is the motor's largest torque times
+    servo_kp over the joint's half range, as a world built with servo_kp=2 has."""
+    pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
+    import torch
+
+    from models import GymWorld
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.runner import build_setup
+
+    cheetah = EXPERIMENTS["halfcheetah"]
+    cfg = apply_overrides(cheetah.config(), {"variants": "dep", "batch": 1})
+    assert (cfg.actuation, cfg.servo_kp, cfg.dep_kappa) == ("servo", 2.0, 2.0)
+    assert EXPERIMENTS["swimmer"].config().servo_kp == EXPERIMENTS["hopper"].config().servo_kp == 4.0
+    ((_, options),) = cheetah.variants(cfg)
+    world = build_setup(cheetah, cfg, options, "cpu", torch.float64).world
+    built = world.mujoco_envs()[0].unwrapped.model
+    want = GymWorld("HalfCheetah-v5", batch=1, velocities=True, actuation="servo", servo_kp=2.0)
+    ref = want.mujoco_envs()[0].unwrapped.model
+    assert torch.equal(torch.from_numpy(built.actuator_gainprm.copy()), torch.from_numpy(ref.actuator_gainprm.copy()))
+    stiff = GymWorld("HalfCheetah-v5", batch=1, velocities=True, actuation="servo", servo_kp=4.0)
+    assert not (stiff.mujoco_envs()[0].unwrapped.model.actuator_gainprm == built.actuator_gainprm).all()

@@ -174,15 +174,19 @@ class SwimmerConfig(BodyConfig):
 
 @dataclass
 class HalfCheetahConfig(BodyConfig):
-    """HalfCheetah-v5: a planar runner with six hinge joints, driven by position servos by default (chosen by the
-    study of docs/defaults.md: DEP runs there on its feet at >= 2 x the floor in 6 of 8 evaluation seeds)."""
+    """HalfCheetah-v5: a planar runner with six hinge joints, driven by soft position servos by default (chosen by
+    the studies of docs/defaults.md: DEP runs there on its feet at >= 2 x the floor in 7 of 8 evaluation seeds)."""
 
     env_id: str = doc("HalfCheetah-v5", "gymnasium id of a MuJoCo body with hinge actuators")
-    actuation: str = doc("servo", "the motors: servo (default here: DEP runs upright at >= 2 x the floor in 6 of 8 "
+    actuation: str = doc("servo", "the motors: servo (default here: DEP runs upright at >= 2 x the floor in 7 of 8 "
                                   "evaluation seeds on them, in 3 of 8 on torques) or torque (the body's own motors)",
                          choices=ACTUATIONS)
-    dep_kappa: float = doc(2.0, "DEP's kappa (chosen by the study on tuning seeds 1-8 among 0.5, 1, 2 on servos: "
-                                "docs/defaults.md)", lambda x: x > 0)
+    dep_kappa: float = doc(2.0, "DEP's kappa (chosen by the studies on tuning seeds 1-8 among 0.5, 1, 1.5, 2, 2.5, "
+                                "3 on servos: docs/defaults.md)", lambda x: x > 0)
+    servo_kp: float = doc(2.0, "servo actuation: the torque at an angle error of the joint's half range, as a "
+                               "multiple of the motor's largest torque (2 here, softer than the other bodies' 4: "
+                               "chosen by the study on tuning seeds 1-8 among 2, 4, 8; with it DEP clears its target "
+                               "in 7 of 8 evaluation seeds, 6 of 8 at 4)", lambda x: x > 0)
     velocities: bool = doc(True, "add the scaled joint velocities to the sensors (with them DEP runs the cheetah "
                                  "upright at 0.13-0.30 m/s in each of 8 seeds; docs/bodies.md)")
     target_upright: float = doc(0.9, "claim: a rule's world/upright is at least this (on its feet, not on its "
