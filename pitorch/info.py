@@ -301,7 +301,7 @@ def pi_objective_grad_small(R: torch.Tensor, D: torch.Tensor, damping, value: bo
     Sigma = torch.linalg.lu_solve(LU, piv, D.reshape(*lead, n * n, 1)).view(*lead, n, n)
     L, info = torch.linalg.cholesky_ex(Sigma)   # a singular M leaves inf/NaN or an indefinite Σ: caught here
     if isinstance(damping, torch.Tensor):   # 2 ∂K/∂Σ = Σ⁻¹ − 2 λ 1
-        G = torch.cholesky_inverse(L) + (-2.0 * damping.to(R)).reshape(*lead, 1, 1) * eye
+        G = torch.cholesky_inverse(L) + -2.0 * per_member(damping, L) * eye
     else:
         G = torch.add(torch.cholesky_inverse(L), eye, alpha=-2.0 * damping)
     Lam2 = torch.linalg.lu_solve(LU, piv, G.reshape(*lead, n * n, 1), adjoint=True).view(*lead, n, n)   # 2 Λ

@@ -331,8 +331,7 @@ class DEPUpdate(_OptimizerUpdate):
             other = r.settings.get("inverse_model")
             if (other is None) != (M is None) or (M is not None and not torch.equal(other, M)):
                 raise ValueError("the members' DEP rules differ in their inverse model: they cannot be stacked")
-        # DEP's own test covers only the sensor batch, which the loop tests at every step (max_abs_sensor)
-        super().__init__(DEP(_params(specs, param_map), inverse_model=M, **{"check_finite": False, **settings}), None)
+        super().__init__(DEP(_params(specs, param_map), inverse_model=M, **settings), None)
 
     def step(self, s, a, s_next) -> dict:
         self._step(s_next, a)
