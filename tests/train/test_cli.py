@@ -55,9 +55,9 @@ BODIES = ("swimmer", "halfcheetah", "hopper", "ant", "humanoid", "overactuated")
 # every kind of variant on some body, a rule and a floor on each (each variant of a body costs seconds)
 BODY_VARIANTS = {"swimmer": "tipi,sox,colored,random", "halfcheetah": "dep,initial,uniform", "hopper": "sox,uniform",
                  "ant": "dep,colored", "humanoid": "dep,uniform", "overactuated": "tipi,pink"}
-# the humanoid runs with servo motors (torques are its default): the actuation through the CLI, the
-# clip and the floor
-BODY_SETS = {"humanoid": ("--set", "actuation=servo")}
+# the humanoid runs on its torques (servos are its default, as the swimmer's and the cheetah's, which run on them
+# here): the actuation through the CLI, the clip and the floor on the body's own motors
+BODY_SETS = {"humanoid": ("--set", "actuation=torque")}
 # the bodies with a fixed base (no speed, no ground coverage) and a named effector; they log the joint spread
 EFFECTOR_BODIES = ("overactuated",)
 
@@ -80,7 +80,7 @@ def test_each_experiment_end_to_end(name, tmp_path, capsys):
     config = json.loads((run_dir / "config.json").read_text())
     assert config["steps"] == 40 and config["batch"] == 4
     if name in BODY_SETS:
-        assert config["actuation"] == "servo"
+        assert config["actuation"] == BODY_SETS[name][1].split("=")[1]
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["status"] == "done" and summary["env_steps_per_second"] > 0
     assert summary["config"] == config and summary["claims"]

@@ -144,3 +144,35 @@ def test_the_cheetahs_softer_servos_chosen_by_its_study_reach_its_bodies():
     assert torch.equal(torch.from_numpy(built.actuator_gainprm.copy()), torch.from_numpy(ref.actuator_gainprm.copy()))
     stiff = GymWorld("HalfCheetah-v5", batch=1, velocities=True, actuation="servo", servo_kp=4.0)
     assert not (stiff.mujoco_envs()[0].unwrapped.model.actuator_gainprm == built.actuator_gainprm).all()
+
+
+def test_the_humanoids_settings_chosen_by_its_studies_reach_its_rules_and_motors():
+    """The humanoid's defaults are its studies' choices (docs/defaults.md): stiff servos (``servo_kp`` 8), DEP's
+    κ = 10 (the pre-activation's norm over 17 motors) and TiPI's ε_C = 3. The built setups carry them: DEP's
+    controller normalizes to κ = 10, TiPI's rule steps with ε_C = 3, and the world's actuators are the servos of a
+    world built with ``actuation="servo", servo_kp=8`` (gains and biases), neither those of ``servo_kp`` 4 nor the
+    body's torques; the ant keeps the torque bodies' defaults."""
+    pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
+    import torch
+
+    from models import GymWorld
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.runner import build_setup
+
+    humanoid = EXPERIMENTS["humanoid"]
+    cfg = apply_overrides(humanoid.config(), {"variants": "tipi,dep", "batch": 1})
+    assert (cfg.actuation, cfg.servo_kp, cfg.dep_kappa, cfg.lr) == ("servo", 8.0, 10.0, 3.0)
+    ant = EXPERIMENTS["ant"].config()
+    assert (ant.actuation, ant.dep_kappa, ant.lr) == ("torque", 1.0, 0.3)
+    setups = {name: build_setup(humanoid, cfg, options, "cpu", torch.float64) for name, options in
+              humanoid.variants(cfg)}
+    assert setups["dep"].controller.kappa == 10.0 and setups["tipi"].rule.lr == 3.0
+    built = setups["dep"].world.mujoco_envs()[0].unwrapped.model
+    def model(**kwargs):
+        return GymWorld("Humanoid-v5", batch=1, **kwargs).mujoco_envs()[0].unwrapped.model
+
+    servo = model(actuation="servo", servo_kp=8.0)
+    for prm in ("actuator_gainprm", "actuator_biasprm", "actuator_biastype"):
+        assert (getattr(built, prm) == getattr(servo, prm)).all(), prm
+    for other in (model(actuation="servo", servo_kp=4.0), model()):
+        assert not (built.actuator_gainprm == other.actuator_gainprm).all()
