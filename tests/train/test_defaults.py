@@ -168,6 +168,7 @@ def test_the_humanoids_settings_chosen_by_its_studies_reach_its_rules_and_motors
               humanoid.variants(cfg)}
     assert setups["dep"].controller.kappa == 10.0 and setups["tipi"].rule.lr == 3.0
     built = setups["dep"].world.mujoco_envs()[0].unwrapped.model
+
     def model(**kwargs):
         return GymWorld("Humanoid-v5", batch=1, **kwargs).mujoco_envs()[0].unwrapped.model
 

@@ -231,8 +231,9 @@ class HumanoidConfig(WalkerConfig):
                                   "floor's ground in 7 of 8 evaluation seeds on them) or torque (the body's own "
                                   "motors; docs/defaults.md measures both)", choices=ACTUATIONS)
     servo_kp: float = doc(8.0, "servo actuation: the torque at an angle error of the joint's half range, as a "
-                               "multiple of the motor's largest torque (8 here, stiffer than the other bodies' 4: "
-                               "chosen with DEP's kappa by the study on tuning seeds 1-8 among 2, 4, 8)",
+                               "multiple of the motor's largest torque (8 here, stiffer than the swimmer's, the "
+                               "hopper's and the ant's 4: chosen with DEP's kappa by the study on tuning seeds 1-8 "
+                               "among 2, 4, 8)",
                           lambda x: x > 0)
     dep_kappa: float = doc(10.0, "DEP's kappa (chosen by the studies on tuning seeds 1-8 among 1, 2, 4, 6, 8, 10, 12 "
                                  "on servos: docs/defaults.md); the norm of the pre-activation over all 17 motors, "
