@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+from pitorch.train.config import apply_overrides
 from pitorch.train.defaults import main, score, wilson
 from pitorch.train.experiments import EXPERIMENTS
 from pitorch.train.experiments.floors import claim_lines, floor_report, seed_success
@@ -121,6 +122,27 @@ def test_variant_scalars_undo_flat_scalars():
     assert variant_scalars(flat_scalars(named)) == named
 
 
+def _body_model(world):
+    """The MuJoCo model of a world's first body: its actuators' gains and biases."""
+    return world.mujoco_envs()[0].unwrapped.model
+
+
+def _world(env_id: str, **kwargs):
+    from models import GymWorld
+
+    return GymWorld(env_id, batch=1, **kwargs)
+
+
+def _setups(experiment, cfg) -> dict:
+    """Each variant's setup, as the runner builds it."""
+    import torch
+
+    from pitorch.train.runner import build_setup
+
+    return {name: build_setup(experiment, cfg, options, "cpu", torch.float64)
+            for name, options in experiment.variants(cfg)}
+
+
 def test_the_cheetahs_softer_servos_chosen_by_its_study_reach_its_bodies():
     """HalfCheetah's default servo gain is the study's choice (servo_kp 2, docs/defaults.md), the other bodies keep
     4, and the built world drives its bodies with it: each actuator's gain is the motor's largest torque times
@@ -128,22 +150,15 @@ def test_the_cheetahs_softer_servos_chosen_by_its_study_reach_its_bodies():
     pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
     import torch
 
-    from models import GymWorld
-    from pitorch.train.config import apply_overrides
-    from pitorch.train.runner import build_setup
-
     cheetah = EXPERIMENTS["halfcheetah"]
     cfg = apply_overrides(cheetah.config(), {"variants": "dep", "batch": 1})
     assert (cfg.actuation, cfg.servo_kp, cfg.dep_kappa) == ("servo", 2.0, 2.0)
     assert EXPERIMENTS["swimmer"].config().servo_kp == EXPERIMENTS["hopper"].config().servo_kp == 4.0
-    ((_, options),) = cheetah.variants(cfg)
-    world = build_setup(cheetah, cfg, options, "cpu", torch.float64).world
-    built = world.mujoco_envs()[0].unwrapped.model
-    want = GymWorld("HalfCheetah-v5", batch=1, velocities=True, actuation="servo", servo_kp=2.0)
-    ref = want.mujoco_envs()[0].unwrapped.model
+    built = _body_model(_setups(cheetah, cfg)["dep"].world)
+    ref = _body_model(_world("HalfCheetah-v5", velocities=True, actuation="servo", servo_kp=2.0))
     assert torch.equal(torch.from_numpy(built.actuator_gainprm.copy()), torch.from_numpy(ref.actuator_gainprm.copy()))
-    stiff = GymWorld("HalfCheetah-v5", batch=1, velocities=True, actuation="servo", servo_kp=4.0)
-    assert not (stiff.mujoco_envs()[0].unwrapped.model.actuator_gainprm == built.actuator_gainprm).all()
+    stiff = _body_model(_world("HalfCheetah-v5", velocities=True, actuation="servo", servo_kp=4.0))
+    assert not (stiff.actuator_gainprm == built.actuator_gainprm).all()
 
 
 def test_the_humanoids_settings_chosen_by_its_studies_reach_its_rules_and_motors():
@@ -153,27 +168,17 @@ def test_the_humanoids_settings_chosen_by_its_studies_reach_its_rules_and_motors
     world built with ``actuation="servo", servo_kp=8`` (gains and biases), neither those of ``servo_kp`` 4 nor the
     body's torques; the ant keeps the torque bodies' defaults."""
     pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
-    import torch
-
-    from models import GymWorld
-    from pitorch.train.config import apply_overrides
-    from pitorch.train.runner import build_setup
 
     humanoid = EXPERIMENTS["humanoid"]
     cfg = apply_overrides(humanoid.config(), {"variants": "tipi,dep", "batch": 1})
     assert (cfg.actuation, cfg.servo_kp, cfg.dep_kappa, cfg.lr) == ("servo", 8.0, 10.0, 3.0)
     ant = EXPERIMENTS["ant"].config()
     assert (ant.actuation, ant.dep_kappa, ant.lr) == ("torque", 1.0, 0.3)
-    setups = {name: build_setup(humanoid, cfg, options, "cpu", torch.float64) for name, options in
-              humanoid.variants(cfg)}
+    setups = _setups(humanoid, cfg)
     assert setups["dep"].controller.kappa == 10.0 and setups["tipi"].rule.lr == 3.0
-    built = setups["dep"].world.mujoco_envs()[0].unwrapped.model
-
-    def model(**kwargs):
-        return GymWorld("Humanoid-v5", batch=1, **kwargs).mujoco_envs()[0].unwrapped.model
-
-    servo = model(actuation="servo", servo_kp=8.0)
+    built = _body_model(setups["dep"].world)
+    servo = _body_model(_world("Humanoid-v5", actuation="servo", servo_kp=8.0))
     for prm in ("actuator_gainprm", "actuator_biasprm", "actuator_biastype"):
         assert (getattr(built, prm) == getattr(servo, prm)).all(), prm
-    for other in (model(actuation="servo", servo_kp=4.0), model()):
-        assert not (built.actuator_gainprm == other.actuator_gainprm).all()
+    for other in (_world("Humanoid-v5", actuation="servo", servo_kp=4.0), _world("Humanoid-v5")):
+        assert not (built.actuator_gainprm == _body_model(other).actuator_gainprm).all()
