@@ -212,8 +212,8 @@ def _model_rule(kind, specs, model, param_map):
     settings = _same(specs, lambda r: r.settings, f"{kind.__name__}'s settings")
     bases = _bases(specs)
     # TiPI's and Sox's own finiteness tests cover the forward model's A, S, b too, which the loop does not test:
-    # they stay as the records set them (TiPI's records keep its test on, so a diverging model stops the run with
-    # its named error before C turns NaN; the one Sox record, tanh_setup's, which the bodies use too, turns it off)
+    # they stay as the records set them, and TiPI's and Sox's records keep them on, so a diverging model stops the
+    # run with its named error before C turns NaN
     opt = kind(_params(specs, param_map), lr=bases[0], model=model, **settings)
     return opt, _schedule(opt, specs, bases)
 

@@ -222,6 +222,33 @@ def test_diverging_world_stops_with_step_and_values_after_a_checkpoint(tmp_path)
     assert state["step"] == 24 and bool(torch.isfinite(state["world"]["inner.state"]).all())
 
 
+@pytest.mark.parametrize("variant", ["tipi", "sox"])
+def test_a_non_finite_forward_model_is_named_by_the_loops_rule(variant, tmp_path):
+    """The loop tests the sensors, not the forward model: TiPI's and Sox's own finiteness test of A, S, b is
+    what names a model gone NaN, through the real tanh-chain run (without it Sox ends in a LAPACK error)."""
+    from pitorch.train.config import apply_overrides
+    from pitorch.train.experiments import EXPERIMENTS
+    from pitorch.train.loop import Loop
+    from pitorch.train.tensorboard import RunLogger
+
+    exp = EXPERIMENTS["tanh-chain"]
+    cfg = apply_overrides(exp.config(), {"steps": 4, "warmup": 0, "variants": variant, "log_every": 100,
+                                         "checkpoint_every": 100})
+    ((_, options),) = exp.variants(cfg)
+    loop = Loop(exp.build(cfg, options, torch.Generator().manual_seed(1)), tmp_path, cfg, progress=False)
+    model = loop.setup.model
+    with torch.no_grad():   # A, and the statistics a least-squares model recomputes it from
+        for name in ("A", "Rxy"):
+            if hasattr(model, name):
+                getattr(model, name)[..., 0, 0] = float("nan")
+    logger = RunLogger(tmp_path)
+    try:
+        with pytest.raises(ValueError, match="model A must be finite, found NaN or inf"):
+            loop.run(cfg.steps, logger)
+    finally:
+        logger.close()
+
+
 def test_missing_extra_exits_2_naming_it(monkeypatch, capsys, tmp_path):
     from pitorch.train.__main__ import main
 

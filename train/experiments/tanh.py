@@ -129,9 +129,9 @@ def tanh_setup(cfg, variant, g, world, n, m, identity: torch.Tensor | None = Non
     controller = TanhController(C0, D2=actuator_D2(cfg, m), generator=g)
     model = sox_model(cfg, n, m) if variant["rule"] == "sox" else tanh_model(cfg, n, m)
     if variant["rule"] == "sox":
-        # the loop has checked the sensors it passes (check_finite=False: no second synchronisation)
+        # Sox's own finiteness test stays on: the loop tests the sensors, not the model's A, S, b
         rule = SoxRule([controller.C, controller.h], lr=cfg.sox_lr,
-                       settings={"log_error": cfg.sox_log_error, "check_finite": False}, schedule=cosine_factor(cfg),
+                       settings={"log_error": cfg.sox_log_error}, schedule=cosine_factor(cfg),
                        order=cfg.sox_order)
     elif variant["rule"] == "tipi":
         rule = TiPIRule([controller.C, controller.h], lr=cfg.lr,
