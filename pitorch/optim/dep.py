@@ -37,12 +37,12 @@ from __future__ import annotations
 
 import torch
 from torch.autograd.graph import increment_version
-from torch.optim import Optimizer
 
 from .. import small
 from ..checks import check_hyperparameter
 from ..small import Views, numpy_view
 from ..xp import NUMPY, TORCH, backend
+from .base import Optimizer
 
 IMPLS = small.IMPLS
 """The implementations of :class:`DEP` (its ``impl`` argument)."""

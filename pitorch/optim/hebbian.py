@@ -3,13 +3,13 @@ r"""The paper's local Hebbian rule (Eq. 52, 53) as a torch optimizer: learning f
 from __future__ import annotations
 
 import torch
-from torch.optim import Optimizer
 
 from ..checks import all_finite
 from ..checks import check_lr as _check_lr
 from ..members import check_member_values, per_member
 from ..metrics import resolve
 from ..rules import backproject
+from .base import Optimizer
 
 __all__ = ["HebbianPI"]
 

@@ -3,12 +3,12 @@ r"""Gradient descent under a metric on parameter space (Eq. 66, 72, 73); the pul
 from __future__ import annotations
 
 import torch
-from torch.optim import Optimizer
 
 from ..checks import all_finite
 from ..checks import check_lr as _check_lr
 from ..members import check_member_values, per_member
 from ..metrics import Euclidean, Metric, Pullback
+from .base import Optimizer
 
 __all__ = ["MetricGradient", "PullbackGradient", "metric_gradient_step"]
 

@@ -45,11 +45,11 @@ is LpzRobots' clipped model step.
 from __future__ import annotations
 
 import torch
-from torch.optim import Optimizer
 
 from ..checks import all_finite, check_lr
 from ..checks import check_hyperparameter as _number
 from ..members import check_member_values, per_member
+from .base import Optimizer
 from .forward_model import model_fitting
 
 __all__ = ["Sox", "sox_direction", "loop_pinv_solves", "RIDGE"]

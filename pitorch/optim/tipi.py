@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import torch
 from torch.autograd.graph import increment_version
-from torch.optim import Optimizer
 
 from .. import small
 from ..checks import check_hyperparameter as _finite_number
@@ -30,6 +29,7 @@ from ..checks import check_lr as _check_lr
 from ..members import check_member_values
 from ..small import Views, numpy_view
 from ..xp import NUMPY, backend
+from .base import Optimizer
 from .forward_model import ModelArrays, model_fitting, model_matrices
 from .tipi_update import G_PRIME_OFFSET, RATE_SCALE, SIGMA_INIT, SIGMA_REGULARIZATION, g_prime, tipi_step, tipi_update
 
