@@ -10,7 +10,8 @@ that name the argument and the value, and cheap finiteness tests for the hot pat
 
 (The stability of a loop, :func:`pitorch.stability.spectral_radius` and :class:`pitorch.UnstableDynamicsError`, and
 the helpers for per-member values of stacked learners, :mod:`pitorch.members`, have modules of their own.)
-* :func:`cached_eye`: identity matrices from a cache, for code that runs every loop step.
+* :func:`cached_eye`: identity matrices from a cache, for code that runs every loop step;
+* :func:`broadcast_shapes`: ``torch.broadcast_shapes`` without its first call's import of SymPy.
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ import math
 
 import torch
 
-__all__ = ["as_matrix", "all_finite", "cached_eye", "check_finite", "check_spd", "check_psd", "common_dtype",
-           "check_int", "check_number", "check_lr", "check_hyperparameter"]
+__all__ = ["as_matrix", "all_finite", "broadcast_shapes", "cached_eye", "check_finite", "check_spd", "check_psd",
+           "common_dtype", "check_int", "check_number", "check_lr", "check_hyperparameter"]
 
 
 def check_int(value, name: str, minimum: int = 1) -> int:
@@ -94,6 +95,15 @@ def cached_eye(n: int, dtype: torch.dtype, device) -> torch.Tensor:
     if eye is None:
         eye = _EYES[key] = torch.eye(n, dtype=dtype, device=device)
     return eye
+
+
+def broadcast_shapes(*shapes) -> torch.Size:
+    """The broadcast of ``shapes``, as ``torch.broadcast_shapes`` gives it (NumPy's rules, which are torch's), or a
+    ValueError where they do not broadcast. torch's own imports ``torch.fx``'s symbolic shapes, and SymPy with
+    them, at its first call (about 0.6 s, in the middle of a training run); NumPy's is a few microseconds."""
+    import numpy as np
+
+    return torch.Size(np.broadcast_shapes(*(tuple(s) for s in shapes)))
 
 
 def all_finite(x: torch.Tensor) -> bool:

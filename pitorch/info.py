@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import torch
 
-from .checks import as_matrix, cached_eye, check_finite, check_int, check_spd
+from .checks import as_matrix, broadcast_shapes, cached_eye, check_finite, check_int, check_spd
 from .lyapunov import KRONECKER_MAX_N, lyapunov
 from .members import check_member_values, per_member
 from .stability import spectral_radius
@@ -88,7 +88,7 @@ def time_local_pi(R, D, tau: int = 2) -> torch.Tensor:
                      rounding=False)
     n = R.shape[-1]
     eye = torch.eye(n, dtype=dtype, device=R.device)
-    M = torch.zeros(torch.broadcast_shapes(R.shape, D.shape), dtype=dtype, device=R.device)
+    M = torch.zeros(broadcast_shapes(R.shape, D.shape), dtype=dtype, device=R.device)
     Rk = eye
     for _ in range(tau - 1):
         Rk = R @ Rk

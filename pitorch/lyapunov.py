@@ -29,7 +29,7 @@ import math
 
 import torch
 
-from .checks import as_matrix, check_finite, check_psd, common_dtype
+from .checks import as_matrix, broadcast_shapes, check_finite, check_psd, common_dtype
 from .stability import UnstableDynamicsError, spectral_radius
 
 __all__ = ["lyapunov", "max_doubling_steps", "KRONECKER_MAX_N"]
@@ -208,8 +208,8 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
     if R.device != D.device:
         raise ValueError(f"R and D must be on the same device, got {R.device} and {D.device}")
     try:
-        batch = torch.broadcast_shapes(R.shape[:-2], D.shape[:-2])
-    except RuntimeError as exc:
+        batch = broadcast_shapes(R.shape[:-2], D.shape[:-2])
+    except ValueError as exc:
         raise ValueError(f"the batch shapes of R {tuple(R.shape[:-2])} and D {tuple(D.shape[:-2])} "
                          f"do not broadcast") from exc
     if check:   # in the inputs' own dtypes, so that a float32 D is judged by float32 rounding

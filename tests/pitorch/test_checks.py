@@ -14,6 +14,7 @@ from conftest import foreign_defaults
 from pitorch.checks import (
     all_finite,
     as_matrix,
+    broadcast_shapes,
     cached_eye,
     check_finite,
     check_hyperparameter,
@@ -371,3 +372,23 @@ def test_spectral_radius_against_numpy():
     R2 = np.stack(mats[:12]).reshape(3, 4, 2, 2)                                             # 12 > 8 in two dims
     np.testing.assert_allclose(spectral_radius(torch.tensor(R2)).numpy(), want[:12].reshape(3, 4), rtol=1e-12,
                                atol=1e-15)
+
+
+@pytest.mark.parametrize("shapes", [((2,), (3, 1)), ((), (4,)), ((1, 1, 1), (2,)), ((5, 2, 2), (2, 2)),
+                                    ((0,), (1,)), ((3, 1, 2), (1, 4, 1), (2,)), ((4096,), ())])
+def test_broadcast_shapes_is_torchs(shapes):
+    assert broadcast_shapes(*shapes) == torch.broadcast_shapes(*shapes)
+    assert isinstance(broadcast_shapes(*shapes), torch.Size)
+
+
+def test_broadcast_shapes_names_a_mismatch_and_imports_no_sympy():
+    import subprocess
+    import sys
+
+    with pytest.raises(ValueError, match="cannot be broadcast"):
+        broadcast_shapes((2,), (3,))
+    program = ("import sys, torch; from pitorch.checks import broadcast_shapes; broadcast_shapes((2, 1), (3,)); "
+               "import pitorch; pitorch.predictive_information(0.5 * torch.eye(2), torch.eye(2)); "
+               "print('sympy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False", out.stderr
