@@ -167,8 +167,8 @@ class GradientUpdate(_OptimizerUpdate):
         if C.is_leaf and C.requires_grad:   # a LinearController's C: set the gradient, no autograd
             C.grad = grad_C
             grads = [C]
-        else:
-            C.backward(grad_C)
+        else:   # a scalar's backward: with an explicit gradient torch's backward imports SymPy at its first call
+            (C * grad_C).sum().backward()
             grads = [p for p in self.guard.params if p.grad is not None]
         for p in grads:   # a member steps only if all its gradients are finite
             ok &= all_finite_rows(p.grad.reshape(P, -1).unsqueeze(-1))
