@@ -182,3 +182,25 @@ def test_the_humanoids_settings_chosen_by_its_studies_reach_its_rules_and_motors
         assert (getattr(built, prm) == getattr(servo, prm)).all(), prm
     for other in (_world("Humanoid-v5", actuation="servo", servo_kp=4.0), _world("Humanoid-v5")):
         assert not (built.actuator_gainprm == _body_model(other).actuator_gainprm).all()
+
+
+def test_the_hoppers_settings_chosen_by_its_studies_reach_its_rules_sensors_and_motors():
+    """The hopper's defaults are its studies' choices (docs/defaults.md): servos sensing the torso's tilt, DEP's
+    κ = 0.6 and Sox's ε_C = 1 (TiPI keeps 0.3). The built setups carry them: DEP's controller normalizes to 0.6,
+    Sox's rule steps with 1, the sensors are the three joint angles and the tilt's two components, and the
+    actuators are the servos of a world built with ``actuation="servo"`` (gains and biases), not the torques."""
+    pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
+
+    hopper = EXPERIMENTS["hopper"]
+    cfg = apply_overrides(hopper.config(), {"variants": "tipi,dep,sox", "batch": 1})
+    assert (cfg.actuation, cfg.orientation, cfg.servo_kp, cfg.dep_kappa, cfg.sox_lr, cfg.lr) == \
+        ("servo", True, 4.0, 0.6, 1.0, 0.3)
+    setups = _setups(hopper, cfg)
+    assert setups["dep"].controller.kappa == 0.6 and setups["sox"].rule.lr == 1.0 and setups["tipi"].rule.lr == 0.3
+    world = setups["dep"].world
+    assert (world.n_sensors, world.n_motors) == (5, 3)
+    built = _body_model(world)
+    servo = _body_model(_world("Hopper-v5", orientation=True, actuation="servo", servo_kp=4.0))
+    for prm in ("actuator_gainprm", "actuator_biasprm", "actuator_biastype"):
+        assert (getattr(built, prm) == getattr(servo, prm)).all(), prm
+    assert not (built.actuator_biastype == _body_model(_world("Hopper-v5")).actuator_biastype).all()

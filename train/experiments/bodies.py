@@ -195,11 +195,24 @@ class HalfCheetahConfig(BodyConfig):
 
 @dataclass
 class HopperConfig(BodyConfig):
-    """Hopper-v5 without its health termination: a planar one-legged hopper, three torque-driven hinges."""
+    """Hopper-v5 without its health termination: a planar one-legged hopper with three hinges, driven by position
+    servos and sensing its torso's tilt by default (chosen by the studies of docs/defaults.md; no setting studied
+    meets the hopper's target)."""
 
     env_id: str = doc("Hopper-v5", "gymnasium id of a MuJoCo body with hinge actuators")
     target_speed: float = doc(3.0, "claim: a rule's world/speed is at least this many times the floor's",
                               lambda x: x > 0)
+    actuation: str = doc("servo", "the motors: servo (default here, chosen by the studies: DEP on servos sensing the "
+                                  "tilt is the one setting of any rule that cleared the target in a tuning seed, 1 of "
+                                  "8, and in an evaluation seed, 1 of 8, against 0 of 8 on torques) or torque (the "
+                                  "body's own motors; docs/defaults.md measures both)", choices=ACTUATIONS)
+    orientation: bool = doc(True, "add the torso's tilt to the sensors: the root body's up-axis (x, z; default here, "
+                                  "chosen with DEP's kappa by the study on tuning seeds 1-8)")
+    dep_kappa: float = doc(0.6, "DEP's kappa (chosen by the studies on tuning seeds 1-8 among 0.5, 0.6, 0.75, 1, 2 on "
+                                "servos and 0.5, 1, 2 on torques: larger kappas hop faster and fall)",
+                           lambda x: x > 0)
+    sox_lr: float = doc(1.0, "Sox's epsilon_C (chosen by its study on tuning seeds 1-8 among 0.1 and 1 on servos "
+                             "and torques)", lambda x: x >= 0)
 
 
 @dataclass
