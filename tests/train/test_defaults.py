@@ -166,14 +166,14 @@ def test_the_humanoids_settings_chosen_by_its_studies_reach_its_rules_and_motors
     κ = 10 (the pre-activation's norm over 17 motors) and TiPI's ε_C = 3. The built setups carry them: DEP's
     controller normalizes to κ = 10, TiPI's rule steps with ε_C = 3, and the world's actuators are the servos of a
     world built with ``actuation="servo", servo_kp=8`` (gains and biases), neither those of ``servo_kp`` 4 nor the
-    body's torques; the ant keeps the torque bodies' defaults."""
+    body's torques; the ant keeps the bodies' torques, with the small κ, ε_C and Sox rate of its own studies."""
     pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
 
     humanoid = EXPERIMENTS["humanoid"]
     cfg = apply_overrides(humanoid.config(), {"variants": "tipi,dep", "batch": 1})
     assert (cfg.actuation, cfg.servo_kp, cfg.dep_kappa, cfg.lr) == ("servo", 8.0, 10.0, 3.0)
     ant = EXPERIMENTS["ant"].config()
-    assert (ant.actuation, ant.dep_kappa, ant.lr) == ("torque", 1.0, 0.3)
+    assert (ant.actuation, ant.dep_kappa, ant.lr, ant.sox_lr) == ("torque", 0.45, 1.0, 1.0)   # its own studies'
     setups = _setups(humanoid, cfg)
     assert setups["dep"].controller.kappa == 10.0 and setups["tipi"].rule.lr == 3.0
     built = _body_model(setups["dep"].world)
@@ -204,3 +204,18 @@ def test_the_hoppers_settings_chosen_by_its_studies_reach_its_rules_sensors_and_
     for prm in ("actuator_gainprm", "actuator_biasprm", "actuator_biastype"):
         assert (getattr(built, prm) == getattr(servo, prm)).all(), prm
     assert not (built.actuator_biastype == _body_model(_world("Hopper-v5")).actuator_biastype).all()
+
+
+def test_the_ants_settings_chosen_by_its_studies_reach_its_rules_on_its_torques():
+    """The ant's defaults are its studies' choices (docs/defaults.md): the body's torques, DEP's κ = 0.45, TiPI's
+    ε_C = 1 and Sox's 1. The built setups carry them, and its actuators are the body's own motors."""
+    pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
+
+    ant = EXPERIMENTS["ant"]
+    cfg = apply_overrides(ant.config(), {"variants": "tipi,dep,sox", "batch": 1})
+    setups = _setups(ant, cfg)
+    assert setups["dep"].controller.kappa == 0.45
+    assert setups["tipi"].rule.lr == 1.0 and setups["sox"].rule.lr == 1.0
+    built = _body_model(setups["dep"].world)
+    assert (built.actuator_biastype == _body_model(_world("Ant-v5")).actuator_biastype).all()
+    assert not (built.actuator_biastype == _body_model(_world("Ant-v5", actuation="servo")).actuator_biastype).all()

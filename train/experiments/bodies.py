@@ -228,9 +228,18 @@ class WalkerConfig(BodyConfig):
 
 @dataclass
 class AntConfig(WalkerConfig):
-    """Ant-v5 without its health termination: a quadruped with eight torque-driven hinges and a free torso."""
+    """Ant-v5 without its health termination: a quadruped with eight torque-driven hinges and a free torso; DEP's
+    small kappa, TiPI's and Sox's rates chosen by the studies of docs/defaults.md (on the torques, which beat every
+    servo setting studied)."""
 
     env_id: str = doc("Ant-v5", "gymnasium id of a MuJoCo body with hinge actuators")
+    dep_kappa: float = doc(0.45, "DEP's kappa (chosen by the studies on tuning seeds 1-8 among 0.25, 0.3, 0.35, "
+                                 "0.4, 0.45, 0.5, 1, 2 on torques; 0.5-5 on servos): the norm of the "
+                                 "pre-activation over all 8 motors", lambda x: x > 0)
+    lr: float = doc(1.0, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1)); chosen by its study on tuning "
+                         "seeds 1-8 among 0.1, 0.3, 1 on torques)", lambda x: x >= 0)
+    sox_lr: float = doc(1.0, "Sox's epsilon_C (chosen by its study on tuning seeds 1-8 among 0.1 and 1 on torques "
+                             "and servos)", lambda x: x >= 0)
 
 
 @dataclass
