@@ -55,10 +55,10 @@ BODIES = ("swimmer", "halfcheetah", "hopper", "ant", "humanoid", "overactuated")
 # every kind of variant on some body, a rule and a floor on each (each variant of a body costs seconds)
 BODY_VARIANTS = {"swimmer": "tipi,sox,colored,random", "halfcheetah": "dep,initial,uniform", "hopper": "sox,uniform",
                  "ant": "dep,colored", "humanoid": "dep,uniform", "overactuated": "tipi,pink"}
-# the humanoid runs on its torques (servos are its default, as the swimmer's, the cheetah's and the hopper's, which
-# run on them here; the ant's default is torques): the actuation through the CLI, the clip and the floor on the
-# body's own motors
-BODY_SETS = {"humanoid": ("--set", "actuation=torque")}
+# the humanoid runs on servos (torques are its default, as the ant's, which runs on them here; the swimmer, the
+# cheetah and the hopper run on their default servos): the actuation through the CLI, the clip and the floor on
+# the servos of a free-torso body
+BODY_SETS = {"humanoid": ("--set", "actuation=servo")}
 # the bodies with a fixed base (no speed, no ground coverage) and a named effector; they log the joint spread
 EFFECTOR_BODIES = ("overactuated",)
 

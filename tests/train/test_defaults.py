@@ -162,21 +162,24 @@ def test_the_cheetahs_softer_servos_chosen_by_its_study_reach_its_bodies():
 
 
 def test_the_humanoids_settings_chosen_by_its_studies_reach_its_rules_and_motors():
-    """The humanoid's defaults are its studies' choices (docs/defaults.md): stiff servos (``servo_kp`` 8), DEP's
-    κ = 10 (the pre-activation's norm over 17 motors) and TiPI's ε_C = 3. The built setups carry them: DEP's
-    controller normalizes to κ = 10, TiPI's rule steps with ε_C = 3, and the world's actuators are the servos of a
-    world built with ``actuation="servo", servo_kp=8`` (gains and biases), neither those of ``servo_kp`` 4 nor the
-    body's torques; the ant keeps the bodies' torques, with the small κ, ε_C and Sox rate of its own studies."""
+    """The humanoid's defaults are its studies' choices (docs/defaults.md): the body's torques, DEP's κ = 10 (the
+    pre-activation's norm over 17 motors) and TiPI's ε_C = 3, with ``servo_kp`` 8 for its servos. The built setups
+    carry them: DEP's controller normalizes to κ = 10, TiPI's rule steps with ε_C = 3, the world's actuators are
+    the body's own motors, and ``--set actuation=servo`` gives the servos of a world built with ``servo_kp=8``
+    (gains and biases), not those of ``servo_kp`` 4; the ant keeps the bodies' torques, with the small κ, ε_C and
+    Sox rate of its own studies."""
     pytest.importorskip("mujoco", reason="the optional extra mujoco is not installed")
 
     humanoid = EXPERIMENTS["humanoid"]
     cfg = apply_overrides(humanoid.config(), {"variants": "tipi,dep", "batch": 1})
-    assert (cfg.actuation, cfg.servo_kp, cfg.dep_kappa, cfg.lr) == ("servo", 8.0, 10.0, 3.0)
+    assert (cfg.actuation, cfg.servo_kp, cfg.dep_kappa, cfg.lr) == ("torque", 8.0, 10.0, 3.0)
     ant = EXPERIMENTS["ant"].config()
     assert (ant.actuation, ant.dep_kappa, ant.lr, ant.sox_lr) == ("torque", 0.45, 1.0, 1.0)   # its own studies'
     setups = _setups(humanoid, cfg)
     assert setups["dep"].controller.kappa == 10.0 and setups["tipi"].rule.lr == 3.0
-    built = _body_model(setups["dep"].world)
+    torques = _body_model(_world("Humanoid-v5"))
+    assert (_body_model(setups["dep"].world).actuator_biastype == torques.actuator_biastype).all()
+    built = _body_model(_setups(humanoid, apply_overrides(cfg, {"actuation": "servo"}))["dep"].world)
     servo = _body_model(_world("Humanoid-v5", actuation="servo", servo_kp=8.0))
     for prm in ("actuator_gainprm", "actuator_biasprm", "actuator_biastype"):
         assert (getattr(built, prm) == getattr(servo, prm)).all(), prm

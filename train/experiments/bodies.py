@@ -244,22 +244,24 @@ class AntConfig(WalkerConfig):
 
 @dataclass
 class HumanoidConfig(WalkerConfig):
-    """Humanoid-v5 without its health termination: a biped with seventeen hinges and a free torso, driven by
-    stiff position servos by default (chosen by the studies of docs/defaults.md, as DEP's kappa and TiPI's rate:
-    DEP covers >= 2 x the floor's ground there in 7 of 8 evaluation seeds)."""
+    """Humanoid-v5 without its health termination: a biped with seventeen torque-driven hinges and a free torso;
+    DEP's large kappa and TiPI's rate chosen by the studies of docs/defaults.md (DEP covers >= 2 x the floor's
+    ground in 8 of 8 evaluation seeds on the torques, 7 of 8 on stiff servos, where TiPI does in 6 of 8)."""
 
     env_id: str = doc("Humanoid-v5", "gymnasium id of a MuJoCo body with hinge actuators")
-    actuation: str = doc("servo", "the motors: servo (default here, chosen by the studies: DEP covers >= 2 x the "
-                                  "floor's ground in 7 of 8 evaluation seeds on them) or torque (the body's own "
-                                  "motors; docs/defaults.md measures both)", choices=ACTUATIONS)
+    actuation: str = doc("torque", "the motors: torque (the body's own; default here, chosen by the studies: DEP at "
+                                   "kappa 10 clears the target in 8 of 8 tuning seeds on them, median ratio 4.4, "
+                                   "against 8 of 8 and 2.7 on stiff servos) or servo (where TiPI organizes it: 6 of "
+                                   "8 evaluation seeds, 0 of 8 on torques; docs/defaults.md measures both)",
+                         choices=ACTUATIONS)
     servo_kp: float = doc(8.0, "servo actuation: the torque at an angle error of the joint's half range, as a "
                                "multiple of the motor's largest torque (8 here, stiffer than the swimmer's, the "
                                "hopper's and the ant's 4: chosen with DEP's kappa by the study on tuning seeds 1-8 "
                                "among 2, 4, 8)",
                           lambda x: x > 0)
     dep_kappa: float = doc(10.0, "DEP's kappa (chosen by the studies on tuning seeds 1-8 among 1, 2, 4, 6, 8, 10, 12 "
-                                 "on servos: docs/defaults.md); the norm of the pre-activation over all 17 motors, "
-                                 "so about 2.4 per motor", lambda x: x > 0)
+                                 "on servos and 6, 10, 14 on torques: docs/defaults.md); the norm of the "
+                                 "pre-activation over all 17 motors, so about 2.4 per motor", lambda x: x > 0)
     lr: float = doc(3.0, "TiPI's epsilon_C (enters as epsilon_C / (100 (tau - 1)); chosen by the studies on tuning "
                          "seeds 1-8 among 0.1, 0.3, 1, 3, 10 on servos: docs/defaults.md)", lambda x: x >= 0)
 
