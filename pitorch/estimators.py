@@ -38,8 +38,6 @@ import math
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
-from scipy.special import digamma
 
 from .checks import check_finite
 from .checks import check_int as _check_int
@@ -219,6 +217,9 @@ def ksg_pi(samples, k: int = 4, tau: int = 1, *, standardize: bool = True, worke
             raise ValueError("samples have a constant sensor: its standard deviation is 0, so it cannot be "
                              "standardized (drop it, or pass standardize=False)")
         x, y = x / sx, y / sy
+    from scipy.spatial import cKDTree  # here, not at import: SciPy's spatial module costs 0.3 s of every start-up
+    from scipy.special import digamma
+
     joint = np.concatenate([x, y], axis=1)
     dist, _ = cKDTree(joint).query(joint, k=[k + 1], p=np.inf, workers=workers)  # k+1: the point itself
     eps = dist[:, 0]

@@ -381,14 +381,7 @@ def test_broadcast_shapes_is_torchs(shapes):
     assert isinstance(broadcast_shapes(*shapes), torch.Size)
 
 
-def test_broadcast_shapes_names_a_mismatch_and_imports_no_sympy():
-    import subprocess
-    import sys
-
+def test_broadcast_shapes_names_a_mismatch():
+    """(That a PI computed through it imports no SymPy: tests/pitorch/optim/test_base.py, in a fresh process.)"""
     with pytest.raises(ValueError, match="cannot be broadcast"):
         broadcast_shapes((2,), (3,))
-    program = ("import sys, torch; from pitorch.checks import broadcast_shapes; broadcast_shapes((2, 1), (3,)); "
-               "import pitorch; pitorch.predictive_information(0.5 * torch.eye(2), torch.eye(2)); "
-               "print('sympy' in sys.modules)")
-    out = subprocess.run([sys.executable, "-c", program], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False", out.stderr

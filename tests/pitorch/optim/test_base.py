@@ -1,5 +1,6 @@
 """pitorch's optimizers are ``torch.optim.Optimizer`` instances that do not import TorchDynamo while nothing
-compiles (``pitorch.optim.base``), and that still run under ``torch.compile`` once it is loaded."""
+compiles (``pitorch.optim.base``), and that still run under ``torch.compile`` once it is loaded; a program that
+builds them, learns and estimates a PI imports no SymPy (``pitorch.checks.broadcast_shapes``) and no SciPy."""
 
 import subprocess
 import sys
@@ -13,6 +14,7 @@ from pitorch.optim.base import Optimizer
 PROGRAM = textwrap.dedent("""
     import sys
     import torch
+    import pitorch
     from pitorch.models import LinearForwardModel, TanhController
     from pitorch.optim import TiPI
 
@@ -21,7 +23,8 @@ PROGRAM = textwrap.dedent("""
     opt = TiPI([controller.C, controller.h], lr=0.1, model=model)
     opt.load_state_dict(opt.state_dict())
     opt.zero_grad()
-    print("before compiling:", "torch._dynamo" in sys.modules)
+    pitorch.predictive_information(0.5 * torch.eye(2), torch.eye(2))
+    print("before compiling:", [m for m in ("torch._dynamo", "sympy", "scipy") if m in sys.modules])
 
     def f(x):
         opt.zero_grad()          # a graph break: torch's own method, disabled for TorchDynamo
@@ -32,9 +35,9 @@ PROGRAM = textwrap.dedent("""
 """)
 
 
-def test_building_and_saving_an_optimizer_imports_no_dynamo_and_compiling_still_works():
+def test_building_and_saving_an_optimizer_imports_no_dynamo_sympy_or_scipy_and_compiling_still_works():
     out = subprocess.run([sys.executable, "-c", PROGRAM], capture_output=True, text=True, check=True, timeout=300)
-    assert out.stdout.splitlines() == ["before compiling: False", "compiled: True [3.0, 3.0, 3.0] 1"], out.stderr
+    assert out.stdout.splitlines() == ["before compiling: []", "compiled: True [3.0, 3.0, 3.0] 1"], out.stderr
 
 
 def test_every_optimizer_is_a_torch_optimizer_through_the_base():
