@@ -80,7 +80,6 @@ class _NumPy(Backend):
     zeros_like = staticmethod(np.zeros_like)
 
     def __init__(self):
-        self._gesv: dict = {}
         self._eye: dict = {}
 
     @staticmethod
@@ -88,23 +87,15 @@ class _NumPy(Backend):
         """Each element to [−r, r] (r = inf: unchanged); NaN stays NaN, as with ``torch.clamp``."""
         return x if math.isinf(r) else np.minimum(np.maximum(x, -r), r)
 
-    def solve(self, A: np.ndarray, B: np.ndarray) -> np.ndarray:
-        """X with A X = B, A (n, n), B (n, k), by LAPACK's LU solve ``gesv`` (as torch.linalg.solve); a stack of
-        matrices goes through ``numpy.linalg.solve``. ``torch.linalg.LinAlgError`` for a singular A."""
-        if A.ndim != 2:
-            try:
-                return np.linalg.solve(A, B)
-            except np.linalg.LinAlgError as e:
-                raise torch.linalg.LinAlgError(str(e)) from None
-        gesv = self._gesv.get(A.dtype)
-        if gesv is None:
-            import scipy.linalg.lapack as lapack
-
-            gesv = self._gesv[A.dtype] = lapack.get_lapack_funcs("gesv", dtype=A.dtype)
-        *_, x, info = gesv(A, B)
-        if info != 0:
-            raise torch.linalg.LinAlgError(f"LAPACK gesv info {info}")
-        return x
+    @staticmethod
+    def solve(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """X with A X = B, A (…, n, n), B (…, n, k): ``numpy.linalg.solve``, LAPACK's LU solve ``gesv`` as
+        torch.linalg.solve's. ``torch.linalg.LinAlgError`` for a singular A. (SciPy's ``gesv`` is 5 µs faster for
+        one small system, but importing ``scipy.linalg`` costs 0.1-0.2 s, inside a run's first rule step.)"""
+        try:
+            return np.linalg.solve(A, B)
+        except np.linalg.LinAlgError as e:
+            raise torch.linalg.LinAlgError(str(e)) from None
 
     def eye(self, m: int, n: int, like: np.ndarray) -> np.ndarray:
         """eye(m, n) in ``like``'s dtype: one read-only array per shape and dtype, made once."""
