@@ -198,12 +198,12 @@ class LinearForwardModel(nn.Module):
         return self._predict(s, a)
 
     def _predict(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        if s.ndim == a.ndim == self.A.ndim and s.ndim in (2, 3) and s.shape[:-2] == self.A.shape[:-2]:
+        A, S, b = self.A, self.S, self.b
+        if s.ndim == a.ndim == A.ndim and s.ndim in (2, 3) and s.shape[:-2] == A.shape[:-2]:
             # batch-last products (see models.tensors.affine); (P, B, ·) against the members' (P, ·, ·)
-            b = self.b.unsqueeze(-2).expand(*s.shape[:-1], -1)
-            return affine(s, self.S, affine(a, self.A, b))
-        b = self.b if self.b.ndim == 1 else self.b.unsqueeze(-2)    # (P, n) in a population's stacked model
-        return a @ self.A.mT + s @ self.S.mT + b
+            return affine(s, S, affine(a, A, b.unsqueeze(-2).expand(*s.shape[:-1], -1)))
+        b = b if b.ndim == 1 else b.unsqueeze(-2)    # (P, n) in a population's stacked model
+        return a @ A.mT + s @ S.mT + b
 
     def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Same as :meth:`predict`."""
@@ -241,7 +241,7 @@ class LinearForwardModel(nn.Module):
             ones = torch.ones(*s.shape[:-2], 1, B, dtype=s.dtype, device=s.device)
             Z = torch.cat([*(x.mT for x in parts), ones, y.mT], dim=-2)   # (…, p + n, B): rows x, then y
             p = Z.shape[-2] - self.n_sensors
-            G = Z[..., :p, :] @ Z.mT                                      # [xᵀx | xᵀy] in one product
+            G = TORCH.matmul(Z[..., :p, :], Z.mT)                         # [xᵀx | xᵀy] in one product
             lam = self.forgetting
             self.Rxx.mul_(lam).add_(G[..., :p, :p])
             self.Rxy.mul_(lam).add_(G[..., :p, p:])

@@ -8,7 +8,7 @@ import math
 import torch
 
 from pitorch.checks import as_matrix, check_finite
-from pitorch.xp import affine
+from pitorch.xp import affine, matmul
 
 __all__ = ["matrix", "scalar", "draw_normal", "draw_uniform", "gaussian", "affine", "MemberNoise",
            "colored_noise_update"]
@@ -41,13 +41,18 @@ class MemberNoise(list):
         if n % 16:
             raise ValueError(f"a member's draw of {n} values is not a multiple of 16: drawing ahead would change its "
                              f"noise")
-        if self.buf.shape[1] - self.pos < n:
+        have = self.buf.shape[1] - self.pos
+        if have == 0 and n >= self.BLOCK:   # a whole block or more (B = 4 096 worlds): drawn as it is taken
+            out = torch.empty(len(self), n, dtype=self.dtype, device=self[0].device)
+            for row, g in zip(out.unbind(0) if len(self) > 1 else (out[0],), self, strict=True):
+                row.normal_(generator=g)
+            return out
+        if have < n:
             left = self.buf[:, self.pos:]
             size = max(self.BLOCK, n)
             new = torch.empty(len(self), size, dtype=self.dtype, device=self[0].device)
             for row, g in zip(new.unbind(0), self, strict=True):
                 row.normal_(generator=g)
-            # no copy where nothing is left over (a draw of a whole block or more: B = 4 096 worlds)
             self.buf, self.pos = (torch.cat([left, new], 1) if left.shape[1] else new), 0
         out = self.buf[:, self.pos:self.pos + n]
         self.pos += n
@@ -140,7 +145,7 @@ def gaussian(shape: tuple[int, ...], factor: torch.Tensor, generator) -> torch.T
     """
     z = draw_normal((*shape, factor.shape[-1]), factor.dtype, factor.device, generator)
     if len(shape) == 2 or (len(shape) == 1 and factor.ndim == 2):   # (P, B) members: one batched wide product
-        return (factor @ z.mT).mT
+        return (factor @ z.mT).mT if factor.ndim == 2 or z.ndim == 2 else matmul(factor, z.mT).mT
     return z @ factor.mT
 
 

@@ -230,7 +230,10 @@ def lyapunov(R, D, *, method: str = "auto", check: bool = True) -> torch.Tensor:
     if method in ("kronecker", "closed"):
         rho = spectral_radius(R)   # closed form for n <= 2, batched eigenvalues otherwise
         _raise_if_unstable(rho, rho < 1)
-    S, converged, _ = _Lyapunov.apply(R, D, method, None)
+    if torch.is_grad_enabled() and (R.requires_grad or D.requires_grad):
+        S, converged, _ = _Lyapunov.apply(R, D, method, None)
+    else:   # no graph to record: the same forward without autograd.Function's dispatch (~0.1 ms a call)
+        S, converged, _ = _Lyapunov.forward(R, D, method, None)
     if not bool(converged.all()):
         _raise_if_unstable(spectral_radius(R), converged, max_doubling_steps(R.dtype), S)
     if not bool(torch.isfinite(S).all()):

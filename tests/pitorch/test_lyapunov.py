@@ -236,3 +236,19 @@ def test_accepts_numpy_and_promotes():
     S = pitorch.lyapunov(0.5 * np.eye(2), torch.eye(2, dtype=torch.float32))
     assert S.dtype == torch.float64
     torch.testing.assert_close(S, torch.eye(2, dtype=torch.float64) / 0.75)
+
+
+@pytest.mark.parametrize("method", ["closed", "kronecker", "doubling"])
+def test_without_a_graph_to_record_the_solve_gives_the_same_sigma_and_no_grad_fn(method):
+    """Outside autograd (no_grad, or inputs that need no gradient) the solve skips autograd.Function's dispatch:
+    the same Σ to the bit, and a differentiable call still records its adjoint."""
+    g = torch.Generator().manual_seed(3)
+    R = 0.6 * torch.randn(4, 2, 2, generator=g, dtype=torch.float64)
+    D = torch.eye(2, dtype=torch.float64) + 0.1
+    with torch.no_grad():
+        plain = pitorch.lyapunov(R, D, method=method)
+    Rg = R.clone().requires_grad_(True)
+    graph = pitorch.lyapunov(Rg, D, method=method)
+    assert plain.grad_fn is None and graph.grad_fn is not None
+    assert torch.equal(plain, graph.detach())
+    assert torch.equal(pitorch.lyapunov(R, D, method=method), plain)
