@@ -99,10 +99,14 @@ def _pi_members(R: torch.Tensor, D: torch.Tensor, radius: torch.Tensor | None = 
     out = torch.full(R.shape[:1], float("nan"), dtype=R.dtype, device=R.device)
     ok = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(D).flatten(1).all(1)
     ok &= (pitorch.spectral_radius(torch.nan_to_num(R)) if radius is None else radius) < 1
-    idx = ok.nonzero().flatten()
+    every = bool(ok.all())   # the common case: every member's loop is stable (no gather and scatter of members)
+    idx = torch.arange(R.shape[0], device=R.device) if every else ok.nonzero().flatten()
     if idx.numel():
         try:
-            out[idx] = pitorch.predictive_information(R[idx], D[idx], check=False)
+            if every:
+                out.copy_(pitorch.predictive_information(R, D, check=False).expand(R.shape[:1]))
+            else:
+                out[idx] = pitorch.predictive_information(R[idx], D[idx], check=False)
         except (pitorch.UnstableDynamicsError, ValueError):   # near the boundary: member by member
             for k in idx.tolist():
                 out[k] = _pi_or_nan(R[k], D[k])

@@ -96,8 +96,9 @@ class StepGuard:
     @torch.no_grad()
     def _check(self, optimizer, args, kwargs) -> None:
         lead, device = self._R_before.shape[:-2], self._R_before.device
-        active = torch.ones(lead, dtype=torch.bool, device=device) if self.active is None else self.active
-        pending = active & ~self._acceptable()
+        pending = self._acceptable().logical_not_()
+        if self.active is not None:
+            pending &= self.active
         shrunk = torch.zeros(lead, dtype=torch.bool, device=device)
         if bool(pending.any()):   # one host synchronisation per check
             delta = [p.detach() - b for p, b in zip(self.params, self._before, strict=True)]

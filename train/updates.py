@@ -170,8 +170,9 @@ class GradientUpdate(_OptimizerUpdate):
         else:   # a scalar's backward: with an explicit gradient torch's backward imports SymPy at its first call
             (C * grad_C).sum().backward()
             grads = [p for p in self.guard.params if p.grad is not None]
-        for p in grads:   # a member steps only if all its gradients are finite
-            ok &= all_finite_rows(p.grad.reshape(P, -1).unsqueeze(-1))
+        # a member steps only if all its gradients are finite (one test of all of them, member by member)
+        if grads:
+            ok &= torch.isfinite(torch.cat([p.grad.reshape(P, -1) for p in grads], 1)).all(1)
         if R.device.type != "cpu" or not bool(ok.all()):
             for p in grads:
                 p.grad = torch.where(per_member(ok, p.grad).to(torch.bool), p.grad, torch.zeros_like(p.grad))
