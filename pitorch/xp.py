@@ -8,7 +8,7 @@ indexing and the arithmetic operators are those that NumPy arrays and torch tens
 times the call it needs on a 2 × 2 matrix, is here:
 
 * :data:`NUMPY`, for one small learner on the CPU, on NumPy views of the tensors' memory (:mod:`pitorch.small`
-  says when a problem is small): ``solve`` calls LAPACK's ``gesv`` directly, ``clip`` is ``minimum``/``maximum``;
+  says when a problem is small): ``solve`` is ``numpy.linalg.solve``, ``clip`` is ``minimum``/``maximum``;
 * :data:`TORCH`, for everything else: populations, other devices, large problems.
 
 Leading dimensions are members in both, so one learner is P = 1 of the same code (NumPy's backend runs it

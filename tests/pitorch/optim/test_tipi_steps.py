@@ -211,7 +211,7 @@ def test_small_path_updates_the_state_tensors_in_place():
 def test_singular_sigma_raises_linalg_error(path, dtype):
     """Σ + λ 1 singular (Σ = −λ 1 in C's dtype, ε_Σ = 0 so that it stays): torch.linalg.LinAlgError on both
     paths, formed in C's dtype (in float32, f32(−1e-4) + f32(1e-4) is exactly 0); the small path's message names
-    Σ and LAPACK's info (1: the first pivot is zero)."""
+    Σ and NumPy's reason (its LAPACK gesv found a zero pivot)."""
     B = 1 if path == "small" else 5
     C, h, model, sensors = problem(B=B, T=3)
     Cp, hp, opt = make_opt(C.to(dtype), h.to(dtype), tuple(x.to(dtype) for x in model), cov_rate=0.0)
@@ -223,4 +223,4 @@ def test_singular_sigma_raises_linalg_error(path, dtype):
         opt.step(sensors[2].to(dtype))
     took(opt, path)
     if path == "small":
-        assert str(info.value) == f"TiPI: Sigma + 0.0001 * 1 is singular (LAPACK gesv info 1); Sigma = {Sigma.tolist()}"
+        assert str(info.value) == f"TiPI: Sigma + 0.0001 * 1 is singular (Singular matrix); Sigma = {Sigma.tolist()}"
