@@ -99,21 +99,24 @@ class StepGuard:
         pending = self._acceptable().logical_not_()
         if self.active is not None:
             pending &= self.active
+        if not bool(pending.any()):   # one host synchronisation per check; every member's step stands
+            shrunk, rejected = torch.zeros((2, *lead), dtype=torch.int64, device=device).unbind(0)
+            self.outcome = {"guard/shrunk": shrunk, "guard/rejected": rejected}
+            return
         shrunk = torch.zeros(lead, dtype=torch.bool, device=device)
-        if bool(pending.any()):   # one host synchronisation per check
-            delta = [p.detach() - b for p, b in zip(self.params, self._before, strict=True)]
-            for _ in range(self.retries):
-                for i, (p, b) in enumerate(zip(self.params, self._before, strict=True)):
-                    mask = _broadcast(pending, p)
-                    delta[i] = torch.where(mask, 0.5 * delta[i], delta[i])
-                    p.copy_(torch.where(mask, b + delta[i], p))
-                ok = pending & self._acceptable()
-                shrunk |= ok
-                pending &= ~ok
-                if not bool(pending.any()):
-                    break
-            for p, b in zip(self.params, self._before, strict=True):
-                p.copy_(torch.where(_broadcast(pending, p), b, p))
+        delta = [p.detach() - b for p, b in zip(self.params, self._before, strict=True)]
+        for _ in range(self.retries):
+            for i, (p, b) in enumerate(zip(self.params, self._before, strict=True)):
+                mask = _broadcast(pending, p)
+                delta[i] = torch.where(mask, 0.5 * delta[i], delta[i])
+                p.copy_(torch.where(mask, b + delta[i], p))
+            ok = pending & self._acceptable()
+            shrunk |= ok
+            pending &= ~ok
+            if not bool(pending.any()):
+                break
+        for p, b in zip(self.params, self._before, strict=True):
+            p.copy_(torch.where(_broadcast(pending, p), b, p))
         self.outcome = {"guard/shrunk": shrunk.to(torch.int64), "guard/rejected": pending.to(torch.int64)}
 
     def remove(self) -> None:
