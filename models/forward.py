@@ -241,7 +241,7 @@ class LinearForwardModel(nn.Module):
             ones = torch.ones(*s.shape[:-2], 1, B, dtype=s.dtype, device=s.device)
             Z = torch.cat([*(x.mT for x in parts), ones, y.mT], dim=-2)   # (…, p + n, B): rows x, then y
             p = Z.shape[-2] - self.n_sensors
-            G = TORCH.matmul(Z[..., :p, :], Z.mT)                         # [xᵀx | xᵀy] in one product
+            G = Z[..., :p, :] @ Z.mT                                      # [xᵀx | xᵀy] in one product
             lam = self.forgetting
             self.Rxx.mul_(lam).add_(G[..., :p, :p])
             self.Rxy.mul_(lam).add_(G[..., :p, p:])

@@ -25,29 +25,7 @@ import torch
 
 from .checks import all_finite
 
-__all__ = ["NUMPY", "TORCH", "backend", "Backend", "affine", "matmul"]
-
-
-BMM_NAIVE_BELOW = 400
-"""Torch's CPU batched product (``bmm``, ``baddbmm``) computes a product of fewer multiply-adds per matrix
-(rows × inner × columns) than this with its own loops, and a larger one with the BLAS GEMM that ``mm`` and
-``addmm`` call: the same numbers to the last bit there, but for a 1 × 1 result (checked over 1-9 × 1-9 × 1-4096
-shapes and both layouts of each operand by ``tests/pitorch/test_xp.py``)."""
-
-
-def _gemm_sized(rows: int, inner: int, cols: int) -> bool:
-    """Whether a batched product of one (1, rows, inner) @ (1, inner, cols) gives the numbers of its 2-D product:
-    where torch's ``bmm`` goes to GEMM (:data:`BMM_NAIVE_BELOW`). There the 2-D product is taken instead, 1.3-1.5×
-    faster at B = 4096, n = 2 (a batched product of one pays for its batch dispatch)."""
-    return rows * inner * cols >= BMM_NAIVE_BELOW and (rows > 1 or cols > 1)   # a 1 × 1 result: mm takes a dot
-
-
-def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """a @ b; for one member's (1, …) operands the 2-D product where it gives the same numbers (:func:`_gemm_sized`)."""
-    if a.ndim == 3 and b.ndim == 3 and a.shape[0] == 1 == b.shape[0] and _gemm_sized(a.shape[1], a.shape[2],
-                                                                                    b.shape[2]):
-        return (a[0] @ b[0])[None]
-    return a @ b
+__all__ = ["NUMPY", "TORCH", "backend", "Backend", "affine"]
 
 
 def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
@@ -57,19 +35,12 @@ def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) ->
     Computed as (M xᵀ)ᵀ: when x is stored batch-last (xᵀ contiguous, as every batch this package's worlds and
     controllers return) this is one wide matrix product, 3-6× faster than ``x @ M.mT`` at B = 4096, n ≤ 8 on
     a CPU, where a GEMM with an inner dimension of 2-8 is slow. Leading dimensions are members: (P, B, k)
-    against (P, j, k) is one batched wide product; a single learner's (1, B, k) is one 2-D product where that gives
-    the batched product's numbers (:func:`_gemm_sized`).
+    against (P, j, k) is one batched wide product, and a single learner's (1, B, k) costs what its (B, k) does.
     ``add`` (…, B, j) is added in the same call. Differentiable.
     """
     if x.ndim == 2 and M.ndim == 2:
         return (M @ x.mT).mT if add is None else torch.addmm(add.mT, M, x.mT).mT
     if x.ndim == 3 and M.ndim in (2, 3):
-        if x.shape[0] == 1 and (M.ndim == 2 or M.shape[0] == 1) and _gemm_sized(M.shape[-2], x.shape[-1], x.shape[-2]):
-            xt = x[0].mT
-            if not xt.is_contiguous():
-                xt = xt.contiguous()
-            M2 = M if M.ndim == 2 else M[0]
-            return ((M2 @ xt) if add is None else torch.addmm(add[0].mT, M2, xt)).mT.unsqueeze(0)
         # one kernel whatever x's layout (a row-major x, e.g. a state restored from a checkpoint, is made batch-last
         # first): the same numbers to the last bit, so that a resumed run is the uninterrupted one
         xt = x.mT if x.mT.is_contiguous() else x.mT.contiguous()
@@ -87,7 +58,6 @@ class Backend:
     * ``solve(A, B)``: X with A X = B (an LU solve), ``torch.linalg.LinAlgError`` for a singular A;
     * ``row_norm(x)``: the Euclidean norm of each row, keeping the last axis;
     * ``affine(x, M, add=None)``: x Mᵀ (+ add) (torch's batch-last product, :func:`affine`);
-    * ``matmul(a, b)``: a @ b (torch's for one member without the batched dispatch, :func:`matmul`);
     * ``axpy(y, x, alpha)``: y ← y + α x in place; ``addmm(D, X, Y, beta, alpha)``: β D + α X Y;
     * ``lag_sum(mu, past)``: Σ over the lags and rows of mu pastᵀ (DEP's correlation);
     * ``push(window, new)``: a lag-first window moved one lag back in place, ``new`` written at lag 0;
@@ -107,7 +77,6 @@ class Backend:
 class _NumPy(Backend):
     name = "numpy"
     tanh = staticmethod(np.tanh)
-    matmul = staticmethod(np.matmul)
     zeros_like = staticmethod(np.zeros_like)
 
     def __init__(self):
@@ -191,7 +160,6 @@ class _NumPy(Backend):
 class _Torch(Backend):
     name = "torch"
     tanh = staticmethod(torch.tanh)
-    matmul = staticmethod(matmul)
     zeros_like = staticmethod(torch.zeros_like)
 
     @staticmethod
@@ -230,9 +198,6 @@ class _Torch(Backend):
 
     @staticmethod
     def addmm(D: torch.Tensor, X: torch.Tensor, Y: torch.Tensor, beta: float, alpha: float) -> torch.Tensor:
-        if X.ndim == 3 and X.shape[0] == Y.shape[0] == D.shape[0] == 1 and \
-                _gemm_sized(X.shape[1], X.shape[2], Y.shape[2]):   # one learner: the 2-D product, same numbers
-            return torch.addmm(D[0], X[0], Y[0], beta=beta, alpha=alpha)[None]
         return (torch.addmm if X.ndim == 2 else torch.baddbmm)(D, X, Y, beta=beta, alpha=alpha)
 
     @staticmethod
