@@ -79,7 +79,7 @@ class _Controller(nn.Module):
             return False
         C = self._parameters["C"]
         return (s.ndim == C.ndim and (C.ndim == 2 or C.shape[0] == 1) and s.dtype == C.dtype
-                and s.shape[-1] == C.shape[-1] and s.device.type == "cpu"
+                and s.shape[-1] == C.shape[-1] and s.is_cpu
                 and s.shape[-2] <= small.SMALL_ROWS)
 
     def _small_views(self, s):

@@ -277,7 +277,7 @@ class LinearForwardModel(nn.Module):
         return (s.ndim == a.ndim == s_next.ndim == A.ndim and (A.ndim == 2 or A.shape[0] == 1)
                 and s.shape[-2] <= small.SMALL_ROWS
                 and s.dtype == a.dtype == s_next.dtype == A.dtype
-                and s.device.type == a.device.type == s_next.device.type == "cpu")
+                and s.is_cpu and a.is_cpu and s_next.is_cpu)
 
     def _learn_sgd_numpy(self, s: torch.Tensor, a: torch.Tensor, s_next: torch.Tensor) -> torch.Tensor:
         """:meth:`learn` with the SGD estimator on NumPy's backend, in place on views of the buffers:
@@ -291,8 +291,8 @@ class LinearForwardModel(nn.Module):
         xi = sgd_learn(NUMPY, A, S, b, sn, an, yn, lr=self.lr, learn_world=self.learn_world)
         noise_update(NUMPY, D, xi, self.noise_rate)
         count += 1
-        for k in ("A", "S", "b", "D", "n_updates"):   # as a torch in-place update would (autograd's checks)
-            increment_version(bufs[k])
+        # as a torch in-place update would (autograd's checks), all five buffers in one call
+        increment_version([bufs[k] for k in ("A", "S", "b", "D", "n_updates")])
         return torch.from_numpy(xi)[None] if stacked else torch.from_numpy(xi)
 
     def _weights(self) -> torch.Tensor:

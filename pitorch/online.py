@@ -170,7 +170,7 @@ class OnlineGaussianPI(nn.Module):
                                                 impl == "numpy" and fits(mean, 0, 0))
         bufs = self._buffers
         names = ("history", "history_mean", "history_cov", "mean", "cov")
-        if self._numpy and s.dtype == bufs["mean"].dtype and s.device.type == "cpu":
+        if self._numpy and s.dtype == bufs["mean"].dtype and s.is_cpu:
             arrays = self._views.get(*(bufs[k] for k in names))
             moments_update(NUMPY, numpy_view(s), *arrays, self.steps, self.tau, self.decay)
         else:

@@ -264,7 +264,7 @@ class BodyStack:
         if unstable is not None and unstable.any():
             cols[unstable] = np.nan
         state, color = w0.state, self.color
-        if state.dtype in NUMPY_DTYPES and state.device.type == "cpu" and color.device.type == "cpu":
+        if state.dtype in NUMPY_DTYPES and state.is_cpu and color.is_cpu:
             cols = cols.astype(np.float32 if state.dtype == torch.float32 else np.float64, copy=False)
             clean = torch.from_numpy(cols)
             out = clean

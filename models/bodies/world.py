@@ -33,7 +33,7 @@ and the caller did not set it: gymnasium's health termination (Hopper, Ant, ...)
 def _float64_array(a: torch.Tensor) -> np.ndarray:
     """``a`` as a float64 NumPy array (a view of a CPU float64 tensor, else a copy)."""
     a = a.detach()
-    return a.numpy() if a.device.type == "cpu" and a.dtype == torch.float64 else a.cpu().double().numpy()
+    return a.numpy() if a.is_cpu and a.dtype == torch.float64 else a.cpu().double().numpy()
 
 
 class GymWorld(nn.Module):

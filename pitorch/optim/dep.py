@@ -270,6 +270,4 @@ class DEP(Optimizer):
             hx = hx[0]
             hx[...] = hx - (xp.clip(group["bias_rate"] * y, BIAS_CLIP) + BIAS_DECAY * hx)
         if numpy:
-            increment_version(C)
-            if bias:
-                increment_version(h)
+            increment_version((C, h) if bias else C)

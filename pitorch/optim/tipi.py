@@ -288,7 +288,8 @@ class TiPI(Optimizer):
         :func:`tipi_step`, and C, h updated in place."""
         xp = self._xp
         m, n = C.shape[-2:]
-        s = s.detach().to(dtype=C.dtype, device=C.device)
+        if s.dtype != C.dtype or s.device != C.device:
+            s = s.to(dtype=C.dtype, device=C.device)
         if xp is NUMPY:
             sx = numpy_view(s).reshape(B, n)
         else:
@@ -311,8 +312,7 @@ class TiPI(Optimizer):
             Cx += step[0]
             hx += step[1]
             if xp is NUMPY:   # written through views: bump the versions as a torch in-place operation does
-                increment_version(C)
-                increment_version(h)
+                increment_version((C, h))
 
     def _params(self, C: torch.Tensor, h: torch.Tensor):
         """C and h as the backend's arrays: the parameters themselves for torch, NumPy views of their memory
