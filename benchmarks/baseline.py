@@ -1,5 +1,6 @@
 """``python -m benchmarks --baseline REF``: the end-to-end runs of ``python -m train`` in this checkout and in a git
-worktree of REF, alternating, with the ratio of their env-steps/s and any regression named.
+worktree of REF, alternating, with the ratio of their env-steps/s and any regression named, and the function calls
+per loop step of each side (:func:`count_calls`), which the machine's load does not move.
 
 A speed claim measured only against the main of the day hides a loss that began before it; this section measures
 against a fixed earlier commit, in the same process environment, run after run. Each run is a fresh
@@ -53,6 +54,9 @@ RUNS = (
              "TiPI on the tanh ring, 16 worlds, 3 000 steps"),
 )
 QUICK_STEPS = {"sweep B=4096": "100", "swimmer tipi P=1": "1000", "tanh-chain tipi": "1000"}
+COUNT_STEPS = {"sweep B=4096": "300", "swimmer tipi P=1": "600", "tanh-chain tipi": "600"}
+"""Steps of the runs whose calls are counted (:func:`count_calls`): past each experiment's warm-up, so that its rule
+steps are counted too."""
 
 
 class BaselineError(RuntimeError):
@@ -117,8 +121,9 @@ def known_fields(where: Path, experiment: str) -> frozenset[str]:
     return frozenset(json.loads(out.stdout.strip().splitlines()[-1]))
 
 
-def run_once(where: Path, run: TrainRun, logdir: Path, steps: str | None = None) -> float:
-    """env-steps/s of one ``python -m train`` process run from ``where``."""
+def _args(where: Path, run: TrainRun, steps: str | None) -> list[str]:
+    """The run's ``python -m train`` arguments in the tree laid out at ``where``: ``steps`` in place of its own,
+    its pins where that tree's experiment has the field."""
     args = list(run.args)
     if steps is not None:
         args[args.index("--steps") + 1] = steps
@@ -127,6 +132,12 @@ def run_once(where: Path, run: TrainRun, logdir: Path, steps: str | None = None)
         for key, value in run.pins:
             if key in fields:
                 args += ["--set", f"{key}={value}"]
+    return args
+
+
+def run_once(where: Path, run: TrainRun, logdir: Path, steps: str | None = None) -> float:
+    """env-steps/s of one ``python -m train`` process run from ``where``."""
+    args = _args(where, run, steps)
     logdir.mkdir(parents=True, exist_ok=True)
     env = _env()
     out = subprocess.run([sys.executable, "-m", "train", *args, "--seed", "1", "--no-progress", "--logdir",
@@ -143,6 +154,96 @@ def run_once(where: Path, run: TrainRun, logdir: Path, steps: str | None = None)
         raise BaselineError(f"{summaries[-1]} has no env_steps_per_second")
     shutil.rmtree(summaries[-1].parent)
     return float(rate)
+
+
+_COUNT = """
+import importlib, json, runpy, sys
+from pathlib import Path
+# the loop module that this tree's CLI uses: pitorch.train.loop in today's layout, train.loop (relative imports of
+# the top-level train package) in the early one; the laid-out tree can import both, as two copies
+main = Path("train/__main__.py").read_text()
+loop_module = importlib.import_module("pitorch.train.loop" if "pitorch.train." in main else "train.loop")
+counts, steps = {"call": 0, "c_call": 0, "torch": 0}, [0]
+run = loop_module.Loop.run
+
+
+def hook(frame, event, arg):
+    if event in counts:
+        counts[event] += 1
+
+
+import torch
+from torch.overrides import TorchFunctionMode
+
+
+class Torch(TorchFunctionMode):   # torch's functions, tensor methods, operators and indexing; not property reads
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        if getattr(func, "__name__", "") != "__get__":
+            counts["torch"] += 1
+        return func(*args, **(kwargs or {}))
+
+
+WHAT = sys.argv[1]   # "profile": Python and C calls; "torch": torch's operations (one process each, unmixed)
+
+
+def counted(self, total_steps, *args, **kwargs):
+    start = self.global_step
+    if WHAT == "profile":
+        sys.setprofile(hook)
+    mode = Torch() if WHAT == "torch" else None
+    try:
+        if mode is not None:
+            mode.__enter__()
+        return run(self, total_steps, *args, **kwargs)
+    finally:
+        sys.setprofile(None)
+        if mode is not None:
+            mode.__exit__(None, None, None)
+        steps[0] += self.global_step - start
+
+
+loop_module.Loop.run = counted
+sys.argv = ["train", *sys.argv[2:]]
+try:
+    runpy.run_module("train", run_name="__main__", alter_sys=True)
+except SystemExit as exc:
+    if exc.code not in (0, None):
+        raise
+print("CALLS " + json.dumps({"python": counts["call"], "c": counts["c_call"], "torch": counts["torch"],
+                            "steps": steps[0]}))
+"""
+
+
+def count_calls(where: Path, run: TrainRun, logdir: Path, steps: str | None = None) -> dict:
+    """The calls per loop step of one ``python -m train`` run from ``where``, counted inside ``Loop.run`` only:
+    ``python``, the Python functions entered, and ``c``, the C functions called by name (torch's and NumPy's
+    functions and methods, builtins), both by a profile hook (``sys.setprofile``); ``torch``, torch's functions,
+    tensor methods, operators and indexing, by a ``TorchFunctionMode`` (property reads such as ``.mT`` left out), in
+    a second process, so that neither count sees the other's machinery.
+    NumPy's operators and indexing are seen by neither. Each is divided by the steps run. Unlike env-steps/s, the
+    counts do not depend on what else the machine is doing, so a loop that does more work per step shows it even
+    where the timings' spread hides it; they are not a time (a call of a 4 096-row product counts one, as does a
+    shape test). The hooks cost several times the run's own time: ``steps`` keeps it short."""
+    args = _args(where, run, steps)
+    logdir.mkdir(parents=True, exist_ok=True)
+    got = {}
+    for what in ("profile", "torch"):
+        out = subprocess.run([sys.executable, "-c", _COUNT, what, *args, "--seed", "1", "--no-progress", "--logdir",
+                              str(logdir)], cwd=where, capture_output=True, text=True, env=_env(), timeout=1800)
+        line = next((x for x in out.stdout.splitlines() if x.startswith("CALLS ")), None)
+        if out.returncode != 0 or line is None:
+            tail = (out.stderr or out.stdout).strip().splitlines()[-3:]
+            raise BaselineError(f"counting the calls of python -m train {' '.join(args)} failed in {where} (exit "
+                                f"{out.returncode}): {' | '.join(tail)}")
+        counts = json.loads(line[len("CALLS "):])
+        if what == "profile":
+            got.update(python=counts["python"], c=counts["c"], steps=counts["steps"])
+        else:
+            got["torch"] = counts["torch"]
+        for summary in logdir.glob("*/summary.json"):
+            shutil.rmtree(summary.parent)
+    n = max(got["steps"], 1)
+    return {"python": got["python"] / n, "c": got["c"] / n, "torch": got["torch"] / n, "steps": got["steps"]}
 
 
 def available(run: TrainRun) -> bool:
@@ -178,8 +279,12 @@ def compare(ref: str, *, repeats: int = 3, quick: bool = False, runs=RUNS, progr
                         progress(f"  {run.name} [{side}] {rates[side][-1]:,.0f} env-steps/s "
                                  f"({time.perf_counter() - t0:.0f} s)")
                 this, base = statistics.median(rates["this"]), statistics.median(rates["ref"])
+                calls = {side: count_calls(sides[side], run, tmp / "logs" / side, COUNT_STEPS.get(run.name))
+                         for side in ("this", "ref")}
+                progress(f"  {run.name}: calls per step, torch {calls['this']['torch']:.0f} [this], "
+                         f"{calls['ref']['torch']:.0f} [ref]")
                 rows.append({"name": run.name, "what": run.what, "this": rates["this"], "ref": rates["ref"],
-                             "ratio": this / base, "regression": this / base < REGRESSION})
+                             "ratio": this / base, "regression": this / base < REGRESSION, "calls": calls})
         finally:
             _git("worktree", "remove", "--force", str(worktree))
     return {"ref": ref, "commit": commit, "head": resolve("HEAD"), "repeats": repeats, "rows": rows}
@@ -194,6 +299,15 @@ def table(result: dict) -> str:
         flag = "  REGRESSION" if r["regression"] else ""
         lines.append(f"  {r['name']:18s} {statistics.median(r['this']):12,.0f} {statistics.median(r['ref']):12,.0f} "
                      f"{r['ratio']:6.2f}x{flag}")
+    counted = [r for r in result["rows"] if "calls" in r]
+    if counted:
+        lines.append("calls per loop step, this / ref (counted inside Loop.run, not timed): torch operations, C "
+                     "functions by name, Python functions")
+        for r in counted:
+            t, b = r["calls"]["this"], r["calls"]["ref"]
+            lines.append(f"  {r['name']:18s}" + "".join(f" {key} {t[key]:.0f} / {b[key]:.0f} "
+                                                        f"({t[key] / max(b[key], 1e-9):.2f}x)"
+                                                        for key in ("torch", "c", "python")))
     bad = [r["name"] for r in result["rows"] if r["regression"]]
     lines.append(f"regressions (below {REGRESSION:.2f}x of {result['ref']}): {', '.join(bad)}" if bad
                  else f"no regression against {result['ref']}")

@@ -53,6 +53,9 @@ def test_an_old_layouts_worktree_imports_its_own_files(tmp_path):
         assert forward == (worktree / "models" / "forward.py").resolve()
         fields = baseline.known_fields(where, "swimmer")        # before servos: nothing to pin, torques it is
         assert "lr" in fields and "actuation" not in fields
+        run = baseline.TrainRun("tiny sweep", ("--experiment", "sweep", "--batch", "16", "--steps", "300"), "")
+        counted = baseline.count_calls(where, run, tmp_path / "logs", steps="30")   # its own train.loop's Loop
+        assert counted["steps"] == 60 and counted["torch"] > 10 and counted["python"] > 10
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(worktree)], cwd=ROOT, capture_output=True)
 
@@ -66,13 +69,20 @@ def test_the_comparison_alternates_the_sides_and_names_a_regression(monkeypatch)
         calls.append(side)
         return next(rates[side])
 
+    def fake_count(where, run, logdir, steps=None):
+        n = {"this": 300.0, "ref": 250.0}[where.name]
+        return {"python": n, "c": 2 * n, "torch": 3 * n, "steps": int(steps)}
+
     monkeypatch.setattr(baseline, "run_once", fake_run)
+    monkeypatch.setattr(baseline, "count_calls", fake_count)
     result = baseline.compare("HEAD", repeats=3, runs=[baseline.RUNS[0]], progress=lambda s: None)
     assert calls == ["this", "ref", "ref", "this", "this", "ref"]
     (row,) = result["rows"]
     assert row["ratio"] == pytest.approx(0.9) and row["regression"]
+    assert row["calls"]["this"]["steps"] == int(baseline.COUNT_STEPS["sweep B=4096"])
     text = baseline.table(result)
     assert "REGRESSION" in text and f"regressions (below {baseline.REGRESSION:.2f}x of HEAD): sweep B=4096" in text
+    assert "torch 900 / 750 (1.20x) c 600 / 500 (1.20x) python 300 / 250 (1.20x)" in text
 
 
 def test_a_ref_that_names_no_commit_is_a_usage_error():
@@ -95,3 +105,16 @@ def test_a_failing_run_names_the_command_and_its_exit_status(tmp_path):
     run = baseline.TrainRun("bad", ("--experiment", "no-such-experiment", "--steps", "3"), "")
     with pytest.raises(baseline.BaselineError, match=r"python -m train --experiment no-such-experiment .* \(exit 2\)"):
         baseline.run_once(where, run, tmp_path / "logs")
+
+
+def test_the_calls_of_a_real_run_are_counted_inside_the_loop_and_the_same_twice(tmp_path):
+    """A real ``python -m train`` process of the laid-out tree (a tiny sweep past its warm-up, so that its rule
+    steps): calls counted only inside ``Loop.run``, per step, with both variants' steps, and the same numbers for
+    the same run (they do not depend on the machine's load)."""
+    where = baseline.lay_out(ROOT, tmp_path / "this")
+    run = baseline.TrainRun("tiny sweep", ("--experiment", "sweep", "--batch", "16", "--steps", "300"), "")
+    first = baseline.count_calls(where, run, tmp_path / "logs", steps="120")
+    assert first["steps"] == 240                          # two variants of 120 steps
+    assert first["python"] > 10 and first["c"] > 10 and first["torch"] > 10
+    assert baseline.count_calls(where, run, tmp_path / "logs", steps="120") == first
+    assert not list((tmp_path / "logs").glob("*/summary.json"))
