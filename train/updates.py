@@ -74,29 +74,40 @@ def all_finite_rows(x: torch.Tensor) -> torch.Tensor:
     return torch.isfinite(x).flatten(1).all(1)
 
 
-def step_function(optimizer):
+def step_function(optimizer, guard: StepGuard | None = None):
     """The optimizer's ``step``, chosen once, when the update is built: without ``torch.optim``'s wrapper (its
     profiler range and hook dispatch, about 45 µs a call on a CPU: a third of TiPI's own step for one robot) where
-    no step hook is registered, on the optimizer or on every optimizer; the wrapped ``step`` otherwise (a guarded
-    rule's :class:`train.guard.StepGuard` is a pair of hooks). The loop's optimizers are built here and held by
-    no one else, so no hook can arrive later unseen but a global one."""
+    no step hook is registered, on the optimizer or on every optimizer, or where the only hooks are ``guard``'s
+    (:class:`train.guard.StepGuard`'s snapshot and check, then called around the step directly, in the order the
+    wrapper calls them); the wrapped ``step`` otherwise. The loop's optimizers are built here and held by no one
+    else, so no hook can arrive later unseen but a global one."""
     from torch.optim import optimizer as _torch_optimizer
 
     raw = getattr(type(optimizer).step, "__wrapped__", None)
-    hooks = (optimizer._optimizer_step_pre_hooks, optimizer._optimizer_step_post_hooks,
-             _torch_optimizer._global_optimizer_pre_hooks, _torch_optimizer._global_optimizer_post_hooks)
-    if raw is None or any(hooks):
+    pre, post = optimizer._optimizer_step_pre_hooks, optimizer._optimizer_step_post_hooks
+    if raw is None or _torch_optimizer._global_optimizer_pre_hooks or _torch_optimizer._global_optimizer_post_hooks:
         return optimizer.step
-    return functools.partial(raw, optimizer)
+    if not pre and not post:
+        return functools.partial(raw, optimizer)
+    if guard is None or list(pre.values()) != [guard._snapshot] or list(post.values()) != [guard._check]:
+        return optimizer.step
+
+    def guarded_step(*args, **kwargs):
+        guard._snapshot(optimizer, args, kwargs)
+        out = raw(optimizer, *args, **kwargs)
+        guard._check(optimizer, args, kwargs)
+        return out
+
+    return guarded_step
 
 
 class _OptimizerUpdate:
     """An optimizer and its schedule, saved and restored together; ``_step`` is its step (:func:`step_function`),
     chosen here: a subclass registers its optimizer's hooks (a guard) before calling this."""
 
-    def __init__(self, optimizer, schedule: Schedule | None):
+    def __init__(self, optimizer, schedule: Schedule | None, guard: StepGuard | None = None):
         self.optimizer, self.schedule = optimizer, schedule
-        self._step = step_function(optimizer)
+        self._step = step_function(optimizer, guard)
 
     def state_dict(self) -> dict:
         out = {"optimizer": self.optimizer.state_dict()}
@@ -134,7 +145,7 @@ class GradientUpdate(_OptimizerUpdate):
             opt = PullbackGradient(params, response=lambda: model.V, regularization=reg, rcond=rcond,
                                    check_finite=False)
         self.guard = _guard(opt, controller, model, specs[0])   # before the step is chosen: its hooks
-        super().__init__(opt, _schedule(opt, specs, bases))
+        super().__init__(opt, _schedule(opt, specs, bases), self.guard)
         self.controller, self.model = controller, model
         self.damping = _per_member((r.damping for r in specs), model.D)
 
@@ -199,7 +210,7 @@ class HebbianUpdate(_OptimizerUpdate):
                         world=(lambda: model.T) if r0.world else None, backprojection=r0.backprojection,
                         damping=damping, maximize=r0.maximize, check_finite=False)
         self.guard = _guard(opt, controller, model, r0)   # before the step is chosen: its hooks
-        super().__init__(opt, _schedule(opt, specs, bases))
+        super().__init__(opt, _schedule(opt, specs, bases), self.guard)
 
     def step(self, s, a, s_next) -> dict[str, torch.Tensor]:
         self._step(s_next)

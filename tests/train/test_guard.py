@@ -115,3 +115,44 @@ def test_limits_are_checked_by_the_guard_and_the_rule_records(kw, match):
         StepGuard(_sgd(C), lambda: C, **kw)
     with pytest.raises(ValueError, match=match):
         HebbianRule([{"params": [C], "lr": 0.1}], **kw)
+
+
+def _shrinking_problem():
+    C = torch.nn.Parameter(0.8 * torch.eye(2, dtype=F64))
+    opt = torch.optim.SGD([C], lr=1.0)
+    guard = StepGuard(opt, lambda: C, max_delta=0.5)
+    return C, opt, guard
+
+
+def test_the_loops_guarded_step_skips_torchs_wrapper_and_runs_the_guard_around_the_step():
+    """train.updates.step_function with the guard as the optimizer's only hooks: the guard's snapshot and check
+    called directly around the undecorated step (no profiler range, no hook dispatch), with the numbers and the
+    outcome of the wrapped step."""
+    from pitorch.train.updates import step_function
+
+    C, opt, guard = _shrinking_problem()
+    step = step_function(opt, guard)
+    assert step != opt.step                       # not torch's wrapped step
+    C.grad = -0.5 * torch.eye(2, dtype=F64)
+    step()
+    assert _outcome(guard) == {"guard/shrunk": 1}
+    C2, opt2, guard2 = _shrinking_problem()
+    C2.grad = -0.5 * torch.eye(2, dtype=F64)
+    opt2.step()                                   # the wrapped step, the guard as hooks
+    assert torch.equal(C.detach(), C2.detach()) and _outcome(guard2) == _outcome(guard)
+
+
+def test_another_hook_keeps_torchs_wrapped_step():
+    from pitorch.train.updates import step_function
+
+    C, opt, guard = _shrinking_problem()
+    seen = []
+    handle = opt.register_step_post_hook(lambda *a: seen.append("post"))
+    step = step_function(opt, guard)
+    assert step == opt.step
+    C.grad = -0.5 * torch.eye(2, dtype=F64)
+    step()
+    assert seen == ["post"] and _outcome(guard) == {"guard/shrunk": 1}
+    handle.remove()
+    assert step_function(opt, guard) != opt.step
+    assert step_function(opt) == opt.step         # hooks that are not the given guard's: the wrapped step
