@@ -82,8 +82,7 @@ class StepGuard:
         self._handles = (optimizer.register_step_pre_hook(self._snapshot),
                          optimizer.register_step_post_hook(self._check))
 
-    @torch.no_grad()
-    def _acceptable(self) -> torch.Tensor:
+    def _acceptable(self) -> torch.Tensor:   # called inside _check's no_grad
         R = self.closed_loop()
         return (pitorch.spectral_radius(R) < self.max_radius) & \
             (torch.linalg.matrix_norm(R - self._R_before) <= self.max_delta)

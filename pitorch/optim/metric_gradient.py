@@ -20,13 +20,19 @@ def metric_gradient_step(params: list[torch.Tensor], grads: list[torch.Tensor], 
     Leading dimensions are members: a parameter stacked (P, …) holds P independent learners, the metric acts
     on each with its own factors (a stacked response V, for :class:`pitorch.metrics.Pullback`), and ``lr``
     may be a tensor (P,) of one rate per member."""
+    rates = {}   # one rate per member, viewed for a parameter's number of dimensions (made once per step)
     for p, g in zip(params, grads, strict=True):
         if check_finite and not all_finite(g):
             raise ValueError(f"the gradient of a parameter of shape {tuple(p.shape)} is not finite "
                              f"(NaN or inf): refusing to step")
-        d = metric.gradient(g, p).to(p.dtype)
+        d = metric.gradient(g, p)
+        if d.dtype != p.dtype:
+            d = d.to(p.dtype)
         if isinstance(lr, torch.Tensor):
-            p.add_(d * per_member(lr if maximize else -lr, p))
+            key = (p.ndim, p.dtype, p.device)
+            if key not in rates:
+                rates[key] = per_member(lr if maximize else -lr, p)
+            p.add_(d * rates[key])
         else:
             p.add_(d, alpha=lr if maximize else -lr)
 
