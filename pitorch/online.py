@@ -169,14 +169,14 @@ class OnlineGaussianPI(nn.Module):
             self.__dict__["_numpy"] = one and (fits(mean, B, self.n) if impl is None else
                                                 impl == "numpy" and fits(mean, 0, 0))
         bufs = self._buffers
-        names = ("history", "history_mean", "history_cov", "mean", "cov")
+        moments = (bufs["history"], bufs["history_mean"], bufs["history_cov"], bufs["mean"], bufs["cov"])
         if self._numpy and s.dtype == bufs["mean"].dtype and s.is_cpu:
-            arrays = self._views.get(*(bufs[k] for k in names))
+            arrays = self._views.get(*moments)
             moments_update(NUMPY, numpy_view(s), *arrays, self.steps, self.tau, self.decay)
         else:
             with torch.no_grad():
                 s = s.detach().to(dtype=bufs["mean"].dtype, device=bufs["mean"].device)
-                moments_update(TORCH, s, *(bufs[k] for k in names), self.steps, self.tau, self.decay)
+                moments_update(TORCH, s, *moments, self.steps, self.tau, self.decay)
         self.__dict__["steps"] = self.steps + 1   # a plain int attribute: skip nn.Module.__setattr__ (µs per step)
 
     @property

@@ -99,7 +99,7 @@ class Views:
         return (Views, ())
 
     def get(self, *tensors: torch.Tensor) -> tuple[np.ndarray, ...]:
-        key = tuple((id(x), x.data_ptr()) for x in tensors)
+        key = (*map(id, tensors), *map(torch.Tensor.data_ptr, tensors))   # no generator: a step calls this often
         if key != self._key:
             self._arrays = tuple(numpy_view(x) for x in tensors)
             self._key = key

@@ -147,14 +147,17 @@ class _NumPy(Backend):
         """x in ``ref``'s dtype."""
         return x.astype(ref.dtype, copy=False)
 
+    # the reductions as ufunc reductions, which is what ndarray.all and ndarray.max call, without their Python
+    # wrappers (numpy._core._methods): these run several times a step
+
     @staticmethod
     def all_finite(x: np.ndarray) -> bool:
-        return bool(np.isfinite(x).all())
+        return bool(np.logical_and.reduce(np.isfinite(x), axis=None))
 
     @staticmethod
     def within(x: np.ndarray, limit: float) -> bool:
         """Whether every element is finite and within ±limit (NaN fails the comparison)."""
-        return bool(np.abs(x).max() <= limit)
+        return bool(np.maximum.reduce(np.abs(x), axis=None) <= limit)
 
 
 class _Torch(Backend):

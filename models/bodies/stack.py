@@ -131,7 +131,10 @@ class BodyStack:
             w._stack = self
 
     def _owns_its_worlds(self) -> bool:
-        return all(w._stack is self for w in self.worlds)
+        for w in self.worlds:   # a loop, not all(generator): once per step
+            if w._stack is not self:
+                return False
+        return True
 
     # -- stepping ---------------------------------------------------------------------------------------------
 
