@@ -87,13 +87,14 @@ def as_matrix(x, name: str, *, square: bool = True, min_dim: int = 2) -> torch.T
 _EYES: dict = {}
 
 
-def cached_eye(n: int, dtype: torch.dtype, device) -> torch.Tensor:
-    """An identity matrix from a cache (callers never write to it): one tensor operation fewer per call on the
-    training loop's hot path."""
-    key = (n, dtype, torch.device(device))
+def cached_eye(n: int, dtype: torch.dtype, device, cols: int | None = None) -> torch.Tensor:
+    """An identity matrix, n × n (or n × ``cols``), from a cache (callers never write to it): one tensor operation
+    fewer per call on the training loop's hot path."""
+    cols = n if cols is None else cols
+    key = (n, cols, dtype, torch.device(device))
     eye = _EYES.get(key)
     if eye is None:
-        eye = _EYES[key] = torch.eye(n, dtype=dtype, device=device)
+        eye = _EYES[key] = torch.eye(n, cols, dtype=dtype, device=device)
     return eye
 
 

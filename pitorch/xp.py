@@ -23,7 +23,7 @@ import math
 import numpy as np
 import torch
 
-from .checks import all_finite
+from .checks import all_finite, cached_eye
 
 __all__ = ["NUMPY", "TORCH", "backend", "Backend", "affine"]
 
@@ -173,17 +173,11 @@ class _Torch(Backend):
     def solve(A: torch.Tensor, B: torch.Tensor) -> torch.Tensor:
         return torch.linalg.solve(A, B)
 
-    def __init__(self):
-        self._eye: dict = {}
-
-    def eye(self, m: int, n: int, like: torch.Tensor) -> torch.Tensor:
-        """eye(m, n) in ``like``'s dtype and on its device, made once per shape, dtype and device (the formulas only
+    @staticmethod
+    def eye(m: int, n: int, like: torch.Tensor) -> torch.Tensor:
+        """eye(m, n) in ``like``'s dtype and on its device, from :func:`pitorch.checks.cached_eye` (the formulas only
         read it)."""
-        key = (m, n, like.dtype, like.device)
-        x = self._eye.get(key)
-        if x is None:
-            x = self._eye[key] = torch.eye(m, n, dtype=like.dtype, device=like.device)
-        return x
+        return cached_eye(m, like.dtype, like.device, cols=n)
 
     @staticmethod
     def concat(arrays, axis: int = 0) -> torch.Tensor:

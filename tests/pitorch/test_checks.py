@@ -197,6 +197,9 @@ def test_cached_eye_is_an_identity_from_a_cache(monkeypatch):
         f = cached_eye(11, F32, "cpu")
     assert f.dtype == F32 and f.device.type == "cpu" and torch.equal(f, torch.eye(11))
     assert cached_eye(11, F32, "cpu") is f and cached_eye(13, F64, "cpu") is e
+    r = cached_eye(2, F64, "cpu", cols=3)                   # a rectangular eye(m, n), e.g. TiPI's C_native
+    assert torch.equal(r, torch.eye(2, 3, dtype=F64)) and cached_eye(2, F64, "cpu", cols=3) is r
+    assert cached_eye(3, F64, "cpu", cols=3) is cached_eye(3, F64, "cpu")
 
 
 # ---- check_spd / check_psd / symmetry --------------------------------------------------------------------------
