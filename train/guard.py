@@ -118,6 +118,26 @@ class StepGuard:
             p.copy_(torch.where(_broadcast(pending, p), b, p))
         self.outcome = {"guard/shrunk": shrunk.to(torch.int64), "guard/rejected": pending.to(torch.int64)}
 
+    def is_the_only_hook(self) -> bool:
+        """Whether this guard's snapshot and check are its optimizer's only step hooks."""
+        opt = self.optimizer
+        return list(opt._optimizer_step_pre_hooks.values()) == [self._snapshot] and \
+            list(opt._optimizer_step_post_hooks.values()) == [self._check]
+
+    def around(self, step: Callable):
+        """``step`` (the optimizer's undecorated step, bound) with this guard's snapshot before it and its check
+        after it, as ``torch.optim``'s wrapper calls the two hooks, without the wrapper's profiler range and hook
+        dispatch; for an optimizer whose only hooks are this guard's (:meth:`is_the_only_hook`)."""
+        opt = self.optimizer
+
+        def guarded(*args, **kwargs):
+            self._snapshot(opt, args, kwargs)
+            out = step(*args, **kwargs)
+            self._check(opt, args, kwargs)
+            return out
+
+        return guarded
+
     def remove(self) -> None:
         """Unregister the hooks."""
         for h in self._handles:

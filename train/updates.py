@@ -84,21 +84,13 @@ def step_function(optimizer, guard: StepGuard | None = None):
     from torch.optim import optimizer as _torch_optimizer
 
     raw = getattr(type(optimizer).step, "__wrapped__", None)
-    pre, post = optimizer._optimizer_step_pre_hooks, optimizer._optimizer_step_post_hooks
     if raw is None or _torch_optimizer._global_optimizer_pre_hooks or _torch_optimizer._global_optimizer_post_hooks:
         return optimizer.step
-    if not pre and not post:
+    if not optimizer._optimizer_step_pre_hooks and not optimizer._optimizer_step_post_hooks:
         return functools.partial(raw, optimizer)
-    if guard is None or list(pre.values()) != [guard._snapshot] or list(post.values()) != [guard._check]:
-        return optimizer.step
-
-    def guarded_step(*args, **kwargs):
-        guard._snapshot(optimizer, args, kwargs)
-        out = raw(optimizer, *args, **kwargs)
-        guard._check(optimizer, args, kwargs)
-        return out
-
-    return guarded_step
+    if guard is not None and guard.optimizer is optimizer and guard.is_the_only_hook():
+        return guard.around(functools.partial(raw, optimizer))
+    return optimizer.step
 
 
 class _OptimizerUpdate:
@@ -183,7 +175,7 @@ class GradientUpdate(_OptimizerUpdate):
             grads = [p for p in self.guard.params if p.grad is not None]
         # a member steps only if all its gradients are finite (one test of all of them, member by member)
         if grads:
-            ok &= torch.isfinite(torch.cat([p.grad.reshape(P, -1) for p in grads], 1)).all(1)
+            ok &= all_finite_rows(torch.cat([p.grad.reshape(P, -1) for p in grads], 1))
         if R.device.type != "cpu" or not bool(ok.all()):
             for p in grads:
                 p.grad = torch.where(per_member(ok, p.grad).to(torch.bool), p.grad, torch.zeros_like(p.grad))
