@@ -159,6 +159,9 @@ def run_once(where: Path, run: TrainRun, logdir: Path, steps: str | None = None)
 _COUNT = """
 import importlib, json, runpy, sys
 from pathlib import Path
+
+from torch.overrides import TorchFunctionMode
+
 # the loop module that this tree's CLI uses: pitorch.train.loop in today's layout, train.loop (relative imports of
 # the top-level train package) in the early one; the laid-out tree can import both, as two copies
 main = Path("train/__main__.py").read_text()
@@ -168,12 +171,8 @@ run = loop_module.Loop.run
 
 
 def hook(frame, event, arg):
-    if event in counts:
+    if event == "call" or event == "c_call":
         counts[event] += 1
-
-
-import torch
-from torch.overrides import TorchFunctionMode
 
 
 class Torch(TorchFunctionMode):   # torch's functions, tensor methods, operators and indexing; not property reads

@@ -42,18 +42,14 @@ class MemberNoise(list):
             raise ValueError(f"a member's draw of {n} values is not a multiple of 16: drawing ahead would change its "
                              f"noise")
         have = self.buf.shape[1] - self.pos
-        if have == 0 and n >= self.BLOCK:   # a whole block or more (B = 4 096 worlds): drawn as it is taken
-            out = torch.empty(len(self), n, dtype=self.dtype, device=self[0].device)
-            for row, g in zip(out.unbind(0) if len(self) > 1 else (out[0],), self, strict=True):
-                row.normal_(generator=g)
-            return out
         if have < n:
-            left = self.buf[:, self.pos:]
             size = max(self.BLOCK, n)
             new = torch.empty(len(self), size, dtype=self.dtype, device=self[0].device)
             for row, g in zip(new.unbind(0), self, strict=True):
                 row.normal_(generator=g)
-            self.buf, self.pos = (torch.cat([left, new], 1) if left.shape[1] else new), 0
+            if not have and size == n:   # a whole block or more (B = 4 096 worlds), nothing left: handed out as drawn
+                return new
+            self.buf, self.pos = (torch.cat([self.buf[:, self.pos:], new], 1) if have else new), 0
         out = self.buf[:, self.pos:self.pos + n]
         self.pos += n
         return out

@@ -100,15 +100,15 @@ def _pi_members(R: torch.Tensor, D: torch.Tensor, radius: torch.Tensor | None = 
     ok = torch.isfinite(R).flatten(1).all(1) & torch.isfinite(D).flatten(1).all(1)
     ok &= (pitorch.spectral_radius(torch.nan_to_num(R)) if radius is None else radius) < 1
     every = bool(ok.all())   # the common case: every member's loop is stable (no gather and scatter of members)
-    idx = torch.arange(R.shape[0], device=R.device) if every else ok.nonzero().flatten()
-    if idx.numel():
+    idx = None if every else ok.nonzero().flatten()
+    if every or idx.numel():
         try:
             if every:
                 out.copy_(pitorch.predictive_information(R, D, check=False).expand(R.shape[:1]))
             else:
                 out[idx] = pitorch.predictive_information(R[idx], D[idx], check=False)
         except (pitorch.UnstableDynamicsError, ValueError):   # near the boundary: member by member
-            for k in idx.tolist():
+            for k in range(R.shape[0]) if every else idx.tolist():
                 out[k] = _pi_or_nan(R[k], D[k])
     return out
 
