@@ -79,6 +79,7 @@ class StepGuard:
         self.outcome: dict[str, torch.Tensor] = {}
         self._before: list[torch.Tensor] = []
         self._R_before: torch.Tensor | None = None
+        self._R_now: torch.Tensor | None = None
         self._handles = (optimizer.register_step_pre_hook(self._snapshot),
                          optimizer.register_step_post_hook(self._check))
 
@@ -87,9 +88,16 @@ class StepGuard:
         return (pitorch.spectral_radius(R) < self.max_radius) & \
             (torch.linalg.matrix_norm(R - self._R_before) <= self.max_delta)
 
+    def closed_loop_now(self, R: torch.Tensor) -> None:
+        """Hand the guard R̂ of the parameters as they stand, formed by the caller (a rule that needs it for its
+        gradient): the next snapshot takes it instead of calling ``closed_loop``. The parameters must not change
+        before that step."""
+        self._R_now = R
+
     @torch.no_grad()
     def _snapshot(self, optimizer, args, kwargs) -> None:
-        self._R_before = self.closed_loop().detach().clone()   # closed_loop may return a view of a parameter
+        R, self._R_now = (self.closed_loop() if self._R_now is None else self._R_now), None
+        self._R_before = R.detach().clone()   # closed_loop may return a view of a parameter
         self._before = [p.detach().clone() for p in self.params]
 
     @torch.no_grad()
@@ -102,21 +110,26 @@ class StepGuard:
             shrunk, rejected = torch.zeros((2, *lead), dtype=torch.int64, device=device).unbind(0)
             self.outcome = {"guard/shrunk": shrunk, "guard/rejected": rejected}
             return
-        shrunk = torch.zeros(lead, dtype=torch.bool, device=device)
+        first = pending.clone()
+        # one member (or one learner) is pending as a whole: its steps are halved without masks, to the same numbers
+        whole = pending.numel() == 1
         delta = [p.detach() - b for p, b in zip(self.params, self._before, strict=True)]
         for _ in range(self.retries):
             for i, (p, b) in enumerate(zip(self.params, self._before, strict=True)):
-                mask = _broadcast(pending, p)
-                delta[i] = torch.where(mask, 0.5 * delta[i], delta[i])
-                p.copy_(torch.where(mask, b + delta[i], p))
-            ok = pending & self._acceptable()
-            shrunk |= ok
-            pending &= ~ok
+                if whole:
+                    delta[i].mul_(0.5)
+                    torch.add(b, delta[i], out=p)
+                else:
+                    mask = _broadcast(pending, p)
+                    delta[i] = torch.where(mask, 0.5 * delta[i], delta[i])
+                    p.copy_(torch.where(mask, b + delta[i], p))
+            pending &= self._acceptable().logical_not_()   # a member whose halved step is acceptable stops here
             if not bool(pending.any()):
                 break
-        for p, b in zip(self.params, self._before, strict=True):
-            p.copy_(torch.where(_broadcast(pending, p), b, p))
-        self.outcome = {"guard/shrunk": shrunk.to(torch.int64), "guard/rejected": pending.to(torch.int64)}
+        else:   # the steps still not acceptable after every halving are undone
+            for p, b in zip(self.params, self._before, strict=True):
+                p.copy_(b if whole else torch.where(_broadcast(pending, p), b, p))
+        self.outcome = {"guard/shrunk": (first & ~pending).to(torch.int64), "guard/rejected": pending.to(torch.int64)}
 
     def is_the_only_hook(self) -> bool:
         """Whether this guard's snapshot and check are its optimizer's only step hooks."""

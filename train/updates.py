@@ -149,6 +149,7 @@ class GradientUpdate(_OptimizerUpdate):
             p.grad = None
         C = self.controller.C
         R = self.model.closed_loop(C.detach())
+        self.guard.closed_loop_now(R)   # the guard's snapshot before the step is this R̂
         D = self.model.D
         P = R.shape[0]
         finite = all_finite_rows(R)

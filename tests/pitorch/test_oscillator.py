@@ -19,6 +19,27 @@ def test_rotation_is_eq27():
     assert osc.rotation(torch.zeros(5, 3, dtype=F64)).shape == (5, 3, 2, 2)
 
 
+def test_scaled_rotation_is_c_times_eq27_with_its_gradients():
+    """c U(φ) of scaled_rotation (one stack of the four entries, no checks) against c times the explicit matrix of
+    math.cos and math.sin, per member; its gradients in c and φ against the closed forms ∂(cU)/∂c = U and
+    ∂(cU)/∂φ = c U(φ + π/2), contracted with a fixed G."""
+    phis, cs = [0.3, -1.2, 2.5], [0.9, 0.4, -0.7]
+    phi = torch.tensor(phis, dtype=F64, requires_grad=True)
+    c = torch.tensor(cs, dtype=F64, requires_grad=True)
+    R = osc.scaled_rotation(phi, c)
+    expect = torch.tensor([[[ck * math.cos(p), -ck * math.sin(p)], [ck * math.sin(p), ck * math.cos(p)]]
+                           for p, ck in zip(phis, cs, strict=True)], dtype=F64)
+    torch.testing.assert_close(R, expect, rtol=0, atol=1e-15)
+    assert torch.equal(osc.scaled_rotation(phi.detach()), osc.rotation(phi.detach()))
+    G = torch.tensor([[0.3, -1.1], [0.7, 0.2]], dtype=F64)
+    (R * G).sum().backward()
+    for k, (p, ck) in enumerate(zip(phis, cs, strict=True)):
+        U = torch.tensor([[math.cos(p), -math.sin(p)], [math.sin(p), math.cos(p)]], dtype=F64)
+        dU = torch.tensor([[-math.sin(p), -math.cos(p)], [math.cos(p), -math.sin(p)]], dtype=F64)
+        torch.testing.assert_close(c.grad[k], (U * G).sum(), rtol=0, atol=1e-15)
+        torch.testing.assert_close(phi.grad[k], ck * (dU * G).sum(), rtol=0, atol=1e-15)
+
+
 EQ29 = [  # (c, m, phi)
     (0.9, 0.8, math.pi / 2),
     (0.9, 0.8, 0.0),

@@ -82,6 +82,47 @@ def test_members_are_decided_one_by_one():
     assert torch.equal(C[2].detach(), C0[2])
 
 
+def test_members_shrunk_rejected_and_accepted_together_are_each_their_run_alone():
+    """Member 0 halved twice, member 1 undone after every halving failed (0.99 + 1/2^k stays above 0.995 for
+    k <= 3), member 2 accepted, in one step of three members: each ends where its own step as one learner
+    (the guard's unmasked path) ends, to the bit, with the same counters."""
+    starts = [0.8, 0.99, 0.3]
+    steps = [0.5, 1.0, 0.01]
+    C = torch.nn.Parameter(torch.stack([c * torch.eye(2, dtype=F64) for c in starts]))
+    opt = _sgd(C)
+    guard = StepGuard(opt, lambda: C, max_delta=0.5, retries=3)
+    C.grad = torch.stack([-d * torch.eye(2, dtype=F64) for d in steps])
+    opt.step()
+    assert guard.outcome["guard/shrunk"].tolist() == [1, 0, 0]
+    assert guard.outcome["guard/rejected"].tolist() == [0, 1, 0]
+    for k, (c, d) in enumerate(zip(starts, steps, strict=True)):
+        alone = torch.nn.Parameter(c * torch.eye(2, dtype=F64))
+        opt_k = _sgd(alone)
+        guard_k = StepGuard(opt_k, lambda alone=alone: alone, max_delta=0.5, retries=3)
+        alone.grad = -d * torch.eye(2, dtype=F64)
+        opt_k.step()
+        assert torch.equal(C[k].detach(), alone.detach()), k
+        assert {key: int(v[k]) for key, v in guard.outcome.items()} == \
+            {key: int(v) for key, v in guard_k.outcome.items()}, k
+    assert torch.equal(C[1].detach(), 0.99 * torch.eye(2, dtype=F64))
+
+
+def test_a_closed_loop_handed_to_the_guard_is_its_snapshot_once():
+    """closed_loop_now(R) stands in for closed_loop() at the next snapshot only: a step of ‖ΔC‖ = 0.02 measured
+    from a handed R̂ = 0 is 0.5 away and rejected; the next step, measured from C itself again, stands."""
+    C = torch.nn.Parameter(0.5 * torch.eye(2, dtype=F64))
+    opt = _sgd(C)
+    guard = StepGuard(opt, lambda: C, max_delta=0.1, retries=2)
+    guard.closed_loop_now(torch.zeros(2, 2, dtype=F64))
+    C.grad = -0.01 * torch.ones(2, 2, dtype=F64)
+    opt.step()
+    assert _outcome(guard) == {"guard/rejected": 1}
+    assert torch.equal(C.detach(), 0.5 * torch.eye(2, dtype=F64))
+    opt.step()
+    assert _outcome(guard) == {}
+    torch.testing.assert_close(C.detach(), 0.5 * torch.eye(2, dtype=F64) + 0.01, rtol=0, atol=0)
+
+
 def test_rule_records_name_a_bad_group_rate_or_setting_where_they_are_made():
     """A record builds no optimizer, so it checks what it is given: parameter groups with a rate each, a rate
     >= 0, and only settings that its optimizer has (the update builds the optimizer, once, from them)."""
