@@ -41,7 +41,7 @@ from pitorch.checks import cached_eye, check_finite
 from pitorch.checks import check_int as _positive_int
 from pitorch.checks import check_number as _number
 from pitorch.small import Views, numpy_view
-from pitorch.xp import NUMPY, TORCH
+from pitorch.xp import NUMPY, TORCH, matmul
 
 from .tensors import affine, matrix
 
@@ -212,7 +212,7 @@ class LinearForwardModel(nn.Module):
     def closed_loop(self, C: torch.Tensor) -> torch.Tensor:
         """R̂ = Ŝ + Â C, the model's Eq. 10, for C of shape (..., m, n)."""
         C = getattr(C, "C", C)
-        return self.S + self.A @ C
+        return self.S + matmul(self.A, C)
 
     # -- learning ---------------------------------------------------------------------------------------
 
@@ -241,7 +241,7 @@ class LinearForwardModel(nn.Module):
             ones = torch.ones(*s.shape[:-2], 1, B, dtype=s.dtype, device=s.device)
             Z = torch.cat([*(x.mT for x in parts), ones, y.mT], dim=-2)   # (…, p + n, B): rows x, then y
             p = Z.shape[-2] - self.n_sensors
-            G = Z[..., :p, :] @ Z.mT                                      # [xᵀx | xᵀy] in one product
+            G = matmul(Z[..., :p, :], Z.mT)                               # [xᵀx | xᵀy] in one product
             lam = self.forgetting
             self.Rxx.mul_(lam).add_(G[..., :p, :p])
             self.Rxy.mul_(lam).add_(G[..., :p, p:])

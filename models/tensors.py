@@ -8,7 +8,7 @@ import math
 import torch
 
 from pitorch.checks import as_matrix, check_finite
-from pitorch.xp import affine
+from pitorch.xp import affine, matmul
 
 __all__ = ["matrix", "scalar", "draw_normal", "draw_uniform", "gaussian", "affine", "MemberNoise",
            "colored_noise_update"]
@@ -141,7 +141,7 @@ def gaussian(shape: tuple[int, ...], factor: torch.Tensor, generator) -> torch.T
     """
     z = draw_normal((*shape, factor.shape[-1]), factor.dtype, factor.device, generator)
     if len(shape) == 2 or (len(shape) == 1 and factor.ndim == 2):   # (P, B) members: one batched wide product
-        return (factor @ z.mT).mT
+        return matmul(factor, z.mT).mT
     return z @ factor.mT
 
 

@@ -26,6 +26,7 @@ from .checks import as_matrix, broadcast_shapes, cached_eye, check_finite, check
 from .lyapunov import KRONECKER_MAX_N, lyapunov
 from .members import check_member_values, per_member
 from .stability import spectral_radius
+from .xp import matmul
 
 
 def _check_tau(tau) -> int:
@@ -305,7 +306,7 @@ def pi_objective_grad_small(R: torch.Tensor, D: torch.Tensor, damping, value: bo
     else:
         G = torch.add(torch.cholesky_inverse(L), eye, alpha=-2.0 * damping)
     Lam2 = torch.linalg.lu_solve(LU, piv, G.reshape(*lead, n * n, 1), adjoint=True).view(*lead, n, n)   # 2 Λ
-    grad = Lam2 @ (R @ Sigma)
+    grad = matmul(Lam2, matmul(R, Sigma))
     total = grad.sum((-2, -1))
     K = None
     if value:

@@ -40,14 +40,14 @@ def moments_update(xp, s, history, history_mean, history_cov, mean, cov, steps: 
     ybar = s[..., 0, :] if one else s.sum(-2) / B           # (…, n)
     if not one:
         yc = s - ybar[..., None, :]                         # (…, B, n), centred
-        yy = (yc.mT @ yc) / B                               # (…, n, n)
+        yy = xp.matmul(yc.mT, yc) / B                       # (…, n, n)
     if steps >= tau:
         u = steps - tau + 1
         alpha = 1.0 / u if decay == 1.0 else (1.0 - decay) / (1.0 - decay ** u)
         delta = xp.concat([history_mean[slot], ybar], -1) - mean
         new = (1.0 - alpha) * cov + ((1.0 - alpha) * alpha) * (delta[..., :, None] * delta[..., None, :])
         if not one:   # S_z (for B = 1 it is zero)
-            xy = (history[slot].mT @ yc) / B                # cross block ⟨(s_{t−τ} − m)(s_t − m)ᵀ⟩
+            xy = xp.matmul(history[slot].mT, yc) / B        # cross block ⟨(s_{t−τ} − m)(s_t − m)ᵀ⟩
             new += alpha * xp.concat([xp.concat([history_cov[slot], xy], -1), xp.concat([xy.mT, yy], -1)], -2)
         cov[...] = new
         mean += alpha * delta

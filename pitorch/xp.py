@@ -25,7 +25,17 @@ import torch
 
 from .checks import all_finite, cached_eye
 
-__all__ = ["NUMPY", "TORCH", "backend", "Backend", "affine"]
+__all__ = ["NUMPY", "TORCH", "backend", "Backend", "affine", "matmul"]
+
+
+def matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """a @ b. Two 3-D tensors of one batch size, a population's (P, …) stacks (P = 1 for a single run), go to
+    ``torch.bmm`` directly: ``torch.matmul`` reaches the same kernel for them after its own broadcasting and
+    reshaping, which costs more than the product itself for small matrices (4.1 against 1.4 µs for (1, 2, 2)
+    factors on a CPU). The same numbers, and the same gradients."""
+    if a.ndim == 3 and b.ndim == 3 and a.shape[0] == b.shape[0]:
+        return torch.bmm(a, b)
+    return a @ b
 
 
 def affine(x: torch.Tensor, M: torch.Tensor, add: torch.Tensor | None = None) -> torch.Tensor:
@@ -58,6 +68,7 @@ class Backend:
     * ``solve(A, B)``: X with A X = B (an LU solve), ``torch.linalg.LinAlgError`` for a singular A;
     * ``row_norm(x)``: the Euclidean norm of each row, keeping the last axis;
     * ``affine(x, M, add=None)``: x Mᵀ (+ add) (torch's batch-last product, :func:`affine`);
+    * ``matmul(a, b)``: a @ b (for torch, :func:`matmul`: a stack of members' products without torch's reshaping);
     * ``axpy(y, x, alpha)``: y ← y + α x in place; ``addmm(D, X, Y, beta, alpha)``: β D + α X Y;
     * ``lag_sum(mu, past)``: Σ over the lags and rows of mu pastᵀ (DEP's correlation);
     * ``push(window, new)``: a lag-first window moved one lag back in place, ``new`` written at lag 0;
@@ -76,6 +87,7 @@ class Backend:
 
 class _NumPy(Backend):
     name = "numpy"
+    matmul = staticmethod(np.matmul)
     tanh = staticmethod(np.tanh)
     zeros_like = staticmethod(np.zeros_like)
 
@@ -188,6 +200,7 @@ class _Torch(Backend):
         return torch.linalg.vector_norm(x, dim=-1, keepdim=True)
 
     affine = staticmethod(affine)
+    matmul = staticmethod(matmul)
 
     @staticmethod
     def axpy(y: torch.Tensor, x, alpha: float) -> None:

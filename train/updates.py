@@ -27,6 +27,7 @@ from pitorch.members import per_member
 from pitorch.optim import DEP, HebbianPI, MetricGradient, PullbackGradient, Sox, TiPI
 from pitorch.train.guard import StepGuard
 from pitorch.train.schedule import Schedule, same_factor
+from pitorch.xp import matmul
 
 __all__ = ["GradientUpdate", "HebbianUpdate", "TiPIUpdate", "DEPUpdate", "SoxUpdate", "LinearizedPIUpdate", "NoUpdate",
            "all_finite_rows", "linearized_loop", "mean_gprime"]
@@ -167,7 +168,7 @@ class GradientUpdate(_OptimizerUpdate):
                 except (pitorch.UnstableDynamicsError, ValueError):
                     pass
             dK = torch.where(per_member(ok, dK).to(torch.bool), dK, torch.zeros_like(dK))
-        grad_C = -(self.model.V.mT @ dK)
+        grad_C = -matmul(self.model.V.mT, dK)
         if C.is_leaf and C.requires_grad:   # a LinearController's C: set the gradient, no autograd
             C.grad = grad_C
             grads = [C]

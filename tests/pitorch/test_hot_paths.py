@@ -68,6 +68,27 @@ def test_affine_falls_back_for_other_shapes():
     assert torch.allclose(affine(x, M, torch.ones(2, 5, 4, dtype=F64)), x @ M.mT + 1)
 
 
+@pytest.mark.parametrize("shapes", [((1, 2, 2), (1, 2, 2)), ((3, 5, 4096), (3, 4096, 7)),
+                                    ((1, 2, 4096), (1, 4096, 2)), ((2, 3), (3, 4)), ((1, 2, 3), (3, 4)),
+                                    ((4, 2, 3), (1, 3, 2)), ((2, 1, 2, 3), (2, 1, 3, 2))])
+def test_matmul_equals_the_operator_to_the_bit_with_its_gradients(shapes):
+    """pitorch.xp.matmul (torch.bmm for two 3-D stacks of one batch size, the operator otherwise) against a @ b:
+    values and both gradients equal to the bit; the NumPy backend's against numpy.matmul."""
+    from pitorch.xp import NUMPY, TORCH, matmul
+
+    g = _gen(5)
+    a0, b0 = (torch.randn(sh, dtype=F64, generator=g) for sh in shapes)
+    a, b = a0.clone().requires_grad_(), b0.clone().requires_grad_()
+    a2, b2 = a0.clone().requires_grad_(), b0.clone().requires_grad_()
+    out, ref = matmul(a, b), a2 @ b2
+    assert torch.equal(out, ref) and TORCH.matmul is matmul
+    G = torch.randn(ref.shape, dtype=F64, generator=g)
+    (out * G).sum().backward()
+    (ref * G).sum().backward()
+    assert torch.equal(a.grad, a2.grad) and torch.equal(b.grad, b2.grad)
+    assert np.array_equal(NUMPY.matmul(a0.numpy(), b0.numpy()), a0.numpy() @ b0.numpy())
+
+
 def test_batch_noise_is_batch_last_and_has_the_covariance():
     L = torch.linalg.cholesky(torch.tensor([[2.0, 0.6], [0.6, 0.5]], dtype=F64))
     z = _gaussian((200_000,), L, _gen(3))
