@@ -113,6 +113,14 @@ def _pi_members(R: torch.Tensor, D: torch.Tensor, radius: torch.Tensor | None = 
     return out
 
 
+def _together(R_model, D_model, R, D) -> bool:
+    """Whether the model's and the world's loops can be taken as one batch to the same numbers: n ≤ 2 (the PI's
+    closed forms are elementwise over the batch, and eigenvalues are taken matrix by matrix), one dtype and
+    device, and loops stacked (P, n, n) alike."""
+    return R.shape[-1] <= 2 and R.ndim == 3 and R_model.shape == R.shape and \
+        len({x.dtype for x in (R_model, D_model, R, D)}) == 1 and len({x.device for x in (R_model, D_model, R, D)}) == 1
+
+
 def _spectrum(R: torch.Tensor):
     """(finite, spectral radius, eigenvalue of largest modulus) of each member's R, from one eigvals call."""
     finite = torch.isfinite(R).flatten(1).all(1)
@@ -133,15 +141,26 @@ def diagnostics(world, controller, model, s: torch.Tensor | None = None) -> dict
     C = effective_gain(controller, s)
     out: dict[str, torch.Tensor] = {}
     R_model = model.closed_loop(C)
-    spec_model = _spectrum(R_model)
-    out["info/pi_model"] = _pi_members(R_model, model.D, spec_model[1])
-    R, spec = R_model, spec_model
     if all(hasattr(world, k) for k in ("T", "V", "D1")):
         R = world.closed_loop(C)
-        spec = _spectrum(R)
-        out["info/pi_true"] = _pi_members(R, world.noise_covariance(getattr(controller, "D2", None)), spec[1])
+        D = world.noise_covariance(getattr(controller, "D2", None))
+        if _together(R_model, model.D, R, D):   # the model's and the world's loops as one batch of 2P
+            P = R.shape[0]
+            both = torch.cat([R_model, R])
+            spec_both = _spectrum(both)
+            pi = _pi_members(both, torch.cat([model.D.expand_as(R_model), D.expand_as(R)]), spec_both[1])
+            out["info/pi_model"], out["info/pi_true"] = pi[:P], pi[P:]
+            spec = tuple(x[P:] for x in spec_both)
+        else:
+            out["info/pi_model"] = _pi_members(R_model, model.D, _spectrum(R_model)[1])
+            spec = _spectrum(R)
+            out["info/pi_true"] = _pi_members(R, D, spec[1])
         out["model/response_error"] = torch.linalg.matrix_norm(model.V - world.V)
         out["model/world_error"] = torch.linalg.matrix_norm(model.T - world.T)
+    else:
+        R = R_model
+        spec = _spectrum(R)
+        out["info/pi_model"] = _pi_members(R, model.D, spec[1])
     finite, radius, top = spec
     R = torch.nan_to_num(R)
     nan = torch.tensor(float("nan"), dtype=R.dtype, device=R.device)
