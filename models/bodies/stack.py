@@ -273,10 +273,8 @@ class BodyStack:
             out = clean
             if len(self._noisy):
                 rows, un, c, (sqrt_rate, rate, sigma) = self._noise_arrays(color)
-                shape = color.shape[1:]
-                for k in self._noisy:
-                    torch.rand(shape, dtype=color.dtype, device="cpu", generator=self.worlds[k].generator,
-                               out=rows[k])
+                for k in self._noisy:   # torch.rand's numbers: its CPU kernel is this uniform_ (a third of its call)
+                    rows[k].uniform_(generator=self.worlds[k].generator)
                 if len(self._noisy) == self.members:
                     c[...] = colored_noise_update(c, un, sqrt_rate, rate)   # in place for all members
                     out = torch.from_numpy(cols + sigma * c)
