@@ -337,6 +337,10 @@ def main(argv=None) -> int:
                         "env-steps/s ratios; a run below 0.95x of REF's is named a regression (exit 1)")
     p.add_argument("--baseline-repeats", type=int, default=3, metavar="N",
                    help="alternating runs per side and run with --baseline (default 3)")
+    p.add_argument("--baseline-instructions", action="store_true",
+                   help="with --baseline, also count each side's machine instructions per loop step under valgrind's "
+                        "callgrind (deterministic, unlike the timings; about 50x slower: some eight minutes for the "
+                        "three runs)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads for the headline numbers (default 1; the other count is timed beside it)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random problems and worlds")
@@ -351,6 +355,10 @@ def main(argv=None) -> int:
         p.error(f"--threads must be >= 1, got {args.threads}")
     if args.baseline_repeats < 1:
         p.error(f"--baseline-repeats must be >= 1, got {args.baseline_repeats}")
+    if args.baseline_instructions and args.baseline is None:
+        p.error("--baseline-instructions needs --baseline REF")
+    if args.baseline_instructions and not baseline.can_count_instructions():
+        p.error("--baseline-instructions needs valgrind (callgrind and callgrind_control) on the PATH")
     if args.baseline is not None:
         try:
             baseline.resolve(args.baseline)
@@ -373,7 +381,8 @@ def main(argv=None) -> int:
     if args.baseline is not None:
         log(f"baseline: python -m train here and in a worktree of {args.baseline}, alternating ...")
         try:
-            cmp = baseline.compare(args.baseline, repeats=args.baseline_repeats, quick=mode != "full", progress=log)
+            cmp = baseline.compare(args.baseline, repeats=args.baseline_repeats, quick=mode != "full", progress=log,
+                                   instructions=args.baseline_instructions)
         except baseline.BaselineError as exc:
             print(f"baseline: {exc}", file=sys.stderr)
             return 1

@@ -1,6 +1,7 @@
 """``python -m benchmarks --baseline REF``: the end-to-end runs of ``python -m train`` in this checkout and in a git
 worktree of REF, alternating, with the ratio of their env-steps/s and any regression named, and the function calls
-per loop step of each side (:func:`count_calls`), which the machine's load does not move.
+per loop step of each side (:func:`count_calls`), which the machine's load does not move; with
+``--baseline-instructions``, the machine instructions per loop step too (:func:`count_instructions`, valgrind).
 
 A speed claim measured only against the main of the day hides a loss that began before it; this section measures
 against a fixed earlier commit, in the same process environment, run after run. Each run is a fresh
@@ -245,6 +246,79 @@ def count_calls(where: Path, run: TrainRun, logdir: Path, steps: str | None = No
     return {"python": got["python"] / n, "c": got["c"] / n, "torch": got["torch"] / n, "steps": got["steps"]}
 
 
+_INSTRUCTIONS = """
+import importlib, os, runpy, subprocess, sys, time
+from pathlib import Path
+
+main = Path("train/__main__.py").read_text()
+loop_module = importlib.import_module("pitorch.train.loop" if "pitorch.train." in main else "train.loop")
+run, steps = loop_module.Loop.run, [0]
+
+
+def toggle(state):   # callgrind's instrumentation on or off in this process; it answers between two blocks of code
+    ask = subprocess.Popen(["callgrind_control", "-i", state, str(os.getpid())], stdout=subprocess.DEVNULL)
+    while ask.poll() is None:
+        time.sleep(0.002)
+
+
+def counted(self, total_steps, *args, **kwargs):
+    start = self.global_step
+    toggle("on")
+    try:
+        return run(self, total_steps, *args, **kwargs)
+    finally:
+        toggle("off")
+        steps[0] += self.global_step - start
+
+
+loop_module.Loop.run = counted
+sys.argv = ["train", *sys.argv[1:]]
+try:
+    runpy.run_module("train", run_name="__main__", alter_sys=True)
+except SystemExit as exc:
+    if exc.code not in (0, None):
+        raise
+print(f"STEPS {steps[0]}")
+"""
+
+
+def can_count_instructions() -> bool:
+    """Whether valgrind's callgrind (and its ``callgrind_control``) are on the PATH."""
+    return shutil.which("valgrind") is not None and shutil.which("callgrind_control") is not None
+
+
+def count_instructions(where: Path, run: TrainRun, logdir: Path, steps: str | None = None) -> dict:
+    """The machine instructions per loop step of one ``python -m train`` run from ``where``, executed inside
+    ``Loop.run`` only (valgrind's callgrind, its instrumentation switched on when the loop starts and off when it
+    returns; start-up, imports and the end-of-run figures are not counted). Every instruction of the process
+    counts, torch's kernels, NumPy's and the interpreter's alike, so that, unlike the calls of :func:`count_calls`,
+    the count weighs a 4 096-row product by its work; and, unlike a time, it does not depend on what else the
+    machine is doing (two runs of one tree agree to a fraction of a percent). It is not a time either: a cache
+    miss counts as nothing. The run is about fifty times slower under callgrind: ``steps`` keeps it short, and a
+    body's end-of-run clip (outside the loop) is not rendered."""
+    if not can_count_instructions():
+        raise BaselineError("counting instructions needs valgrind (callgrind and callgrind_control) on the PATH")
+    args = _args(where, run, steps)
+    if "clip_steps" in known_fields(where, args[args.index("--experiment") + 1]):
+        args += ["--set", "clip_steps=0"]   # a body's end-of-run clip: outside the loop, minutes under callgrind
+    logdir.mkdir(parents=True, exist_ok=True)
+    profile = logdir / "callgrind.out"
+    out = subprocess.run(["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--callgrind-out-file={profile}",
+                          sys.executable, "-c", _INSTRUCTIONS, *args, "--seed", "1", "--no-progress", "--logdir",
+                          str(logdir)], cwd=where, capture_output=True, text=True, env=_env(), timeout=3600)
+    line = next((x for x in out.stdout.splitlines() if x.startswith("STEPS ")), None)
+    total = next((x.split(":")[-1] for x in out.stderr.splitlines() if "Collected :" in x), None)
+    if out.returncode != 0 or line is None or total is None:
+        tail = (out.stderr or out.stdout).strip().splitlines()[-3:]
+        raise BaselineError(f"counting the instructions of python -m train {' '.join(args)} failed in {where} "
+                            f"(exit {out.returncode}): {' | '.join(tail)}")
+    for summary in logdir.glob("*/summary.json"):
+        shutil.rmtree(summary.parent)
+    profile.unlink(missing_ok=True)
+    n = int(line.split()[1])
+    return {"instructions": int(total.replace(",", "").strip()) / max(n, 1), "steps": n}
+
+
 def available(run: TrainRun) -> bool:
     if "swimmer" in run.args:
         try:
@@ -254,9 +328,11 @@ def available(run: TrainRun) -> bool:
     return True
 
 
-def compare(ref: str, *, repeats: int = 3, quick: bool = False, runs=RUNS, progress=print) -> dict:
+def compare(ref: str, *, repeats: int = 3, quick: bool = False, runs=RUNS, progress=print,
+            instructions: bool = False) -> dict:
     """Alternate each run ``repeats`` times in this checkout and in REF's worktree; the medians, their ratio
-    (this / REF) and whether it is a regression (ratio < :data:`REGRESSION`)."""
+    (this / REF) and whether it is a regression (ratio < :data:`REGRESSION`). With ``instructions``, each side's
+    instructions per loop step too (:func:`count_instructions`, one run each)."""
     commit = resolve(ref)
     rows = []
     with tempfile.TemporaryDirectory(prefix="pitorch-baseline-") as tmp:
@@ -282,6 +358,12 @@ def compare(ref: str, *, repeats: int = 3, quick: bool = False, runs=RUNS, progr
                          for side in ("this", "ref")}
                 progress(f"  {run.name}: calls per step, torch {calls['this']['torch']:.0f} [this], "
                          f"{calls['ref']['torch']:.0f} [ref]")
+                if instructions:
+                    for side in ("this", "ref"):
+                        calls[side]["instructions"] = count_instructions(
+                            sides[side], run, tmp / "logs" / side, COUNT_STEPS.get(run.name))["instructions"]
+                    progress(f"  {run.name}: instructions per step {calls['this']['instructions']:,.0f} [this], "
+                             f"{calls['ref']['instructions']:,.0f} [ref]")
                 rows.append({"name": run.name, "what": run.what, "this": rates["this"], "ref": rates["ref"],
                              "ratio": this / base, "regression": this / base < REGRESSION, "calls": calls})
         finally:
@@ -307,6 +389,12 @@ def table(result: dict) -> str:
             lines.append(f"  {r['name']:18s}" + "".join(f" {key} {t[key]:.0f} / {b[key]:.0f} "
                                                         f"({t[key] / max(b[key], 1e-9):.2f}x)"
                                                         for key in ("torch", "c", "python")))
+        measured = [r for r in counted if "instructions" in r["calls"]["this"]]
+        if measured:
+            lines.append("machine instructions per loop step, this / ref (callgrind, inside Loop.run)")
+            for r in measured:
+                t, b = r["calls"]["this"]["instructions"], r["calls"]["ref"]["instructions"]
+                lines.append(f"  {r['name']:18s} {t:,.0f} / {b:,.0f} ({t / b:.3f}x)")
     bad = [r["name"] for r in result["rows"] if r["regression"]]
     lines.append(f"regressions (below {REGRESSION:.2f}x of {result['ref']}): {', '.join(bad)}" if bad
                  else f"no regression against {result['ref']}")

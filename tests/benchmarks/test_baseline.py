@@ -85,6 +85,45 @@ def test_the_comparison_alternates_the_sides_and_names_a_regression(monkeypatch)
     assert "torch 900 / 750 (1.20x) c 600 / 500 (1.20x) python 300 / 250 (1.20x)" in text
 
 
+def test_the_comparison_counts_instructions_when_asked(monkeypatch):
+    monkeypatch.setattr(baseline, "run_once", lambda where, run, logdir, steps=None: 100.0)
+    monkeypatch.setattr(baseline, "count_calls", lambda where, run, logdir, steps=None:
+                        {"python": 1.0, "c": 1.0, "torch": 1.0, "steps": 1})
+    seen = []
+
+    def fake_instructions(where, run, logdir, steps=None):
+        seen.append((where.name, steps))
+        return {"instructions": {"this": 7.5e6, "ref": 8.0e6}[where.name], "steps": int(steps)}
+
+    monkeypatch.setattr(baseline, "count_instructions", fake_instructions)
+    plain = baseline.compare("HEAD", repeats=1, runs=[baseline.RUNS[0]], progress=lambda s: None)
+    assert not seen and "instructions" not in baseline.table(plain)
+    result = baseline.compare("HEAD", repeats=1, runs=[baseline.RUNS[0]], progress=lambda s: None, instructions=True)
+    assert seen == [("this", baseline.COUNT_STEPS["sweep B=4096"]), ("ref", baseline.COUNT_STEPS["sweep B=4096"])]
+    assert "  sweep B=4096       7,500,000 / 8,000,000 (0.938x)" in baseline.table(result)
+
+
+def test_instructions_without_a_baseline_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--baseline-instructions", "--no-write"])
+    assert exc.value.code == 2
+    assert "--baseline-instructions needs --baseline REF" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not baseline.can_count_instructions(), reason="valgrind's callgrind is not installed")
+def test_the_instructions_of_a_real_run_are_counted_inside_the_loop(tmp_path):
+    """A real ``python -m train`` process under callgrind (a tiny sweep, about 45 s, most of it importing torch
+    under valgrind): only ``Loop.run`` is counted. A step of 16 worlds is a few million instructions; the start-up
+    (importing torch alone is some five billion) counted too would make it a hundred million or more a step."""
+    where = baseline.lay_out(ROOT, tmp_path / "this")
+    run = baseline.TrainRun("tiny sweep", ("--experiment", "sweep", "--batch", "16", "--steps", "300"), "")
+    got = baseline.count_instructions(where, run, tmp_path / "logs", steps="25")
+    assert got["steps"] == 50   # two variants
+    assert 1e5 < got["instructions"] < 3e7
+    assert not list((tmp_path / "logs").glob("*/summary.json")) and not list((tmp_path / "logs").glob("callgrind*"))
+
+
 def test_a_ref_that_names_no_commit_is_a_usage_error():
     with pytest.raises(SystemExit) as exc:
         bench.main(["--baseline", "no-such-ref-anywhere", "--no-write"])
