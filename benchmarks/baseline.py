@@ -157,18 +157,33 @@ def run_once(where: Path, run: TrainRun, logdir: Path, steps: str | None = None)
     return float(rate)
 
 
-_COUNT = """
-import importlib, json, runpy, sys
+_LOOP_MODULE = """
+import importlib, runpy, sys
 from pathlib import Path
-
-from torch.overrides import TorchFunctionMode
 
 # the loop module that this tree's CLI uses: pitorch.train.loop in today's layout, train.loop (relative imports of
 # the top-level train package) in the early one; the laid-out tree can import both, as two copies
 main = Path("train/__main__.py").read_text()
 loop_module = importlib.import_module("pitorch.train.loop" if "pitorch.train." in main else "train.loop")
-counts, steps = {"call": 0, "c_call": 0, "torch": 0}, [0]
-run = loop_module.Loop.run
+run, steps = loop_module.Loop.run, [0]
+"""
+
+_RUN_TRAIN = """
+loop_module.Loop.run = counted   # python -m train with the arguments after the snippet's own (sys.argv[1])
+sys.argv = ["train", *sys.argv[2:]]
+try:
+    runpy.run_module("train", run_name="__main__", alter_sys=True)
+except SystemExit as exc:
+    if exc.code not in (0, None):
+        raise
+"""
+
+_COUNT = _LOOP_MODULE + """
+import json
+
+from torch.overrides import TorchFunctionMode
+
+counts = {"call": 0, "c_call": 0, "torch": 0}
 
 
 def hook(frame, event, arg):
@@ -200,15 +215,7 @@ def counted(self, total_steps, *args, **kwargs):
         if mode is not None:
             mode.__exit__(None, None, None)
         steps[0] += self.global_step - start
-
-
-loop_module.Loop.run = counted
-sys.argv = ["train", *sys.argv[2:]]
-try:
-    runpy.run_module("train", run_name="__main__", alter_sys=True)
-except SystemExit as exc:
-    if exc.code not in (0, None):
-        raise
+""" + _RUN_TRAIN + """
 print("CALLS " + json.dumps({"python": counts["call"], "c": counts["c_call"], "torch": counts["torch"],
                             "steps": steps[0]}))
 """
@@ -246,13 +253,8 @@ def count_calls(where: Path, run: TrainRun, logdir: Path, steps: str | None = No
     return {"python": got["python"] / n, "c": got["c"] / n, "torch": got["torch"] / n, "steps": got["steps"]}
 
 
-_INSTRUCTIONS = """
-import importlib, os, runpy, subprocess, sys, time
-from pathlib import Path
-
-main = Path("train/__main__.py").read_text()
-loop_module = importlib.import_module("pitorch.train.loop" if "pitorch.train." in main else "train.loop")
-run, steps = loop_module.Loop.run, [0]
+_INSTRUCTIONS = _LOOP_MODULE + """
+import os, subprocess, time
 
 
 def toggle(state):   # callgrind's instrumentation on or off in this process; it answers between two blocks of code
@@ -269,15 +271,7 @@ def counted(self, total_steps, *args, **kwargs):
     finally:
         toggle("off")
         steps[0] += self.global_step - start
-
-
-loop_module.Loop.run = counted
-sys.argv = ["train", *sys.argv[1:]]
-try:
-    runpy.run_module("train", run_name="__main__", alter_sys=True)
-except SystemExit as exc:
-    if exc.code not in (0, None):
-        raise
+""" + _RUN_TRAIN + """
 print(f"STEPS {steps[0]}")
 """
 
@@ -304,8 +298,8 @@ def count_instructions(where: Path, run: TrainRun, logdir: Path, steps: str | No
     logdir.mkdir(parents=True, exist_ok=True)
     profile = logdir / "callgrind.out"
     out = subprocess.run(["valgrind", "--tool=callgrind", "--instr-atstart=no", f"--callgrind-out-file={profile}",
-                          sys.executable, "-c", _INSTRUCTIONS, *args, "--seed", "1", "--no-progress", "--logdir",
-                          str(logdir)], cwd=where, capture_output=True, text=True, env=_env(), timeout=3600)
+                          sys.executable, "-c", _INSTRUCTIONS, "instructions", *args, "--seed", "1", "--no-progress",
+                          "--logdir", str(logdir)], cwd=where, capture_output=True, text=True, env=_env(), timeout=3600)
     line = next((x for x in out.stdout.splitlines() if x.startswith("STEPS ")), None)
     total = next((x.split(":")[-1] for x in out.stderr.splitlines() if "Collected :" in x), None)
     if out.returncode != 0 or line is None or total is None:
