@@ -2,6 +2,7 @@
 either layout (the top-level packages of December 2026's early mains, or ``pitorch.train`` and ``pitorch.models``
 of today's), the comparison alternates the sides and names a regression. No timing is asserted."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -111,6 +112,8 @@ def test_instructions_without_a_baseline_is_a_usage_error(capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(os.environ.get("PITORCH_TEST_VALGRIND") != "1",
+                    reason="a run under valgrind (about 45 s): PITORCH_TEST_VALGRIND=1 runs it")
 @pytest.mark.skipif(not baseline.can_count_instructions(), reason="valgrind's callgrind is not installed")
 def test_the_instructions_of_a_real_run_are_counted_inside_the_loop(tmp_path):
     """A real ``python -m train`` process under callgrind (a tiny sweep, about 45 s, most of it importing torch
