@@ -19,8 +19,8 @@ import torch
 
 from .stability import UnstableDynamicsError
 
-__all__ = ["rotation", "scaled_rotation", "anisotropic_noise", "random_world_pi", "random_world_sigma_det",
-           "landscape_maxima", "random_world_covariance", "resonance_pi"]
+__all__ = ["rotation", "anisotropic_noise", "random_world_pi", "random_world_sigma_det", "landscape_maxima",
+           "random_world_covariance", "resonance_pi"]
 
 
 def _t(x, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
@@ -41,13 +41,14 @@ def _t(x, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
 
 def rotation(phi) -> torch.Tensor:
     r"""U(φ) = [[cos φ, −sin φ], [sin φ, cos φ]] (Eq. 27); φ of shape (...) gives (..., 2, 2). Differentiable."""
-    return scaled_rotation(_t(phi, "phi"))
+    return _scaled_rotation(_t(phi, "phi"))
 
 
-def scaled_rotation(phi: torch.Tensor, c: torch.Tensor | None = None) -> torch.Tensor:
-    r"""c U(φ) (Eq. 27, 28) for a floating tensor φ (...) and a gain c of the same shape (None: 1), without
-    :func:`rotation`'s checks of φ: one stack of the four entries, each scaled by c. Differentiable; a rotation
-    controller forms its C with it several times a loop step."""
+def _scaled_rotation(phi: torch.Tensor, c: torch.Tensor | None = None) -> torch.Tensor:
+    r"""c U(φ) (Eq. 27, 28) for a floating tensor φ (...) and a gain c of the same shape (None: 1): one stack of the
+    four entries, each scaled by c. Differentiable. Unchecked, so private: :func:`rotation` is the checked form, and
+    the rotation controller, whose φ and c were checked where they were made, forms its C with this several times a
+    loop step."""
     cos, sin = torch.cos(phi), torch.sin(phi)
     entries = torch.stack([cos, -sin, sin, cos], -1)
     if c is not None:

@@ -91,7 +91,12 @@ class StepGuard:
     def closed_loop_now(self, R: torch.Tensor) -> None:
         """Hand the guard R̂ of the parameters as they stand, formed by the caller (a rule that needs it for its
         gradient): the next snapshot takes it instead of calling ``closed_loop``. The parameters must not change
-        before that step."""
+        before that step. R must be a tensor of the closed loop's shape (that of the snapshots before it)."""
+        if not isinstance(R, torch.Tensor) or R.ndim < 2 or \
+                (self._R_before is not None and R.shape != self._R_before.shape):
+            want = "(…, n, n)" if self._R_before is None else str(tuple(self._R_before.shape))
+            got = tuple(R.shape) if isinstance(R, torch.Tensor) else type(R).__name__
+            raise ValueError(f"R must be the closed loop R̂ of shape {want}, got {got}")
         self._R_now = R
 
     @torch.no_grad()

@@ -121,6 +121,9 @@ def test_a_closed_loop_handed_to_the_guard_is_its_snapshot_once():
     opt.step()
     assert _outcome(guard) == {}
     torch.testing.assert_close(C.detach(), 0.5 * torch.eye(2, dtype=F64) + 0.01, rtol=0, atol=0)
+    for bad, got in ((torch.zeros(1, 2, 2, dtype=F64), r"\(2, 2\), got \(1, 2, 2\)"), ([[0.0]], r"\(2, 2\), got list")):
+        with pytest.raises(ValueError, match=r"R must be the closed loop R̂ of shape " + got):
+            guard.closed_loop_now(bad)
 
 
 def test_rule_records_name_a_bad_group_rate_or_setting_where_they_are_made():
