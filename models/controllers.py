@@ -13,7 +13,7 @@ from torch import nn
 
 from pitorch import small
 from pitorch.checks import check_finite, check_spd
-from pitorch.oscillator import _scaled_rotation
+from pitorch.oscillator import scaled_rotation
 from pitorch.small import Views, numpy_view
 from pitorch.xp import NUMPY, TORCH
 
@@ -166,7 +166,7 @@ class RotationController(_Controller):
     @property
     def C(self) -> torch.Tensor:
         """C = c U(φ) (Eq. 27, 28), shape (2, 2); differentiable in ``c`` and ``phi``."""
-        return _scaled_rotation(self.phi, self.c)   # c, φ of shape (P,) in a population: (P, 2, 2)
+        return scaled_rotation(self.phi, self.c, check=False)   # c, φ (P,) in a population: (P, 2, 2)
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """a = c U(φ) s (+ θ) for s of shape (B, 2); returns (B, 2)."""

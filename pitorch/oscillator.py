@@ -19,8 +19,8 @@ import torch
 
 from .stability import UnstableDynamicsError
 
-__all__ = ["rotation", "anisotropic_noise", "random_world_pi", "random_world_sigma_det", "landscape_maxima",
-           "random_world_covariance", "resonance_pi"]
+__all__ = ["rotation", "scaled_rotation", "anisotropic_noise", "random_world_pi", "random_world_sigma_det",
+           "landscape_maxima", "random_world_covariance", "resonance_pi"]
 
 
 def _t(x, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
@@ -41,14 +41,22 @@ def _t(x, name: str, like: torch.Tensor | None = None) -> torch.Tensor:
 
 def rotation(phi) -> torch.Tensor:
     r"""U(φ) = [[cos φ, −sin φ], [sin φ, cos φ]] (Eq. 27); φ of shape (...) gives (..., 2, 2). Differentiable."""
-    return _scaled_rotation(_t(phi, "phi"))
+    return scaled_rotation(phi)
 
 
-def _scaled_rotation(phi: torch.Tensor, c: torch.Tensor | None = None) -> torch.Tensor:
-    r"""c U(φ) (Eq. 27, 28) for a floating tensor φ (...) and a gain c of the same shape (None: 1): one stack of the
-    four entries, each scaled by c. Differentiable. Unchecked, so private: :func:`rotation` is the checked form, and
-    the rotation controller, whose φ and c were checked where they were made, forms its C with this several times a
-    loop step."""
+def scaled_rotation(phi, c=None, *, check: bool = True) -> torch.Tensor:
+    r"""c U(φ) (Eq. 27, 28): φ of shape (...) and a gain c of the same shape (None: 1) give (..., 2, 2), one stack
+    of the four entries, each scaled by c. Differentiable.
+
+    ``check``: φ and c must be numbers or floating tensors, finite, c of φ's shape (a ValueError naming the
+    argument otherwise). The rotation controller, whose φ and c were checked where they were made, passes False:
+    it forms its C several times a loop step, and the test is a host synchronisation each time."""
+    if check:
+        phi = _t(phi, "phi")
+        if c is not None:
+            c = _t(c, "c", phi)
+            if c.shape != phi.shape:
+                raise ValueError(f"c must have phi's shape {tuple(phi.shape)}, got {tuple(c.shape)}")
     cos, sin = torch.cos(phi), torch.sin(phi)
     entries = torch.stack([cos, -sin, sin, cos], -1)
     if c is not None:

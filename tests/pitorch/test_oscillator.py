@@ -20,17 +20,18 @@ def test_rotation_is_eq27():
 
 
 def test_scaled_rotation_is_c_times_eq27_with_its_gradients():
-    """c U(φ) of the unchecked _scaled_rotation (one stack of the four entries) against c times the explicit matrix of
+    """c U(φ) of scaled_rotation (one stack of the four entries) against c times the explicit matrix of
     math.cos and math.sin, per member; its gradients in c and φ against the closed forms ∂(cU)/∂c = U and
     ∂(cU)/∂φ = c U(φ + π/2), contracted with a fixed G."""
     phis, cs = [0.3, -1.2, 2.5], [0.9, 0.4, -0.7]
     phi = torch.tensor(phis, dtype=F64, requires_grad=True)
     c = torch.tensor(cs, dtype=F64, requires_grad=True)
-    R = osc._scaled_rotation(phi, c)
+    R = osc.scaled_rotation(phi, c)
+    assert torch.equal(osc.scaled_rotation(phi, c, check=False), R)
     expect = torch.tensor([[[ck * math.cos(p), -ck * math.sin(p)], [ck * math.sin(p), ck * math.cos(p)]]
                            for p, ck in zip(phis, cs, strict=True)], dtype=F64)
     torch.testing.assert_close(R, expect, rtol=0, atol=1e-15)
-    assert torch.equal(osc._scaled_rotation(phi.detach()), osc.rotation(phi.detach()))
+    assert torch.equal(osc.scaled_rotation(phi.detach()), osc.rotation(phi.detach()))
     G = torch.tensor([[0.3, -1.1], [0.7, 0.2]], dtype=F64)
     (R * G).sum().backward()
     for k, (p, ck) in enumerate(zip(phis, cs, strict=True)):
@@ -38,6 +39,18 @@ def test_scaled_rotation_is_c_times_eq27_with_its_gradients():
         dU = torch.tensor([[-math.sin(p), -math.cos(p)], [math.cos(p), -math.sin(p)]], dtype=F64)
         torch.testing.assert_close(c.grad[k], (U * G).sum(), rtol=0, atol=1e-15)
         torch.testing.assert_close(phi.grad[k], ck * (dU * G).sum(), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("phi,c,match", [
+    (torch.tensor([0.1, float("nan")], dtype=F64), None, "phi must be finite"),
+    (torch.tensor([1, 2]), None, "phi must be a floating tensor"),
+    (torch.tensor([0.1, 0.2], dtype=F64), torch.tensor([0.5, float("inf")], dtype=F64), "c must be finite"),
+    (torch.tensor([0.1, 0.2], dtype=F64), torch.tensor([0.5], dtype=F64),
+     r"c must have phi's shape \(2,\), got \(1,\)"),
+])
+def test_scaled_rotation_checks_its_inputs(phi, c, match):
+    with pytest.raises(ValueError, match=match):
+        osc.scaled_rotation(phi, c)
 
 
 EQ29 = [  # (c, m, phi)
